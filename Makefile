@@ -1,0 +1,22 @@
+# The two commands a new user needs (README): `make sim` and `make test`. Both bootstrap first.
+.PHONY: bootstrap sim test bench proto clean
+
+VENV := .venv/bin
+
+bootstrap:
+	@bash scripts/bootstrap.sh
+
+sim: bootstrap
+	$(VENV)/woundscan scan --sim --out scans/latest
+
+test: bootstrap
+	$(VENV)/python -m pytest -q -p no:cacheprovider
+
+bench: bootstrap
+	$(VENV)/python -m bench
+
+proto: bootstrap
+	$(VENV)/python -m drivers.kinova.gen_proto
+
+clean:
+	rm -rf .venv scans

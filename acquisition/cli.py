@@ -1,0 +1,65 @@
+"""``woundscan`` command line. Each subcommand lives beside the code it drives; this module only
+collects them, so ``woundscan --help`` shows everything and a newcomer can follow a command to
+its module (the ``register(subparsers)`` function there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from drivers.errors import WoundscanError
+
+# module → it defines ``register(subparsers)`` adding one or more subcommands whose handler is
+# ``args.func(args) -> int`` (the exit code). Order is the order in ``--help``.
+COMMAND_MODULES = [
+    "acquisition.cmd_scan",  # scan, daemon
+    "acquisition.cmd_monitor",  # monitor
+    "acquisition.cmd_recover",  # recover
+    "mocks.cli",  # sim phantoms, sim snapshot
+    "drivers.kinova.server_main",  # arm-server
+    "nbv.cli",  # nbv-eval
+    "acquisition.cmd_devices",  # devices
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="woundscan", description=__doc__.split("\n\n")[0])
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as e:
+            if e.name == name:  # that command is not part of this build
+                continue
+            raise
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except WoundscanError as e:
+        # one line naming the problem; the traceback is for -vv
+        if args.verbose >= 2:
+            logging.exception("failed")
+        print(f"woundscan {args.command}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"woundscan {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Gen3 vision module (RTSP colour + 16-bit depth) and USB RealSense (pyrealsense2)."""

@@ -1,0 +1,2 @@
+"""Pure next-best-view algorithms (no I/O): registration and fusion, point classes, hypotheses,
+scoring, visibility, reachability, the planner and coverage metrics."""

@@ -1,0 +1,1 @@
+"""Safety layer: limits, keep-out zones, the trajectory gate, supervisor, watchdogs, e-stop device."""

@@ -1,0 +1,54 @@
+"""Suite-wide fixtures: every test fails if it leaks asyncio tasks or Python threads (ophyd-async style)."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import threading
+import time
+
+import pytest
+
+# Deterministic numerics: Open3D / BLAS thread pools otherwise make registration results depend on
+# scheduling. Tests that need parallelism opt in explicitly.
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+
+# Threads that libraries start once per process and keep on purpose (not leaks of the test).
+_PERSISTENT_THREAD_PREFIXES = ("asyncio_", "ThreadPoolExecutor-0_", "grpc", "pydevd", "Dummy-", "zenoh")
+
+
+def _live_threads() -> set[threading.Thread]:
+    return {t for t in threading.enumerate() if t.is_alive() and t is not threading.main_thread()}
+
+
+@pytest.fixture(autouse=True)
+def fail_on_leaked_threads(request):
+    before = _live_threads()
+    yield
+    if request.node.get_closest_marker("allow_thread_leak"):
+        return
+    deadline = time.monotonic() + 2.0
+    while True:
+        leaked = [t for t in _live_threads() - before
+                  if not t.daemon or not t.name.startswith(_PERSISTENT_THREAD_PREFIXES)]
+        leaked = [t for t in leaked if not t.name.startswith(_PERSISTENT_THREAD_PREFIXES)]
+        if not leaked or time.monotonic() > deadline:
+            break
+        time.sleep(0.02)
+    assert not leaked, f"test leaked threads: {[t.name for t in leaked]}"
+
+
+@pytest.fixture(autouse=True)
+async def fail_on_leaked_tasks():
+    yield
+    me = asyncio.current_task()
+    # give cancelled tasks one loop turn to finish
+    await asyncio.sleep(0)
+    leaked = [t for t in asyncio.all_tasks() if t is not me and not t.done()]
+    for t in leaked:
+        t.cancel()
+    assert not leaked, f"test leaked asyncio tasks: {[t.get_coro() for t in leaked]}"
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "allow_thread_leak: the test deliberately leaves a thread running")
