@@ -20,7 +20,7 @@ COMMAND_MODULES = [
     "acquisition.cmd_recover",  # recover
     "mocks.cli",  # sim phantoms, sim snapshot
     "drivers.kinova.server_main",  # arm-server
-    "nbv.cli",  # nbv-eval
+    "acquisition.cmd_nbv_eval",  # nbv-eval
     "acquisition.cmd_devices",  # devices
 ]
 

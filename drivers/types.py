@@ -201,3 +201,24 @@ class Calibration:
 # Published defaults (DESIGN.md "Hardware facts"): Gen3 vision module, default calibration.
 VISION_COLOR_1280x720 = CameraIntrinsics(1280, 720, 1297.67, 1298.63, 620.91, 238.28)
 VISION_DEPTH_480x270 = CameraIntrinsics(480, 270, 360.01, 360.01, 243.87, 137.92)
+
+
+def default_calibration() -> Calibration:
+    """Nominal calibration of the bench station (what a real station has before hand-eye calibration).
+
+    Scanner: the PhoXi M camera's optical frame 0.10 m in front of the flange, axis along the flange z,
+    the camera 0.175 m to one side of the flange axis so the 0.35 m camera–projector bar is centred
+    on the flange (the projector sits at +0.35 m along the scanner's x). Vision module colour frame
+    from the ros2_kortex URDF (DESIGN.md); depth ≈ 27.5 mm beside colour.
+    """
+    from drivers.phoxi.convert import PHOXI_M_FULL
+    from drivers.transforms import from_xyz_rpy, make_T
+
+    return Calibration(
+        T_flange_scanner=make_T(None, (-0.175, 0.0, 0.10)),
+        T_flange_color=from_xyz_rpy((0.0, 0.05639, -0.00305), (np.pi, np.pi, 0.0)),
+        T_color_depth=make_T(None, (-0.0275, 0.0, 0.0)),
+        color_intrinsics=VISION_COLOR_1280x720,
+        depth_intrinsics=VISION_DEPTH_480x270,
+        scanner_intrinsics=PHOXI_M_FULL,
+    )

@@ -86,3 +86,7 @@ def scanframe_to_native(frame: ScanFrame) -> PhoxiNativeFrame:
                             confidence_map=np.where(valid, frame.confidence, 0.0).astype(np.float32),
                             texture=(frame.intensity * TEXTURE_FULL_SCALE).astype(np.float32),
                             depth_map_mm=depth, frame_index=frame.frame_id, timestamp=frame.timestamp)
+
+# Projector optical centre in the scanner (camera) optical frame. The projector is toed in so its
+# axis crosses the camera axis at the best standoff.
+PHOXI_M_PROJECTOR_IN_SCANNER_M = (PHOXI_M_BASELINE_M, 0.0, 0.0)
