@@ -61,6 +61,24 @@ class ViewData:
 
 
 @dataclass
+class EdgePoints:
+    """Model points classified EDGE, with where each was seen (seed 001: DPlanes are clustered in
+    image coordinates of the view that saw the discontinuity).
+
+    ``points``/``normals`` N×3 base frame; ``view_index`` N int, the ``ViewData.index`` of the view
+    the point came from; ``pixels`` N×2 int (row, col) in that view's scan grid.
+    """
+
+    points: NDArray[np.float64]
+    normals: NDArray[np.float64]
+    view_index: NDArray[np.int32]
+    pixels: NDArray[np.int32]
+
+    def __len__(self) -> int:
+        return int(np.asarray(self.points).shape[0])
+
+
+@dataclass
 class RegistrationResult:
     """Outcome of registering one view. ``T_base_scanner`` is the corrected pose when accepted."""
 
