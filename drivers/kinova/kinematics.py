@@ -1,0 +1,447 @@
+"""Kinova Gen3 7-DoF kinematic model (Pinocchio) and the scanner view IK.
+
+The arm comes from ``gen3.urdf`` (generated from the published parameters, see ``gen3_urdf.py``);
+the tool frames ``scanner`` (PhoXi camera optical frame), ``color`` and ``depth`` (vision module)
+are added at load time from the station's ``Calibration``, because hand-eye calibration changes
+them without the arm changing.
+
+View IK (seed 001: a view is a scanner position plus an optical axis; the roll about the axis does
+not change what is seen) is damped least squares on Pinocchio frame Jacobians over the 5 constrained
+directions, with the redundancy (7 joints − 5) pulled toward the seed so solutions stay close to the
+current pose. DLS converges from nearby seeds but not reliably from cold starts (DESIGN.md "Library
+facts"), so it runs from several seeds: the caller's seed, recent solutions, seeded random restarts.
+
+Pinocchio ``Data`` is scratch memory: each thread gets its own so the arm server, the gate and the
+planner can share one ``Gen3Kinematics``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+from pydantic import Field, model_validator
+
+from acquisition.config import StrictModel
+from drivers.errors import ConfigError
+from drivers.kinova import gen3_urdf
+from drivers.transforms import check_T
+from drivers.types import Calibration, default_calibration
+
+DOF = 7
+URDF_PATH = gen3_urdf.URDF_PATH
+JOINT_NAMES = tuple(f"joint_{i + 1}" for i in range(DOF))
+LINK_NAMES = gen3_urdf.LINKS + (gen3_urdf.FLANGE_LINK,)
+TOOL_FRAMES = ("scanner", "color", "depth")
+# Joints without a mechanical stop (only the cable limits them to ±2π).
+CONTINUOUS_JOINTS = (0, 2, 4, 6)
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """Position (rad) and velocity (rad/s) limits per joint."""
+
+    lower_rad: NDArray[np.float64]
+    upper_rad: NDArray[np.float64]
+    velocity_rad_s: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        for name in ("lower_rad", "upper_rad", "velocity_rad_s"):
+            a = np.array(getattr(self, name), dtype=np.float64)
+            if a.shape != (DOF,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"JointLimits.{name}: expected {DOF} finite values, got {a.tolist()}")
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        if np.any(self.lower_rad >= self.upper_rad):
+            j = int(np.argmax(self.lower_rad >= self.upper_rad))
+            raise ValueError(f"JointLimits: joint_{j + 1} lower {self.lower_rad[j]:.4f} >= upper "
+                             f"{self.upper_rad[j]:.4f} rad")
+        if np.any(self.velocity_rad_s <= 0):
+            raise ValueError("JointLimits.velocity_rad_s: must be positive")
+
+    @classmethod
+    def gen3(cls) -> "JointLimits":
+        """The user guide's hard limits (continuous joints as ±2π)."""
+        lim = np.array(gen3_urdf.POSITION_LIMITS_RAD)
+        return cls(lim[:, 0], lim[:, 1], np.array(gen3_urdf.VELOCITY_LIMITS_RAD_S))
+
+    def tightened(self, lower_rad: ArrayLike | None = None, upper_rad: ArrayLike | None = None,
+                  velocity_rad_s: ArrayLike | None = None) -> "JointLimits":
+        """The tighter of these limits and the given ones, joint by joint (None = keep)."""
+        lo = self.lower_rad if lower_rad is None else np.maximum(self.lower_rad, np.asarray(lower_rad, float))
+        hi = self.upper_rad if upper_rad is None else np.minimum(self.upper_rad, np.asarray(upper_rad, float))
+        v = (self.velocity_rad_s if velocity_rad_s is None
+             else np.minimum(self.velocity_rad_s, np.asarray(velocity_rad_s, float)))
+        return JointLimits(lo, hi, v)
+
+    def shrunk(self, margin_rad: float) -> "JointLimits":
+        """Position limits pulled in by ``margin_rad`` on both sides."""
+        return JointLimits(self.lower_rad + margin_rad, self.upper_rad - margin_rad, self.velocity_rad_s)
+
+    def violations(self, q: ArrayLike, tol_rad: float = 0.0) -> list[tuple[int, float]]:
+        """(joint index, value) of every joint outside [lower − tol, upper + tol]."""
+        q = np.asarray(q, dtype=np.float64)
+        bad = (q < self.lower_rad - tol_rad) | (q > self.upper_rad + tol_rad)
+        return [(int(j), float(q[j])) for j in np.flatnonzero(bad)]
+
+    def contains(self, q: ArrayLike, tol_rad: float = 0.0) -> bool:
+        q = np.asarray(q, dtype=np.float64)
+        return bool(np.all(q >= self.lower_rad - tol_rad) and np.all(q <= self.upper_rad + tol_rad))
+
+
+def _seven(v: list[float] | None, name: str) -> None:
+    if v is not None and len(v) != DOF:
+        raise ValueError(f"{name} needs {DOF} values (one per joint), got {len(v)}")
+
+
+class KinematicsConfig(StrictModel):
+    """Arm model settings. Limits here can only tighten the published ones (the tighter wins)."""
+
+    lower_limits_rad: list[float] | None = Field(
+        None, description="Per-joint lower position limits (rad); tighter than the Gen3 hard limits to apply.")
+    upper_limits_rad: list[float] | None = Field(
+        None, description="Per-joint upper position limits (rad).")
+    velocity_limits_rad_s: list[float] | None = Field(
+        None, description="Per-joint velocity limits (rad/s).")
+    limit_margin_rad: float = Field(
+        0.02, ge=0.0, le=0.3,
+        description="IK keeps this far inside the position limits so a solution never sits on a hard stop.")
+    ik_random_restarts: int = Field(12, ge=0, le=200, description="Random seeds tried after the given/cached ones.")
+    ik_max_iterations: int = Field(60, ge=5, le=1000, description="DLS iterations per seed.")
+    ik_cache_size: int = Field(16, ge=0, le=1000, description="Recent IK solutions kept as seeds.")
+    ik_rng_seed: int = Field(0, ge=0, description="Seed of the random-restart generator (reproducible runs).")
+
+    @model_validator(mode="after")
+    def _lengths(self) -> "KinematicsConfig":
+        _seven(self.lower_limits_rad, "lower_limits_rad")
+        _seven(self.upper_limits_rad, "upper_limits_rad")
+        _seven(self.velocity_limits_rad_s, "velocity_limits_rad_s")
+        return self
+
+
+@dataclass
+class IKResult:
+    q: NDArray[np.float64]
+    success: bool
+    pos_err_m: float
+    axis_err_rad: float
+    iterations: int
+    seeds_tried: int = 0
+    roll_err_rad: float = float("nan")  # only meaningful when a full target rotation was given
+
+
+@dataclass
+class _ViewTarget:
+    position: NDArray[np.float64]
+    axis: NDArray[np.float64]
+    R: NDArray[np.float64] | None  # full rotation, when given (for the optional roll penalty)
+
+
+def _unit(v: ArrayLike, name: str) -> NDArray[np.float64]:
+    v = np.asarray(v, dtype=np.float64).reshape(3)
+    n = float(np.linalg.norm(v))
+    if not np.isfinite(n) or n < 1e-9:
+        raise ValueError(f"{name}: must be a finite non-zero 3-vector")
+    return v / n
+
+
+class Gen3Kinematics:
+    """Pinocchio model of the Gen3 plus the station's tool frames."""
+
+    def __init__(self, calibration: Calibration | None = None, config: KinematicsConfig | None = None,
+                 urdf_path: str | Path = URDF_PATH) -> None:
+        self.config = config or KinematicsConfig()
+        self.urdf_path = Path(urdf_path)
+        try:
+            self.urdf_text = self.urdf_path.read_text(encoding="utf-8")
+        except OSError as e:
+            raise ConfigError(f"{self.urdf_path}: cannot read the arm URDF: {e.strerror}") from None
+        self.model: pin.Model = pin.buildModelFromXML(self.urdf_text)
+        if self.model.nq != DOF:
+            raise ConfigError(f"{self.urdf_path}: expected a {DOF}-joint arm, got nq={self.model.nq}")
+        self._tls = threading.local()
+        self._lock = threading.Lock()  # guards model edits (tool frames) and the IK cache
+        self.flange_id = self.model.getFrameId(gen3_urdf.FLANGE_LINK)
+        self.base_id = self.model.getFrameId("base_link")
+        calibration = calibration or default_calibration()
+        self._tool_version = 0
+        self.frame_ids: dict[str, int] = {}
+        for name in TOOL_FRAMES:
+            self.frame_ids[name] = self.model.addFrame(
+                pin.Frame(name, self.model.frames[self.flange_id].parentJoint, self.flange_id,
+                          self.model.frames[self.flange_id].placement, pin.FrameType.OP_FRAME))
+        self.set_calibration(calibration)
+        for name in LINK_NAMES:
+            self.frame_ids[name] = self.model.getFrameId(name)
+        self.frame_ids["base"] = self.base_id
+        self.frame_ids["flange"] = self.flange_id
+
+        self.hard_limits = JointLimits.gen3()
+        self.limits = self.hard_limits.tightened(self.config.lower_limits_rad, self.config.upper_limits_rad,
+                                                 self.config.velocity_limits_rad_s)
+        self._cache: deque[NDArray[np.float64]] = deque(maxlen=max(self.config.ik_cache_size, 1))
+        self._rng = np.random.default_rng(self.config.ik_rng_seed)
+
+    # ------------------------------------------------------------------ model state
+    @property
+    def _data(self) -> pin.Data:
+        d = getattr(self._tls, "data", None)
+        if d is None or getattr(self._tls, "version", -1) != self._tool_version:
+            d = self.model.createData()
+            self._tls.data = d
+            self._tls.version = self._tool_version
+        return d
+
+    @property
+    def tool_version(self) -> int:
+        """Bumped whenever a tool frame moves (collision models rebuild their tool geometry on change)."""
+        return self._tool_version
+
+    def set_calibration(self, calibration: Calibration) -> None:
+        self._set_tool(scanner=calibration.T_flange_scanner, color=calibration.T_flange_color,
+                       depth=calibration.T_flange_depth)
+
+    @property
+    def T_flange_scanner(self) -> NDArray[np.float64]:
+        return self.T_flange_frame("scanner")
+
+    @T_flange_scanner.setter
+    def T_flange_scanner(self, T: ArrayLike) -> None:
+        self._set_tool(scanner=T)
+
+    def T_flange_frame(self, name: str) -> NDArray[np.float64]:
+        fl = self.model.frames[self.flange_id].placement
+        return (fl.inverse() * self.model.frames[self.frame_ids[name]].placement).homogeneous.copy()
+
+    def _set_tool(self, **T_flange: ArrayLike) -> None:
+        fl = self.model.frames[self.flange_id].placement
+        with self._lock:
+            for name, T in T_flange.items():
+                T = check_T(T, f"T_flange_{name}")
+                self.model.frames[self.frame_ids[name]].placement = fl * pin.SE3(T[:3, :3].copy(), T[:3, 3].copy())
+            self._tool_version += 1
+
+    def set_limits(self, limits: JointLimits) -> None:
+        self.limits = limits
+
+    def tighten_limits(self, lower_rad: ArrayLike | None = None, upper_rad: ArrayLike | None = None,
+                       velocity_rad_s: ArrayLike | None = None) -> JointLimits:
+        """Apply the arm's own limits (read at connect time): the tighter of them and the current ones wins."""
+        self.limits = self.limits.tightened(lower_rad, upper_rad, velocity_rad_s)
+        return self.limits
+
+    # ------------------------------------------------------------------ forward kinematics
+    def _q(self, q: ArrayLike) -> NDArray[np.float64]:
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (DOF,):
+            raise ValueError(f"Gen3Kinematics: q must have {DOF} values, got shape {q.shape}")
+        return q
+
+    def fk(self, q: ArrayLike) -> NDArray[np.float64]:
+        """``T_base_flange`` (4×4) at joint positions ``q`` (rad)."""
+        return self.fk_frame(q, "flange")
+
+    def fk_frame(self, q: ArrayLike, name: str) -> NDArray[np.float64]:
+        """``T_base_<name>`` for a link, ``flange``, ``scanner``, ``color`` or ``depth``."""
+        fid = self._frame_id(name)
+        d = self._data
+        pin.forwardKinematics(self.model, d, self._q(q))
+        return pin.updateFramePlacement(self.model, d, fid).homogeneous.copy()
+
+    def link_poses(self, q: ArrayLike) -> dict[str, NDArray[np.float64]]:
+        """``T_base_<frame>`` of every link and tool frame (the tf tree)."""
+        d = self._data
+        pin.framesForwardKinematics(self.model, d, self._q(q))
+        return {name: d.oMf[fid].homogeneous.copy() for name, fid in self.frame_ids.items()}
+
+    def jacobian(self, q: ArrayLike, name: str = "flange", local: bool = False) -> NDArray[np.float64]:
+        """6×7 frame Jacobian (linear rows first). World-aligned at the frame origin unless ``local``."""
+        rf = pin.ReferenceFrame.LOCAL if local else _LWA
+        return pin.computeFrameJacobian(self.model, self._data, self._q(q), self._frame_id(name), rf).copy()
+
+    def frame_velocity(self, q: ArrayLike, qd: ArrayLike, name: str = "scanner") -> NDArray[np.float64]:
+        """Linear (3) and angular (3) velocity of a frame's origin, base-aligned."""
+        return self.jacobian(q, name) @ np.asarray(qd, dtype=np.float64)
+
+    def _frame_id(self, name: str) -> int:
+        try:
+            return self.frame_ids[name]
+        except KeyError:
+            raise ValueError(f"Gen3Kinematics: unknown frame {name!r}; known: {sorted(self.frame_ids)}") from None
+
+    # ------------------------------------------------------------------ view IK
+    def solve_view(self, target: ArrayLike | tuple[ArrayLike, ArrayLike], q_seed: ArrayLike | None = None, *,
+                   frame: str = "scanner", roll_weight: float = 0.0, pos_tol_m: float = 1e-3,
+                   axis_tol_rad: float = math.radians(0.5), random_restarts: int | None = None,
+                   max_iterations: int | None = None, accept: Callable[[NDArray[np.float64]], bool] | None = None,
+                   extra_seeds: Sequence[ArrayLike] = (), remember: bool = True) -> IKResult:
+        """Joint positions that put ``frame``'s origin at the target position with its z along the target axis.
+
+        ``target`` is a 4×4 ``T_base_<frame>`` or ``(position, optical_axis)``. The roll about the
+        axis is free (``roll_weight`` > 0 pulls it weakly toward a full target's roll). Seeds:
+        ``q_seed``, ``extra_seeds``, the cache of recent solutions, then random restarts. A converged
+        solution that ``accept`` rejects (e.g. collides) does not end the search. Success means
+        within ``pos_tol_m`` / ``axis_tol_rad`` and inside the (margin-shrunk) limits; on failure the
+        best attempt is returned with ``success=False``.
+        """
+        tgt = self._view_target(target)
+        fid = self._frame_id(frame)
+        limits = self.limits.shrunk(self.config.limit_margin_rad)
+        n_rand = self.config.ik_random_restarts if random_restarts is None else random_restarts
+        n_iter = self.config.ik_max_iterations if max_iterations is None else max_iterations
+        seed_pref = None if q_seed is None else np.clip(self._q(q_seed), limits.lower_rad, limits.upper_rad)
+
+        seeds: list[NDArray[np.float64]] = []
+        if seed_pref is not None:
+            seeds.append(seed_pref)
+        seeds.extend(np.clip(self._q(s), limits.lower_rad, limits.upper_rad) for s in extra_seeds)
+        with self._lock:
+            cached = list(self._cache)
+        if cached:
+            ref = seed_pref if seed_pref is not None else None
+            if ref is not None:
+                cached.sort(key=lambda c: float(np.sum((c - ref) ** 2)))
+            seeds.extend(cached)
+
+        best: IKResult | None = None
+        total_iter = 0
+        tried = 0
+        rand_lo = np.where(np.isin(np.arange(DOF), CONTINUOUS_JOINTS), -math.pi, limits.lower_rad)
+        rand_hi = np.where(np.isin(np.arange(DOF), CONTINUOUS_JOINTS), math.pi, limits.upper_rad)
+
+        def seed_iter():
+            yield from seeds
+            for _ in range(n_rand):
+                with self._lock:
+                    s = self._rng.uniform(rand_lo, rand_hi)
+                yield s
+
+        for s in seed_iter():
+            tried += 1
+            q, pe, ae, re_, it = self._dls(tgt, fid, s, seed_pref, limits, n_iter, roll_weight,
+                                           pos_tol_m, axis_tol_rad)
+            total_iter += it
+            ok = pe <= pos_tol_m and ae <= axis_tol_rad
+            if ok:
+                q = self._nearest_turn(q, seed_pref, limits)
+                if accept is not None and not accept(q):
+                    ok = False
+                    if best is None:
+                        best = IKResult(q, False, pe, ae, 0, 0, re_)
+                    continue
+                if remember and self.config.ik_cache_size > 0:
+                    with self._lock:
+                        self._cache.append(q.copy())
+                return IKResult(q, True, pe, ae, total_iter, tried, re_)
+            if best is None or (pe + 0.1 * ae) < (best.pos_err_m + 0.1 * best.axis_err_rad):
+                best = IKResult(q, False, pe, ae, 0, 0, re_)
+        assert best is not None or tried == 0
+        if best is None:
+            return IKResult(np.zeros(DOF), False, float("inf"), float("inf"), 0, 0)
+        best.iterations, best.seeds_tried = total_iter, tried
+        return best
+
+    def remember(self, q: ArrayLike) -> None:
+        """Add a configuration (e.g. the measured pose) to the IK seed cache."""
+        with self._lock:
+            self._cache.append(self._q(q).copy())
+
+    def clear_cache(self) -> None:
+        with self._lock:
+            self._cache.clear()
+
+    @staticmethod
+    def _view_target(target) -> _ViewTarget:
+        if isinstance(target, tuple) and len(target) == 2:
+            p = np.asarray(target[0], dtype=np.float64).reshape(3)
+            if not np.all(np.isfinite(p)):
+                raise ValueError("solve_view: target position must be finite")
+            return _ViewTarget(p, _unit(target[1], "solve_view: optical axis"), None)
+        T = check_T(target, "solve_view target")
+        return _ViewTarget(T[:3, 3].copy(), T[:3, 2].copy(), T[:3, :3].copy())
+
+    def _nearest_turn(self, q: NDArray[np.float64], ref: NDArray[np.float64] | None,
+                      limits: JointLimits) -> NDArray[np.float64]:
+        """Shift continuous joints by whole turns toward ``ref`` (or 0): same pose, shorter move."""
+        ref = np.zeros(DOF) if ref is None else ref
+        q = q.copy()
+        for j in CONTINUOUS_JOINTS:
+            k = round((ref[j] - q[j]) / (2 * math.pi))
+            cand = q[j] + k * 2 * math.pi
+            if limits.lower_rad[j] <= cand <= limits.upper_rad[j]:
+                q[j] = cand
+        return q
+
+    def _dls(self, tgt: _ViewTarget, fid: int, q0: NDArray[np.float64], q_pref: NDArray[np.float64] | None,
+             limits: JointLimits, n_iter: int, roll_weight: float, pos_tol_m: float, axis_tol_rad: float):
+        """One damped-least-squares descent. Returns (q, pos_err, axis_err, roll_err, iterations)."""
+        model, d = self.model, self._data
+        lo, hi = limits.lower_rad, limits.upper_rad
+        q = q0.copy()
+        use_roll = roll_weight > 0.0 and tgt.R is not None
+        # converge past the acceptance tolerance so the reported error has margin
+        p_stop, a_stop = 0.1 * pos_tol_m, 0.1 * axis_tol_rad
+        pref = q0 if q_pref is None else q_pref
+        eye = np.eye(DOF)
+        best = (q.copy(), math.inf, math.inf, math.nan)
+        stall = 0
+        it = 0
+        for it in range(1, n_iter + 1):
+            J6 = pin.computeFrameJacobian(model, d, q, fid, _LWA)
+            M = d.oMf[fid]
+            R = M.rotation
+            z = R[:, 2]
+            e_p = tgt.position - M.translation
+            cr = np.cross(z, tgt.axis)
+            s = float(np.linalg.norm(cr))
+            c = float(z @ tgt.axis)
+            theta = math.atan2(s, c)
+            if s > 1e-12:
+                w = cr * (theta / s)
+            elif c < 0:  # exactly opposite: any perpendicular rotation axis works
+                w = R[:, 0] * math.pi
+            else:
+                w = np.zeros(3)
+            pe = float(np.linalg.norm(e_p))
+            roll = math.nan
+            if tgt.R is not None:
+                Rc = pin.exp3(w) @ R  # current frame with its axis aligned: remaining error is pure roll
+                roll = float(abs(pin.log3(tgt.R @ Rc.T) @ tgt.axis))
+            if pe + 0.1 * theta < best[1] + 0.1 * best[2] - 1e-12:
+                best = (q.copy(), pe, theta, roll)
+                stall = 0
+            else:
+                stall += 1
+            if pe <= p_stop and theta <= a_stop:
+                return q, pe, theta, roll, it
+            if stall > 8:
+                break
+            Jv = J6[:3]
+            Jw = J6[3:]
+            if use_roll:
+                rows = np.vstack([Jv, R[:, 0] @ Jw, R[:, 1] @ Jw, roll_weight * (z @ Jw)])
+                w_full = pin.log3(tgt.R @ R.T)
+                r = np.concatenate([e_p, [R[:, 0] @ w, R[:, 1] @ w, roll_weight * (z @ w_full)]])
+            else:
+                rows = np.vstack([Jv, R[:, 0] @ Jw, R[:, 1] @ Jw])
+                r = np.concatenate([e_p, [R[:, 0] @ w, R[:, 1] @ w]])
+            # damping grows with the error: full Gauss-Newton steps near the solution, robust far away
+            lam2 = 1e-4 + 1e-2 * min(pe + theta, 1.0) ** 2
+            A = rows @ rows.T + lam2 * np.eye(rows.shape[0])
+            Jpinv = rows.T @ np.linalg.inv(A)
+            dq = Jpinv @ r
+            dq += (eye - Jpinv @ rows) @ (0.1 * (pref - q))
+            nrm = float(np.max(np.abs(dq)))
+            if nrm > 0.6:
+                dq *= 0.6 / nrm
+            q = np.clip(pin.integrate(model, q, dq), lo, hi)
+        return best[0], best[1], best[2], best[3], it

@@ -1,0 +1,156 @@
+"""Gen3 kinematic model: FK against an independent DH chain, tool frames, limits, view IK."""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from drivers.errors import ConfigError
+from drivers.kinova import gen3_urdf
+from drivers.kinova.kinematics import (CONTINUOUS_JOINTS, DOF, Gen3Kinematics, JointLimits, KinematicsConfig)
+from drivers.transforms import inv, look_at, make_T, pose_error
+from drivers.types import default_calibration
+
+
+def _dh(alpha: float, d: float, theta: float) -> np.ndarray:
+    """Classic DH link transform with a = 0 (the Gen3 user guide's table has no link lengths a)."""
+    ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta), math.sin(theta)
+    return np.array([[ct, -st * ca, st * sa, 0.0], [st, ct * ca, -ct * sa, 0.0], [0.0, sa, ca, d],
+                     [0.0, 0.0, 0.0, 1.0]])
+
+
+def dh_fk(q: np.ndarray) -> np.ndarray:
+    """T_base_flange from the Gen3 user guide's classic DH table (DESIGN.md), written independently."""
+    pi = math.pi
+    rows = [(pi, 0.0, 0.0), (pi / 2, -0.2848, q[0]), (pi / 2, -0.0118, q[1] + pi), (pi / 2, -0.4208, q[2] + pi),
+            (pi / 2, -0.0128, q[3] + pi), (pi / 2, -0.3143, q[4] + pi), (pi / 2, 0.0, q[5] + pi),
+            (pi, -0.1674, q[6] + pi)]
+    T = np.eye(4)
+    for alpha, d, theta in rows:
+        T = T @ _dh(alpha, d, theta)
+    return T
+
+
+@pytest.fixture(scope="module")
+def kin() -> Gen3Kinematics:
+    return Gen3Kinematics()
+
+
+def _random_q(rng: np.random.Generator, k: Gen3Kinematics, margin: float = 0.05) -> np.ndarray:
+    lim = k.limits.shrunk(margin)
+    cont = np.isin(np.arange(DOF), CONTINUOUS_JOINTS)
+    lo = np.where(cont, -math.pi, lim.lower_rad)
+    hi = np.where(cont, math.pi, lim.upper_rad)
+    return rng.uniform(lo, hi)
+
+
+def test_committed_urdf_matches_generator():
+    assert gen3_urdf.URDF_PATH.read_text(encoding="utf-8") == gen3_urdf.generate()
+
+
+def test_fk_agrees_with_dh_table(kin):
+    rng = np.random.default_rng(7)
+    worst_p, worst_r = 0.0, 0.0
+    for _ in range(300):
+        q = _random_q(rng, kin, 0.0)
+        A, B = kin.fk(q), dh_fk(q)
+        worst_p = max(worst_p, float(np.linalg.norm(A[:3, 3] - B[:3, 3])))
+        worst_r = max(worst_r, float(np.abs(A[:3, :3] - B[:3, :3]).max()))
+    # the DH table rounds lengths to 0.1 mm and drops the URDF's sub-cm lateral offsets
+    assert worst_p <= 0.5e-3
+    assert worst_r <= 1e-9
+
+
+def test_zero_pose_is_straight_up(kin):
+    T = kin.fk(np.zeros(DOF))
+    # total chain length ≈ 1.187 m (DESIGN.md), flange z up
+    assert T[2, 3] == pytest.approx(0.15643 + 0.12838 + 0.21038 + 0.21038 + 0.20843 + 0.10593 + 0.10593 + 0.061525,
+                                    abs=1e-9)
+    np.testing.assert_allclose(T[:3, 2], [0, 0, 1], atol=1e-8)
+
+
+def test_tool_frames_follow_calibration(kin):
+    cal = default_calibration()
+    q = np.array([0.3, 0.5, -0.2, 1.2, 0.1, 0.7, -0.4])
+    T_bf = kin.fk(q)
+    np.testing.assert_allclose(kin.fk_frame(q, "scanner"), T_bf @ cal.T_flange_scanner, atol=1e-12)
+    np.testing.assert_allclose(kin.fk_frame(q, "color"), T_bf @ cal.T_flange_color, atol=1e-12)
+    np.testing.assert_allclose(kin.fk_frame(q, "depth"), T_bf @ cal.T_flange_depth, atol=1e-12)
+    poses = kin.link_poses(q)
+    assert {"base", "flange", "scanner", "color", "depth", "bracelet_link", "shoulder_link"} <= set(poses)
+    np.testing.assert_allclose(poses["flange"], T_bf, atol=1e-12)
+    np.testing.assert_allclose(poses["base"], np.eye(4), atol=1e-12)
+
+
+def test_setting_scanner_mount_moves_the_frame():
+    k = Gen3Kinematics()
+    v0 = k.tool_version
+    T_new = make_T(Rotation.from_euler("z", 0.3).as_matrix(), (0.01, 0.02, 0.12))
+    k.T_flange_scanner = T_new
+    assert k.tool_version > v0
+    q = np.array([0.1, -0.4, 0.2, 1.0, -0.3, 0.5, 0.2])
+    np.testing.assert_allclose(k.T_flange_scanner, T_new, atol=1e-12)
+    np.testing.assert_allclose(k.fk_frame(q, "scanner"), k.fk(q) @ T_new, atol=1e-12)
+    with pytest.raises(ValueError, match="T_flange_scanner"):
+        k.T_flange_scanner = np.diag([1.0, 1.0, -1.0, 1.0])
+
+
+def test_jacobian_matches_finite_differences(kin):
+    q = np.array([0.2, 0.6, -0.3, 1.4, 0.4, -0.8, 0.3])
+    J = kin.jacobian(q, "scanner")
+    h = 1e-7
+    for j in range(DOF):
+        dq = np.zeros(DOF)
+        dq[j] = h
+        Tp, Tm = kin.fk_frame(q + dq, "scanner"), kin.fk_frame(q - dq, "scanner")
+        v = (Tp[:3, 3] - Tm[:3, 3]) / (2 * h)
+        dR = (Tp[:3, :3] - Tm[:3, :3]) / (2 * h) @ kin.fk_frame(q, "scanner")[:3, :3].T
+        w = np.array([dR[2, 1], dR[0, 2], dR[1, 0]])
+        np.testing.assert_allclose(J[:3, j], v, atol=1e-6)
+        np.testing.assert_allclose(J[3:, j], w, atol=1e-6)
+
+
+def test_limits_tighter_wins():
+    k = Gen3Kinematics(config=KinematicsConfig(upper_limits_rad=[1.0, 3.0, 1.0, 1.0, 1.0, 1.0, 1.0]))
+    hard = JointLimits.gen3()
+    assert k.limits.upper_rad[0] == 1.0
+    assert k.limits.upper_rad[1] == pytest.approx(math.radians(128.9))  # config looser than hardware: ignored
+    arm_lower = hard.lower_rad + 0.1
+    arm_lower[3] = -3.0  # looser than what we have: ignored
+    lim = k.tighten_limits(lower_rad=arm_lower, velocity_rad_s=[0.5] * 7)
+    assert lim.lower_rad[0] == pytest.approx(hard.lower_rad[0] + 0.1)
+    assert lim.lower_rad[3] == pytest.approx(-math.radians(147.8))
+    np.testing.assert_allclose(lim.velocity_rad_s, 0.5)
+    assert lim.violations([1.2, 0, 0, 0, 0, 0, 0]) == [(0, 1.2)]
+    assert k.limits is lim
+
+
+def test_config_rejects_wrong_lengths():
+    from acquisition.config import validate
+
+    with pytest.raises(ConfigError, match="lower_limits_rad"):
+        validate(KinematicsConfig, {"lower_limits_rad": [0.0, 1.0]}, "arm")
+    with pytest.raises(ConfigError, match="limit_margin_rad"):
+        validate(KinematicsConfig, {"limit_margin_rad": 1.0}, "arm")
+
+
+def test_fk_is_thread_safe(kin):
+    rng = np.random.default_rng(3)
+    qs = [_random_q(rng, kin) for _ in range(200)]
+    expected = [dh_fk(q) for q in qs]
+    errors: list[float] = []
+
+    def worker():
+        for q, E in zip(qs, expected):
+            errors.append(float(np.linalg.norm(kin.fk(q)[:3, 3] - E[:3, 3])))
+
+    threads = [threading.Thread(target=worker) for _ in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(errors) == 600 and max(errors) <= 0.5e-3
