@@ -1,0 +1,248 @@
+"""Which points a PhoXi M at a given pose would measure.
+
+A structured-light scanner measures a surface point only if the *camera* sees it (inside the
+frustum, inside the working range, not at a grazing angle, not hidden behind other surface) and
+the *projector* lights it (same conditions from the projector's centre, except the range, which
+is the camera's). Two occlusion back ends answer "hidden behind other surface":
+
+* ``visible_mask`` with an occluder point cloud (the current reconstruction): a low-resolution
+  z-buffer of the occluders rendered into the hypothetical camera (and projector). Vectorised
+  numpy, a few ms for 10⁵ occluders; used by the planner for every hypothesis.
+* ``MeshVisibility`` with a triangle mesh (the true phantom geometry): exact ray casting with
+  Open3D's ``RaycastingScene``; used by the evaluation harness to decide what any view *could*
+  see.
+
+Both share the frustum / range / incidence tests so a point is judged the same way by both.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field
+
+from acquisition.config import StrictModel
+from drivers.phoxi.convert import (PHOXI_M_BEST_STANDOFF_M, PHOXI_M_FULL, PHOXI_M_PROJECTOR_IN_SCANNER_M,
+                                   PHOXI_M_RANGE_M)
+from drivers.transforms import make_T
+from drivers.types import CameraIntrinsics
+
+
+class VisibilityConfig(StrictModel):
+    """How the planner predicts what a scan would measure."""
+
+    min_range_m: float = Field(PHOXI_M_RANGE_M[0], ge=0.1, le=2.0,
+                               description="nearest measurable depth along the camera axis (PhoXi M: 0.458 m)")
+    max_range_m: float = Field(PHOXI_M_RANGE_M[1], ge=0.2, le=3.0,
+                               description="farthest measurable depth along the camera axis (PhoXi M: 1.118 m)")
+    max_incidence_rad: float = Field(math.radians(72.0), gt=0.0, lt=math.pi / 2,
+                                     description="largest angle between surface normal and the ray to camera/projector "
+                                         "that still returns structured-light data")
+    projector_rule: bool = Field(True, description="also require the projector to light the point (shadow rule)")
+    zbuffer_width_px: int = Field(516, ge=16, le=2064,
+                                  description="width of the occlusion z-buffer; 516 px ≈ 1.4 mm cells at 0.65 m, "
+                                              "matched to a 1 mm occluder spacing (coarser cells hide the far "
+                                              "side of every depth jump, finer ones leak through the gaps)")
+    depth_tolerance_m: float = Field(0.003, ge=0.0, le=0.05,
+                                     description="a point this far behind the z-buffer surface still counts as that surface")
+    image_margin_px: float = Field(0.0, ge=0.0, le=200.0,
+                                   description="shrink the usable image by this many full-resolution pixels per side")
+
+
+def scanner_T_projector() -> NDArray[np.float64]:
+    """``T_scanner_projector``: the projector's optical frame in the scanner (camera) frame.
+
+    The projector sits at ``PHOXI_M_PROJECTOR_IN_SCANNER_M`` and is toed in so its axis crosses the
+    camera axis at the best standoff; its image "down" is the camera's (the bar is horizontal in x).
+    """
+    p = np.asarray(PHOXI_M_PROJECTOR_IN_SCANNER_M, dtype=np.float64)
+    z = np.array([0.0, 0.0, PHOXI_M_BEST_STANDOFF_M]) - p
+    z /= np.linalg.norm(z)
+    y = np.array([0.0, 1.0, 0.0])
+    y -= z * (y @ z)
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    return make_T(np.column_stack([x, y, z]), p)
+
+
+T_SCANNER_PROJECTOR = scanner_T_projector()
+
+
+def _to_frame(T_base_cam: NDArray[np.float64], points_base: NDArray) -> NDArray[np.float64]:
+    R = T_base_cam[:3, :3]
+    return (np.asarray(points_base, dtype=np.float64) - T_base_cam[:3, 3]) @ R
+
+
+def _lowres(intrinsics: CameraIntrinsics, width_px: int) -> CameraIntrinsics:
+    w = min(width_px, intrinsics.width)
+    h = max(1, int(round(intrinsics.height * w / intrinsics.width)))
+    return intrinsics.scaled(w, h)
+
+
+def _in_image(uv: NDArray, z: NDArray, K: CameraIntrinsics, margin_px: float) -> NDArray[np.bool_]:
+    # pixel centres run 0..W-1, so the image spans −0.5..W−0.5
+    return ((z > 1e-6) & (uv[:, 0] >= -0.5 + margin_px) & (uv[:, 0] <= K.width - 0.5 - margin_px)
+            & (uv[:, 1] >= -0.5 + margin_px) & (uv[:, 1] <= K.height - 0.5 - margin_px))
+
+
+def _cos_incidence(points: NDArray, normals: NDArray, eye: NDArray) -> NDArray[np.float64]:
+    ray = eye - points
+    d = np.linalg.norm(ray, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.einsum("ij,ij->i", normals, ray) / d
+    return np.nan_to_num(c, nan=-1.0)
+
+
+def geometric_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals: NDArray,
+                   config: VisibilityConfig, intrinsics: CameraIntrinsics = PHOXI_M_FULL) -> NDArray[np.bool_]:
+    """Frustum, range and incidence tests (camera and, with the projector rule, projector); no occlusion."""
+    pts = np.asarray(points, dtype=np.float64)
+    nrm = np.asarray(normals, dtype=np.float64)
+    T = np.asarray(T_base_scanner, dtype=np.float64)
+    cos_max = math.cos(config.max_incidence_rad)
+    pc = _to_frame(T, pts)
+    uv, z = intrinsics.project(pc)
+    m = _in_image(uv, z, intrinsics, config.image_margin_px)
+    m &= (z >= config.min_range_m) & (z <= config.max_range_m)
+    m &= _cos_incidence(pts, nrm, T[:3, 3]) >= cos_max
+    if config.projector_rule:
+        Tp = T @ T_SCANNER_PROJECTOR
+        uvp, zp = intrinsics.project(_to_frame(Tp, pts))
+        m &= _in_image(uvp, zp, intrinsics, config.image_margin_px)
+        m &= _cos_incidence(pts, nrm, Tp[:3, 3]) >= cos_max
+    return m
+
+
+class ZBuffer:
+    """Nearest occluder depth per cell of a low-resolution image of one optical centre."""
+
+    def __init__(self, T_base_cam: NDArray[np.float64], occluders_base: NDArray, K: CameraIntrinsics) -> None:
+        self.T_base_cam = np.asarray(T_base_cam, dtype=np.float64)
+        self.K = K
+        self.depth = np.full(K.width * K.height, np.inf)
+        if len(occluders_base):
+            oc = _to_frame(self.T_base_cam, occluders_base)
+            ok = oc[:, 2] > 0.05
+            oc = oc[ok]
+            col, row = self._pixel(oc)
+            inside = (col >= 0) & (col < K.width) & (row >= 0) & (row < K.height)
+            # ufunc.at is the unbuffered scatter-min: repeated cells keep the smallest depth
+            np.minimum.at(self.depth, row[inside] * K.width + col[inside], oc[inside, 2])
+
+    def _pixel(self, pc: NDArray) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        uv, _ = self.K.project(pc)
+        return np.floor(uv[:, 0] + 0.5).astype(np.int64), np.floor(uv[:, 1] + 0.5).astype(np.int64)
+
+    def unoccluded(self, points_base: NDArray, cos_incidence: NDArray, tolerance_m: float,
+                   max_incidence_rad: float) -> NDArray[np.bool_]:
+        """True where a point is not farther than the nearest occluder in its cell (plus a tolerance).
+
+        The tolerance grows with the cell footprint times the tangent of the incidence angle:
+        a slanted surface spans that much depth inside one cell, and the cell's minimum may come
+        from its near corner.
+        """
+        pc = _to_frame(self.T_base_cam, points_base)
+        col, row = self._pixel(pc)
+        inside = (col >= 0) & (col < self.K.width) & (row >= 0) & (row < self.K.height) & (pc[:, 2] > 0.05)
+        out = np.zeros(len(pc), dtype=bool)
+        if not inside.any():
+            return out
+        z = pc[inside, 2]
+        zb = self.depth[row[inside] * self.K.width + col[inside]]
+        cos_i = np.clip(cos_incidence[inside], math.cos(max_incidence_rad), 1.0)
+        tan_i = np.sqrt(1.0 - cos_i ** 2) / cos_i
+        footprint = z / self.K.fx
+        out[inside] = z <= zb + tolerance_m + footprint * tan_i
+        return out
+
+
+def visible_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals: NDArray,
+                 occluders: NDArray | None = None, config: VisibilityConfig | None = None,
+                 intrinsics: CameraIntrinsics = PHOXI_M_FULL) -> NDArray[np.bool_]:
+    """Points (N×3 base) with outward normals the scanner at ``T_base_scanner`` would measure.
+
+    ``occluders`` (M×3 base) is the surface that may hide them — usually the reconstruction itself
+    (the points may be part of it). ``None`` skips the occlusion test.
+    """
+    cfg = config or VisibilityConfig()
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    T = np.asarray(T_base_scanner, dtype=np.float64)
+    m = geometric_mask(T, pts, nrm, cfg, intrinsics)
+    if occluders is None or not m.any():
+        return m
+    occ = np.asarray(occluders, dtype=np.float64).reshape(-1, 3)
+    K = _lowres(intrinsics, cfg.zbuffer_width_px)
+    idx = np.flatnonzero(m)
+    sub, sub_n = pts[idx], nrm[idx]
+    eyes = [T]
+    if cfg.projector_rule:
+        eyes.append(T @ T_SCANNER_PROJECTOR)
+    ok = np.ones(len(idx), dtype=bool)
+    for Te in eyes:
+        zb = ZBuffer(Te, occ, K)
+        ok &= zb.unoccluded(sub, _cos_incidence(sub, sub_n, Te[:3, 3]), cfg.depth_tolerance_m,
+                            cfg.max_incidence_rad)
+    m[idx[~ok]] = False
+    return m
+
+
+class MeshVisibility:
+    """Exact visibility against a triangle mesh (Open3D ray casting), same geometric rules.
+
+    ``vertices`` in the base frame. A point is occluded if a ray from it (lifted
+    ``lift_m`` off the surface along its normal, so it does not hit its own triangle) towards the
+    camera — and, with the projector rule, towards the projector — hits the mesh first.
+    """
+
+    def __init__(self, vertices_base: NDArray, triangles: NDArray, config: VisibilityConfig | None = None,
+                 intrinsics: CameraIntrinsics = PHOXI_M_FULL, lift_m: float = 2e-4, nthreads: int = 0) -> None:
+        import open3d as o3d
+
+        self.config = config or VisibilityConfig()
+        self.intrinsics = intrinsics
+        self.lift_m = float(lift_m)
+        self.nthreads = int(nthreads)
+        self._o3c = o3d.core
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor(np.asarray(vertices_base, dtype=np.float32)),
+                                  o3d.core.Tensor(np.asarray(triangles, dtype=np.uint32)))
+
+    def _occluded(self, origins: NDArray, eye: NDArray) -> NDArray[np.bool_]:
+        rays = np.empty((len(origins), 6), dtype=np.float32)
+        rays[:, :3] = origins
+        rays[:, 3:] = eye - origins  # unnormalised: t = 1 reaches the eye
+        hit = self._scene.test_occlusions(self._o3c.Tensor(rays), tnear=0.0, tfar=1.0, nthreads=self.nthreads)
+        return hit.numpy().astype(bool)
+
+    def visible(self, T_base_scanner: NDArray[np.float64], points: NDArray, normals: NDArray) -> NDArray[np.bool_]:
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        T = np.asarray(T_base_scanner, dtype=np.float64)
+        m = geometric_mask(T, pts, nrm, self.config, self.intrinsics)
+        idx = np.flatnonzero(m)
+        if len(idx) == 0:
+            return m
+        origins = pts[idx] + self.lift_m * nrm[idx]
+        occ = self._occluded(origins, T[:3, 3])
+        if self.config.projector_rule:
+            keep = ~occ
+            sub = np.flatnonzero(keep)
+            occ_p = self._occluded(origins[sub], (T @ T_SCANNER_PROJECTOR)[:3, 3])
+            occ[sub[occ_p]] = True
+        m[idx[occ]] = False
+        return m
+
+
+def camera_position(T_base_scanner: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.asarray(T_base_scanner, dtype=np.float64)[:3, 3].copy()
+
+
+def optical_axis(T_base_scanner: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.asarray(T_base_scanner, dtype=np.float64)[:3, 2].copy()
+
+
+__all__ = ["VisibilityConfig", "ZBuffer", "MeshVisibility", "visible_mask", "geometric_mask",
+           "T_SCANNER_PROJECTOR", "scanner_T_projector", "camera_position", "optical_axis"]
