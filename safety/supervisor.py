@@ -3,8 +3,11 @@
 It watches, on its own loop-clock timers (``loop.time()``):
 
 * the arm state stream — active faults; tracking error between commanded and measured joints
-  (> 2° by default; the commanded pose is the server's when the stream carries it, otherwise the
-  distance to the planned path, which is immune to the arm's preprocessing delay and servo lag);
+  (> 2° by default). The commanded pose comes with the sample when the daemon knows it (e.g.
+  ``reference_at(trajectory, elapsed_s)`` from the arm's execution progress); otherwise the
+  supervisor uses the distance to the planned path, which is immune to the arm's preprocessing
+  delay and servo lag but is only a lower bound of the deviation (up to 2× smaller when one
+  joint is blocked while others move) — the arm's own following-error fault (5°) backs it up;
   unexpected motion while no move is running; execution time > 1.1 × planned + 0.5 s; the stream
   going stale (> 100 ms since the last sample) or ending;
 * the event loop itself — a tick that comes back late by more than 50 ms means every other
@@ -106,6 +109,12 @@ class ArmStateSample:
     q_commanded: NDArray[np.float64] | None = None
     active_faults: tuple[str, ...] = ()
     timestamp: float = 0.0  # capture time at the arm (informational; ages use the receive time)
+
+
+def reference_at(trajectory: JointTrajectory, t_s: float) -> NDArray[np.float64]:
+    """The planned joint positions ``t_s`` into a trajectory (linear between samples, clamped)."""
+    t = trajectory.t_s
+    return np.array([np.interp(t_s, t, trajectory.q[:, j]) for j in range(trajectory.dof)])
 
 
 class MotionRefused(SafetyError):
