@@ -1,0 +1,534 @@
+"""``ArmClient``: the daemon's asyncio view of the arm server (``arm.proto`` over ``grpc.aio``).
+
+* ``connect()`` handshakes with GetInfo and refuses another protocol version, takes control (one
+  lease per server) and starts a supervisor task that keeps the link: the state stream feeds a
+  latest-state cache, a keep-alive stream runs while we hold control, and if the server goes away
+  the client reconnects with doubling back-off (and takes control again).
+* ``state(max_age_s)`` returns the newest measured state or raises ``ArmStateStale``.
+* ``execute(trajectory)`` runs only trajectories the safety gate issued (the verifier is a required
+  constructor argument; anything else raises ``GateBypassError`` before a byte leaves the process),
+  and ends with an ``ExecutionResult`` or a typed ``ArmError`` carrying the server's reason.
+  Cancelling ``execute`` cancels the call, and the server stops the arm.
+
+Every call has a timeout and every error names the device and the operation.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass
+
+import grpc
+import numpy as np
+from numpy.typing import NDArray
+
+from drivers.device import Device
+from drivers.errors import DeviceBusy, DeviceDisconnected, DeviceError, DeviceTimeout
+from drivers.kinova._pb import arm_pb2 as pb
+from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from drivers.kinova.server import VisionCalibration, trajectory_to_msg
+from drivers.kinova.trajectory import JointTrajectory, TrajectoryVerifier
+from drivers.types import CameraIntrinsics
+
+log = logging.getLogger(__name__)
+
+PROTOCOL_VERSION = pb.PROTOCOL_VERSION_CURRENT
+
+
+class ArmError(DeviceError):
+    """The arm (or its server) refused or failed a request."""
+
+
+class ArmProtocolMismatch(ArmError):
+    """The server speaks another arm.proto version."""
+
+
+class ArmStateStale(ArmError):
+    """No measured state recent enough (state stream stalled or link down)."""
+
+
+class ArmAborted(ArmError):
+    """An execution ended ABORTED (or was refused). ``reason`` is the ReasonCode name."""
+
+    def __init__(self, device: str, operation: str, reason_code: int, text: str) -> None:
+        self.reason_code = int(reason_code)
+        self.reason = pb.ReasonCode.Name(reason_code) if reason_code in pb.ReasonCode.values() else str(reason_code)
+        self.text = text
+        super().__init__(device, operation, f"{self.reason}: {text}")
+
+
+class ArmRejected(ArmAborted):
+    """The arm refused the trajectory before moving (limits, starting point, shape)."""
+
+
+class ArmFault(ArmAborted):
+    """The arm faulted (following error, actuator, joint limit); it stays IN_FAULT until clear_faults()."""
+
+
+class ArmEstopped(ArmAborted):
+    """An emergency stop ended the motion; latched until clear_faults()."""
+
+
+class ArmStopped(ArmAborted):
+    """Stop (or server shutdown) ended the motion."""
+
+
+class ArmWatchdog(ArmAborted):
+    """The server's watchdog stopped the motion: it heard no keep-alive in time."""
+
+
+class ArmBusy(ArmAborted, DeviceBusy):
+    """Another client holds control, or a motion is already running."""
+
+
+class ArmTimeout(ArmAborted, DeviceTimeout):
+    """The arm did not report completion in time."""
+
+
+_FAULT_REASONS = {pb.REASON_ROBOT_IN_FAULT, pb.REASON_FOLLOWING_ERROR, pb.REASON_ACTUATOR_FAULT,
+                  pb.REASON_SAFETY_THRESHOLD}
+_REJECT_REASONS = {pb.REASON_INVALID_JOINT_SPEED, pb.REASON_INVALID_JOINT_ACCELERATION,
+                   pb.REASON_CONTROL_WRONG_STARTING_POINT, pb.REASON_WRONG_SERVOING_MODE,
+                   pb.REASON_WRONG_STARTING_SPEED, pb.REASON_INVALID_TRAJECTORY}
+
+
+def error_for_reason(device: str, operation: str, reason: int, text: str, started: bool = False) -> ArmAborted:
+    """The typed error for a server reason code (JOINT_LIMIT is a rejection before START, a fault after)."""
+    if reason == pb.REASON_EMERGENCY_STOP:
+        cls: type[ArmAborted] = ArmEstopped
+    elif reason in (pb.REASON_STOPPED, pb.REASON_SHUTDOWN):
+        cls = ArmStopped
+    elif reason == pb.REASON_WATCHDOG:
+        cls = ArmWatchdog
+    elif reason in (pb.REASON_BUSY, pb.REASON_NOT_CONTROLLER):
+        cls = ArmBusy
+    elif reason == pb.REASON_TIMEOUT:
+        cls = ArmTimeout
+    elif reason in _FAULT_REASONS or (reason == pb.REASON_JOINT_LIMIT and started):
+        cls = ArmFault
+    elif reason in _REJECT_REASONS or reason == pb.REASON_JOINT_LIMIT:
+        cls = ArmRejected
+    else:
+        cls = ArmAborted
+    return cls(device, operation, reason, text)
+
+
+@dataclass(frozen=True)
+class ArmFaultInfo:
+    reason: str
+    joint: int  # -1 = whole arm
+    text: str
+
+
+@dataclass(frozen=True)
+class ArmStateSample:
+    """A measured state. ``capture_time_s`` is the server's ``time.time()`` when it read the arm."""
+
+    sequence: int
+    capture_time_s: float
+    receive_time_s: float
+    backend_time_s: float
+    q: NDArray[np.float64]
+    dq: NDArray[np.float64]
+    tau: NDArray[np.float64]
+    arm_state: str  # pb.ArmState name, e.g. "ARM_STATE_READY"
+    faults: tuple[ArmFaultInfo, ...]
+    warnings: tuple[ArmFaultInfo, ...]
+    executing: bool
+    T_base_flange: NDArray[np.float64] | None
+
+    @property
+    def age_s(self) -> float:
+        return time.time() - self.capture_time_s
+
+
+@dataclass(frozen=True)
+class ArmInfo:
+    model: str
+    dof: int
+    position_min_rad: NDArray[np.float64]
+    position_max_rad: NDArray[np.float64]
+    velocity_max_rad_s: NDArray[np.float64]
+    acceleration_max_rad_s2: NDArray[np.float64]
+    firmware_version: str
+    bridge_version: str
+    protocol_version: int
+    time_scale: float
+    backend: str
+    device: str
+    watchdog_timeout_s: float
+    lease_timeout_s: float
+    start_tolerance_rad: float
+
+
+@dataclass(frozen=True)
+class ExecutionResult:
+    execution_id: int
+    elapsed_s: float  # backend time from START to END
+    max_following_error_rad: float
+    final_positions_rad: NDArray[np.float64]
+
+
+def _info_from_msg(m: pb.ArmInfo) -> ArmInfo:
+    lim = m.limits
+    return ArmInfo(m.model, m.dof, np.array(lim.position_min_rad), np.array(lim.position_max_rad),
+                   np.array(lim.velocity_max_rad_s), np.array(lim.acceleration_max_rad_s2), m.firmware_version,
+                   m.bridge_version, m.protocol_version, m.time_scale or 1.0, m.backend, m.device,
+                   m.watchdog_timeout_s, m.lease_timeout_s, m.start_tolerance_rad)
+
+
+def _faults(fs) -> tuple[ArmFaultInfo, ...]:
+    return tuple(ArmFaultInfo(pb.ReasonCode.Name(f.code), f.joint, f.text) for f in fs)
+
+
+def _intrinsics(m: pb.CameraIntrinsics) -> CameraIntrinsics:
+    return CameraIntrinsics(m.width, m.height, m.fx, m.fy, m.cx, m.cy, (m.k1, m.k2, m.p1, m.p2, m.k3))
+
+
+class ArmClient(Device):
+    """Asyncio client of one arm server. ``verifier`` is required: it is the safety gate's seal."""
+
+    def __init__(self, address: str, verifier: TrajectoryVerifier, *, name: str | None = None,
+                 client_name: str = "woundscan", state_rate_hz: float = 250.0, take_control: bool = True,
+                 call_timeout_s: float = 3.0, backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
+                 keepalive_fraction: float = 0.2) -> None:
+        if verifier is None or not callable(getattr(verifier, "verify", None)):
+            raise TypeError("ArmClient needs the safety gate's TrajectoryVerifier")
+        super().__init__(name or f"kinova-arm@{address}")
+        self.address = address
+        self._verifier = verifier
+        self._client_name = client_name
+        self._state_rate_hz = float(state_rate_hz)
+        self._take_control = take_control
+        self._call_timeout_s = call_timeout_s
+        self._backoff_initial_s = backoff_initial_s
+        self._backoff_max_s = backoff_max_s
+        self._keepalive_fraction = keepalive_fraction
+        self._channel: grpc.aio.Channel | None = None
+        self._stub: pb_grpc.ArmStub | None = None
+        self._info: ArmInfo | None = None
+        self._lease: pb.Lease | None = None
+        self._latest: ArmStateSample | None = None
+        self._state_event = asyncio.Event()
+        self._link_up = asyncio.Event()
+        self._lease_set = asyncio.Event()
+        self._supervisor: asyncio.Task | None = None
+        self._closing = False
+        self.reconnects = 0
+
+    # --- properties ---------------------------------------------------------------------------
+
+    @property
+    def info(self) -> ArmInfo:
+        if self._info is None:
+            raise DeviceDisconnected(self.name, "info", "not connected (call connect() first)")
+        return self._info
+
+    @property
+    def link_up(self) -> bool:
+        return self._link_up.is_set()
+
+    @property
+    def has_control(self) -> bool:
+        return self._lease is not None
+
+    # --- connection ---------------------------------------------------------------------------
+
+    async def _connect(self) -> None:
+        self._closing = False
+        await self._open_link()
+        self._supervisor = asyncio.create_task(self._supervise(), name=f"{self.name} link")
+        await self._wait_first_state()
+
+    async def _wait_first_state(self) -> None:
+        while self._latest is None:
+            self._state_event.clear()
+            await self._state_event.wait()
+
+    async def _open_link(self) -> None:
+        """Channel + GetInfo handshake + control. Raises on failure (the caller decides to retry)."""
+        channel = grpc.aio.insecure_channel(self.address, options=[("grpc.enable_retries", 0)])
+        stub = pb_grpc.ArmStub(channel)
+        try:
+            m = await stub.GetInfo(pb.InfoRequest(), timeout=self._call_timeout_s, wait_for_ready=True)
+            if m.protocol_version != PROTOCOL_VERSION:
+                raise ArmProtocolMismatch(
+                    self.name, "connect", f"server speaks arm protocol v{m.protocol_version}, this client "
+                                          f"v{PROTOCOL_VERSION}: update the arm server or woundscan so both match")
+            info = _info_from_msg(m)
+            lease = None
+            if self._take_control:
+                lease = await stub.AcquireControl(pb.AcquireControlRequest(client_name=self._client_name),
+                                                  timeout=self._call_timeout_s)
+                if not lease.granted:
+                    raise error_for_reason(self.name, "connect", lease.reason, lease.text)
+        except BaseException:
+            await channel.close(None)
+            raise
+        self._channel, self._stub, self._info = channel, stub, info
+        self._set_lease(lease)
+        self._link_up.set()
+        log.info("%s: connected (%s backend, %s, time scale %g)", self.name, info.backend, info.model, info.time_scale)
+
+    async def _close_link(self) -> None:
+        self._link_up.clear()
+        ch, self._channel, self._stub = self._channel, None, None
+        if ch is not None:
+            await ch.close(None)
+
+    async def _supervise(self) -> None:
+        backoff = self._backoff_initial_s
+        while not self._closing:
+            if self._stub is None:
+                try:
+                    await self._open_link()
+                    self.reconnects += 1
+                    backoff = self._backoff_initial_s
+                except ArmProtocolMismatch as e:
+                    log.error("%s", e)
+                    await asyncio.sleep(self._backoff_max_s)
+                    continue
+                except (grpc.aio.AioRpcError, ArmError, OSError) as e:
+                    log.debug("%s: reconnect failed (%s), retrying in %.2f s", self.name, e, backoff)
+                    await asyncio.sleep(backoff)
+                    backoff = min(backoff * 2.0, self._backoff_max_s)
+                    continue
+            tasks = [asyncio.create_task(self._state_loop(), name=f"{self.name} state"),
+                     asyncio.create_task(self._keepalive_loop(), name=f"{self.name} keep-alive")]
+            try:
+                done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+                for t in done:
+                    if t.exception() is not None and not isinstance(t.exception(),
+                                                                    (grpc.aio.AioRpcError, ConnectionError)):
+                        log.error("%s: link task failed: %r", self.name, t.exception())
+            finally:
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+            if self._closing:
+                break
+            log.warning("%s: link to the arm server lost, reconnecting", self.name)
+            self._set_lease(None)
+            await self._close_link()
+            await asyncio.sleep(backoff)
+            backoff = min(backoff * 2.0, self._backoff_max_s)
+
+    async def _state_loop(self) -> None:
+        stub = self._stub
+        call = stub.StreamState(pb.StateRequest(rate_hz=self._state_rate_hz))
+        try:
+            async for m in call:
+                self._latest = ArmStateSample(
+                    m.sequence, m.capture_time_s, time.time(), m.backend_time_s, np.array(m.positions_rad),
+                    np.array(m.velocities_rad_s), np.array(m.torques_nm), pb.ArmState.Name(m.arm_state),
+                    _faults(m.active_faults), _faults(m.warnings), m.executing,
+                    np.array(m.tool_pose.m).reshape(4, 4) if len(m.tool_pose.m) == 16 else None)
+                self._state_event.set()
+        finally:
+            call.cancel()
+
+    def _set_lease(self, lease: pb.Lease | None) -> None:
+        self._lease = lease
+        if lease is None:
+            self._lease_set.clear()
+        else:
+            self._lease_set.set()
+
+    async def _keepalive_loop(self) -> None:
+        """Heartbeats for whichever lease we hold; idle while we hold none."""
+        stub = self._stub
+        while True:
+            await self._lease_set.wait()
+            lease, info = self._lease, self._info
+            if lease is None:
+                continue
+            # the watchdog counts backend time; at time scale X it expires X times sooner on the wall
+            period = max(0.001, info.watchdog_timeout_s * self._keepalive_fraction / max(info.time_scale, 1e-6))
+            call = stub.KeepAlive()
+            reader = asyncio.create_task(self._keepalive_replies(call, lease), name=f"{self.name} keep-alive replies")
+            seq = 0
+            try:
+                while not reader.done() and self._lease is lease:
+                    seq += 1
+                    await call.write(pb.KeepAliveRequest(lease_token=lease.lease_token, sequence=seq,
+                                                         client_time_s=time.time()))
+                    await asyncio.sleep(period)
+                if reader.done():
+                    reader.result()  # a broken stream is a broken link: let the supervisor reconnect
+            finally:
+                reader.cancel()
+                await asyncio.gather(reader, return_exceptions=True)
+                call.cancel()
+
+    async def _keepalive_replies(self, call, lease: pb.Lease) -> None:
+        async for r in call:
+            if not r.lease_valid:
+                log.warning("%s: the server revoked our control lease (%s)", self.name, pb.ReasonCode.Name(r.reason))
+                if self._lease is lease:
+                    self._set_lease(None)
+                return
+        raise ConnectionError("keep-alive stream ended by the server")
+
+    async def _close(self) -> None:
+        self._closing = True
+        if self._supervisor is not None:
+            self._supervisor.cancel()
+            await asyncio.gather(self._supervisor, return_exceptions=True)
+            self._supervisor = None
+        if self._stub is not None and self._lease is not None:
+            try:
+                await self._stub.ReleaseControl(pb.LeaseRequest(lease_token=self._lease.lease_token),
+                                                timeout=self._call_timeout_s)
+            except grpc.aio.AioRpcError:
+                pass
+        self._set_lease(None)
+        await self._close_link()
+        self._latest = None
+
+    # --- state --------------------------------------------------------------------------------
+
+    def state(self, max_age_s: float = 0.1) -> ArmStateSample:
+        """The newest measured state; ``ArmStateStale`` if it is older than ``max_age_s`` (wall time)."""
+        self._require_connected("state")
+        s = self._latest
+        if s is None:
+            raise ArmStateStale(self.name, "state", "no state received yet")
+        age = s.age_s
+        if age > max_age_s:
+            raise ArmStateStale(self.name, "state", f"newest state is {age * 1000:.0f} ms old "
+                                                    f"(max {max_age_s * 1000:.0f} ms); link {'up' if self.link_up else 'down'}")
+        return s
+
+    async def wait_state(self, predicate=None, timeout_s: float = 2.0) -> ArmStateSample:
+        """Wait for a new state sample (satisfying ``predicate`` if given)."""
+        self._require_connected("wait_state")
+
+        async def _wait() -> ArmStateSample:
+            while True:
+                self._state_event.clear()
+                await self._state_event.wait()
+                s = self._latest
+                if s is not None and (predicate is None or predicate(s)):
+                    return s
+
+        return await self._guard("wait_state", _wait(), timeout_s)
+
+    async def wait_link(self, timeout_s: float = 10.0) -> None:
+        """Wait until the link is up again (after a server restart)."""
+        await self._guard("wait_link", self._link_up.wait(), timeout_s)
+
+    # --- commands -----------------------------------------------------------------------------
+
+    def _stub_or_raise(self, operation: str) -> pb_grpc.ArmStub:
+        self._require_connected(operation)
+        if self._stub is None:
+            raise DeviceDisconnected(self.name, operation, "link to the arm server is down (reconnecting)")
+        return self._stub
+
+    async def _rpc(self, operation: str, coro_fn, timeout_s: float | None):
+        t = timeout_s or self._call_timeout_s
+        try:
+            return await self._guard(operation, coro_fn(t), t)
+        except DeviceError as e:
+            cause = e.__cause__
+            if isinstance(cause, grpc.aio.AioRpcError):
+                raise self._rpc_error(operation, cause) from cause
+            raise
+
+    def _rpc_error(self, operation: str, e: grpc.aio.AioRpcError) -> DeviceError:
+        code = e.code()
+        if code == grpc.StatusCode.DEADLINE_EXCEEDED:
+            return DeviceTimeout(self.name, operation, f"no answer from the arm server ({e.details()})")
+        if code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED):
+            return DeviceDisconnected(self.name, operation, f"arm server unreachable ({e.details()})")
+        return ArmError(self.name, operation, f"{code.name}: {e.details()}")
+
+    async def _ensure_control(self, operation: str) -> str:
+        if self._lease is not None:
+            return self._lease.lease_token
+        stub = self._stub_or_raise(operation)
+        lease = await self._rpc(operation, lambda t: stub.AcquireControl(
+            pb.AcquireControlRequest(client_name=self._client_name), timeout=t), None)
+        if not lease.granted:
+            raise error_for_reason(self.name, operation, lease.reason, lease.text)
+        self._set_lease(lease)
+        return lease.lease_token
+
+    def default_timeout_s(self, trajectory: JointTrajectory) -> float:
+        scale = self.info.time_scale
+        return (trajectory.duration_s + 5.0) / scale + 3.0
+
+    async def execute(self, trajectory: JointTrajectory, timeout_s: float | None = None) -> ExecutionResult:
+        """Run a gate-issued trajectory to completion; raise a typed ``ArmError`` if it does not complete."""
+        self._verifier.verify(trajectory)  # GateBypassError: never reaches the server
+        stub = self._stub_or_raise("execute")
+        if trajectory.dof != self.info.dof:
+            raise ArmRejected(self.name, "execute", pb.REASON_INVALID_TRAJECTORY,
+                              f"trajectory has {trajectory.dof} joints, the arm {self.info.dof}")
+        token = await self._ensure_control("execute")
+        req = pb.ExecuteRequest(lease_token=token, trajectory=trajectory_to_msg(trajectory),
+                                fingerprint=trajectory.fingerprint())
+        timeout = timeout_s or self.default_timeout_s(trajectory)
+        call = stub.ExecuteJointTrajectory(req)
+        try:
+            return await self._guard("execute", self._follow(call), timeout)
+        except DeviceTimeout:
+            call.cancel()  # the server stops the arm when the call goes away
+            await self._stop_quietly()
+            raise
+        except DeviceError as e:
+            if isinstance(e.__cause__, grpc.aio.AioRpcError):
+                raise self._rpc_error("execute", e.__cause__) from e.__cause__
+            raise
+        finally:
+            call.cancel()
+
+    async def _follow(self, call) -> ExecutionResult:
+        started = False
+        async for u in call:
+            if u.phase == pb.EXECUTION_PHASE_STARTED:
+                started = True
+            elif u.phase == pb.EXECUTION_PHASE_COMPLETED:
+                return ExecutionResult(u.execution_id, u.elapsed_s, u.max_following_error_rad,
+                                       np.array(u.positions_rad))
+            elif u.phase == pb.EXECUTION_PHASE_ABORTED:
+                if u.reason == pb.REASON_NOT_CONTROLLER:
+                    self._set_lease(None)
+                raise error_for_reason(self.name, "execute", u.reason, u.text, started=started)
+        raise ArmError(self.name, "execute", "the server ended the execution stream without a result")
+
+    async def _stop_quietly(self) -> None:
+        try:
+            await self.stop()
+        except DeviceError as e:
+            log.error("%s: stop after execute timeout failed: %s", self.name, e)
+
+    async def _command(self, operation: str, call_fn, timeout_s: float | None) -> None:
+        reply = await self._rpc(operation, call_fn, timeout_s)
+        if not reply.ok:
+            raise error_for_reason(self.name, operation, reply.reason, reply.text)
+
+    async def stop(self, timeout_s: float | None = None) -> None:
+        stub = self._stub_or_raise("stop")
+        token = self._lease.lease_token if self._lease else ""
+        await self._command("stop", lambda t: stub.Stop(pb.LeaseRequest(lease_token=token), timeout=t), timeout_s)
+
+    async def emergency_stop(self, timeout_s: float | None = None) -> None:
+        stub = self._stub_or_raise("emergency_stop")
+        await self._command("emergency_stop", lambda t: stub.EmergencyStop(
+            pb.EmergencyStopRequest(client_name=self._client_name), timeout=t), timeout_s)
+
+    async def clear_faults(self, timeout_s: float | None = None) -> None:
+        token = await self._ensure_control("clear_faults")
+        stub = self._stub_or_raise("clear_faults")
+        await self._command("clear_faults", lambda t: stub.ClearFaults(pb.LeaseRequest(lease_token=token),
+                                                                        timeout=t), timeout_s)
+
+    async def camera_calibration(self, timeout_s: float | None = None) -> VisionCalibration:
+        stub = self._stub_or_raise("camera_calibration")
+        m = await self._rpc("camera_calibration", lambda t: stub.GetCameraCalibration(
+            pb.CameraCalibrationRequest(), timeout=t), timeout_s)
+        T = np.array(m.T_color_depth.m).reshape(4, 4) if len(m.T_color_depth.m) == 16 else np.eye(4)
+        return VisionCalibration(_intrinsics(m.color), _intrinsics(m.depth), T)

@@ -1,0 +1,177 @@
+"""Start the arm server as a subprocess, wait until it answers, and stop it (Polymetis-style launcher).
+
+The launcher checks that the port is free *before* starting (a stale server on the port would
+otherwise answer the readiness poll and the daemon would talk to the wrong arm), runs the server in
+its own process group (so a shell, a wrapper or a child of the server cannot outlive it), polls
+readiness with a real GetInfo call, and on ``stop()`` sends SIGTERM (the server stops the arm
+first) and SIGKILL to the group if it does not exit in time.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import grpc
+
+from drivers.errors import DeviceBusy, DeviceError, DeviceTimeout
+
+REPO_ROOT = Path(__file__).resolve().parent.parent.parent
+
+
+def port_is_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as s:
+        # same option the gRPC server sets: a TIME_WAIT leftover must not count as "in use"
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+class ArmServerProcess:
+    """One arm server subprocess. ``start()`` returns the address once GetInfo answers."""
+
+    def __init__(self, backend: str = "sim", host: str = "127.0.0.1", port: int | None = None,
+                 time_scale: float = 1.0, seed: int | None = None, config: str | Path | None = None,
+                 via_cli: bool = True, log_path: str | Path | None = None, verbose: bool = False,
+                 python: str = sys.executable) -> None:
+        self.backend = backend
+        self.host = host
+        self.port = port if port is not None else free_port(host)
+        self.time_scale = time_scale
+        self.seed = seed
+        self.config = config
+        self.via_cli = via_cli
+        self.verbose = verbose
+        self.python = python
+        self._own_log = log_path is None
+        self.log_path = Path(log_path) if log_path else Path(tempfile.mkstemp(prefix="arm-server-", suffix=".log")[1])
+        self.proc: subprocess.Popen | None = None
+        self.name = f"arm-server[{backend}]@{self.address}"
+
+    @property
+    def address(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc else None
+
+    def command(self) -> list[str]:
+        entry = ["-m", "acquisition.cli"] if self.via_cli else ["-m", "drivers.kinova.server_main"]
+        cmd = [self.python, *entry]
+        if self.verbose:
+            cmd.append("-v")
+        cmd += ["arm-server", "--backend", self.backend, "--listen", self.address,
+                "--time-scale", repr(float(self.time_scale))]
+        if self.seed is not None:
+            cmd += ["--seed", str(self.seed)]
+        if self.config is not None:
+            cmd += ["--config", str(self.config)]
+        return cmd
+
+    def log_text(self) -> str:
+        try:
+            return self.log_path.read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return ""
+
+    def start(self, timeout_s: float = 30.0) -> str:
+        if self.proc is not None and self.proc.poll() is None:
+            return self.address
+        if not port_is_free(self.host, self.port):
+            raise DeviceBusy(self.name, "start", f"port {self.port} on {self.host} is already in use "
+                                                 "(another arm server running?)")
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        log = open(self.log_path, "ab")
+        try:
+            self.proc = subprocess.Popen(self.command(), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                                         env=env, start_new_session=True)
+        finally:
+            log.close()
+        try:
+            self._wait_ready(timeout_s)
+        except BaseException:
+            self.stop(timeout_s=2.0)
+            raise
+        return self.address
+
+    def _wait_ready(self, timeout_s: float) -> None:
+        from drivers.kinova._pb import arm_pb2 as pb
+        from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            rc = self.proc.poll()
+            if rc is not None:
+                tail = "\n".join(self.log_text().strip().splitlines()[-8:])
+                raise DeviceError(self.name, "start", f"server exited with code {rc} before it was ready:\n{tail}")
+            if "ARM-SERVER READY" in self.log_text():
+                with grpc.insecure_channel(self.address) as ch:
+                    try:
+                        pb_grpc.ArmStub(ch).GetInfo(pb.InfoRequest(), timeout=max(0.2, deadline - time.monotonic()))
+                        return
+                    except grpc.RpcError:
+                        pass
+            if time.monotonic() > deadline:
+                raise DeviceTimeout(self.name, "start", f"server not ready within {timeout_s:g} s "
+                                                        f"(log: {self.log_path})")
+            time.sleep(0.05)
+
+    def send_signal(self, sig: int) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            os.killpg(self.proc.pid, sig)
+
+    def stop(self, timeout_s: float = 5.0) -> int | None:
+        """SIGTERM the group (the server stops the arm first), SIGKILL if it overstays. Returns the exit code."""
+        if self.proc is None:
+            return None
+        try:
+            if self.proc.poll() is None:
+                os.killpg(self.proc.pid, signal.SIGTERM)
+                try:
+                    self.proc.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                    self.proc.wait(5.0)
+            else:
+                try:  # the leader is gone; make sure nothing of its group is left
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+        except ProcessLookupError:
+            pass
+        rc = self.proc.returncode
+        self.proc = None
+        return rc
+
+    def close(self) -> None:
+        self.stop()
+        if self._own_log:
+            try:
+                self.log_path.unlink()
+            except OSError:
+                pass
+
+    def __enter__(self) -> "ArmServerProcess":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,574 @@
+"""The arm server host: one process that owns the arm, serves ``arm.proto`` and keeps it safe.
+
+Polymetis style: the real arm (Kortex bridge) and the simulator are interchangeable *backends* of
+this one host, and the watchdog lives here, next to the hardware. The host
+
+* hands out one control lease at a time (a second client is refused ``REASON_BUSY``);
+* runs a watchdog thread: during motion, no keep-alive from the lease holder for
+  ``watchdog_timeout_s`` (backend time) → controlled stop, execution aborted ``REASON_WATCHDOG``
+  and the lease revoked; without keep-alives for ``lease_timeout_s`` the lease lapses;
+* stops the motion when the client that started it cancels its execute call or disappears;
+* streams the measured state at the rate each subscriber asks for;
+* stops the arm before it shuts down (SIGTERM).
+
+Backends are synchronous and thread-safe (Kortex calls block); the host calls them from threads.
+The watchdog is a thread of its own so a busy event loop cannot delay it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import logging
+import secrets
+import threading
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import grpc
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, model_validator
+
+from acquisition.config import StrictModel
+from drivers.kinova._pb import arm_pb2 as pb
+from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from drivers.kinova.trajectory import JointTrajectory
+from drivers.types import CameraIntrinsics
+
+log = logging.getLogger(__name__)
+
+PROTOCOL_VERSION = pb.PROTOCOL_VERSION_CURRENT
+TERMINAL_PHASES = (pb.EXECUTION_PHASE_COMPLETED, pb.EXECUTION_PHASE_ABORTED)
+MIN_STATE_RATE_HZ = 100.0
+MAX_STATE_RATE_HZ = 1000.0
+
+
+def software_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("woundscan")
+    except Exception:  # running from a source tree that is not installed
+        return "0+unknown"
+
+
+# ---------------------------------------------------------------------------------------------
+# What a backend produces and consumes (plain Python: no protobuf inside the backends)
+
+
+@dataclass(frozen=True)
+class FaultInfo:
+    code: int  # pb.ReasonCode
+    joint: int  # -1 = whole arm
+    text: str
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    model: str
+    dof: int
+    position_min_rad: NDArray[np.float64]
+    position_max_rad: NDArray[np.float64]
+    velocity_max_rad_s: NDArray[np.float64]
+    acceleration_max_rad_s2: NDArray[np.float64]
+    firmware_version: str
+    backend: str  # "sim", "kortex"
+    device: str  # human name for error messages, e.g. "kinova-gen3@192.168.1.10"
+    time_scale: float = 1.0
+    start_tolerance_rad: float = 0.0175
+
+
+@dataclass(frozen=True)
+class ArmSample:
+    """One measured state. ``capture_time_s`` is ``time.time()`` when the arm was read."""
+
+    capture_time_s: float
+    backend_time_s: float
+    q: NDArray[np.float64]
+    dq: NDArray[np.float64]
+    tau: NDArray[np.float64]
+    arm_state: int  # pb.ArmState
+    faults: tuple[FaultInfo, ...] = ()
+    warnings: tuple[FaultInfo, ...] = ()
+    executing: bool = False
+    T_base_flange: NDArray[np.float64] | None = None  # if the backend measures it itself
+
+
+@dataclass(frozen=True)
+class ExecEvent:
+    phase: int  # pb.ExecutionPhase
+    progress: float = 0.0
+    elapsed_s: float = 0.0
+    reason: int = pb.REASON_NONE
+    text: str = ""
+    max_following_error_rad: float = 0.0
+    q: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
+class VisionCalibration:
+    """The vision module's calibration as Kortex VisionConfig reports it."""
+
+    color: CameraIntrinsics
+    depth: CameraIntrinsics
+    T_color_depth: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
+
+
+class BackendRejected(Exception):
+    """A backend refused a command (trajectory validation, clear faults while moving, …)."""
+
+    def __init__(self, reason: int, text: str) -> None:
+        self.reason = reason
+        self.text = text
+        super().__init__(f"{pb.ReasonCode.Name(reason)}: {text}")
+
+
+ExecListener = Callable[[ExecEvent], None]
+
+
+class ArmBackend(ABC):
+    """What moves (or simulates) the arm. Every method may block; every method is thread-safe.
+
+    ``begin_trajectory`` validates and starts a motion and returns at once; from then on the backend
+    reports PREPROCESS_END / STARTED / PROGRESS and exactly one terminal event (COMPLETED or
+    ABORTED) to ``listener``, from any thread. ``stop`` ends a running execution ABORTED with the
+    given reason after a controlled (within-limits) deceleration.
+    """
+
+    @abstractmethod
+    def start(self) -> None: ...
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    @abstractmethod
+    def info(self) -> BackendInfo: ...
+
+    @abstractmethod
+    def clock(self) -> float:
+        """Backend time in seconds (sim time for the simulator, monotonic wall time for the arm)."""
+
+    @abstractmethod
+    def read_state(self) -> ArmSample | None:
+        """The newest measured state, or None if the arm has produced nothing new (stalled link)."""
+
+    @abstractmethod
+    def begin_trajectory(self, trajectory: JointTrajectory, listener: ExecListener) -> None:
+        """Raise ``BackendRejected`` if the trajectory is refused; else start it and return."""
+
+    @abstractmethod
+    def stop(self, reason: int = pb.REASON_STOPPED, text: str = "stop requested") -> None: ...
+
+    @abstractmethod
+    def emergency_stop(self) -> None: ...
+
+    @abstractmethod
+    def clear_faults(self) -> None:
+        """Raise ``BackendRejected`` if the faults cannot be cleared now."""
+
+    @abstractmethod
+    def camera_calibration(self) -> VisionCalibration: ...
+
+    def is_executing(self) -> bool:
+        s = self.read_state()
+        return bool(s is not None and s.executing)
+
+    def register_services(self, server: grpc.aio.Server, host: "ArmServiceHost") -> None:
+        """Add backend-specific services (the simulator's SimTruth). Default: none."""
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class ArmServerConfig(StrictModel):
+    """``[server]`` section of the arm server's config file."""
+
+    watchdog_timeout_s: float = Field(
+        0.1, ge=0.01, le=2.0,
+        description="backend time without keep-alive during motion before the controlled stop")
+    lease_timeout_s: float = Field(
+        0.5, ge=0.02, le=60.0, description="backend time without keep-alive after which control lapses")
+    default_state_rate_hz: float = Field(250.0, ge=MIN_STATE_RATE_HZ, le=MAX_STATE_RATE_HZ,
+                                         description="state stream rate when a client asks for 0")
+    progress_period_s: float = Field(0.05, ge=0.005, le=1.0,
+                                     description="backend time between execution progress updates")
+    shutdown_stop_timeout_s: float = Field(3.0, ge=0.1, le=30.0,
+                                           description="wall time to wait for the arm to stop on shutdown")
+
+    @model_validator(mode="after")
+    def _lease_covers_watchdog(self) -> "ArmServerConfig":
+        if self.lease_timeout_s < self.watchdog_timeout_s:
+            raise ValueError("lease_timeout_s must be >= watchdog_timeout_s")
+        return self
+
+
+@dataclass
+class _Lease:
+    token: str
+    client_name: str
+    last_keepalive_s: float  # backend time
+
+
+def _transform(T: NDArray[np.float64] | None) -> pb.Transform:
+    return pb.Transform(m=[] if T is None else np.asarray(T, dtype=np.float64).ravel().tolist())
+
+
+def _intrinsics_msg(ci: CameraIntrinsics) -> pb.CameraIntrinsics:
+    d = tuple(ci.distortion) + (0.0,) * (5 - len(ci.distortion))
+    k1, k2, p1, p2, k3 = d[:5]  # OpenCV order inside woundscan
+    return pb.CameraIntrinsics(width=ci.width, height=ci.height, fx=ci.fx, fy=ci.fy, cx=ci.cx, cy=ci.cy,
+                               k1=k1, k2=k2, k3=k3, p1=p1, p2=p2)
+
+
+def trajectory_to_msg(traj: JointTrajectory) -> pb.JointTrajectory:
+    return pb.JointTrajectory(dof=traj.dof, t_s=traj.t_s.tolist(), q_rad=traj.q.ravel().tolist(),
+                              qd_rad_s=traj.qd.ravel().tolist(), qdd_rad_s2=traj.qdd.ravel().tolist())
+
+
+def trajectory_from_msg(msg: pb.JointTrajectory) -> JointTrajectory:
+    """Decode; raise ValueError naming the problem (sizes, NaN, timing)."""
+    dof, n = int(msg.dof), len(msg.t_s)
+    if dof <= 0:
+        raise ValueError("trajectory dof must be positive")
+    for name in ("q_rad", "qd_rad_s", "qdd_rad_s2"):
+        if len(getattr(msg, name)) != n * dof:
+            raise ValueError(f"trajectory {name} has {len(getattr(msg, name))} values, expected {n}x{dof}")
+    return JointTrajectory(
+        t_s=np.asarray(msg.t_s, dtype=np.float64),
+        q=np.asarray(msg.q_rad, dtype=np.float64).reshape(n, dof),
+        qd=np.asarray(msg.qd_rad_s, dtype=np.float64).reshape(n, dof),
+        qdd=np.asarray(msg.qdd_rad_s2, dtype=np.float64).reshape(n, dof),
+    )
+
+
+class _ToolPose:
+    """Lazy FK: the kinematic model is optional for the server (it only adds the tool pose)."""
+
+    def __init__(self) -> None:
+        self._fk: Callable[[Any], NDArray[np.float64]] | None = None
+        self._tried = False
+
+    def __call__(self, q: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        if not self._tried:
+            self._tried = True
+            try:
+                from drivers.kinova.kinematics import Gen3Kinematics
+
+                self._fk = Gen3Kinematics().fk
+            except Exception as e:  # pinocchio missing in a bridge env, model not built
+                log.warning("arm server: no kinematic model, state stream carries no tool pose (%s)", e)
+        if self._fk is None or len(q) != 7:
+            return None
+        try:
+            return self._fk(q)
+        except Exception:
+            return None
+
+
+class ArmServiceHost(pb_grpc.ArmServicer):
+    """Serves one backend. ``await start(listen)``, then ``await stop()`` (stops the arm first)."""
+
+    def __init__(self, backend: ArmBackend, config: ArmServerConfig | None = None) -> None:
+        self.backend = backend
+        self.config = config or ArmServerConfig()
+        self._info = backend.info()
+        self._lock = threading.Lock()
+        self._lease: _Lease | None = None
+        self._last_keepalive_s = -1.0
+        self._exec_id = itertools.count(1)
+        self._active_exec: int | None = None
+        self._server: grpc.aio.Server | None = None
+        self._watchdog: threading.Thread | None = None
+        self._halt = threading.Event()
+        self._tool_pose = _ToolPose()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.port: int | None = None
+
+    # --- lifecycle ---------------------------------------------------------------------------
+
+    async def start(self, listen: str) -> int:
+        self._loop = asyncio.get_running_loop()
+        await asyncio.to_thread(self.backend.start)
+        self._info = self.backend.info()
+        server = grpc.aio.server(options=[("grpc.so_reuseport", 0)])
+        pb_grpc.add_ArmServicer_to_server(self, server)
+        self.backend.register_services(server, self)
+        port = server.add_insecure_port(listen)
+        if port == 0:
+            await asyncio.to_thread(self.backend.close)
+            raise OSError(f"arm server: cannot listen on {listen}")
+        await server.start()
+        self._server = server
+        self.port = port
+        self._watchdog = threading.Thread(target=self._watchdog_loop, name="arm-watchdog", daemon=True)
+        self._watchdog.start()
+        log.info("arm server: %s backend on port %d", self._info.backend, port)
+        return port
+
+    async def stop(self, grace_s: float = 0.5) -> None:
+        """Stop the arm, then the server, then release the backend."""
+        if self._server is None:
+            return
+        try:
+            await asyncio.to_thread(self._stop_arm_for_shutdown)
+        finally:
+            self._halt.set()
+            await self._server.stop(grace_s)
+            if self._watchdog is not None:
+                await asyncio.to_thread(self._watchdog.join, 2.0)
+            await asyncio.to_thread(self.backend.close)
+            self._server = None
+
+    def _stop_arm_for_shutdown(self) -> None:
+        try:
+            if self.backend.is_executing():
+                self.backend.stop(pb.REASON_SHUTDOWN, "arm server shutting down")
+                deadline = time.monotonic() + self.config.shutdown_stop_timeout_s
+                while self.backend.is_executing() and time.monotonic() < deadline:
+                    time.sleep(0.005)
+        except Exception:
+            log.exception("arm server: stopping the arm on shutdown failed")
+
+    # --- lease and watchdog ------------------------------------------------------------------
+
+    def last_keepalive_backend_s(self) -> float:
+        return self._last_keepalive_s
+
+    def _lease_error(self, token: str) -> tuple[int, str] | None:
+        with self._lock:
+            lease = self._lease
+            if lease is None:
+                return pb.REASON_NOT_CONTROLLER, "no client holds control (AcquireControl first)"
+            if not token or not secrets.compare_digest(token, lease.token):
+                return pb.REASON_NOT_CONTROLLER, f"control is held by {lease.client_name!r}, not by this lease"
+        return None
+
+    def _watchdog_loop(self) -> None:
+        scale = max(self._info.time_scale, 1e-6)
+        period_s = max(0.0005, min(0.005, self.config.watchdog_timeout_s / scale / 10.0))
+        while not self._halt.wait(period_s):
+            try:
+                self._watchdog_check()
+            except Exception:
+                log.exception("arm server: watchdog check failed")
+
+    def _watchdog_check(self) -> None:
+        now = self.backend.clock()
+        trip = False
+        with self._lock:
+            lease = self._lease
+            if lease is None:
+                return
+            silent_s = now - lease.last_keepalive_s
+            if self._active_exec is not None and silent_s > self.config.watchdog_timeout_s:
+                trip = True
+                self._lease = None  # the lease expires with the watchdog
+            elif silent_s > self.config.lease_timeout_s:
+                log.warning("arm server: lease of %r lapsed (%.3f s without keep-alive)", lease.client_name, silent_s)
+                self._lease = None
+        if trip:
+            log.error("arm server: watchdog: no keep-alive from %r for %.3f s during motion, stopping",
+                      lease.client_name, silent_s)
+            self.backend.stop(pb.REASON_WATCHDOG,
+                              f"no keep-alive from {lease.client_name!r} for {silent_s * 1000:.0f} ms "
+                              f"(watchdog {self.config.watchdog_timeout_s * 1000:.0f} ms)")
+
+    # --- RPCs --------------------------------------------------------------------------------
+
+    async def GetInfo(self, request, context):
+        i = self._info
+        return pb.ArmInfo(
+            protocol_version=PROTOCOL_VERSION, model=i.model, dof=i.dof,
+            limits=pb.JointLimits(position_min_rad=i.position_min_rad.tolist(),
+                                  position_max_rad=i.position_max_rad.tolist(),
+                                  velocity_max_rad_s=i.velocity_max_rad_s.tolist(),
+                                  acceleration_max_rad_s2=i.acceleration_max_rad_s2.tolist()),
+            firmware_version=i.firmware_version, bridge_version=software_version(), time_scale=i.time_scale,
+            backend=i.backend, device=i.device, watchdog_timeout_s=self.config.watchdog_timeout_s,
+            lease_timeout_s=self.config.lease_timeout_s, start_tolerance_rad=i.start_tolerance_rad,
+            min_state_rate_hz=MIN_STATE_RATE_HZ, max_state_rate_hz=MAX_STATE_RATE_HZ,
+            default_state_rate_hz=self.config.default_state_rate_hz)
+
+    def _state_msg(self, s: ArmSample, seq: int) -> pb.JointState:
+        T = s.T_base_flange if s.T_base_flange is not None else self._tool_pose(s.q)
+        return pb.JointState(
+            sequence=seq, capture_time_s=s.capture_time_s, backend_time_s=s.backend_time_s,
+            positions_rad=s.q.tolist(), velocities_rad_s=s.dq.tolist(), torques_nm=s.tau.tolist(),
+            arm_state=s.arm_state, executing=s.executing,
+            active_faults=[pb.Fault(code=f.code, joint=f.joint, text=f.text) for f in s.faults],
+            warnings=[pb.Fault(code=f.code, joint=f.joint, text=f.text) for f in s.warnings],
+            tool_pose=_transform(T))
+
+    async def StreamState(self, request, context):
+        rate = request.rate_hz or self.config.default_state_rate_hz
+        if not (MIN_STATE_RATE_HZ <= rate <= MAX_STATE_RATE_HZ):
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                                f"rate_hz {rate} outside {MIN_STATE_RATE_HZ:g} … {MAX_STATE_RATE_HZ:g}")
+        period = 1.0 / rate
+        seq = 0
+        last_backend_t = None
+        next_t = time.monotonic()
+        while True:
+            s = self.backend.read_state()
+            if s is not None and s.backend_time_s != last_backend_t:
+                last_backend_t = s.backend_time_s
+                seq += 1
+                yield self._state_msg(s, seq)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay < -period:  # fell behind (loaded host): resynchronise instead of bursting
+                next_t = time.monotonic()
+                delay = 0.0
+            await asyncio.sleep(max(delay, 0.0))
+
+    async def AcquireControl(self, request, context):
+        now = self.backend.clock()
+        name = request.client_name or context.peer()
+        with self._lock:
+            lease = self._lease
+            if lease is not None and now - lease.last_keepalive_s > self.config.lease_timeout_s:
+                lease = self._lease = None
+            if lease is not None and not (request.lease_token
+                                          and secrets.compare_digest(request.lease_token, lease.token)):
+                return pb.Lease(granted=False, reason=pb.REASON_BUSY,
+                                text=f"control is held by {lease.client_name!r}")
+            if lease is None:
+                lease = self._lease = _Lease(secrets.token_hex(16), name, now)
+                log.info("arm server: control granted to %r", name)
+            lease.last_keepalive_s = now
+            self._last_keepalive_s = now
+        return pb.Lease(granted=True, lease_token=lease.token, lease_timeout_s=self.config.lease_timeout_s,
+                        watchdog_timeout_s=self.config.watchdog_timeout_s)
+
+    async def ReleaseControl(self, request, context):
+        err = self._lease_error(request.lease_token)
+        if err:
+            return pb.CommandReply(ok=False, reason=err[0], text=err[1])
+        with self._lock:
+            executing = self._active_exec is not None
+            self._lease = None
+        if executing:  # nobody is left to keep the motion alive
+            await asyncio.to_thread(self.backend.stop, pb.REASON_STOPPED, "control released during motion")
+        return pb.CommandReply(ok=True)
+
+    async def KeepAlive(self, request_iterator, context):
+        async for hb in request_iterator:
+            now = self.backend.clock()
+            reason = pb.REASON_NONE
+            with self._lock:
+                lease = self._lease
+                valid = lease is not None and bool(hb.lease_token) and secrets.compare_digest(hb.lease_token,
+                                                                                            lease.token)
+                if valid:
+                    lease.last_keepalive_s = now
+                    self._last_keepalive_s = now
+                else:
+                    reason = pb.REASON_NOT_CONTROLLER
+            yield pb.KeepAliveReply(sequence=hb.sequence, lease_valid=valid, reason=reason, backend_time_s=now)
+
+    def _update(self, exec_id: int, ev: ExecEvent) -> pb.ExecutionUpdate:
+        return pb.ExecutionUpdate(phase=ev.phase, progress=ev.progress, elapsed_s=ev.elapsed_s, reason=ev.reason,
+                                  text=ev.text, max_following_error_rad=ev.max_following_error_rad,
+                                  positions_rad=list(ev.q), execution_id=exec_id)
+
+    async def ExecuteJointTrajectory(self, request, context):
+        def refused(reason: int, text: str) -> pb.ExecutionUpdate:
+            log.warning("arm server: execute refused: %s: %s", pb.ReasonCode.Name(reason), text)
+            return pb.ExecutionUpdate(phase=pb.EXECUTION_PHASE_ABORTED, reason=reason, text=text)
+
+        err = self._lease_error(request.lease_token)
+        if err:
+            yield refused(*err)
+            return
+        try:
+            traj = trajectory_from_msg(request.trajectory)
+        except ValueError as e:
+            yield refused(pb.REASON_INVALID_TRAJECTORY, str(e))
+            return
+        if traj.dof != self._info.dof:
+            yield refused(pb.REASON_INVALID_TRAJECTORY, f"trajectory has {traj.dof} joints, the arm {self._info.dof}")
+            return
+        exec_id = next(self._exec_id)
+        with self._lock:
+            if self._active_exec is not None:
+                busy = True
+            else:
+                busy = False
+                self._active_exec = exec_id
+        if busy:
+            yield refused(pb.REASON_BUSY, "another trajectory is executing")
+            return
+        loop = asyncio.get_running_loop()
+        queue: asyncio.Queue[ExecEvent] = asyncio.Queue()
+
+        def listener(ev: ExecEvent) -> None:
+            loop.call_soon_threadsafe(queue.put_nowait, ev)
+
+        finished = False
+        try:
+            try:
+                await asyncio.to_thread(self.backend.begin_trajectory, traj, listener)
+            except BackendRejected as e:
+                finished = True
+                yield refused(e.reason, e.text)
+                return
+            log.info("arm server: execution %d accepted (%d samples, %.3f s, fingerprint %s)", exec_id,
+                     len(traj.t_s), traj.duration_s, request.fingerprint.hex()[:12])
+            yield pb.ExecutionUpdate(phase=pb.EXECUTION_PHASE_ACCEPTED, execution_id=exec_id)
+            while True:
+                ev = await queue.get()
+                if ev.phase in TERMINAL_PHASES:
+                    finished = True
+                    if ev.phase == pb.EXECUTION_PHASE_ABORTED:
+                        log.warning("arm server: execution %d aborted: %s: %s", exec_id,
+                                    pb.ReasonCode.Name(ev.reason), ev.text)
+                yield self._update(exec_id, ev)
+                if finished:
+                    return
+        finally:
+            with self._lock:
+                if self._active_exec == exec_id:
+                    self._active_exec = None
+            if not finished:
+                # The caller went away mid-motion (cancelled, crashed, link lost): nobody is watching
+                # this motion any more, so it must not go on. Fire and forget: we may be cancelled.
+                log.warning("arm server: execution %d: client cancelled the call, stopping the arm", exec_id)
+                loop.run_in_executor(None, self.backend.stop, pb.REASON_STOPPED,
+                                     "the client cancelled the execute call")
+
+    async def Stop(self, request, context):
+        # Any client may stop the arm; the lease is not required for the safe direction.
+        try:
+            await asyncio.to_thread(self.backend.stop, pb.REASON_STOPPED, "Stop requested")
+        except BackendRejected as e:
+            return pb.CommandReply(ok=False, reason=e.reason, text=e.text)
+        return pb.CommandReply(ok=True)
+
+    async def EmergencyStop(self, request, context):
+        log.error("arm server: EMERGENCY STOP requested by %r", request.client_name or context.peer())
+        try:
+            await asyncio.to_thread(self.backend.emergency_stop)
+        except BackendRejected as e:
+            return pb.CommandReply(ok=False, reason=e.reason, text=e.text)
+        return pb.CommandReply(ok=True)
+
+    async def ClearFaults(self, request, context):
+        err = self._lease_error(request.lease_token)
+        if err:
+            return pb.CommandReply(ok=False, reason=err[0], text=err[1])
+        try:
+            await asyncio.to_thread(self.backend.clear_faults)
+        except BackendRejected as e:
+            return pb.CommandReply(ok=False, reason=e.reason, text=e.text)
+        return pb.CommandReply(ok=True)
+
+    async def GetCameraCalibration(self, request, context):
+        try:
+            cal = await asyncio.to_thread(self.backend.camera_calibration)
+        except BackendRejected as e:
+            await context.abort(grpc.StatusCode.UNAVAILABLE, f"{pb.ReasonCode.Name(e.reason)}: {e.text}")
+        return pb.CameraCalibrationReply(color=_intrinsics_msg(cal.color), depth=_intrinsics_msg(cal.depth),
+                                         T_color_depth=_transform(cal.T_color_depth))

@@ -1,0 +1,135 @@
+"""``woundscan arm-server``: run the arm server host with one backend, in its own process.
+
+    woundscan arm-server --backend sim --listen 127.0.0.1:50151 [--time-scale 4] [--seed 1]
+    woundscan arm-server --backend kortex --listen 127.0.0.1:50151 --config arm.toml
+
+The config file is TOML with optional sections ``[server]`` (``ArmServerConfig``), ``[sim]``
+(``mocks.arm_sim.ArmSimConfig``) and ``[kortex]`` (``drivers.kinova.kortex_backend.KortexConfig``).
+Once it listens the server prints one line ``ARM-SERVER READY <host>:<port> backend=<name>`` on
+stdout; a launcher may wait for it or poll GetInfo. SIGTERM / SIGINT stop the arm, then the server.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import importlib
+import logging
+import signal
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import Field
+
+from acquisition.config import StrictModel, validate
+from drivers.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+# Backends are plugins resolved by name at run time (python-can style registry): the simulator lives
+# in ``mocks`` and ``drivers`` never imports it statically. Each module has
+# ``create_backend(section: dict, source: str, time_scale: float, seed: int | None) -> ArmBackend``.
+BACKENDS = {"sim": "mocks.arm_sim", "kortex": "drivers.kinova.kortex_backend"}
+
+
+class ArmServerFile(StrictModel):
+    """The whole config file; backend sections are validated by the backend's own model."""
+
+    server: dict[str, Any] = Field(default_factory=dict)
+    sim: dict[str, Any] = Field(default_factory=dict)
+    kortex: dict[str, Any] = Field(default_factory=dict)
+
+
+def load_file(path: Path | None) -> tuple[ArmServerFile, str]:
+    if path is None:
+        return ArmServerFile(), "defaults"
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file does not exist") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    return validate(ArmServerFile, data, str(path)), str(path)
+
+
+def parse_listen(listen: str) -> str:
+    host, sep, port = listen.rpartition(":")
+    if not sep or not host or not port.isdigit() or not (0 <= int(port) <= 65535):
+        raise ConfigError(f"--listen {listen!r}: expected HOST:PORT, e.g. 127.0.0.1:50151")
+    return listen
+
+
+def make_backend(name: str, file: ArmServerFile, source: str, time_scale: float, seed: int | None):
+    if name not in BACKENDS:
+        raise ConfigError(f"--backend {name!r}: choose one of {', '.join(BACKENDS)}")
+    mod = importlib.import_module(BACKENDS[name])
+    return mod.create_backend(getattr(file, name), source, time_scale, seed)
+
+
+async def serve(args: argparse.Namespace) -> int:
+    from drivers.kinova.server import ArmServerConfig, ArmServiceHost
+
+    listen = parse_listen(args.listen)
+    file, source = load_file(args.config)
+    config = validate(ArmServerConfig, file.server, f"{source} [server]")
+    backend = make_backend(args.backend, file, source, args.time_scale, args.seed)
+    host = ArmServiceHost(backend, config)
+    try:
+        port = await host.start(listen)
+    except OSError as e:
+        raise ConfigError(f"--listen {listen}: {e}") from None
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    bind_host = listen.rpartition(":")[0]
+    print(f"ARM-SERVER READY {bind_host}:{port} backend={args.backend}", flush=True)
+    try:
+        await stop.wait()
+    finally:
+        log.info("arm server: shutting down")
+        await host.stop()
+        print("ARM-SERVER STOPPED", flush=True)
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    if not (0.01 <= args.time_scale <= 100.0):
+        raise ConfigError(f"--time-scale {args.time_scale}: must be within 0.01 … 100")
+    if args.backend != "sim" and args.time_scale != 1.0:
+        raise ConfigError("--time-scale applies to the sim backend only (the real arm runs in real time)")
+    return asyncio.run(serve(args))
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("arm-server", help="run the Kinova Gen3 arm server (sim or Kortex bridge)",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="what moves: sim or kortex")
+    p.add_argument("--listen", default="127.0.0.1:50151", help="HOST:PORT to serve on (port 0 = any free)")
+    p.add_argument("--config", type=Path, default=None, help="TOML file with [server] / [sim] / [kortex]")
+    p.add_argument("--time-scale", type=float, default=1.0, help="sim seconds per wall second (sim only)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the simulator's noise")
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from drivers.errors import WoundscanError
+
+    ap = argparse.ArgumentParser(prog="python -m drivers.kinova.server_main")
+    ap.add_argument("-v", "--verbose", action="count", default=0)
+    sub = ap.add_subparsers(dest="command", required=True)
+    register(sub)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except WoundscanError as e:
+        print(f"arm-server: error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))

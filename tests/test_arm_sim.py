@@ -1,0 +1,192 @@
+"""The simulated Gen3 backend on its own (no gRPC): servo lag, Kortex-like validation, faults, stops.
+
+Time is advanced by the test (``threaded=False``), so these run in milliseconds and are exact.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.kinova._pb import arm_pb2 as pb
+from drivers.kinova.server import BackendRejected
+from drivers.kinova.trajectory import JointTrajectory
+from mocks.arm_sim import GEN3_HOME_RAD, ArmSimConfig, SimGen3Backend
+
+DEG = math.pi / 180
+
+
+def quintic(q0, q1, T, dt=0.001) -> JointTrajectory:
+    n = int(round(T / dt))
+    t = np.linspace(0.0, T, n + 1)
+    s = t / T
+    p = 10 * s**3 - 15 * s**4 + 6 * s**5
+    v = (30 * s**2 - 60 * s**3 + 30 * s**4) / T
+    a = (60 * s - 180 * s**2 + 120 * s**3) / T**2
+    d = np.asarray(q1, float) - np.asarray(q0, float)
+    return JointTrajectory(t, np.asarray(q0, float) + np.outer(p, d), np.outer(v, d), np.outer(a, d))
+
+
+DELTA = np.array([0.3, -0.2, 0.1, 0.25, -0.3, 0.2, 0.4])
+
+
+def phases(events):
+    return [pb.ExecutionPhase.Name(e.phase) for e in events if e.phase != pb.EXECUTION_PHASE_PROGRESS]
+
+
+@pytest.fixture
+def sim():
+    return SimGen3Backend(ArmSimConfig(), seed=7, threaded=False)
+
+
+def test_move_completes_with_lag_and_settles_on_target(sim):
+    q0 = sim.true_state()[1]
+    q1 = q0 + DELTA
+    ev = []
+    sim.begin_trajectory(quintic(q0, q1, 1.5), ev.append)
+    assert pb.ArmState.Name(sim.read_state().arm_state) == "ARM_STATE_PREPROCESSING"
+    sim.advance(0.45)  # still preprocessing (0.5 s default)
+    assert phases(ev) == []
+    # at peak speed the servo trails the command by lag × speed (critically damped, no feed-forward)
+    sim.advance(0.05 + 0.75)
+    t, q, dq, _, r = sim.true_state()
+    lag = np.abs(r - q) / np.maximum(np.abs(dq), 1e-9)
+    assert np.allclose(lag[np.abs(dq) > 0.1], 0.015, rtol=0.15)
+    sim.advance(1.5)
+    assert phases(ev) == ["EXECUTION_PHASE_PREPROCESS_END", "EXECUTION_PHASE_STARTED", "EXECUTION_PHASE_COMPLETED"]
+    done = ev[-1]
+    assert done.max_following_error_rad == pytest.approx(0.015 * 1.875 * 0.4 / 1.5, rel=0.1)
+    _, q, dq, state, _ = sim.true_state()
+    assert np.max(np.abs(q - q1)) < 0.1 * DEG and np.max(np.abs(dq)) < 1e-3
+    assert state == pb.ARM_STATE_READY
+
+
+def test_measured_state_is_noisy_and_seeded_true_state_is_not():
+    a = SimGen3Backend(seed=5, threaded=False)
+    b = SimGen3Backend(seed=5, threaded=False)
+    c = SimGen3Backend(seed=6, threaded=False)
+    qa, qb, qc = a.read_state().q, b.read_state().q, c.read_state().q
+    assert np.array_equal(qa, qb) and not np.array_equal(qa, qc)
+    true = a.true_state()[1]
+    np.testing.assert_array_equal(true, np.array(GEN3_HOME_RAD))
+    noise = np.array([a.read_state().q - true for _ in range(300)])
+    assert 0.5e-4 < noise.std() < 2e-4
+
+
+@pytest.mark.parametrize("case, reason", [
+    ("fast", "REASON_INVALID_JOINT_SPEED"),
+    ("jerky", "REASON_INVALID_JOINT_ACCELERATION"),
+    ("offstart", "REASON_CONTROL_WRONG_STARTING_POINT"),
+    ("limit", "REASON_JOINT_LIMIT"),
+    ("dof", "REASON_INVALID_TRAJECTORY"),
+])
+def test_validation_rejects_like_kortex(sim, case, reason):
+    q0 = sim.true_state()[1]
+    if case == "fast":  # 1 rad in 0.8 s on J5: peak 2.3 rad/s > 1.2218
+        tr = quintic(q0, q0 + np.eye(7)[4], 0.8)
+    elif case == "jerky":  # 0.05 rad in 0.15 s: slow but ~13 rad/s² peak
+        tr = quintic(q0, q0 + 0.05 * np.eye(7)[1], 0.15)
+    elif case == "offstart":
+        tr = quintic(q0 + 2 * DEG * np.eye(7)[2], q0 + DELTA, 2.0)
+    elif case == "limit":  # J2 from 15° to 135° (limit 128.9°), slowly
+        tr = quintic(q0, q0 + 120 * DEG * np.eye(7)[1], 6.0)
+    else:
+        tr = quintic(q0[:6], q0[:6] + 0.1, 2.0)
+    with pytest.raises(BackendRejected) as e:
+        sim.begin_trajectory(tr, lambda ev: None)
+    assert pb.ReasonCode.Name(e.value.reason) == reason
+    assert sim.read_state().arm_state == pb.ARM_STATE_READY and not sim.is_executing()
+
+
+def test_controlled_stop_decelerates_within_limits(sim):
+    q0 = sim.true_state()[1]
+    ev = []
+    sim.begin_trajectory(quintic(q0, q0 + DELTA, 1.5), ev.append)
+    sim.advance(0.5 + 0.75)
+    v0 = np.abs(sim.true_state()[2])
+    assert v0.max() > 0.4
+    sim.stop()
+    t_stop = sim.clock()
+    prev = sim.true_state()[2]
+    peak_decel = np.zeros(7)
+    while np.any(np.abs(sim.true_state()[2]) >= 0.01):
+        sim.advance(0.001)
+        dq = sim.true_state()[2]
+        peak_decel = np.maximum(peak_decel, np.abs(dq - prev) / 0.001)
+        prev = dq
+        assert sim.clock() - t_stop < 0.5
+    stop_time = sim.clock() - t_stop
+    # v / a_max plus the servo's settling, not an instant halt and not a coast
+    assert 0.05 < stop_time < np.max(v0 / sim.info().acceleration_max_rad_s2) + 0.08
+    assert np.all(peak_decel <= sim.info().acceleration_max_rad_s2 * 1.1)
+    sim.advance(0.2)
+    assert phases(ev)[-1] == "EXECUTION_PHASE_ABORTED" and pb.ReasonCode.Name(ev[-1].reason) == "REASON_STOPPED"
+    assert sim.true_state()[3] == pb.ARM_STATE_READY
+
+
+def test_blocked_joint_faults_on_following_error_and_latches(sim):
+    q0 = sim.true_state()[1]
+    ev = []
+    sim.begin_trajectory(quintic(q0, q0 + DELTA, 1.5), ev.append)
+    sim.inject(pb.INJECTED_FAULT_BLOCK_JOINT, 2, 0.0)
+    sim.advance(0.5)
+    while not sim.read_state().warnings:  # 3° warning first, arm still moving
+        sim.advance(0.002)
+        assert sim.clock() < 2.0
+    assert sim.read_state().warnings[0].joint == 2 and sim.read_state().arm_state == pb.ARM_STATE_MOVING
+    sim.advance(1.0)
+    assert pb.ReasonCode.Name(ev[-1].reason) == "REASON_FOLLOWING_ERROR" and "J3" in ev[-1].text
+    assert 5 * DEG <= ev[-1].max_following_error_rad < 6 * DEG
+    s = sim.read_state()
+    assert s.arm_state == pb.ARM_STATE_IN_FAULT and s.faults[0].joint == 2
+    assert np.all(sim.true_state()[2] == 0.0)
+    with pytest.raises(BackendRejected, match="in fault") as e:
+        sim.begin_trajectory(quintic(q0, q0, 1.0), ev.append)
+    assert e.value.reason == pb.REASON_ROBOT_IN_FAULT
+    sim.clear_faults()
+    assert sim.read_state().arm_state == pb.ARM_STATE_READY and sim.read_state().faults == ()
+
+
+def test_emergency_stop_brakes_and_latches_until_clear_faults(sim):
+    q0 = sim.true_state()[1]
+    ev = []
+    sim.begin_trajectory(quintic(q0, q0 + DELTA, 1.5), ev.append)
+    sim.advance(1.2)
+    sim.emergency_stop()
+    sim.advance(0.05)  # 25 rad/s² brakes: 0.5 rad/s is gone in 20 ms
+    assert np.all(sim.true_state()[2] == 0.0)
+    assert pb.ReasonCode.Name(ev[-1].reason) == "REASON_EMERGENCY_STOP"
+    sim.advance(1.0)
+    assert sim.read_state().arm_state == pb.ARM_STATE_EMERGENCY_STOPPED
+    q = sim.true_state()[1]
+    with pytest.raises(BackendRejected) as e:
+        sim.begin_trajectory(quintic(q, q + 0.01, 1.0), ev.append)
+    assert e.value.reason == pb.REASON_EMERGENCY_STOP
+    sim.clear_faults()
+    sim.begin_trajectory(quintic(sim.read_state().q, q + 0.05, 1.0), ev.append)
+    sim.advance(2.0)
+    assert phases(ev)[-1] == "EXECUTION_PHASE_COMPLETED"
+
+
+def test_actuator_fault_and_state_stall_injection(sim):
+    sim.inject(pb.INJECTED_FAULT_STALL_STATE, 0, 0.2)
+    assert sim.read_state() is None
+    sim.advance(0.21)
+    assert sim.read_state() is not None
+    sim.inject(pb.INJECTED_FAULT_ACTUATOR, 5, 0.0)
+    sim.advance(0.01)
+    s = sim.read_state()
+    assert s.arm_state == pb.ARM_STATE_IN_FAULT
+    assert s.faults[0].code == pb.REASON_ACTUATOR_FAULT and s.faults[0].joint == 5
+    with pytest.raises(BackendRejected):
+        sim.inject(pb.INJECTED_FAULT_BLOCK_JOINT, 9, 0.0)
+
+
+def test_stop_during_preprocessing_aborts_at_once(sim):
+    q0 = sim.true_state()[1]
+    ev = []
+    sim.begin_trajectory(quintic(q0, q0 + DELTA, 1.5), ev.append)
+    sim.advance(0.2)
+    sim.stop()
+    assert phases(ev) == ["EXECUTION_PHASE_ABORTED"] and ev[0].reason == pb.REASON_STOPPED
+    assert not sim.is_executing() and sim.read_state().arm_state == pb.ARM_STATE_READY
