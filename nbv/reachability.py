@@ -1,0 +1,142 @@
+"""Which hypothesis the robot actually takes next (seed 001, section 5, "recording pose estimation").
+
+Hypotheses are tried best score first. A hypothesis near a previous recording pose (position
+*and* optical axis both within thresholds) is omitted. Otherwise its pose goes to the IK
+(``nbv.types.ViewReachability``: joint solution with collision checks, roll about the optical axis
+free). If that fails, *spherical alternatives* are tried: rings of poses on the sphere of radius =
+the hypothesis' standoff around its target, at increasing angular offsets from its viewing
+direction, all looking at the target; the first reachable one on the smallest ring is the closest
+reachable alternative and replaces the hypothesis. The first hypothesis (or alternative) that is
+reachable is the next view.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field
+
+from acquisition.config import StrictModel
+from drivers.transforms import look_at
+from nbv.types import StopDecision, ViewHypothesis, ViewReachability
+
+
+class ReachabilityConfig(StrictModel):
+    """Similarity thresholds and the spherical fallback pattern."""
+
+    min_position_change_m: float = Field(0.05, ge=0.0, le=1.0,
+                                         description="a hypothesis closer than this to a previous view position ...")
+    min_axis_change_rad: float = Field(math.radians(10.0), ge=0.0, le=math.pi,
+                                       description="... and with its axis within this angle of that view's is omitted")
+    ring_offsets_rad: tuple[float, ...] = Field(
+        tuple(math.radians(a) for a in (10.0, 20.0, 30.0, 40.0, 50.0)),
+        min_length=0, max_length=20, description="angular offsets of the spherical alternative rings, ascending")
+    poses_per_ring: int = Field(8, ge=1, le=72)
+    max_hypotheses_checked: int = Field(40, ge=1, le=10000,
+                                        description="IK effort cap: hypotheses (with their rings) tried per iteration")
+
+
+def _perp_basis(a: NDArray) -> tuple[NDArray, NDArray]:
+    h = np.array([0.0, 0.0, 1.0]) if abs(a[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    e1 = np.cross(a, h)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(a, e1)
+
+
+def spherical_alternatives(hyp: ViewHypothesis, config: ReachabilityConfig | None = None) -> list[ViewHypothesis]:
+    """Poses around ``hyp.target`` at ``hyp``'s standoff, ordered by angular offset (closest first)."""
+    cfg = config or ReachabilityConfig()
+    target = np.asarray(hyp.target, dtype=np.float64)
+    eye = hyp.T_base_scanner[:3, 3]
+    radius = float(np.linalg.norm(eye - target))
+    a = (eye - target) / radius
+    e1, e2 = _perp_basis(a)
+    out: list[ViewHypothesis] = []
+    for ring, theta in enumerate(sorted(cfg.ring_offsets_rad)):
+        n = cfg.poses_per_ring
+        for j in range(n):
+            # stagger alternate rings so successive rings probe new azimuths
+            phi = 2 * math.pi * (j + 0.5 * (ring % 2)) / n
+            d = math.cos(theta) * a + math.sin(theta) * (math.cos(phi) * e1 + math.sin(phi) * e2)
+            out.append(ViewHypothesis(look_at(target + radius * d, target), target.copy(), "spherical",
+                                      size=hyp.size, visible=hyp.visible, score=hyp.score,
+                                      source_id=hyp.source_id))
+    return out
+
+
+def too_similar(T_base_scanner: NDArray, previous: list[NDArray], config: ReachabilityConfig | None = None) -> bool:
+    """Near a previous recording pose in position *and* orientation (optical axis)."""
+    cfg = config or ReachabilityConfig()
+    p = T_base_scanner[:3, 3]
+    z = T_base_scanner[:3, 2]
+    cos_max = math.cos(cfg.min_axis_change_rad)
+    for T in previous:
+        if np.linalg.norm(T[:3, 3] - p) < cfg.min_position_change_m and float(T[:3, 2] @ z) > cos_max:
+            return True
+    return False
+
+
+@dataclass
+class SelectionStats:
+    checked: int = 0
+    too_similar: int = 0
+    unreachable: int = 0
+    ik_calls: int = 0
+    spherical_used: bool = False
+
+
+class ReachabilityChecker:
+    """Applies the seed's selection rule with a ``ViewReachability`` (the Gen3 view IK, or a fake)."""
+
+    def __init__(self, reachability: ViewReachability, config: ReachabilityConfig | None = None) -> None:
+        self.reachability = reachability
+        self.config = config or ReachabilityConfig()
+
+    def _solve(self, T: NDArray, q_seed: NDArray | None, stats: SelectionStats) -> NDArray | None:
+        stats.ik_calls += 1
+        q = self.reachability.solve(T, q_seed)
+        return None if q is None else np.asarray(q, dtype=np.float64)
+
+    def resolve(self, hyp: ViewHypothesis, previous: list[NDArray], q_seed: NDArray | None,
+                stats: SelectionStats | None = None) -> tuple[ViewHypothesis | None, str]:
+        """(the hypothesis or its closest reachable alternative with ``q`` set, status).
+
+        status: "reachable" | "spherical" | "too_similar" | "unreachable".
+        """
+        st = stats or SelectionStats()
+        if too_similar(hyp.T_base_scanner, previous, self.config):
+            return None, "too_similar"
+        q = self._solve(hyp.T_base_scanner, q_seed, st)
+        if q is not None:
+            hyp.q = q
+            return hyp, "reachable"
+        for alt in spherical_alternatives(hyp, self.config):
+            if too_similar(alt.T_base_scanner, previous, self.config):
+                continue
+            q = self._solve(alt.T_base_scanner, q_seed, st)
+            if q is not None:
+                alt.q = q
+                return alt, "spherical"
+        return None, "unreachable"
+
+    def select(self, ranked: list[ViewHypothesis], previous: list[NDArray], q_seed: NDArray | None
+               ) -> tuple[ViewHypothesis | None, StopDecision, SelectionStats]:
+        """The first reachable hypothesis in ``ranked`` order, or the stop reason of seed 001."""
+        st = SelectionStats()
+        if not ranked:
+            return None, StopDecision(True, "no_hypotheses"), st
+        for hyp in ranked[: self.config.max_hypotheses_checked]:
+            st.checked += 1
+            chosen, status = self.resolve(hyp, previous, q_seed, st)
+            if chosen is not None:
+                st.spherical_used = status == "spherical"
+                return chosen, StopDecision(False, ""), st
+            if status == "too_similar":
+                st.too_similar += 1
+            else:
+                st.unreachable += 1
+        reason = "all_too_similar" if st.unreachable == 0 else "none_reachable"
+        return None, StopDecision(True, reason), st

@@ -1,0 +1,317 @@
+"""Planner, reachability selection, stop rules and baselines — on synthetic scans with a fake robot.
+
+The fake model ray-casts a height-field "wound" (``test_nbv_hypotheses.SynthScan``) and classifies
+points by density the way seed 001 describes; the fake robot reaches poses whose optical axis is
+within a cone of straight down (and optionally not beyond some x), like an arm over a bed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from drivers.transforms import look_at
+from nbv.baselines import dense_view_samples, hemisphere_views, random_views, reachable_views
+from nbv.planner import NbvPlanner, PlannerConfig
+from nbv.reachability import (ReachabilityChecker, ReachabilityConfig, spherical_alternatives, too_similar)
+from nbv.types import Box, EdgePoints, PointClass, ViewData, ViewHypothesis
+from test_nbv_hypotheses import WOUND, SynthScan, heightfield_mesh
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def pit_z(radius=0.025, depth=0.015, wall=0.003):
+    """A round cavity with steep (≈ 79°) walls: the top view cannot measure them."""
+    def f(X, Y):
+        return -depth * np.clip((radius - np.hypot(X, Y)) / wall, 0.0, 1.0)
+    return f
+
+
+class FakeModel:
+    """Accumulates ray-cast scans; density classes on a 1 mm voxel sampling (seed 001 rules)."""
+
+    def __init__(self, v, t, voi, width_px=344):
+        self.v, self.t, self.voi, self.width_px = v, t, voi, width_px
+        self.views: list[ViewData] = []
+        self.points = np.zeros((0, 3))
+        self.normals = np.zeros((0, 3))
+        self.classes = np.zeros(0, np.int32)
+        self._edge = np.zeros(0, bool)
+        self._vidx = np.zeros(0, np.int32)
+        self._px = np.zeros((0, 2), np.int32)
+        self.classify_calls = 0
+
+    def add_scan(self, T):
+        s = SynthScan(self.v, self.t, T, len(self.views), self.width_px)
+        vd = ViewData(len(self.views), s.points.astype(np.float32), s.normals.astype(np.float32), s.pixels,
+                      s.valid.shape, T)
+        vd.T_base_scanner = T  # registration is exact here
+        self.views.append(vd)
+        self.points = np.vstack([self.points, s.points])
+        self.normals = np.vstack([self.normals, s.normals])
+        self._edge = np.concatenate([self._edge, s.edge])
+        self._vidx = np.concatenate([self._vidx, np.full(len(s.points), vd.index, np.int32)])
+        self._px = np.vstack([self._px, s.pixels])
+
+    def classify(self, radius=0.003, core=12):
+        self.classify_calls += 1
+        keys = np.floor(self.points / 0.001).astype(np.int64)
+        _, first = np.unique(keys, axis=0, return_index=True)
+        cnt = cKDTree(self.points[first]).query_ball_point(self.points, radius, return_length=True)
+        is_core = cnt >= core
+        cls = np.where(is_core, PointClass.CORE, PointClass.OUTLIER).astype(np.int32)
+        if (~is_core).any():
+            near_out = cKDTree(self.points[~is_core]).query_ball_point(self.points, radius, return_length=True) > 0
+            cls[is_core & near_out] = PointClass.FRONTIER
+        cls[self._edge] = PointClass.EDGE
+        self.classes = cls
+        return cls
+
+    def edge_points(self):
+        e = self._edge
+        return EdgePoints(self.points[e], self.normals[e], self._vidx[e], self._px[e])
+
+
+class FakeReach:
+    """Reachable when the optical axis is within ``max_polar_deg`` of straight down (and eye x ≤ x_max)."""
+
+    def __init__(self, max_polar_deg=65.0, x_max=None):
+        self.cos_max = math.cos(math.radians(max_polar_deg)) if max_polar_deg >= 0 else 2.0
+        self.x_max = x_max
+        self.calls = 0
+        self.seeds = []
+
+    def solve(self, T, q_seed=None):
+        self.calls += 1
+        self.seeds.append(None if q_seed is None else np.array(q_seed))
+        if -T[2, 2] < self.cos_max:
+            return None
+        if self.x_max is not None and T[0, 3] > self.x_max:
+            return None
+        return np.r_[T[:3, 3], T[:3, 2], 0.0]
+
+
+@pytest.fixture(scope="module")
+def pit():
+    v, t = heightfield_mesh(pit_z(), half_extent_m=0.06, step_m=0.0005)
+    wound = np.hypot(*(v[:, :2] - WOUND[:2]).T) < 0.028
+    return v, t, v[wound]
+
+
+def _voi():
+    return Box(WOUND - [0.04, 0.04, 0.03], WOUND + [0.04, 0.04, 0.01])
+
+
+def _coverage(model, gt):
+    d, _ = cKDTree(model.points).query(gt)
+    return float((d < 0.001).mean())
+
+
+def run_loop(pit, max_views=6, reach=None, config=None):
+    v, t, gt = pit
+    model = FakeModel(v, t, _voi())
+    planner = NbvPlanner(config or PlannerConfig(max_views=max_views), reach or FakeReach())
+    r = planner.initial_view(WOUND, UP)
+    covs, results = [], []
+    while r.next_view is not None:
+        model.add_scan(r.next_view.T_base_scanner)
+        covs.append(_coverage(model, gt))
+        r = planner.plan(model, elapsed_s=0.0)
+        results.append(r)
+    return planner, model, covs, results
+
+
+# ------------------------------------------------------------------------------------ initial view
+
+def test_initial_view_is_perpendicular_at_best_standoff():
+    reach = FakeReach()
+    r = NbvPlanner(PlannerConfig(), reach).initial_view(WOUND, UP)
+    h = r.next_view
+    assert not r.stop.stop and h.kind == "initial" and h.q is not None
+    assert np.allclose(h.T_base_scanner[:3, 3], WOUND + 0.65 * UP)
+    assert np.allclose(h.T_base_scanner[:3, 2], -UP)
+    assert reach.calls == 1
+
+
+def test_initial_view_falls_back_to_the_closest_reachable_spherical_pose():
+    tilt = math.radians(40)
+    normal = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
+    reach = FakeReach(max_polar_deg=25)
+    r = NbvPlanner(PlannerConfig(), reach).initial_view(WOUND, normal)
+    h = r.next_view
+    assert h.kind == "spherical" and h.q is not None
+    eye = h.T_base_scanner[:3, 3]
+    assert np.linalg.norm(eye - WOUND) == pytest.approx(0.65)
+    assert np.allclose(h.T_base_scanner[:3, 2], (WOUND - eye) / 0.65)  # looks at the wound
+    # it is the first reachable alternative in ring order, and no smaller ring had one
+    base = ViewHypothesis(look_at(WOUND + 0.65 * normal, WOUND), WOUND, "initial")
+    alts = spherical_alternatives(base)
+    ok = [a for a in alts if -a.T_base_scanner[2, 2] >= math.cos(math.radians(25))]
+    assert np.allclose(ok[0].T_base_scanner, h.T_base_scanner)
+    off = math.degrees(math.acos(np.clip((eye - WOUND) @ normal / 0.65, -1, 1)))
+    assert off == pytest.approx(20.0, abs=1e-6) or off == pytest.approx(30.0, abs=1e-6)
+    first_ok_ring = min(math.degrees(math.acos(np.clip((a.T_base_scanner[:3, 3] - WOUND) @ normal / 0.65, -1, 1)))
+                        for a in ok)
+    assert off == pytest.approx(first_ok_ring, abs=1e-6)
+
+
+def test_initial_view_unreachable_everywhere_stops():
+    r = NbvPlanner(PlannerConfig(), FakeReach(max_polar_deg=-1)).initial_view(WOUND, UP)
+    assert r.next_view is None and r.stop.stop and r.stop.reason == "none_reachable"
+
+
+# ------------------------------------------------------------------------------------ the NBV loop
+
+def test_nbv_loop_on_a_steep_walled_pit_covers_what_the_top_view_misses(pit):
+    planner, model, covs, results = run_loop(pit, max_views=6)
+    assert covs[0] < 0.7  # the top view misses the steep walls and the projector shadow
+    assert covs[-1] > 0.93 and covs[-1] - covs[0] > 0.25
+    assert np.all(np.diff(covs) >= 0)
+    assert len(model.views) == 6 and results[-1].stop.reason == "view_budget"
+    # every issued view differs from all earlier ones (position or axis)
+    T = [h.T_base_scanner for h in planner.issued]
+    for i in range(1, len(T)):
+        assert not too_similar(T[i], T[:i], planner.config.reachability)
+    # the first planned views look obliquely into the pit (that is where the missing surface is)
+    polar = [math.degrees(math.acos(-t[2, 2])) for t in T[1:]]
+    assert min(polar[:3]) > 15
+    r = results[0]
+    assert {"classify", "frontier", "dplanes", "scoring", "reachability", "total"} <= set(r.timings_s)
+    assert r.hypotheses == sorted(r.hypotheses, key=lambda h: -h.score)
+    assert model.classify_calls == 5
+
+
+def test_nbv_loop_is_deterministic(pit):
+    a = run_loop(pit, max_views=3)[0]
+    b = run_loop(pit, max_views=3)[0]
+    assert len(a.issued) == len(b.issued) == 3
+    for x, y in zip(a.issued, b.issued):
+        assert np.abs(x.T_base_scanner - y.T_base_scanner).max() < 1e-9
+
+
+def test_reachability_is_seeded_with_the_previous_joint_solution(pit):
+    reach = FakeReach()
+    planner, _, _, _ = run_loop(pit, max_views=3, reach=reach)
+    assert reach.seeds[0] is None
+    first_q = planner.issued[0].q
+    assert any(s is not None and np.allclose(s, first_q) for s in reach.seeds[1:])
+
+
+def test_time_and_view_budgets(pit):
+    v, t, _ = pit
+    model = FakeModel(v, t, _voi())
+    model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
+    p = NbvPlanner(PlannerConfig(time_budget_s=10.0), FakeReach())
+    r = p.plan(model, elapsed_s=10.0)
+    assert r.stop.reason == "time_budget" and r.next_view is None and model.classify_calls == 0
+    p = NbvPlanner(PlannerConfig(max_views=1), FakeReach())
+    assert p.plan(model, elapsed_s=0.0).stop.reason == "view_budget"
+    p = NbvPlanner(PlannerConfig(max_views=2), FakeReach())
+    assert p.plan(model, elapsed_s=0.0).next_view is not None
+
+
+def test_flat_skin_seen_once_has_no_hypotheses():
+    v, t = heightfield_mesh(lambda X, Y: np.zeros_like(X), half_extent_m=0.06, step_m=0.001)
+    model = FakeModel(v, t, Box(WOUND - [0.03, 0.03, 0.01], WOUND + [0.03, 0.03, 0.01]))
+    model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
+    r = NbvPlanner(PlannerConfig(), FakeReach()).plan(model)
+    assert r.stop.stop and r.stop.reason == "no_hypotheses" and r.next_view is None
+
+
+def test_pit_with_the_robot_unable_to_reach_anything_stops_none_reachable(pit):
+    v, t, _ = pit
+    model = FakeModel(v, t, _voi())
+    model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
+    reach = FakeReach(max_polar_deg=-1)
+    r = NbvPlanner(PlannerConfig(), reach).plan(model)
+    assert r.stop.reason == "none_reachable" and r.hypotheses and reach.calls > len(r.hypotheses)
+
+
+# ------------------------------------------------------------------------------------ selection rule
+
+def _h(eye, target=WOUND, score=1.0):
+    return ViewHypothesis(look_at(np.asarray(eye, float), target), np.asarray(target, float), "frontier", score=score)
+
+
+def test_too_similar_needs_both_position_and_axis():
+    cfg = ReachabilityConfig()
+    prev = [look_at(WOUND + [0, 0, 0.65], WOUND)]
+    assert too_similar(look_at(WOUND + [0.02, 0, 0.65], WOUND), prev, cfg)
+    assert not too_similar(look_at(WOUND + [0.2, 0, 0.62], WOUND), prev, cfg)  # moved
+    # same place, axis turned 30°: a different view
+    T = look_at(WOUND + [0, 0, 0.65], WOUND + [0.65 * math.tan(math.radians(30)), 0, 0])
+    assert not too_similar(T, prev, cfg)
+
+
+def test_select_stop_reasons_and_order():
+    prev = [look_at(WOUND + [0, 0, 0.65], WOUND)]
+    same = _h(WOUND + [0.01, 0, 0.65])
+    chk = ReachabilityChecker(FakeReach(), ReachabilityConfig(ring_offsets_rad=()))
+    chosen, stop, st = chk.select([same], prev, None)
+    assert chosen is None and stop.reason == "all_too_similar" and st.too_similar == 1
+    far = _h(WOUND + 0.65 * np.array([math.sin(1.3), 0, math.cos(1.3)]))  # 74° polar: unreachable
+    chosen, stop, st = chk.select([same, far], prev, None)
+    assert chosen is None and stop.reason == "none_reachable" and st.unreachable == 1
+    chosen, stop, _ = chk.select([], prev, None)
+    assert stop.reason == "no_hypotheses"
+    good = _h(WOUND + 0.65 * np.array([math.sin(0.5), 0, math.cos(0.5)]))
+    chosen, stop, st = chk.select([same, far, good], prev, None)
+    assert chosen is good and not stop.stop and chosen.q is not None and st.checked == 3
+
+
+def test_spherical_alternatives_geometry():
+    h = _h(WOUND + [0, 0, 0.65])
+    cfg = ReachabilityConfig()
+    alts = spherical_alternatives(h, cfg)
+    assert len(alts) == len(cfg.ring_offsets_rad) * cfg.poses_per_ring
+    offs = []
+    for a in alts:
+        eye = a.T_base_scanner[:3, 3]
+        assert np.linalg.norm(eye - WOUND) == pytest.approx(0.65)
+        assert np.allclose(a.T_base_scanner[:3, 2], (WOUND - eye) / 0.65)
+        offs.append(math.degrees(math.acos(np.clip((eye - WOUND) @ UP / 0.65, -1, 1))))
+    assert np.all(np.diff(offs) >= -1e-9)  # closest first
+    assert offs[0] == pytest.approx(10.0) and offs[-1] == pytest.approx(50.0)
+
+
+# ------------------------------------------------------------------------------------ baselines
+
+def test_hemisphere_baseline_has_21_poses_at_0_30_60_degrees():
+    views = hemisphere_views(WOUND, UP)
+    assert len(views) == 21
+    polar = []
+    for v in views:
+        eye = v.T_base_scanner[:3, 3]
+        assert np.linalg.norm(eye - WOUND) == pytest.approx(0.65)
+        assert np.allclose(v.T_base_scanner[:3, 2], (WOUND - eye) / 0.65)
+        polar.append(round(math.degrees(math.acos((eye - WOUND) @ UP / 0.65))))
+    assert polar.count(0) == 1 and polar.count(30) == 8 and polar.count(60) == 12
+    reach = FakeReach(max_polar_deg=45)
+    ok = reachable_views(views, reach)
+    assert len(ok) == 9 and all(v.q is not None for v in ok)
+
+
+def test_random_baseline_is_reachable_in_the_cap_and_seeded():
+    reach = FakeReach(max_polar_deg=40)
+    a = random_views(WOUND, UP, 5, reach, np.random.default_rng(7))
+    b = random_views(WOUND, UP, 5, FakeReach(max_polar_deg=40), np.random.default_rng(7))
+    assert len(a) == 5 and all(v.q is not None for v in a)
+    for x, y in zip(a, b):
+        assert np.allclose(x.T_base_scanner, y.T_base_scanner)
+    for v in a:
+        d = (v.T_base_scanner[:3, 3] - WOUND) / 0.65
+        assert math.degrees(math.acos(d @ UP)) <= 40 + 1e-9
+    assert len(random_views(WOUND, UP, 3, FakeReach(max_polar_deg=-1), np.random.default_rng(0), max_tries=50)) == 0
+
+
+def test_dense_view_samples_span_the_cap_and_the_standoffs():
+    vs = dense_view_samples(WOUND, UP, standoffs_m=(0.5, 0.8), directions=100, max_polar_rad=math.radians(70))
+    assert len(vs) == 200
+    r = sorted({round(float(np.linalg.norm(v.T_base_scanner[:3, 3] - WOUND)), 6) for v in vs})
+    assert r == [0.5, 0.8]
+    pol = [math.degrees(math.acos((v.T_base_scanner[:3, 3] - WOUND) @ UP / np.linalg.norm(v.T_base_scanner[:3, 3] - WOUND)))
+           for v in vs]
+    assert max(pol) <= 70 and min(pol) < 6 and max(pol) > 64
