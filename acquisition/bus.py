@@ -1,0 +1,859 @@
+"""The Zenoh bus: live telemetry out, operator commands in (key space: docs/keyspace.md).
+
+Zenoh 1.x has no asyncio API and runs callbacks on its own threads, so this module is the one
+place that bridges threads and the event loop:
+
+* ``Bus.publish`` only enqueues (never blocks the loop, callable from any thread). Two worker
+  threads do the ``put``: one for *frames* (clouds, images, model, hypotheses: per-topic ring,
+  newest wins, drops counted; ``CongestionControl.DROP`` at low priority, so a slow link or
+  monitor sheds frames instead of stalling the scan) and one for *state* (status, joints, tf,
+  log: deep bounded queue; ``BLOCK`` at ``INTERACTIVE_HIGH`` so state is never silently lost on a
+  healthy link). Serialisation happens in the workers too.
+* Commands are queryables (the caller gets an answer). The zenoh callback only parses and
+  validates the JSON payload — a malformed command is answered at once with an error naming the
+  field — and hands valid ones to the event loop with ``loop.call_soon_threadsafe``; the reply is
+  sent from a worker thread.
+* Subscribers (``BusClient.subscribe``) read a ``zenoh.handlers.RingChannel`` on a reader thread,
+  so a slow consumer only ever sees the newest frames and can never back-pressure the publisher.
+
+No patient identifiers ever appear in a key: keys are ``woundscan/<station>/<fixed suffix>``,
+``station`` must match ``STATION_PATTERN`` and only the topics in ``TOPICS`` can be published.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import re
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from typing import Any, Awaitable, Callable, Literal
+
+import zenoh
+from google.protobuf.message import Message
+from pydantic import BaseModel, Field, ValidationError, field_validator
+
+from acquisition import schemas
+from acquisition.config import StrictModel, format_validation_error
+from drivers.errors import ConfigError, WoundscanError
+
+log = logging.getLogger(__name__)
+
+STATION_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,31}$"
+_STATION_RE = re.compile(STATION_PATTERN)
+KEY_ROOT = "woundscan"
+_ENDPOINT_RE = re.compile(r"^(tcp|tls|udp|quic|unixsock-stream|ws)/\S+$")
+
+_zenoh_log_once = threading.Lock()
+_zenoh_log_done = False
+
+
+def _init_zenoh_logging() -> None:
+    global _zenoh_log_done
+    with _zenoh_log_once:
+        if not _zenoh_log_done:
+            zenoh.init_log_from_env_or("error")
+            _zenoh_log_done = True
+
+
+# --- errors ---------------------------------------------------------------------------------
+
+class BusError(WoundscanError):
+    """The bus could not do what was asked (not started, closed, session failure)."""
+
+
+class BusTimeout(BusError):
+    """Nobody answered within the timeout (no station with that name is up, or it is stuck)."""
+
+
+class CommandRejected(BusError):
+    """The station answered a command with an error. ``reply`` is the decoded error reply."""
+
+    def __init__(self, command: str, reply: dict[str, Any]) -> None:
+        self.command = command
+        self.reply = reply
+        err = reply.get("error") or {}
+        self.kind = err.get("kind", "unknown")
+        self.field = err.get("field")
+        super().__init__(f"cmd/{command} rejected ({self.kind}): {err.get('message', reply)}")
+
+
+class CommandError(WoundscanError):
+    """Raised by a command handler to refuse a command with a clear reason (sent back as ``rejected``)."""
+
+
+# --- key space ------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TopicSpec:
+    suffix: str  # key under woundscan/<station>/
+    schema: str  # protobuf full name of the payload
+    kind: Literal["frame", "state"]
+    doc: str
+
+
+TOPICS: dict[str, TopicSpec] = {t.suffix: t for t in (
+    TopicSpec("status", "woundscan.Status", "state", "daemon state, fault, progress; also a queryable"),
+    TopicSpec("joint_states", "woundscan.JointState", "state", "measured arm joints"),
+    TopicSpec("tf", "foxglove.FrameTransforms", "state", "base→flange, flange→scanner/color/depth transforms"),
+    TopicSpec("log", "foxglove.Log", "state", "daemon log lines (INFO and above)"),
+    TopicSpec("scanner/cloud", "foxglove.PointCloud", "frame", "latest scan, downsampled, scanner frame"),
+    TopicSpec("camera/color", "foxglove.CompressedImage", "frame", "vision-module colour, JPEG"),
+    TopicSpec("model", "foxglove.PointCloud", "frame", "fused model so far, base frame"),
+    TopicSpec("nbv/hypotheses", "foxglove.SceneUpdate", "frame", "scored view hypotheses, base frame"),
+)}
+
+
+class StartCommand(StrictModel):
+    """``cmd/start``: begin one scan from the current (operator-set) arm pose."""
+
+    request_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.:-]{1,64}$",
+                                   description="caller's id, echoed in the reply (no patient data)")
+    max_views: int | None = Field(None, ge=1, le=50, description="view budget for this scan")
+    time_budget_s: float | None = Field(None, gt=0.0, le=3600.0, description="wall-time budget for this scan")
+    seed: int | None = Field(None, ge=0, le=2**32 - 1, description="simulated bench only: RNG seed")
+    scene: str | None = Field(None, min_length=1, max_length=512,
+                              description="simulated bench only: built-in phantom name or scene file path")
+
+
+class AbortCommand(StrictModel):
+    """``cmd/abort``: stop the arm, end the scan, keep the data acquired so far."""
+
+    request_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.:-]{1,64}$")
+    # a closed set instead of free text: nothing typed at the bedside ends up in the recording
+    reason: Literal["operator", "patient_moved", "clinical", "equipment", "other"] = "operator"
+
+
+class AckFaultCommand(StrictModel):
+    """``cmd/ack_fault``: acknowledge the latched fault shown in ``status.fault`` (must match)."""
+
+    request_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.:-]{1,64}$")
+    fault: str = Field(min_length=1, max_length=200, description="the fault text being acknowledged")
+
+
+COMMANDS: dict[str, type[StrictModel]] = {"start": StartCommand, "abort": AbortCommand, "ack_fault": AckFaultCommand}
+
+CommandHandler = Callable[[str, BaseModel], Awaitable["dict[str, Any] | BaseModel | None"]]
+
+
+def check_station(station: str) -> str:
+    if not isinstance(station, str) or not _STATION_RE.match(station):
+        raise ConfigError(f"station {station!r}: must match {STATION_PATTERN} (a device name, never a patient, "
+                          "bed or room identifier)")
+    return station
+
+
+def topic_key(station: str, topic: str) -> str:
+    if topic not in TOPICS:
+        raise BusError(f"unknown topic {topic!r} (known: {', '.join(TOPICS)})")
+    return f"{KEY_ROOT}/{check_station(station)}/{TOPICS[topic].suffix}"
+
+
+def command_key(station: str, name: str) -> str:
+    if name not in COMMANDS:
+        raise BusError(f"unknown command {name!r} (known: {', '.join(COMMANDS)})")
+    return f"{KEY_ROOT}/{check_station(station)}/cmd/{name}"
+
+
+def alive_key(station: str) -> str:
+    return f"{KEY_ROOT}/{check_station(station)}/alive"
+
+
+def parse_command(name: str, payload: bytes) -> BaseModel:
+    """Validate a command payload (UTF-8 JSON object; empty = ``{}``). Raises ``CommandPayloadError``."""
+    model = COMMANDS.get(name)
+    if model is None:
+        raise CommandPayloadError(f"unknown command {name!r}", None)
+    if payload.strip():
+        try:
+            data = json.loads(payload.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise CommandPayloadError(f"cmd/{name}: payload is not UTF-8 JSON: {e}", None) from None
+    else:
+        data = {}
+    if not isinstance(data, dict):
+        raise CommandPayloadError(f"cmd/{name}: payload must be a JSON object, got {type(data).__name__}", None)
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        first = e.errors()[0]["loc"]
+        raise CommandPayloadError(format_validation_error(e, f"cmd/{name}"),
+                                  ".".join(str(p) for p in first) or None) from None
+
+
+class CommandPayloadError(WoundscanError):
+    def __init__(self, message: str, field: str | None) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+# --- configuration --------------------------------------------------------------------------
+
+class BusConfig(StrictModel):
+    """``[bus]`` section: the Zenoh session and the bus's own queues.
+
+    Defaults are safe for a bench: peer mode with multicast and gossip scouting off, so the
+    daemon talks only to the endpoints listed here. Remote monitors should connect in client mode
+    to a router (scouting peers can bypass a router's ACL).
+    """
+
+    station: str = Field("bench", pattern=STATION_PATTERN, description="station name used in every key")
+    mode: Literal["peer", "client", "router"] = Field("peer", description="zenoh session mode")
+    listen: list[str] = Field(default_factory=list, description="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
+    connect: list[str] = Field(default_factory=list, description="endpoints to connect to")
+    multicast_scouting: bool = Field(False, description="zenoh multicast scouting (keep off on hospital networks)")
+    gossip_scouting: bool = Field(False, description="zenoh gossip scouting")
+    shm_pool_size_bytes: int = Field(128 * 2**20, ge=0, le=4 * 2**30,
+                                     description="shared-memory pool for same-host peers (0 disables); "
+                                                 "zenoh's 16 MiB default is smaller than one scanner frame")
+    frame_queue_depth: int = Field(2, ge=1, le=64, description="frames kept per frame topic before the oldest drops")
+    state_queue_depth: int = Field(1024, ge=16, le=100_000,
+                                   description="state messages kept per topic while the link is stalled")
+    command_timeout_s: float = Field(10.0, gt=0.0, le=600.0, description="longest a command handler may take")
+    zenoh_settings: dict[str, Any] = Field(default_factory=dict,
+                                           description="extra zenoh settings: config path → JSON value (ACL, TLS, ...)")
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, v: list[str]) -> list[str]:
+        for ep in v:
+            if not _ENDPOINT_RE.match(ep):
+                raise ValueError(f"{ep!r} is not a zenoh endpoint like tcp/127.0.0.1:7447")
+        return v
+
+
+def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
+    """Build the session config in code (``insert_json5`` per key), so nothing depends on a file."""
+    c = zenoh.Config()
+    settings: dict[str, Any] = {
+        "mode": cfg.mode,
+        "listen/endpoints": cfg.listen,
+        "connect/endpoints": cfg.connect,
+        "scouting/multicast/enabled": cfg.multicast_scouting,
+        "scouting/gossip/enabled": cfg.gossip_scouting,
+        "transport/shared_memory/enabled": cfg.shm_pool_size_bytes > 0,
+    }
+    if cfg.shm_pool_size_bytes > 0:
+        settings["transport/shared_memory/transport_optimization/pool_size"] = cfg.shm_pool_size_bytes
+    settings.update(cfg.zenoh_settings)
+    for key, value in settings.items():
+        try:
+            c.insert_json5(key, json.dumps(value))
+        except Exception as e:  # zenoh raises ZError; name the setting
+            raise ConfigError(f"bus.zenoh_settings: cannot set {key} = {value!r}: {e}") from e
+    return c
+
+
+def loopback_config(*, listen_port: int | None = None, connect_port: int | None = None,
+                    mode: Literal["peer", "client"] = "peer", station: str = "bench",
+                    shm_pool_size_bytes: int = 0) -> BusConfig:
+    """A config for tests and the bench: scouting off, explicit ``tcp/127.0.0.1`` endpoints.
+
+    Shared memory is off by default so loopback behaves like the network a remote monitor
+    uses (with SHM, same-host frames bypass TCP and its back-pressure).
+    """
+    return BusConfig(station=station, mode=mode, shm_pool_size_bytes=shm_pool_size_bytes,
+                     listen=[f"tcp/127.0.0.1:{listen_port}"] if listen_port else [],
+                     connect=[f"tcp/127.0.0.1:{connect_port}"] if connect_port else [])
+
+
+# --- the publisher side ---------------------------------------------------------------------
+
+class _Outbox:
+    """Per-topic bounded queues drained by one thread; when a topic is full its oldest item drops."""
+
+    def __init__(self, name: str, capacity: dict[str, int], send: Callable[[str, Any], int]) -> None:
+        self._cv = threading.Condition()
+        self._queues: dict[str, deque] = {t: deque() for t in capacity}
+        self._capacity = capacity
+        self._order: deque[str] = deque()  # one token per queued item: rough global FIFO
+        self._send = send
+        self._closing = False
+        self.sent: Counter[str] = Counter()
+        self.dropped: Counter[str] = Counter()
+        self.failed: Counter[str] = Counter()
+        self.bytes: Counter[str] = Counter()
+        self._thread = threading.Thread(target=self._run, name=f"woundscan-bus-{name}", daemon=True)
+        self._thread.start()
+
+    def put(self, topic: str, item: Any) -> bool:
+        """Enqueue; returns False if an older item of the topic was dropped to make room."""
+        with self._cv:
+            if self._closing:
+                raise BusError("bus is closed")
+            q = self._queues[topic]
+            evicted = len(q) >= self._capacity[topic]
+            if evicted:
+                q.popleft()
+                self.dropped[topic] += 1
+            else:
+                self._order.append(topic)
+            q.append(item)
+            self._cv.notify()
+        return not evicted
+
+    def pending(self) -> int:
+        with self._cv:
+            return len(self._order)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while not self._order and not self._closing:
+                    self._cv.wait()
+                if not self._order:
+                    return
+                topic = self._order.popleft()
+                item = self._queues[topic].popleft()
+            try:
+                n = self._send(topic, item)
+                self.sent[topic] += 1
+                self.bytes[topic] += n
+            except Exception as e:  # a failed put must not kill the worker; it is counted and logged
+                self.failed[topic] += 1
+                log.warning("bus: put on %s failed: %s: %s", topic, type(e).__name__, e)
+
+    def close(self, timeout_s: float) -> None:
+        with self._cv:
+            self._closing = True
+            self._cv.notify_all()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.error("bus: %s did not drain within %.1f s", self._thread.name, timeout_s)
+
+
+def _encoding(schema: str) -> zenoh.Encoding:
+    return zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(schema)
+
+
+class Bus:
+    """The daemon's side of the bus. Thread-safe ``publish``; everything else from the event loop.
+
+    ``Bus(station, zenoh_config)`` then ``await start()``; ``serve_commands(handler)`` to accept
+    commands; ``await close()``. ``zenoh_config`` is a ``zenoh.Config`` or a ``BusConfig``.
+    """
+
+    def __init__(self, station: str, zenoh_config: zenoh.Config | BusConfig, *, frame_queue_depth: int | None = None,
+                 state_queue_depth: int | None = None, command_timeout_s: float | None = None) -> None:
+        self.station = check_station(station)
+        bc = zenoh_config if isinstance(zenoh_config, BusConfig) else None
+        self._zconfig = make_zenoh_config(bc) if bc else zenoh_config
+        self.frame_queue_depth = frame_queue_depth or (bc.frame_queue_depth if bc else 2)
+        self.state_queue_depth = state_queue_depth or (bc.state_queue_depth if bc else 1024)
+        self.command_timeout_s = command_timeout_s or (bc.command_timeout_s if bc else 10.0)
+        self._session: zenoh.Session | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._frames: _Outbox | None = None
+        self._state: _Outbox | None = None
+        self._token = None
+        self._queryables: list[Any] = []
+        self._handler: CommandHandler | None = None
+        self._command_tasks: set[asyncio.Task] = set()
+        self._reply_lock = threading.Lock()
+        self._reply_thread: _Outbox | None = None
+        self._last_status: bytes | None = None
+        self._closed = False
+        self.commands_received: Counter[str] = Counter()
+        self.commands_rejected: Counter[str] = Counter()
+
+    @classmethod
+    def from_config(cls, cfg: BusConfig) -> "Bus":
+        return cls(cfg.station, cfg)
+
+    # lifecycle ----------------------------------------------------------------------------
+    async def start(self, timeout_s: float = 10.0) -> None:
+        if self._session is not None:
+            raise BusError("bus already started")
+        _init_zenoh_logging()
+        self._loop = asyncio.get_running_loop()
+        try:
+            self._session = await asyncio.wait_for(asyncio.to_thread(zenoh.open, self._zconfig), timeout_s)
+        except (asyncio.TimeoutError, TimeoutError) as e:
+            raise BusTimeout(f"zenoh session did not open within {timeout_s:.3g} s") from e
+        except Exception as e:
+            raise BusError(f"cannot open zenoh session: {e}") from e
+        s = self._session
+        for name, spec in TOPICS.items():
+            key = topic_key(self.station, name)
+            if spec.kind == "frame":
+                pub = s.declare_publisher(key, encoding=_encoding(spec.schema),
+                                          congestion_control=zenoh.CongestionControl.DROP,
+                                          priority=zenoh.Priority.DATA_LOW)
+            else:
+                pub = s.declare_publisher(key, encoding=_encoding(spec.schema),
+                                          congestion_control=zenoh.CongestionControl.BLOCK,
+                                          priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+            self._publishers[name] = pub
+        self._frames = _Outbox("frames", {t: self.frame_queue_depth for t, sp in TOPICS.items() if sp.kind == "frame"},
+                               self._put)
+        self._state = _Outbox("state", {t: self.state_queue_depth for t, sp in TOPICS.items() if sp.kind == "state"},
+                              self._put)
+        self._reply_thread = _Outbox("replies", {"reply": 10_000}, self._send_reply)
+        self._queryables.append(s.declare_queryable(topic_key(self.station, "status"), self._on_status_query))
+        self._token = s.liveliness().declare_token(alive_key(self.station))
+
+    async def close(self, timeout_s: float = 5.0) -> None:
+        """Drain queued messages (up to ``timeout_s``), answer pending commands, drop the liveliness token."""
+        if self._closed:
+            return
+        self._closed = True
+        for t in list(self._command_tasks):
+            t.cancel()
+        if self._command_tasks:
+            await asyncio.gather(*self._command_tasks, return_exceptions=True)
+        if self._session is None:
+            return
+        for q in self._queryables:
+            q.undeclare()
+        self._queryables.clear()
+
+        def _shutdown() -> None:
+            for box in (self._state, self._frames, self._reply_thread):
+                if box is not None:
+                    box.close(timeout_s)
+            if self._token is not None:
+                self._token.undeclare()
+            for pub in self._publishers.values():
+                pub.undeclare()
+            self._session.close()
+
+        await asyncio.to_thread(_shutdown)
+
+    async def __aenter__(self) -> "Bus":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    # publishing ---------------------------------------------------------------------------
+    def publish(self, topic: str, msg: Message) -> bool:
+        """Queue ``msg`` for ``topic``; never blocks. Returns False if an older queued message of
+        the same topic was dropped to make room (counted in ``stats()``).
+
+        The message is serialised later on a worker thread: do not modify it after publishing.
+        """
+        spec = TOPICS.get(topic)
+        if spec is None:
+            raise BusError(f"unknown topic {topic!r} (known: {', '.join(TOPICS)})")
+        if not isinstance(msg, Message) or msg.DESCRIPTOR.full_name != spec.schema:
+            got = msg.DESCRIPTOR.full_name if isinstance(msg, Message) else type(msg).__name__
+            raise BusError(f"topic {topic!r} carries {spec.schema}, got {got}")
+        if self._frames is None or self._state is None or self._closed:
+            raise BusError("bus is not started (or already closed)")
+        return (self._frames if spec.kind == "frame" else self._state).put(topic, msg)
+
+    def _put(self, topic: str, msg: Message) -> int:
+        data = msg.SerializeToString()
+        if topic == "status":
+            self._last_status = data
+        self._publishers[topic].put(data)
+        return len(data)
+
+    def stats(self) -> dict[str, dict[str, int]]:
+        """Per topic: ``sent``, ``dropped`` (ring overflow), ``failed`` puts and ``bytes`` sent."""
+        out: dict[str, dict[str, int]] = {}
+        for box in (self._frames, self._state):
+            if box is None:
+                continue
+            for t in box._queues:
+                out[t] = {"sent": box.sent[t], "dropped": box.dropped[t], "failed": box.failed[t],
+                          "bytes": box.bytes[t]}
+        return out
+
+    def pending(self) -> int:
+        return sum(b.pending() for b in (self._frames, self._state) if b is not None)
+
+    # status queryable ---------------------------------------------------------------------
+    def _on_status_query(self, query: zenoh.Query) -> None:
+        data = self._last_status
+        try:
+            if data is None:
+                query.reply_err(json.dumps({"ok": False, "error": {"kind": "unavailable",
+                                                                   "message": "no status published yet"}}),
+                                encoding=zenoh.Encoding.APPLICATION_JSON)
+            else:
+                # a reply inherits the query's priority and congestion control (zenoh 1.x)
+                query.reply(query.key_expr, data, encoding=_encoding("woundscan.Status"))
+        finally:
+            query.drop()
+
+    # commands -----------------------------------------------------------------------------
+    def serve_commands(self, handler: CommandHandler) -> None:
+        """Answer ``cmd/start``, ``cmd/abort``, ``cmd/ack_fault`` with ``await handler(name, command)``.
+
+        ``command`` is the validated pydantic model (``StartCommand`` …). The handler returns a
+        JSON-able dict / model (sent back as ``result``) or raises ``CommandError`` (sent back as a
+        ``rejected`` error reply). It must finish within ``command_timeout_s``.
+        """
+        if self._session is None or self._closed:
+            raise BusError("bus is not started (or already closed)")
+        if self._handler is not None:
+            raise BusError("commands are already being served")
+        self._handler = handler
+        for name in COMMANDS:
+            self._queryables.append(self._session.declare_queryable(
+                command_key(self.station, name), lambda q, n=name: self._on_command(n, q)))
+
+    def _on_command(self, name: str, query: zenoh.Query) -> None:
+        # zenoh thread: validate here so a malformed command is answered without touching the loop
+        self.commands_received[name] += 1
+        payload = query.payload.to_bytes() if query.payload is not None else b""
+        try:
+            cmd = parse_command(name, payload)
+        except CommandPayloadError as e:
+            self.commands_rejected[name] += 1
+            self._queue_reply(query, name, None, _error("invalid_request", str(e), e.field))
+            return
+        try:
+            assert self._loop is not None
+            self._loop.call_soon_threadsafe(self._dispatch, query, name, cmd)
+        except RuntimeError:  # loop closed: the daemon is going away
+            self._queue_reply(query, name, getattr(cmd, "request_id", None),
+                              _error("shutting_down", "station is shutting down"))
+
+    def _dispatch(self, query: zenoh.Query, name: str, cmd: BaseModel) -> None:
+        if self._closed:
+            self._queue_reply(query, name, getattr(cmd, "request_id", None),
+                              _error("shutting_down", "station is shutting down"))
+            return
+        task = asyncio.create_task(self._run_command(query, name, cmd), name=f"bus-cmd-{name}")
+        self._command_tasks.add(task)
+        task.add_done_callback(self._command_tasks.discard)
+
+    async def _run_command(self, query: zenoh.Query, name: str, cmd: BaseModel) -> None:
+        rid = getattr(cmd, "request_id", None)
+        try:
+            assert self._handler is not None
+            result = await asyncio.wait_for(self._handler(name, cmd), self.command_timeout_s)
+        except asyncio.CancelledError:
+            self._queue_reply(query, name, rid, _error("shutting_down", "station is shutting down"))
+            raise
+        except (asyncio.TimeoutError, TimeoutError):
+            self.commands_rejected[name] += 1
+            self._queue_reply(query, name, rid, _error("timeout", f"handler did not finish within "
+                                                                  f"{self.command_timeout_s:.3g} s"))
+            return
+        except WoundscanError as e:
+            self.commands_rejected[name] += 1
+            self._queue_reply(query, name, rid, _error("rejected", str(e)))
+            return
+        except Exception as e:  # a handler bug must still answer the operator, and be logged
+            log.exception("bus: handler for cmd/%s failed", name)
+            self.commands_rejected[name] += 1
+            self._queue_reply(query, name, rid, _error("internal", f"{type(e).__name__}: {e}"))
+            return
+        if isinstance(result, BaseModel):
+            result = result.model_dump(mode="json")
+        self._queue_reply(query, name, rid, None, result if result is not None else {})
+
+    def _queue_reply(self, query: zenoh.Query, name: str, request_id: str | None, error: dict | None,
+                     result: Any = None) -> None:
+        body: dict[str, Any] = {"ok": error is None, "command": name, "request_id": request_id}
+        if error is None:
+            body["result"] = result
+        else:
+            body["error"] = error
+        try:
+            data = json.dumps(body).encode()
+        except (TypeError, ValueError) as e:
+            log.error("bus: cmd/%s result is not JSON-serialisable: %s", name, e)
+            body = {"ok": False, "command": name, "request_id": request_id,
+                    "error": _error("internal", f"result is not JSON-serialisable: {e}")}
+            data = json.dumps(body).encode()
+        assert self._reply_thread is not None
+        try:
+            self._reply_thread.put("reply", (query, error is None, data))
+        except BusError:
+            query.drop()
+
+    def _send_reply(self, _topic: str, item: tuple[zenoh.Query, bool, bytes]) -> int:
+        query, ok, data = item
+        try:
+            if ok:
+                query.reply(query.key_expr, data, encoding=zenoh.Encoding.APPLICATION_JSON)
+            else:
+                query.reply_err(data, encoding=zenoh.Encoding.APPLICATION_JSON)
+        finally:
+            query.drop()  # finalises the query: the caller's get() completes now
+        return len(data)
+
+
+def _error(kind: str, message: str, field: str | None = None) -> dict[str, Any]:
+    return {"kind": kind, "message": message, "field": field}
+
+
+class BusLogHandler(logging.Handler):
+    """A logging handler that publishes records as ``foxglove.Log`` on the bus's ``log`` topic."""
+
+    def __init__(self, bus: Bus, level: int = logging.INFO) -> None:
+        super().__init__(level)
+        self.bus = bus
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self.bus.publish("log", schemas.log_record_to_log(record))
+        except Exception:  # logging must never raise into the caller
+            self.handleError(record)
+
+
+# --- the subscriber side --------------------------------------------------------------------
+
+class Subscription:
+    """Decoded messages of one topic, newest-first semantics: at most ``capacity`` are buffered.
+
+    Reading happens on a reader thread from a zenoh ``RingChannel``; with a ``callback`` that
+    thread calls it (slow callbacks only cause older frames to be dropped), otherwise messages go
+    to the event loop for ``await recv()`` / ``async for``.
+    """
+
+    def __init__(self, client: "BusClient", topic: str, capacity: int,
+                 callback: Callable[[Message], None] | None) -> None:
+        self.topic = topic
+        self.spec = TOPICS[topic]
+        self.key = topic_key(client.station, topic)
+        self.capacity = capacity
+        self.received = 0
+        self.decode_errors = 0
+        self.dropped_local = 0
+        self._callback = callback
+        self._loop = client._loop
+        self._buf: deque[Message] = deque()
+        self._waiter: asyncio.Future | None = None
+        assert client._session is not None
+        self._sub = client._session.declare_subscriber(self.key, zenoh.handlers.RingChannel(capacity))
+        self._handler = self._sub.handler  # recv() on the handler, so undeclare() can end it
+        self._closed = False
+        self._thread = threading.Thread(target=self._read, name=f"woundscan-bus-sub-{topic}", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        while True:
+            try:
+                sample = self._handler.recv()
+            except Exception:  # ZError: channel closed by undeclare()
+                return
+            try:
+                msg = schemas.decode(self.spec.schema, sample.payload.to_bytes())
+            except schemas.PayloadError as e:
+                self.decode_errors += 1
+                log.warning("bus: %s: %s", self.key, e)
+                continue
+            self.received += 1
+            if self._callback is not None:
+                try:
+                    self._callback(msg)
+                except Exception:
+                    log.exception("bus: subscriber callback for %s failed", self.key)
+            else:
+                try:
+                    self._loop.call_soon_threadsafe(self._deliver, msg)
+                except RuntimeError:  # loop closed
+                    return
+
+    def _deliver(self, msg: Message) -> None:
+        if len(self._buf) >= self.capacity:
+            self._buf.popleft()
+            self.dropped_local += 1
+        self._buf.append(msg)
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+    async def recv(self, timeout_s: float | None = 5.0) -> Message:
+        """The oldest buffered message (of at most ``capacity`` newest), waiting up to ``timeout_s``."""
+        if self._callback is not None:
+            raise BusError(f"subscription to {self.topic} delivers to its callback, not recv()")
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while not self._buf:
+            if self._closed:
+                raise BusError(f"subscription to {self.topic} is closed")
+            self._waiter = self._loop.create_future()
+            try:
+                remaining = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+                await asyncio.wait_for(self._waiter, remaining)
+            except (asyncio.TimeoutError, TimeoutError):
+                raise BusTimeout(f"no message on {self.key} within {timeout_s:.3g} s") from None
+            finally:
+                self._waiter = None
+        return self._buf.popleft()
+
+    def __aiter__(self):
+        return self
+
+    async def __anext__(self) -> Message:
+        try:
+            return await self.recv(None)
+        except BusError:
+            raise StopAsyncIteration from None
+
+    def close(self) -> None:
+        """Undeclare and join the reader thread (blocking, short)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._sub.undeclare()
+        self._thread.join(5.0)
+        if self._waiter is not None and not self._waiter.done():
+            self._waiter.set_result(None)
+
+
+class AliveWatch:
+    """Tracks ``woundscan/<station>/alive`` through a liveliness subscriber (history included)."""
+
+    def __init__(self, client: "BusClient") -> None:
+        self.alive = False
+        self.changes = 0
+        self._loop = client._loop
+        self._changed = asyncio.Event()
+        assert client._session is not None
+        self._sub = client._session.liveliness().declare_subscriber(alive_key(client.station), self._on_sample,
+                                                                    history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        try:
+            self._loop.call_soon_threadsafe(self._set, alive)
+        except RuntimeError:  # loop closed
+            pass
+
+    def _set(self, alive: bool) -> None:
+        self.alive = alive
+        self.changes += 1
+        self._changed.set()
+
+    async def wait(self, alive: bool, timeout_s: float = 5.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while self.alive != alive:
+            self._changed.clear()
+            try:
+                await asyncio.wait_for(self._changed.wait(), max(deadline - time.monotonic(), 0.0))
+            except (asyncio.TimeoutError, TimeoutError):
+                raise BusTimeout(f"station did not become {'alive' if alive else 'gone'} within "
+                                 f"{timeout_s:.3g} s") from None
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+class BusClient:
+    """Monitor / test side: subscribe to telemetry, send commands, query status and liveliness."""
+
+    def __init__(self, station: str, zenoh_config: zenoh.Config | BusConfig) -> None:
+        self.station = check_station(station)
+        self._zconfig = make_zenoh_config(zenoh_config) if isinstance(zenoh_config, BusConfig) else zenoh_config
+        self._session: zenoh.Session | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._subs: list[Subscription] = []
+        self._watches: list[AliveWatch] = []
+
+    async def start(self, timeout_s: float = 10.0) -> None:
+        _init_zenoh_logging()
+        self._loop = asyncio.get_running_loop()
+        try:
+            self._session = await asyncio.wait_for(asyncio.to_thread(zenoh.open, self._zconfig), timeout_s)
+        except (asyncio.TimeoutError, TimeoutError) as e:
+            raise BusTimeout(f"zenoh session did not open within {timeout_s:.3g} s") from e
+        except Exception as e:
+            raise BusError(f"cannot open zenoh session: {e}") from e
+
+    async def close(self) -> None:
+        for w in self._watches:
+            w.close()
+        self._watches.clear()
+        subs, self._subs = self._subs, []
+        if self._session is None:
+            return
+        session, self._session = self._session, None
+
+        def _shutdown() -> None:
+            for s in subs:
+                s.close()
+            session.close()
+
+        await asyncio.to_thread(_shutdown)
+
+    async def __aenter__(self) -> "BusClient":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    def _require(self) -> zenoh.Session:
+        if self._session is None:
+            raise BusError("client is not started")
+        return self._session
+
+    def subscribe(self, topic: str, *, capacity: int | None = None,
+                  callback: Callable[[Message], None] | None = None) -> Subscription:
+        """Subscribe to a telemetry topic. ``capacity`` defaults to 2 for frame topics, 256 for state."""
+        self._require()
+        if topic not in TOPICS:
+            raise BusError(f"unknown topic {topic!r} (known: {', '.join(TOPICS)})")
+        cap = capacity or (2 if TOPICS[topic].kind == "frame" else 256)
+        sub = Subscription(self, topic, cap, callback)
+        self._subs.append(sub)
+        return sub
+
+    def watch_alive(self) -> AliveWatch:
+        self._require()
+        w = AliveWatch(self)
+        self._watches.append(w)
+        return w
+
+    async def _get(self, key: str, payload: bytes | None, timeout_s: float) -> list[zenoh.Reply]:
+        session = self._require()
+
+        def _query() -> list[zenoh.Reply]:
+            replies = session.get(key, payload=payload, timeout=timeout_s,
+                                  congestion_control=zenoh.CongestionControl.BLOCK,
+                                  priority=zenoh.Priority.REAL_TIME, express=True)
+            return list(replies)
+
+        return await asyncio.to_thread(_query)
+
+    async def command_raw(self, name: str, payload: bytes, *, timeout_s: float = 15.0) -> dict[str, Any]:
+        """Send raw payload bytes to ``cmd/<name>``; returns the decoded reply (``ok`` true or false)."""
+        key = command_key(self.station, name)
+        replies = await self._get(key, payload, timeout_s)
+        if not replies:
+            raise BusTimeout(f"no answer to cmd/{name} from station {self.station!r} within {timeout_s:.3g} s")
+        r = replies[0]
+        body = r.ok.payload.to_bytes() if r.ok is not None else r.err.payload.to_bytes()
+        try:
+            reply = json.loads(body)
+        except json.JSONDecodeError as e:
+            raise BusError(f"cmd/{name}: station sent a reply that is not JSON: {e}") from e
+        if r.ok is None and reply.get("ok", False):
+            raise BusError(f"cmd/{name}: error reply claims ok")
+        return reply
+
+    async def command(self, name: str, payload: dict[str, Any] | None = None, *, timeout_s: float = 15.0) -> Any:
+        """Send a command; returns its ``result`` or raises ``CommandRejected`` / ``BusTimeout``."""
+        reply = await self.command_raw(name, json.dumps(payload or {}).encode(), timeout_s=timeout_s)
+        if not reply.get("ok"):
+            raise CommandRejected(name, reply)
+        return reply.get("result")
+
+    async def get_status(self, *, timeout_s: float = 5.0) -> schemas.Status:
+        key = topic_key(self.station, "status")
+        replies = await self._get(key, None, timeout_s)
+        if not replies:
+            raise BusTimeout(f"no status from station {self.station!r} within {timeout_s:.3g} s")
+        r = replies[0]
+        if r.ok is None:
+            raise BusError(f"status query failed: {r.err.payload.to_string()}")
+        return schemas.decode("woundscan.Status", r.ok.payload.to_bytes())
+
+    async def is_alive(self, *, timeout_s: float = 2.0) -> bool:
+        session = self._require()
+        key = alive_key(self.station)
+
+        def _query() -> bool:
+            return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout_s))
+
+        return await asyncio.to_thread(_query)

@@ -1,0 +1,275 @@
+"""Zenoh bus: real sessions over tcp/127.0.0.1 with scouting off."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from acquisition import schemas
+from acquisition.bus import (
+    TOPICS, Bus, BusClient, BusConfig, BusError, BusTimeout, CommandError, CommandRejected, StartCommand,
+    alive_key, command_key, loopback_config, make_zenoh_config, parse_command, topic_key,
+)
+from drivers.errors import ConfigError
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def _pair(station="st1", **bus_kw):
+    port = free_port()
+    bus = Bus(station, loopback_config(listen_port=port, station=station), **bus_kw)
+    await bus.start()
+    client = BusClient(station, loopback_config(connect_port=port, mode="client", station=station))
+    await client.start()
+    bus.test_port = port
+    return bus, client
+
+
+async def _settle(sub, publish, timeout_s=5.0):
+    """Publish until the subscriber's route is up (zenoh declarations propagate asynchronously)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        publish()
+        try:
+            return await sub.recv(timeout_s=0.1)
+        except BusTimeout:
+            continue
+    raise AssertionError("subscription never received anything")
+
+
+def test_keys_have_no_free_text_and_station_is_validated():
+    assert topic_key("ward-3a", "scanner/cloud") == "woundscan/ward-3a/scanner/cloud"
+    assert command_key("ward-3a", "ack_fault") == "woundscan/ward-3a/cmd/ack_fault"
+    assert alive_key("ward-3a") == "woundscan/ward-3a/alive"
+    for bad in ("Doe John", "bed/12", "st*", "", "a" * 40, "patient#7"):
+        with pytest.raises(ConfigError, match="station"):
+            topic_key(bad, "status")
+    with pytest.raises(BusError, match="unknown topic"):
+        topic_key("st", "patient/name")
+    with pytest.raises(ConfigError):
+        from acquisition.config import validate
+        validate(BusConfig, {"listen": ["127.0.0.1:7447"]})
+    cfg = make_zenoh_config(BusConfig(listen=["tcp/127.0.0.1:7447"]))
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(cfg.get_json("scouting/gossip/enabled")) is False
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(cfg.get_json("transport/shared_memory/transport_optimization/pool_size")) == 128 * 2**20
+    assert json.loads(make_zenoh_config(loopback_config(listen_port=1)).get_json("transport/shared_memory/enabled")) \
+        is False
+    with pytest.raises(ConfigError, match="zenoh_settings"):
+        make_zenoh_config(BusConfig(zenoh_settings={"no/such/key": 1}))
+
+
+def test_parse_command_names_the_bad_field():
+    assert parse_command("start", b"").max_views is None
+    assert parse_command("start", b'{"max_views": 3}').max_views == 3
+    with pytest.raises(Exception, match="max_views = 0: Input should be greater than or equal to 1") as e:
+        parse_command("start", b'{"max_views": 0}')
+    assert e.value.field == "max_views"
+    with pytest.raises(Exception, match="not UTF-8 JSON"):
+        parse_command("start", b"{max_views: 3")
+    with pytest.raises(Exception, match="must be a JSON object"):
+        parse_command("abort", b"[1, 2]")
+    with pytest.raises(Exception, match="patient: unknown setting"):
+        parse_command("start", b'{"patient": "Jane"}')
+    with pytest.raises(Exception, match="fault: required setting is missing"):
+        parse_command("ack_fault", b"{}")
+
+
+async def test_telemetry_status_query_and_liveliness():
+    bus, client = await _pair()
+    try:
+        watch = client.watch_alive()
+        await watch.wait(True, timeout_s=5.0)
+        assert await client.is_alive()
+
+        sub_status = client.subscribe("status")
+        sub_joints = client.subscribe("joint_states")
+        sub_cloud = client.subscribe("scanner/cloud")
+        st = schemas.make_status(station="st1", state="scanning", timestamp=1000.5, scan_id="20260101T000000Z-ab12",
+                                 views_done=2, metrics={"coverage_ratio": 0.42})
+        got = await _settle(sub_status, lambda: bus.publish("status", st))
+        assert got.state == "scanning" and got.views_done == 2
+        assert got.metrics["coverage_ratio"] == pytest.approx(0.42)
+
+        q = np.linspace(-1, 1, 7)
+        bus.publish("joint_states", schemas.make_joint_state([f"joint_{i + 1}" for i in range(7)], q, timestamp=3.0))
+        js = await sub_joints.recv(timeout_s=5.0)
+        np.testing.assert_allclose(js.position_rad, q)
+        assert list(js.name)[-1] == "joint_7"
+
+        pts = np.random.default_rng(0).normal(size=(5000, 3)).astype(np.float32)
+        cloud = schemas.points_to_pointcloud(pts, timestamp=4.0, frame_id="scanner")
+        got_cloud = await _settle(sub_cloud, lambda: bus.publish("scanner/cloud", cloud))
+        np.testing.assert_array_equal(schemas.pointcloud_to_arrays(got_cloud)["points"], pts)
+
+        status = await client.get_status()
+        assert status.scan_id == "20260101T000000Z-ab12" and status.station == "st1"
+
+        with pytest.raises(BusError, match="carries foxglove.PointCloud"):
+            bus.publish("scanner/cloud", st)
+        with pytest.raises(BusError, match="unknown topic"):
+            bus.publish("patients", st)
+        stats = bus.stats()
+        assert stats["status"]["sent"] >= 1 and stats["joint_states"]["sent"] == 1
+    finally:
+        await bus.close()
+    await watch.wait(False, timeout_s=5.0)
+    assert not await client.is_alive(timeout_s=0.5)
+    await client.close()
+
+
+async def test_commands_are_validated_answered_and_time_out():
+    bus, client = await _pair(command_timeout_s=0.5)
+    seen: list[tuple[str, object]] = []
+
+    async def handler(name, cmd):
+        seen.append((name, cmd))
+        if name == "abort" and cmd.reason == "clinical":
+            raise CommandError("nothing to abort: no scan is running")
+        if name == "ack_fault" and cmd.fault == "hang":
+            await asyncio.sleep(5)
+        if name == "ack_fault" and cmd.fault == "bug":
+            raise KeyError("oops")
+        return {"accepted": True, "state": "detecting"}
+
+    try:
+        # queries before the queryables exist get no answer
+        with pytest.raises(BusTimeout, match="no answer to cmd/start"):
+            await client.command("start", {}, timeout_s=0.3)
+        bus.serve_commands(handler)
+        deadline = time.monotonic() + 5
+        while True:  # queryable declarations propagate asynchronously
+            try:
+                result = await client.command("start", {"max_views": 4, "request_id": "op-1"}, timeout_s=1.0)
+                break
+            except BusTimeout:
+                assert time.monotonic() < deadline
+        assert result == {"accepted": True, "state": "detecting"}
+        assert isinstance(seen[-1][1], StartCommand) and seen[-1][1].max_views == 4
+
+        n_seen = len(seen)
+        with pytest.raises(CommandRejected) as e:
+            await client.command("start", {"max_views": 0})
+        assert e.value.kind == "invalid_request" and e.value.field == "max_views"
+        assert "greater than or equal to 1" in str(e.value)
+        reply = await client.command_raw("start", b"\xff\xfe not json")
+        assert reply["ok"] is False and "not UTF-8 JSON" in reply["error"]["message"]
+        with pytest.raises(CommandRejected, match="reason = 'bored'"):
+            await client.command("abort", {"reason": "bored"})
+        assert len(seen) == n_seen, "invalid commands must never reach the handler"
+
+        with pytest.raises(CommandRejected, match="nothing to abort") as e:
+            await client.command("abort", {"reason": "clinical", "request_id": "r9"})
+        assert e.value.kind == "rejected" and e.value.reply["request_id"] == "r9"
+        with pytest.raises(CommandRejected, match="did not finish within 0.5 s") as e:
+            await client.command("ack_fault", {"fault": "hang"})
+        assert e.value.kind == "timeout"
+        with pytest.raises(CommandRejected, match="KeyError") as e:
+            await client.command("ack_fault", {"fault": "bug"})
+        assert e.value.kind == "internal"
+        assert bus.commands_rejected["start"] == 2 and bus.commands_received["ack_fault"] == 2
+    finally:
+        await client.close()
+        await bus.close()
+
+
+async def test_slow_subscriber_never_stalls_the_publisher():
+    """Two slow consumers: one sleeps in its ring-channel callback, one blocks zenoh's own
+    receive thread. The publisher's loop-side cost and put rate must stay as with a fast one."""
+    bus, client = await _pair(frame_queue_depth=2)
+    raw = None
+    try:
+        payload_pts = np.zeros((80_000, 3), np.float32)  # ~1 MB per message
+
+        def cloud(seq: int):
+            return schemas.points_to_pointcloud(payload_pts, timestamp=float(seq), frame_id="scanner")
+
+        fast_seen: list[float] = []
+        fast = client.subscribe("scanner/cloud", callback=lambda m: fast_seen.append(m.timestamp.seconds))
+        await asyncio.sleep(0.3)
+
+        async def run(duration_s: float, seq0: int) -> tuple[float, float, int]:
+            sent0 = bus.stats()["scanner/cloud"]["sent"]
+            worst = 0.0
+            t_end = time.monotonic() + duration_s
+            seq = seq0
+            while time.monotonic() < t_end:
+                msg = cloud(seq)
+                t0 = time.perf_counter()
+                bus.publish("scanner/cloud", msg)
+                worst = max(worst, time.perf_counter() - t0)
+                seq += 1
+                await asyncio.sleep(0.02)  # 50 Hz offered
+            await asyncio.sleep(0.2)
+            rate = (bus.stats()["scanner/cloud"]["sent"] - sent0) / duration_s
+            return rate, worst, seq
+
+        rate_fast, worst_fast, seq = await run(1.0, 0)
+        assert len(fast_seen) > 0.8 * seq
+
+        slow_seen: list[float] = []
+
+        def slow_cb(m):
+            slow_seen.append(m.timestamp.seconds)
+            time.sleep(0.25)
+
+        client.subscribe("scanner/cloud", callback=slow_cb)
+        # worst case, in its own process: a subscriber whose callback blocks zenoh's network
+        # thread itself (indirect=False), so TCP back-pressure reaches the publisher
+        raw = await asyncio.create_subprocess_exec(
+            sys.executable, "-c", _BLOCKING_SUBSCRIBER, str(bus.test_port), topic_key("st1", "scanner/cloud"),
+            stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
+        assert (await asyncio.wait_for(raw.stdout.readline(), 20)).strip() == b"ready"
+        await asyncio.sleep(0.3)
+        rate_slow, worst_slow, last_seq = await run(1.5, seq)
+
+        raw.stdin.close()
+        blocked_count = int((await asyncio.wait_for(raw.stdout.readline(), 20)).strip())
+        assert await asyncio.wait_for(raw.wait(), 20) == 0
+        raw = None
+        assert blocked_count >= 1
+        assert worst_slow < 0.01 and worst_fast < 0.01, (worst_fast, worst_slow)
+        assert rate_slow > 0.8 * rate_fast, (rate_fast, rate_slow)
+        # the slow ring subscriber skipped the backlog: few messages, the newest among them recent
+        assert 2 <= len(slow_seen) <= 12
+        assert max(slow_seen) >= last_seq - 15
+        fast.close()
+    finally:
+        if raw is not None:
+            raw.kill()
+            await raw.wait()
+        await client.close()
+        await bus.close()
+
+
+
+_BLOCKING_SUBSCRIBER = r"""
+import json, sys, time, zenoh
+zenoh.init_log_from_env_or("error")
+c = zenoh.Config()
+for k, v in (("mode", "client"), ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False),
+             ("connect/endpoints", ["tcp/127.0.0.1:" + sys.argv[1]]), ("transport/shared_memory/enabled", False)):
+    c.insert_json5(k, json.dumps(v))
+s = zenoh.open(c)
+n = [0]
+def cb(_sample):
+    n[0] += 1
+    time.sleep(0.5)
+sub = s.declare_subscriber(sys.argv[2], zenoh.handlers.Callback(cb, indirect=False))
+print("ready", flush=True)
+sys.stdin.read()
+print(n[0], flush=True)
+sub.undeclare()
+s.close()
+"""
