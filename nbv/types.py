@@ -58,6 +58,8 @@ class ViewData:
     labels: NDArray[np.int32] | None = None  # N, wound mask / tissue label projected onto the scan
     edge: NDArray[np.bool_] | None = None
     timestamp: float = 0.0
+    # registered pose, set by ReconstructionModel on the views it accepted (None until then)
+    T_base_scanner: NDArray[np.float64] | None = None
 
 
 @dataclass
