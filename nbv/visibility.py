@@ -41,6 +41,9 @@ class VisibilityConfig(StrictModel):
                                      description="largest angle between surface normal and the ray to camera/projector "
                                          "that still returns structured-light data")
     projector_rule: bool = Field(True, description="also require the projector to light the point (shadow rule)")
+    projector_fov_scale: float = Field(1.1, ge=0.3, le=3.0,
+                                       description="projector field of view relative to the camera's (the "
+                                                   "pattern overfills the camera image slightly)")
     zbuffer_width_px: int = Field(516, ge=16, le=2064,
                                   description="width of the occlusion z-buffer; 516 px ≈ 1.4 mm cells at 0.65 m, "
                                               "matched to a 1 mm occluder spacing (coarser cells hide the far "
@@ -68,6 +71,12 @@ def scanner_T_projector() -> NDArray[np.float64]:
 
 
 T_SCANNER_PROJECTOR = scanner_T_projector()
+
+
+def projector_intrinsics(camera: CameraIntrinsics, fov_scale: float) -> CameraIntrinsics:
+    """The projector modelled as the camera's pinhole with a field of view ``fov_scale`` times wider."""
+    return CameraIntrinsics(camera.width, camera.height, camera.fx / fov_scale, camera.fy / fov_scale,
+                            camera.cx, camera.cy)
 
 
 def _to_frame(T_base_cam: NDArray[np.float64], points_base: NDArray) -> NDArray[np.float64]:
@@ -109,8 +118,9 @@ def geometric_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals
     m &= _cos_incidence(pts, nrm, T[:3, 3]) >= cos_max
     if config.projector_rule:
         Tp = T @ T_SCANNER_PROJECTOR
-        uvp, zp = intrinsics.project(_to_frame(Tp, pts))
-        m &= _in_image(uvp, zp, intrinsics, config.image_margin_px)
+        Kp = projector_intrinsics(intrinsics, config.projector_fov_scale)
+        uvp, zp = Kp.project(_to_frame(Tp, pts))
+        m &= _in_image(uvp, zp, Kp, 0.0)
         m &= _cos_incidence(pts, nrm, Tp[:3, 3]) >= cos_max
     return m
 
@@ -177,12 +187,13 @@ def visible_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals: 
     K = _lowres(intrinsics, cfg.zbuffer_width_px)
     idx = np.flatnonzero(m)
     sub, sub_n = pts[idx], nrm[idx]
-    eyes = [T]
+    eyes = [(T, K)]
     if cfg.projector_rule:
-        eyes.append(T @ T_SCANNER_PROJECTOR)
+        eyes.append((T @ T_SCANNER_PROJECTOR,
+                     _lowres(projector_intrinsics(intrinsics, cfg.projector_fov_scale), cfg.zbuffer_width_px)))
     ok = np.ones(len(idx), dtype=bool)
-    for Te in eyes:
-        zb = ZBuffer(Te, occ, K)
+    for Te, Ke in eyes:
+        zb = ZBuffer(Te, occ, Ke)
         ok &= zb.unoccluded(sub, _cos_incidence(sub, sub_n, Te[:3, 3]), cfg.depth_tolerance_m,
                             cfg.max_incidence_rad)
     m[idx[~ok]] = False

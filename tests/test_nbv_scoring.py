@@ -172,3 +172,15 @@ def test_target_subsampling_scales_nv_back():
     h = _hyp(WOUND + [0, 0, 0.65], WOUND)
     score_hypotheses([h], p, n, None, None, ScoringConfig(max_target_points=1000))
     assert h.visible == pytest.approx(len(p), rel=0.01)
+
+
+def test_projector_field_of_view_overfills_the_camera_and_its_zbuffer_too():
+    T = top_view(0.65)
+    p, n = grid(half=0.45, step=0.005)
+    narrow = geometric_mask(T, p, n, VisibilityConfig(projector_fov_scale=1.0))
+    wide = geometric_mask(T, p, n, VisibilityConfig(projector_fov_scale=1.1))
+    extra = wide & ~narrow
+    assert not (narrow & ~wide).any() and extra.sum() > 100
+    # the occlusion test must not reject what only the wider projector frustum lights (flat skin: no occluder)
+    vis = visible_mask(T, p, n, p, VisibilityConfig(projector_fov_scale=1.1))
+    assert (vis == wide).mean() > 0.995 and vis[extra].mean() > 0.99
