@@ -154,3 +154,95 @@ def test_fk_is_thread_safe(kin):
     for t in threads:
         t.join()
     assert len(errors) == 600 and max(errors) <= 0.5e-3
+
+
+# ---------------------------------------------------------------------- view IK
+def _axis_err(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    return math.acos(float(np.clip(T_a[:3, 2] @ T_b[:3, 2], -1.0, 1.0)))
+
+
+def test_ik_reaches_random_reachable_views():
+    """Targets from FK of random configurations, roll perturbed; cold (no seed, no cache)."""
+    k = Gen3Kinematics(config=KinematicsConfig(ik_cache_size=0))
+    rng = np.random.default_rng(11)
+    n, ok = 120, 0
+    for _ in range(n):
+        T = k.fk_frame(_random_q(rng, k), "scanner") @ make_T(Rotation.from_euler("z", rng.uniform(-math.pi, math.pi))
+                                                              .as_matrix())
+        res = k.solve_view(T)
+        if not res.success:
+            continue
+        T_got = k.fk_frame(res.q, "scanner")  # judge by FK, not by what the solver reports
+        assert np.linalg.norm(T_got[:3, 3] - T[:3, 3]) <= 1e-3
+        assert _axis_err(T_got, T) <= math.radians(0.5)
+        assert res.pos_err_m == pytest.approx(np.linalg.norm(T_got[:3, 3] - T[:3, 3]), abs=1e-9)
+        assert k.limits.contains(res.q)
+        ok += 1
+    assert ok / n >= 0.95
+
+
+def test_ik_prefers_solutions_near_the_seed(kin):
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        q0 = _random_q(rng, kin, margin=0.3)
+        q_true = q0 + rng.normal(0.0, 0.05, DOF)
+        T = kin.fk_frame(q_true, "scanner")
+        res = kin.solve_view(T, q0, remember=False)
+        assert res.success and res.seeds_tried == 1  # converges from the seed itself
+        assert np.max(np.abs(res.q - q0)) < 0.35  # the nearby branch, not a flip
+
+
+def test_continuous_joints_take_the_short_way(kin):
+    q_seed = np.array([2 * math.pi - 0.2, 0.4, 0.1, 1.3, 0.2, 0.6, -2 * math.pi + 0.3])
+    T = kin.fk_frame(q_seed + 0.02, "scanner")
+    res = kin.solve_view(T, q_seed, remember=False)
+    assert res.success
+    assert abs(res.q[0] - q_seed[0]) < 0.2 and abs(res.q[6] - q_seed[6]) < 0.2
+
+
+def test_position_and_axis_form_and_roll_weight(kin):
+    q = np.array([0.3, 0.7, -0.2, 1.5, 0.3, 0.8, 0.1])
+    T = kin.fk_frame(q, "scanner")
+    res = kin.solve_view((T[:3, 3], T[:3, 2] * 3.0), q + 0.1, remember=False)  # axis need not be unit
+    assert res.success
+    T_rolled = T @ make_T(Rotation.from_euler("z", 0.4).as_matrix())
+    free = kin.solve_view(T_rolled, q, remember=False)
+    pulled = kin.solve_view(T_rolled, q, roll_weight=1.0, remember=False)
+    assert free.success and pulled.success
+    assert free.roll_err_rad > 0.2  # roll is free: it stays near the seed's roll
+    assert pulled.roll_err_rad < 0.01  # weak roll task satisfied when the pose is reachable
+    with pytest.raises(ValueError, match="optical axis"):
+        kin.solve_view((T[:3, 3], (0.0, 0.0, 0.0)))
+
+
+def test_unreachable_target_reports_failure(kin):
+    res = kin.solve_view(look_at((1.5, 0.0, 0.3), (2.0, 0.0, 0.0)))
+    assert not res.success and res.iterations == 0  # beyond the summed link lengths: no seeds spent
+    # within reach radius but with the axis pointing so the wrist would need to pass through itself
+    res = kin.solve_view((np.array([0.0, 0.0, 0.60]), np.array([0.0, 0.0, -1.0])), random_restarts=4)
+    assert isinstance(res.success, bool)
+    assert res.success == (res.pos_err_m <= 1e-3 and res.axis_err_rad <= math.radians(0.5))
+
+
+def test_accept_predicate_keeps_searching(kin):
+    q = np.array([0.2, 0.5, 0.1, 1.2, -0.2, 0.9, 0.3])
+    T = kin.fk_frame(q, "scanner")
+    calls: list[np.ndarray] = []
+
+    def reject_first(qq):
+        calls.append(qq)
+        return len(calls) > 1
+
+    res = kin.solve_view(T, q, accept=reject_first, remember=False)
+    assert res.success and len(calls) >= 2
+    nothing = kin.solve_view(T, q, accept=lambda qq: False, random_restarts=3, remember=False)
+    assert not nothing.success
+
+
+def test_cache_seeds_later_queries():
+    k = Gen3Kinematics(config=KinematicsConfig(ik_random_restarts=0))
+    q = np.array([0.4, 0.6, -0.1, 1.4, 0.2, 0.7, 0.0])
+    T = k.fk_frame(q, "scanner")
+    assert not k.solve_view(T).success  # no seed, no cache, no restarts: nothing to start from
+    k.remember(q + 0.05)
+    assert k.solve_view(T).success

@@ -28,6 +28,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 from pydantic import Field, model_validator
+from scipy.linalg.lapack import dposv as _dposv
 
 from acquisition.config import StrictModel
 from drivers.errors import ConfigError
@@ -44,6 +45,11 @@ TOOL_FRAMES = ("scanner", "color", "depth")
 CONTINUOUS_JOINTS = (0, 2, 4, 6)
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+# J2's axis crosses the J1 axis here (up to the shoulder's 5.4 mm lateral offset, added to the reach)
+_SHOULDER_PIVOT = np.array([0.0, 0.0, gen3_urdf.JOINT_ORIGINS[0][0][2] - gen3_urdf.JOINT_ORIGINS[1][0][2]])
+_REACH_FROM_SHOULDER_M = float(sum(np.linalg.norm(xyz) for xyz, _ in gen3_urdf.JOINT_ORIGINS[2:])
+                               + np.linalg.norm(gen3_urdf.FLANGE_ORIGIN[0])
+                               + abs(gen3_urdf.JOINT_ORIGINS[1][0][1]))
 
 
 @dataclass(frozen=True)
@@ -115,9 +121,11 @@ class KinematicsConfig(StrictModel):
     limit_margin_rad: float = Field(
         0.02, ge=0.0, le=0.3,
         description="IK keeps this far inside the position limits so a solution never sits on a hard stop.")
-    ik_random_restarts: int = Field(12, ge=0, le=200, description="Random seeds tried after the given/cached ones.")
-    ik_max_iterations: int = Field(60, ge=5, le=1000, description="DLS iterations per seed.")
-    ik_cache_size: int = Field(16, ge=0, le=1000, description="Recent IK solutions kept as seeds.")
+    ik_random_restarts: int = Field(8, ge=0, le=200, description="Random seeds tried after the given/cached ones.")
+    ik_max_iterations: int = Field(50, ge=5, le=1000, description="DLS iterations per seed.")
+    ik_cache_size: int = Field(32, ge=0, le=1000, description="Recent IK solutions kept as seeds.")
+    ik_cache_seeds: int = Field(
+        3, ge=0, le=100, description="How many cached solutions (nearest to the seed / target) a query tries.")
     ik_rng_seed: int = Field(0, ge=0, description="Seed of the random-restart generator (reproducible runs).")
 
     @model_validator(mode="after")
@@ -188,7 +196,9 @@ class Gen3Kinematics:
         self.hard_limits = JointLimits.gen3()
         self.limits = self.hard_limits.tightened(self.config.lower_limits_rad, self.config.upper_limits_rad,
                                                  self.config.velocity_limits_rad_s)
-        self._cache: deque[NDArray[np.float64]] = deque(maxlen=max(self.config.ik_cache_size, 1))
+        # (q, scanner-frame position it reached): ranked by joint distance to the seed, else by target distance
+        self._cache: deque[tuple[NDArray[np.float64], NDArray[np.float64]]] = deque(
+            maxlen=max(self.config.ik_cache_size, 1))
         self._rng = np.random.default_rng(self.config.ik_rng_seed)
 
     # ------------------------------------------------------------------ model state
@@ -229,6 +239,21 @@ class Gen3Kinematics:
                 T = check_T(T, f"T_flange_{name}")
                 self.model.frames[self.frame_ids[name]].placement = fl * pin.SE3(T[:3, :3].copy(), T[:3, 3].copy())
             self._tool_version += 1
+
+    @property
+    def limits(self) -> JointLimits:
+        """The limits in force: the tighter of the hard limits, config and the arm's reported ones."""
+        return self._limits
+
+    @limits.setter
+    def limits(self, limits: JointLimits) -> None:
+        ik = limits.shrunk(self.config.limit_margin_rad)
+        cont = np.isin(np.arange(DOF), CONTINUOUS_JOINTS)
+        # random seeds cover one turn of the continuous joints: other turns are the same poses
+        rand_lo = np.where(cont, np.maximum(-math.pi, ik.lower_rad), ik.lower_rad)
+        rand_hi = np.where(cont, np.minimum(math.pi, ik.upper_rad), ik.upper_rad)
+        self._ik_limits = (ik, rand_lo, rand_hi)
+        self._limits = limits
 
     def set_limits(self, limits: JointLimits) -> None:
         self.limits = limits
@@ -295,7 +320,10 @@ class Gen3Kinematics:
         """
         tgt = self._view_target(target)
         fid = self._frame_id(frame)
-        limits = self.limits.shrunk(self.config.limit_margin_rad)
+        limits, rand_lo, rand_hi = self._ik_limits
+        gap = self.reach_gap_m(tgt.position, tgt.axis, frame)
+        if gap > 0.0:  # no configuration can get there: don't spend the seeds
+            return IKResult(np.zeros(DOF), False, gap, math.inf, 0, 0)
         n_rand = self.config.ik_random_restarts if random_restarts is None else random_restarts
         n_iter = self.config.ik_max_iterations if max_iterations is None else max_iterations
         seed_pref = None if q_seed is None else np.clip(self._q(q_seed), limits.lower_rad, limits.upper_rad)
@@ -306,18 +334,17 @@ class Gen3Kinematics:
         seeds.extend(np.clip(self._q(s), limits.lower_rad, limits.upper_rad) for s in extra_seeds)
         with self._lock:
             cached = list(self._cache)
-        if cached:
-            ref = seed_pref if seed_pref is not None else None
-            if ref is not None:
-                cached.sort(key=lambda c: float(np.sum((c - ref) ** 2)))
-            seeds.extend(cached)
+        n_cache = self.config.ik_cache_seeds
+        if cached and n_cache > 0:
+            if seed_pref is not None:
+                cached.sort(key=lambda c: float(np.sum((c[0] - seed_pref) ** 2)))
+            else:
+                cached.sort(key=lambda c: float(np.sum((c[1] - tgt.position) ** 2)))
+            seeds.extend(c[0] for c in cached[:n_cache])
 
         best: IKResult | None = None
         total_iter = 0
         tried = 0
-        rand_lo = np.where(np.isin(np.arange(DOF), CONTINUOUS_JOINTS), -math.pi, limits.lower_rad)
-        rand_hi = np.where(np.isin(np.arange(DOF), CONTINUOUS_JOINTS), math.pi, limits.upper_rad)
-
         def seed_iter():
             yield from seeds
             for _ in range(n_rand):
@@ -338,9 +365,8 @@ class Gen3Kinematics:
                     if best is None:
                         best = IKResult(q, False, pe, ae, 0, 0, re_)
                     continue
-                if remember and self.config.ik_cache_size > 0:
-                    with self._lock:
-                        self._cache.append(q.copy())
+                if remember:
+                    self.remember(q)
                 return IKResult(q, True, pe, ae, total_iter, tried, re_)
             if best is None or (pe + 0.1 * ae) < (best.pos_err_m + 0.1 * best.axis_err_rad):
                 best = IKResult(q, False, pe, ae, 0, 0, re_)
@@ -350,10 +376,31 @@ class Gen3Kinematics:
         best.iterations, best.seeds_tried = total_iter, tried
         return best
 
+    def reach_gap_m(self, position: ArrayLike, axis: ArrayLike, frame: str = "scanner") -> float:
+        """How far (m) a view lies beyond the arm's reach, ≤ 0 if it may be reachable.
+
+        A necessary condition only: with the roll free the flange lies on a circle around the
+        optical axis, and no flange position can be farther from the shoulder joint than the
+        summed link lengths.
+        """
+        T_fs = self.T_flange_frame(frame)
+        t_sf = -T_fs[:3, :3].T @ T_fs[:3, 3]
+        a = np.asarray(axis, dtype=np.float64)
+        c = np.asarray(position, dtype=np.float64) + t_sf[2] * a
+        rho = math.hypot(t_sf[0], t_sf[1])
+        v = _SHOULDER_PIVOT - c
+        v_par = float(v @ a)
+        v_perp = math.sqrt(max(float(v @ v) - v_par * v_par, 0.0))
+        return math.hypot(v_par, v_perp - rho) - _REACH_FROM_SHOULDER_M
+
     def remember(self, q: ArrayLike) -> None:
         """Add a configuration (e.g. the measured pose) to the IK seed cache."""
+        if self.config.ik_cache_size == 0:
+            return
+        q = self._q(q).copy()
+        p = self.fk_frame(q, "scanner")[:3, 3]
         with self._lock:
-            self._cache.append(self._q(q).copy())
+            self._cache.append((q, p))
 
     def clear_cache(self) -> None:
         with self._lock:
@@ -366,7 +413,12 @@ class Gen3Kinematics:
             if not np.all(np.isfinite(p)):
                 raise ValueError("solve_view: target position must be finite")
             return _ViewTarget(p, _unit(target[1], "solve_view: optical axis"), None)
-        T = check_T(target, "solve_view target")
+        T = np.asarray(target, dtype=np.float64)
+        # a cheaper test than check_T: this runs once per reachability query
+        if T.shape != (4, 4) or not np.isfinite(T).all() or \
+                np.abs(T[:3, :3].T @ T[:3, :3] - np.eye(3)).max() > 1e-6 or np.linalg.det(T[:3, :3]) < 0 or \
+                np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9:
+            check_T(T, "solve_view target")  # raises with the precise reason
         return _ViewTarget(T[:3, 3].copy(), T[:3, 2].copy(), T[:3, :3].copy())
 
     def _nearest_turn(self, q: NDArray[np.float64], ref: NDArray[np.float64] | None,
@@ -383,65 +435,97 @@ class Gen3Kinematics:
 
     def _dls(self, tgt: _ViewTarget, fid: int, q0: NDArray[np.float64], q_pref: NDArray[np.float64] | None,
              limits: JointLimits, n_iter: int, roll_weight: float, pos_tol_m: float, axis_tol_rad: float):
-        """One damped-least-squares descent. Returns (q, pos_err, axis_err, roll_err, iterations)."""
+        """One damped-least-squares descent. Returns (q, pos_err, axis_err, roll_err, iterations).
+
+        Written for speed (it is the inner loop of reachability): scalar maths instead of small
+        numpy calls, whose per-call overhead would dominate a 7-joint problem.
+        """
         model, d = self.model, self._data
         lo, hi = limits.lower_rad, limits.upper_rad
         q = q0.copy()
         use_roll = roll_weight > 0.0 and tgt.R is not None
+        nrow = 6 if use_roll else 5
+        rows = np.empty((nrow, DOF))
+        r = np.empty(nrow)
+        ax, ay, az = (float(v) for v in tgt.axis)
+        tx, ty, tz = (float(v) for v in tgt.position)
         # converge past the acceptance tolerance so the reported error has margin
         p_stop, a_stop = 0.1 * pos_tol_m, 0.1 * axis_tol_rad
-        pref = q0 if q_pref is None else q_pref
-        eye = np.eye(DOF)
-        best = (q.copy(), math.inf, math.inf, math.nan)
+        pref = q_pref
+        eye_r = np.eye(nrow)
+        rhs = np.empty((nrow, 2))
+        best_q, best_p, best_a, best_m = q.copy(), math.inf, math.inf, math.inf
         stall = 0
         it = 0
         for it in range(1, n_iter + 1):
             J6 = pin.computeFrameJacobian(model, d, q, fid, _LWA)
             M = d.oMf[fid]
             R = M.rotation
-            z = R[:, 2]
-            e_p = tgt.position - M.translation
-            cr = np.cross(z, tgt.axis)
-            s = float(np.linalg.norm(cr))
-            c = float(z @ tgt.axis)
+            px, py, pz = M.translation.tolist()
+            (x0, y0, z0), (x1, y1, z1), (x2, y2, z2) = R.tolist()  # rows: (x0, x1, x2) is the frame's x axis
+            ex, ey, ez = tx - px, ty - py, tz - pz
+            # rotation taking the frame's z onto the target axis: axis z × a, angle atan2(|z×a|, z·a)
+            cx, cy, cz = z1 * az - z2 * ay, z2 * ax - z0 * az, z0 * ay - z1 * ax
+            s = math.sqrt(cx * cx + cy * cy + cz * cz)
+            c = z0 * ax + z1 * ay + z2 * az
             theta = math.atan2(s, c)
             if s > 1e-12:
-                w = cr * (theta / s)
+                f = theta / s
+                wx, wy, wz = cx * f, cy * f, cz * f
             elif c < 0:  # exactly opposite: any perpendicular rotation axis works
-                w = R[:, 0] * math.pi
+                wx, wy, wz = x0 * math.pi, x1 * math.pi, x2 * math.pi
             else:
-                w = np.zeros(3)
-            pe = float(np.linalg.norm(e_p))
-            roll = math.nan
-            if tgt.R is not None:
-                Rc = pin.exp3(w) @ R  # current frame with its axis aligned: remaining error is pure roll
-                roll = float(abs(pin.log3(tgt.R @ Rc.T) @ tgt.axis))
-            if pe + 0.1 * theta < best[1] + 0.1 * best[2] - 1e-12:
-                best = (q.copy(), pe, theta, roll)
+                wx = wy = wz = 0.0
+            pe = math.sqrt(ex * ex + ey * ey + ez * ez)
+            roll_e = float(R[:, 2] @ pin.log3(tgt.R @ R.T)) if use_roll else 0.0
+            merit = pe + 0.1 * (theta + roll_weight * abs(roll_e))
+            if merit < best_m - 1e-12:
+                best_q, best_p, best_a, best_m = q, pe, theta, merit
                 stall = 0
             else:
                 stall += 1
-            if pe <= p_stop and theta <= a_stop:
-                return q, pe, theta, roll, it
-            if stall > 8:
+            if pe <= p_stop and theta <= a_stop and abs(roll_e) <= a_stop:
                 break
-            Jv = J6[:3]
+            if stall > 6:
+                break
             Jw = J6[3:]
+            rows[:3] = J6[:3]
+            rows[3:5] = R[:, :2].T @ Jw
+            r[0], r[1], r[2] = ex, ey, ez
+            r[3] = x0 * wx + x1 * wy + x2 * wz
+            r[4] = y0 * wx + y1 * wy + y2 * wz
             if use_roll:
-                rows = np.vstack([Jv, R[:, 0] @ Jw, R[:, 1] @ Jw, roll_weight * (z @ Jw)])
-                w_full = pin.log3(tgt.R @ R.T)
-                r = np.concatenate([e_p, [R[:, 0] @ w, R[:, 1] @ w, roll_weight * (z @ w_full)]])
-            else:
-                rows = np.vstack([Jv, R[:, 0] @ Jw, R[:, 1] @ Jw])
-                r = np.concatenate([e_p, [R[:, 0] @ w, R[:, 1] @ w]])
+                rows[5] = roll_weight * (R[:, 2] @ Jw)
+                r[5] = roll_weight * roll_e
             # damping grows with the error: full Gauss-Newton steps near the solution, robust far away
-            lam2 = 1e-4 + 1e-2 * min(pe + theta, 1.0) ** 2
-            A = rows @ rows.T + lam2 * np.eye(rows.shape[0])
-            Jpinv = rows.T @ np.linalg.inv(A)
-            dq = Jpinv @ r
-            dq += (eye - Jpinv @ rows) @ (0.1 * (pref - q))
-            nrm = float(np.max(np.abs(dq)))
+            e = min(pe + theta, 1.0)
+            A = rows @ rows.T
+            A += (1e-4 + 1e-2 * e * e) * eye_r
+            if pref is None:
+                _, y, info = _dposv(A, r)
+                dq = rows.T @ y
+            else:
+                # secondary task in the redundancy: drift toward the preferred posture
+                z = 0.1 * (pref - q)
+                rhs[:, 0] = r
+                rhs[:, 1] = rows @ z
+                _, y, info = _dposv(A, rhs)
+                dq = rows.T @ (y[:, 0] - y[:, 1]) + z
+            if info != 0:  # cannot happen with λ > 0, but never step on garbage
+                break
+            nrm = float(np.abs(dq).max())
             if nrm > 0.6:
                 dq *= 0.6 / nrm
-            q = np.clip(pin.integrate(model, q, dq), lo, hi)
-        return best[0], best[1], best[2], best[3], it
+            q = np.minimum(np.maximum(pin.integrate(model, q, dq), lo), hi)
+        roll = math.nan
+        if tgt.R is not None:
+            pin.forwardKinematics(model, d, best_q)
+            Rb = pin.updateFramePlacement(model, d, fid).rotation.copy()
+            zb = Rb[:, 2]
+            w = np.cross(zb, tgt.axis)
+            sw = float(np.linalg.norm(w))
+            if sw > 1e-12:
+                Rb = pin.exp3(w * (math.atan2(sw, float(zb @ tgt.axis)) / sw)) @ Rb
+            # with the axis aligned, what is left between the frames is a pure roll about it
+            roll = float(abs(pin.log3(tgt.R @ Rb.T) @ tgt.axis))
+        return best_q.copy(), best_p, best_a, roll, it
