@@ -1,0 +1,316 @@
+"""Jerk-limited point-to-point joint motion (Ruckig) and the per-sample trajectory checks.
+
+Ruckig community edition, offline: one ``calculate`` from the current state to a target state,
+never intermediate waypoints (those make the community build call a remote service and fail
+offline; DESIGN.md "Library facts"). Ruckig ignores ``min/max_position``, so joint limits are
+checked here on the trajectory's exact position extrema, before anything is sampled.
+
+The trajectory is sampled at the arm's command period with a duration that is a whole number of
+periods (Ruckig's discrete duration), so the last sample is the target itself.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import ruckig
+from numpy.typing import ArrayLike, NDArray
+from pydantic import Field, model_validator
+
+from acquisition.config import StrictModel
+from drivers.errors import WoundscanError
+from drivers.kinova import gen3_urdf
+from drivers.kinova.kinematics import DOF, Gen3Kinematics, JointLimits
+from drivers.kinova.trajectory import JointTrajectory
+
+# Gen3 user guide: joint acceleration limits 297.94 °/s² (large actuators J1–J4) and 572.95 °/s²
+# (small actuators J5–J7). There is no published jerk limit; the defaults below are chosen for
+# patient comfort, not the hardware.
+HARDWARE_ACCELERATION_RAD_S2 = (5.2, 5.2, 5.2, 5.2, 10.0, 10.0, 10.0)
+HARDWARE_VELOCITY_RAD_S = gen3_urdf.VELOCITY_LIMITS_RAD_S
+
+
+class MotionError(WoundscanError):
+    """A motion cannot be planned as asked."""
+
+
+class JointLimitError(MotionError):
+    """The motion would take a joint outside its position limits."""
+
+    def __init__(self, joint: int, value_rad: float, limit_rad: float, t_s: float | None = None,
+                 what: str = "trajectory") -> None:
+        self.joint, self.value_rad, self.limit_rad, self.t_s = joint, value_rad, limit_rad, t_s
+        when = f" at t={t_s:.3f} s" if t_s is not None else ""
+        super().__init__(f"{what}: joint_{joint + 1} would reach {value_rad:.4f} rad ({math.degrees(value_rad):.2f} deg)"
+                         f"{when}, beyond its limit {limit_rad:.4f} rad ({math.degrees(limit_rad):.2f} deg)")
+
+
+def _check_seven(v: list[float], name: str, hw: tuple[float, ...] | None) -> None:
+    if len(v) != DOF:
+        raise ValueError(f"{name} needs {DOF} values (one per joint), got {len(v)}")
+    for j, x in enumerate(v):
+        if not (math.isfinite(x) and x > 0):
+            raise ValueError(f"{name}[{j}] = {x}: must be positive")
+        if hw is not None and x > hw[j] + 1e-9:
+            raise ValueError(f"{name}[{j}] = {x}: above the Gen3 hardware limit {hw[j]}")
+
+
+class MotionLimitsConfig(StrictModel):
+    """Joint motion limits. ``speed_scale`` s stretches time: velocity × s, acceleration × s², jerk × s³
+    (the same path, just slower); near the patient ``near_patient_scale`` multiplies it further."""
+
+    velocity_rad_s: list[float] = Field(
+        default_factory=lambda: list(HARDWARE_VELOCITY_RAD_S),
+        description="Per-joint velocity limit (rad/s), at most the Gen3 hardware limit.")
+    acceleration_rad_s2: list[float] = Field(
+        default_factory=lambda: [1.5] * 4 + [2.5] * 3,
+        description="Per-joint acceleration limit (rad/s²), at most the Gen3 hardware limit.")
+    jerk_rad_s3: list[float] = Field(
+        default_factory=lambda: [8.0] * 4 + [12.0] * 3, description="Per-joint jerk limit (rad/s³).")
+    speed_scale: float = Field(0.5, gt=0.0, le=1.0, description="Global time scaling of all motions.")
+    near_patient_scale: float = Field(
+        0.4, gt=0.0, le=1.0, description="Extra scaling for motions close to the patient.")
+
+    @model_validator(mode="after")
+    def _per_joint(self) -> "MotionLimitsConfig":
+        _check_seven(self.velocity_rad_s, "velocity_rad_s", HARDWARE_VELOCITY_RAD_S)
+        _check_seven(self.acceleration_rad_s2, "acceleration_rad_s2", HARDWARE_ACCELERATION_RAD_S2)
+        _check_seven(self.jerk_rad_s3, "jerk_rad_s3", None)
+        return self
+
+    def profile(self, near_patient: bool = False) -> "MotionProfile":
+        s = self.speed_scale * (self.near_patient_scale if near_patient else 1.0)
+        return MotionProfile(np.asarray(self.velocity_rad_s) * s, np.asarray(self.acceleration_rad_s2) * s * s,
+                             np.asarray(self.jerk_rad_s3) * s ** 3)
+
+
+@dataclass(frozen=True)
+class MotionProfile:
+    """Resolved per-joint kinematic limits used for one plan."""
+
+    velocity_rad_s: NDArray[np.float64]
+    acceleration_rad_s2: NDArray[np.float64]
+    jerk_rad_s3: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        for name in ("velocity_rad_s", "acceleration_rad_s2", "jerk_rad_s3"):
+            a = np.array(getattr(self, name), dtype=np.float64)
+            if a.shape != (DOF,) or not np.all(np.isfinite(a)) or np.any(a <= 0):
+                raise ValueError(f"MotionProfile.{name}: need {DOF} positive values, got {a.tolist()}")
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+    def capped(self, velocity_rad_s: ArrayLike) -> "MotionProfile":
+        return MotionProfile(np.minimum(self.velocity_rad_s, velocity_rad_s), self.acceleration_rad_s2,
+                             self.jerk_rad_s3)
+
+
+def _vec(x: ArrayLike | None, name: str) -> NDArray[np.float64]:
+    a = np.zeros(DOF) if x is None else np.asarray(x, dtype=np.float64).reshape(-1)
+    if a.shape != (DOF,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"plan_ptp: {name} must be {DOF} finite values, got {np.asarray(x).tolist()}")
+    return a
+
+
+def plan_ptp(q0: ArrayLike, q1: ArrayLike, limits: MotionLimitsConfig | MotionProfile, dt: float = 0.001,
+             qd0: ArrayLike | None = None, qdd0: ArrayLike | None = None, *, near_patient: bool = False,
+             joint_limits: JointLimits | None = None, min_duration_s: float | None = None) -> JointTrajectory:
+    """Time-optimal jerk-limited move from (q0, qd0, qdd0) to rest at q1, sampled every ``dt`` s.
+
+    Velocities are capped by ``joint_limits`` too (the tighter wins). Raises ``JointLimitError``
+    naming the joint if the start, the target or any point of the motion (Ruckig's exact position
+    extrema, which catch overshoot from a moving start) leaves ``joint_limits``.
+    """
+    if not (1e-4 <= dt <= 0.1):
+        raise ValueError(f"plan_ptp: dt must be within [1e-4, 0.1] s, got {dt}")
+    q0v, q1v = _vec(q0, "q0"), _vec(q1, "q1")
+    qd0v, qdd0v = _vec(qd0, "qd0"), _vec(qdd0, "qdd0")
+    jl = joint_limits or JointLimits.gen3()
+    prof = limits.profile(near_patient) if isinstance(limits, MotionLimitsConfig) else limits
+    prof = prof.capped(jl.velocity_rad_s)
+    for what, q in (("start", q0v), ("target", q1v)):
+        bad = jl.violations(q, tol_rad=1e-9)
+        if bad:
+            j, v = bad[0]
+            lim = jl.upper_rad[j] if v > jl.upper_rad[j] else jl.lower_rad[j]
+            raise JointLimitError(j, v, float(lim), None, what)
+
+    otg = ruckig.Ruckig(DOF, dt)
+    inp = ruckig.InputParameter(DOF)
+    inp.current_position = q0v.tolist()
+    inp.current_velocity = qd0v.tolist()
+    inp.current_acceleration = qdd0v.tolist()
+    inp.target_position = q1v.tolist()
+    inp.target_velocity = [0.0] * DOF
+    inp.target_acceleration = [0.0] * DOF
+    inp.max_velocity = prof.velocity_rad_s.tolist()
+    inp.max_acceleration = prof.acceleration_rad_s2.tolist()
+    inp.max_jerk = prof.jerk_rad_s3.tolist()
+    # a whole number of command periods: the final sample is exactly the target state
+    inp.duration_discretization = ruckig.DurationDiscretization.Discrete
+    if min_duration_s is not None:
+        if not (min_duration_s >= 0 and math.isfinite(min_duration_s)):
+            raise ValueError(f"plan_ptp: min_duration_s must be a finite non-negative number, got {min_duration_s}")
+        inp.minimum_duration = float(min_duration_s)
+    traj = ruckig.Trajectory(DOF)
+    try:
+        result = otg.calculate(inp, traj)
+    except RuntimeError as e:  # ruckig raises RuckigError (a RuntimeError) on invalid input
+        raise MotionError(f"plan_ptp: Ruckig rejected the input: {e}") from e
+    if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+        raise MotionError(f"plan_ptp: Ruckig could not compute the trajectory ({result})")
+
+    for j, ext in enumerate(traj.position_extrema):
+        if ext.max > jl.upper_rad[j] + 1e-9:
+            raise JointLimitError(j, float(ext.max), float(jl.upper_rad[j]), float(ext.t_max))
+        if ext.min < jl.lower_rad[j] - 1e-9:
+            raise JointLimitError(j, float(ext.min), float(jl.lower_rad[j]), float(ext.t_min))
+    return _sample(traj, dt)
+
+
+def _sample(traj: "ruckig.Trajectory", dt: float) -> JointTrajectory:
+    duration = float(traj.duration)
+    n = int(round(duration / dt))
+    if n < 1:  # already at the target, at rest: a two-sample hold
+        p, v, a = traj.at_time(0.0)
+        q = np.array([p, p], dtype=np.float64)
+        return JointTrajectory(np.array([0.0, dt]), q, np.zeros_like(q), np.zeros_like(q))
+    t = np.arange(n + 1, dtype=np.float64) * dt
+    t[-1] = duration if abs(duration - n * dt) < 1e-9 else n * dt
+    q = np.empty((n + 1, DOF))
+    qd = np.empty((n + 1, DOF))
+    qdd = np.empty((n + 1, DOF))
+    at = traj.at_time
+    for i, ti in enumerate(t.tolist()):
+        p, v, a = at(ti)
+        q[i], qd[i], qdd[i] = p, v, a
+    return JointTrajectory(t, q, qd, qdd)
+
+
+def scale_to(trajectory: JointTrajectory, duration_s: float, limits: MotionLimitsConfig | MotionProfile,
+             dt: float | None = None, *, near_patient: bool = False,
+             joint_limits: JointLimits | None = None) -> JointTrajectory:
+    """The same move (start state → target at rest) replanned to take at least ``duration_s``."""
+    if dt is None:
+        dt = float(trajectory.t_s[1] - trajectory.t_s[0])
+    return plan_ptp(trajectory.q[0], trajectory.q[-1], limits, dt, trajectory.qd[0], trajectory.qdd[0],
+                    near_patient=near_patient, joint_limits=joint_limits, min_duration_s=duration_s)
+
+
+# ---------------------------------------------------------------------- per-sample checks
+ViolationKind = Literal["position", "velocity", "acceleration", "jerk", "collision", "tcp_speed", "standoff"]
+
+
+@dataclass
+class SampleViolation:
+    index: int
+    t_s: float
+    kind: ViolationKind
+    value: float
+    limit: float
+    joint: int | None = None  # 0-based; None for non-joint checks
+    detail: str = ""
+
+    def __str__(self) -> str:
+        who = f"joint_{self.joint + 1} " if self.joint is not None else ""
+        extra = f" ({self.detail})" if self.detail else ""
+        return f"t={self.t_s:.3f} s: {who}{self.kind} {self.value:.4g} exceeds {self.limit:.4g}{extra}"
+
+
+def _first_joint_violation(kind: ViolationKind, values: NDArray[np.float64], limit: NDArray[np.float64],
+                           t: NDArray[np.float64], tol: float, offset: int = 0) -> SampleViolation | None:
+    over = np.abs(values) > limit * (1.0 + tol) + 1e-12
+    if not over.any():
+        return None
+    i, j = np.argwhere(over)[0]
+    return SampleViolation(int(i) + offset, float(t[i]), kind, float(values[i, j]), float(limit[j]), int(j))
+
+
+def check_trajectory(trajectory: JointTrajectory, *, joint_limits: JointLimits | None = None,
+                     profile: MotionProfile | None = None, collision=None, kinematics: Gen3Kinematics | None = None,
+                     max_tcp_speed_m_s: float | None = None, tcp_frame: str = "scanner",
+                     min_standoff_m: float | None = None, collision_stride: int = 1, tol: float = 1e-6,
+                     first_only: bool = True) -> list[SampleViolation]:
+    """Check every sample: position/velocity (``joint_limits``), acceleration/jerk (``profile``; jerk by
+    finite differences), collisions (a ``drivers.kinova.collision.CollisionModel``), the TCP speed of
+    ``tcp_frame`` and the scanner-to-skin standoff. Returns the violations found, each with its
+    sample, time and what was exceeded (only the first of each kind when ``first_only``)."""
+    t = trajectory.t_s
+    out: list[SampleViolation] = []
+
+    def add(v: SampleViolation | None) -> None:
+        if v is not None:
+            out.append(v)
+
+    if joint_limits is not None:
+        q = trajectory.q
+        hi_bad = q > joint_limits.upper_rad + 1e-9
+        lo_bad = q < joint_limits.lower_rad - 1e-9
+        if hi_bad.any() or lo_bad.any():
+            bad = hi_bad | lo_bad
+            i, j = np.argwhere(bad)[0]
+            lim = joint_limits.upper_rad[j] if hi_bad[i, j] else joint_limits.lower_rad[j]
+            add(SampleViolation(int(i), float(t[i]), "position", float(q[i, j]), float(lim), int(j)))
+        add(_first_joint_violation("velocity", trajectory.qd, joint_limits.velocity_rad_s, t, tol))
+    if profile is not None:
+        add(_first_joint_violation("velocity", trajectory.qd, profile.velocity_rad_s, t, tol))
+        add(_first_joint_violation("acceleration", trajectory.qdd, profile.acceleration_rad_s2, t, tol))
+        if len(t) > 2:
+            jerk = np.diff(trajectory.qdd, axis=0) / np.diff(t)[:, None]
+            add(_first_joint_violation("jerk", jerk, profile.jerk_rad_s3, t[1:], 1e-3, offset=1))
+
+    stride = max(1, int(collision_stride))
+    idx = list(range(0, len(t), stride))
+    if idx[-1] != len(t) - 1:
+        idx.append(len(t) - 1)
+    if collision is not None:
+        for i in idx:
+            if collision.in_collision(trajectory.q[i]):
+                rep = collision.check(trajectory.q[i])
+                detail = ", ".join(f"{a}–{b}" for a, b in rep.pairs)
+                add(SampleViolation(i, float(t[i]), "collision", 1.0, 0.0, None, detail))
+                if first_only:
+                    break
+        if min_standoff_m is not None:
+            for i in idx:
+                sd = collision.scanner_standoff_m(trajectory.q[i], limit_m=min_standoff_m)
+                if sd < min_standoff_m:
+                    add(SampleViolation(i, float(t[i]), "standoff", sd, min_standoff_m, None,
+                                        "scanner closer to skin than allowed (value is the distance)"))
+                    if first_only:
+                        break
+    if max_tcp_speed_m_s is not None:
+        kin = kinematics if kinematics is not None else (collision.kin if collision is not None else None)
+        if kin is None:
+            raise ValueError("check_trajectory: max_tcp_speed_m_s needs kinematics (or a collision model)")
+        for i in range(len(t)):
+            if not trajectory.qd[i].any():
+                continue
+            v = kin.frame_velocity(trajectory.q[i], trajectory.qd[i], tcp_frame)[:3]
+            speed = float(np.linalg.norm(v))
+            if speed > max_tcp_speed_m_s * (1.0 + tol):
+                add(SampleViolation(i, float(t[i]), "tcp_speed", speed, max_tcp_speed_m_s, None, tcp_frame))
+                if first_only:
+                    break
+    if not first_only:
+        return out
+    # one per kind, in trajectory order
+    seen: set[str] = set()
+    uniq = []
+    for v in sorted(out, key=lambda v: v.index):
+        if v.kind not in seen:
+            seen.add(v.kind)
+            uniq.append(v)
+    return uniq
+
+
+def max_tcp_speed(trajectory: JointTrajectory, kinematics: Gen3Kinematics, frame: str = "scanner") -> float:
+    """Largest linear speed (m/s) of ``frame``'s origin over the samples."""
+    best = 0.0
+    for q, qd in zip(trajectory.q, trajectory.qd):
+        if qd.any():
+            best = max(best, float(np.linalg.norm(kinematics.frame_velocity(q, qd, frame)[:3])))
+    return best
