@@ -1,0 +1,635 @@
+"""MCAP recorder (one file per scan) and recovery of unfinished recordings.
+
+An MCAP summary is written only at ``finish``: a recording cut short by a crash, SIGKILL or
+power loss is unreadable by the normal reader. Two things keep such data safe:
+
+* the writer closes the current chunk at least every ``flush_interval_s`` (≤ 1 s) and hands it
+  to the kernel (and, by default, fsyncs), so everything older than that is complete on disk;
+* ``recover(broken, fixed)`` walks the file record by record, keeps every complete record whose
+  CRC checks, stops at the truncated tail, and writes a proper file with summary and indexes.
+
+Writes never happen on the event loop: ``Recorder.write`` puts the message on a bounded queue
+(by bytes and count) drained by one writer thread that serialises and writes. Data is lossless
+and full resolution (chunks uncompressed by default; lz4/zstd optional). Files are created
+owner-only (0600) and never overwritten. A full disk (ENOSPC) becomes ``DiskFullError`` — raised
+by the next ``write``/``close`` and reported to ``on_error`` — and the file stays salvageable.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import io
+import json
+import logging
+import os
+import struct
+import threading
+import time
+import zlib
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Literal
+
+from google.protobuf.message import Message as PbMessage
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Metadata, Schema
+from mcap.stream_reader import breakup_chunk
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import build_file_descriptor_set
+from pydantic import Field
+
+from acquisition.config import StrictModel
+from drivers.errors import DeviceError, WoundscanError
+
+log = logging.getLogger(__name__)
+
+MCAP_MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
+_COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+_FILE_MODE = 0o600
+
+
+class RecorderError(DeviceError):
+    """The recorder could not write (device ``recorder``, operation ``open``/``write``/``close``)."""
+
+
+class DiskFullError(RecorderError):
+    """The disk filled up (ENOSPC). Recording stopped; the file can be salvaged with ``recover``."""
+
+
+class RecoverError(WoundscanError):
+    """A recording cannot be salvaged (not an MCAP file, unreadable, output exists)."""
+
+
+class RecorderConfig(StrictModel):
+    """``[recorder]`` section."""
+
+    flush_interval_s: float = Field(0.5, gt=0.0, le=1.0,
+                                    description="longest a message waits in an open chunk before it is on disk")
+    chunk_size_bytes: int = Field(8 * 2**20, ge=64 * 2**10, le=512 * 2**20,
+                                  description="a chunk is closed early once it holds this much")
+    compression: Literal["none", "lz4", "zstd"] = Field("none", description="chunk compression (all lossless)")
+    queue_max_bytes: int = Field(1 * 2**30, ge=2**20, le=32 * 2**30,
+                                 description="queued, not yet written payload bytes before write() refuses")
+    queue_max_messages: int = Field(20_000, ge=10, le=10_000_000)
+    fsync: bool = Field(True, description="fsync after each timed flush (survives power loss, not only a crash)")
+
+
+def _create_owner_only(path: Path) -> int:
+    try:
+        # O_EXCL: a recording is never overwritten; mode 0600 applies at creation, umask can only narrow it
+        return os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), _FILE_MODE)
+    except FileExistsError:
+        raise RecorderError("recorder", "open", f"{path}: already exists (recordings are never overwritten)") \
+            from None
+    except OSError as e:
+        raise RecorderError("recorder", "open", f"{path}: {e.strerror}") from e
+
+
+class _FdStream:
+    """The writer's output: every ``write`` is complete (os.write may write short), ``tell`` is
+    tracked so the MCAP writer's offsets stay right, and nothing is buffered in Python — what the
+    writer has written is in the kernel. Deliberately not an ``io.RawIOBase``: mcap's Writer wraps
+    those in a BufferedWriter that it never flushes at ``finish``."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.pos = 0
+        self.closed = False
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        n = len(view)
+        done = 0
+        while done < n:
+            done += self._write_some(view[done:])
+        self.pos += n
+        return n
+
+    def _write_some(self, view: memoryview) -> int:
+        return os.write(self.fd, view)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        pass
+
+    def fsync(self) -> None:
+        os.fsync(self.fd)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            os.close(self.fd)
+
+
+@dataclass
+class _Item:
+    kind: Literal["msg", "meta", "attach", "close"]
+    topic: str = ""
+    payload: Any = None
+    log_time_ns: int = 0
+    publish_time_ns: int = 0
+    size: int = 0
+
+
+class Recorder:
+    """``Recorder(path)``; ``start()``; ``write(topic, msg)`` from the loop; ``await close()``.
+
+    Topics are MCAP channel names (e.g. ``/scanner/cloud``); each topic is bound to the protobuf
+    type of its first message, whose schema is registered under its full name
+    (``foxglove.PointCloud`` …) so Foxglove renders it. Do not modify a message after ``write``:
+    it is serialised later on the writer thread.
+    """
+
+    _stream_class: type[_FdStream] = _FdStream  # tests substitute a stream that injects faults
+
+    def __init__(self, path: str | Path, config: RecorderConfig | None = None, *, profile: str = "",
+                 on_error: Callable[[RecorderError], None] | None = None) -> None:
+        self.path = Path(path)
+        self.config = config or RecorderConfig()
+        self.profile = profile
+        self._on_error = on_error
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._cv = threading.Condition()
+        self._queue: deque[_Item] = deque()
+        self._queued_bytes = 0
+        self._topic_types: dict[str, str] = {}
+        self._error: RecorderError | None = None
+        self._closing = False
+        self._thread: threading.Thread | None = None
+        self._space_waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future]] = []
+        # statistics (written by the writer thread; plain reads are fine for monitoring)
+        self._counts: Counter[str] = Counter()
+        self._flushed_counts: Counter[str] = Counter()
+        self._dropped: Counter[str] = Counter()
+        self.chunks_flushed = 0
+        self.bytes_written = 0
+        self.finished = False
+
+    # lifecycle ----------------------------------------------------------------------------
+    def start(self) -> "Recorder":
+        """Create the file (0600, never overwriting) and start the writer thread."""
+        if self._thread is not None:
+            raise RecorderError("recorder", "open", f"{self.path}: already started")
+        try:
+            self._loop = asyncio.get_running_loop()
+        except RuntimeError:
+            self._loop = None
+        fd = _create_owner_only(self.path)
+        stream = self._stream_class(fd)
+        # the writer (and its header write) lives on the writer thread: a stalled disk can't block the loop
+        writer = Writer(stream, chunk_size=self.config.chunk_size_bytes,
+                        compression=_COMPRESSION[self.config.compression])
+        self._thread = threading.Thread(target=self._run, args=(writer, stream), name="woundscan-recorder",
+                                        daemon=True)
+        self._thread.start()
+        return self
+
+    def close_sync(self, timeout_s: float = 60.0) -> None:
+        """Write everything queued, the summary and footer; then close. Raises the writer's error, if any."""
+        if self._thread is None:
+            return
+        with self._cv:
+            if not self._closing:
+                self._closing = True
+                self._queue.append(_Item("close"))
+                self._cv.notify_all()
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            raise RecorderError("recorder", "close", f"{self.path}: writer did not finish within {timeout_s:.3g} s")
+        if self._error is not None:
+            raise self._error
+
+    async def close(self, timeout_s: float = 60.0) -> None:
+        await asyncio.to_thread(self.close_sync, timeout_s)
+
+    async def __aenter__(self) -> "Recorder":
+        return self.start()
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    # enqueueing (any thread; never blocks on disk) ----------------------------------------
+    def _check_open(self) -> None:
+        if self._error is not None:
+            raise self._error
+        if self._thread is None:
+            raise RecorderError("recorder", "write", f"{self.path}: not started")
+        if self._closing:
+            raise RecorderError("recorder", "write", f"{self.path}: already closed")
+
+    def _enqueue(self, item: _Item) -> bool:
+        with self._cv:
+            self._check_open()
+            if (self._queued_bytes + item.size > self.config.queue_max_bytes
+                    or len(self._queue) >= self.config.queue_max_messages) and self._queue:
+                return False
+            self._queue.append(item)
+            self._queued_bytes += item.size
+            self._cv.notify_all()
+        return True
+
+    def write(self, topic: str, msg: PbMessage, *, log_time_ns: int | None = None,
+              publish_time_ns: int | None = None) -> bool:
+        """Queue one protobuf message. Returns False (and counts a drop) when the queue is full.
+
+        ``log_time_ns`` defaults to now; ``publish_time_ns`` to the message's own ``timestamp``
+        field (capture time) when it has one, else the log time.
+        """
+        ok = self._offer(topic, msg, log_time_ns, publish_time_ns)
+        if not ok:
+            self._dropped[topic] += 1
+        return ok
+
+    def _offer(self, topic: str, msg: PbMessage, log_time_ns: int | None, publish_time_ns: int | None) -> bool:
+        if not isinstance(msg, PbMessage):
+            raise TypeError(f"Recorder.write: {topic}: expected a protobuf message, got {type(msg).__name__}")
+        name = msg.DESCRIPTOR.full_name
+        bound = self._topic_types.setdefault(topic, name)
+        if bound != name:
+            raise RecorderError("recorder", "write", f"topic {topic!r} carries {bound}, cannot write a {name}")
+        now = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        if publish_time_ns is None:
+            has_ts = "timestamp" in msg.DESCRIPTOR.fields_by_name and msg.HasField("timestamp")
+            publish_time_ns = msg.timestamp.ToNanoseconds() if has_ts else now
+        return self._enqueue(_Item("msg", topic, msg, now, int(publish_time_ns), msg.ByteSize()))
+
+    async def write_wait(self, topic: str, msg: PbMessage, *, timeout_s: float = 10.0,
+                         log_time_ns: int | None = None, publish_time_ns: int | None = None) -> None:
+        """Like ``write`` but waits (without blocking the loop) for queue space, for data that must not drop."""
+        deadline = time.monotonic() + timeout_s
+        loop = asyncio.get_running_loop()
+        while True:
+            fut = loop.create_future()
+            with self._cv:
+                self._space_waiters.append((loop, fut))
+            if self._offer(topic, msg, log_time_ns, publish_time_ns):
+                return
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self._dropped[topic] += 1
+                raise RecorderError("recorder", "write", f"{topic}: queue still full after {timeout_s:.3g} s "
+                                                         "(disk too slow?)")
+            try:
+                await asyncio.wait_for(fut, remaining)
+            except (asyncio.TimeoutError, TimeoutError):
+                pass
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A named string map in the file (``mcap`` metadata record)."""
+        clean = {str(k): str(v) for k, v in data.items()}
+        size = sum(len(k) + len(v) for k, v in clean.items())
+        if not self._enqueue(_Item("meta", name, clean, size=size)):
+            raise RecorderError("recorder", "write", f"metadata {name!r}: queue full")
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, *, log_time_ns: int | None = None) -> None:
+        """A file attached to the recording (e.g. ``calibration.json``)."""
+        t = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        if not self._enqueue(_Item("attach", name, (media_type, bytes(data)), t, t, len(data))):
+            raise RecorderError("recorder", "write", f"attachment {name!r}: queue full")
+
+    def add_calibration(self, calibration: Any, name: str = "calibration.json") -> None:
+        """Attach a ``drivers.types.Calibration`` as JSON (metres, 4×4 ``T_a_b``, pinhole intrinsics)."""
+        self.add_attachment(name, "application/json", json.dumps(calibration.to_dict(), indent=1).encode())
+
+    # statistics ---------------------------------------------------------------------------
+    def counts(self) -> dict[str, int]:
+        """Messages written to the file per topic (in the file or its open chunk)."""
+        return dict(self._counts)
+
+    def flushed_counts(self) -> dict[str, int]:
+        """Messages known to be in closed, flushed chunks (what a crash right now would keep)."""
+        return dict(self._flushed_counts)
+
+    def dropped(self) -> dict[str, int]:
+        return {k: v for k, v in self._dropped.items() if v}
+
+    @property
+    def error(self) -> RecorderError | None:
+        return self._error
+
+    def queued_bytes(self) -> int:
+        return self._queued_bytes
+
+    # the writer thread --------------------------------------------------------------------
+    def _translate(self, e: OSError, operation: str) -> RecorderError:
+        if e.errno == errno.ENOSPC:
+            return DiskFullError("recorder", operation, f"{self.path}: disk full after {self.bytes_written} bytes; "
+                                                        f"salvage it with `woundscan recover`")
+        return RecorderError("recorder", operation, f"{self.path}: {e.strerror or e}")
+
+    def _run(self, writer: Writer, stream: _FdStream) -> None:
+        channels: dict[str, int] = {}
+        schemas: dict[str, int] = {}
+        sequence: Counter[str] = Counter()
+        pending: Counter[str] = Counter()  # in the open chunk
+        first_unflushed: float | None = None
+
+        def flush() -> None:
+            nonlocal first_unflushed
+            writer.flush()  # closes the open chunk and writes it
+            if self.config.fsync:
+                stream.fsync()
+            self.chunks_flushed += 1
+            self._flushed_counts.update(pending)
+            pending.clear()
+            first_unflushed = None
+            self.bytes_written = stream.tell()
+
+        try:
+            writer.start(profile=self.profile, library="woundscan-recorder")
+            self.bytes_written = stream.tell()
+            while True:
+                with self._cv:
+                    while not self._queue:
+                        timeout = None if first_unflushed is None else \
+                            first_unflushed + self.config.flush_interval_s - time.monotonic()
+                        if timeout is not None and timeout <= 0:
+                            break
+                        self._cv.wait(timeout)
+                    item = self._queue.popleft() if self._queue else None
+                    if item is not None:
+                        self._queued_bytes -= item.size
+                    waiters, self._space_waiters = self._space_waiters, []
+                for loop, fut in waiters:
+                    try:
+                        loop.call_soon_threadsafe(lambda f=fut: f.done() or f.set_result(None))
+                    except RuntimeError:
+                        pass
+                if item is None:  # flush deadline reached while idle
+                    flush()
+                    continue
+                if item.kind == "close":
+                    writer.finish()
+                    if self.config.fsync:
+                        stream.fsync()
+                    self._flushed_counts.update(pending)
+                    pending.clear()
+                    self.bytes_written = stream.tell()
+                    self.finished = True
+                    return
+                if item.kind == "msg":
+                    msg: PbMessage = item.payload
+                    ch = channels.get(item.topic)
+                    if ch is None:
+                        tname = msg.DESCRIPTOR.full_name
+                        sid = schemas.get(tname)
+                        if sid is None:
+                            sid = writer.register_schema(
+                                name=tname, encoding=SchemaEncoding.Protobuf,
+                                data=build_file_descriptor_set(type(msg)).SerializeToString())
+                            schemas[tname] = sid
+                        ch = writer.register_channel(item.topic, MessageEncoding.Protobuf, sid)
+                        channels[item.topic] = ch
+                    writer.add_message(ch, item.log_time_ns, msg.SerializeToString(), item.publish_time_ns,
+                                       sequence[item.topic])
+                    sequence[item.topic] += 1
+                    self._counts[item.topic] += 1
+                    pending[item.topic] += 1
+                    if first_unflushed is None:
+                        first_unflushed = time.monotonic()
+                elif item.kind == "meta":
+                    writer.add_metadata(item.topic, item.payload)
+                elif item.kind == "attach":
+                    media_type, data = item.payload
+                    writer.add_attachment(item.log_time_ns, item.log_time_ns, item.topic, media_type, data)
+                self.bytes_written = stream.tell()
+                if first_unflushed is not None and \
+                        time.monotonic() - first_unflushed >= self.config.flush_interval_s:
+                    flush()
+        except OSError as e:
+            self._fail(self._translate(e, "write"))
+        except Exception as e:  # a bug must still stop the recording visibly, not silently
+            log.exception("recorder: writer thread failed")
+            self._fail(RecorderError("recorder", "write", f"{self.path}: {type(e).__name__}: {e}"))
+        finally:
+            try:
+                stream.close()
+            except OSError:
+                pass
+
+    def _fail(self, err: RecorderError) -> None:
+        with self._cv:
+            self._error = err
+            dropped = [i for i in self._queue if i.kind == "msg"]
+            for i in dropped:
+                self._dropped[i.topic] += 1
+            self._queue.clear()
+            self._queued_bytes = 0
+            waiters, self._space_waiters = self._space_waiters, []
+        log.error("recorder: %s", err)
+        for loop, fut in waiters:
+            try:
+                loop.call_soon_threadsafe(lambda f=fut: f.done() or f.set_result(None))
+            except RuntimeError:
+                pass
+        if self._on_error is not None:
+            if self._loop is not None:
+                try:
+                    self._loop.call_soon_threadsafe(self._on_error, err)
+                    return
+                except RuntimeError:
+                    pass
+            self._on_error(err)
+
+
+# --- recovery -------------------------------------------------------------------------------
+
+@dataclass
+class RecoverReport:
+    source: str
+    output: str
+    complete: bool  # the source had its footer: it was finished properly
+    messages: int = 0
+    per_topic: dict[str, int] = field(default_factory=dict)
+    chunks: int = 0
+    chunks_corrupt: int = 0
+    attachments: int = 0
+    metadata: int = 0
+    orphan_messages: int = 0  # messages whose channel record was lost with a corrupt chunk
+    bytes_read: int = 0
+    truncated_tail_bytes: int = 0  # bytes after the last complete record
+    message_start_time_ns: int = 0
+    message_end_time_ns: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        span = (self.message_end_time_ns - self.message_start_time_ns) / 1e9 if self.messages else 0.0
+        lines = [f"recovered {self.messages} messages on {len(self.per_topic)} topics "
+                 f"({span:.3f} s of data), {self.attachments} attachments, {self.metadata} metadata records",
+                 f"source {self.source}: {'finished properly' if self.complete else 'unfinished'}, "
+                 f"{self.chunks} chunks read, {self.chunks_corrupt} corrupt, "
+                 f"{self.truncated_tail_bytes} bytes of truncated tail dropped",
+                 f"wrote {self.output}"]
+        lines += [f"  {t}: {n}" for t, n in sorted(self.per_topic.items())]
+        lines += [f"note: {n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+_OPCODE_MAX = 0x7F  # records above this are reserved/user; a larger opcode in the data section is garbage
+
+
+def _iter_complete_records(f, size: int, report: RecoverReport):
+    """Yield (opcode, body) for every complete record; stop at the first incomplete/garbled one."""
+    pos = len(MCAP_MAGIC)
+    while True:
+        head = f.read(9)
+        if len(head) < 9:
+            report.truncated_tail_bytes = size - pos
+            return
+        opcode, length = struct.unpack("<BQ", head)
+        if opcode == 0 or opcode > _OPCODE_MAX or length > size - pos - 9:
+            report.truncated_tail_bytes = size - pos
+            if length <= size - pos - 9:
+                report.notes.append(f"unknown record opcode {opcode:#x} at byte {pos}: stopped there")
+            return
+        body = f.read(length)
+        if len(body) < length:
+            report.truncated_tail_bytes = size - pos
+            return
+        pos += 9 + length
+        report.bytes_read = pos
+        yield opcode, body
+        if opcode == Opcode.FOOTER:
+            return
+
+
+def recover(broken: str | Path, fixed: str | Path, *, compression: Literal["none", "lz4", "zstd"] | None = None
+            ) -> RecoverReport:
+    """Salvage every complete message, attachment and metadata record of ``broken`` into a new,
+    properly finished MCAP ``fixed`` (created 0600; never overwritten). Works on finished files too."""
+    src, dst = Path(broken), Path(fixed)
+    if src.resolve() == dst.resolve():
+        raise RecoverError(f"{dst}: output must differ from the input")
+    try:
+        size = src.stat().st_size
+        f = open(src, "rb")
+    except OSError as e:
+        raise RecoverError(f"{src}: cannot read: {e.strerror}") from e
+    report = RecoverReport(source=str(src), output=str(dst), complete=False)
+    with f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise RecoverError(f"{src}: not an MCAP file (bad magic)")
+        try:
+            fd = os.open(dst, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), _FILE_MODE)
+        except FileExistsError:
+            raise RecoverError(f"{dst}: already exists") from None
+        except OSError as e:
+            raise RecoverError(f"{dst}: cannot create: {e.strerror}") from e
+        out = _FdStream(fd)
+        try:
+            _recover_into(f, size, out, report, compression)
+        except OSError as e:
+            out.close()
+            raise RecoverError(f"{dst}: write failed: {e.strerror}") from e
+        except BaseException:
+            out.close()
+            raise
+        out.close()
+    if report.messages == 0 and report.attachments == 0 and report.metadata == 0:
+        report.notes.append("nothing was salvageable")
+    return report
+
+
+def _recover_into(f, size: int, out: _FdStream, report: RecoverReport, compression: str | None) -> None:
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    new_schema: dict[int, int] = {}
+    new_channel: dict[int, int] = {}
+    per_topic: Counter[str] = Counter()
+    writer: Writer | None = None
+    header_profile = ""
+
+    def get_writer(chunk_compression: str = "") -> Writer:
+        nonlocal writer
+        if writer is None:
+            comp = compression or {"lz4": "lz4", "zstd": "zstd"}.get(chunk_compression, "none")
+            writer = Writer(out, compression=_COMPRESSION[comp])
+            writer.start(profile=header_profile, library="woundscan-recover")
+        return writer
+
+    def on_message(m: Message) -> None:
+        ch = channels.get(m.channel_id)
+        if ch is None:
+            report.orphan_messages += 1
+            return
+        w = get_writer()
+        if m.channel_id not in new_channel:
+            sid = 0
+            if ch.schema_id:
+                sc = schemas.get(ch.schema_id)
+                if sc is None:
+                    report.orphan_messages += 1
+                    return
+                if ch.schema_id not in new_schema:
+                    new_schema[ch.schema_id] = w.register_schema(sc.name, sc.encoding, sc.data)
+                sid = new_schema[ch.schema_id]
+            new_channel[m.channel_id] = w.register_channel(ch.topic, ch.message_encoding, sid, dict(ch.metadata))
+        w.add_message(new_channel[m.channel_id], m.log_time, m.data, m.publish_time, m.sequence)
+        if report.messages == 0:
+            report.message_start_time_ns = report.message_end_time_ns = m.log_time
+        report.message_start_time_ns = min(report.message_start_time_ns, m.log_time)
+        report.message_end_time_ns = max(report.message_end_time_ns, m.log_time)
+        report.messages += 1
+        per_topic[ch.topic] += 1
+
+    def on_record(rec) -> None:
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+        elif isinstance(rec, Message):
+            on_message(rec)
+
+    for opcode, body in _iter_complete_records(f, size, report):
+        stream = ReadDataStream(io.BytesIO(body))
+        try:
+            if opcode == Opcode.HEADER:
+                header_profile = Header.read(stream).profile
+            elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+                on_record(Schema.read(stream) if opcode == Opcode.SCHEMA else Channel.read(stream))
+            elif opcode == Opcode.MESSAGE:
+                on_record(Message.read(stream, len(body)))
+            elif opcode == Opcode.CHUNK:
+                report.chunks += 1
+                chunk = Chunk.read(stream)
+                if chunk.compression == "" and len(chunk.data) != chunk.uncompressed_size:
+                    raise McapError("chunk size mismatch")
+                records = breakup_chunk(chunk, validate_crc=True)
+                get_writer(chunk.compression)
+                for rec in records:
+                    on_record(rec)
+            elif opcode == Opcode.ATTACHMENT:
+                crc = struct.unpack("<I", body[-4:])[0]
+                if crc and zlib.crc32(body[:-4]) != crc:
+                    report.notes.append("an attachment failed its CRC and was dropped")
+                    continue
+                a = Attachment.read(stream)
+                get_writer().add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+                report.attachments += 1
+            elif opcode == Opcode.METADATA:
+                md = Metadata.read(stream)
+                get_writer().add_metadata(md.name, dict(md.metadata))
+                report.metadata += 1
+            elif opcode == Opcode.FOOTER:
+                Footer.read(stream)
+                report.complete = True
+            # indexes, statistics, summary offsets, data end: rebuilt by the writer
+        except OSError:
+            raise  # writing the output failed: not a property of the input
+        except Exception as e:  # corrupt input raises whatever its parser/decompressor raises
+            if opcode == Opcode.CHUNK:
+                report.chunks_corrupt += 1
+                report.notes.append(f"chunk {report.chunks} is corrupt ({type(e).__name__}: {e}); skipped")
+            else:
+                report.notes.append(f"record with opcode {opcode:#x} is corrupt ({type(e).__name__}); skipped")
+    if report.orphan_messages:
+        report.notes.append(f"{report.orphan_messages} messages lost their channel or schema record")
+    get_writer().finish()
+    report.per_topic = dict(per_topic)

@@ -1,0 +1,264 @@
+"""MCAP recorder: owner-only files, timed chunk flushes, off-loop writes, ENOSPC, SIGKILL + recover."""
+
+from __future__ import annotations
+
+import asyncio
+import errno
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from acquisition import schemas
+from acquisition.cli import main as cli_main
+from acquisition.recorder import (
+    DiskFullError, Recorder, RecorderConfig, RecorderError, RecoverError, _FdStream, recover,
+)
+from drivers.types import default_calibration
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _read_all(path: Path):
+    with open(path, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = r.get_summary()
+        msgs = [(sc.name, ch.topic, m.log_time, dec) for sc, ch, m, dec in r.iter_decoded_messages()]
+        attachments = {a.name: a.data for a in r.iter_attachments()}
+        metadata = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+    return summary, msgs, attachments, metadata
+
+
+def _cloud(n: int, seq: int) -> schemas.PointCloud:
+    pts = np.full((n, 3), seq, np.float32)
+    return schemas.points_to_pointcloud(pts, timestamp=1000.0 + seq, frame_id="scanner")
+
+
+async def test_recording_is_owner_only_lossless_and_foxglove_typed(tmp_path):
+    path = tmp_path / "rec.mcap"
+    os.umask(0o022)
+    rec = Recorder(path).start()
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    rng = np.random.default_rng(0)
+    depth = rng.integers(0, 2000, (270, 480), dtype=np.uint16)
+    rgb = rng.integers(0, 256, (72, 128, 3), dtype=np.uint8)
+    big = _cloud(3_000_000, 1)  # a full-resolution-sized frame (36 MB)
+    assert rec.write("/scanner/cloud", big)
+    rec.write("/camera/depth", schemas.depth_to_raw_image(depth, timestamp=5.0))
+    rec.write("/camera/color", schemas.rgb_to_compressed_image(rgb, timestamp=5.0, fmt="png"))
+    rec.write("/tf", schemas.transforms_to_frame_transforms([("base", "flange", np.eye(4))], timestamp=5.0))
+    for i in range(10):
+        rec.write("/status", schemas.make_status(station="st", state="scanning", timestamp=6.0 + i, views_done=i))
+    rec.add_metadata("woundscan", {"scan_id": "20260101T000000Z-0001", "station": "st"})
+    rec.add_calibration(default_calibration())
+    with pytest.raises(RecorderError, match="carries foxglove.PointCloud"):
+        rec.write("/scanner/cloud", schemas.make_status(station="s", state="x", timestamp=0))
+    await rec.close()
+    assert rec.counts() == {"/scanner/cloud": 1, "/camera/depth": 1, "/camera/color": 1, "/tf": 1, "/status": 10}
+    assert rec.finished and not rec.dropped()
+    with pytest.raises(RecorderError, match="already exists"):
+        Recorder(path).start()
+
+    summary, msgs, att, meta = _read_all(path)
+    assert {sc.name for sc in summary.schemas.values()} == {
+        "foxglove.PointCloud", "foxglove.RawImage", "foxglove.CompressedImage", "foxglove.FrameTransforms",
+        "woundscan.Status"}
+    assert summary.statistics.message_count == 14
+    by_topic = {t: dec for _, t, _, dec in msgs}
+    np.testing.assert_array_equal(schemas.raw_image_to_array(by_topic["/camera/depth"]), depth)
+    np.testing.assert_array_equal(schemas.compressed_image_to_array(by_topic["/camera/color"]), rgb)
+    assert by_topic["/scanner/cloud"].data == big.data
+    assert [d.views_done for _, t, _, d in msgs if t == "/status"] == list(range(10))
+    assert meta["woundscan"]["scan_id"] == "20260101T000000Z-0001"
+    assert b"T_flange_scanner" in att["calibration.json"]
+
+
+async def test_write_never_waits_for_a_stalled_disk(tmp_path):
+    import threading
+
+    release = threading.Event()
+
+    class StalledStream(_FdStream):
+        def _write_some(self, view):
+            release.wait(10)  # a hung disk / NFS server
+            return super()._write_some(view)
+
+    class StalledDisk(Recorder):
+        _stream_class = StalledStream
+
+    rec = StalledDisk(tmp_path / "stall.mcap", RecorderConfig(fsync=False))
+    t0 = time.perf_counter()
+    rec.start()  # its header write stalls on the writer thread, not here
+    assert time.perf_counter() - t0 < 0.05
+    release_later = asyncio.get_running_loop().call_later(0.5, release.set)
+    worst = 0.0
+    for i in range(50):
+        msg = schemas.make_status(station="st", state="scanning", timestamp=float(i), views_done=i)
+        t = time.perf_counter()
+        assert rec.write("/status", msg)
+        worst = max(worst, time.perf_counter() - t)
+    assert worst < 0.005, f"write() took {worst * 1e3:.1f} ms while the disk was stalled"
+    await rec.close()
+    release_later.cancel()
+    assert time.perf_counter() - t0 >= 0.5 and rec.counts()["/status"] == 50
+
+
+async def test_queue_bound_drops_or_waits_without_blocking_the_loop(tmp_path):
+    cfg = RecorderConfig(queue_max_bytes=2 * 2**20, fsync=False)
+    rec = Recorder(tmp_path / "q.mcap", cfg).start()
+    msgs = [_cloud(90_000, i) for i in range(40)]  # ~1 MB each
+    accepted = [rec.write("/c", m) for m in msgs]
+    assert not all(accepted) and rec.dropped()["/c"] == accepted.count(False)
+    t0 = time.perf_counter()
+    for i in range(5):
+        await rec.write_wait("/c", _cloud(90_000, 100 + i), timeout_s=10)
+    assert time.perf_counter() - t0 < 10
+    await rec.close()
+    assert rec.counts()["/c"] == accepted.count(True) + 5
+
+
+class _QuotaStream(_FdStream):
+    """A disk that fills up: writes up to the quota, then ENOSPC (as a real file system does)."""
+
+    quota = 0
+
+    def _write_some(self, view: memoryview) -> int:
+        room = self.quota - self.pos_written
+        if room <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        n = os.write(self.fd, view[:room])
+        self.pos_written += n
+        return n
+
+    def __init__(self, fd: int) -> None:
+        super().__init__(fd)
+        self.pos_written = 0
+
+
+async def test_disk_full_is_a_typed_error_and_the_file_is_salvageable(tmp_path):
+    class SmallDisk(Recorder):
+        _stream_class = type("Q", (_QuotaStream,), {"quota": 3 * 2**20})
+
+    errors: list[Exception] = []
+    path = tmp_path / "full.mcap"
+    rec = SmallDisk(path, RecorderConfig(flush_interval_s=0.05, fsync=False), on_error=errors.append).start()
+    rec.add_calibration(default_calibration())
+    with pytest.raises(DiskFullError, match="disk full") as e:
+        for i in range(400):
+            rec.write("/c", _cloud(20_000, i))  # 240 kB each: the quota is hit after ~12
+            await asyncio.sleep(0.02)
+    assert e.value.device == "recorder" and e.value.operation == "write"
+    await asyncio.sleep(0.05)
+    assert errors and isinstance(errors[0], DiskFullError)
+    flushed = rec.flushed_counts().get("/c", 0)
+    assert flushed >= 5
+    with pytest.raises(DiskFullError):
+        await rec.close()
+
+    report = recover(path, tmp_path / "fixed.mcap")
+    assert not report.complete and report.truncated_tail_bytes > 0
+    assert report.per_topic["/c"] >= flushed and report.attachments == 1
+    _, msgs, att, _ = _read_all(tmp_path / "fixed.mcap")
+    seqs = [int(schemas.pointcloud_to_arrays(d)["points"][0, 0]) for _, _, _, d in msgs]
+    assert seqs == list(range(len(seqs)))
+
+
+_CHILD = r"""
+import sys, time
+import numpy as np
+from acquisition import schemas
+from acquisition.recorder import Recorder
+from drivers.types import default_calibration
+rec = Recorder(sys.argv[1]).start()
+rec.add_metadata("woundscan", {"scan_id": "kill-test"})
+rec.add_calibration(default_calibration())
+pts = np.zeros((20000, 3), np.float32)
+seq = 0
+while True:
+    t = time.time_ns()
+    rec.write("/status", schemas.make_status(station="st", state="scanning", timestamp=t / 1e9, views_done=seq),
+              log_time_ns=t)
+    if seq % 10 == 0:
+        pts[:] = seq
+        rec.write("/scanner/cloud", schemas.points_to_pointcloud(pts, timestamp=t / 1e9, frame_id="scanner"),
+                  log_time_ns=t)
+    print(seq, t, flush=True)
+    seq += 1
+    time.sleep(0.01)
+"""
+
+
+def test_sigkill_mid_recording_then_recover(tmp_path):
+    broken = tmp_path / "broken.mcap"
+    child = subprocess.Popen([sys.executable, "-c", _CHILD, str(broken)], cwd=REPO, stdout=subprocess.PIPE,
+                             text=True)
+    try:
+        first = child.stdout.readline()
+        assert first.startswith("0 "), first
+        time.sleep(2.5)
+        kill_ns = time.time_ns()
+        os.kill(child.pid, signal.SIGKILL)
+        child.wait(10)
+        written = [tuple(map(int, line.split())) for line in [first] + child.stdout.read().splitlines()
+                   if len(line.split()) == 2]
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+        child.stdout.close()
+    assert child.returncode == -signal.SIGKILL
+    assert stat.S_IMODE(broken.stat().st_mode) == 0o600
+    with pytest.raises(Exception):  # the normal reader cannot read an unfinished file
+        with open(broken, "rb") as f:
+            list(make_reader(f).iter_messages())
+
+    fixed = tmp_path / "fixed.mcap"
+    assert cli_main(["recover", str(broken), str(fixed)]) == 0
+    assert stat.S_IMODE(fixed.stat().st_mode) == 0o600
+    summary, msgs, att, meta = _read_all(fixed)
+    status = [(d.views_done, lt) for sc, t, lt, d in msgs if t == "/status"]
+    seqs = [s for s, _ in status]
+    assert seqs == list(range(len(seqs))), "recovered messages must be a gap-free prefix"
+    must_have = [s for s, t in written if t < kill_ns - 1_000_000_000]
+    assert len(must_have) > 50
+    assert set(must_have) <= set(seqs), f"lost {sorted(set(must_have) - set(seqs))[:5]}..."
+    clouds = [d for sc, t, _, d in msgs if t == "/scanner/cloud"]
+    assert all(sc == "foxglove.PointCloud" for sc, t, _, _ in msgs if t == "/scanner/cloud")
+    assert len(clouds) >= len(must_have) // 10
+    assert int(schemas.pointcloud_to_arrays(clouds[-1])["points"][0, 0]) == 10 * (len(clouds) - 1)
+    assert meta["woundscan"]["scan_id"] == "kill-test" and "calibration.json" in att
+    assert summary.statistics.message_count == len(msgs)
+
+
+def test_recover_skips_a_corrupt_chunk_and_reports(tmp_path, capsys):
+    path = tmp_path / "ok.mcap"
+    rec = Recorder(path, RecorderConfig(chunk_size_bytes=64 * 2**10, fsync=False)).start()
+    for i in range(20):
+        rec.write("/c", _cloud(10_000, i))  # 120 kB: one chunk per message
+    rec.close_sync()
+    data = bytearray(path.read_bytes())
+    hit = data.find(np.full(3, 7, np.float32).tobytes() * 100)  # inside message 7's chunk
+    assert hit > 0
+    data[hit + 50] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    report = recover(bad, tmp_path / "out.mcap")
+    assert report.complete and report.chunks == 20 and report.chunks_corrupt == 1
+    assert report.messages == 19 and "corrupt" in " ".join(report.notes)
+    _, msgs, _, _ = _read_all(tmp_path / "out.mcap")
+    assert [int(schemas.pointcloud_to_arrays(d)["points"][0, 0]) for *_, d in msgs] == \
+        [i for i in range(20) if i != 7]
+
+    (tmp_path / "junk.mcap").write_bytes(b"hello world")
+    assert cli_main(["recover", str(tmp_path / "junk.mcap"), str(tmp_path / "j2.mcap")]) == 1
+    assert "not an MCAP file" in capsys.readouterr().err
+    with pytest.raises(RecoverError, match="already exists"):
+        recover(bad, tmp_path / "out.mcap")
