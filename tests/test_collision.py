@@ -127,10 +127,14 @@ def test_scanner_standoff_to_skin(kin):
     local = np.column_stack([U.ravel() + 0.175, V.ravel(), np.full(U.size, 0.45)])
     cm.set_skin_points(apply(T_s, local))
     sd = cm.scanner_standoff_m(q)
-    gap = cm.config.standoff_sample_spacing_m / math.sqrt(2)
-    assert 0.45 - gap - 1e-9 <= sd <= 0.45 + 1e-9  # never overestimates, at most one sampling gap low
+    assert sd == pytest.approx(0.45, abs=1e-9)  # exact box-to-point distance
     assert cm.scanner_standoff_m(q, limit_m=0.40) == math.inf  # farther than the limit
-    assert cm.scanner_standoff_m(q, limit_m=0.50) == pytest.approx(sd)
+    assert cm.scanner_standoff_m(q, limit_m=0.50) == pytest.approx(0.45, abs=1e-9)
+    # a point beside the bar's far end: distance to the box corner region, not to the lens
+    side = apply(T_s, (0.175 + 0.21 + 0.3, 0.0, -0.035))
+    cm.set_skin_points(side[None])
+    assert cm.scanner_standoff_m(q) == pytest.approx(0.3, abs=1e-9)
+    assert cm.scanner_standoff_m(q, limit_m=0.35) == pytest.approx(0.3, abs=1e-9)
     cm.set_skin_points(None)
     assert cm.scanner_standoff_m(q) == math.inf
 

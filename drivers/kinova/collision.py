@@ -8,8 +8,9 @@ Pairs checked: link–link for links that are not adjacent in the chain (the all
 matrix is "same or neighbouring joint"), and every moving shape against every environment shape.
 
 Distances are only computed where they are cheap: robot to primitive obstacles with coal, and the
-scanner-to-skin standoff as a KD-tree nearest-neighbour query of points sampled on the scanner
-body (octree distance queries take tens of ms; DESIGN.md "Library facts").
+scanner-to-skin standoff with a KD-tree of the skin points (a coarse nearest-neighbour pre-filter
+from points sampled on the scanner body, then the exact box distance for the few poses that are
+near; octree distance queries take tens of ms, DESIGN.md "Library facts").
 
 ``ViewIK`` combines view IK, limits, collisions and the standoff rule into the planner's
 ``nbv.types.ViewReachability``.
@@ -113,9 +114,9 @@ class CollisionConfig(StrictModel):
     cloud_resolution_m: float = Field(
         0.01, ge=0.002, le=0.1, description="Octree leaf size for the scanned cloud.")
     standoff_sample_spacing_m: float = Field(
-        0.01, ge=0.002, le=0.05,
-        description="Spacing of the points sampled on the scanner body for the standoff query; the reported "
-                    "standoff is reduced by the sampling gap so it never overestimates.")
+        0.03, ge=0.005, le=0.1,
+        description="Spacing of the points sampled on the scanner body for the standoff pre-filter (a coarse "
+                    "KD-tree test that clears far-away poses; close ones get the exact distance).")
 
 
 @dataclass
@@ -245,6 +246,7 @@ class CollisionModel:
             self._tool_version = kin.tool_version
             self._version += 1
             self._bar_samples = _box_surface_samples(SCANNER_BAR_SIZE_M, self.config.standoff_sample_spacing_m)
+            # no point of a face is farther than this from its nearest sample
             self._sample_gap_m = self.config.standoff_sample_spacing_m / math.sqrt(2.0)
 
     def _state(self) -> tuple[pin.Data, pin.GeometryData]:
@@ -311,30 +313,34 @@ class CollisionModel:
         return apply(T_bar, self._bar_samples)
 
     def scanner_standoff_m(self, q: ArrayLike, limit_m: float | None = None) -> float:
-        """Distance from the scanner body to the nearest skin point (a lower bound; inf if no skin).
+        """Distance from the scanner body (its box) to the nearest skin point; inf if there is no skin.
 
-        With ``limit_m``, the search stops at that distance: the answer is exact below it and
-        ``inf`` at or above it, which is all a threshold rule needs and much faster.
+        With ``limit_m`` the answer is exact below the limit and ``inf`` at or above it, which is
+        all a threshold rule needs: a KD-tree query of coarse samples on the body first clears
+        poses that are far from every skin point; only near ones get the exact box distance.
         """
         tree = self._skin_tree
         if tree is None:
             return math.inf
-        T_s = self.kin.fk_frame(q, "scanner")
-        gap = self._sample_gap_m
-        if limit_m is not None:
-            # cheap exit: the bar lies within its half-diagonal of its centre
-            c = apply(T_s, np.asarray(SCANNER_BAR_CENTRE_IN_SCANNER_M))
-            half_diag = 0.5 * float(np.linalg.norm(SCANNER_BAR_SIZE_M))
-            dc, _ = tree.query(c, k=1, distance_upper_bound=limit_m + half_diag + gap)
-            if not math.isfinite(dc):
+        T_bar = self.kin.fk_frame(q, "scanner") @ make_T(None, SCANNER_BAR_CENTRE_IN_SCANNER_M)
+        half = np.asarray(SCANNER_BAR_SIZE_M) / 2
+        half_diag = float(np.linalg.norm(half))
+        if limit_m is None:
+            idx = None
+        else:
+            dist, _ = tree.query(apply(T_bar, self._bar_samples), k=1,
+                                 distance_upper_bound=limit_m + self._sample_gap_m)
+            if not np.isfinite(dist).any():  # every body point is beyond limit + sampling gap
                 return math.inf
-        pts = apply(T_s @ make_T(None, SCANNER_BAR_CENTRE_IN_SCANNER_M), self._bar_samples)
-        ub = math.inf if limit_m is None else limit_m + gap
-        dist, _ = tree.query(pts, k=1, distance_upper_bound=ub)
-        dmin = float(np.min(dist))
-        if not math.isfinite(dmin):
+            idx = tree.query_ball_point(T_bar[:3, 3], limit_m + half_diag)
+            if not idx:
+                return math.inf
+        pts = tree.data if idx is None else tree.data[idx]
+        local = (pts - T_bar[:3, 3]) @ T_bar[:3, :3]
+        d = float(np.sqrt(np.min(np.sum(np.maximum(np.abs(local) - half, 0.0) ** 2, axis=1))))
+        if limit_m is not None and d >= limit_m:
             return math.inf
-        return max(dmin - gap, 0.0)
+        return d
 
 
 def _box_surface_samples(size: Sequence[float], spacing: float) -> NDArray[np.float64]:

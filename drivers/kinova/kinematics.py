@@ -340,22 +340,26 @@ class Gen3Kinematics:
                 cached.sort(key=lambda c: float(np.sum((c[0] - seed_pref) ** 2)))
             else:
                 cached.sort(key=lambda c: float(np.sum((c[1] - tgt.position) ** 2)))
-            seeds.extend(c[0] for c in cached[:n_cache])
+            # the batch's previous answer is usually also the newest cache entry: don't run it twice
+            fresh = [c[0] for c in cached if not any(np.array_equal(c[0], s) for s in seeds)]
+            seeds.extend(fresh[:n_cache])
 
         best: IKResult | None = None
         total_iter = 0
         tried = 0
         def seed_iter():
-            yield from seeds
+            for s in seeds:
+                yield s, seed_pref
             for _ in range(n_rand):
                 with self._lock:
                     s = self._rng.uniform(rand_lo, rand_hi)
-                yield s
+                # no posture pull from a random start: it would drag the descent back toward
+                # the seed that already failed
+                yield s, None
 
-        for s in seed_iter():
+        for s, pref in seed_iter():
             tried += 1
-            q, pe, ae, re_, it = self._dls(tgt, fid, s, seed_pref, limits, n_iter, roll_weight,
-                                           pos_tol_m, axis_tol_rad)
+            q, pe, ae, re_, it = self._dls(tgt, fid, s, pref, limits, n_iter, roll_weight, pos_tol_m, axis_tol_rad)
             total_iter += it
             ok = pe <= pos_tol_m and ae <= axis_tol_rad
             if ok:

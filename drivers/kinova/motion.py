@@ -23,6 +23,7 @@ from pydantic import Field, model_validator
 from acquisition.config import StrictModel
 from drivers.errors import WoundscanError
 from drivers.kinova import gen3_urdf
+from drivers.kinova.collision import CollisionModel
 from drivers.kinova.kinematics import DOF, Gen3Kinematics, JointLimits
 from drivers.kinova.trajectory import JointTrajectory
 
@@ -230,14 +231,15 @@ def _first_joint_violation(kind: ViolationKind, values: NDArray[np.float64], lim
 
 
 def check_trajectory(trajectory: JointTrajectory, *, joint_limits: JointLimits | None = None,
-                     profile: MotionProfile | None = None, collision=None, kinematics: Gen3Kinematics | None = None,
-                     max_tcp_speed_m_s: float | None = None, tcp_frame: str = "scanner",
-                     min_standoff_m: float | None = None, collision_stride: int = 1, tol: float = 1e-6,
-                     first_only: bool = True) -> list[SampleViolation]:
-    """Check every sample: position/velocity (``joint_limits``), acceleration/jerk (``profile``; jerk by
-    finite differences), collisions (a ``drivers.kinova.collision.CollisionModel``), the TCP speed of
-    ``tcp_frame`` and the scanner-to-skin standoff. Returns the violations found, each with its
-    sample, time and what was exceeded (only the first of each kind when ``first_only``)."""
+                     profile: MotionProfile | None = None, collision: CollisionModel | None = None,
+                     kinematics: Gen3Kinematics | None = None, max_tcp_speed_m_s: float | None = None,
+                     tcp_frame: str = "scanner", min_standoff_m: float | None = None, collision_stride: int = 1,
+                     tcp_stride: int = 1, tol: float = 1e-6, first_only: bool = True) -> list[SampleViolation]:
+    """Check the samples: position/velocity (``joint_limits``) and acceleration/jerk (``profile``; jerk by
+    finite differences) at every sample; collisions and the scanner-to-skin standoff (``collision``)
+    every ``collision_stride``-th sample and the last; the linear speed of ``tcp_frame`` every
+    ``tcp_stride``-th sample. Returns the violations found, each with its sample, time and what was
+    exceeded (only the first of each kind when ``first_only``)."""
     t = trajectory.t_s
     out: list[SampleViolation] = []
 
@@ -286,7 +288,7 @@ def check_trajectory(trajectory: JointTrajectory, *, joint_limits: JointLimits |
         kin = kinematics if kinematics is not None else (collision.kin if collision is not None else None)
         if kin is None:
             raise ValueError("check_trajectory: max_tcp_speed_m_s needs kinematics (or a collision model)")
-        for i in range(len(t)):
+        for i in range(0, len(t), max(1, int(tcp_stride))):
             if not trajectory.qd[i].any():
                 continue
             v = kin.frame_velocity(trajectory.q[i], trajectory.qd[i], tcp_frame)[:3]
