@@ -468,8 +468,9 @@ class ArmClient(Device):
             raise ArmRejected(self.name, "execute", pb.REASON_INVALID_TRAJECTORY,
                               f"trajectory has {trajectory.dof} joints, the arm {self.info.dof}")
         token = await self._ensure_control("execute")
-        req = pb.ExecuteRequest(lease_token=token, trajectory=trajectory_to_msg(trajectory),
-                                fingerprint=trajectory.fingerprint())
+        # a long trajectory takes milliseconds to encode: not on the loop that sends the keep-alives
+        msg = await asyncio.to_thread(trajectory_to_msg, trajectory)
+        req = pb.ExecuteRequest(lease_token=token, trajectory=msg, fingerprint=trajectory.fingerprint())
         timeout = timeout_s or self.default_timeout_s(trajectory)
         call = stub.ExecuteJointTrajectory(req)
         try:

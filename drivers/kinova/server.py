@@ -483,8 +483,8 @@ class ArmServiceHost(pb_grpc.ArmServicer):
         if err:
             yield refused(*err)
             return
-        try:
-            traj = trajectory_from_msg(request.trajectory)
+        try:  # decoding a long trajectory must not delay the keep-alive handlers on this loop
+            traj = await asyncio.to_thread(trajectory_from_msg, request.trajectory)
         except ValueError as e:
             yield refused(pb.REASON_INVALID_TRAJECTORY, str(e))
             return

@@ -1,0 +1,381 @@
+"""The arm server as a real process on loopback (``woundscan arm-server --backend sim --time-scale 4``
+via the launcher), driven by ``ArmClient`` — and by a separate client process that the tests kill
+(SIGKILL) or freeze (SIGSTOP) mid-move to check that the server brings the arm to rest.
+
+Run as a script (``python tests/test_arm_integration.py child ADDRESS``) this file is that client.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:  # when run as the child script
+    sys.path.insert(0, str(REPO))
+
+from drivers.errors import DeviceBusy  # noqa: E402
+from drivers.kinova._pb import arm_pb2 as pb  # noqa: E402
+from drivers.kinova._pb import arm_pb2_grpc as pb_grpc  # noqa: E402
+from drivers.kinova.client import (ArmClient, ArmEstopped, ArmFault, ArmStopped)  # noqa: E402
+from drivers.kinova.launcher import ArmServerProcess, free_port  # noqa: E402
+from drivers.kinova.trajectory import GateBypassError, JointTrajectory  # noqa: E402
+
+DEG = math.pi / 180
+HOME = np.array([0.0, 15 * DEG, math.pi, -130 * DEG, 0.0, 55 * DEG, math.pi / 2])
+DELTA = np.array([0.25, -0.15, 0.2, 0.2, -0.25, 0.2, 0.3])
+TIME_SCALE = 4.0
+
+
+class _TestGate:
+    """Stands in for safety.gate in these tests: issues trajectories and verifies the seal."""
+
+    def __init__(self) -> None:
+        self._issued: dict[int, bytes] = {}
+
+    def issue(self, tr: JointTrajectory) -> JointTrajectory:
+        self._issued[id(tr)] = tr.fingerprint()
+        return tr
+
+    def verify(self, tr: JointTrajectory) -> None:
+        if self._issued.get(id(tr)) != tr.fingerprint():
+            raise GateBypassError("trajectory was not issued by the gate")
+
+
+def quintic(q0, q1, T, dt=0.001) -> JointTrajectory:
+    n = int(round(T / dt))
+    t = np.linspace(0.0, T, n + 1)
+    s = t / T
+    p = 10 * s**3 - 15 * s**4 + 6 * s**5
+    v = (30 * s**2 - 60 * s**3 + 30 * s**4) / T
+    a = (60 * s - 180 * s**2 + 120 * s**3) / T**2
+    d = np.asarray(q1, float) - np.asarray(q0, float)
+    return JointTrajectory(t, np.asarray(q0, float) + np.outer(p, d), np.outer(v, d), np.outer(a, d))
+
+
+def next_target(q: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """Alternate between home and home + delta so the tests never wander toward a limit."""
+    return HOME if np.linalg.norm(q - HOME) > 0.05 else HOME + scale * DELTA
+
+
+class Truth:
+    """Sync SimTruth reader (the test's view of where the simulated arm really is)."""
+
+    def __init__(self, address: str) -> None:
+        self.channel = grpc.insecure_channel(address)
+        self.stub = pb_grpc.SimTruthStub(self.channel)
+
+    def get(self) -> pb.TrueState:
+        return self.stub.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
+
+    def inject(self, fault: int, joint: int = 0, duration_s: float = 0.0) -> None:
+        assert self.stub.InjectFault(pb.InjectFaultRequest(fault=fault, joint=joint, duration_s=duration_s),
+                                     timeout=2.0).ok
+
+    def close(self) -> None:
+        self.channel.close()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def grpc_aio_engine():
+    # grpc.aio runs one poller thread per process while anything holds the engine; hold it for the
+    # module so the thread-leak check sees a persistent library thread, not one per test.
+    grpc.aio.init_grpc_aio()
+    yield
+    grpc.aio.shutdown_grpc_aio()
+
+
+def _boost(pid: int = 0) -> None:
+    """Raise a process's CPU share where permitted. At time scale 4 the 100 ms watchdog is 25 ms of
+    wall time, less than a scheduler hiccup on a loaded 2-core machine; on a station the arm server
+    runs at high priority for the same reason."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, pid, -10)
+    except (PermissionError, OSError):
+        pass
+
+
+@pytest.fixture(scope="module", autouse=True)
+def boosted():
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    _boost()
+    yield
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, before)
+    except (PermissionError, OSError):
+        pass
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    # the real CLI entry point, as a user would start it; a long lease so a starved test process
+    # does not lose control between tests (the watchdog stays at its 100 ms default)
+    cfg = tmp_path_factory.mktemp("arm") / "arm.toml"
+    cfg.write_text("[server]\nlease_timeout_s = 2.0\n")
+    proc = ArmServerProcess(backend="sim", time_scale=TIME_SCALE, seed=11, via_cli=True, config=cfg)
+    proc.start(timeout_s=60.0)
+    _boost(proc.pid)
+    yield proc
+    rc = proc.stop()
+    log = proc.log_text()
+    proc.close()
+    assert rc == 0, log
+    assert "ARM-SERVER STOPPED" in log
+
+
+@pytest.fixture
+def truth(server):
+    t = Truth(server.address)
+    yield t
+    t.close()
+
+
+@pytest.fixture
+async def arm(server):
+    gate = _TestGate()
+    c = ArmClient(server.address, gate, client_name="pytest")
+    await c.connect(timeout_s=10.0)
+    c.gate = gate
+    try:
+        if (await c.wait_state()).arm_state in ("ARM_STATE_IN_FAULT", "ARM_STATE_EMERGENCY_STOPPED"):
+            await c.clear_faults()
+        yield c
+    finally:
+        await c.close()
+
+
+async def _move(arm: ArmClient, T: float = 1.5, scale: float = 1.0):
+    q0 = (await arm.wait_state()).q
+    q1 = next_target(q0, scale)
+    return q1, arm.gate.issue(quintic(q0, q1, T))
+
+
+async def _wait_moving(arm: ArmClient, truth: Truth, timeout_s: float = 5.0) -> None:
+    await arm.wait_state(lambda s: s.executing and np.max(np.abs(s.dq)) > 0.1, timeout_s=timeout_s)
+
+
+async def test_move_completes_within_half_degree(arm, truth):
+    q1, tr = await _move(arm)
+    t0 = time.monotonic()
+    res = await arm.execute(tr)
+    wall = time.monotonic() - t0
+    # 0.5 s preprocessing + 1.5 s motion in sim time at 4× → ~0.5 s of wall time
+    assert 0.4 < wall < 2.5
+    assert res.elapsed_s == pytest.approx(1.5, abs=0.1)
+    assert 0.001 < res.max_following_error_rad < 3 * DEG
+    true_q = np.array(truth.get().positions_rad)
+    assert np.max(np.abs(true_q - q1)) < 0.5 * DEG
+    s = await arm.wait_state()
+    assert np.max(np.abs(s.q - q1)) < 0.5 * DEG and s.arm_state == "ARM_STATE_READY"
+    assert s.T_base_flange is None or s.T_base_flange.shape == (4, 4)
+
+
+async def test_unissued_trajectory_never_reaches_the_server(arm, truth):
+    q0 = (await arm.wait_state()).q
+    forged = quintic(q0, next_target(q0), 1.5)
+    with pytest.raises(GateBypassError):
+        await arm.execute(forged)
+    await asyncio.sleep(0.3)  # more than the preprocessing delay in wall time
+    st = truth.get()
+    assert st.arm_state == pb.ARM_STATE_READY and np.max(np.abs(st.velocities_rad_s)) < 1e-3
+
+
+async def test_stop_stops_a_running_move(arm, truth):
+    q1, tr = await _move(arm, T=3.0)
+    task = asyncio.create_task(arm.execute(tr))
+    await _wait_moving(arm, truth)
+    await arm.stop()
+    with pytest.raises(ArmStopped) as e:
+        await task
+    assert e.value.reason == "REASON_STOPPED"
+    st = truth.get()
+    assert np.max(np.abs(st.velocities_rad_s)) < 0.01
+    assert np.max(np.abs(np.array(st.positions_rad) - q1)) > 2 * DEG  # stopped short of the target
+
+
+async def test_emergency_stop_latches_until_clear_faults(arm, truth):
+    q1, tr = await _move(arm, T=3.0)
+    task = asyncio.create_task(arm.execute(tr))
+    await _wait_moving(arm, truth)
+    await arm.emergency_stop()
+    with pytest.raises(ArmEstopped):
+        await task
+    assert np.max(np.abs(truth.get().velocities_rad_s)) < 0.01
+    s = await arm.wait_state(lambda s: s.arm_state == "ARM_STATE_EMERGENCY_STOPPED")
+    assert any(f.reason == "REASON_EMERGENCY_STOP" for f in s.faults)
+    q1, tr = await _move(arm)
+    with pytest.raises(ArmEstopped):  # latched: refused before moving
+        await arm.execute(tr)
+    await arm.clear_faults()
+    s = await arm.wait_state(lambda s: s.arm_state == "ARM_STATE_READY")
+    q1, tr = await _move(arm)
+    await arm.execute(tr)
+
+
+@pytest.mark.parametrize("fault, joint, reason", [
+    (pb.INJECTED_FAULT_BLOCK_JOINT, 3, "REASON_FOLLOWING_ERROR"),
+    (pb.INJECTED_FAULT_ACTUATOR, 5, "REASON_ACTUATOR_FAULT"),
+])
+async def test_injected_faults_surface_as_typed_errors(arm, truth, fault, joint, reason):
+    q1, tr = await _move(arm, T=2.0)
+    task = asyncio.create_task(arm.execute(tr))
+    await _wait_moving(arm, truth)
+    truth.inject(fault, joint)
+    with pytest.raises(ArmFault) as e:
+        await task
+    assert e.value.reason == reason and f"J{joint + 1}" in e.value.text
+    assert e.value.device == arm.name and e.value.operation == "execute"
+    s = await arm.wait_state(lambda s: s.arm_state == "ARM_STATE_IN_FAULT")
+    assert s.faults and s.faults[0].joint == joint
+    await arm.clear_faults()
+    await arm.wait_state(lambda s: s.arm_state == "ARM_STATE_READY")
+
+
+async def test_second_controller_is_refused_busy(arm, server):
+    other = ArmClient(server.address, _TestGate(), client_name="intruder")
+    with pytest.raises(DeviceBusy, match="REASON_BUSY"):
+        await other.connect(timeout_s=5.0)
+    watcher = ArmClient(server.address, _TestGate(), client_name="watcher", take_control=False)
+    await watcher.connect(timeout_s=5.0)
+    try:
+        assert (await watcher.wait_state()).sequence > 0
+    finally:
+        await watcher.close()
+
+
+# --- a client process that dies or freezes mid-move ------------------------------------------
+
+
+def _start_child(address: str) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, __file__, "child", address], stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True, cwd=str(REPO))
+    _boost(p.pid)
+    seen = []
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        line = p.stdout.readline()
+        if not line:
+            break
+        if line.startswith("MOVING"):
+            return p
+        seen.append(line)
+    p.kill()
+    p.wait()
+    pytest.fail("child client never started moving:\n" + "".join(seen) + p.stdout.read())
+
+
+def _rest_after_last_keepalive(truth: Truth, threshold_rad_s: float = 0.01) -> tuple[float, float]:
+    """Poll the true state until every joint is at rest for 50 ms (sim); return (t_rest, t_keepalive)."""
+    rest_since = None
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        st = truth.get()
+        if np.max(np.abs(st.velocities_rad_s)) < threshold_rad_s:
+            if rest_since is None:
+                rest_since = st
+            elif st.backend_time_s - rest_since.backend_time_s > 0.05:
+                return rest_since.backend_time_s, rest_since.last_keepalive_backend_s
+        else:
+            rest_since = None
+        time.sleep(0.002)  # 8 ms of sim time; a tighter poll would starve the server on a 2-core box
+    pytest.fail("the simulated arm did not come to rest")
+
+
+@pytest.mark.parametrize("how", ["SIGKILL", "SIGSTOP"])
+def test_dead_or_frozen_client_leaves_the_arm_at_rest(server, truth, how):
+    child = _start_child(server.address)
+    try:
+        before = truth.get()
+        assert np.max(np.abs(before.velocities_rad_s)) > 0.05  # it really is moving
+        os.kill(child.pid, getattr(signal, how))
+        t_rest, t_ka = _rest_after_last_keepalive(truth)
+        # the keep-alive stamp is the last one the server heard from the child
+        assert t_ka > before.backend_time_s - 0.1
+        print(f"{how}: at rest {1000 * (t_rest - t_ka):.0f} ms (sim) after the last keep-alive")
+        assert t_rest - t_ka < 0.300, f"at rest {1000 * (t_rest - t_ka):.0f} ms (sim) after the last keep-alive"
+        if how == "SIGSTOP":  # the connection is still open: only the watchdog can have stopped it
+            deadline = time.monotonic() + 2.0
+            while "watchdog: no keep-alive from 'child'" not in server.log_text() and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert "watchdog: no keep-alive from 'child'" in server.log_text()
+        after = truth.get()
+        assert after.arm_state == pb.ARM_STATE_READY
+        assert np.max(np.abs(np.array(after.positions_rad) - np.array(after.commanded_positions_rad))) < 1 * DEG
+    finally:
+        child.kill()
+        if how == "SIGSTOP":
+            os.kill(child.pid, signal.SIGCONT)
+        child.wait(10)
+        child.stdout.close()
+
+
+async def test_client_reconnects_after_server_restart(tmp_path):
+    port = free_port()
+    first = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=1, via_cli=False)
+    first.start(timeout_s=60.0)
+    _boost(first.pid)
+    gate = _TestGate()
+    c = ArmClient(first.address, gate, client_name="reconnect", backoff_initial_s=0.02, backoff_max_s=0.2)
+    second = None
+    try:
+        await c.connect(timeout_s=10.0)
+        assert c.has_control
+        await asyncio.to_thread(first.stop)
+        await asyncio.sleep(0.3)
+        assert not c.link_up
+        with pytest.raises(Exception, match="old|no state"):
+            c.state(max_age_s=0.1)
+        second = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=2, via_cli=False)
+        await asyncio.to_thread(second.start, 60.0)
+        _boost(second.pid)
+        await c.wait_link(timeout_s=10.0)
+        s = await c.wait_state(timeout_s=5.0)
+        assert s.age_s < 0.5 and c.reconnects >= 1 and c.has_control
+        q0 = s.q
+        q1 = next_target(q0)
+        await c.execute(gate.issue(quintic(q0, q1, 1.0)))
+        assert np.max(np.abs((await c.wait_state()).q - q1)) < 0.5 * DEG
+    finally:
+        await c.close()
+        first.close()
+        if second is not None:
+            second.close()
+
+
+def test_launcher_refuses_a_port_in_use(server):
+    other = ArmServerProcess(backend="sim", port=server.port)
+    with pytest.raises(DeviceBusy, match="already in use"):
+        other.start()
+    other.close()
+
+
+# --- child -------------------------------------------------------------------------------------
+
+
+async def _child(address: str) -> None:
+    gate = _TestGate()
+    c = ArmClient(address, gate, client_name="child", state_rate_hz=100.0)
+    await c.connect(timeout_s=10.0)
+    if (await c.wait_state()).arm_state != "ARM_STATE_READY":
+        await c.clear_faults()
+    q0 = (await c.wait_state()).q
+    # the farther of home and home + 1.4 delta, so the move is long whatever the previous test left
+    q1 = max((HOME, HOME + 1.4 * DELTA), key=lambda q: float(np.max(np.abs(q - q0))))
+    task = asyncio.create_task(c.execute(gate.issue(quintic(q0, q1, 3.0))))
+    await c.wait_state(lambda s: s.executing and np.max(np.abs(s.dq)) > 0.08, timeout_s=10.0)
+    print("MOVING", flush=True)
+    await task
+
+
+if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] == "child":
+    asyncio.run(_child(sys.argv[2]))
