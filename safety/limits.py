@@ -151,6 +151,10 @@ class GateConfig(StrictModel):
         description="Collision checks use geometry inflated by this margin and are spaced so no point of "
                     "the arm or scanner moves more than the margin between two checks.")
     cloud_resolution_m: float = Field(0.01, ge=0.002, le=0.1, description="Octree leaf size of the scanned cloud.")
+    skin_voxel_m: float = Field(
+        0.005, ge=0.0, le=0.05,
+        description="Skin points are thinned to one per voxel of this size for the distance rules; distances "
+                    "are reduced by the voxel diagonal so the thinning never makes the scanner look farther.")
     issue_ttl_s: float = Field(
         30.0, gt=0.0, le=600.0, description="An issued trajectory must be executed within this time or re-checked.")
 

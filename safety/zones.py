@@ -52,17 +52,28 @@ class BoxZone(StrictModel):
 
     def signed_distance(self, p: NDArray[np.float64]) -> NDArray[np.float64]:
         """Distance from points (…×3) to the box surface; negative inside (depth of penetration)."""
-        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
-        c, h = (lo + hi) / 2, (hi - lo) / 2
-        d = np.asarray(p, dtype=np.float64) - c
+        p = np.asarray(p, dtype=np.float64)
+        return self.signed_distance_xyz(p[..., 0], p[..., 1], p[..., 2])
+
+    def signed_distance_xyz(self, x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
+                            ) -> NDArray[np.float64]:
+        """The same for coordinates given as three arrays (the gate's layout: no …×3 temporaries)."""
+        lo, hi = self.lo, self.hi
+        cx, cy, cz = ((a + b) / 2 for a, b in zip(lo, hi))
+        hx, hy, hz = ((b - a) / 2 for a, b in zip(lo, hi))
+        dx, dy = x - cx, y - cy
         if self.yaw_rad:
             cs, sn = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
-            x, y = d[..., 0] * cs + d[..., 1] * sn, -d[..., 0] * sn + d[..., 1] * cs
-            d = np.stack([x, y, d[..., 2]], axis=-1)
-        q = np.abs(d) - h
-        outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-        inside = np.minimum(q.max(axis=-1), 0.0)
-        return outside + inside
+            dx, dy = dx * cs + dy * sn, dy * cs - dx * sn
+        qx = np.abs(dx) - hx
+        qy = np.abs(dy) - hy
+        qz = np.abs(z - cz) - hz
+        m = np.maximum(np.maximum(qx, qy), qz)
+        np.maximum(qx, 0.0, out=qx)
+        np.maximum(qy, 0.0, out=qy)
+        np.maximum(qz, 0.0, out=qz)
+        outside = np.sqrt(qx * qx + qy * qy + qz * qz)
+        return outside + np.minimum(m, 0.0)
 
     def contains_sphere(self, centers: NDArray[np.float64], radii: NDArray[np.float64]) -> NDArray[np.bool_]:
         """True where a sphere lies entirely inside the box (the workspace test)."""
@@ -87,18 +98,25 @@ class CylinderZone(StrictModel):
         return self
 
     def signed_distance(self, p: NDArray[np.float64]) -> NDArray[np.float64]:
-        p0, p1 = np.asarray(self.p0), np.asarray(self.p1)
+        """Distance from points (…×3) to the cylinder surface; negative inside."""
+        p = np.asarray(p, dtype=np.float64)
+        return self.signed_distance_xyz(p[..., 0], p[..., 1], p[..., 2])
+
+    def signed_distance_xyz(self, x: NDArray[np.float64], y: NDArray[np.float64], z: NDArray[np.float64]
+                            ) -> NDArray[np.float64]:
+        p0, p1 = np.asarray(self.p0, dtype=np.float64), np.asarray(self.p1, dtype=np.float64)
         axis = p1 - p0
         length = float(np.linalg.norm(axis))
-        axis /= length
-        d = np.asarray(p, dtype=np.float64) - (p0 + p1) / 2
-        t = d @ axis
-        radial = np.linalg.norm(d - t[..., None] * axis, axis=-1)
+        ax, ay, az = axis / length
+        c = (p0 + p1) / 2
+        dx, dy, dz = x - c[0], y - c[1], z - c[2]
+        t = dx * ax + dy * ay + dz * az
+        r2 = np.maximum(dx * dx + dy * dy + dz * dz - t * t, 0.0)
         qa = np.abs(t) - length / 2
-        qr = radial - self.radius_m
+        qr = np.sqrt(r2) - self.radius_m
+        m = np.maximum(qa, qr)
         outside = np.hypot(np.maximum(qa, 0.0), np.maximum(qr, 0.0))
-        inside = np.minimum(np.maximum(qa, qr), 0.0)
-        return outside + inside
+        return outside + np.minimum(m, 0.0)
 
 
 Zone = Annotated[Union[BoxZone, CylinderZone], Field(discriminator="kind")]
@@ -193,12 +211,17 @@ class ZonesConfig(StrictModel):
 def min_signed_distance(zones: list[BoxZone | CylinderZone], points: NDArray[np.float64]
                         ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """(distance, zone index) of the nearest zone for every point (…×3). +inf / -1 without zones."""
-    shape = np.asarray(points).shape[:-1]
-    best = np.full(shape, np.inf)
-    which = np.full(shape, -1, dtype=np.int64)
-    for k, z in enumerate(zones):
-        d = z.signed_distance(points)
+    p = np.asarray(points, dtype=np.float64)
+    return min_signed_distance_xyz(zones, p[..., 0], p[..., 1], p[..., 2])
+
+
+def min_signed_distance_xyz(zones: list[BoxZone | CylinderZone], x: NDArray[np.float64], y: NDArray[np.float64],
+                            z: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    best = np.full(np.shape(x), np.inf)
+    which = np.full(np.shape(x), -1, dtype=np.int64)
+    for k, zone in enumerate(zones):
+        d = zone.signed_distance_xyz(x, y, z)
         closer = d < best
-        best = np.where(closer, d, best)
-        which = np.where(closer, k, which)
+        best[closer] = d[closer]
+        which[closer] = k
     return best, which

@@ -1,0 +1,623 @@
+"""The trajectory gate: the only path from planning to ``ArmClient.execute``.
+
+``TrajectoryGate.check(trajectory, measured_q, context)`` either *issues* the trajectory (records
+its fingerprint and returns it) or raises ``GateRejection`` naming the rule, the sample time and
+the values. ``verify(trajectory)`` is the ``drivers.kinova.trajectory.TrajectoryVerifier`` the arm
+client is built with: it refuses (``GateBypassError``) anything the gate did not issue, anything
+changed since, anything revoked (every supervisor stop revokes), anything older than
+``gate.issue_ttl_s`` — and everything a second time: a trajectory is executed at most once.
+
+Rules (names as reported in ``GateRejection.rule``), in the order they are evaluated:
+
+=====================  =====================================================================
+``structure``          7 joints, finite values, sample period ≤ ``max_sample_period_s``,
+                       duration ≤ ``max_duration_s``
+``start_pose``         first sample within ``start_tolerance_rad`` of the *measured* joints
+``start_at_rest``      |qd|, |qdd| at the first sample within the rest tolerances
+``end_at_rest``        |qd|, |qdd| at the last sample within the rest tolerances
+``joint_position``     every sample inside the limits minus ``position_margin_rad`` (the
+                       tighter of config and the arm's own limits)
+``joint_velocity``     max(|qd|, |Δq/Δt|) ≤ limit on every sample / interval
+``joint_acceleration`` max(|qdd|, |Δqd/Δt|) ≤ limit
+``joint_jerk``         |Δqdd/Δt| ≤ limit (finite differences)
+``consistency``        q, qd, qdd agree (trapezoid rule within the error a jerk-limited
+                       profile can have), so no field can lie about another
+``workspace``          every body sphere and the TCP inside the workspace box
+``keep_out``           every body sphere ≥ ``keep_out_margin_m`` from bed, patient, fixtures
+``standoff``           scanner body ≥ ``min_standoff_m`` from every skin / scanned-cloud point
+``patient_speed``      TCP and scanner-body speed ≤ limits while any of them is in the
+                       patient zone (within ``patient_zone_distance_m`` of patient or skin)
+``collision``          self and environment collision (coal) incl. the scanned cloud octree
+=====================  =====================================================================
+
+Every rule but ``collision`` is evaluated on every sample, vectorised: forward kinematics for all
+samples at once from the Pinocchio model's joint placements (``BatchKinematics``), the robot as
+covering spheres (``safety.zones``), distances in closed form, the skin distance with one KD-tree
+query for all samples.
+
+Collision checks are subsampled. With R_k the largest distance from joint k's axis to any point
+the joint moves (arm links downstream, vision module, scanner), no point of the robot moves more
+than B = Σ_k |Δq_k| R_k between two configurations (along the trajectory, summed per interval;
+the relative motion of two links is bounded by the same sum). Checks are placed so that B ≤
+``collision_margin_m`` / 2 between consecutive checks — linearly interpolated between samples where
+an interval is longer — and run on a private copy of the collision model whose shapes are
+inflated by ``collision_margin_m``. A configuration between two checks is then within margin/2
+of one that had ≥ margin clearance: the whole trajectory keeps ≥ margin/2 real clearance. The
+private copy also means no planner can loosen the gate by tuning its own collision margins.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from drivers.kinova import gen3_urdf
+from drivers.kinova.collision import CollisionConfig, CollisionModel, Obstacle
+from drivers.kinova.kinematics import Gen3Kinematics
+from drivers.kinova.trajectory import GateBypassError, JointTrajectory
+from drivers.transforms import make_T
+from safety.limits import SafetyConfig, SafetyError
+from safety.zones import BoxZone, CylinderZone, min_signed_distance, min_signed_distance_xyz
+
+log = logging.getLogger(__name__)
+
+DOF = 7
+_EPS = 1e-9
+
+
+class GateRejection(SafetyError):
+    """A trajectory broke a safety rule. ``rule`` (see module docstring), ``sample_time_s`` of the
+    first offending sample, ``values`` the numbers that broke it."""
+
+    def __init__(self, rule: str, sample_time_s: float, values: dict[str, Any], message: str) -> None:
+        self.rule = rule
+        self.sample_time_s = float(sample_time_s)
+        self.values = dict(values)
+        self.detail = message
+        super().__init__(f"safety gate: {rule} at t={self.sample_time_s:.3f} s: {message}")
+
+
+@dataclass(frozen=True)
+class Violation:
+    rule: str
+    sample_index: int
+    sample_time_s: float
+    values: dict[str, Any]
+    message: str
+
+    def error(self) -> GateRejection:
+        return GateRejection(self.rule, self.sample_time_s, self.values, self.message)
+
+
+@dataclass(frozen=True)
+class GateContext:
+    """Per-move inputs. ``skin_points``: N×3 base-frame points of the patient's skin — the scanned
+    cloud plus any early estimate (vision-module depth) — for the standoff, the patient zone and
+    the collision octree. ``label`` names the move in messages."""
+
+    skin_points: NDArray[np.float64] | None = None
+    label: str = ""
+
+
+@dataclass
+class GateReport:
+    """Everything ``evaluate`` found; ``violations`` empty means the trajectory passes."""
+
+    violations: list[Violation]
+    collision_checks: int = 0
+    max_patient_speed_ratio: float = 0.0  # max(speed / limit) inside the patient zone
+    min_standoff_m: float = math.inf
+    min_keep_out_clearance_m: float = math.inf
+    times_s: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+
+class BatchKinematics:
+    """Forward kinematics of many configurations at once, from the Pinocchio model's own joint
+    placements (revolute-z joints in a chain, as in ``gen3.urdf``). Cross-checked against
+    ``Gen3Kinematics.link_poses`` in the tests."""
+
+    def __init__(self, kinematics: Gen3Kinematics) -> None:
+        m = kinematics.model
+        if m.njoints != DOF + 1:
+            raise ValueError(f"BatchKinematics: expected a {DOF}-joint chain, got {m.njoints - 1} joints")
+        self._M_R = np.empty((DOF, 3, 3))
+        self._M_p = np.empty((DOF, 3))
+        for j in range(1, DOF + 1):
+            if m.parents[j] != j - 1 or m.joints[j].shortname() != "JointModelRZ":
+                raise ValueError(f"BatchKinematics: joint {m.names[j]} is not a revolute-z joint in a chain")
+            self._M_R[j - 1] = m.jointPlacements[j].rotation
+            self._M_p[j - 1] = m.jointPlacements[j].translation
+        fl = m.frames[kinematics.flange_id]
+        if fl.parentJoint != DOF:
+            raise ValueError("BatchKinematics: the flange must hang off the last joint")
+        self._F_R = np.array(fl.placement.rotation)
+        self._F_p = np.array(fl.placement.translation)
+
+    def frames(self, Q: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(R N×8×3×3, p N×8×3): base-frame poses of joints 1..7 and the flange (index 7)."""
+        Q = np.asarray(Q, dtype=np.float64)
+        n = Q.shape[0]
+        R = np.empty((n, DOF + 1, 3, 3))
+        p = np.empty((n, DOF + 1, 3))
+        Rc = np.broadcast_to(np.eye(3), (n, 3, 3))
+        pc = np.zeros((n, 3))
+        c, s = np.cos(Q), np.sin(Q)
+        Rz = np.zeros((n, 3, 3))
+        Rz[:, 2, 2] = 1.0
+        for j in range(DOF):
+            pc = pc + Rc @ self._M_p[j]
+            Rz[:, 0, 0] = c[:, j]
+            Rz[:, 0, 1] = -s[:, j]
+            Rz[:, 1, 0] = s[:, j]
+            Rz[:, 1, 1] = c[:, j]
+            Rc = (Rc @ self._M_R[j]) @ Rz
+            R[:, j], p[:, j] = Rc, pc
+        p[:, DOF] = pc + Rc @ self._F_p
+        R[:, DOF] = Rc @ self._F_R
+        return R, p
+
+
+def _zone_to_obstacle(z: BoxZone | CylinderZone) -> Obstacle:
+    if isinstance(z, BoxZone):
+        lo, hi = np.asarray(z.lo), np.asarray(z.hi)
+        c, yaw = (lo + hi) / 2, z.yaw_rad
+        Rz = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0, 0, 1.0]])
+        return Obstacle(f"zone:{z.name}", "box", tuple(hi - lo), make_T(Rz, c))
+    p0, p1 = np.asarray(z.p0), np.asarray(z.p1)
+    axis = p1 - p0
+    length = float(np.linalg.norm(axis))
+    zc = axis / length
+    helper = np.array([1.0, 0.0, 0.0]) if abs(zc[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    xc = np.cross(helper, zc)
+    xc /= np.linalg.norm(xc)
+    yc = np.cross(zc, xc)
+    return Obstacle(f"zone:{z.name}", "cylinder", (z.radius_m, length), make_T(np.column_stack([xc, yc, zc]),
+                                                                               (p0 + p1) / 2))
+
+
+@dataclass
+class _Issued:
+    t_monotonic: float
+    label: str
+
+
+class TrajectoryGate:
+    """See the module docstring. Thread-safe: ``verify`` may run in the client's thread."""
+
+    def __init__(self, config: SafetyConfig, kinematics: Gen3Kinematics, collision: CollisionModel) -> None:
+        self.config = config
+        self.kin = kinematics
+        self._batch = BatchKinematics(kinematics)
+        g = config.gate
+        # the private collision copy: the station's obstacles plus our keep-out zones, our margins
+        env = [o for o in collision.obstacles if not o.name.startswith("zone:")]
+        names = {o.name for o in env}
+        env += [_zone_to_obstacle(z) for z in config.zones.keep_out if f"zone:{z.name}" not in names]
+        self._collision_margin_m = min(g.collision_margin_m, 0.05)  # coal self margin is capped at 5 cm
+        self.collision = CollisionModel(kinematics, env, CollisionConfig(
+            env_margin_m=self._collision_margin_m, self_margin_m=self._collision_margin_m,
+            cloud_resolution_m=g.cloud_resolution_m))
+        self.check_spacing_m = self._collision_margin_m / 2.0
+        self._lock = threading.Lock()
+        self._issued: dict[bytes, _Issued] = {}
+        self._skin_key: bytes | None = None
+        self._skin_tree: cKDTree | None = None
+        self._tool_version = -1
+        self._build_bodies()
+
+    # ------------------------------------------------------------------ body model
+    def _build_bodies(self) -> None:
+        """Covering spheres per frame (frame index into BatchKinematics.frames), motion-bound radii."""
+        kin = self.kin
+        self._tool_version = kin.tool_version
+        T_fs = kin.T_flange_scanner
+        body = self.config.zones.scanner_body
+        centres_s, radii_s = body.covering_spheres()
+        self._scanner_centres_f = centres_s @ T_fs[:3, :3].T + T_fs[:3, 3]  # in the flange frame
+        self._scanner_radii = radii_s
+        self._scanner_corners_f = body.corners() @ T_fs[:3, :3].T + T_fs[:3, 3]
+
+        # arm links: from joint i's origin to joint i+1's (flange for the bracelet), as the URDF's
+        # collision cylinders run; the base link is bolted to the pedestal and not checked
+        R0, p0 = self._batch.frames(np.zeros((1, DOF)))
+        R0, p0 = R0[0], p0[0]
+        frame_idx, local, radii, names = [], [], [], []
+        for i in range(1, 8):  # LINKS[i] rides on joint i (frame index i-1)
+            fi = i - 1
+            a_w, b_w = p0[fi], p0[i]  # segment in the world at q = 0 → express in the link frame
+            a = R0[fi].T @ (a_w - p0[fi])
+            b = R0[fi].T @ (b_w - p0[fi])
+            r = gen3_urdf.LINK_RADIUS_M[i]
+            length = float(np.linalg.norm(b - a))
+            n = max(1, math.ceil(length / r))
+            rr = math.sqrt(r * r + (length / n / 2) ** 2)
+            for f in np.linspace(0.0, 1.0, n + 1):
+                frame_idx.append(fi)
+                local.append(a + f * (b - a))
+                radii.append(rr)
+                names.append(gen3_urdf.LINKS[i])
+        vm = gen3_urdf.VISION_MODULE_BOX
+        frame_idx.append(6)
+        local.append(np.asarray(vm["xyz_bracelet"], dtype=np.float64))
+        radii.append(0.5 * float(np.linalg.norm(vm["size"])))
+        names.append("vision_module")
+        for c, r in zip(self._scanner_centres_f, self._scanner_radii):
+            frame_idx.append(7)
+            local.append(c)
+            radii.append(float(r))
+            names.append("scanner_body")
+        self._sph_frame = np.asarray(frame_idx)
+        self._sph_local = np.asarray(local)
+        self._sph_radius = np.asarray(radii)
+        self._sph_name = names
+        self._sph_scanner = np.asarray([n == "scanner_body" for n in names])
+        self._frame_groups = [(int(f), np.flatnonzero(self._sph_frame == f)) for f in np.unique(self._sph_frame)]
+
+        # motion bound: R_k ≥ distance from joint k's origin to any point downstream of it, in
+        # every configuration: the chain of (constant) distances between joint origins, then the
+        # point's offset in its own frame (triangle inequality)
+        seg = np.array([float(np.linalg.norm(self._batch._M_p[j + 1])) for j in range(DOF - 1)]
+                       + [float(np.linalg.norm(self._batch._F_p))])  # frame j → frame j+1
+        reach = np.zeros(DOF)
+        off_sph = np.linalg.norm(self._sph_local, axis=1) + self._sph_radius
+        off_cor = float(np.linalg.norm(self._scanner_corners_f, axis=1).max())
+        for k in range(DOF):
+            best = off_cor + float(seg[k:].sum())
+            for fi, off in zip(self._sph_frame, off_sph):
+                if fi >= k:
+                    best = max(best, float(seg[k:fi].sum()) + float(off))
+            reach[k] = best
+        self.reach_m = reach
+
+    def _body_xyz(self, R: NDArray[np.float64], p: NDArray[np.float64]
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Base-frame sphere centres for N configurations as three N×S arrays (one matmul per frame)."""
+        n, S = R.shape[0], len(self._sph_radius)
+        out = np.empty((3, n, S))
+        for f, cols in self._frame_groups:
+            W = R[:, f] @ self._sph_local[cols].T + p[:, f, :, None]  # N×3×k
+            out[:, :, cols] = W.transpose(1, 0, 2)
+        return out[0], out[1], out[2]
+
+    # ------------------------------------------------------------------ issuing / verifying
+    def verify(self, trajectory: JointTrajectory) -> None:
+        """``TrajectoryVerifier``: raise ``GateBypassError`` unless the gate issued exactly this, once."""
+        if not isinstance(trajectory, JointTrajectory):
+            raise GateBypassError(f"safety gate: not a JointTrajectory: {type(trajectory).__name__}")
+        fp = trajectory.fingerprint()
+        with self._lock:
+            entry = self._issued.pop(fp, None)
+        if entry is None:
+            raise GateBypassError("safety gate: this trajectory was not issued by the gate, was changed after "
+                                  "the check, was revoked by a stop, or was already executed")
+        age = time.monotonic() - entry.t_monotonic
+        if age > self.config.gate.issue_ttl_s:
+            raise GateBypassError(f"safety gate: trajectory issued {age:.1f} s ago, older than "
+                                  f"{self.config.gate.issue_ttl_s:g} s: check it again")
+
+    def revoke_all(self, *_: object) -> int:
+        """Forget every issued, not yet executed trajectory (a supervisor stop listener). Returns how many."""
+        with self._lock:
+            n = len(self._issued)
+            self._issued.clear()
+        if n:
+            log.warning("safety gate: revoked %d issued trajectories", n)
+        return n
+
+    @property
+    def issued_count(self) -> int:
+        with self._lock:
+            return len(self._issued)
+
+    def check(self, trajectory: JointTrajectory, measured_q: ArrayLike,
+              context: GateContext | None = None) -> JointTrajectory:
+        """Issue ``trajectory`` if it passes every rule, else raise ``GateRejection`` (the first rule broken)."""
+        report = self.evaluate(trajectory, measured_q, context, stop_at_first=True)
+        if report.violations:
+            v = report.violations[0]
+            label = (context.label + ": ") if context is not None and context.label else ""
+            log.info("safety gate refused %s%s", label, v.error())
+            raise v.error()
+        fp = trajectory.fingerprint()
+        with self._lock:
+            now = time.monotonic()
+            ttl = self.config.gate.issue_ttl_s
+            for k in [k for k, e in self._issued.items() if now - e.t_monotonic > ttl]:
+                del self._issued[k]
+            self._issued[fp] = _Issued(now, context.label if context is not None else "")
+        return trajectory
+
+    def speed_ratio(self, trajectory: JointTrajectory, context: GateContext | None = None) -> float:
+        """max(speed / limit) inside the patient zone: > 1 means slow the move down by at least this factor."""
+        report = self.evaluate(trajectory, trajectory.q[0], context, stop_at_first=False, rules={"patient_speed"})
+        return report.max_patient_speed_ratio
+
+    # ------------------------------------------------------------------ evaluation
+    def _limits(self):
+        a = self.config.joints.arrays()
+        kl = self.kin.limits  # the arm's own limits (tightened at connect time): the tighter wins
+        m = self.config.joints.position_margin_rad
+        lo = np.maximum(a.lower_rad, kl.lower_rad + m)
+        hi = np.minimum(a.upper_rad, kl.upper_rad - m)
+        v = np.minimum(a.velocity_rad_s, kl.velocity_rad_s)
+        return lo, hi, v, a.acceleration_rad_s2, a.jerk_rad_s3
+
+    def _skin(self, points: NDArray[np.float64] | None) -> tuple[cKDTree | None, float]:
+        """(KD-tree of the thinned skin points, distance correction in m); cached by content."""
+        if points is None:
+            return None, 0.0
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        p = p[np.isfinite(p).all(axis=1)]
+        if len(p) == 0:
+            return None, 0.0
+        key = hashlib.blake2b(p.tobytes(), digest_size=16).digest()
+        v = self.config.gate.skin_voxel_m
+        if key != self._skin_key:
+            if v > 0:
+                # one point per voxel: any skin point is within the voxel diagonal of a kept one
+                cells = np.floor(p / v).astype(np.int64)
+                _, first = np.unique(cells, axis=0, return_index=True)
+                thin = p[np.sort(first)]
+            else:
+                thin = p
+            with self._lock:
+                self._skin_tree = cKDTree(thin)
+                self.collision.set_cloud(p, self.config.gate.cloud_resolution_m)
+                self._skin_key = key
+        return self._skin_tree, (v * math.sqrt(3.0) if v > 0 else 0.0)
+
+    def evaluate(self, trajectory: JointTrajectory, measured_q: ArrayLike, context: GateContext | None = None,
+                 *, stop_at_first: bool = False, rules: set[str] | None = None) -> GateReport:
+        """Run the rules without issuing. ``stop_at_first`` returns at the first broken rule."""
+        ctx = context or GateContext()
+        rep = GateReport([])
+        t_start = time.perf_counter()
+        want = (lambda r: True) if rules is None else (lambda r: r in rules)
+
+        def add(rule: str, idx: int, values: dict[str, Any], msg: str) -> bool:
+            i = int(np.clip(idx, 0, len(t) - 1))
+            rep.violations.append(Violation(rule, i, float(t[i]), values, msg))
+            return stop_at_first
+
+        # --- structure ---------------------------------------------------------------------
+        t, q, qd, qdd = trajectory.t_s, trajectory.q, trajectory.qd, trajectory.qdd
+        mq = np.asarray(measured_q, dtype=np.float64).reshape(-1)
+        n = len(t)
+        finite = all(np.all(np.isfinite(a)) for a in (t, q, qd, qdd)) and bool(np.all(np.isfinite(mq)))
+        if q.ndim != 2 or q.shape[1] != DOF or mq.shape != (DOF,) or not finite:
+            add("structure", 0, {"dof": int(q.shape[1]) if q.ndim == 2 else -1, "measured_dof": int(mq.size),
+                                 "finite": finite},
+                f"need {DOF} joints and finite values (trajectory {q.shape}, measured {mq.shape}, finite={finite})")
+            return rep
+        dt = np.diff(t)
+        g = self.config.gate
+        if np.any(dt <= 0) or abs(t[0]) > 1e-12:
+            if add("structure", int(np.argmax(dt <= 0)) if np.any(dt <= 0) else 0, {},
+                   "sample times must start at 0 and increase strictly"):
+                return rep
+        elif float(dt.max()) > g.max_sample_period_s + 1e-12:
+            i = int(np.argmax(dt))
+            if add("structure", i, {"sample_period_s": float(dt[i]), "max_s": g.max_sample_period_s},
+                   f"samples {dt[i] * 1000:.1f} ms apart (max {g.max_sample_period_s * 1000:.1f} ms): "
+                   f"motion between samples would go unchecked"):
+                return rep
+        if t[-1] > g.max_duration_s:
+            if add("structure", n - 1, {"duration_s": float(t[-1]), "max_s": g.max_duration_s},
+                   f"duration {t[-1]:.1f} s exceeds {g.max_duration_s:g} s"):
+                return rep
+        if rep.violations:
+            return rep
+
+        lo, hi, vmax, amax, jmax = self._limits()
+        # --- start / end -------------------------------------------------------------------
+        if want("start_pose"):
+            dev = np.abs(q[0] - mq)
+            if float(dev.max()) > g.start_tolerance_rad:
+                j = int(np.argmax(dev))
+                if add("start_pose", 0, {"joint": j + 1, "trajectory_rad": float(q[0, j]),
+                                         "measured_rad": float(mq[j]), "tolerance_rad": g.start_tolerance_rad},
+                       f"starts {math.degrees(dev[j]):.3f}° from the measured pose at joint_{j + 1} "
+                       f"(tolerance {math.degrees(g.start_tolerance_rad):.3f}°)"):
+                    return rep
+        for rule, i in (("start_at_rest", 0), ("end_at_rest", n - 1)):
+            if not want(rule):
+                continue
+            v_, a_ = np.abs(qd[i]), np.abs(qdd[i])
+            if float(v_.max()) > g.rest_velocity_rad_s or float(a_.max()) > g.rest_acceleration_rad_s2:
+                j = int(np.argmax(np.maximum(v_ / g.rest_velocity_rad_s, a_ / g.rest_acceleration_rad_s2)))
+                if add(rule, i, {"joint": j + 1, "velocity_rad_s": float(qd[i, j]),
+                                 "acceleration_rad_s2": float(qdd[i, j])},
+                       f"joint_{j + 1} not at rest (qd {qd[i, j]:.4f} rad/s, qdd {qdd[i, j]:.4f} rad/s²)"):
+                    return rep
+
+        # --- joint limits ------------------------------------------------------------------
+        if want("joint_position"):
+            bad = (q < lo - _EPS) | (q > hi + _EPS)
+            if bad.any():
+                i, j = np.unravel_index(int(np.argmax(bad)), bad.shape)
+                if add("joint_position", i, {"joint": int(j) + 1, "q_rad": float(q[i, j]),
+                                             "lower_rad": float(lo[j]), "upper_rad": float(hi[j])},
+                       f"joint_{j + 1} at {q[i, j]:.4f} rad outside [{lo[j]:.4f}, {hi[j]:.4f}] "
+                       f"(limits minus {math.degrees(self.config.joints.position_margin_rad):.1f}° margin)"):
+                    return rep
+        fd_v = np.diff(q, axis=0) / dt[:, None]
+        fd_a = np.diff(qd, axis=0) / dt[:, None]
+        fd_j = np.diff(qdd, axis=0) / dt[:, None]
+        for rule, sampled, fd, lim, unit in (("joint_velocity", qd, fd_v, vmax, "rad/s"),
+                                             ("joint_acceleration", qdd, fd_a, amax, "rad/s²"),
+                                             ("joint_jerk", None, fd_j, jmax, "rad/s³")):
+            if not want(rule):
+                continue
+            tol = lim * (1.0 + 1e-9) + 1e-9
+            worst_fd = np.abs(fd) - tol
+            bad_fd = worst_fd > 0
+            bad_s = (np.abs(sampled) - tol > 0) if sampled is not None else np.zeros_like(q, dtype=bool)
+            if bad_fd.any() or bad_s.any():
+                cand = []
+                if bad_s.any():
+                    i, j = np.unravel_index(int(np.argmax(bad_s)), bad_s.shape)
+                    cand.append((int(i), int(j), float(sampled[i, j])))
+                if bad_fd.any():
+                    i, j = np.unravel_index(int(np.argmax(bad_fd)), bad_fd.shape)
+                    cand.append((int(i), int(j), float(fd[i, j])))
+                i, j, val = min(cand)
+                name = rule.split("_")[1]
+                if add(rule, i, {"joint": j + 1, "value": val, "limit": float(lim[j])},
+                       f"joint_{j + 1} {name} {abs(val):.4f} {unit} exceeds {lim[j]:.4f} {unit}"):
+                    return rep
+        if want("consistency"):
+            # trapezoid rule errors of an exact jerk-limited profile: |Δq/Δt − mean qd| ≤ j dt²/12,
+            # |Δqd/Δt − mean qdd| ≤ j dt/4; anything beyond means a field disagrees with the others
+            dtc = dt[:, None]
+            ev = np.abs(fd_v - 0.5 * (qd[1:] + qd[:-1])) - (jmax * dtc ** 2 / 12 + 1e-6 + 1e-9 * vmax)
+            ea = np.abs(fd_a - 0.5 * (qdd[1:] + qdd[:-1])) - (jmax * dtc / 4 + 1e-6 + 1e-9 * amax)
+            for what, e in (("velocity", ev), ("acceleration", ea)):
+                if (e > 0).any():
+                    i, j = np.unravel_index(int(np.argmax(e > 0)), e.shape)
+                    if add("consistency", int(i), {"joint": int(j) + 1, "field": what, "excess": float(e[i, j])},
+                           f"joint_{j + 1}: sampled {what} disagrees with the positions by "
+                           f"{float(e[i, j]):.3g} beyond the allowed error"):
+                        return rep
+
+        # --- geometry on every sample ------------------------------------------------------
+        if self._tool_version != self.kin.tool_version:
+            self._build_bodies()
+        t_geo = time.perf_counter()
+        R, p = self._batch.frames(q)
+        X, Y, Z = self._body_xyz(R, p)  # sphere centres, each N×S
+        radii = self._sph_radius
+        tcp = p[:, 7]
+        zones = self.config.zones
+        if want("workspace"):
+            ws = zones.workspace
+            out = -ws.signed_distance_xyz(X, Y, Z) < radii - 1e-12
+            out_tcp = ws.signed_distance(tcp) > 0
+            if out.any() or out_tcp.any():
+                i1 = int(np.argmax(out.any(axis=1))) if out.any() else n
+                i2 = int(np.argmax(out_tcp)) if out_tcp.any() else n
+                i = min(i1, i2)
+                if i == i1:
+                    k = int(np.argmax(out[i]))
+                    body, where = self._sph_name[k], np.array([X[i, k], Y[i, k], Z[i, k]])
+                else:
+                    body, where = "tcp", tcp[i]
+                if add("workspace", i, {"body": body, "point_m": [float(x) for x in where]},
+                       f"{body} leaves the workspace box at {np.round(where, 3).tolist()} m"):
+                    return rep
+        if want("keep_out"):
+            keep = zones.keep_out
+            if keep:
+                d, which = min_signed_distance_xyz(keep, X, Y, Z)
+                clearance = d - radii
+                rep.min_keep_out_clearance_m = float(clearance.min())
+                bad = clearance < zones.keep_out_margin_m
+                if bad.any():
+                    i = int(np.argmax(bad.any(axis=1)))
+                    k = int(np.argmin(clearance[i]))
+                    zn = keep[int(which[i, k])].name
+                    if add("keep_out", i, {"body": self._sph_name[k], "zone": zn,
+                                           "clearance_m": float(clearance[i, k]),
+                                           "required_m": zones.keep_out_margin_m},
+                           f"{self._sph_name[k]} {clearance[i, k]:.3f} m from keep-out {zn!r} "
+                           f"(required {zones.keep_out_margin_m:.3f} m)"):
+                        return rep
+        need_skin = want("standoff") or want("patient_speed") or want("collision")
+        tree, skin_corr = self._skin(ctx.skin_points) if need_skin else (None, 0.0)
+        scols = self._sph_scanner
+        sX, sY, sZ = X[:, scols], Y[:, scols], Z[:, scols]  # N×K scanner spheres
+        sr = radii[scols]
+        skin_d = None
+        if tree is not None and (want("standoff") or want("patient_speed")):
+            bound = max(zones.min_standoff_m, zones.patient_zone_distance_m) + float(sr.max()) + skin_corr + 1e-6
+            pts = np.stack([sX.ravel(), sY.ravel(), sZ.ravel()], axis=1)
+            dist, _ = tree.query(pts, k=1, distance_upper_bound=bound)
+            skin_d = dist.reshape(sX.shape) - sr - skin_corr  # inf where farther than the bound
+        if want("standoff") and skin_d is not None:
+            rep.min_standoff_m = float(skin_d.min())
+            bad = skin_d < zones.min_standoff_m
+            if bad.any():
+                i = int(np.argmax(bad.any(axis=1)))
+                if add("standoff", i, {"distance_m": float(skin_d[i].min()), "min_m": zones.min_standoff_m},
+                       f"scanner body {skin_d[i].min():.3f} m from the skin (minimum {zones.min_standoff_m:.3f} m)"):
+                    return rep
+        if want("patient_speed"):
+            in_zone = np.zeros(n, dtype=bool)
+            if zones.patient:
+                dz, _ = min_signed_distance_xyz(list(zones.patient), sX, sY, sZ)
+                in_zone |= ((dz - sr) <= zones.patient_zone_distance_m).any(axis=1)
+                dz_tcp, _ = min_signed_distance(list(zones.patient), tcp)
+                in_zone |= dz_tcp <= zones.patient_zone_distance_m
+            if skin_d is not None:
+                in_zone |= (skin_d <= zones.patient_zone_distance_m).any(axis=1)
+            if in_zone.any():
+                # the fastest point of a rigid box is one of its corners
+                corners = R[:, 7] @ self._scanner_corners_f.T + tcp[:, :, None]  # N×3×8
+                dc = np.diff(corners, axis=0)
+                v_body = np.sqrt((dc * dc).sum(axis=1)).max(axis=1) / dt
+                v_tcp = np.linalg.norm(np.diff(tcp, axis=0), axis=1) / dt
+                iz = in_zone[:-1] | in_zone[1:]
+                ps = self.config.patient_speed
+                r_body = np.where(iz, v_body / ps.max_body_speed_m_s, 0.0)
+                r_tcp = np.where(iz, v_tcp / ps.max_tcp_speed_m_s, 0.0)
+                ratio = np.maximum(r_body, r_tcp)
+                rep.max_patient_speed_ratio = float(ratio.max()) if len(ratio) else 0.0
+                bad = ratio > 1.0 + 1e-9
+                if bad.any():
+                    i = int(np.argmax(bad))
+                    tcp_worse = r_tcp[i] >= r_body[i]
+                    what, v, lim = (("tcp", v_tcp[i], ps.max_tcp_speed_m_s) if tcp_worse
+                                    else ("scanner_body", v_body[i], ps.max_body_speed_m_s))
+                    if add("patient_speed", i, {"point": what, "speed_m_s": float(v), "limit_m_s": lim},
+                           f"{what} at {v * 1000:.0f} mm/s in the patient zone (limit {lim * 1000:.0f} mm/s)"):
+                        return rep
+        rep.times_s["geometry"] = time.perf_counter() - t_geo
+
+        # --- collision, subsampled by the motion bound ----------------------------------------
+        if want("collision"):
+            t_col = time.perf_counter()
+            qs, ts = self.collision_samples(trajectory)
+            rep.collision_checks = len(qs)
+            for qc, tc in zip(qs, ts):
+                if self.collision.in_collision(qc):
+                    pairs = self.collision.check(qc).pairs
+                    i = int(np.searchsorted(t, tc, side="right") - 1)
+                    rep.violations.append(Violation(
+                        "collision", i, float(tc), {"pairs": pairs, "q_rad": [float(x) for x in qc]},
+                        f"collision within {self._collision_margin_m * 1000:.0f} mm margin: "
+                        + ", ".join(f"{a}–{b}" for a, b in pairs[:4])))
+                    break
+            rep.times_s["collision"] = time.perf_counter() - t_col
+        rep.times_s["total"] = time.perf_counter() - t_start
+        return rep
+
+    def collision_samples(self, trajectory: JointTrajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(configurations, times) where collisions are checked: consecutive ones at most
+        ``check_spacing_m`` of robot motion apart (see module docstring), first and last included."""
+        q, t = trajectory.q, trajectory.t_s
+        b = np.abs(np.diff(q, axis=0)) @ self.reach_m  # motion bound per interval (m)
+        u = np.concatenate([[0.0], np.cumsum(b)])
+        total = float(u[-1])
+        m = max(1, math.ceil(total / self.check_spacing_m - 1e-12))
+        uc = np.linspace(0.0, total, m + 1)
+        if total <= 0.0:
+            return q[[0]], t[[0]]
+        idx = np.clip(np.searchsorted(u, uc, side="right") - 1, 0, len(t) - 2)
+        span = u[idx + 1] - u[idx]
+        f = np.where(span > 0, (uc - u[idx]) / np.where(span > 0, span, 1.0), 0.0)
+        f = np.clip(f, 0.0, 1.0)
+        qc = q[idx] + f[:, None] * (q[idx + 1] - q[idx])
+        tc = t[idx] + f * (t[idx + 1] - t[idx])
+        return qc, tc
