@@ -1,0 +1,418 @@
+"""Simulated Photoneo PhoXi M: structured-light physics by ray casting against the sim world.
+
+What the model reproduces, and why each part matters to the NBV loop:
+
+* camera rays are cast from the *true* scanner pose (the daemon only knows the nominal one);
+* a pixel is measured only if its surface point is also lit by the projector — the projector sits
+  ≈ 350 mm beside the camera, so wound walls and rims shadow the pattern (the missing data in steep
+  walls and tunnels the seeds show), the projector has its own field of view, and a surface must
+  face it;
+* dropout rises with the incidence angle to camera and projector (the decoded pattern degrades on
+  grazing surfaces) and on glossy labels (higher base dropout, plus saturation where the mirror
+  direction of the projector ray points into the camera);
+* depth noise acts along the camera ray with σ ∝ distance² (triangulation) growing with incidence,
+  ≈ 0.1 mm at 650 mm on diffuse surfaces at normal incidence;
+* the range gate 458–1118 mm is applied to the *measured* depth, as the device does;
+* normals are estimated from the noisy grid (as the device computes them from its cloud), the
+  confidence falls with the predicted noise, the texture is the albedo under the projector's light.
+
+The frame is produced in device-native form (``PhoxiNativeFrame``: millimetres, zeros where
+invalid) and converted by the same ``native_to_scanframe`` every real backend uses.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from typing import Literal
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import Field, model_validator
+
+from acquisition.config import StrictModel
+from drivers.errors import DeviceBusy
+from drivers.phoxi.convert import (
+    PHOXI_M_BASELINE_M,
+    PHOXI_M_BEST_STANDOFF_M,
+    PHOXI_M_FULL,
+    PHOXI_M_HALF,
+    PHOXI_M_RANGE_M,
+    TEXTURE_FULL_SCALE,
+    PhoxiNativeFrame,
+    native_to_scanframe,
+)
+from drivers.sensors import Scanner
+from drivers.transforms import look_at
+from drivers.types import CameraIntrinsics, ScanFrame
+from mocks.world import FailureInjector, FailureKind, SimWorld, WorldPose
+
+
+class PhoxiSimConfig(StrictModel):
+    """Every knob of the simulated PhoXi M. Defaults model a PhoXi M on skin-like matte surfaces."""
+
+    resolution: Literal["full", "half"] = Field("full", description="2064×1544 (full) or 1032×772 (half)")
+    scan_duration_s: float = Field(1.0, ge=0.0, le=30.0,
+                                   description="trigger-to-frame time of one scan (before time_scale)")
+    time_scale: float = Field(1.0, ge=0.0, le=100.0,
+                              description="multiplies every simulated duration (0 = as fast as rendering allows)")
+    range_min_m: float = Field(PHOXI_M_RANGE_M[0], ge=0.05, le=5.0, description="nearest measured depth")
+    range_max_m: float = Field(PHOXI_M_RANGE_M[1], ge=0.05, le=5.0, description="farthest measured depth")
+    baseline_m: float = Field(PHOXI_M_BASELINE_M, ge=0.0, le=1.0,
+                              description="projector centre along the scanner x axis")
+    projector_crossing_m: float = Field(PHOXI_M_BEST_STANDOFF_M, ge=0.1, le=5.0,
+                                        description="depth where the toed-in projector axis crosses the camera axis")
+    projector_fov_scale: float = Field(1.1, ge=0.3, le=3.0,
+                                       description="projector field of view relative to the camera's")
+    noise_sigma_ref_m: float = Field(1.0e-4, ge=0.0, le=0.01,
+                                     description="depth noise σ along the ray at the reference distance, "
+                                                 "diffuse surface, normal incidence to the camera")
+    noise_ref_distance_m: float = Field(PHOXI_M_BEST_STANDOFF_M, ge=0.1, le=5.0,
+                                        description="distance at which noise_sigma_ref_m holds (σ ∝ d²)")
+    noise_incidence_exponent: float = Field(1.0, ge=0.0, le=4.0,
+                                            description="σ grows as (1/cos θ_camera)^exponent")
+    glossy_noise_factor: float = Field(3.0, ge=1.0, le=50.0, description="σ multiplier on glossy labels")
+    dropout_base: float = Field(0.002, ge=0.0, le=1.0, description="dropout probability of a diffuse pixel")
+    dropout_glossy_base: float = Field(0.25, ge=0.0, le=1.0, description="dropout probability of a glossy pixel")
+    dropout_incidence_50_deg: float = Field(68.0, ge=10.0, le=89.9,
+                                            description="incidence angle (camera or projector) with 50 % dropout")
+    dropout_incidence_width_deg: float = Field(6.0, gt=0.0, le=30.0,
+                                               description="width of the logistic incidence-dropout ramp")
+    specular_lobe_deg: float = Field(12.0, gt=0.0, le=60.0,
+                                     description="angular radius of the specular highlight on glossy labels")
+    specular_dropout: float = Field(0.95, ge=0.0, le=1.0,
+                                    description="dropout at the centre of the specular highlight")
+    occlusion_epsilon_m: float = Field(2.0e-4, gt=0.0, le=0.01,
+                                       description="shadow rays stop this short of the surface (self-hit guard)")
+    normal_window_px: int = Field(5, ge=3, le=21, description="odd window of the grid normal estimate")
+    normal_depth_jump_m: float = Field(0.004, gt=0.0, le=0.1,
+                                       description="neighbours further than this in depth are not used for normals")
+    texture_exposure: float = Field(3000.0, ge=0.0, le=TEXTURE_FULL_SCALE * 4,
+                                    description="texture DN of a white diffuse surface fully lit at 650 mm")
+    texture_ambient: float = Field(0.05, ge=0.0, le=1.0, description="ambient light relative to the projector")
+    texture_specular_gain: float = Field(2.0, ge=0.0, le=20.0, description="specular highlight on glossy labels")
+    texture_noise_dn: float = Field(8.0, ge=0.0, le=500.0, description="texture read noise σ")
+    confidence_max: float = Field(4.0, gt=0.0, le=100.0,
+                                  description="confidence = σ_ref/σ (1 = reference quality), clipped to this")
+
+    @model_validator(mode="after")
+    def _check(self) -> "PhoxiSimConfig":
+        if self.range_min_m >= self.range_max_m:
+            raise ValueError(f"range_min_m ({self.range_min_m}) must be below range_max_m ({self.range_max_m})")
+        if self.normal_window_px % 2 != 1:
+            raise ValueError(f"normal_window_px must be odd, got {self.normal_window_px}")
+        return self
+
+
+def _srgb_to_linear(c: NDArray[np.float32]) -> NDArray[np.float32]:
+    c = np.asarray(c, dtype=np.float32)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+class PhoxiSim(Scanner):
+    """``Scanner`` backend rendering from a ``SimWorld``. See the module docstring for the physics."""
+
+    def __init__(self, world: SimWorld, config: PhoxiSimConfig | None = None, name: str = "phoxi-sim",
+                 seed: int | None = None) -> None:
+        super().__init__(name)
+        self.world = world
+        self.config = config or PhoxiSimConfig()
+        self._rng = np.random.default_rng(np.random.SeedSequence([world.seed if seed is None else seed, 0x9400]))
+        self._render_lock = threading.Lock()  # a cancelled scan's render thread may still be running
+        self._scanning = False
+        self._frame_index = 0
+        self.failures = FailureInjector(name, ("scan", "connect"))
+        self.last_timing: dict[str, float] = {}
+
+        intr = self.intrinsics
+        self._rays_cam_T = np.ascontiguousarray(intr.pixel_rays().reshape(-1, 3).T, dtype=np.float32)
+        lin = _srgb_to_linear(world.vertex_rgb)
+        lum = (lin @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)).astype(np.float32)
+        self._lum_corners = world.corner_table(lum)
+
+        c = self.config
+        # Projector optical frame in the scanner frame: toed in so its axis meets the camera axis.
+        self.T_scanner_projector = look_at((c.baseline_m, 0.0, 0.0), (0.0, 0.0, c.projector_crossing_m),
+                                           up_hint=(0.0, -1.0, 0.0))
+        self._proj_tan = (np.float32(intr.width / 2 / intr.fx * c.projector_fov_scale),
+                          np.float32(intr.height / 2 / intr.fy * c.projector_fov_scale))
+        # Per quantised cos(incidence): probability that the pattern decodes, and the noise factor
+        # σ_ref/d_ref² · (1/cos θ)^exponent (so σ = table · d²).
+        cos_bins = (np.arange(_TABLE_BINS, dtype=np.float64) + 0.5) / (_TABLE_BINS - 1)
+        ang = np.degrees(np.arccos(np.clip(cos_bins, 0.0, 1.0)))
+        self._keep_table = (1.0 - 1.0 / (1.0 + np.exp(-np.clip(
+            (ang - c.dropout_incidence_50_deg) / c.dropout_incidence_width_deg, -60, 60)))).astype(np.float32)
+        self._noise_table = (c.noise_sigma_ref_m / c.noise_ref_distance_m ** 2
+                             * np.maximum(np.minimum(cos_bins, 1.0), 0.05) ** (-c.noise_incidence_exponent)
+                             ).astype(np.float32)
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return PHOXI_M_FULL if self.config.resolution == "full" else PHOXI_M_HALF
+
+    def fail_next(self, n: int = 1, kind: FailureKind = "timeout", operation: str = "scan") -> None:
+        """Make the next ``n`` calls of ``operation`` ("scan" or "connect") fail with ``kind``."""
+        self.failures.fail_next(n, kind, operation)
+
+    # ---- Device primitives -------------------------------------------------------------------------
+    async def _connect(self) -> None:
+        await self.failures.check("connect")
+
+    async def _close(self) -> None:
+        return None
+
+    async def _scan(self) -> ScanFrame:
+        if self._scanning:
+            raise DeviceBusy(self.name, "scan", "a scan is already running")
+        self._scanning = True
+        try:
+            await self.failures.check("scan")
+            await self.world.sync()
+            pose = self.world.snapshot()
+            t_capture = time.time()
+            t0 = time.monotonic()
+            native = await asyncio.to_thread(self.render, pose, t_capture)
+            remaining = self.config.scan_duration_s * self.config.time_scale - (time.monotonic() - t0)
+            if remaining > 0:
+                await asyncio.sleep(remaining)
+            return native_to_scanframe(native, self.intrinsics, device=self.name)
+        finally:
+            self._scanning = False
+
+    # ---- the physics ---------------------------------------------------------------------------------
+    def render(self, pose: WorldPose | None = None, timestamp: float | None = None) -> PhoxiNativeFrame:
+        """Render one scan synchronously from ``pose`` (default: the world's current true pose)."""
+        with self._render_lock:
+            return self._render(pose or self.world.snapshot(), time.time() if timestamp is None else timestamp)
+
+    def _render(self, pose: WorldPose, timestamp: float) -> PhoxiNativeFrame:
+        c = self.config
+        intr = self.intrinsics
+        H, W = intr.height, intr.width
+        rng = self._rng
+        f32 = np.float32
+        timing: dict[str, float] = {}
+        t_start = time.perf_counter()
+
+        T_bs = pose.T_base_scanner
+        hits = self.world.hits_from(T_bs, self._rays_cam_T)
+        timing["cast_s"] = time.perf_counter() - t_start
+        n_hit = len(hits.index)
+        all_hit = hits.all_hit
+        nrm, d_c = hits.normals, hits.directions  # 3×N
+
+        # --- the projector: lit = inside its frustum, facing it, and nothing in between --------------
+        T_bp = T_bs @ self.T_scanner_projector
+        P = T_bp[:3, 3].astype(f32)
+        to_proj = P[:, None] - hits.points  # 3×N, surface → projector
+        d2_proj = to_proj[0] * to_proj[0]
+        d2_proj += to_proj[1] * to_proj[1]
+        d2_proj += to_proj[2] * to_proj[2]
+        d_proj = np.sqrt(d2_proj)
+        cos_p = nrm[0] * to_proj[0]
+        cos_p += nrm[1] * to_proj[1]
+        cos_p += nrm[2] * to_proj[2]
+        cos_p /= np.maximum(d_proj, f32(1e-9))
+        in_proj = (-T_bp[:3, :3].T).astype(f32) @ to_proj  # surface point in the projector frame
+        zp = in_proj[2]
+        lit = cos_p > 0
+        lit &= np.abs(in_proj[0]) < self._proj_tan[0] * zp
+        lit &= np.abs(in_proj[1]) < self._proj_tan[1] * zp
+        del in_proj, zp
+        li = np.flatnonzero(lit)
+        t1 = time.perf_counter()
+        if len(li):
+            shadow = np.empty((len(li), 6), dtype=f32)
+            shadow[:, :3] = P
+            shadow[:, 3:] = (to_proj[:, li] if len(li) < n_hit else to_proj).T
+            np.negative(shadow[:, 3:], out=shadow[:, 3:])  # unnormalised: t = 1 at the surface point
+            eps_rel = float(c.occlusion_epsilon_m / max(float(d_proj.max()), 1e-6))
+            lit[li[self.world.occluded(shadow, tnear=0.0, tfar=1.0 - eps_rel)]] = False
+            del shadow
+        timing["shadow_s"] = time.perf_counter() - t1
+        np.clip(cos_p, 0.0, 1.0, out=cos_p)
+        cos_c = hits.cos_incidence
+
+        # --- glossy surfaces: highlight where the projector's mirror ray enters the camera -----------
+        glossy = self.world.triangle_glossy[hits.triangle]
+        gi = np.flatnonzero(glossy)
+        highlight = None
+        if len(gi):
+            w_in = to_proj[:, gi] / d_proj[gi]
+            refl = 2.0 * cos_p[gi] * nrm[:, gi] - w_in
+            cos_spec = -np.einsum("ij,ij->j", refl, d_c[:, gi])
+            ang = np.degrees(np.arccos(np.clip(cos_spec, -1.0, 1.0)))
+            highlight = (np.exp(-(ang / c.specular_lobe_deg) ** 2) * lit[gi]).astype(f32)
+        del to_proj
+
+        # --- texture: every pixel the camera sees, lit by the projector (plus ambient) ---------------
+        tex_v = self.world.interpolate(self._lum_corners, hits.triangle, hits.uv)  # linear albedo
+        irr = cos_p * f32(PHOXI_M_BEST_STANDOFF_M ** 2)
+        irr /= np.maximum(d2_proj, f32(1e-6))
+        irr *= lit
+        irr += f32(c.texture_ambient)
+        tex_v *= irr
+        if highlight is not None:
+            tex_v[gi] += f32(c.texture_specular_gain) * highlight
+        tex_v *= f32(c.texture_exposure)
+        noise = rng.standard_normal(n_hit, dtype=f32)
+        noise *= f32(c.texture_noise_dn)
+        tex_v += noise
+        np.clip(tex_v, 0.0, TEXTURE_FULL_SCALE, out=tex_v)
+        del irr, d2_proj, d_proj
+
+        # --- which pixels decode: incidence to camera and projector, gloss, specular saturation -------
+        ic = (cos_c * f32(_TABLE_BINS - 1)).astype(np.int32)
+        ip = (cos_p * f32(_TABLE_BINS - 1)).astype(np.int32)
+        p_keep = self._keep_table[ic]
+        p_keep *= self._keep_table[ip]
+        p_keep *= f32(1.0 - c.dropout_base)
+        if highlight is not None:
+            p_keep[gi] *= f32((1.0 - c.dropout_glossy_base) / max(1.0 - c.dropout_base, 1e-9)) \
+                * (1.0 - f32(c.specular_dropout) * highlight)
+        keep = rng.random(n_hit, dtype=f32) < p_keep
+        keep &= lit
+        del p_keep, ip, lit
+
+        # --- range noise along the ray, then the device's range gate on the measured depth -----------
+        sigma = hits.t_m * hits.t_m
+        sigma *= self._noise_table[ic]  # = σ_ref/d_ref² · incidence factor, so σ = table · d²
+        if highlight is not None:
+            sigma[gi] *= f32(c.glossy_noise_factor)
+        r_meas = rng.standard_normal(n_hit, dtype=f32)
+        r_meas *= sigma
+        r_meas += hits.t_m
+        rz = self._rays_cam_T[2] if all_hit else self._rays_cam_T[2, hits.index]
+        z_meas = r_meas * rz
+        keep &= z_meas >= f32(c.range_min_m)
+        keep &= z_meas <= f32(c.range_max_m)
+        del z_meas, rz
+
+        # --- scatter into the device's organised grid (mm, zeros where invalid) ----------------------
+        conf_v = np.maximum(sigma, f32(1e-12))
+        np.divide(f32(c.noise_sigma_ref_m), conf_v, out=conf_v)
+        np.minimum(conf_v, f32(c.confidence_max), out=conf_v)
+        r_meas *= f32(1000.0)
+        r_meas *= keep
+        conf_v *= keep
+        if all_hit:
+            pc_T = self._rays_cam_T * r_meas
+            conf, tex = conf_v, tex_v
+        else:
+            pc_T = np.zeros((3, H * W), dtype=f32)
+            pc_T[:, hits.index] = self._rays_cam_T[:, hits.index] * r_meas
+            conf = np.zeros(H * W, dtype=f32)
+            conf[hits.index] = conf_v
+            tex = np.zeros(H * W, dtype=f32)
+            tex[hits.index] = tex_v
+        valid = np.zeros(H * W, dtype=bool)
+        valid[hits.index] = keep
+        valid = valid.reshape(H, W)
+        pc_planes = pc_T.reshape(3, H, W)
+        t2 = time.perf_counter()
+        normals = grid_normals(pc_planes, valid, c.normal_window_px, c.normal_depth_jump_m * 1000.0)
+        timing["normals_s"] = time.perf_counter() - t2
+        pc = np.ascontiguousarray(np.moveaxis(pc_planes, 0, -1))
+        timing["total_s"] = time.perf_counter() - t_start
+        timing["rays"] = float(H * W)
+        timing["hits"] = float(n_hit)
+        timing["valid"] = float(np.count_nonzero(keep))
+        self.last_timing = timing
+        self._frame_index += 1
+        return PhoxiNativeFrame(point_cloud_mm=pc, normal_map=normals, confidence_map=conf.reshape(H, W),
+                                texture=tex.reshape(H, W), depth_map_mm=np.ascontiguousarray(pc_planes[2]),
+                                frame_index=self._frame_index, timestamp=timestamp)
+
+
+# Incidence-dependent quantities are looked up by quantised cosine (1/1023 steps: < 0.06° near
+# grazing, where the ramps live) — a table gather is ~10× cheaper than arccos + exp per pixel.
+_TABLE_BINS = 1024
+
+
+def grid_normals(pc_planes: NDArray[np.float32], valid: NDArray[np.bool_], window_px: int,
+                 depth_jump: float) -> NDArray[np.float32]:
+    """Normals of an organised cloud the way a structured-light device computes them.
+
+    ``pc_planes`` is the cloud as three H×W planes (x, y, z; zero where invalid). Tangents are
+    differences of the window-smoothed grid ``h = window_px // 2`` pixels either side of each
+    pixel; where a neighbour has no data or lies across a depth jump the difference is one-sided;
+    the normal is turned toward the camera. Returns H×W×3, zeros where invalid; a valid pixel with
+    no usable neighbour in some direction gets the reversed view ray (the only direction its data
+    supports). ``pc_planes`` and ``depth_jump`` share units.
+    """
+    H, W = valid.shape
+    h = window_px // 2
+    k = (window_px, window_px)
+    cnt = cv2.boxFilter(valid.view(np.uint8).astype(np.float32), -1, k, normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    inv_cnt = 1.0 / np.maximum(cnt, np.float32(1.0))
+    sm = [cv2.boxFilter(pc_planes[i], -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT) * inv_cnt
+          for i in range(3)]
+    ok = cnt > 0.5
+
+    # Fast path (interior pixels): both neighbours in both directions usable → central differences.
+    fast = valid.copy()
+    fast[:, :h] = fast[:, W - h:] = False
+    fast[:h, :] = fast[H - h:, :] = False
+    c_ = (slice(h, H - h), slice(h, W - h))
+    z = sm[2]
+    zc = z[c_]
+    f = fast[c_]
+    for sl in ((slice(h, H - h), slice(2 * h, W)), (slice(h, H - h), slice(0, W - 2 * h)),
+               (slice(2 * h, H), slice(h, W - h)), (slice(0, H - 2 * h), slice(h, W - h))):
+        f &= ok[sl]
+        f &= np.abs(z[sl] - zc) < depth_jump
+    tx = [np.zeros((H, W), np.float32) for _ in range(3)]
+    ty = [np.zeros((H, W), np.float32) for _ in range(3)]
+    for i in range(3):
+        np.subtract(sm[i][h:H - h, 2 * h:], sm[i][h:H - h, :W - 2 * h], out=tx[i][c_])
+        np.subtract(sm[i][2 * h:, h:W - h], sm[i][:H - 2 * h, h:W - h], out=ty[i][c_])
+    n = _unit_cross(ty, tx)  # optical frame (x right, y down): ty × tx faces the camera
+
+    # Slow path (borders of the data, depth jumps): one-sided differences per pixel.
+    sy, sx = np.nonzero(valid & ~fast)
+    if len(sy):
+        smv = np.stack(sm, axis=-1)
+        c0 = smv[sy, sx]
+
+        def side(dy: int, dx: int) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+            yy, xx = sy + dy, sx + dx
+            inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
+            yy, xx = np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)
+            p = smv[yy, xx]
+            good = inside & ok[yy, xx] & (np.abs(p[:, 2] - c0[:, 2]) < depth_jump)
+            return np.where(good[:, None], p, c0), good
+
+        r, gr = side(0, h)
+        l, gl = side(0, -h)
+        d, gd = side(h, 0)
+        u, gu = side(-h, 0)
+        ns = np.stack(_unit_cross(list((d - u).T), list((r - l).T)), axis=-1)
+        degenerate = ~((gr | gl) & (gd | gu)) | ~np.isfinite(ns).all(axis=1)
+        if degenerate.any():
+            p = np.stack([pc_planes[i][sy[degenerate], sx[degenerate]] for i in range(3)], axis=-1)
+            ns[degenerate] = -p / np.linalg.norm(p, axis=1, keepdims=True)
+        for i in range(3):
+            n[i][sy, sx] = ns[:, i]
+    out = np.stack(n, axis=-1)
+    # A smoothed window straddling a fold can still tilt a normal past the view ray: face the camera.
+    back = np.einsum("ijk,kij->ij", out, pc_planes) > 0
+    out[back] *= -1.0
+    out[~valid] = 0.0
+    return out
+
+
+def _unit_cross(a: list[NDArray[np.float32]], b: list[NDArray[np.float32]]) -> list[NDArray[np.float32]]:
+    """Unit a × b for vectors given as three component arrays (NaN where a × b = 0)."""
+    nx = a[1] * b[2] - a[2] * b[1]
+    ny = a[2] * b[0] - a[0] * b[2]
+    nz = a[0] * b[1] - a[1] * b[0]
+    nn = np.sqrt(nx * nx + ny * ny + nz * nz)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = 1.0 / nn
+        return [nx * inv, ny * inv, nz * inv]
+
+
+__all__ = ["PhoxiSim", "PhoxiSimConfig", "grid_normals"]
