@@ -251,7 +251,8 @@ class _ToolPose:
         self._fk: Callable[[Any], NDArray[np.float64]] | None = None
         self._tried = False
 
-    def __call__(self, q: NDArray[np.float64]) -> NDArray[np.float64] | None:
+    def load(self) -> None:
+        """Build the model now (hundreds of ms: in a thread at start, never on a streaming loop)."""
         if not self._tried:
             self._tried = True
             try:
@@ -260,6 +261,8 @@ class _ToolPose:
                 self._fk = Gen3Kinematics().fk
             except Exception as e:  # pinocchio missing in a bridge env, model not built
                 log.warning("arm server: no kinematic model, state stream carries no tool pose (%s)", e)
+
+    def __call__(self, q: NDArray[np.float64]) -> NDArray[np.float64] | None:
         if self._fk is None or len(q) != 7:
             return None
         try:
@@ -292,6 +295,7 @@ class ArmServiceHost(pb_grpc.ArmServicer):
     async def start(self, listen: str) -> int:
         self._loop = asyncio.get_running_loop()
         await asyncio.to_thread(self.backend.start)
+        await asyncio.to_thread(self._tool_pose.load)
         self._info = self.backend.info()
         server = grpc.aio.server(options=[("grpc.so_reuseport", 0)])
         pb_grpc.add_ArmServicer_to_server(self, server)

@@ -1,0 +1,219 @@
+"""Server host + ArmClient in one process over real loopback gRPC: handshake, leases, state stream,
+typed rejections, staleness, camera calibration."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import grpc
+import numpy as np
+import pytest
+
+from drivers.errors import DeviceBusy
+from drivers.kinova._pb import arm_pb2 as pb
+from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from drivers.kinova.client import ArmClient, ArmProtocolMismatch, ArmRejected, ArmStateStale, error_for_reason
+from drivers.kinova.server import ArmServerConfig, ArmServiceHost
+from drivers.kinova.trajectory import GateBypassError, JointTrajectory
+from drivers.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270
+from mocks.arm_sim import ArmSimConfig, SimGen3Backend
+
+DEG = math.pi / 180
+
+
+@pytest.fixture(scope="module", autouse=True)
+def grpc_aio_engine():
+    grpc.aio.init_grpc_aio()  # one poller thread for the module (see test_arm_integration)
+    yield
+    grpc.aio.shutdown_grpc_aio()
+
+
+class Gate:
+    def __init__(self):
+        self.issued = {}
+
+    def issue(self, tr):
+        self.issued[id(tr)] = tr.fingerprint()
+        return tr
+
+    def verify(self, tr):
+        if self.issued.get(id(tr)) != tr.fingerprint():
+            raise GateBypassError("not issued by the gate")
+
+
+def quintic(q0, q1, T, dt=0.001):
+    t = np.linspace(0.0, T, int(round(T / dt)) + 1)
+    s = t / T
+    d = np.asarray(q1) - np.asarray(q0)
+    return JointTrajectory(t, q0 + np.outer(10 * s**3 - 15 * s**4 + 6 * s**5, d),
+                           np.outer((30 * s**2 - 60 * s**3 + 30 * s**4) / T, d),
+                           np.outer((60 * s - 180 * s**2 + 120 * s**3) / T**2, d))
+
+
+@pytest.fixture
+async def host():
+    sim = SimGen3Backend(ArmSimConfig(preprocess_delay_s=0.1), time_scale=4.0, seed=3)
+    h = ArmServiceHost(sim, ArmServerConfig(lease_timeout_s=0.5))
+    port = await h.start("127.0.0.1:0")
+    h.address = f"127.0.0.1:{port}"
+    yield h
+    await h.stop()
+
+
+@pytest.fixture
+async def client(host):
+    c = ArmClient(host.address, Gate(), client_name="svc-test")
+    await c.connect(5.0)
+    yield c
+    await c.close()
+
+
+async def test_state_stream_rate_sequence_and_tool_pose(host):
+    async with grpc.aio.insecure_channel(host.address) as ch:
+        stub = pb_grpc.ArmStub(ch)
+        call = stub.StreamState(pb.StateRequest(rate_hz=100))
+        msgs = []
+        loop = asyncio.get_running_loop()
+        t0 = None
+        async for m in call:
+            msgs.append(m)
+            t0 = t0 or loop.time()
+            if loop.time() - t0 >= 0.5:
+                break
+        call.cancel()
+        assert 35 <= len(msgs) <= 55  # ~50 in 0.5 s
+        seqs = [m.sequence for m in msgs]
+        assert seqs == list(range(1, len(msgs) + 1))
+        assert all(b.backend_time_s > a.backend_time_s for a, b in zip(msgs, msgs[1:]))
+        m = msgs[-1]
+        assert len(m.positions_rad) == 7 and m.arm_state == pb.ARM_STATE_READY
+        if len(m.tool_pose.m) == 16:  # the kinematic model is there: T_base_flange of the home pose
+            T = np.array(m.tool_pose.m).reshape(4, 4)
+            np.testing.assert_allclose(T[3], [0, 0, 0, 1])
+            assert 0.3 < np.linalg.norm(T[:3, 3]) < 1.2
+        with pytest.raises(grpc.aio.AioRpcError) as e:
+            async for _ in stub.StreamState(pb.StateRequest(rate_hz=5000)):
+                pass
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "5000" in e.value.details()
+
+
+async def test_protocol_mismatch_is_refused_with_a_clear_error():
+    class OldServer(pb_grpc.ArmServicer):
+        async def GetInfo(self, request, context):
+            return pb.ArmInfo(protocol_version=99, model="future arm", dof=7)
+
+    server = grpc.aio.server()
+    pb_grpc.add_ArmServicer_to_server(OldServer(), server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    await server.start()
+    try:
+        c = ArmClient(f"127.0.0.1:{port}", Gate())
+        with pytest.raises(ArmProtocolMismatch, match="v99.*v1"):
+            await c.connect(3.0)
+        assert not c.connected
+    finally:
+        await server.stop(0)
+
+
+async def test_one_controller_lease_lapses_without_keepalive(host, client):
+    async with grpc.aio.insecure_channel(host.address) as ch:
+        stub = pb_grpc.ArmStub(ch)
+        refused = await stub.AcquireControl(pb.AcquireControlRequest(client_name="second"))
+        assert not refused.granted and refused.reason == pb.REASON_BUSY and "svc-test" in refused.text
+        # a wrong token is no controller
+        r = await stub.ClearFaults(pb.LeaseRequest(lease_token="f" * 32))
+        assert not r.ok and r.reason == pb.REASON_NOT_CONTROLLER
+        ups = [u async for u in stub.ExecuteJointTrajectory(pb.ExecuteRequest(lease_token="nope"))]
+        assert len(ups) == 1 and ups[0].reason == pb.REASON_NOT_CONTROLLER
+        # our client releases control on close; then the second one gets it, and without keep-alives
+        # loses it after lease_timeout_s (0.5 s sim = 0.125 s wall)
+        await client.close()
+        lease = await stub.AcquireControl(pb.AcquireControlRequest(client_name="second"))
+        assert lease.granted and lease.watchdog_timeout_s == pytest.approx(0.1)
+        await asyncio.sleep(0.4)
+        r = await stub.ClearFaults(pb.LeaseRequest(lease_token=lease.lease_token))
+        assert not r.ok and r.reason == pb.REASON_NOT_CONTROLLER
+
+
+async def test_client_refused_busy_and_watch_only_client(host, client):
+    other = ArmClient(host.address, Gate(), client_name="other")
+    with pytest.raises(DeviceBusy, match="REASON_BUSY"):
+        await other.connect(3.0)
+    watcher = ArmClient(host.address, Gate(), take_control=False)
+    await watcher.connect(3.0)
+    try:
+        s = await watcher.wait_state()
+        tr = watcher._verifier.issue(quintic(s.q, s.q + 0.05, 1.0))
+        with pytest.raises(DeviceBusy, match="REASON_BUSY"):
+            await watcher.execute(tr)
+    finally:
+        await watcher.close()
+
+
+@pytest.mark.parametrize("case, reason", [("fast", "REASON_INVALID_JOINT_SPEED"),
+                                          ("offstart", "REASON_CONTROL_WRONG_STARTING_POINT"),
+                                          ("jerky", "REASON_INVALID_JOINT_ACCELERATION")])
+async def test_rejections_are_typed_and_leave_the_arm_still(host, client, case, reason):
+    q0 = (await client.wait_state()).q
+    if case == "fast":
+        tr = quintic(q0, q0 + np.eye(7)[4] * 1.0, 0.8)
+    elif case == "offstart":
+        tr = quintic(q0 + 3 * DEG * np.eye(7)[0], q0 + 0.1, 2.0)
+    else:
+        tr = quintic(q0, q0 + 0.05 * np.eye(7)[1], 0.15)
+    with pytest.raises(ArmRejected) as e:
+        await client.execute(client._verifier.issue(tr))
+    assert e.value.reason == reason and e.value.operation == "execute"
+    _, q, dq, state, _ = host.backend.true_state()
+    assert state == pb.ARM_STATE_READY and np.max(np.abs(dq)) < 1e-3
+
+
+async def test_gate_bypass_and_wrong_dof(client):
+    q0 = (await client.wait_state()).q
+    with pytest.raises(GateBypassError):
+        await client.execute(quintic(q0, q0 + 0.1, 1.0))
+    tr = client._verifier.issue(quintic(q0[:6], q0[:6] + 0.1, 1.0))
+    with pytest.raises(ArmRejected, match="6 joints"):
+        await client.execute(tr)
+    with pytest.raises(TypeError):
+        ArmClient("127.0.0.1:1", None)
+
+
+async def test_stalled_state_stream_makes_state_stale_then_recovers(host, client):
+    assert client.state(max_age_s=0.2).sequence > 0
+    host.backend.inject(pb.INJECTED_FAULT_STALL_STATE, 0, 1.2)  # 1.2 s sim = 0.3 s wall
+    await asyncio.sleep(0.15)
+    with pytest.raises(ArmStateStale, match="ms old"):
+        client.state(max_age_s=0.1)
+    s = await client.wait_state(timeout_s=2.0)
+    assert s.age_s < 0.1 and client.state(max_age_s=0.1) is s or client.state(max_age_s=0.1)
+
+
+async def test_execute_completes_in_process(host, client):
+    s = await client.wait_state()
+    q1 = s.q + np.array([0.1, -0.1, 0.1, 0.1, -0.1, 0.1, 0.1])
+    res = await client.execute(client._verifier.issue(quintic(s.q, q1, 1.0)))
+    assert np.max(np.abs(res.final_positions_rad - q1)) < 0.5 * DEG
+    assert res.elapsed_s == pytest.approx(1.0, abs=0.1)
+
+
+async def test_camera_calibration_as_vision_config_reports_it(client):
+    cal = await client.camera_calibration()
+    assert cal.color == VISION_COLOR_1280x720 and cal.depth == VISION_DEPTH_480x270
+    np.testing.assert_allclose(cal.T_color_depth[:3, 3], (-0.0275, 0, 0))
+
+
+def test_reason_codes_map_to_error_types():
+    from drivers.kinova import client as cl
+
+    cases = {pb.REASON_EMERGENCY_STOP: cl.ArmEstopped, pb.REASON_WATCHDOG: cl.ArmWatchdog,
+             pb.REASON_STOPPED: cl.ArmStopped, pb.REASON_FOLLOWING_ERROR: cl.ArmFault,
+             pb.REASON_INVALID_JOINT_SPEED: cl.ArmRejected, pb.REASON_BUSY: cl.ArmBusy,
+             pb.REASON_TIMEOUT: cl.ArmTimeout, pb.REASON_BACKEND_ERROR: cl.ArmAborted}
+    for code, cls in cases.items():
+        e = error_for_reason("arm", "execute", code, "why")
+        assert type(e) is cls and e.reason == pb.ReasonCode.Name(code) and str(e) == \
+            f"arm: execute: {pb.ReasonCode.Name(code)}: why"
+    assert type(error_for_reason("arm", "execute", pb.REASON_JOINT_LIMIT, "", started=False)) is cl.ArmRejected
+    assert type(error_for_reason("arm", "execute", pb.REASON_JOINT_LIMIT, "", started=True)) is cl.ArmFault
