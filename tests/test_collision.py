@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from drivers.kinova.collision import (SCANNER_BAR_CENTRE_IN_SCANNER_M, SCANNER_BAR_SIZE_M, CollisionConfig,
-                                      CollisionModel, Obstacle, ViewIK, ViewIKConfig, bench_obstacles)
-from drivers.kinova.kinematics import Gen3Kinematics, KinematicsConfig
+from drivers.kinova.collision import (SCANNER_BAR_CENTRE_IN_SCANNER_M, CollisionConfig, CollisionModel, Obstacle,
+                                      ViewIK, ViewIKConfig, bench_obstacles)
+from drivers.kinova.kinematics import Gen3Kinematics
 from drivers.transforms import apply, look_at, make_T
 
 HOME = np.radians([0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0])  # Kinova's factory "Home"

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from drivers.errors import ConfigError
 from drivers.kinova import gen3_urdf
 from drivers.kinova.kinematics import (CONTINUOUS_JOINTS, DOF, Gen3Kinematics, JointLimits, KinematicsConfig)
-from drivers.transforms import inv, look_at, make_T, pose_error
+from drivers.transforms import look_at, make_T
 from drivers.types import default_calibration
 
 

@@ -119,6 +119,15 @@ class CollisionConfig(StrictModel):
                     "KD-tree test that clears far-away poses; close ones get the exact distance).")
 
 
+@dataclass(frozen=True)
+class _Geometry:
+    version: int
+    model: pin.GeometryModel
+    margins: list[float]
+    env_pair_ids: list[int]
+    n_robot: int
+
+
 @dataclass
 class CollisionReport:
     in_collision: bool
@@ -238,73 +247,82 @@ class CollisionModel:
             gm.addCollisionPair(pin.CollisionPair(i, j))
         margins = ([self.config.self_margin_m] * len(self_pairs)
                    + [self.config.env_margin_m] * (len(env_pairs) + len(cloud_pairs)))
+        bar_samples = _box_surface_samples(SCANNER_BAR_SIZE_M, self.config.standoff_sample_spacing_m)
         with self._lock:
-            self.geom_model = gm
-            self._margins = margins
-            self._env_pair_ids = list(range(len(self_pairs), len(self_pairs) + len(env_pairs)))
-            self._n_robot = n_robot
-            self._tool_version = kin.tool_version
             self._version += 1
-            self._bar_samples = _box_surface_samples(SCANNER_BAR_SIZE_M, self.config.standoff_sample_spacing_m)
+            # one snapshot swapped in whole, so a query in another thread never mixes two builds
+            self._geo = _Geometry(self._version, gm, margins, list(range(len(self_pairs),
+                                                                          len(self_pairs) + len(env_pairs))),
+                                  n_robot)
+            self._tool_version = kin.tool_version
+            self._bar_samples = bar_samples
             # no point of a face is farther than this from its nearest sample
             self._sample_gap_m = self.config.standoff_sample_spacing_m / math.sqrt(2.0)
 
-    def _state(self) -> tuple[pin.Data, pin.GeometryData]:
+    @property
+    def geom_model(self) -> pin.GeometryModel:
+        return self._geo.model
+
+    def _state(self) -> tuple["_Geometry", pin.Data, pin.GeometryData]:
         if self._tool_version != self.kin.tool_version:
             self._build()
+        geo = self._geo
         st = getattr(self._tls, "state", None)
-        if st is None or st[0] != self._version:
-            gd = self.geom_model.createData()
-            for k, m in enumerate(self._margins):
+        if st is None or st[0] is not geo:
+            gd = geo.model.createData()
+            for k, m in enumerate(geo.margins):
                 gd.collisionRequests[k].security_margin = m
                 gd.collisionRequests[k].enable_contact = False
-            st = (self._version, self.kin.model.createData(), gd)
+            st = (geo, self.kin.model.createData(), gd)
             self._tls.state = st
-        return st[1], st[2]
+        return st
 
     @property
     def pair_names(self) -> list[tuple[str, str]]:
-        o = self.geom_model.geometryObjects
-        return [(o[p.first].name, o[p.second].name) for p in self.geom_model.collisionPairs]
+        gm = self._geo.model
+        o = gm.geometryObjects
+        return [(o[p.first].name, o[p.second].name) for p in gm.collisionPairs]
 
     @property
     def robot_shape_names(self) -> list[str]:
-        return [self.geom_model.geometryObjects[i].name for i in range(self._n_robot)]
+        geo = self._geo
+        return [geo.model.geometryObjects[i].name for i in range(geo.n_robot)]
 
     # ------------------------------------------------------------------ queries
     def in_collision(self, q: ArrayLike) -> bool:
         """True if any checked pair collides (stops at the first)."""
-        d, gd = self._state()
-        return bool(pin.computeCollisions(self.kin.model, d, self.geom_model, gd,
-                                          np.asarray(q, dtype=np.float64), True))
+        geo, d, gd = self._state()
+        return bool(pin.computeCollisions(self.kin.model, d, geo.model, gd, np.asarray(q, dtype=np.float64), True))
 
     def check(self, q: ArrayLike) -> CollisionReport:
         """Every colliding pair by shape name."""
-        d, gd = self._state()
-        hit = pin.computeCollisions(self.kin.model, d, self.geom_model, gd, np.asarray(q, dtype=np.float64), False)
+        geo, d, gd = self._state()
+        gm = geo.model
+        hit = pin.computeCollisions(self.kin.model, d, gm, gd, np.asarray(q, dtype=np.float64), False)
         pairs: list[tuple[str, str]] = []
         if hit:
-            o = self.geom_model.geometryObjects
+            o = gm.geometryObjects
             for k, cr in enumerate(gd.collisionResults):
                 if cr.isCollision():
-                    p = self.geom_model.collisionPairs[k]
+                    p = gm.collisionPairs[k]
                     pairs.append((o[p.first].name, o[p.second].name))
         return CollisionReport(bool(hit), pairs)
 
     def min_distance_to_env(self, q: ArrayLike) -> Clearance:
         """Smallest distance between a moving shape and an environment primitive (not the cloud)."""
-        d, gd = self._state()
-        if not self._env_pair_ids:
+        geo, d, gd = self._state()
+        if not geo.env_pair_ids:
             return Clearance(math.inf, "", "")
+        gm = geo.model
         pin.forwardKinematics(self.kin.model, d, np.asarray(q, dtype=np.float64))
-        pin.updateGeometryPlacements(self.kin.model, d, self.geom_model, gd)
+        pin.updateGeometryPlacements(self.kin.model, d, gm, gd)
         best, best_k = math.inf, -1
-        for k in self._env_pair_ids:
-            r = pin.computeDistance(self.geom_model, gd, k)
+        for k in geo.env_pair_ids:
+            r = pin.computeDistance(gm, gd, k)
             if r.min_distance < best:
                 best, best_k = r.min_distance, k
-        p = self.geom_model.collisionPairs[best_k]
-        o = self.geom_model.geometryObjects
+        p = gm.collisionPairs[best_k]
+        o = gm.geometryObjects
         return Clearance(float(best), o[p.first].name, o[p.second].name)
 
     def scanner_body_points(self, q: ArrayLike) -> NDArray[np.float64]:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import threading
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -316,7 +316,8 @@ class Gen3Kinematics:
         ``q_seed``, ``extra_seeds``, the cache of recent solutions, then random restarts. A converged
         solution that ``accept`` rejects (e.g. collides) does not end the search. Success means
         within ``pos_tol_m`` / ``axis_tol_rad`` and inside the (margin-shrunk) limits; on failure the
-        best attempt is returned with ``success=False``.
+        best attempt is returned with ``success=False``. A target beyond the arm's reach returns at
+        once (``iterations == 0``, ``pos_err_m`` = how far beyond).
         """
         tgt = self._view_target(target)
         fid = self._frame_id(frame)
@@ -347,6 +348,7 @@ class Gen3Kinematics:
         best: IKResult | None = None
         total_iter = 0
         tried = 0
+
         def seed_iter():
             for s in seeds:
                 yield s, seed_pref
@@ -361,11 +363,9 @@ class Gen3Kinematics:
             tried += 1
             q, pe, ae, re_, it = self._dls(tgt, fid, s, pref, limits, n_iter, roll_weight, pos_tol_m, axis_tol_rad)
             total_iter += it
-            ok = pe <= pos_tol_m and ae <= axis_tol_rad
-            if ok:
+            if pe <= pos_tol_m and ae <= axis_tol_rad:
                 q = self._nearest_turn(q, seed_pref, limits)
                 if accept is not None and not accept(q):
-                    ok = False
                     if best is None:
                         best = IKResult(q, False, pe, ae, 0, 0, re_)
                     continue
@@ -374,8 +374,7 @@ class Gen3Kinematics:
                 return IKResult(q, True, pe, ae, total_iter, tried, re_)
             if best is None or (pe + 0.1 * ae) < (best.pos_err_m + 0.1 * best.axis_err_rad):
                 best = IKResult(q, False, pe, ae, 0, 0, re_)
-        assert best is not None or tried == 0
-        if best is None:
+        if best is None:  # no seed at all (no q_seed, empty cache, no restarts)
             return IKResult(np.zeros(DOF), False, float("inf"), float("inf"), 0, 0)
         best.iterations, best.seeds_tried = total_iter, tried
         return best
