@@ -1,0 +1,424 @@
+"""Registration and pose-graph optimisation of the views (seed 001, section 5, substages 1–2).
+
+Per view (``prepare_view_clouds``): a *fine* cloud (``fine_voxel_m``, 2 mm, scanner normals
+averaged per voxel) and, only when global registration is needed, a *coarse* cloud
+(``coarse_voxel_m``, 20 mm) with FPFH features.
+
+A new view is registered against the current model — the union of all accepted views' fine
+clouds in the base frame (``MultiViewRegistration.register``):
+
+1. **Prior check** — the measured robot pose is the prior. ``evaluate_registration`` at
+   ``prior_check_distance_m`` (10 mm) gives the share of the view that already lies on the model.
+2. **Global** — only when that share is below ``prior_min_fitness``: RANSAC over FPFH matches
+   (``registration_ransac_based_on_feature_matching``) on the coarse clouds, constrained to
+   rotations the arm could plausibly be off by (a torso is nearly symmetric; unconstrained
+   RANSAC happily finds it upside down). ICP is then run from both the prior and the RANSAC
+   answer and the better one (higher final fitness within the correction limits) is kept.
+3. **Coarse-to-fine ICP** — point-to-plane (``TransformationEstimationPointToPlane`` with a
+   robust kernel) at ``icp_distances_m`` = 10 mm then 5 mm as in the seed, then a last stage at
+   2 mm on the ``final_voxel_m`` cloud: the PhoXi's ≈ 0.1 mm noise allows far better than the
+   5 mm stage's ~0.2 mm, and the last stage gets it (~0.02–0.05 mm on the synthetic bench).
+4. **Acceptance** — a view is rejected, and never touches the model, when it has too few points,
+   its final fitness or RMSE is poor, or the correction to the prior exceeds what the arm's
+   calibration can be off by. The reason is in ``RegistrationResult.reason``.
+
+From the ``pose_graph_from_views``-th accepted view on (the seed: the third), a pose graph over
+all views is optimised (``PoseGraph`` + ``global_optimization`` with Levenberg–Marquardt). Edges
+come from pairwise ICP between overlapping views with ``get_information_matrix_from_point_clouds``;
+consecutive views are odometry edges, the rest uncertain loop closures the line process may prune.
+The first view is the reference node, so the model stays in the frame its prior gave. Pairwise
+edges are cached: a new view only adds edges to the views before it.
+
+Reproducibility: ``o3d.utility.random.seed`` before RANSAC and a fixed Open3D thread count around
+it (``o3d.utility.set_max_threads``; RANSAC's per-thread sampling otherwise depends on scheduling).
+ICP, FPFH and the pose graph are deterministic. Open3D releases the GIL inside these calls, so
+the daemon can run registration in a worker thread without stalling its event loop.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+from pydantic import Field, field_validator
+
+from acquisition.config import StrictModel
+from drivers.transforms import apply, inv, pose_error
+from nbv.types import Box, RegistrationResult
+
+reg = o3d.pipelines.registration
+
+
+class RegistrationConfig(StrictModel):
+    """Registration thresholds. Distances in metres, angles in degrees where the name says so."""
+
+    fine_voxel_m: float = Field(0.002, ge=0.0005, le=0.02, description="fine cloud voxel (seed: 2 mm)")
+    coarse_voxel_m: float = Field(0.020, ge=0.005, le=0.1, description="coarse cloud voxel for FPFH (seed: 20 mm)")
+    final_voxel_m: float = Field(0.002, ge=0.0005, le=0.02,
+                                 description="voxel of the cloud used by the last ICP stage (the fine scan)")
+    crop_margin_m: float = Field(0.12, ge=0.0, le=1.0,
+                                 description="views are registered inside the volume of interest inflated by this")
+    fpfh_radius_factor: float = Field(5.0, ge=1.0, le=20.0, description="FPFH radius in coarse voxels")
+    fpfh_max_nn: int = Field(100, ge=10, le=1000)
+    coarse_normal_radius_factor: float = Field(2.0, ge=1.0, le=10.0, description="coarse normal radius in voxels")
+    prior_check_distance_m: float = Field(0.010, gt=0.0, le=0.1,
+                                          description="evaluate_registration distance of the prior check (seed ICP 1)")
+    prior_min_fitness: float = Field(0.5, ge=0.0, le=1.0,
+                                     description="below this share of the view on the model, RANSAC is tried too")
+    ransac_distance_factor: float = Field(1.5, gt=0.0, le=5.0, description="RANSAC inlier distance in coarse voxels")
+    ransac_edge_length: float = Field(0.9, ge=0.5, lt=1.0, description="RANSAC edge-length checker similarity")
+    ransac_max_iterations: int = Field(100000, ge=100, le=10_000_000)
+    ransac_confidence: float = Field(0.999, gt=0.0, lt=1.0)
+    icp_distances_m: tuple[float, ...] = Field((0.010, 0.005), min_length=1,
+                                               description="coarse-to-fine ICP on the fine cloud (seed: 10 mm, 5 mm)")
+    final_distance_m: float = Field(0.002, gt=0.0, le=0.02,
+                                    description="last ICP stage on the final cloud; also the acceptance distance")
+    icp_max_iterations: int = Field(40, ge=1, le=1000, description="per ICP stage")
+    icp_relative_change: float = Field(1e-6, ge=0.0, le=1e-2, description="ICP stops when fitness/RMSE change less")
+    robust_kernel: str = Field("tukey", description="none | tukey | huber | cauchy")
+    kernel_scale: float = Field(0.5, gt=0.0, le=2.0, description="kernel parameter as a share of the stage distance")
+    min_points: int = Field(500, ge=3, le=10_000_000, description="fewer fine points in the crop → rejected")
+    min_fitness: float = Field(0.25, ge=0.0, le=1.0,
+                               description="final fitness (share of the view within final_distance_m of the model)")
+    min_overlap_points: int = Field(300, ge=3, le=10_000_000, description="absolute overlap needed (fine points)")
+    max_inlier_rmse_m: float = Field(0.0015, gt=0.0, le=0.02)
+    max_correction_translation_m: float = Field(0.03, gt=0.0, le=1.0,
+                                                description="largest accepted |registered − prior| scanner translation")
+    max_correction_rotation_deg: float = Field(6.0, gt=0.0, le=180.0)
+    pose_graph_from_views: int = Field(3, ge=2, le=1000, description="optimise the pose graph from this many views")
+    pair_min_fitness: float = Field(0.2, ge=0.0, le=1.0, description="pairs overlapping less get no pose-graph edge")
+    preference_loop_closure: float = Field(1.0, gt=0.0, le=100.0)
+    edge_prune_threshold: float = Field(0.25, ge=0.0, le=1.0)
+    pose_graph_max_change_m: float = Field(0.005, gt=0.0, le=0.1,
+                                           description="a pose-graph result moving any view's wound point more "
+                                                       "than this is discarded (the graph was inconsistent)")
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="RANSAC seed")
+    ransac_threads: int = Field(1, ge=1, le=64, description="Open3D threads during RANSAC (determinism)")
+
+    @field_validator("robust_kernel")
+    @classmethod
+    def _kernel(cls, v: str) -> str:
+        if v not in ("none", "tukey", "huber", "cauchy"):
+            raise ValueError("must be one of none, tukey, huber, cauchy")
+        return v
+
+    @field_validator("icp_distances_m")
+    @classmethod
+    def _dists(cls, v: tuple[float, ...]) -> tuple[float, ...]:
+        if any(not (0.0 < d <= 0.1) for d in v):
+            raise ValueError("every ICP distance must be in (0, 0.1] m")
+        return v
+
+
+@dataclass
+class ViewClouds:
+    """A view's registration clouds in its scanner frame."""
+
+    fine: o3d.geometry.PointCloud
+    final: o3d.geometry.PointCloud
+
+    @property
+    def n_points(self) -> int:
+        return len(self.fine.points)
+
+
+@dataclass
+class PairEdge:
+    """Pairwise ICP between accepted views ``i`` < ``j`` (positions in the accepted list)."""
+
+    i: int
+    j: int
+    T_j_i: NDArray[np.float64]  # maps scanner-i coordinates into scanner-j coordinates
+    information: NDArray[np.float64]
+    fitness: float
+
+
+@dataclass
+class PoseGraphReport:
+    n_nodes: int
+    n_edges: int
+    applied: bool
+    max_change_m: float = 0.0
+    reason: str = ""
+    time_s: float = 0.0
+
+
+def _to_pcd(points: NDArray, normals: NDArray | None = None) -> o3d.geometry.PointCloud:
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    if normals is not None:
+        pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    return pc
+
+
+def _down(pc: o3d.geometry.PointCloud, voxel_m: float) -> o3d.geometry.PointCloud:
+    d = pc.voxel_down_sample(voxel_m)
+    if d.has_normals():
+        d.normalize_normals()
+    return d
+
+
+def prepare_view_clouds(points_scanner: NDArray, normals_scanner: NDArray, cfg: RegistrationConfig,
+                        T_base_scanner: NDArray | None = None, crop: Box | None = None) -> ViewClouds:
+    """Fine/final clouds of one view (scanner frame), cropped to ``crop`` (base frame) through the pose."""
+    p = np.asarray(points_scanner, dtype=np.float64)
+    n = np.asarray(normals_scanner, dtype=np.float64)
+    if crop is not None and T_base_scanner is not None and len(p):
+        keep = crop.contains(apply(T_base_scanner, p))
+        p, n = p[keep], n[keep]
+    raw = _to_pcd(p, n)
+    fine = _down(raw, cfg.fine_voxel_m)
+    final = fine if math.isclose(cfg.final_voxel_m, cfg.fine_voxel_m) else _down(raw, cfg.final_voxel_m)
+    return ViewClouds(fine, final)
+
+
+def _kernel(cfg: RegistrationConfig, distance_m: float):
+    k = cfg.kernel_scale * distance_m
+    return {"none": None, "tukey": lambda: reg.TukeyLoss(k=k), "huber": lambda: reg.HuberLoss(k=k),
+            "cauchy": lambda: reg.CauchyLoss(k=k)}[cfg.robust_kernel]
+
+
+def _point_to_plane(cfg: RegistrationConfig, distance_m: float):
+    kern = _kernel(cfg, distance_m)
+    return reg.TransformationEstimationPointToPlane(kern()) if kern else reg.TransformationEstimationPointToPlane()
+
+
+@contextlib.contextmanager
+def _open3d_threads(n: int):
+    prev = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(n)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(prev)
+
+
+def _coarse_features(fine_base: o3d.geometry.PointCloud, cfg: RegistrationConfig):
+    c = fine_base.voxel_down_sample(cfg.coarse_voxel_m)
+    # coarse normals from the coarse geometry: averaged fine normals blur across 20 mm cells
+    c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(cfg.coarse_normal_radius_factor * cfg.coarse_voxel_m, 30))
+    f = reg.compute_fpfh_feature(c, o3d.geometry.KDTreeSearchParamHybrid(cfg.fpfh_radius_factor * cfg.coarse_voxel_m,
+                                                                          cfg.fpfh_max_nn))
+    return c, f
+
+
+def icp_chain(source: ViewClouds, target_fine: o3d.geometry.PointCloud, target_final: o3d.geometry.PointCloud,
+              T_init: NDArray[np.float64], cfg: RegistrationConfig, distances: tuple[float, ...] | None = None):
+    """Coarse-to-fine point-to-plane ICP; returns the Open3D result of the last (final-cloud) stage."""
+    T = np.asarray(T_init, dtype=np.float64)
+    crit = reg.ICPConvergenceCriteria(cfg.icp_relative_change, cfg.icp_relative_change, cfg.icp_max_iterations)
+    for d in (cfg.icp_distances_m if distances is None else distances):
+        T = reg.registration_icp(source.fine, target_fine, d, T, _point_to_plane(cfg, d), crit).transformation
+    return reg.registration_icp(source.final, target_final, cfg.final_distance_m, T,
+                                _point_to_plane(cfg, cfg.final_distance_m), crit)
+
+
+class MultiViewRegistration:
+    """Registers views one by one against the union of the accepted ones; optimises the pose graph.
+
+    ``poses[k]`` is the registered ``T_base_scanner`` of the k-th accepted view (``view_ids[k]``).
+    Not thread-safe; one instance per scan, called from one thread.
+    """
+
+    def __init__(self, cfg: RegistrationConfig | None = None, crop: Box | None = None) -> None:
+        self.cfg = cfg or RegistrationConfig()
+        self.crop = crop.inflated(self.cfg.crop_margin_m) if crop is not None else None
+        self.pivot = crop.center if crop is not None else None  # the wound: where pose changes are measured
+        self.view_ids: list[int] = []
+        self.poses: list[NDArray[np.float64]] = []
+        self.clouds: list[ViewClouds] = []
+        self.edges: dict[tuple[int, int], PairEdge | None] = {}
+        self.last_pose_graph: PoseGraphReport | None = None
+        self._target: tuple[o3d.geometry.PointCloud, o3d.geometry.PointCloud] | None = None
+        self._target_coarse = None
+
+    # ----- target (the current model) -----
+    def _target_clouds(self) -> tuple[o3d.geometry.PointCloud, o3d.geometry.PointCloud]:
+        if self._target is None:
+            fine, final = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
+            for c, T in zip(self.clouds, self.poses):
+                fine += o3d.geometry.PointCloud(c.fine).transform(T)
+                if c.final is not c.fine:
+                    final += o3d.geometry.PointCloud(c.final).transform(T)
+            fine = _down(fine, self.cfg.fine_voxel_m)
+            final = fine if math.isclose(self.cfg.final_voxel_m, self.cfg.fine_voxel_m) else \
+                _down(final, self.cfg.final_voxel_m)
+            self._target = (fine, final)
+            self._target_coarse = None
+        return self._target
+
+    def _invalidate(self) -> None:
+        self._target = None
+        self._target_coarse = None
+
+    def _pivot_move(self, T_a: NDArray, T_b: NDArray, pivot: NDArray | None = None) -> float:
+        """How far the view's wound point moves between two poses of the view."""
+        c = self.pivot if pivot is None else pivot
+        if c is None:
+            return pose_error(T_a, T_b)[0]
+        local = apply(inv(T_a), c)
+        return float(np.linalg.norm(apply(T_b, local) - c))
+
+    # ----- one view -----
+    def register(self, view_index: int, points_scanner: NDArray, normals_scanner: NDArray,
+                 T_base_scanner_prior: NDArray[np.float64]) -> RegistrationResult:
+        """Register one view; if accepted it joins the model (and the pose graph is optimised)."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        T_prior = np.asarray(T_base_scanner_prior, dtype=np.float64)
+        clouds = prepare_view_clouds(points_scanner, normals_scanner, cfg, T_prior, self.crop)
+
+        def result(accepted: bool, T: NDArray, fitness: float, rmse: float, used_global: bool, reason: str):
+            dt, dr = pose_error(T_prior, T)
+            return RegistrationResult(view_index=int(view_index), accepted=accepted, T_base_scanner=T.copy(),
+                                      fitness=float(fitness), inlier_rmse_m=float(rmse),
+                                      correction_translation_m=dt, correction_rotation_rad=dr,
+                                      used_global=used_global, reason=reason, time_s=time.perf_counter() - t0)
+
+        if clouds.n_points < cfg.min_points:
+            return result(False, T_prior, 0.0, 0.0, False,
+                          f"too few points: {clouds.n_points} fine points in the registration box "
+                          f"(need {cfg.min_points})")
+        if not self.poses:
+            self._accept(view_index, clouds, T_prior)
+            return result(True, T_prior, 1.0, 0.0, False, "")
+
+        tgt_fine, tgt_final = self._target_clouds()
+        prior_fit = reg.evaluate_registration(clouds.fine, tgt_fine, cfg.prior_check_distance_m, T_prior).fitness
+        candidates = [(icp_chain(clouds, tgt_fine, tgt_final, T_prior, cfg), False)]
+        if prior_fit < cfg.prior_min_fitness:
+            T_glob = self._global(clouds, T_prior)
+            # ICP from a RANSAC answer inside the basin of the prior's ICP answer ends where that did
+            if T_glob is not None and self._pivot_move(np.asarray(candidates[0][0].transformation), T_glob) \
+                    > cfg.icp_distances_m[0]:
+                candidates.append((icp_chain(clouds, tgt_fine, tgt_final, T_glob, cfg), True))
+
+        max_rot = math.radians(cfg.max_correction_rotation_deg)
+        best, best_reason = None, ""
+        for r, used_global in candidates:
+            T = np.asarray(r.transformation)
+            dt, dr = pose_error(T_prior, T)
+            overlap = int(round(r.fitness * clouds.n_points))
+            if dt > cfg.max_correction_translation_m or dr > max_rot:
+                why = (f"correction too large: {dt * 1e3:.1f} mm / {math.degrees(dr):.2f}° "
+                       f"(limits {cfg.max_correction_translation_m * 1e3:.0f} mm / {cfg.max_correction_rotation_deg}°)")
+            elif r.fitness < cfg.min_fitness or overlap < cfg.min_overlap_points:
+                why = (f"low fitness: {r.fitness:.3f} ({overlap} points) within {cfg.final_distance_m * 1e3:.1f} mm "
+                       f"(need {cfg.min_fitness} and {cfg.min_overlap_points} points)")
+            elif r.inlier_rmse > cfg.max_inlier_rmse_m:
+                why = f"inlier RMSE {r.inlier_rmse * 1e3:.2f} mm above {cfg.max_inlier_rmse_m * 1e3:.2f} mm"
+            else:
+                why = ""
+            if not why and (best is None or r.fitness > best[0].fitness):
+                best = (r, used_global)
+            elif why and not best_reason:
+                best_reason = why
+        if best is None:
+            r, used_global = max(candidates, key=lambda c: c[0].fitness)
+            return result(False, np.asarray(r.transformation), r.fitness, r.inlier_rmse, used_global,
+                          best_reason + f" (prior check fitness {prior_fit:.3f})")
+        r, used_global = best
+        T_reg = np.asarray(r.transformation).copy()
+        self._accept(view_index, clouds, T_reg)
+        if len(self.poses) >= cfg.pose_graph_from_views:
+            self.optimize_pose_graph()
+            T_reg = self.poses[-1]
+        return result(True, T_reg, r.fitness, r.inlier_rmse, used_global, "")
+
+    def _accept(self, view_index: int, clouds: ViewClouds, T: NDArray) -> None:
+        self.view_ids.append(int(view_index))
+        self.poses.append(np.asarray(T, dtype=np.float64).copy())
+        self.clouds.append(clouds)
+        self._invalidate()
+
+    def _global(self, clouds: ViewClouds, T_prior: NDArray) -> NDArray[np.float64] | None:
+        """RANSAC + FPFH of the view (placed by its prior) against the model; None if it finds nothing."""
+        cfg = self.cfg
+        tgt_fine, _ = self._target_clouds()
+        if self._target_coarse is None:
+            self._target_coarse = _coarse_features(tgt_fine, cfg)
+        tc, tf = self._target_coarse
+        sc, sf = _coarse_features(o3d.geometry.PointCloud(clouds.fine).transform(T_prior), cfg)
+        if len(sc.points) < 3 or len(tc.points) < 3:
+            return None
+        d = cfg.ransac_distance_factor * cfg.coarse_voxel_m
+        lim = math.radians(cfg.max_correction_rotation_deg)
+        checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(cfg.ransac_edge_length),
+                    reg.CorrespondenceCheckerBasedOnDistance(d),
+                    # the prior is never off by more than the accepted correction: rule out mirror solutions
+                    reg.CorrespondenceCheckerBasedOnSourceRotation(np.full((3, 1), lim))]
+        with _open3d_threads(cfg.ransac_threads):
+            o3d.utility.random.seed(cfg.seed)
+            r = reg.registration_ransac_based_on_feature_matching(
+                sc, tc, sf, tf, True, d, reg.TransformationEstimationPointToPoint(False), 3, checkers,
+                reg.RANSACConvergenceCriteria(cfg.ransac_max_iterations, cfg.ransac_confidence))
+        if r.fitness <= 0.0:
+            return None
+        return np.asarray(r.transformation) @ T_prior
+
+    # ----- pose graph -----
+    def _pair(self, i: int, j: int) -> PairEdge | None:
+        key = (i, j)
+        if key not in self.edges:
+            cfg = self.cfg
+            src, dst = self.clouds[i], self.clouds[j]
+            T0 = inv(self.poses[j]) @ self.poses[i]
+            ev = reg.evaluate_registration(src.fine, dst.fine, cfg.icp_distances_m[-1], T0)
+            edge = None
+            if ev.fitness >= cfg.pair_min_fitness:
+                r = icp_chain(src, dst.fine, dst.final, T0, cfg, distances=cfg.icp_distances_m[-1:])
+                if r.fitness >= cfg.pair_min_fitness:
+                    T = np.asarray(r.transformation).copy()
+                    info = reg.get_information_matrix_from_point_clouds(src.final, dst.final, cfg.final_distance_m, T)
+                    edge = PairEdge(i, j, T, np.asarray(info).copy(), float(r.fitness))
+            self.edges[key] = edge
+        return self.edges[key]
+
+    def optimize_pose_graph(self) -> PoseGraphReport:
+        """Optimise all accepted poses; the first view is the fixed reference."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        n = len(self.poses)
+        edges = [e for i in range(n) for j in range(i + 1, n) if (e := self._pair(i, j)) is not None]
+        # every view must hang on the graph, or the optimiser leaves it wherever it was
+        linked = {0}
+        changed = True
+        while changed:
+            changed = False
+            for e in edges:
+                if (e.i in linked) != (e.j in linked):
+                    linked |= {e.i, e.j}
+                    changed = True
+        if len(linked) < n:
+            rep = PoseGraphReport(n, len(edges), False, reason=f"views {sorted(set(range(n)) - linked)} share no "
+                                  "overlap with the others", time_s=time.perf_counter() - t0)
+            self.last_pose_graph = rep
+            return rep
+        pg = reg.PoseGraph()
+        for T in self.poses:
+            pg.nodes.append(reg.PoseGraphNode(np.asarray(T)))
+        for e in edges:
+            pg.edges.append(reg.PoseGraphEdge(e.i, e.j, e.T_j_i, e.information, uncertain=(e.j != e.i + 1)))
+        option = reg.GlobalOptimizationOption(max_correspondence_distance=cfg.final_distance_m,
+                                              edge_prune_threshold=cfg.edge_prune_threshold,
+                                              preference_loop_closure=cfg.preference_loop_closure,
+                                              reference_node=0)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            reg.global_optimization(pg, reg.GlobalOptimizationLevenbergMarquardt(),
+                                    reg.GlobalOptimizationConvergenceCriteria(), option)
+        new = [np.asarray(pg.nodes[k].pose).copy() for k in range(n)]
+        move = max(self._pivot_move(a, b) for a, b in zip(self.poses, new))
+        if not all(np.all(np.isfinite(T)) for T in new) or move > cfg.pose_graph_max_change_m:
+            rep = PoseGraphReport(n, len(edges), False, move,
+                                  f"discarded: moved a view by {move * 1e3:.2f} mm "
+                                  f"(limit {cfg.pose_graph_max_change_m * 1e3:.1f} mm)", time.perf_counter() - t0)
+        else:
+            self.poses = new
+            self._invalidate()
+            rep = PoseGraphReport(n, len(edges), True, move, "", time.perf_counter() - t0)
+        self.last_pose_graph = rep
+        return rep

@@ -1,0 +1,212 @@
+"""Registration: known perturbations recovered, reproducible, bad views rejected, pose graph applied.
+
+Also home of the small synthetic bench the nbv tests share (``SynthBench``): a torso-like surface
+with a steep-walled crater wound on a mattress, and a PhoXi-like renderer (Open3D ray casting
+from the camera, projector shadowing, grazing-angle dropout, 0.1 mm depth noise) — independent
+of the full simulator so these tests pin the algorithms, not the sim.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from acquisition.config import validate
+from drivers.errors import ConfigError
+from drivers.phoxi.convert import PHOXI_M_HALF, PHOXI_M_PROJECTOR_IN_SCANNER_M, PHOXI_M_RANGE_M
+from drivers.transforms import apply, inv, look_at, perturb, pose_error
+from drivers.types import CameraIntrinsics, ScanFrame
+from nbv.convert import scan_to_view
+from nbv.registration import MultiViewRegistration, RegistrationConfig
+from nbv.types import Box
+
+WOUND = np.array([0.45, 0.0, -0.16])
+# The central 640×480 of the PhoXi M at half resolution: the same 0.7 mm footprint at 0.65 m and
+# wide enough (0.45 × 0.34 m) for the registration box, at 40 % of the rays.
+PHOXI_HALF_CROP = CameraIntrinsics(640, 480, PHOXI_M_HALF.fx, PHOXI_M_HALF.fy,
+                                   PHOXI_M_HALF.cx - (PHOXI_M_HALF.width - 640) / 2,
+                                   PHOXI_M_HALF.cy - (PHOXI_M_HALF.height - 480) / 2)
+
+
+def torso_mesh(step_m: float = 0.002, crater_depth_m: float = 0.012, crater_radius_m: float = 0.025):
+    """(vertices, triangles, vertex labels): a half-cylinder 'torso' with skin relief and a crater."""
+    xs = np.arange(0.25, 0.65 + 1e-9, step_m)
+    ys = np.arange(-0.22, 0.22 + 1e-9, step_m)
+    X, Y = np.meshgrid(xs, ys)
+    R, cx = 0.17, 0.45
+    dx = np.clip(X - cx, -R * 0.999, R * 0.999)
+    Z = np.maximum(-0.32 + np.sqrt(R ** 2 - dx ** 2), -0.30)
+    Z += 0.004 * np.sin(X * 40) * np.cos(Y * 25)  # relief: all six DoF constrained away from the wound
+    r = np.hypot((X - cx) / 1.3, Y - 0.01)
+    Z -= crater_depth_m * np.clip((crater_radius_m - r) / 0.004, 0, 1)  # 4 mm-wide steep wall
+    lab = (r < crater_radius_m + 0.002).astype(np.int32)
+    V = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+    ny, nx = X.shape
+    i = (np.arange(ny - 1)[:, None] * nx + np.arange(nx - 1)[None, :]).ravel()
+    T = np.concatenate([np.column_stack([i, i + 1, i + nx]), np.column_stack([i + 1, i + nx + 1, i + nx])])
+    m0 = len(V)
+    V = np.vstack([V, [[0.15, -1, -0.30], [1.15, -1, -0.30], [1.15, 1, -0.30], [0.15, 1, -0.30]]])
+    T = np.vstack([T, [[m0, m0 + 1, m0 + 2], [m0, m0 + 2, m0 + 3]]])
+    return V, T.astype(np.int64), np.concatenate([lab.ravel(), np.zeros(4, np.int32)])
+
+
+class SynthBench:
+    """A mesh in the base frame and a PhoXi-like renderer over it."""
+
+    def __init__(self, V, T, vertex_labels=None) -> None:
+        self.V, self.T = np.asarray(V, float), np.asarray(T, np.int64)
+        vl = np.zeros(len(self.V), np.int32) if vertex_labels is None else np.asarray(vertex_labels)
+        self.tri_labels = vl[self.T].max(axis=1).astype(np.int64)
+        self.rs = o3d.t.geometry.RaycastingScene()
+        self.rs.add_triangles(o3d.core.Tensor(self.V.astype(np.float32)), o3d.core.Tensor(self.T.astype(np.uint32)))
+
+    @classmethod
+    def torso(cls) -> "SynthBench":
+        return cls(*torso_mesh())
+
+    @staticmethod
+    def pose(az_deg: float, el_deg: float, standoff_m: float = 0.65, target=WOUND) -> np.ndarray:
+        a, e = math.radians(az_deg), math.radians(el_deg)
+        eye = np.asarray(target) + standoff_m * np.array([math.sin(e) * math.cos(a), math.sin(e) * math.sin(a),
+                                                          math.cos(e)])
+        return look_at(eye, target, up_hint=(1.0, 0.0, 0.0))
+
+    def render(self, T_base_scanner, intr: CameraIntrinsics = PHOXI_HALF_CROP, noise_m: float = 1e-4, seed: int = 0,
+               max_incidence_deg: float = 80.0) -> tuple[ScanFrame, np.ndarray]:
+        """(scan, per-pixel label grid with -1 where unmeasured)."""
+        rng = np.random.default_rng(seed)
+        d_cam = intr.pixel_rays().reshape(-1, 3)
+        Rm, o = T_base_scanner[:3, :3], T_base_scanner[:3, 3]
+        d = d_cam @ Rm.T
+        ans = self.rs.cast_rays(o3d.core.Tensor(np.hstack([np.broadcast_to(o, d.shape), d]).astype(np.float32)))
+        t = ans["t_hit"].numpy().astype(np.float64)
+        n = ans["primitive_normals"].numpy().astype(np.float64)
+        prim = ans["primitive_ids"].numpy().astype(np.int64)
+        hit = np.isfinite(t)
+        p = o + d * np.where(hit, t, 0.0)[:, None]
+        n[np.einsum("ij,ij->i", n, d) > 0] *= -1
+        cos_max = math.cos(math.radians(max_incidence_deg))
+        ok = hit & (-np.einsum("ij,ij->i", n, d) > cos_max)
+        pj = apply(T_base_scanner, np.asarray(PHOXI_M_PROJECTOR_IN_SCANNER_M))
+        hi = np.flatnonzero(ok)
+        v = pj - p[hi]
+        v /= np.linalg.norm(v, axis=1)[:, None]
+        occ = self.rs.test_occlusions(o3d.core.Tensor(np.hstack([p[hi] + v * 2e-4, v]).astype(np.float32)),
+                                      tnear=0.0, tfar=10.0).numpy()
+        ok[hi[occ | (np.einsum("ij,ij->i", n[hi], v) <= cos_max)]] = False
+        pc = apply(inv(T_base_scanner), p) + d_cam * rng.normal(0.0, noise_m, len(p))[:, None]
+        ok &= (pc[:, 2] > PHOXI_M_RANGE_M[0]) & (pc[:, 2] < PHOXI_M_RANGE_M[1])
+        h, w = intr.height, intr.width
+        pts = np.where(ok[:, None], pc, np.nan).astype(np.float32).reshape(h, w, 3)
+        nrm = np.where(ok[:, None], n @ Rm, np.nan).astype(np.float32).reshape(h, w, 3)
+        frame = ScanFrame(pts, nrm, np.where(ok, 0.5, 0.0).astype(np.float32).reshape(h, w),
+                          ok.astype(np.float32).reshape(h, w), 0.0, 0, intr)
+        labels = np.where(ok, self.tri_labels[np.where(hit, prim, 0)], -1).reshape(h, w).astype(np.int32)
+        return frame, labels
+
+
+@pytest.fixture(scope="module")
+def bench():
+    b = SynthBench.torso()
+    poses = [b.pose(0, 0), b.pose(90, 25), b.pose(-90, 25)]
+    frames = [b.render(P, seed=k)[0] for k, P in enumerate(poses)]
+    return b, poses, frames
+
+
+VOI = Box(WOUND - 0.035, WOUND + 0.035)
+
+
+def _mvr(**kw) -> MultiViewRegistration:
+    return MultiViewRegistration(RegistrationConfig(**kw), VOI)
+
+
+def _register(mvr, k, frame, T_prior):
+    v = scan_to_view(frame, k, T_prior)
+    return mvr.register(k, v.points, v.normals, T_prior)
+
+
+def test_recovers_5mm_3deg_perturbation_to_sub_0_2mm(bench):
+    _, poses, frames = bench
+    T_bad = perturb(poses[1], 0.005, math.radians(3.0), np.random.default_rng(7))
+    assert pose_error(T_bad, poses[1])[0] == pytest.approx(0.005)
+    mvr = _mvr()
+    r0 = _register(mvr, 0, frames[0], poses[0])
+    assert r0.accepted and r0.fitness == 1.0
+    r1 = _register(mvr, 1, frames[1], T_bad)
+    assert r1.accepted, r1.reason
+    dt, dr = pose_error(r1.T_base_scanner, poses[1])
+    assert dt <= 0.2e-3 and math.degrees(dr) <= 0.05, (dt, math.degrees(dr))
+    # the reported correction is the perturbation it undid
+    assert r1.correction_rotation_rad == pytest.approx(math.radians(3.0), abs=math.radians(0.05))
+    assert r1.fitness > 0.5 and 0 < r1.inlier_rmse_m < 1.5e-3
+
+
+def test_same_answer_across_runs_including_ransac(bench):
+    _, poses, frames = bench
+    T_bad = perturb(poses[1], 0.005, math.radians(3.0), np.random.default_rng(7))
+    answers = []
+    for _ in range(2):
+        mvr = _mvr(prior_min_fitness=1.0)  # forces the RANSAC + FPFH candidate on every view
+        _register(mvr, 0, frames[0], poses[0])
+        answers.append(_register(mvr, 1, frames[1], T_bad).T_base_scanner)
+    dt, dr = pose_error(answers[0], answers[1])
+    assert dt <= 1e-6 and dr <= 1e-6
+
+
+def test_global_registration_rescues_a_prior_icp_cannot_fix(bench):
+    _, poses, frames = bench
+    # 25 mm / 5° off: ICP from the prior slides into a wrong minimum, RANSAC + FPFH does not
+    T_bad = perturb(poses[1], 0.025, math.radians(5.0), np.random.default_rng(1))
+    mvr = _mvr()
+    _register(mvr, 0, frames[0], poses[0])
+    r = _register(mvr, 1, frames[1], T_bad)
+    assert r.accepted and r.used_global, r.reason
+    dt, dr = pose_error(r.T_base_scanner, poses[1])
+    assert dt <= 0.2e-3 and math.degrees(dr) <= 0.05
+
+
+def test_rejects_views_that_cannot_be_registered(bench):
+    b, poses, frames = bench
+    mvr = _mvr()
+    _register(mvr, 0, frames[0], poses[0])
+    # a prior 40 mm off: whatever registration finds is a larger correction than the arm can be off by
+    far = poses[1].copy()
+    far[:3, 3] += (0.04, 0.0, 0.0)
+    r = _register(mvr, 1, frames[1], far)
+    assert not r.accepted and ("correction too large" in r.reason or "low fitness" in r.reason), r.reason
+    # a view whose scan misses the registration box entirely
+    away = b.pose(0, 0, target=WOUND + (0.0, 0.6, 0.0))
+    f_away, _ = b.render(away)
+    r = _register(mvr, 2, f_away, away)
+    assert not r.accepted and r.reason.startswith("too few points")
+    assert mvr.view_ids == [0] and len(mvr.poses) == 1
+
+
+def test_pose_graph_from_the_third_view(bench):
+    _, poses, frames = bench
+    mvr = _mvr()
+    rng = np.random.default_rng(3)
+    for k in range(3):
+        T_prior = poses[k] if k == 0 else perturb(poses[k], 0.002, math.radians(1.0), rng)
+        r = _register(mvr, k, frames[k], T_prior)
+        assert r.accepted, r.reason
+        if k < 2:
+            assert mvr.last_pose_graph is None
+    rep = mvr.last_pose_graph
+    assert rep is not None and rep.applied and rep.n_nodes == 3 and rep.n_edges == 3, rep
+    np.testing.assert_allclose(mvr.poses[0], poses[0], atol=1e-12)  # the reference node stays
+    for T, P in zip(mvr.poses, poses):
+        dt, dr = pose_error(T, P)
+        assert dt <= 0.2e-3 and math.degrees(dr) <= 0.05
+
+
+def test_config_ranges_are_enforced():
+    with pytest.raises(ConfigError, match="robust_kernel"):
+        validate(RegistrationConfig, {"robust_kernel": "gauss"})
+    with pytest.raises(ConfigError, match="icp_distances_m"):
+        validate(RegistrationConfig, {"icp_distances_m": [0.01, 0.5]})
+    with pytest.raises(ConfigError, match="fine_voxel_m"):
+        validate(RegistrationConfig, {"fine_voxel_m": 0.5})
