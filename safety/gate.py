@@ -187,6 +187,53 @@ def _zone_to_obstacle(z: BoxZone | CylinderZone) -> Obstacle:
     return Obstacle(f"zone:{z.name}", "cylinder", (z.radius_m, length), make_T(np.column_stack([xc, yc, zc]),
                                                                                (p0 + p1) / 2))
 
+def _covering_row(size: NDArray[np.float64], long_axis: int, cross_halfdiag: float
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Sphere centres (in the shape frame) and radii covering a prism of ``size`` along one axis."""
+    length = float(size[long_axis])
+    n = max(1, math.ceil(length / max(cross_halfdiag, 1e-6)))
+    h = length / n
+    centres = np.zeros((n, 3))
+    centres[:, long_axis] = (np.arange(n) + 0.5) * h - length / 2
+    return centres, np.full(n, math.sqrt(cross_halfdiag ** 2 + (h / 2) ** 2))
+
+
+def _urdf_covering_spheres(urdf_text: str):
+    """For every collision primitive (cylinder or box) of the moving links in the URDF: (link name,
+    frame index in ``BatchKinematics.frames``, sphere centres in the link frame, radii). Every point
+    of a primitive is inside one of its spheres (tested)."""
+    import xml.etree.ElementTree as ET
+
+    from drivers.transforms import from_xyz_rpy
+
+    root = ET.fromstring(urdf_text)
+    frame_of = {name: i - 1 for i, name in enumerate(gen3_urdf.LINKS) if i >= 1}
+    out = []
+    for link in root.findall("link"):
+        name = link.get("name")
+        if name not in frame_of:
+            continue
+        for col in link.findall("collision"):
+            o = col.find("origin")
+            xyz = [float(v) for v in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()]
+            rpy = [float(v) for v in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()]
+            T = from_xyz_rpy(xyz, rpy)
+            g = col.find("geometry")
+            cyl, box = g.find("cylinder"), g.find("box")
+            if cyl is not None:
+                r, length = float(cyl.get("radius")), float(cyl.get("length"))
+                c, rr = _covering_row(np.array([2 * r, 2 * r, length]), 2, r)
+            elif box is not None:
+                size = np.array([float(v) for v in box.get("size").split()])
+                ax = int(np.argmax(size))
+                c, rr = _covering_row(size, ax, 0.5 * float(np.linalg.norm(np.delete(size, ax))))
+            else:
+                raise ValueError(f"safety gate: unsupported collision geometry on link {name!r}")
+            out.append((name, frame_of[name], c @ T[:3, :3].T + T[:3, 3], rr))
+    if not out:
+        raise ValueError("safety gate: the URDF has no collision shapes for the moving links")
+    return out
+
 
 @dataclass
 class _Issued:
@@ -230,30 +277,15 @@ class TrajectoryGate:
         self._scanner_radii = radii_s
         self._scanner_corners_f = body.corners() @ T_fs[:3, :3].T + T_fs[:3, 3]
 
-        # arm links: from joint i's origin to joint i+1's (flange for the bracelet), as the URDF's
-        # collision cylinders run; the base link is bolted to the pedestal and not checked
-        R0, p0 = self._batch.frames(np.zeros((1, DOF)))
-        R0, p0 = R0[0], p0[0]
+        # arm links: the URDF's own collision primitives, each covered by a row of spheres; the
+        # base link is bolted to the pedestal and not checked
         frame_idx, local, radii, names = [], [], [], []
-        for i in range(1, 8):  # LINKS[i] rides on joint i (frame index i-1)
-            fi = i - 1
-            a_w, b_w = p0[fi], p0[i]  # segment in the world at q = 0 → express in the link frame
-            a = R0[fi].T @ (a_w - p0[fi])
-            b = R0[fi].T @ (b_w - p0[fi])
-            r = gen3_urdf.LINK_RADIUS_M[i]
-            length = float(np.linalg.norm(b - a))
-            n = max(1, math.ceil(length / r))
-            rr = math.sqrt(r * r + (length / n / 2) ** 2)
-            for f in np.linspace(0.0, 1.0, n + 1):
+        for link, fi, centres, rr in _urdf_covering_spheres(kin.urdf_text):
+            for c, r in zip(centres, rr):
                 frame_idx.append(fi)
-                local.append(a + f * (b - a))
-                radii.append(rr)
-                names.append(gen3_urdf.LINKS[i])
-        vm = gen3_urdf.VISION_MODULE_BOX
-        frame_idx.append(6)
-        local.append(np.asarray(vm["xyz_bracelet"], dtype=np.float64))
-        radii.append(0.5 * float(np.linalg.norm(vm["size"])))
-        names.append("vision_module")
+                local.append(c)
+                radii.append(float(r))
+                names.append(link)
         for c, r in zip(self._scanner_centres_f, self._scanner_radii):
             frame_idx.append(7)
             local.append(c)

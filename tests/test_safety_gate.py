@@ -90,23 +90,38 @@ def test_covering_spheres_contain_the_collision_shapes(kin, gate):
     rad = gate._sph_radius[gate._sph_scanner]
     d = np.linalg.norm(pts_f[:, None, :] - cen[None], axis=2) - rad
     assert np.all(d.min(axis=1) <= 1e-12)
-    # link cylinders: sample along each segment at the link radius
-    for fi in range(7):
-        cols = np.flatnonzero(gate._sph_frame == fi)
-        cols = [k for k in cols if gate._sph_name[k] != "vision_module"]
-        a, b = gate._sph_local[cols[0]], gate._sph_local[cols[-1]]
-        from drivers.kinova import gen3_urdf
+    # every URDF collision primitive of the moving links (cylinders, the vision-module box)
+    import xml.etree.ElementTree as ET
 
-        r = gen3_urdf.LINK_RADIUS_M[fi + 1]
-        axis = (b - a) / np.linalg.norm(b - a)
-        perp = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
-        perp /= np.linalg.norm(perp)
-        perp2 = np.cross(axis, perp)
-        s = rng.uniform(0, 1, 2000)
-        ang = rng.uniform(0, 2 * np.pi, 2000)
-        pts = a + s[:, None] * (b - a) + r * (np.cos(ang)[:, None] * perp + np.sin(ang)[:, None] * perp2)
-        d = np.linalg.norm(pts[:, None, :] - gate._sph_local[cols][None], axis=2) - gate._sph_radius[cols]
-        assert np.all(d.min(axis=1) <= 1e-12), gate._sph_name[cols[0]]
+    from drivers.kinova import gen3_urdf
+    from drivers.transforms import from_xyz_rpy
+
+    checked = 0
+    for link in ET.fromstring(kin.urdf_text).findall("link"):
+        name = link.get("name")
+        if name == "base_link" or name not in gen3_urdf.LINKS:
+            continue
+        fi = gen3_urdf.LINKS.index(name) - 1
+        cols = np.flatnonzero(gate._sph_frame == fi)
+        for col in link.findall("collision"):
+            o = col.find("origin")
+            T = from_xyz_rpy([float(v) for v in o.get("xyz").split()], [float(v) for v in o.get("rpy").split()])
+            g = col.find("geometry")
+            if g.find("cylinder") is not None:
+                r, L = float(g.find("cylinder").get("radius")), float(g.find("cylinder").get("length"))
+                ang, rad = rng.uniform(0, 2 * np.pi, 3000), r * np.sqrt(rng.uniform(0, 1, 3000))
+                rad[:1000] = r  # plenty on the mantle and the rims
+                pts = np.column_stack([rad * np.cos(ang), rad * np.sin(ang), rng.uniform(-L / 2, L / 2, 3000)])
+                pts[:200, 2] = np.sign(pts[:200, 2]) * L / 2
+            else:
+                size = np.array([float(v) for v in g.find("box").get("size").split()])
+                pts = rng.uniform(-1, 1, (3000, 3)) * size / 2
+                pts[:300] = np.sign(pts[:300]) * size / 2  # the corners
+            pts = pts @ T[:3, :3].T + T[:3, 3]
+            d = np.linalg.norm(pts[:, None, :] - gate._sph_local[cols][None], axis=2) - gate._sph_radius[cols]
+            assert np.all(d.min(axis=1) <= 1e-12), name
+            checked += 1
+    assert checked == 8  # seven link cylinders and the vision module
 
 
 # ---------------------------------------------------------------- issuing and the seal
