@@ -60,9 +60,10 @@ class ClassifyConfig(StrictModel):
     radius_m: float = Field(0.003, gt=0.0, le=0.05, description="neighbourhood radius for point density")
     point_voxel_m: float = Field(0.001, ge=0.0002, le=0.01,
                                  description="spacing the model samples the fused surface at (one point per voxel)")
-    core_fraction: float = Field(0.6, gt=0.0, le=1.0,
+    core_fraction: float = Field(0.7, gt=0.0, le=1.0,
                                  description="core needs this share of the π r²/v² points a fully sampled flat "
-                                             "patch gives; 0.6 puts a hole's rim (half a disc) among the outliers")
+                                             "patch gives; the rim of a hole has about half a disc (a little more "
+                                             "on a small round hole), a full patch never less than ~0.85")
     core_min_neighbors: int | None = Field(None, ge=1, le=100000,
                                            description="explicit neighbour count for core (overrides core_fraction)")
     frontier_min_each: int = Field(1, ge=1, le=1000,
