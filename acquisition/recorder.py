@@ -1,18 +1,25 @@
 """MCAP recorder (one file per scan) and recovery of unfinished recordings.
 
-An MCAP summary is written only at ``finish``: a recording cut short by a crash, SIGKILL or
-power loss is unreadable by the normal reader. Two things keep such data safe:
+An MCAP summary is written only at the end: a recording cut short by a crash, SIGKILL or power
+loss is unreadable by the normal reader. Two things keep such data safe:
 
 * the writer closes the current chunk at least every ``flush_interval_s`` (≤ 1 s) and hands it
   to the kernel (and, by default, fsyncs), so everything older than that is complete on disk;
-* ``recover(broken, fixed)`` walks the file record by record, keeps every complete record whose
-  CRC checks, stops at the truncated tail, and writes a proper file with summary and indexes.
+* ``recover(broken, fixed)`` walks the file record by record (mcap's record parsers), keeps
+  every complete record whose CRC checks, stops at the truncated tail, and writes a proper file
+  with summary and indexes.
+
+The writer is foxglove-sdk's (Rust) MCAP writer with its own ``foxglove.Context``, so only this
+recorder's channels reach the file. The pure-Python ``mcap`` writer copies every payload four
+times inside its chunk builder and reaches ~0.12× of a raw sequential write for 38 MB scanner
+frames; the Rust writer ~0.75× with chunk CRCs on (bench/bench_mcap.py).
 
 Writes never happen on the event loop: ``Recorder.write`` puts the message on a bounded queue
 (by bytes and count) drained by one writer thread that serialises and writes. Data is lossless
-and full resolution (chunks uncompressed by default; lz4/zstd optional). Files are created
-owner-only (0600) and never overwritten. A full disk (ENOSPC) becomes ``DiskFullError`` — raised
-by the next ``write``/``close`` and reported to ``on_error`` — and the file stays salvageable.
+and full resolution (chunks uncompressed by default; lz4/zstd optional; chunk CRCs on by default).
+Files are created owner-only (0600, ``O_EXCL``: never overwritten) before the writer opens them.
+A full disk (ENOSPC/EDQUOT) becomes ``DiskFullError`` — raised by the next ``write``/``close``
+and reported to ``on_error`` — and the file stays salvageable.
 """
 
 from __future__ import annotations
@@ -77,6 +84,8 @@ class RecorderConfig(StrictModel):
                                  description="queued, not yet written payload bytes before write() refuses")
     queue_max_messages: int = Field(20_000, ge=10, le=10_000_000)
     fsync: bool = Field(True, description="fsync after each timed flush (survives power loss, not only a crash)")
+    chunk_crcs: bool = Field(True, description="CRC every chunk so `recover` can tell a corrupt chunk from a good "
+                                               "one (costs ~20 % of peak write throughput)")
 
 
 def _create_owner_only(path: Path) -> int:
@@ -134,7 +143,6 @@ class _Item:
     topic: str = ""
     payload: Any = None
     log_time_ns: int = 0
-    publish_time_ns: int = 0
     size: int = 0
 
 
@@ -144,10 +152,10 @@ class Recorder:
     Topics are MCAP channel names (e.g. ``/scanner/cloud``); each topic is bound to the protobuf
     type of its first message, whose schema is registered under its full name
     (``foxglove.PointCloud`` …) so Foxglove renders it. Do not modify a message after ``write``:
-    it is serialised later on the writer thread.
+    it is serialised later on the writer thread. ``write`` is thread-safe; it calls
+    ``msg.ByteSize()`` (~1 ms per MB with upb), so hand multi-MB frames over from the worker
+    thread that built them.
     """
-
-    _stream_class: type[_FdStream] = _FdStream  # tests substitute a stream that injects faults
 
     def __init__(self, path: str | Path, config: RecorderConfig | None = None, *, profile: str = "",
                  on_error: Callable[[RecorderError], None] | None = None) -> None:
@@ -163,13 +171,13 @@ class Recorder:
         self._error: RecorderError | None = None
         self._closing = False
         self._thread: threading.Thread | None = None
+        self._fd: int | None = None
         self._space_waiters: list[tuple[asyncio.AbstractEventLoop, asyncio.Future]] = []
         # statistics (written by the writer thread; plain reads are fine for monitoring)
         self._counts: Counter[str] = Counter()
         self._flushed_counts: Counter[str] = Counter()
         self._dropped: Counter[str] = Counter()
         self.chunks_flushed = 0
-        self.bytes_written = 0
         self.finished = False
 
     # lifecycle ----------------------------------------------------------------------------
@@ -181,13 +189,11 @@ class Recorder:
             self._loop = asyncio.get_running_loop()
         except RuntimeError:
             self._loop = None
-        fd = _create_owner_only(self.path)
-        stream = self._stream_class(fd)
+        # our fd fixes owner-only mode at creation (the writer then reopens the same, still empty,
+        # file); it stays open for fsync and for diagnosing write errors
+        self._fd = _create_owner_only(self.path)
         # the writer (and its header write) lives on the writer thread: a stalled disk can't block the loop
-        writer = Writer(stream, chunk_size=self.config.chunk_size_bytes,
-                        compression=_COMPRESSION[self.config.compression])
-        self._thread = threading.Thread(target=self._run, args=(writer, stream), name="woundscan-recorder",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._run, name="woundscan-recorder", daemon=True)
         self._thread.start()
         return self
 
@@ -235,19 +241,18 @@ class Recorder:
             self._cv.notify_all()
         return True
 
-    def write(self, topic: str, msg: PbMessage, *, log_time_ns: int | None = None,
-              publish_time_ns: int | None = None) -> bool:
+    def write(self, topic: str, msg: PbMessage, *, log_time_ns: int | None = None) -> bool:
         """Queue one protobuf message. Returns False (and counts a drop) when the queue is full.
 
-        ``log_time_ns`` defaults to now; ``publish_time_ns`` to the message's own ``timestamp``
-        field (capture time) when it has one, else the log time.
+        ``log_time_ns`` (the MCAP log and publish time) defaults to now; the capture time is the
+        message's own ``timestamp`` field.
         """
-        ok = self._offer(topic, msg, log_time_ns, publish_time_ns)
+        ok = self._offer(topic, msg, log_time_ns)
         if not ok:
             self._dropped[topic] += 1
         return ok
 
-    def _offer(self, topic: str, msg: PbMessage, log_time_ns: int | None, publish_time_ns: int | None) -> bool:
+    def _offer(self, topic: str, msg: PbMessage, log_time_ns: int | None) -> bool:
         if not isinstance(msg, PbMessage):
             raise TypeError(f"Recorder.write: {topic}: expected a protobuf message, got {type(msg).__name__}")
         name = msg.DESCRIPTOR.full_name
@@ -255,13 +260,33 @@ class Recorder:
         if bound != name:
             raise RecorderError("recorder", "write", f"topic {topic!r} carries {bound}, cannot write a {name}")
         now = time.time_ns() if log_time_ns is None else int(log_time_ns)
-        if publish_time_ns is None:
-            has_ts = "timestamp" in msg.DESCRIPTOR.fields_by_name and msg.HasField("timestamp")
-            publish_time_ns = msg.timestamp.ToNanoseconds() if has_ts else now
-        return self._enqueue(_Item("msg", topic, msg, now, int(publish_time_ns), msg.ByteSize()))
+        return self._enqueue(_Item("msg", topic, msg, now, msg.ByteSize()))
+
+    def write_serialized(self, topic: str, message_type: type[PbMessage], data: bytes, *,
+                         log_time_ns: int | None = None) -> bool:
+        """Queue an already serialised message of ``message_type`` (e.g. ``PointCloud``).
+
+        For full-resolution frames: serialise in the worker thread that built the message and
+        pass the bytes here, which saves the two 38 MB copies ``write`` costs (``ByteSize`` now,
+        ``SerializeToString`` on the writer thread).
+        """
+        if not (isinstance(message_type, type) and issubclass(message_type, PbMessage)):
+            raise TypeError(f"Recorder.write_serialized: {topic}: message_type must be a protobuf message class")
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise TypeError(f"Recorder.write_serialized: {topic}: data must be bytes, got {type(data).__name__}")
+        data = bytes(data) if not isinstance(data, bytes) else data
+        name = message_type.DESCRIPTOR.full_name
+        bound = self._topic_types.setdefault(topic, name)
+        if bound != name:
+            raise RecorderError("recorder", "write", f"topic {topic!r} carries {bound}, cannot write a {name}")
+        now = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        ok = self._enqueue(_Item("msg", topic, (message_type, data), now, len(data)))
+        if not ok:
+            self._dropped[topic] += 1
+        return ok
 
     async def write_wait(self, topic: str, msg: PbMessage, *, timeout_s: float = 10.0,
-                         log_time_ns: int | None = None, publish_time_ns: int | None = None) -> None:
+                         log_time_ns: int | None = None) -> None:
         """Like ``write`` but waits (without blocking the loop) for queue space, for data that must not drop."""
         deadline = time.monotonic() + timeout_s
         loop = asyncio.get_running_loop()
@@ -269,7 +294,7 @@ class Recorder:
             fut = loop.create_future()
             with self._cv:
                 self._space_waiters.append((loop, fut))
-            if self._offer(topic, msg, log_time_ns, publish_time_ns):
+            if self._offer(topic, msg, log_time_ns):
                 return
             remaining = deadline - time.monotonic()
             if remaining <= 0:
@@ -291,7 +316,7 @@ class Recorder:
     def add_attachment(self, name: str, media_type: str, data: bytes, *, log_time_ns: int | None = None) -> None:
         """A file attached to the recording (e.g. ``calibration.json``)."""
         t = time.time_ns() if log_time_ns is None else int(log_time_ns)
-        if not self._enqueue(_Item("attach", name, (media_type, bytes(data)), t, t, len(data))):
+        if not self._enqueue(_Item("attach", name, (media_type, bytes(data)), t, len(data))):
             raise RecorderError("recorder", "write", f"attachment {name!r}: queue full")
 
     def add_calibration(self, calibration: Any, name: str = "calibration.json") -> None:
@@ -317,34 +342,69 @@ class Recorder:
     def queued_bytes(self) -> int:
         return self._queued_bytes
 
+    @property
+    def bytes_written(self) -> int:
+        """Bytes of the file on disk so far."""
+        try:
+            return os.fstat(self._fd).st_size if self._fd is not None else self.path.stat().st_size
+        except OSError:
+            return 0
+
     # the writer thread --------------------------------------------------------------------
     def _translate(self, e: OSError, operation: str) -> RecorderError:
-        if e.errno == errno.ENOSPC:
-            return DiskFullError("recorder", operation, f"{self.path}: disk full after {self.bytes_written} bytes; "
-                                                        f"salvage it with `woundscan recover`")
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return DiskFullError("recorder", operation, f"{self.path}: disk full ({e.strerror}) after "
+                                                        f"{self.bytes_written} bytes; salvage it with "
+                                                        "`woundscan recover`")
         return RecorderError("recorder", operation, f"{self.path}: {e.strerror or e}")
 
-    def _run(self, writer: Writer, stream: _FdStream) -> None:
-        channels: dict[str, int] = {}
-        schemas: dict[str, int] = {}
-        sequence: Counter[str] = Counter()
+    def _diagnose(self, e: Exception, operation: str) -> RecorderError:
+        """The Rust writer reports I/O failures without their errno; ask the file system why:
+        reserving 1 MiB past the end fails with ENOSPC/EDQUOT exactly when the disk is full."""
+        assert self._fd is not None
+        try:
+            size = os.fstat(self._fd).st_size
+            os.posix_fallocate(self._fd, size, 1 << 20)
+        except OSError as probe:
+            if probe.errno in (errno.ENOSPC, errno.EDQUOT):
+                return self._translate(probe, operation)
+        else:
+            os.ftruncate(self._fd, size)
+        return RecorderError("recorder", operation, f"{self.path}: {e}")
+
+    def _log(self, channel: Any, data: bytes, log_time_ns: int) -> None:
+        channel.log(data, log_time=log_time_ns)
+
+    def _run(self) -> None:
+        import foxglove
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        assert self._fd is not None
+        fd = self._fd
+        comp = {"none": None, "lz4": MCAPCompression.Lz4, "zstd": MCAPCompression.Zstd}[self.config.compression]
+        ctx = foxglove.Context()
+        channels: dict[str, Any] = {}
         pending: Counter[str] = Counter()  # in the open chunk
         first_unflushed: float | None = None
+        writer = None
+        operation = "open"
 
         def flush() -> None:
             nonlocal first_unflushed
-            writer.flush()  # closes the open chunk and writes it
+            writer.flush()  # closes the open chunk and writes it out
             if self.config.fsync:
-                stream.fsync()
+                os.fsync(fd)
             self.chunks_flushed += 1
             self._flushed_counts.update(pending)
             pending.clear()
             first_unflushed = None
-            self.bytes_written = stream.tell()
 
         try:
-            writer.start(profile=self.profile, library="woundscan-recorder")
-            self.bytes_written = stream.tell()
+            writer = foxglove.open_mcap(self.path, allow_overwrite=True, context=ctx, writer_options=MCAPWriteOptions(
+                compression=comp, chunk_size=self.config.chunk_size_bytes, profile=self.profile or None,
+                calculate_chunk_crcs=self.config.chunk_crcs, compression_threads=0))
+            writer.flush()  # header on disk now: even an instant crash leaves a valid MCAP start
+            operation = "write"
             while True:
                 with self._cv:
                     while not self._queue:
@@ -366,53 +426,66 @@ class Recorder:
                     flush()
                     continue
                 if item.kind == "close":
-                    writer.finish()
+                    operation = "close"
+                    for ch in channels.values():
+                        ch.close()
+                    w, writer = writer, None
+                    w.close()  # summary, indexes, footer
                     if self.config.fsync:
-                        stream.fsync()
+                        os.fsync(fd)
                     self._flushed_counts.update(pending)
                     pending.clear()
-                    self.bytes_written = stream.tell()
                     self.finished = True
                     return
                 if item.kind == "msg":
-                    msg: PbMessage = item.payload
+                    if isinstance(item.payload, tuple):  # write_serialized
+                        cls, data = item.payload
+                    else:
+                        cls, data = type(item.payload), None
                     ch = channels.get(item.topic)
                     if ch is None:
-                        tname = msg.DESCRIPTOR.full_name
-                        sid = schemas.get(tname)
-                        if sid is None:
-                            sid = writer.register_schema(
-                                name=tname, encoding=SchemaEncoding.Protobuf,
-                                data=build_file_descriptor_set(type(msg)).SerializeToString())
-                            schemas[tname] = sid
-                        ch = writer.register_channel(item.topic, MessageEncoding.Protobuf, sid)
+                        schema = foxglove.Schema(name=cls.DESCRIPTOR.full_name, encoding=SchemaEncoding.Protobuf,
+                                                 data=build_file_descriptor_set(cls).SerializeToString())
+                        ch = foxglove.Channel(item.topic, schema=schema, message_encoding=MessageEncoding.Protobuf,
+                                              context=ctx)
                         channels[item.topic] = ch
-                    writer.add_message(ch, item.log_time_ns, msg.SerializeToString(), item.publish_time_ns,
-                                       sequence[item.topic])
-                    sequence[item.topic] += 1
+                    self._log(ch, item.payload.SerializeToString() if data is None else data, item.log_time_ns)
                     self._counts[item.topic] += 1
                     pending[item.topic] += 1
                     if first_unflushed is None:
                         first_unflushed = time.monotonic()
                 elif item.kind == "meta":
-                    writer.add_metadata(item.topic, item.payload)
+                    writer.write_metadata(item.topic, item.payload)
                 elif item.kind == "attach":
                     media_type, data = item.payload
-                    writer.add_attachment(item.log_time_ns, item.log_time_ns, item.topic, media_type, data)
-                self.bytes_written = stream.tell()
+                    writer.attach(log_time=item.log_time_ns, create_time=item.log_time_ns, name=item.topic,
+                                  media_type=media_type, data=data)
                 if first_unflushed is not None and \
                         time.monotonic() - first_unflushed >= self.config.flush_interval_s:
                     flush()
-        except OSError as e:
-            self._fail(self._translate(e, "write"))
+        except OSError as e:  # our own fsync
+            self._fail(self._translate(e, operation))
+        except RuntimeError as e:  # FoxgloveError: the writer could not write
+            self._fail(self._diagnose(e, operation))
         except Exception as e:  # a bug must still stop the recording visibly, not silently
             log.exception("recorder: writer thread failed")
-            self._fail(RecorderError("recorder", "write", f"{self.path}: {type(e).__name__}: {e}"))
+            self._fail(RecorderError("recorder", operation, f"{self.path}: {type(e).__name__}: {e}"))
         finally:
+            if writer is not None:
+                try:
+                    writer.close()
+                except Exception:  # already failed; the file is left for `recover`
+                    pass
+            for ch in channels.values():
+                try:
+                    ch.close()
+                except Exception:
+                    pass
             try:
-                stream.close()
+                os.close(fd)
             except OSError:
                 pass
+            self._fd = None
 
     def _fail(self, err: RecorderError) -> None:
         with self._cv:

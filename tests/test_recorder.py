@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import asyncio
-import errno
+import contextlib
 import os
 import signal
 import stat
@@ -19,9 +19,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from acquisition import schemas
 from acquisition.cli import main as cli_main
-from acquisition.recorder import (
-    DiskFullError, Recorder, RecorderConfig, RecorderError, RecoverError, _FdStream, recover,
-)
+from acquisition.recorder import DiskFullError, Recorder, RecorderConfig, RecorderError, RecoverError, recover
 from drivers.types import default_calibration
 
 REPO = Path(__file__).resolve().parents[1]
@@ -86,18 +84,14 @@ async def test_write_never_waits_for_a_stalled_disk(tmp_path):
 
     release = threading.Event()
 
-    class StalledStream(_FdStream):
-        def _write_some(self, view):
-            release.wait(10)  # a hung disk / NFS server
-            return super()._write_some(view)
-
     class StalledDisk(Recorder):
-        _stream_class = StalledStream
+        def _log(self, channel, data, log_time_ns):
+            release.wait(10)  # a hung disk / NFS server under the writer thread
+            super()._log(channel, data, log_time_ns)
 
     rec = StalledDisk(tmp_path / "stall.mcap", RecorderConfig(fsync=False))
     t0 = time.perf_counter()
-    rec.start()  # its header write stalls on the writer thread, not here
-    assert time.perf_counter() - t0 < 0.05
+    rec.start()
     release_later = asyncio.get_running_loop().call_later(0.5, release.set)
     worst = 0.0
     for i in range(50):
@@ -106,6 +100,7 @@ async def test_write_never_waits_for_a_stalled_disk(tmp_path):
         assert rec.write("/status", msg)
         worst = max(worst, time.perf_counter() - t)
     assert worst < 0.005, f"write() took {worst * 1e3:.1f} ms while the disk was stalled"
+    assert rec.counts().get("/status", 0) == 0  # nothing got through yet: the disk really was stalled
     await rec.close()
     release_later.cancel()
     assert time.perf_counter() - t0 >= 0.5 and rec.counts()["/status"] == 50
@@ -125,45 +120,41 @@ async def test_queue_bound_drops_or_waits_without_blocking_the_loop(tmp_path):
     assert rec.counts()["/c"] == accepted.count(True) + 5
 
 
-class _QuotaStream(_FdStream):
-    """A disk that fills up: writes up to the quota, then ENOSPC (as a real file system does)."""
-
-    quota = 0
-
-    def _write_some(self, view: memoryview) -> int:
-        room = self.quota - self.pos_written
-        if room <= 0:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        n = os.write(self.fd, view[:room])
-        self.pos_written += n
-        return n
-
-    def __init__(self, fd: int) -> None:
-        super().__init__(fd)
-        self.pos_written = 0
+@contextlib.contextmanager
+def _small_disk(path: Path, size: str):
+    """A real, tiny file system (tmpfs), so ENOSPC comes from the kernel, not from a mock."""
+    path.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root: the ENOSPC test cannot run here")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0700", "tmpfs", str(path)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip()}): the ENOSPC test cannot run")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
 
 
 async def test_disk_full_is_a_typed_error_and_the_file_is_salvageable(tmp_path):
-    class SmallDisk(Recorder):
-        _stream_class = type("Q", (_QuotaStream,), {"quota": 3 * 2**20})
-
     errors: list[Exception] = []
-    path = tmp_path / "full.mcap"
-    rec = SmallDisk(path, RecorderConfig(flush_interval_s=0.05, fsync=False), on_error=errors.append).start()
-    rec.add_calibration(default_calibration())
-    with pytest.raises(DiskFullError, match="disk full") as e:
-        for i in range(400):
-            rec.write("/c", _cloud(20_000, i))  # 240 kB each: the quota is hit after ~12
-            await asyncio.sleep(0.02)
-    assert e.value.device == "recorder" and e.value.operation == "write"
-    await asyncio.sleep(0.05)
-    assert errors and isinstance(errors[0], DiskFullError)
-    flushed = rec.flushed_counts().get("/c", 0)
-    assert flushed >= 5
-    with pytest.raises(DiskFullError):
-        await rec.close()
+    with _small_disk(tmp_path / "disk", "3m") as disk:
+        path = disk / "full.mcap"
+        rec = Recorder(path, RecorderConfig(flush_interval_s=0.05), on_error=errors.append).start()
+        rec.add_calibration(default_calibration())
+        with pytest.raises(DiskFullError, match="disk full") as e:
+            for i in range(400):
+                rec.write("/c", _cloud(20_000, i))  # 240 kB each: the disk is full after ~12
+                await asyncio.sleep(0.02)
+        assert e.value.device == "recorder" and e.value.operation == "write"
+        await asyncio.sleep(0.05)
+        assert errors and isinstance(errors[0], DiskFullError)
+        flushed = rec.flushed_counts().get("/c", 0)
+        assert flushed >= 5
+        with pytest.raises(DiskFullError):
+            await rec.close()
 
-    report = recover(path, tmp_path / "fixed.mcap")
+        report = recover(path, tmp_path / "fixed.mcap")
     assert not report.complete and report.truncated_tail_bytes > 0
     assert report.per_topic["/c"] >= flushed and report.attachments == 1
     _, msgs, att, _ = _read_all(tmp_path / "fixed.mcap")

@@ -1,0 +1,153 @@
+"""MCAP recorder write throughput vs a raw sequential write of the same bytes to the same disk.
+
+Payload: full-resolution PhoXi frames as ``foxglove.PointCloud`` (2064×1544 points, xyz float32
+≈ 38 MB each) plus one 1280×720 RGB image and one depth image per frame, like a scan's views.
+Baseline: the same serialised payloads written with ``os.write`` to a file in the same directory,
+fsynced once at the end. Recorder: ``Recorder.write_serialized`` for every message (the same
+bytes), timed from ``start`` until ``close`` returned (summary written, fsynced). Also shown:
+``Recorder.write`` with protobuf objects (it serialises on its writer thread) and the pure-Python
+``mcap`` writer on the same bytes. Target ≥ 0.8.
+
+    .venv/bin/python -m bench.bench_mcap [--frames 6] [--dir /tmp] [--rounds 2] [--compression none]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _payloads(n_frames: int):
+    from acquisition import schemas
+
+    rng = np.random.default_rng(0)
+    h, w = 1544, 2064
+    msgs = []
+    for i in range(n_frames):
+        pts = rng.normal(0.0, 0.1, (h * w, 3)).astype(np.float32)
+        pts[:, 2] += 0.65
+        msgs.append(("/scanner/cloud", schemas.points_to_pointcloud(pts, timestamp=1000.0 + i, frame_id="scanner")))
+        rgb = rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8)
+        msgs.append(("/camera/color", schemas.rgb_to_raw_image(rgb, timestamp=1000.0 + i)))
+        depth = rng.integers(0, 1500, (270, 480), dtype=np.uint16)
+        msgs.append(("/camera/depth", schemas.depth_to_raw_image(depth, timestamp=1000.0 + i)))
+    return msgs
+
+
+def _raw(dirpath: Path, blobs: list[bytes]) -> float:
+    path = dirpath / "raw.bin"
+    t0 = time.perf_counter()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        for b in blobs:
+            view = memoryview(b)
+            while view:
+                view = view[os.write(fd, view):]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    dt = time.perf_counter() - t0
+    path.unlink()
+    return dt
+
+
+def _mcap(dirpath: Path, msgs, blobs, compression: str, fsync: bool, serialized: bool, crcs: bool = True
+          ) -> tuple[float, int]:
+    from acquisition.recorder import Recorder, RecorderConfig
+
+    path = dirpath / "rec.mcap"
+    rec = Recorder(path, RecorderConfig(compression=compression, fsync=fsync, queue_max_bytes=8 * 2**30,
+                                        chunk_crcs=crcs))
+    t0 = time.perf_counter()
+    rec.start()
+    for (topic, m), b in zip(msgs, blobs):
+        ok = rec.write_serialized(topic, type(m), b) if serialized else rec.write(topic, m)
+        if not ok:
+            raise RuntimeError("recorder queue overflowed during the benchmark")
+    rec.close_sync()
+    dt = time.perf_counter() - t0
+    size = path.stat().st_size
+    path.unlink()
+    return dt, size
+
+
+def _python_mcap(dirpath: Path, topics_blobs) -> float:
+    """Reference: the pure-Python mcap writer on the same serialised bytes (why the recorder uses
+    foxglove-sdk's Rust writer)."""
+    from mcap.writer import CompressionType, Writer
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    from acquisition.recorder import _FdStream
+
+    path = dirpath / "py.mcap"
+    t0 = time.perf_counter()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    out = _FdStream(fd)
+    w = Writer(out, chunk_size=8 * 2**20, compression=CompressionType.NONE)
+    w.start()
+    channels: dict[str, int] = {}
+    for topic, cls, blob in topics_blobs:
+        if topic not in channels:
+            sid = w.register_schema(cls.DESCRIPTOR.full_name, "protobuf",
+                                    build_file_descriptor_set(cls).SerializeToString())
+            channels[topic] = w.register_channel(topic, "protobuf", sid)
+        w.add_message(channels[topic], time.time_ns(), blob, time.time_ns())
+    w.finish()
+    os.fsync(fd)
+    out.close()
+    dt = time.perf_counter() - t0
+    path.unlink()
+    return dt
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="bench_mcap", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--frames", type=int, default=6)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--dir", default=None, help="directory on the disk to test (default: the system temp dir)")
+    ap.add_argument("--compression", choices=("none", "lz4", "zstd"), default="none")
+    args = ap.parse_args(argv)
+
+    msgs = _payloads(args.frames)
+    blobs = [m.SerializeToString() for _, m in msgs]
+    total = sum(len(b) for b in blobs)
+    print(f"payload: {len(msgs)} messages, {total / 1e6:.1f} MB ({args.frames} full-resolution frames)")
+    with tempfile.TemporaryDirectory(dir=args.dir) as d:
+        dirpath = Path(d)
+        best = {k: float("inf") for k in ("raw", "mcap", "mcap_nofsync", "mcap_nocrc", "mcap_objects", "python_mcap")}
+        tb = [(t, type(m), b) for (t, m), b in zip(msgs, blobs)]
+        size = 0
+        for r in range(args.rounds):  # alternate so page-cache / writeback state affects both alike
+            best["raw"] = min(best["raw"], _raw(dirpath, blobs))
+            dt, size = _mcap(dirpath, msgs, blobs, args.compression, fsync=True, serialized=True)
+            best["mcap"] = min(best["mcap"], dt)
+            dt, _ = _mcap(dirpath, msgs, blobs, args.compression, fsync=False, serialized=True)
+            best["mcap_nofsync"] = min(best["mcap_nofsync"], dt)
+            dt, _ = _mcap(dirpath, msgs, blobs, args.compression, fsync=True, serialized=True, crcs=False)
+            best["mcap_nocrc"] = min(best["mcap_nocrc"], dt)
+            dt, _ = _mcap(dirpath, msgs, blobs, args.compression, fsync=True, serialized=False)
+            best["mcap_objects"] = min(best["mcap_objects"], dt)
+            best["python_mcap"] = min(best["python_mcap"], _python_mcap(dirpath, tb))
+    raw_mb_s = total / best["raw"] / 1e6
+    names = {"raw": "raw os.write", "mcap": "Recorder (bytes)", "mcap_nofsync": "Recorder (bytes, no fsync)",
+             "mcap_nocrc": "Recorder (bytes, no CRCs)", "mcap_objects": "Recorder (objects)", "python_mcap": "python mcap (bytes)"}
+    for k in names:
+        print(f"{names[k]:>26}: {best[k]:.3f} s  {total / best[k] / 1e6:8.1f} MB/s  "
+              f"({best['raw'] / best[k]:.2f}x raw)")
+    ratio = best["raw"] / best["mcap"]
+    print(f"mcap file size {size / 1e6:.1f} MB (overhead {100 * (size / total - 1):.2f} %, compression "
+          f"{args.compression})")
+    print(f"ratio Recorder(write_serialized)/raw throughput = {ratio:.2f} (target >= 0.8; raw {raw_mb_s:.0f} MB/s; "
+          f"chunk CRCs on; write() with protobuf objects adds two payload copies: "
+          f"{best['raw'] / best['mcap_objects']:.2f}x)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
