@@ -206,9 +206,12 @@ class BusConfig(StrictModel):
     connect: list[str] = Field(default_factory=list, description="endpoints to connect to")
     multicast_scouting: bool = Field(False, description="zenoh multicast scouting (keep off on hospital networks)")
     gossip_scouting: bool = Field(False, description="zenoh gossip scouting")
-    shm_pool_size_bytes: int = Field(128 * 2**20, ge=0, le=4 * 2**30,
-                                     description="shared-memory pool for same-host peers (0 disables); "
-                                                 "zenoh's 16 MiB default is smaller than one scanner frame")
+    shm_pool_size_bytes: int = Field(0, ge=0, le=4 * 2**30,
+                                     description="shared-memory pool for same-host peers, 0 = off. Off by "
+                                                 "default: with a 256 MiB pool, 38 MB frames went 0.15-0.46x "
+                                                 "of loopback TCP (bench/bench_zenoh.py), and remote monitors "
+                                                 "never use it. If enabled, size it above one frame "
+                                                 "(zenoh's 16 MiB default is not)")
     frame_queue_depth: int = Field(2, ge=1, le=64, description="frames kept per frame topic before the oldest drops")
     state_queue_depth: int = Field(1024, ge=16, le=100_000,
                                    description="state messages kept per topic while the link is stalled")
