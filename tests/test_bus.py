@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import socket
 import sys
 import time
@@ -13,7 +14,7 @@ import pytest
 
 from acquisition import schemas
 from acquisition.bus import (
-    TOPICS, Bus, BusClient, BusConfig, BusError, BusTimeout, CommandError, CommandRejected, StartCommand,
+    TOPICS, Bus, BusClient, BusLogHandler, BusConfig, BusError, BusTimeout, CommandError, CommandRejected, StartCommand,
     alive_key, command_key, loopback_config, make_zenoh_config, parse_command, topic_key,
 )
 from drivers.errors import ConfigError
@@ -95,9 +96,21 @@ async def test_telemetry_status_query_and_liveliness():
         await watch.wait(True, timeout_s=5.0)
         assert await client.is_alive()
 
+        deadline = time.monotonic() + 5
+        while True:  # the status queryable answers with an error until a status was published
+            try:
+                await client.get_status(timeout_s=0.5)
+                raise AssertionError("status before any was published")
+            except BusTimeout:
+                assert time.monotonic() < deadline
+            except BusError as e:
+                assert "no status published yet" in str(e)
+                break
+
         sub_status = client.subscribe("status")
         sub_joints = client.subscribe("joint_states")
         sub_cloud = client.subscribe("scanner/cloud")
+        sub_log = client.subscribe("log")
         st = schemas.make_status(station="st1", state="scanning", timestamp=1000.5, scan_id="20260101T000000Z-ab12",
                                  views_done=2, metrics={"coverage_ratio": 0.42})
         got = await _settle(sub_status, lambda: bus.publish("status", st))
@@ -114,6 +127,16 @@ async def test_telemetry_status_query_and_liveliness():
         cloud = schemas.points_to_pointcloud(pts, timestamp=4.0, frame_id="scanner")
         got_cloud = await _settle(sub_cloud, lambda: bus.publish("scanner/cloud", cloud))
         np.testing.assert_array_equal(schemas.pointcloud_to_arrays(got_cloud)["points"], pts)
+
+        logger = logging.getLogger("woundscan.test.bus")
+        handler = BusLogHandler(bus)
+        logger.addHandler(handler)
+        try:
+            logger.warning("view %d rejected", 3)
+        finally:
+            logger.removeHandler(handler)
+        lg = await sub_log.recv(timeout_s=5.0)
+        assert lg.message == "view 3 rejected" and lg.level == schemas.Log.WARNING and lg.name == logger.name
 
         status = await client.get_status()
         assert status.scan_id == "20260101T000000Z-ab12" and status.station == "st1"
