@@ -143,6 +143,8 @@ def _ply_bytes(points: ArrayLike, *, normals=None, colors=None, labels=None, int
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise BundleError(f"points: expected (N, 3), got {p.shape}")
+    if not np.isfinite(p).all():
+        raise BundleError("points: contain NaN or infinite values (pass the valid points only)")
     n = p.shape[0]
     fields: list[tuple[str, str]] = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     cols: dict[str, NDArray] = {"x": p[:, 0], "y": p[:, 1], "z": p[:, 2]}

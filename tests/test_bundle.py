@@ -199,6 +199,8 @@ def test_open3d_cloud_input_and_bad_inputs(tmp_path):
     pcd.colors = o3d.utility.Vector3dVector(rng.uniform(0, 1, (100, 3)))
     with pytest.raises(Exception, match="depth must be uint16"):
         w.add_view(**{**_synthetic_views(rng, 1)[0], "depth": np.zeros((4, 4), np.float32)})
+    with pytest.raises(Exception, match="NaN"):
+        w.add_view(**{**_synthetic_views(rng, 1)[0], "scan_points": np.full((5, 3), np.nan)})
     w.finish(pcd, "view_budget", labels=np.ones(100, int), report=False)
     back = o3d.io.read_point_cloud(str(tmp_path / "o" / "cloud.ply"))
     assert len(back.points) == 100 and back.has_colors() and not back.has_normals()

@@ -14,7 +14,7 @@ import pytest
 
 from acquisition import schemas
 from acquisition.bus import (
-    TOPICS, Bus, BusClient, BusLogHandler, BusConfig, BusError, BusTimeout, CommandError, CommandRejected, StartCommand,
+    Bus, BusClient, BusLogHandler, BusConfig, BusError, BusTimeout, CommandError, CommandRejected, StartCommand,
     alive_key, command_key, loopback_config, make_zenoh_config, parse_command, topic_key,
 )
 from drivers.errors import ConfigError
