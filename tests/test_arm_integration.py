@@ -8,6 +8,7 @@ Run as a script (``python tests/test_arm_integration.py child ADDRESS``) this fi
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import os
 import signal
@@ -82,38 +83,72 @@ class Truth:
         assert self.stub.InjectFault(pb.InjectFaultRequest(fault=fault, joint=joint, duration_s=duration_s),
                                      timeout=2.0).ok
 
+    async def aget(self) -> pb.TrueState:
+        return await asyncio.to_thread(self.get)  # never block the loop that sends the keep-alives
+
+    async def ainject(self, fault: int, joint: int = 0, duration_s: float = 0.0) -> None:
+        await asyncio.to_thread(self.inject, fault, joint, duration_s)
+
     def close(self) -> None:
         self.channel.close()
 
 
 @pytest.fixture(scope="module", autouse=True)
-def grpc_aio_engine():
-    # grpc.aio runs one poller thread per process while anything holds the engine; hold it for the
-    # module so the thread-leak check sees a persistent library thread, not one per test.
-    grpc.aio.init_grpc_aio()
+def gc_frozen():
+    # A full collection in a process that has imported open3d/pinocchio takes 50-150 ms: longer than
+    # the watchdog allows this test process's keep-alives (25 ms of wall time at time scale 4).
+    # Freezing the objects that exist now keeps collections short (what a daemon should do too).
+    gc.collect()
+    gc.freeze()
     yield
-    grpc.aio.shutdown_grpc_aio()
+    gc.unfreeze()
 
 
-def _boost(pid: int = 0) -> None:
-    """Raise a process's CPU share where permitted. At time scale 4 the 100 ms watchdog is 25 ms of
-    wall time, less than a scheduler hiccup on a loaded 2-core machine; on a station the arm server
-    runs at high priority for the same reason."""
+@pytest.fixture(scope="module", autouse=True)
+def grpc_aio_engine():
+    # grpc.aio runs one poller thread per process while anything holds its engine; take a hold for
+    # the rest of the process so the thread-leak check sees a persistent library thread rather
+    # than one that comes and goes with each test's channels. (The first init needs a loop.)
+    loop = asyncio.new_event_loop()
+    asyncio.set_event_loop(loop)
     try:
-        os.setpriority(os.PRIO_PROCESS, pid, -10)
-    except (PermissionError, OSError):
-        pass
+        grpc.aio.init_grpc_aio()
+    finally:
+        asyncio.set_event_loop(None)
+        loop.close()
+    yield
+
+
+RT_PRIORITY = 10
+
+
+def _threads(pid: int) -> list[int]:
+    try:
+        return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return [pid]
+
+
+def _boost(pid: int | None = None) -> None:
+    """Real-time round-robin scheduling for every thread of a process, where permitted. At time scale
+    4 the 100 ms watchdog is 25 ms of wall time: less than one scheduling hiccup on a loaded 2-core
+    machine. A station runs the arm server at real-time priority for the same reason."""
+    for tid in _threads(pid or os.getpid()):
+        try:
+            os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(RT_PRIORITY))
+        except OSError:  # not permitted here: normal scheduling
+            pass
 
 
 @pytest.fixture(scope="module", autouse=True)
 def boosted():
-    before = os.getpriority(os.PRIO_PROCESS, 0)
     _boost()
     yield
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, before)
-    except (PermissionError, OSError):
-        pass
+    for tid in _threads(os.getpid()):
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
 
 
 @pytest.fixture(scope="module")
@@ -122,9 +157,9 @@ def server(tmp_path_factory):
     # does not lose control between tests (the watchdog stays at its 100 ms default)
     cfg = tmp_path_factory.mktemp("arm") / "arm.toml"
     cfg.write_text("[server]\nlease_timeout_s = 2.0\n")
-    proc = ArmServerProcess(backend="sim", time_scale=TIME_SCALE, seed=11, via_cli=True, config=cfg)
+    proc = ArmServerProcess(backend="sim", time_scale=TIME_SCALE, seed=11, via_cli=True, config=cfg,
+                            log_path=os.environ.get("WOUNDSCAN_TEST_ARM_LOG"), realtime_priority=RT_PRIORITY)
     proc.start(timeout_s=60.0)
-    _boost(proc.pid)
     yield proc
     rc = proc.stop()
     log = proc.log_text()
@@ -143,7 +178,7 @@ def truth(server):
 @pytest.fixture
 async def arm(server):
     gate = _TestGate()
-    c = ArmClient(server.address, gate, client_name="pytest")
+    c = ArmClient(server.address, gate, client_name="pytest", state_rate_hz=100.0)
     await c.connect(timeout_s=10.0)
     c.gate = gate
     try:
@@ -160,8 +195,17 @@ async def _move(arm: ArmClient, T: float = 1.5, scale: float = 1.0):
     return q1, arm.gate.issue(quintic(q0, q1, T))
 
 
-async def _wait_moving(arm: ArmClient, truth: Truth, timeout_s: float = 5.0) -> None:
-    await arm.wait_state(lambda s: s.executing and np.max(np.abs(s.dq)) > 0.1, timeout_s=timeout_s)
+async def _wait_moving(arm: ArmClient, task: asyncio.Task, timeout_s: float = 5.0) -> None:
+    """Until the arm moves; if the execution ends first, its error is the test's failure."""
+    waiter = asyncio.ensure_future(arm.wait_state(lambda s: s.executing and np.max(np.abs(s.dq)) > 0.1,
+                                                  timeout_s=timeout_s))
+    await asyncio.wait([waiter, task], return_when=asyncio.FIRST_COMPLETED)
+    if task.done():
+        waiter.cancel()
+        await asyncio.gather(waiter, return_exceptions=True)
+        task.result()
+        pytest.fail("the execution ended before the arm moved")
+    waiter.result()
 
 
 async def test_move_completes_within_half_degree(arm, truth):
@@ -173,7 +217,7 @@ async def test_move_completes_within_half_degree(arm, truth):
     assert 0.4 < wall < 2.5
     assert res.elapsed_s == pytest.approx(1.5, abs=0.1)
     assert 0.001 < res.max_following_error_rad < 3 * DEG
-    true_q = np.array(truth.get().positions_rad)
+    true_q = np.array((await truth.aget()).positions_rad)
     assert np.max(np.abs(true_q - q1)) < 0.5 * DEG
     s = await arm.wait_state()
     assert np.max(np.abs(s.q - q1)) < 0.5 * DEG and s.arm_state == "ARM_STATE_READY"
@@ -186,19 +230,19 @@ async def test_unissued_trajectory_never_reaches_the_server(arm, truth):
     with pytest.raises(GateBypassError):
         await arm.execute(forged)
     await asyncio.sleep(0.3)  # more than the preprocessing delay in wall time
-    st = truth.get()
+    st = (await truth.aget())
     assert st.arm_state == pb.ARM_STATE_READY and np.max(np.abs(st.velocities_rad_s)) < 1e-3
 
 
 async def test_stop_stops_a_running_move(arm, truth):
     q1, tr = await _move(arm, T=3.0)
     task = asyncio.create_task(arm.execute(tr))
-    await _wait_moving(arm, truth)
+    await _wait_moving(arm, task)
     await arm.stop()
     with pytest.raises(ArmStopped) as e:
         await task
     assert e.value.reason == "REASON_STOPPED"
-    st = truth.get()
+    st = (await truth.aget())
     assert np.max(np.abs(st.velocities_rad_s)) < 0.01
     assert np.max(np.abs(np.array(st.positions_rad) - q1)) > 2 * DEG  # stopped short of the target
 
@@ -206,11 +250,11 @@ async def test_stop_stops_a_running_move(arm, truth):
 async def test_emergency_stop_latches_until_clear_faults(arm, truth):
     q1, tr = await _move(arm, T=3.0)
     task = asyncio.create_task(arm.execute(tr))
-    await _wait_moving(arm, truth)
+    await _wait_moving(arm, task)
     await arm.emergency_stop()
     with pytest.raises(ArmEstopped):
         await task
-    assert np.max(np.abs(truth.get().velocities_rad_s)) < 0.01
+    assert np.max(np.abs((await truth.aget()).velocities_rad_s)) < 0.01
     s = await arm.wait_state(lambda s: s.arm_state == "ARM_STATE_EMERGENCY_STOPPED")
     assert any(f.reason == "REASON_EMERGENCY_STOP" for f in s.faults)
     q1, tr = await _move(arm)
@@ -229,8 +273,8 @@ async def test_emergency_stop_latches_until_clear_faults(arm, truth):
 async def test_injected_faults_surface_as_typed_errors(arm, truth, fault, joint, reason):
     q1, tr = await _move(arm, T=2.0)
     task = asyncio.create_task(arm.execute(tr))
-    await _wait_moving(arm, truth)
-    truth.inject(fault, joint)
+    await _wait_moving(arm, task)
+    await truth.ainject(fault, joint)
     with pytest.raises(ArmFault) as e:
         await task
     assert e.value.reason == reason and f"J{joint + 1}" in e.value.text
@@ -321,9 +365,8 @@ def test_dead_or_frozen_client_leaves_the_arm_at_rest(server, truth, how):
 
 async def test_client_reconnects_after_server_restart(tmp_path):
     port = free_port()
-    first = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=1, via_cli=False)
+    first = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=1, via_cli=False, realtime_priority=RT_PRIORITY)
     first.start(timeout_s=60.0)
-    _boost(first.pid)
     gate = _TestGate()
     c = ArmClient(first.address, gate, client_name="reconnect", backoff_initial_s=0.02, backoff_max_s=0.2)
     second = None
@@ -335,9 +378,9 @@ async def test_client_reconnects_after_server_restart(tmp_path):
         assert not c.link_up
         with pytest.raises(Exception, match="old|no state"):
             c.state(max_age_s=0.1)
-        second = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=2, via_cli=False)
+        second = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=2, via_cli=False,
+                                  realtime_priority=RT_PRIORITY)
         await asyncio.to_thread(second.start, 60.0)
-        _boost(second.pid)
         await c.wait_link(timeout_s=10.0)
         s = await c.wait_state(timeout_s=5.0)
         assert s.age_s < 0.5 and c.reconnects >= 1 and c.has_control

@@ -349,11 +349,19 @@ class ArmClient(Device):
             call = stub.KeepAlive()
             reader = asyncio.create_task(self._keepalive_replies(call, lease), name=f"{self.name} keep-alive replies")
             seq = 0
+            budget_s = info.watchdog_timeout_s / max(info.time_scale, 1e-6)
+            last = time.monotonic()
             try:
                 while not reader.done() and self._lease is lease:
                     seq += 1
                     await call.write(pb.KeepAliveRequest(lease_token=lease.lease_token, sequence=seq,
                                                          client_time_s=time.time()))
+                    now = time.monotonic()
+                    if now - last > 0.5 * budget_s:
+                        # the watchdog only sees the gap; say here who caused it (a blocked event loop)
+                        log.warning("%s: keep-alive %.0f ms late (watchdog %.0f ms of wall time): is the event "
+                                    "loop blocked?", self.name, (now - last - period) * 1000, budget_s * 1000)
+                    last = now
                     await asyncio.sleep(period)
                 if reader.done():
                     reader.result()  # a broken stream is a broken link: let the supervisor reconnect
@@ -484,21 +492,29 @@ class ArmClient(Device):
                 raise self._rpc_error("execute", e.__cause__) from e.__cause__
             raise
         finally:
-            call.cancel()
+            if not call.done():
+                call.cancel()
 
     async def _follow(self, call) -> ExecutionResult:
         started = False
-        async for u in call:
+        outcome: ExecutionResult | ArmError | None = None
+        async for u in call:  # read to the end of the stream so the call finishes cleanly
+            if outcome is not None:
+                continue
             if u.phase == pb.EXECUTION_PHASE_STARTED:
                 started = True
             elif u.phase == pb.EXECUTION_PHASE_COMPLETED:
-                return ExecutionResult(u.execution_id, u.elapsed_s, u.max_following_error_rad,
-                                       np.array(u.positions_rad))
+                outcome = ExecutionResult(u.execution_id, u.elapsed_s, u.max_following_error_rad,
+                                          np.array(u.positions_rad))
             elif u.phase == pb.EXECUTION_PHASE_ABORTED:
                 if u.reason == pb.REASON_NOT_CONTROLLER:
                     self._set_lease(None)
-                raise error_for_reason(self.name, "execute", u.reason, u.text, started=started)
-        raise ArmError(self.name, "execute", "the server ended the execution stream without a result")
+                outcome = error_for_reason(self.name, "execute", u.reason, u.text, started=started)
+        if outcome is None:
+            raise ArmError(self.name, "execute", "the server ended the execution stream without a result")
+        if isinstance(outcome, ArmError):
+            raise outcome
+        return outcome
 
     async def _stop_quietly(self) -> None:
         try:

@@ -48,7 +48,8 @@ class ArmServerProcess:
     def __init__(self, backend: str = "sim", host: str = "127.0.0.1", port: int | None = None,
                  time_scale: float = 1.0, seed: int | None = None, config: str | Path | None = None,
                  via_cli: bool = True, log_path: str | Path | None = None, verbose: bool = False,
-                 python: str = sys.executable) -> None:
+                 python: str = sys.executable, nice: int | None = None,
+                 realtime_priority: int | None = None) -> None:
         self.backend = backend
         self.host = host
         self.port = port if port is not None else free_port(host)
@@ -58,6 +59,8 @@ class ArmServerProcess:
         self.via_cli = via_cli
         self.verbose = verbose
         self.python = python
+        self.nice = nice
+        self.realtime_priority = realtime_priority
         self._own_log = log_path is None
         self.log_path = Path(log_path) if log_path else Path(tempfile.mkstemp(prefix="arm-server-", suffix=".log")[1])
         self.proc: subprocess.Popen | None = None
@@ -105,6 +108,19 @@ class ArmServerProcess:
                                          env=env, start_new_session=True)
         finally:
             log.close()
+        # Set at once, before the interpreter starts its threads, which inherit both. The watchdog's
+        # promise (stop within 100 ms of the last keep-alive) is only as good as the server's
+        # scheduling latency; a station gives the arm server a real-time priority.
+        if self.realtime_priority is not None:
+            try:
+                os.sched_setscheduler(self.proc.pid, os.SCHED_RR, os.sched_param(self.realtime_priority))
+            except (OSError, AttributeError):
+                pass  # not permitted: normal scheduling
+        if self.nice is not None:
+            try:
+                os.setpriority(os.PRIO_PROCESS, self.proc.pid, self.nice)
+            except OSError:
+                pass
         try:
             self._wait_ready(timeout_s)
         except BaseException:

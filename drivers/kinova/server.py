@@ -277,7 +277,7 @@ class ArmServiceHost(pb_grpc.ArmServicer):
     def __init__(self, backend: ArmBackend, config: ArmServerConfig | None = None) -> None:
         self.backend = backend
         self.config = config or ArmServerConfig()
-        self._info = backend.info()
+        self._info: BackendInfo | None = None  # known once the backend is connected (start)
         self._lock = threading.Lock()
         self._lease: _Lease | None = None
         self._last_keepalive_s = -1.0
@@ -459,19 +459,36 @@ class ArmServiceHost(pb_grpc.ArmServicer):
         return pb.CommandReply(ok=True)
 
     async def KeepAlive(self, request_iterator, context):
-        async for hb in request_iterator:
-            now = self.backend.clock()
-            reason = pb.REASON_NONE
-            with self._lock:
-                lease = self._lease
-                valid = lease is not None and bool(hb.lease_token) and secrets.compare_digest(hb.lease_token,
-                                                                                            lease.token)
-                if valid:
-                    lease.last_keepalive_s = now
-                    self._last_keepalive_s = now
-                else:
-                    reason = pb.REASON_NOT_CONTROLLER
-            yield pb.KeepAliveReply(sequence=hb.sequence, lease_valid=valid, reason=reason, backend_time_s=now)
+        token = None
+        try:
+            async for hb in request_iterator:
+                now = self.backend.clock()
+                reason = pb.REASON_NONE
+                with self._lock:
+                    lease = self._lease
+                    valid = lease is not None and bool(hb.lease_token) and secrets.compare_digest(hb.lease_token,
+                                                                                                lease.token)
+                    if valid:
+                        lease.last_keepalive_s = now
+                        self._last_keepalive_s = now
+                        token = lease.token
+                    else:
+                        reason = pb.REASON_NOT_CONTROLLER
+                yield pb.KeepAliveReply(sequence=hb.sequence, lease_valid=valid, reason=reason, backend_time_s=now)
+        finally:
+            # The holder's keep-alive stream is gone (client exited, crashed or lost the link): its
+            # control ends now rather than when the lease times out, and so does its motion.
+            if token is not None:
+                with self._lock:
+                    mine = self._lease is not None and self._lease.token == token
+                    if mine:
+                        log.warning("arm server: %r dropped its keep-alive stream; control released",
+                                    self._lease.client_name)
+                        self._lease = None
+                    executing = mine and self._active_exec is not None
+                if executing:
+                    asyncio.get_running_loop().run_in_executor(
+                        None, self.backend.stop, pb.REASON_WATCHDOG, "the controlling client's keep-alive stream ended")
 
     def _update(self, exec_id: int, ev: ExecEvent) -> pb.ExecutionUpdate:
         return pb.ExecutionUpdate(phase=ev.phase, progress=ev.progress, elapsed_s=ev.elapsed_s, reason=ev.reason,

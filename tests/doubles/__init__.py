@@ -1,0 +1,1 @@
+"""Test doubles of vendor libraries (put this folder on sys.path to use them)."""
