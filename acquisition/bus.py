@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
 import re
 import threading
 import time
@@ -34,7 +35,7 @@ from typing import Any, Awaitable, Callable, Literal
 
 import zenoh
 from google.protobuf.message import Message
-from pydantic import BaseModel, Field, ValidationError, field_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
 from acquisition import schemas
 from acquisition.config import StrictModel, format_validation_error
@@ -192,6 +193,16 @@ class CommandPayloadError(WoundscanError):
 
 # --- configuration --------------------------------------------------------------------------
 
+class BusTlsConfig(StrictModel):
+    """``[bus.tls]``: mutual TLS. Every peer must present a certificate signed by ``ca_certificate``;
+    the certificate's common name is what the ACL (``operator_common_names``) matches."""
+
+    ca_certificate: str = Field(min_length=1, description="PEM file of the CA that signs every bus certificate")
+    certificate: str = Field(min_length=1, description="this session's PEM certificate")
+    private_key: str = Field(min_length=1, description="this session's PEM private key (PKCS#8 or SEC1)")
+    verify_name_on_connect: bool = Field(True, description="check the listener's certificate matches the host name")
+
+
 class BusConfig(StrictModel):
     """``[bus]`` section: the Zenoh session and the bus's own queues.
 
@@ -216,6 +227,11 @@ class BusConfig(StrictModel):
     state_queue_depth: int = Field(1024, ge=16, le=100_000,
                                    description="state messages kept per topic while the link is stalled")
     command_timeout_s: float = Field(10.0, gt=0.0, le=600.0, description="longest a command handler may take")
+    tls: BusTlsConfig | None = Field(None, description="mutual TLS (required on a hospital network)")
+    operator_common_names: list[str] = Field(
+        default_factory=list,
+        description="certificate common names allowed to send commands; non-empty turns the ACL on: "
+                    "everyone else gets telemetry, status and liveliness only (requires tls)")
     zenoh_settings: dict[str, Any] = Field(default_factory=dict,
                                            description="extra zenoh settings: config path → JSON value (ACL, TLS, ...)")
 
@@ -226,6 +242,46 @@ class BusConfig(StrictModel):
             if not _ENDPOINT_RE.match(ep):
                 raise ValueError(f"{ep!r} is not a zenoh endpoint like tcp/127.0.0.1:7447")
         return v
+
+    @model_validator(mode="after")
+    def _security(self) -> "BusConfig":
+        if self.operator_common_names and self.tls is None:
+            raise ValueError("operator_common_names needs tls: the ACL's subjects are certificate common names")
+        if self.tls is not None:
+            plain = [ep for ep in self.listen + self.connect if not ep.startswith(("tls/", "quic/"))]
+            if plain:
+                raise ValueError(f"with tls set every endpoint must be tls/ or quic/ (a plain endpoint would "
+                                 f"bypass authentication): {plain}")
+        return self
+
+
+def command_acl(station: str, operator_common_names: list[str]) -> dict[str, Any]:
+    """The zenoh ``access_control`` block: deny by default; telemetry, the status queryable and
+    liveliness for every authenticated peer; commands only for the operators' certificates.
+
+    Keys are listed exactly (no wildcards beyond ``cmd/*``): zenoh matches plain keys fastest.
+    """
+    telemetry = [topic_key(station, t) for t in TOPICS]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [
+            {"id": "telemetry", "permission": "allow", "flows": ["egress", "ingress"],
+             "messages": ["put", "delete", "declare_subscriber"], "key_exprs": telemetry},
+            {"id": "status", "permission": "allow", "flows": ["egress", "ingress"],
+             "messages": ["query", "reply", "declare_queryable"], "key_exprs": [topic_key(station, "status")]},
+            {"id": "alive", "permission": "allow", "flows": ["egress", "ingress"],
+             "messages": ["liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
+             "key_exprs": [alive_key(station)]},
+            {"id": "commands", "permission": "allow", "flows": ["egress", "ingress"],
+             "messages": ["query", "reply", "declare_queryable"],
+             "key_exprs": [f"{KEY_ROOT}/{station}/cmd/{name}" for name in COMMANDS]},
+        ],
+        "subjects": [{"id": "operators", "cert_common_names": list(operator_common_names)},
+                     {"id": "authenticated"}],  # no constraint: mTLS already admitted only the CA's certificates
+        "policies": [{"rules": ["telemetry", "status", "alive"], "subjects": ["authenticated"]},
+                     {"rules": ["commands"], "subjects": ["operators"]}],
+    }
 
 
 def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
@@ -241,6 +297,22 @@ def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
     }
     if cfg.shm_pool_size_bytes > 0:
         settings["transport/shared_memory/transport_optimization/pool_size"] = cfg.shm_pool_size_bytes
+    if cfg.tls is not None:
+        for name in ("ca_certificate", "certificate", "private_key"):
+            f = getattr(cfg.tls, name)
+            if not os.path.isfile(f):
+                raise ConfigError(f"bus.tls.{name} = {f!r}: file does not exist")
+        settings.update({
+            "transport/link/tls/root_ca_certificate": cfg.tls.ca_certificate,
+            "transport/link/tls/enable_mtls": True,
+            "transport/link/tls/listen_certificate": cfg.tls.certificate,
+            "transport/link/tls/listen_private_key": cfg.tls.private_key,
+            "transport/link/tls/connect_certificate": cfg.tls.certificate,
+            "transport/link/tls/connect_private_key": cfg.tls.private_key,
+            "transport/link/tls/verify_name_on_connect": cfg.tls.verify_name_on_connect,
+        })
+    if cfg.operator_common_names:
+        settings["access_control"] = command_acl(cfg.station, cfg.operator_common_names)
     settings.update(cfg.zenoh_settings)
     for key, value in settings.items():
         try:
@@ -343,6 +415,9 @@ class Bus:
                  state_queue_depth: int | None = None, command_timeout_s: float | None = None) -> None:
         self.station = check_station(station)
         bc = zenoh_config if isinstance(zenoh_config, BusConfig) else None
+        if bc is not None and bc.station != station:
+            raise ConfigError(f"bus: station {station!r} differs from bus.station {bc.station!r} (the ACL and "
+                              "keys must agree)")
         self._zconfig = make_zenoh_config(bc) if bc else zenoh_config
         self.frame_queue_depth = frame_queue_depth or (bc.frame_queue_depth if bc else 2)
         self.state_queue_depth = state_queue_depth or (bc.state_queue_depth if bc else 1024)
@@ -809,15 +884,22 @@ class BusClient:
         return w
 
     async def _get(self, key: str, payload: bytes | None, timeout_s: float) -> list[zenoh.Reply]:
+        """Query ``key``. An empty answer means no queryable matched (e.g. routes not settled just
+        after connecting), so the query was not delivered and is retried until ``timeout_s``;
+        every woundscan queryable always replies, so a delivered query never comes back empty."""
         session = self._require()
+        deadline = time.monotonic() + timeout_s
 
-        def _query() -> list[zenoh.Reply]:
-            replies = session.get(key, payload=payload, timeout=timeout_s,
-                                  congestion_control=zenoh.CongestionControl.BLOCK,
-                                  priority=zenoh.Priority.REAL_TIME, express=True)
-            return list(replies)
+        def _query(t: float) -> list[zenoh.Reply]:
+            return list(session.get(key, payload=payload, timeout=t,
+                                    congestion_control=zenoh.CongestionControl.BLOCK,
+                                    priority=zenoh.Priority.REAL_TIME, express=True))
 
-        return await asyncio.to_thread(_query)
+        while True:
+            replies = await asyncio.to_thread(_query, max(deadline - time.monotonic(), 0.05))
+            if replies or deadline - time.monotonic() <= 0.05:
+                return replies
+            await asyncio.sleep(0.05)
 
     async def command_raw(self, name: str, payload: bytes, *, timeout_s: float = 15.0) -> dict[str, Any]:
         """Send raw payload bytes to ``cmd/<name>``; returns the decoded reply (``ok`` true or false)."""
@@ -853,10 +935,20 @@ class BusClient:
         return schemas.decode("woundscan.Status", r.ok.payload.to_bytes())
 
     async def is_alive(self, *, timeout_s: float = 2.0) -> bool:
+        """Whether the station's liveliness token exists. A query sent just after connecting can
+        come back empty at once (routes not settled yet), so an empty answer is retried until
+        ``timeout_s``: a station that is gone takes the full timeout to report False."""
         session = self._require()
         key = alive_key(self.station)
+        deadline = time.monotonic() + timeout_s
 
-        def _query() -> bool:
-            return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout_s))
+        def _query(t: float) -> bool:
+            return any(r.ok is not None for r in session.liveliness().get(key, timeout=t))
 
-        return await asyncio.to_thread(_query)
+        while True:
+            remaining = deadline - time.monotonic()
+            if await asyncio.to_thread(_query, max(remaining, 0.05)):
+                return True
+            if deadline - time.monotonic() <= 0.05:
+                return False
+            await asyncio.sleep(0.05)

@@ -301,3 +301,109 @@ print(n[0], flush=True)
 sub.undeclare()
 s.close()
 """
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory):
+    """A throw-away CA with station, operator and monitor certificates, plus a rogue CA's cert."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed: cannot make test certificates")
+    d = tmp_path_factory.mktemp("pki")
+    ext = d / "ext.cnf"
+    ext.write_text("subjectAltName=DNS:localhost\nbasicConstraints=CA:FALSE\nkeyUsage=digitalSignature\n"
+                   "extendedKeyUsage=serverAuth,clientAuth\n")
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+
+    def run(*args):
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=d)
+
+    for ca in ("ca", "rogue-ca"):
+        run("req", "-x509", *ec, "-keyout", f"{ca}.key", "-out", f"{ca}.pem", "-days", "2", "-subj", f"/CN={ca}")
+    for name, cn, ca in (("station", "station-st1", "ca"), ("operator", "operator-1", "ca"),
+                         ("monitor", "monitor-1", "ca"), ("rogue", "operator-1", "rogue-ca")):
+        run("req", *ec, "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={cn}")
+        run("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial",
+            "-out", f"{name}.pem", "-days", "2", "-extfile", str(ext))
+    return d
+
+
+def _tls(pki, name):
+    from acquisition.bus import BusTlsConfig
+
+    return BusTlsConfig(ca_certificate=str(pki / "ca.pem"), certificate=str(pki / f"{name}.pem"),
+                        private_key=str(pki / f"{name}.key"))
+
+
+async def test_commands_need_an_operator_certificate(pki):
+    port = free_port()
+    bus = Bus("st1", BusConfig(station="st1", listen=[f"tls/localhost:{port}"], tls=_tls(pki, "station"),
+                               operator_common_names=["operator-1"]))
+    await bus.start()
+
+    async def handler(name, cmd):
+        return {"accepted": name}
+
+    bus.serve_commands(handler)
+    clients = []
+    try:
+        for who in ("operator", "monitor"):
+            c = BusClient("st1", BusConfig(station="st1", mode="client", connect=[f"tls/localhost:{port}"],
+                                           tls=_tls(pki, who)))
+            await c.start()
+            clients.append(c)
+        operator, monitor = clients
+        deadline = time.monotonic() + 5
+        while True:
+            try:
+                assert await operator.command("start", {"max_views": 2}, timeout_s=0.5) == {"accepted": "start"}
+                break
+            except BusTimeout:
+                assert time.monotonic() < deadline
+        # the monitor's certificate is valid, but the ACL drops its command: nobody answers
+        with pytest.raises(BusTimeout):
+            await monitor.command("start", {"max_views": 2}, timeout_s=1.0)
+        with pytest.raises(BusTimeout):
+            await monitor.command("abort", {}, timeout_s=0.5)
+        assert bus.commands_received["start"] == 1 and bus.commands_received["abort"] == 0
+        # ...while telemetry, the status queryable and liveliness still reach it
+        sub = monitor.subscribe("status")
+        st = schemas.make_status(station="st1", state="idle", timestamp=1.0)
+        assert (await _settle(sub, lambda: bus.publish("status", st))).state == "idle"
+        assert (await monitor.get_status()).state == "idle"
+        assert await monitor.is_alive()
+
+        # a certificate from another CA (even with the operator's name) and plain TCP never connect
+        for bad in (BusConfig(station="st1", mode="client", connect=[f"tls/localhost:{port}"],
+                              tls=_tls(pki, "rogue"), zenoh_settings={"connect/timeout_ms": 1000}),
+                    BusConfig(station="st1", mode="client", connect=[f"tcp/127.0.0.1:{port}"],
+                              zenoh_settings={"connect/timeout_ms": 1000})):
+            rogue = BusClient("st1", bad)
+            with pytest.raises(BusError, match="cannot open zenoh session"):
+                await rogue.start()
+    finally:
+        for c in clients:
+            await c.close()
+        await bus.close()
+
+
+def test_security_settings_are_validated(pki, tmp_path):
+    from acquisition.bus import BusTlsConfig, command_acl
+    from acquisition.config import validate
+
+    with pytest.raises(ConfigError, match="operator_common_names needs tls"):
+        validate(BusConfig, {"operator_common_names": ["operator-1"]})
+    with pytest.raises(ConfigError, match="every endpoint must be tls/"):
+        validate(BusConfig, {"listen": ["tcp/0.0.0.0:7447"], "tls": _tls(pki, "station").model_dump()})
+    missing = BusTlsConfig(ca_certificate=str(tmp_path / "nope.pem"), certificate="x", private_key="y")
+    with pytest.raises(ConfigError, match="bus.tls.ca_certificate"):
+        make_zenoh_config(BusConfig(tls=missing))
+    with pytest.raises(ConfigError, match="differs from bus.station"):
+        Bus("other", BusConfig(station="st1"))
+    acl = command_acl("st1", ["operator-1"])
+    cmd_rule = next(r for r in acl["rules"] if r["id"] == "commands")
+    assert cmd_rule["key_exprs"] == ["woundscan/st1/cmd/start", "woundscan/st1/cmd/abort", "woundscan/st1/cmd/ack_fault"]
+    assert {"rules": ["commands"], "subjects": ["operators"]} in acl["policies"]
+    assert acl["default_permission"] == "deny"
