@@ -47,7 +47,7 @@ from drivers.phoxi.convert import (
 from drivers.sensors import Scanner
 from drivers.transforms import look_at
 from drivers.types import CameraIntrinsics, ScanFrame
-from mocks.world import FailureInjector, FailureKind, SimWorld, WorldPose
+from mocks.world import FailureInjector, FailureKind, SimWorld, Workspace, WorldPose
 
 
 class PhoxiSimConfig(StrictModel):
@@ -125,6 +125,7 @@ class PhoxiSim(Scanner):
         self._frame_index = 0
         self.failures = FailureInjector(name, ("scan", "connect"))
         self.last_timing: dict[str, float] = {}
+        self._ws = Workspace()
 
         intr = self.intrinsics
         self._rays_cam_T = np.ascontiguousarray(intr.pixel_rays().reshape(-1, 3).T, dtype=np.float32)
@@ -197,16 +198,17 @@ class PhoxiSim(Scanner):
         t_start = time.perf_counter()
 
         T_bs = pose.T_base_scanner
-        hits = self.world.hits_from(T_bs, self._rays_cam_T)
-        timing["cast_s"] = time.perf_counter() - t_start
-        n_hit = len(hits.index)
-        all_hit = hits.all_hit
+        ws = self._ws
+        hits = self.world.hits_from(T_bs, self._rays_cam_T, dense=True, workspace=ws)  # one entry per pixel
+        mark = _Stopwatch(timing, t_start)
+        mark("cast_s")
+        n_px = H * W
         nrm, d_c = hits.normals, hits.directions  # 3×N
 
         # --- the projector: lit = inside its frustum, facing it, and nothing in between --------------
         T_bp = T_bs @ self.T_scanner_projector
         P = T_bp[:3, 3].astype(f32)
-        to_proj = P[:, None] - hits.points  # 3×N, surface → projector
+        to_proj = np.subtract(P[:, None], hits.points, out=ws.get("to_proj", (3, n_px)))  # surface → projector
         d2_proj = to_proj[0] * to_proj[0]
         d2_proj += to_proj[1] * to_proj[1]
         d2_proj += to_proj[2] * to_proj[2]
@@ -215,23 +217,24 @@ class PhoxiSim(Scanner):
         cos_p += nrm[1] * to_proj[1]
         cos_p += nrm[2] * to_proj[2]
         cos_p /= np.maximum(d_proj, f32(1e-9))
-        in_proj = (-T_bp[:3, :3].T).astype(f32) @ to_proj  # surface point in the projector frame
+        # surface point in the projector frame
+        in_proj = np.matmul((-T_bp[:3, :3].T).astype(f32), to_proj, out=ws.get("in_proj", (3, n_px)))
         zp = in_proj[2]
-        lit = cos_p > 0
+        lit = cos_p > 0  # (a miss has a zero normal: never lit)
         lit &= np.abs(in_proj[0]) < self._proj_tan[0] * zp
         lit &= np.abs(in_proj[1]) < self._proj_tan[1] * zp
         del in_proj, zp
         li = np.flatnonzero(lit)
-        t1 = time.perf_counter()
+        mark("projector_s")
         if len(li):
-            shadow = np.empty((len(li), 6), dtype=f32)
+            shadow = ws.get("shadow", (n_px, 6))[:len(li)]
             shadow[:, :3] = P
-            shadow[:, 3:] = (to_proj[:, li] if len(li) < n_hit else to_proj).T
+            shadow[:, 3:] = (to_proj[:, li] if len(li) < n_px else to_proj).T
             np.negative(shadow[:, 3:], out=shadow[:, 3:])  # unnormalised: t = 1 at the surface point
             eps_rel = float(c.occlusion_epsilon_m / max(float(d_proj.max()), 1e-6))
             lit[li[self.world.occluded(shadow, tnear=0.0, tfar=1.0 - eps_rel)]] = False
             del shadow
-        timing["shadow_s"] = time.perf_counter() - t1
+        mark("shadow_s")
         np.clip(cos_p, 0.0, 1.0, out=cos_p)
         cos_c = hits.cos_incidence
 
@@ -257,12 +260,14 @@ class PhoxiSim(Scanner):
         if highlight is not None:
             tex_v[gi] += f32(c.texture_specular_gain) * highlight
         tex_v *= f32(c.texture_exposure)
-        noise = rng.standard_normal(n_hit, dtype=f32)
+        tex_v *= hits.hit
+        noise = rng.standard_normal(n_px, dtype=f32)
         noise *= f32(c.texture_noise_dn)
         tex_v += noise
         np.clip(tex_v, 0.0, TEXTURE_FULL_SCALE, out=tex_v)
         del irr, d2_proj, d_proj
 
+        mark("texture_s")
         # --- which pixels decode: incidence to camera and projector, gloss, specular saturation -------
         ic = (cos_c * f32(_TABLE_BINS - 1)).astype(np.int32)
         ip = (cos_p * f32(_TABLE_BINS - 1)).astype(np.int32)
@@ -272,7 +277,7 @@ class PhoxiSim(Scanner):
         if highlight is not None:
             p_keep[gi] *= f32((1.0 - c.dropout_glossy_base) / max(1.0 - c.dropout_base, 1e-9)) \
                 * (1.0 - f32(c.specular_dropout) * highlight)
-        keep = rng.random(n_hit, dtype=f32) < p_keep
+        keep = rng.random(n_px, dtype=f32) < p_keep
         keep &= lit
         del p_keep, ip, lit
 
@@ -281,49 +286,53 @@ class PhoxiSim(Scanner):
         sigma *= self._noise_table[ic]  # = σ_ref/d_ref² · incidence factor, so σ = table · d²
         if highlight is not None:
             sigma[gi] *= f32(c.glossy_noise_factor)
-        r_meas = rng.standard_normal(n_hit, dtype=f32)
+        r_meas = rng.standard_normal(n_px, dtype=f32)
         r_meas *= sigma
         r_meas += hits.t_m
-        rz = self._rays_cam_T[2] if all_hit else self._rays_cam_T[2, hits.index]
-        z_meas = r_meas * rz
+        z_meas = r_meas * self._rays_cam_T[2]
         keep &= z_meas >= f32(c.range_min_m)
         keep &= z_meas <= f32(c.range_max_m)
-        del z_meas, rz
+        del z_meas
 
+        mark("decode_s")
         # --- scatter into the device's organised grid (mm, zeros where invalid) ----------------------
         conf_v = np.maximum(sigma, f32(1e-12))
         np.divide(f32(c.noise_sigma_ref_m), conf_v, out=conf_v)
         np.minimum(conf_v, f32(c.confidence_max), out=conf_v)
         r_meas *= f32(1000.0)
         r_meas *= keep
-        conf_v *= keep
-        if all_hit:
-            pc_T = self._rays_cam_T * r_meas
-            conf, tex = conf_v, tex_v
-        else:
-            pc_T = np.zeros((3, H * W), dtype=f32)
-            pc_T[:, hits.index] = self._rays_cam_T[:, hits.index] * r_meas
-            conf = np.zeros(H * W, dtype=f32)
-            conf[hits.index] = conf_v
-            tex = np.zeros(H * W, dtype=f32)
-            tex[hits.index] = tex_v
-        valid = np.zeros(H * W, dtype=bool)
-        valid[hits.index] = keep
-        valid = valid.reshape(H, W)
+        conf = conf_v
+        conf *= keep
+        tex = tex_v
+        pc_T = np.multiply(self._rays_cam_T, r_meas, out=ws.get("pc", (3, n_px)))
+        valid = keep.reshape(H, W)
         pc_planes = pc_T.reshape(3, H, W)
-        t2 = time.perf_counter()
-        normals = grid_normals(pc_planes, valid, c.normal_window_px, c.normal_depth_jump_m * 1000.0)
-        timing["normals_s"] = time.perf_counter() - t2
+        mark("scatter_s")
+        normals = grid_normals(pc_planes[2], valid, intr, c.normal_window_px, c.normal_depth_jump_m * 1000.0, ws)
+        mark("normals_s")
         pc = np.ascontiguousarray(np.moveaxis(pc_planes, 0, -1))
+        mark("pack_s")
         timing["total_s"] = time.perf_counter() - t_start
         timing["rays"] = float(H * W)
-        timing["hits"] = float(n_hit)
+        timing["hits"] = float(np.count_nonzero(hits.hit))
         timing["valid"] = float(np.count_nonzero(keep))
         self.last_timing = timing
         self._frame_index += 1
         return PhoxiNativeFrame(point_cloud_mm=pc, normal_map=normals, confidence_map=conf.reshape(H, W),
-                                texture=tex.reshape(H, W), depth_map_mm=np.ascontiguousarray(pc_planes[2]),
+                                texture=tex.reshape(H, W), depth_map_mm=pc[..., 2].copy(),
                                 frame_index=self._frame_index, timestamp=timestamp)
+
+
+class _Stopwatch:
+    """Records the time since the previous mark under a name (the bench prints the breakdown)."""
+
+    def __init__(self, out: dict[str, float], t0: float) -> None:
+        self.out, self.t = out, t0
+
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.out[name] = now - self.t
+        self.t = now
 
 
 # Incidence-dependent quantities are looked up by quantised cosine (1/1023 steps: < 0.06° near
@@ -331,88 +340,80 @@ class PhoxiSim(Scanner):
 _TABLE_BINS = 1024
 
 
-def grid_normals(pc_planes: NDArray[np.float32], valid: NDArray[np.bool_], window_px: int,
-                 depth_jump: float) -> NDArray[np.float32]:
-    """Normals of an organised cloud the way a structured-light device computes them.
+def grid_normals(depth: NDArray[np.float32], valid: NDArray[np.bool_], intrinsics: CameraIntrinsics,
+                 window_px: int, depth_jump: float, workspace: Workspace | None = None) -> NDArray[np.float32]:
+    """Normals of an organised cloud the way a structured-light device computes them: from the
+    measured depth map, smoothed over ``window_px`` (valid pixels only), differentiated
+    ``h = window_px // 2`` pixels either side (one-sided where a neighbour has no data or lies
+    across a depth jump larger than ``depth_jump``).
 
-    ``pc_planes`` is the cloud as three H×W planes (x, y, z; zero where invalid). Tangents are
-    differences of the window-smoothed grid ``h = window_px // 2`` pixels either side of each
-    pixel; where a neighbour has no data or lies across a depth jump the difference is one-sided;
-    the normal is turned toward the camera. Returns H×W×3, zeros where invalid; a valid pixel with
-    no usable neighbour in some direction gets the reversed view ray (the only direction its data
-    supports). ``pc_planes`` and ``depth_jump`` share units.
+    For the pinhole point P(u, v) = z·((u−cx)/fx, (v−cy)/fy, 1) the tangents' cross product is
+    ∝ (fx·z_u, fy·z_v, −((u−cx)·z_u + (v−cy)·z_v + z)), which faces the camera by construction.
+    Returns H×W×3 unit vectors in the optical frame, zeros where invalid; a valid pixel with no
+    usable neighbour along u or v gets the reversed view ray (the only direction its data supports).
+    ``depth`` and ``depth_jump`` share units.
     """
     H, W = valid.shape
     h = window_px // 2
     k = (window_px, window_px)
-    cnt = cv2.boxFilter(valid.view(np.uint8).astype(np.float32), -1, k, normalize=False,
-                        borderType=cv2.BORDER_CONSTANT)
-    inv_cnt = 1.0 / np.maximum(cnt, np.float32(1.0))
-    sm = [cv2.boxFilter(pc_planes[i], -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT) * inv_cnt
-          for i in range(3)]
+    ws = workspace or Workspace()
+    f32 = np.float32
+    cnt = cv2.boxFilter(valid.view(np.uint8).astype(f32), -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    zs = cv2.boxFilter(np.ascontiguousarray(depth), -1, k, normalize=False,
+                       borderType=cv2.BORDER_CONSTANT)  # depth is 0 where invalid
     ok = cnt > 0.5
+    np.maximum(cnt, f32(1.0), out=cnt)
+    zs /= cnt
+    zp = ws.get("normals.zp", (H + 2 * h, W + 2 * h))
+    okp = ws.get("normals.okp", (H + 2 * h, W + 2 * h), bool)
+    zp[:h], zp[H + h:], zp[:, :h], zp[:, W + h:] = 0.0, 0.0, 0.0, 0.0
+    okp[:h], okp[H + h:], okp[:, :h], okp[:, W + h:] = False, False, False, False
+    zp[h:H + h, h:W + h] = zs
+    okp[h:H + h, h:W + h] = ok
 
-    # Fast path (interior pixels): both neighbours in both directions usable → central differences.
-    fast = valid.copy()
-    fast[:, :h] = fast[:, W - h:] = False
-    fast[:h, :] = fast[H - h:, :] = False
-    c_ = (slice(h, H - h), slice(h, W - h))
-    z = sm[2]
-    zc = z[c_]
-    f = fast[c_]
-    for sl in ((slice(h, H - h), slice(2 * h, W)), (slice(h, H - h), slice(0, W - 2 * h)),
-               (slice(2 * h, H), slice(h, W - h)), (slice(0, H - 2 * h), slice(h, W - h))):
-        f &= ok[sl]
-        f &= np.abs(z[sl] - zc) < depth_jump
-    tx = [np.zeros((H, W), np.float32) for _ in range(3)]
-    ty = [np.zeros((H, W), np.float32) for _ in range(3)]
-    for i in range(3):
-        np.subtract(sm[i][h:H - h, 2 * h:], sm[i][h:H - h, :W - 2 * h], out=tx[i][c_])
-        np.subtract(sm[i][2 * h:, h:W - h], sm[i][:H - 2 * h, h:W - h], out=ty[i][c_])
-    n = _unit_cross(ty, tx)  # optical frame (x right, y down): ty × tx faces the camera
+    def derivative(fwd: tuple[slice, slice], bwd: tuple[slice, slice]) -> NDArray[np.float32]:
+        zf, zb = zp[fwd], zp[bwd]
+        gf = okp[fwd] & (np.abs(zf - zs) < depth_jump)
+        gb = okp[bwd] & (np.abs(zs - zb) < depth_jump)
+        d = np.where(gf, zf, zs)
+        d -= np.where(gb, zb, zs)
+        span = gf.astype(f32)
+        span += gb
+        span *= f32(h)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            d /= span  # 0/0 = NaN marks "no usable neighbour on either side"
+        return d
 
-    # Slow path (borders of the data, depth jumps): one-sided differences per pixel.
-    sy, sx = np.nonzero(valid & ~fast)
-    if len(sy):
-        smv = np.stack(sm, axis=-1)
-        c0 = smv[sy, sx]
-
-        def side(dy: int, dx: int) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
-            yy, xx = sy + dy, sx + dx
-            inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
-            yy, xx = np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)
-            p = smv[yy, xx]
-            good = inside & ok[yy, xx] & (np.abs(p[:, 2] - c0[:, 2]) < depth_jump)
-            return np.where(good[:, None], p, c0), good
-
-        r, gr = side(0, h)
-        l, gl = side(0, -h)
-        d, gd = side(h, 0)
-        u, gu = side(-h, 0)
-        ns = np.stack(_unit_cross(list((d - u).T), list((r - l).T)), axis=-1)
-        degenerate = ~((gr | gl) & (gd | gu)) | ~np.isfinite(ns).all(axis=1)
-        if degenerate.any():
-            p = np.stack([pc_planes[i][sy[degenerate], sx[degenerate]] for i in range(3)], axis=-1)
-            ns[degenerate] = -p / np.linalg.norm(p, axis=1, keepdims=True)
-        for i in range(3):
-            n[i][sy, sx] = ns[:, i]
-    out = np.stack(n, axis=-1)
-    # A smoothed window straddling a fold can still tilt a normal past the view ray: face the camera.
-    back = np.einsum("ijk,kij->ij", out, pc_planes) > 0
-    out[back] *= -1.0
+    z_u = derivative((slice(h, H + h), slice(2 * h, W + 2 * h)), (slice(h, H + h), slice(0, W)))
+    z_v = derivative((slice(2 * h, H + 2 * h), slice(h, W + h)), (slice(0, H), slice(h, W + h)))
+    du = (np.arange(W, dtype=f32) - f32(intrinsics.cx))[None, :]
+    dv = (np.arange(H, dtype=f32) - f32(intrinsics.cy))[:, None]
+    nz = du * z_u
+    nz += dv * z_v
+    nz += zs
+    np.negative(nz, out=nz)
+    nx = z_u
+    nx *= f32(intrinsics.fx)
+    ny = z_v
+    ny *= f32(intrinsics.fy)
+    nn = nx * nx
+    nn += ny * ny
+    nn += nz * nz
+    np.sqrt(nn, out=nn)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        np.divide(f32(1.0), nn, out=nn)
+    out = np.empty((H, W, 3), dtype=f32)
+    np.multiply(nx, nn, out=out[..., 0])
+    np.multiply(ny, nn, out=out[..., 1])
+    np.multiply(nz, nn, out=out[..., 2])
+    bad = valid & ~np.isfinite(nn)
+    if bad.any():
+        yy, xx = np.nonzero(bad)
+        r = np.stack([(xx - intrinsics.cx) / intrinsics.fx, (yy - intrinsics.cy) / intrinsics.fy,
+                      np.ones(len(xx))], axis=-1)
+        out[yy, xx] = -r / np.linalg.norm(r, axis=1, keepdims=True)
     out[~valid] = 0.0
     return out
-
-
-def _unit_cross(a: list[NDArray[np.float32]], b: list[NDArray[np.float32]]) -> list[NDArray[np.float32]]:
-    """Unit a × b for vectors given as three component arrays (NaN where a × b = 0)."""
-    nx = a[1] * b[2] - a[2] * b[1]
-    ny = a[2] * b[0] - a[0] * b[2]
-    nz = a[0] * b[1] - a[1] * b[0]
-    nn = np.sqrt(nx * nx + ny * ny + nz * nz)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        inv = 1.0 / nn
-        return [nx * inv, ny * inv, nz * inv]
 
 
 __all__ = ["PhoxiSim", "PhoxiSimConfig", "grid_normals"]

@@ -84,30 +84,51 @@ class WorldPose:
 
 @dataclass
 class RayHits:
-    """First hits of a bundle of rays cast from one optical centre, compressed to the rays that hit.
+    """First hits of a bundle of rays cast from one optical centre.
 
     Vectors are stored as 3×N (structure of arrays): at PhoXi resolution elementwise maths on
-    contiguous rows is several times faster than on N×3. ``index`` into the input rays; ``t_m``
-    range along the (unit) ray; ``points`` base frame; ``directions`` unit ray directions in the
-    base frame; ``normals`` unit triangle normals in the base frame turned to face the camera;
-    ``cos_incidence`` between the normal and the reversed ray; ``triangle`` hit triangle ids;
-    ``uv`` (N×2) Open3D's barycentric coordinates of the hit in its triangle.
+    contiguous rows is several times faster than on N×3. Compressed form (``index`` given): only
+    the rays that hit, ``index`` says which. Dense form (``index`` None): one entry per input ray,
+    ``hit`` marks the hits and misses carry t = 0, zero normals and triangle 0 — no gathers or
+    scatters, the cheapest layout when (as usual) nearly every ray hits.
+
+    ``t_m`` range along the (unit) ray; ``points`` base frame; ``directions`` unit ray directions
+    in the base frame; ``normals`` unit triangle normals in the base frame turned to face the
+    camera; ``cos_incidence`` between the normal and the reversed ray; ``triangle`` hit triangle
+    ids; ``uv`` (N×2) Open3D's barycentric coordinates of the hit in its triangle.
     """
 
-    index: NDArray[np.int64]
+    index: NDArray[np.int64] | None
+    hit: NDArray[np.bool_]
     t_m: NDArray[np.float32]
     points: NDArray[np.float32]
     directions: NDArray[np.float32]
     normals: NDArray[np.float32]
     cos_incidence: NDArray[np.float32]
-    triangle: NDArray[np.int64]
+    triangle: NDArray[np.uint32]
     uv: NDArray[np.float32]
     n_rays: int
 
-    @property
-    def all_hit(self) -> bool:
-        """Every input ray hit (``index`` is then 0..N-1 and gathers by it can be skipped)."""
-        return len(self.index) == self.n_rays
+    def __len__(self) -> int:
+        return len(self.t_m)
+
+
+class Workspace:
+    """Scratch arrays a renderer reuses from one render to the next (it renders one frame at a time).
+
+    A fresh array of tens of MB is mapped anew by the allocator on every render and costs a page
+    fault per page on first touch; at PhoXi resolution that was a third of the render time.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: Any = np.float32) -> np.ndarray:
+        a = self._buffers.get(name)
+        if a is None or a.shape != tuple(shape) or a.dtype != np.dtype(dtype):
+            a = np.empty(shape, dtype=dtype)
+            self._buffers[name] = a
+        return a
 
 
 class SimWorld:
@@ -281,28 +302,38 @@ class SimWorld:
         p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
         return self._rc.compute_distance(o3d.core.Tensor(p)).numpy()
 
-    def hits_from(self, T_base_cam: NDArray[np.float64], rays_cam_T: NDArray[np.float32]) -> RayHits:
+    def hits_from(self, T_base_cam: NDArray[np.float64], rays_cam_T: NDArray[np.float32],
+                  dense: bool = False, workspace: Workspace | None = None) -> RayHits:
         """Cast rays from the optical centre of ``T_base_cam`` along ``rays_cam_T`` (3×N unit
-        directions in the optical frame) and return the hits, compressed."""
+        directions in the optical frame); see ``RayHits`` for the compressed and dense forms.
+
+        With a ``workspace`` the dense result's vectors live in its buffers (valid until the next
+        call with that workspace)."""
+        ws = workspace or Workspace()
         R = np.asarray(T_base_cam[:3, :3], dtype=np.float32)
         C = np.asarray(T_base_cam[:3, 3], dtype=np.float32)
         n_rays = rays_cam_T.shape[1]
-        d_T = R @ rays_cam_T
-        rays = np.empty((n_rays, 6), dtype=np.float32)
+        d_T = np.matmul(R, rays_cam_T, out=ws.get("hits.d", (3, n_rays)))
+        rays = ws.get("hits.rays", (n_rays, 6))
         rays[:, :3] = C
         rays[:, 3:] = d_T.T
         out = self.cast(rays)
-        del rays
         t = out["t_hit"]
         hit = np.isfinite(t)
-        if hit.all():  # the usual case (the bed fills the view): no gathers at all
+        nrm, tri, uv = out["primitive_normals"], out["primitive_ids"], out["primitive_uvs"]
+        idx = None
+        if not hit.all():
+            if dense:
+                miss = ~hit
+                t[miss] = 0.0
+                tri[miss] = 0  # Open3D: zero normal and uv on a miss; the id must still index arrays
+            else:
+                idx = np.flatnonzero(hit)
+                t, d_T, nrm, tri, uv = t[idx], d_T[:, idx], nrm[idx], tri[idx], uv[idx]
+                hit = np.ones(len(idx), dtype=bool)
+        if idx is None and not dense:
             idx = np.arange(n_rays)
-            nrm, tri, uv = out["primitive_normals"], out["primitive_ids"], out["primitive_uvs"]
-        else:
-            idx = np.flatnonzero(hit)
-            t, d_T = t[idx], d_T[:, idx]
-            nrm, tri, uv = out["primitive_normals"][idx], out["primitive_ids"][idx], out["primitive_uvs"][idx]
-        pts = d_T * t
+        pts = np.multiply(d_T, t, out=ws.get("hits.pts", d_T.shape))
         pts += C[:, None]
         # Open3D returns unit geometric normals; triangle winding is arbitrary in scene files, and
         # the surface we see faces us.
@@ -311,10 +342,10 @@ class SimWorld:
         cos_i += nT[1] * d_T[1]
         cos_i += nT[2] * d_T[2]
         sign = np.where(cos_i > 0, np.float32(-1.0), np.float32(1.0))
-        n_T = nT * sign
+        n_T = np.multiply(nT, sign, out=ws.get("hits.n", d_T.shape))
         np.abs(cos_i, out=cos_i)
         np.minimum(cos_i, np.float32(1.0), out=cos_i)
-        return RayHits(idx, t, pts, d_T, n_T, cos_i, tri.astype(np.int64), uv, n_rays)
+        return RayHits(idx, hit, t, pts, d_T, n_T, cos_i, tri, uv, n_rays)
 
     def corner_table(self, values: ArrayLike) -> NDArray:
         """A per-vertex quantity (N or N×C) laid out per triangle corner (3×M or 3×M×C), so that

@@ -189,7 +189,7 @@ def test_hand_eye_error_shows_between_nominal_and_true_conversion():
     w.set_T_base_flange(w.flange_for_scanner_pose(T_BS, nominal=True))  # commanded with the nominal model
     sim = PhoxiSim(w, HALF)
     f = native_to_scanframe(sim.render(), sim.intrinsics)
-    p_s = f.points[f.valid].astype(np.float64)[::10]
+    p_s = f.points[f.valid].astype(np.float64)[::5]
     T_bf = w.T_base_flange_true
     T_true, T_nom = T_bf @ w.calib_true.T_flange_scanner, T_bf @ w.calib_nominal.T_flange_scanner
     p_true, p_nom = apply(T_true, p_s), apply(T_nom, p_s)
@@ -201,13 +201,14 @@ def test_hand_eye_error_shows_between_nominal_and_true_conversion():
     for part in parts:
         tri = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(part.vertices),
                                         o3d.utility.Vector3iVector(part.triangles))
-        samples.append(np.asarray(tri.sample_points_uniformly(15000).points))
+        samples.append(np.asarray(tri.sample_points_uniformly(30000).points))
     target.points = o3d.utility.Vector3dVector(np.concatenate(samples))
     target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.005, max_nn=30))
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_nom))
     res = o3d.pipelines.registration.registration_icp(
         source, target, 0.01, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=60))
+        o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-9, relative_rmse=1e-9,
+                                                           max_iteration=100))
     expected = T_true @ inv(T_nom)
     centre = np.array([0.45, 0.0, FLOOR_Z])
     moved_est = apply(res.transformation, centre)
@@ -262,6 +263,22 @@ def test_full_resolution_render():
     assert f.valid.mean() > 0.95
     assert fit_plane_residual_std(central(f, 60)) == pytest.approx(cfg.noise_sigma_ref_m, rel=0.2)
     assert sim.last_timing["rays"] == 2064 * 1544
+
+
+def test_frames_do_not_share_buffers_between_renders():
+    part, _, _ = plane_facing_scanner(0.65)
+    w = world_at(scene_from_parts("p", [part]))
+    sim = PhoxiSim(w, HALF)
+    first = sim.render()
+    fields = ("point_cloud_mm", "normal_map", "confidence_map", "texture", "depth_map_mm")
+    kept = {k: getattr(first, k).copy() for k in fields}
+    w.set_T_base_flange(w.flange_for_scanner_pose(look_at((0.40, 0.05, FLOOR_Z + 0.8), (0.45, 0, FLOOR_Z)),
+                                                  nominal=False))
+    second = sim.render()
+    for k in fields:
+        np.testing.assert_array_equal(getattr(first, k), kept[k], err_msg=k)
+    assert second.frame_index == first.frame_index + 1
+    assert np.median(second.depth_map_mm[second.depth_map_mm > 0]) > 700.0 > np.median(kept["depth_map_mm"])
 
 
 def test_config_validation():
