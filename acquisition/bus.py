@@ -347,6 +347,7 @@ class _Outbox:
         self._order: deque[str] = deque()  # one token per queued item: rough global FIFO
         self._send = send
         self._closing = False
+        self.published: Counter[str] = Counter()  # accepted by put()
         self.sent: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
         self.failed: Counter[str] = Counter()
@@ -360,6 +361,7 @@ class _Outbox:
             if self._closing:
                 raise BusError("bus is closed")
             q = self._queues[topic]
+            self.published[topic] += 1
             evicted = len(q) >= self._capacity[topic]
             if evicted:
                 q.popleft()
@@ -533,14 +535,15 @@ class Bus:
         return len(data)
 
     def stats(self) -> dict[str, dict[str, int]]:
-        """Per topic: ``sent``, ``dropped`` (ring overflow), ``failed`` puts and ``bytes`` sent."""
+        """Per topic: ``published`` (publish() calls), ``sent`` (puts done), ``dropped`` (ring
+        overflow), ``failed`` puts and ``bytes`` sent."""
         out: dict[str, dict[str, int]] = {}
         for box in (self._frames, self._state):
             if box is None:
                 continue
             for t in box._queues:
-                out[t] = {"sent": box.sent[t], "dropped": box.dropped[t], "failed": box.failed[t],
-                          "bytes": box.bytes[t]}
+                out[t] = {"published": box.published[t], "sent": box.sent[t], "dropped": box.dropped[t],
+                          "failed": box.failed[t], "bytes": box.bytes[t]}
         return out
 
     def pending(self) -> int:

@@ -192,11 +192,12 @@ def points_to_pointcloud(points: ArrayLike, *, timestamp: float, frame_id: str,
 
 def scanframe_to_pointcloud(frame: ScanFrame, *, stride: int = 1, frame_id: str = "scanner",
                             T_frame_scanner: ArrayLike | None = None, with_normals: bool = True,
-                            colors: ArrayLike | None = None) -> PointCloud:
+                            colors: ArrayLike | None = None, timestamp: float | None = None) -> PointCloud:
     """A PhoXi ``ScanFrame`` → PointCloud of its valid pixels (scanner optical frame by default).
 
     ``stride`` > 1 keeps every stride-th row and column (the live view's downsampling; the
-    recording uses stride 1). ``colors`` optional H×W×3 per-pixel colour (e.g. RGB projected on the scan).
+    recording uses stride 1). ``colors`` optional H×W×3 per-pixel colour (e.g. RGB projected on the
+    scan). ``timestamp`` defaults to the frame's capture time.
     """
     if not 1 <= stride <= 64:
         raise PayloadError(f"stride must be in 1..64, got {stride}")
@@ -214,7 +215,8 @@ def scanframe_to_pointcloud(frame: ScanFrame, *, stride: int = 1, frame_id: str 
         if c.shape[:2] != frame.points.shape[:2] or c.ndim != 3:
             raise PayloadError(f"colors: expected a {frame.points.shape[:2]} image, got {c.shape}")
         col = np.take(c[::stride, ::stride].reshape(h * w, c.shape[2]), idx, axis=0)
-    return points_to_pointcloud(np.take(pts.reshape(h * w, 3), idx, axis=0), timestamp=frame.timestamp,
+    return points_to_pointcloud(np.take(pts.reshape(h * w, 3), idx, axis=0),
+                                timestamp=frame.timestamp if timestamp is None else timestamp,
                                 frame_id=frame_id, normals=nrm,
                                 intensity=np.take(frame.intensity[::stride, ::stride].reshape(-1), idx), colors=col,
                                 T_frame_cloud=T_frame_scanner)

@@ -147,6 +147,7 @@ async def test_telemetry_status_query_and_liveliness():
             bus.publish("patients", st)
         stats = bus.stats()
         assert stats["status"]["sent"] >= 1 and stats["joint_states"]["sent"] == 1
+        assert stats["joint_states"]["published"] == 1 and stats["scanner/cloud"]["published"] >= 1
     finally:
         await bus.close()
     await watch.wait(False, timeout_s=5.0)

@@ -83,6 +83,7 @@ def test_scanframe_keeps_valid_pixels_and_downsamples_by_stride():
     sub = f.points[::4, ::4]
     assert len(live.data) // live.point_stride == np.isfinite(sub[..., 2]).sum()
     assert live.frame_id == "scanner" and s.from_timestamp(live.timestamp) == pytest.approx(f.timestamp, abs=1e-6)
+    assert s.from_timestamp(s.scanframe_to_pointcloud(f, stride=8, timestamp=42.5).timestamp) == 42.5
     with pytest.raises(s.PayloadError, match="stride"):
         s.scanframe_to_pointcloud(f, stride=0)
 
