@@ -26,8 +26,29 @@ From the ``pose_graph_from_views``-th accepted view on (the seed: the third), a 
 all views is optimised (``PoseGraph`` + ``global_optimization`` with Levenberg–Marquardt). Edges
 come from pairwise ICP between overlapping views with ``get_information_matrix_from_point_clouds``;
 consecutive views are odometry edges, the rest uncertain loop closures the line process may prune.
-The first view is the reference node, so the model stays in the frame its prior gave. Pairwise
-edges are cached: a new view only adds edges to the views before it.
+Pairwise edges are cached: a new view only adds edges to the views before it.
+
+**Anchoring** — registration fixes the views relative to each other; where the whole model sits
+in the base frame still comes from the priors. The seed anchors it at the first view's prior,
+which puts the model wherever that one pose was wrong (a 1 mm / 0.2° hand-eye error moves the
+wound ~1–2 mm: coverage@1 mm and accuracy then fail no matter how well the views agree). We
+measure better (``anchor = "priors"``):
+
+* *hand-eye self-calibration* — a hand-eye error ``E`` is the same in every view
+  (``T_true = T_prior · E``), so the registered relative motions and the priors' relative motions
+  form the classic AX = XB problem, solved by OpenCV's ``calibrateHandEye`` once the views have
+  rotated about two different axes (``anchor_min_rotation_deg``). It is solved in frames centred
+  on the wound, so small rotation errors do not turn into translation errors at the 0.65 m lever.
+  Views whose prior disagrees with the others by more than ``anchor_gate_m`` are dropped first.
+* *consensus* — the model is then placed where the (corrected) priors of all consistent views
+  put it on average (Open3D point-to-point estimation over the VOI's corners), not where one
+  view put it. Without enough rotation the consensus uses ``E = I``; a view whose prior is far off
+  (a registration correction beyond the gate) does not pull the model.
+
+On the synthetic stage-3 phantom with the sim's 1 mm / 0.2° hand-eye error this takes the fused
+cloud's accuracy from 0.95 mm to 0.21 mm RMS (0.19 mm with perfect poses). ``anchor =
+"first_view"`` restores the seed's behaviour. The estimated ``hand_eye`` is also used as the
+initial guess of later views and is reported (``last_anchor``) so a drifting station is visible.
 
 Reproducibility: ``o3d.utility.random.seed`` before RANSAC and a fixed Open3D thread count around
 it (``o3d.utility.set_max_threads``; RANSAC's per-thread sampling otherwise depends on scheduling).
@@ -45,10 +66,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
+import cv2
 from pydantic import Field, field_validator
 
 from acquisition.config import StrictModel
-from drivers.transforms import apply, inv, pose_error
+from drivers.transforms import apply, inv, make_T, pose_error
 from nbv.types import Box, RegistrationResult
 
 reg = o3d.pipelines.registration
@@ -97,8 +119,28 @@ class RegistrationConfig(StrictModel):
     pose_graph_max_change_m: float = Field(0.005, gt=0.0, le=0.1,
                                            description="a pose-graph result moving any view's wound point more "
                                                        "than this is discarded (the graph was inconsistent)")
+    anchor: str = Field("priors", description="first_view (seed: the first prior fixes the model) | priors "
+                                              "(hand-eye self-calibration + consensus of all views' priors)")
+    self_calibrate_hand_eye: bool = Field(True, description="estimate the hand-eye error from the views (priors)")
+    anchor_gate_m: float = Field(0.0015, gt=0.0, le=0.05,
+                                 description="views whose prior disagrees with the others by more than this at "
+                                             "the VOI do not take part in anchoring")
+    anchor_min_rotation_deg: float = Field(8.0, ge=0.5, le=90.0,
+                                           description="hand-eye needs the views to rotate this much about two "
+                                                       "different axes")
+    max_hand_eye_translation_m: float = Field(0.005, gt=0.0, le=0.05,
+                                              description="a larger estimated hand-eye error (at the wound) is "
+                                                          "not believed; the consensus falls back to E = I")
+    max_hand_eye_rotation_deg: float = Field(1.0, gt=0.0, le=10.0)
     seed: int = Field(0, ge=0, le=2**31 - 1, description="RANSAC seed")
     ransac_threads: int = Field(1, ge=1, le=64, description="Open3D threads during RANSAC (determinism)")
+
+    @field_validator("anchor")
+    @classmethod
+    def _anchor(cls, v: str) -> str:
+        if v not in ("first_view", "priors"):
+            raise ValueError("must be first_view or priors")
+        return v
 
     @field_validator("robust_kernel")
     @classmethod
@@ -146,6 +188,18 @@ class PoseGraphReport:
     max_change_m: float = 0.0
     reason: str = ""
     time_s: float = 0.0
+
+
+@dataclass
+class AnchorReport:
+    """Where the model was placed in the base frame after the latest view."""
+
+    n_views: int
+    inliers: list[int]  # view ids whose priors placed the model
+    hand_eye: NDArray[np.float64]  # estimated T_scannerNominal_scannerTrue (identity when not estimated)
+    hand_eye_estimated: bool
+    shift_m: float  # how far the wound point of the model moved in this step
+    reason: str = ""
 
 
 def _to_pcd(points: NDArray, normals: NDArray | None = None) -> o3d.geometry.PointCloud:
@@ -230,7 +284,10 @@ class MultiViewRegistration:
         self.pivot = crop.center if crop is not None else None  # the wound: where pose changes are measured
         self.view_ids: list[int] = []
         self.poses: list[NDArray[np.float64]] = []
+        self.priors: list[NDArray[np.float64]] = []
         self.clouds: list[ViewClouds] = []
+        self.hand_eye = np.eye(4)  # current estimate of T_scannerNominal_scannerTrue
+        self.last_anchor: AnchorReport | None = None
         self.edges: dict[tuple[int, int], PairEdge | None] = {}
         self.last_pose_graph: PoseGraphReport | None = None
         self._target: tuple[o3d.geometry.PointCloud, o3d.geometry.PointCloud] | None = None
@@ -270,7 +327,9 @@ class MultiViewRegistration:
         t0 = time.perf_counter()
         cfg = self.cfg
         T_prior = np.asarray(T_base_scanner_prior, dtype=np.float64)
-        clouds = prepare_view_clouds(points_scanner, normals_scanner, cfg, T_prior, self.crop)
+        # the best guess: the measured pose with the hand-eye error estimated from earlier views
+        T_init = T_prior @ self.hand_eye
+        clouds = prepare_view_clouds(points_scanner, normals_scanner, cfg, T_init, self.crop)
 
         def result(accepted: bool, T: NDArray, fitness: float, rmse: float, used_global: bool, reason: str):
             dt, dr = pose_error(T_prior, T)
@@ -284,14 +343,16 @@ class MultiViewRegistration:
                           f"too few points: {clouds.n_points} fine points in the registration box "
                           f"(need {cfg.min_points})")
         if not self.poses:
-            self._accept(view_index, clouds, T_prior)
-            return result(True, T_prior, 1.0, 0.0, False, "")
+            self._accept(view_index, clouds, T_init, T_prior)
+            if cfg.anchor == "priors":
+                self.anchor()
+            return result(True, self.poses[-1], 1.0, 0.0, False, "")
 
         tgt_fine, tgt_final = self._target_clouds()
-        prior_fit = reg.evaluate_registration(clouds.fine, tgt_fine, cfg.prior_check_distance_m, T_prior).fitness
-        candidates = [(icp_chain(clouds, tgt_fine, tgt_final, T_prior, cfg), False)]
+        prior_fit = reg.evaluate_registration(clouds.fine, tgt_fine, cfg.prior_check_distance_m, T_init).fitness
+        candidates = [(icp_chain(clouds, tgt_fine, tgt_final, T_init, cfg), False)]
         if prior_fit < cfg.prior_min_fitness:
-            T_glob = self._global(clouds, T_prior)
+            T_glob = self._global(clouds, T_init)
             # ICP from a RANSAC answer inside the basin of the prior's ICP answer ends where that did
             if T_glob is not None and self._pivot_move(np.asarray(candidates[0][0].transformation), T_glob) \
                     > cfg.icp_distances_m[0]:
@@ -301,7 +362,7 @@ class MultiViewRegistration:
         best, best_reason = None, ""
         for r, used_global in candidates:
             T = np.asarray(r.transformation)
-            dt, dr = pose_error(T_prior, T)
+            dt, dr = pose_error(T_init, T)
             overlap = int(round(r.fitness * clouds.n_points))
             if dt > cfg.max_correction_translation_m or dr > max_rot:
                 why = (f"correction too large: {dt * 1e3:.1f} mm / {math.degrees(dr):.2f}° "
@@ -323,15 +384,17 @@ class MultiViewRegistration:
                           best_reason + f" (prior check fitness {prior_fit:.3f})")
         r, used_global = best
         T_reg = np.asarray(r.transformation).copy()
-        self._accept(view_index, clouds, T_reg)
+        self._accept(view_index, clouds, T_reg, T_prior)
         if len(self.poses) >= cfg.pose_graph_from_views:
             self.optimize_pose_graph()
-            T_reg = self.poses[-1]
-        return result(True, T_reg, r.fitness, r.inlier_rmse, used_global, "")
+        if cfg.anchor == "priors":
+            self.anchor()
+        return result(True, self.poses[-1], r.fitness, r.inlier_rmse, used_global, "")
 
-    def _accept(self, view_index: int, clouds: ViewClouds, T: NDArray) -> None:
+    def _accept(self, view_index: int, clouds: ViewClouds, T: NDArray, T_prior: NDArray) -> None:
         self.view_ids.append(int(view_index))
         self.poses.append(np.asarray(T, dtype=np.float64).copy())
+        self.priors.append(np.asarray(T_prior, dtype=np.float64).copy())
         self.clouds.append(clouds)
         self._invalidate()
 
@@ -421,4 +484,103 @@ class MultiViewRegistration:
             self._invalidate()
             rep = PoseGraphReport(n, len(edges), True, move, "", time.perf_counter() - t0)
         self.last_pose_graph = rep
+        return rep
+
+    # ----- anchoring -----
+    def _probe_points(self) -> NDArray[np.float64]:
+        """Where anchoring errors are measured: the VOI centre and corners (the wound)."""
+        if self.crop is None:
+            c = np.mean([T[:3, 3] for T in self.poses], axis=0)
+            return c[None, :]
+        box = self.crop.inflated(-self.cfg.crop_margin_m)
+        lo, hi = np.asarray(box.lo), np.asarray(box.hi)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        return np.vstack([box.center, corners])
+
+    def _rotation_spread_rad(self, idx: list[int]) -> float:
+        """Second singular value of the priors' relative rotation vectors: rotation about a second axis."""
+        from scipy.spatial.transform import Rotation
+
+        R0 = self.priors[idx[0]][:3, :3]
+        vecs = [Rotation.from_matrix(R0.T @ self.priors[i][:3, :3]).as_rotvec() for i in idx[1:]]
+        if len(vecs) < 2:
+            return 0.0
+        return float(np.linalg.svd(np.asarray(vecs), compute_uv=False)[1])
+
+    def _solve_hand_eye(self, idx: list[int], Tc: NDArray) -> NDArray[np.float64] | None:
+        C = np.ascontiguousarray
+        PW = [self.priors[i] @ Tc for i in idx]
+        RW = [inv(self.poses[i] @ Tc) for i in idx]
+        try:
+            R, t = cv2.calibrateHandEye([C(P[:3, :3]) for P in PW], [C(P[:3, 3:4]) for P in PW],
+                                        [C(Q[:3, :3]) for Q in RW], [C(Q[:3, 3:4]) for Q in RW],
+                                        method=cv2.CALIB_HAND_EYE_PARK)
+        except cv2.error:
+            return None
+        E_w = make_T(R, np.asarray(t).ravel())
+        if not np.all(np.isfinite(E_w)) or abs(np.linalg.det(E_w[:3, :3]) - 1.0) > 1e-6:
+            return None
+        cfg = self.cfg
+        ang = pose_error(np.eye(4), E_w)[1]
+        if np.linalg.norm(E_w[:3, 3]) > cfg.max_hand_eye_translation_m or \
+                ang > math.radians(cfg.max_hand_eye_rotation_deg):
+            return None
+        return Tc @ E_w @ inv(Tc)
+
+    def anchor(self) -> AnchorReport:
+        """Place the registered model where the (hand-eye corrected) priors agree it is."""
+        cfg = self.cfg
+        n = len(self.poses)
+        q = self._probe_points()
+        pivot = q[0]
+        # wound-centred frames: the VOI centre along each view's optical axis (same offset for all views)
+        depth = float(np.mean([apply(inv(P), pivot)[2] for P in self.priors]))
+        Tc = make_T(None, (0.0, 0.0, depth))
+
+        def G_points(E: NDArray, i: int) -> NDArray:
+            """Where view i's prior (with hand-eye E) says the model's probe points really are."""
+            return apply(self.priors[i] @ E @ inv(self.poses[i]), q)
+
+        E, estimated, reason = np.eye(4), False, ""
+        idx = list(range(n))
+        if cfg.self_calibrate_hand_eye:
+            while len(idx) >= 3:
+                if self._rotation_spread_rad(idx) < math.radians(cfg.anchor_min_rotation_deg):
+                    reason = "hand-eye not estimated: views have not rotated about two axes yet"
+                    break
+                E_try = self._solve_hand_eye(idx, Tc)
+                if E_try is None:
+                    reason = "hand-eye not estimated: no plausible solution"
+                    break
+                pts = np.stack([G_points(E_try, i) for i in idx])
+                res = np.linalg.norm(pts - pts.mean(axis=0), axis=2).max(axis=1)
+                worst = int(np.argmax(res))
+                if res[worst] <= cfg.anchor_gate_m:
+                    E, estimated = E_try, True
+                    break
+                idx.pop(worst)  # that view's prior disagrees with the others: leave it out and retry
+            else:
+                reason = reason or "hand-eye not estimated: fewer than 3 mutually consistent views"
+        if estimated:
+            inliers = idx
+        else:
+            # the largest set of views whose priors agree with each other (ties: the earliest view)
+            pts = np.stack([G_points(E, i) for i in range(n)])
+            best: list[int] = []
+            for i in range(n):
+                agree = [j for j in range(n) if np.linalg.norm(pts[j] - pts[i], axis=1).max() <= cfg.anchor_gate_m]
+                if len(agree) > len(best):
+                    best = agree
+            inliers = best
+        src = np.vstack([q] * len(inliers))
+        dst = np.vstack([G_points(E, i) for i in inliers])
+        corr = o3d.utility.Vector2iVector(np.column_stack([np.arange(len(src)), np.arange(len(src))]))
+        G = np.asarray(reg.TransformationEstimationPointToPoint(False).compute_transformation(
+            _to_pcd(src), _to_pcd(dst), corr))
+        shift = float(np.linalg.norm(apply(G, pivot) - pivot))
+        self.poses = [G @ T for T in self.poses]
+        self.hand_eye = E
+        self._invalidate()
+        rep = AnchorReport(n, [self.view_ids[i] for i in inliers], E.copy(), estimated, shift, reason)
+        self.last_anchor = rep
         return rep

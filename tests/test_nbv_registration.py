@@ -111,7 +111,8 @@ class SynthBench:
 @pytest.fixture(scope="module")
 def bench():
     b = SynthBench.torso()
-    poses = [b.pose(0, 0), b.pose(90, 25), b.pose(-90, 25)]
+    # the fourth view tilts about a second axis (hand-eye self-calibration needs two)
+    poses = [b.pose(0, 0), b.pose(90, 25), b.pose(-90, 25), b.pose(180, 25)]
     frames = [b.render(P, seed=k)[0] for k, P in enumerate(poses)]
     return b, poses, frames
 
@@ -203,10 +204,39 @@ def test_pose_graph_from_the_third_view(bench):
         assert dt <= 0.2e-3 and math.degrees(dr) <= 0.05
 
 
+def _wound_error(T, T_true) -> float:
+    """How far a pose misplaces the wound (what accuracy and coverage feel)."""
+    return float(np.linalg.norm(apply(T, apply(inv(T_true), WOUND)) - WOUND))
+
+
+def test_a_constant_hand_eye_error_is_estimated_from_the_views(bench):
+    _, poses, frames = bench
+    E_true = perturb(np.eye(4), 0.001, math.radians(0.2), np.random.default_rng(5))  # T_nominal_true
+    priors = [P @ inv(E_true) for P in poses]  # what the nominal calibration reports
+    assert all(_wound_error(T, P) > 1.0e-3 for T, P in zip(priors, poses))
+    mvr = _mvr()
+    for k in range(4):
+        assert _register(mvr, k, frames[k], priors[k]).accepted
+        if k < 3:  # three views here only tilt about one axis: the consensus of the priors, E = I
+            assert not mvr.last_anchor.hand_eye_estimated
+    a = mvr.last_anchor
+    assert a.hand_eye_estimated and a.inliers == [0, 1, 2, 3], a
+    assert _wound_error(mvr.hand_eye, E_true) <= 0.15e-3
+    assert math.degrees(pose_error(mvr.hand_eye, E_true)[1]) <= 0.02
+    for T, P in zip(mvr.poses, poses):  # the seed's first-view anchoring would leave > 1 mm here
+        assert _wound_error(T, P) <= 0.2e-3
+    # the seed's behaviour on request: the first prior fixes the model
+    first = _mvr(anchor="first_view")
+    _register(first, 0, frames[0], priors[0])
+    np.testing.assert_allclose(first.poses[0], priors[0], atol=1e-12)
+
+
 def test_config_ranges_are_enforced():
     with pytest.raises(ConfigError, match="robust_kernel"):
         validate(RegistrationConfig, {"robust_kernel": "gauss"})
     with pytest.raises(ConfigError, match="icp_distances_m"):
         validate(RegistrationConfig, {"icp_distances_m": [0.01, 0.5]})
+    with pytest.raises(ConfigError, match="anchor"):
+        validate(RegistrationConfig, {"anchor": "last_view"})
     with pytest.raises(ConfigError, match="fine_voxel_m"):
         validate(RegistrationConfig, {"fine_voxel_m": 0.5})
