@@ -152,9 +152,10 @@ class Recorder:
     Topics are MCAP channel names (e.g. ``/scanner/cloud``); each topic is bound to the protobuf
     type of its first message, whose schema is registered under its full name
     (``foxglove.PointCloud`` …) so Foxglove renders it. Do not modify a message after ``write``:
-    it is serialised later on the writer thread. ``write`` is thread-safe; it calls
-    ``msg.ByteSize()`` (~1 ms per MB with upb), so hand multi-MB frames over from the worker
-    thread that built them.
+    it is serialised later on the writer thread. ``write`` is thread-safe and O(1) (queue
+    accounting uses a per-topic size estimate; only a topic's first message is sized exactly).
+    For full-resolution frames, build and serialise them in a worker thread and pass the bytes to
+    ``write_serialized``: building a 3.2 Mpoint PointCloud alone takes 0.2–0.4 s.
     """
 
     def __init__(self, path: str | Path, config: RecorderConfig | None = None, *, profile: str = "",
@@ -168,6 +169,7 @@ class Recorder:
         self._queue: deque[_Item] = deque()
         self._queued_bytes = 0
         self._topic_types: dict[str, str] = {}
+        self._size_estimate: dict[str, int] = {}
         self._error: RecorderError | None = None
         self._closing = False
         self._thread: threading.Thread | None = None
@@ -260,7 +262,13 @@ class Recorder:
         if bound != name:
             raise RecorderError("recorder", "write", f"topic {topic!r} carries {bound}, cannot write a {name}")
         now = time.time_ns() if log_time_ns is None else int(log_time_ns)
-        return self._enqueue(_Item("msg", topic, msg, now, msg.ByteSize()))
+        # queue accounting uses a per-topic size estimate (exact for the first message, then kept
+        # current by the writer thread from what it serialised): with upb, ByteSize() on every
+        # message would cost ~1.3 ms per MB here, on the caller's (event loop's) thread
+        est = self._size_estimate.get(topic)
+        if est is None:
+            est = self._size_estimate[topic] = msg.ByteSize()
+        return self._enqueue(_Item("msg", topic, msg, now, est))
 
     def write_serialized(self, topic: str, message_type: type[PbMessage], data: bytes, *,
                          log_time_ns: int | None = None) -> bool:
@@ -449,7 +457,12 @@ class Recorder:
                         ch = foxglove.Channel(item.topic, schema=schema, message_encoding=MessageEncoding.Protobuf,
                                               context=ctx)
                         channels[item.topic] = ch
-                    self._log(ch, item.payload.SerializeToString() if data is None else data, item.log_time_ns)
+                    if data is None:
+                        data = item.payload.SerializeToString()
+                        prev = self._size_estimate.get(item.topic, len(data))
+                        # track size changes quickly upwards (memory safety), slowly downwards
+                        self._size_estimate[item.topic] = max(len(data), int(0.8 * prev + 0.2 * len(data)))
+                    self._log(ch, data, item.log_time_ns)
                     self._counts[item.topic] += 1
                     pending[item.topic] += 1
                     if first_unflushed is None:

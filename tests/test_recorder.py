@@ -100,10 +100,18 @@ async def test_write_never_waits_for_a_stalled_disk(tmp_path):
         assert rec.write("/status", msg)
         worst = max(worst, time.perf_counter() - t)
     assert worst < 0.005, f"write() took {worst * 1e3:.1f} ms while the disk was stalled"
+    clouds = [_cloud(1_000_000, i) for i in range(3)]  # 12 MB each
+    rec.write("/scanner/cloud", clouds[0])  # a topic's first message is sized exactly
+    t = time.perf_counter()
+    for c in clouds[1:]:
+        assert rec.write("/scanner/cloud", c)
+    assert time.perf_counter() - t < 0.005, "write() of a big frame must not size or serialise it"
+    assert rec.queued_bytes() >= 3 * 12_000_000
     assert rec.counts().get("/status", 0) == 0  # nothing got through yet: the disk really was stalled
     await rec.close()
     release_later.cancel()
-    assert time.perf_counter() - t0 >= 0.5 and rec.counts()["/status"] == 50
+    assert time.perf_counter() - t0 >= 0.5 and rec.counts() == {"/status": 50, "/scanner/cloud": 3}
+    assert rec.queued_bytes() == 0
 
 
 async def test_queue_bound_drops_or_waits_without_blocking_the_loop(tmp_path):
