@@ -144,7 +144,7 @@ def main(argv: list[str]) -> int:
     print(f"mcap file size {size / 1e6:.1f} MB (overhead {100 * (size / total - 1):.2f} %, compression "
           f"{args.compression})")
     print(f"ratio Recorder(write_serialized)/raw throughput = {ratio:.2f} (target >= 0.8; raw {raw_mb_s:.0f} MB/s; "
-          f"chunk CRCs on; write() with protobuf objects adds two payload copies: "
+          f"chunk CRCs on; write() with protobuf objects also serialises on the writer thread: "
           f"{best['raw'] / best['mcap_objects']:.2f}x)")
     return 0
 
