@@ -20,6 +20,7 @@ the server, not the simulator, owns the watchdog).
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -151,6 +152,8 @@ class SimGen3Backend(ArmBackend):
         self._halt = threading.Event()
         self._pending: list[tuple[ExecListener, ExecEvent]] = []
         self._debt_s = 0.0
+        # 1 kHz (sim) history of the true state, noise added when read: what the encoders reported
+        self._history: collections.deque = collections.deque(maxlen=512)
 
     # --- lifecycle ---------------------------------------------------------------------------
 
@@ -194,8 +197,11 @@ class SimGen3Backend(ArmBackend):
             self._debt_s += sim_s
             n = int(self._debt_s / self.DT_S + 1e-9)
             self._debt_s -= n * self.DT_S
+            wall = time.time()
             for _ in range(n):
                 self._step()
+                self._history.append((self._t, wall, self._q.copy(), self._dq.copy(), self._ddq.copy(), self._mode,
+                                      self._exec is not None, tuple(self._faults), tuple(self._warnings)))
             pending, self._pending = self._pending, []
         for listener, ev in pending:  # outside the lock: listeners may call back into us
             try:
@@ -343,17 +349,30 @@ class SimGen3Backend(ArmBackend):
     def _measured_q(self) -> NDArray[np.float64]:
         return self._q + self._rng.normal(0.0, self.config.encoder_noise_rad, DOF)
 
-    def read_state(self) -> ArmSample | None:
+    def _sample(self, t: float, wall: float, q, dq, ddq, mode: int, executing: bool, faults, warnings) -> ArmSample:
         cfg = self.config
+        return ArmSample(capture_time_s=wall, backend_time_s=t, q=q + self._rng.normal(0.0, cfg.encoder_noise_rad, DOF),
+                         dq=dq + self._rng.normal(0.0, cfg.velocity_noise_rad_s, DOF),
+                         tau=_INERTIA * ddq + self._rng.normal(0.0, cfg.torque_noise_nm, DOF),
+                         arm_state=_STATE_PB[mode], faults=faults, warnings=warnings, executing=executing)
+
+    def read_state(self) -> ArmSample | None:
         with self._lock:
             if self._t < self._stall_until:
                 return None
-            return ArmSample(
-                capture_time_s=time.time(), backend_time_s=self._t, q=self._measured_q(),
-                dq=self._dq + self._rng.normal(0.0, cfg.velocity_noise_rad_s, DOF),
-                tau=_INERTIA * self._ddq + self._rng.normal(0.0, cfg.torque_noise_nm, DOF),
-                arm_state=_STATE_PB[self._mode], faults=tuple(self._faults), warnings=tuple(self._warnings),
-                executing=self._exec is not None)
+            return self._sample(self._t, time.time(), self._q, self._dq, self._ddq, self._mode, self._exec is not None,
+                                tuple(self._faults), tuple(self._warnings))
+
+    def read_states_since(self, backend_time_s: float) -> list[ArmSample]:
+        with self._lock:
+            if self._t < self._stall_until:
+                return []
+            # samples "taken" during a stall were never sent: the encoder link was down
+            since = max(backend_time_s, self._stall_until - 1e-9)
+            rows = [h for h in self._history if h[0] > since]
+            if not rows and self._t > backend_time_s:  # not stepped yet (threaded=False): the present
+                return [self.read_state()]
+            return [self._sample(*h) for h in rows]
 
     def is_executing(self) -> bool:
         with self._lock:

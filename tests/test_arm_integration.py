@@ -363,9 +363,10 @@ def test_dead_or_frozen_client_leaves_the_arm_at_rest(server, truth, how):
         child.stdout.close()
 
 
-async def test_client_reconnects_after_server_restart(tmp_path):
+async def test_sigterm_stops_the_arm_then_the_client_reconnects_to_a_new_server(tmp_path):
     port = free_port()
-    first = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=1, via_cli=False, realtime_priority=RT_PRIORITY)
+    first = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=1, via_cli=False,
+                             realtime_priority=RT_PRIORITY)
     first.start(timeout_s=60.0)
     gate = _TestGate()
     c = ArmClient(first.address, gate, client_name="reconnect", backoff_initial_s=0.02, backoff_max_s=0.2)
@@ -373,7 +374,14 @@ async def test_client_reconnects_after_server_restart(tmp_path):
     try:
         await c.connect(timeout_s=10.0)
         assert c.has_control
-        await asyncio.to_thread(first.stop)
+        s = await c.wait_state()
+        task = asyncio.create_task(c.execute(gate.issue(quintic(s.q, next_target(s.q), 3.0))))
+        await _wait_moving(c, task)
+        rc = await asyncio.to_thread(first.stop)  # SIGTERM: the server stops the arm before it exits
+        with pytest.raises(ArmStopped) as e:
+            await task
+        assert e.value.reason == "REASON_SHUTDOWN" and rc == 0
+        assert "ARM-SERVER STOPPED" in first.log_text()
         await asyncio.sleep(0.3)
         assert not c.link_up
         with pytest.raises(Exception, match="old|no state"):

@@ -74,7 +74,9 @@ def quintic(q0, q1, T, dt=0.001):
 @pytest.fixture
 async def host():
     sim = SimGen3Backend(ArmSimConfig(preprocess_delay_s=0.1), time_scale=4.0, seed=3)
-    h = ArmServiceHost(sim, ArmServerConfig(lease_timeout_s=0.5))
+    # the watchdog itself is tested against a separate server process (test_arm_integration); here
+    # client and server share one process and a loaded machine must not trip it
+    h = ArmServiceHost(sim, ArmServerConfig(watchdog_timeout_s=0.4, lease_timeout_s=0.5))
     port = await h.start("127.0.0.1:0")
     h.address = f"127.0.0.1:{port}"
     yield h
@@ -102,7 +104,7 @@ async def test_state_stream_rate_sequence_and_tool_pose(host):
             if loop.time() - t0 >= 0.5:
                 break
         call.cancel()
-        assert 35 <= len(msgs) <= 55  # ~50 in 0.5 s
+        assert 40 <= len(msgs) <= 62  # ~50 in 0.5 s
         seqs = [m.sequence for m in msgs]
         assert seqs == list(range(1, len(msgs) + 1))
         assert all(b.backend_time_s > a.backend_time_s for a, b in zip(msgs, msgs[1:]))
@@ -150,7 +152,7 @@ async def test_one_controller_lease_lapses_without_keepalive(host, client):
         # loses it after lease_timeout_s (0.5 s sim = 0.125 s wall)
         await client.close()
         lease = await stub.AcquireControl(pb.AcquireControlRequest(client_name="second"))
-        assert lease.granted and lease.watchdog_timeout_s == pytest.approx(0.1)
+        assert lease.granted and lease.watchdog_timeout_s == pytest.approx(0.4)
         await asyncio.sleep(0.4)
         r = await stub.ClearFaults(pb.LeaseRequest(lease_token=lease.lease_token))
         assert not r.ok and r.reason == pb.REASON_NOT_CONTROLLER
@@ -207,7 +209,9 @@ async def test_stalled_state_stream_makes_state_stale_then_recovers(host, client
     with pytest.raises(ArmStateStale, match="ms old"):
         client.state(max_age_s=0.1)
     s = await client.wait_state(timeout_s=2.0)
-    assert s.age_s < 0.1 and client.state(max_age_s=0.1) is s or client.state(max_age_s=0.1)
+    assert s.age_s < 0.05  # fresh data, not a replay of the stall
+    assert s.backend_time_s >= 1.2
+    assert client.state(max_age_s=0.1).sequence >= s.sequence
 
 
 async def test_execute_completes_in_process(host, client):
@@ -237,3 +241,20 @@ def test_reason_codes_map_to_error_types():
             f"arm: execute: {pb.ReasonCode.Name(code)}: why"
     assert type(error_for_reason("arm", "execute", pb.REASON_JOINT_LIMIT, "", started=False)) is cl.ArmRejected
     assert type(error_for_reason("arm", "execute", pb.REASON_JOINT_LIMIT, "", started=True)) is cl.ArmFault
+
+
+def test_arm_server_cli_rejects_bad_options(tmp_path, capsys):
+    from drivers.kinova import server_main
+
+    assert server_main.main(["arm-server", "--backend", "kortex", "--time-scale", "4"]) == 1
+    assert "--time-scale applies to the sim backend only" in capsys.readouterr().err
+    assert server_main.main(["arm-server", "--listen", "localhost"]) == 1
+    assert "expected HOST:PORT" in capsys.readouterr().err
+    cfg = tmp_path / "arm.toml"
+    cfg.write_text("[sim]\ntracking_lag_s = 0.5\n[server]\nwatchdog_timeout_s = 0.1\n")
+    assert server_main.main(["arm-server", "--config", str(cfg)]) == 1
+    err = capsys.readouterr().err
+    assert f"{cfg} [sim]: tracking_lag_s = 0.5: Input should be less than or equal to 0.1" in err
+    cfg.write_text("[server]\nwatchdog_timout_s = 0.2\n")
+    assert server_main.main(["arm-server", "--config", str(cfg)]) == 1
+    assert "watchdog_timout_s: unknown setting" in capsys.readouterr().err

@@ -172,6 +172,12 @@ class ArmBackend(ABC):
     @abstractmethod
     def camera_calibration(self) -> VisionCalibration: ...
 
+    def read_states_since(self, backend_time_s: float) -> list[ArmSample]:
+        """Every buffered sample newer than ``backend_time_s``, oldest first (backends with a 1 kHz
+        feedback history override this so a stream can deliver 1 kHz without 1 ms wake-ups)."""
+        s = self.read_state()
+        return [s] if s is not None and s.backend_time_s > backend_time_s else []
+
     def is_executing(self) -> bool:
         s = self.read_state()
         return bool(s is not None and s.executing)
@@ -411,22 +417,28 @@ class ArmServiceHost(pb_grpc.ArmServicer):
         if not (MIN_STATE_RATE_HZ <= rate <= MAX_STATE_RATE_HZ):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT,
                                 f"rate_hz {rate} outside {MIN_STATE_RATE_HZ:g} … {MAX_STATE_RATE_HZ:g}")
-        period = 1.0 / rate
+        # Select samples by backend time (rate × time scale apart) from the backend's history: the
+        # event loop cannot wake every millisecond, but it can send the samples it missed.
+        step = self._info.time_scale / rate
+        wake_s = min(1.0 / rate, 0.002)
         seq = 0
-        last_backend_t = None
-        next_t = time.monotonic()
+        newest = self.backend.read_states_since(-float("inf"))[-1:]  # start from now, not the history
+        last_t = newest[0].backend_time_s - 1e-9 if newest else -float("inf")
+        due_t = -float("inf")
         while True:
-            s = self.backend.read_state()
-            if s is not None and s.backend_time_s != last_backend_t:
-                last_backend_t = s.backend_time_s
-                seq += 1
-                yield self._state_msg(s, seq)
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay < -period:  # fell behind (loaded host): resynchronise instead of bursting
-                next_t = time.monotonic()
-                delay = 0.0
-            await asyncio.sleep(max(delay, 0.0))
+            batch = self.backend.read_states_since(last_t)
+            if batch:
+                # after a stall send what is current, not a replay of what the subscriber missed
+                oldest_useful = batch[-1].backend_time_s - 5 * step
+                batch = [s for s in batch if s.backend_time_s >= oldest_useful]
+            for s in batch:
+                last_t = s.backend_time_s
+                if s.backend_time_s + 1e-9 >= due_t:
+                    # behind by more than a sample (a stalled loop): restart the grid, don't burst
+                    due_t = s.backend_time_s + step if s.backend_time_s - due_t > step else due_t + step
+                    seq += 1
+                    yield self._state_msg(s, seq)
+            await asyncio.sleep(wake_s)
 
     async def AcquireControl(self, request, context):
         now = self.backend.clock()
