@@ -261,3 +261,32 @@ def test_recover_skips_a_corrupt_chunk_and_reports(tmp_path, capsys):
     assert "not an MCAP file" in capsys.readouterr().err
     with pytest.raises(RecoverError, match="already exists"):
         recover(bad, tmp_path / "out.mcap")
+
+
+def test_recover_from_truncation_at_any_offset_yields_a_gap_free_prefix(tmp_path):
+    path = tmp_path / "full.mcap"
+    rec = Recorder(path, RecorderConfig(chunk_size_bytes=64 * 2**10, fsync=False)).start()
+    for i in range(24):
+        rec.write("/c", _cloud(2_000 + 500 * (i % 3), i))  # 24-42 kB: several messages per chunk
+        if i == 11:
+            rec.add_metadata("mid", {"i": str(i)})
+    rec.close_sync()
+    data = path.read_bytes()
+    rng = np.random.default_rng(5)
+    offsets = sorted({0, 8, 20, len(data) - 1, len(data) - 30, *rng.integers(9, len(data), 40).tolist()})
+    previous = -1
+    for k, off in enumerate(offsets):
+        cut = tmp_path / f"cut{k}.mcap"
+        cut.write_bytes(data[:off])
+        out = tmp_path / f"out{k}.mcap"
+        if off < 8:
+            with pytest.raises(RecoverError, match="not an MCAP file"):
+                recover(cut, out)
+            continue
+        report = recover(cut, out)
+        _, msgs, _, _ = _read_all(out)
+        seqs = [int(schemas.pointcloud_to_arrays(d)["points"][0, 0]) for *_, d in msgs]
+        assert seqs == list(range(len(seqs))), f"offset {off}: not a prefix: {seqs}"
+        assert len(seqs) == report.messages >= previous, f"offset {off}: fewer messages than a shorter cut"
+        previous = len(seqs)
+    assert previous == 24  # cutting only the last bytes (footer/magic) loses no message
