@@ -1,0 +1,231 @@
+"""The NBV engine in its own process.
+
+Open3D holds the GIL inside its C++ calls (ICP, RANSAC, normal estimation, ray casting): measured
+here, a point-to-plane ICP on 200k points in a thread stalls the event loop for *seconds*, far past
+the supervisor's 50 ms loop-lag limit and the arm server's 100 ms keep-alive watchdog. Threads are
+therefore not enough: per-view processing (detection, colour/mask projection, conversion,
+registration and fusion) and planning (classification, hypotheses, scoring, IK batches) run in one
+worker process that keeps the reconstruction model and the planner between calls. The daemon's
+loop only ships arrays to it and awaits the answers.
+
+The worker is a single-process ``ProcessPoolExecutor`` (spawned, so it shares no state or locks with
+the daemon); its module-level ``_STATE`` holds the current scan. If the worker dies the scan fails
+with a clear error; the bundle keeps every view already written.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import multiprocessing as mp
+import os
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drivers.errors import DeviceError, WoundscanError
+
+log = logging.getLogger(__name__)
+
+
+class ComputeError(WoundscanError):
+    """The NBV worker process failed (crashed, or raised); the message says what happened."""
+
+
+@dataclass
+class ScanSetup:
+    """Everything the worker needs to plan one scan (all picklable)."""
+
+    voi_lo: np.ndarray
+    voi_hi: np.ndarray
+    calibration: Any  # drivers.types.Calibration (nominal)
+    kinematics_cfg: Any
+    limits: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # arm's position min/max, velocity max
+    obstacles: list  # drivers.kinova.collision.Obstacle
+    view_ik_cfg: Any
+    skin_points: np.ndarray
+    model_cfg: Any
+    planner_cfg: Any
+    convert_cfg: Any
+    detector_cfg: Any
+    mask_inflate_px: int
+    preview_voxel_m: float
+
+
+@dataclass
+class ViewOutcome:
+    registration: Any  # nbv.types.RegistrationResult
+    mask: np.ndarray | None  # inflated detection mask of the view's RGB image (colour grid)
+    tissue: np.ndarray | None
+    detected: bool
+    view_points: int
+    model_points: int
+    preview: np.ndarray  # model points thinned to preview_voxel_m (live view, gate's skin cloud)
+    coverage_estimate: float | None
+    time_s: float
+
+
+_STATE: dict[str, Any] = {}
+
+
+def _worker_init() -> None:
+    # The worker does the heavy lifting on its own; one BLAS/OpenMP pool per core is plenty and
+    # keeps results reproducible.
+    os.environ.setdefault("OMP_NUM_THREADS", "2")
+    logging.basicConfig(level=logging.WARNING)
+    # Below the daemon and the arm server: on a loaded host the safety-relevant processes (state
+    # stream, keep-alives, supervisor) must get the CPU first; heavy compute only gets slower.
+    os.nice(10)
+
+
+
+def _w_new_scan(setup: ScanSetup) -> None:
+    from acquisition.detection import make_detector
+    from drivers.kinova.collision import CollisionModel, ViewIK
+    from drivers.kinova.kinematics import Gen3Kinematics
+    from nbv.model import ReconstructionModel
+    from nbv.planner import NbvPlanner
+    from nbv.types import Box
+
+    kin = Gen3Kinematics(calibration=setup.calibration, config=setup.kinematics_cfg)
+    if setup.limits is not None:
+        kin.tighten_limits(*setup.limits)
+    ik = ViewIK(kin, CollisionModel(kin, setup.obstacles), setup.view_ik_cfg, skin_points=setup.skin_points)
+    _STATE.clear()
+    _STATE.update(setup=setup, kin=kin, ik=ik, detector=make_detector(setup.detector_cfg),
+                  model=ReconstructionModel(Box(setup.voi_lo, setup.voi_hi), setup.model_cfg),
+                  planner=NbvPlanner(setup.planner_cfg, ik))
+
+
+def _w_initial_view(center, normal, q_seed):
+    return _STATE["planner"].initial_view(center, normal, q_seed)
+
+
+def _thin(points: np.ndarray, voxel: float) -> np.ndarray:
+    if len(points) == 0:
+        return np.zeros((0, 3))
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def _w_add_view(index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
+    import time
+
+    from acquisition.detection import inflate_mask
+    from acquisition.projection import project_onto_points
+    from drivers.transforms import inv
+    from nbv.convert import labels_from_projection, scan_to_view
+
+    t0 = time.perf_counter()
+    s: ScanSetup = _STATE["setup"]
+    model = _STATE["model"]
+    det = _STATE["detector"].detect(rgbd.color)
+    mask = inflate_mask(det.mask, s.mask_inflate_px) if det.found else None
+    pts, _, _ = scan.valid_points()
+    cal = s.calibration
+    T_color_scanner = inv(cal.T_flange_color) @ cal.T_flange_scanner
+    proj = project_onto_points(pts, T_color_scanner, rgbd.color_intrinsics, rgbd.color,
+                               mask if mask is not None else np.zeros(rgbd.color.shape[:2], bool), det.tissue)
+    labels = labels_from_projection(proj.mask, proj.tissue, proj.visible)
+    view = scan_to_view(scan, index, T_base_scanner_prior, colors=proj.colors, labels=labels,
+                        cfg=s.convert_cfg, classify_cfg=s.model_cfg.classify)
+    result = model.add_view(view)
+    model_pts = np.asarray(model.points) if model.views else np.zeros((0, 3))
+    preview = _thin(model_pts, s.preview_voxel_m)
+    if len(model_pts):
+        _STATE["ik"].set_skin_points(np.vstack([s.skin_points, preview]))
+    cov = None
+    if model.views:
+        cls = np.asarray(model.classes)
+        # share of model points with a dense neighbourhood: a live, truth-free progress figure
+        cov = float(np.mean(cls == 0)) if len(cls) else None
+    return ViewOutcome(result, mask, det.tissue, det.found, len(view.points), len(model_pts), preview, cov,
+                       time.perf_counter() - t0)
+
+
+def _w_plan(elapsed_s: float, q_current):
+    return _STATE["planner"].plan(_STATE["model"], elapsed_s, q_current)
+
+
+def _w_fused(voxel_m: float):
+    return _STATE["model"].fused_cloud(voxel_m)
+
+
+def _w_setup_evaluator(scene_ref: str, seed: int) -> None:
+    from acquisition.evaluate import Evaluator
+    from mocks.phantoms import resolve_scene
+
+    _STATE_EVAL["evaluator"] = Evaluator(resolve_scene(scene_ref, seed))
+
+
+def _w_evaluate(points, voi) -> dict[str, Any]:
+    return _STATE_EVAL["evaluator"](points, voi)
+
+
+_STATE_EVAL: dict[str, Any] = {}
+
+
+def _w_ping() -> int:
+    return os.getpid()
+
+
+class ComputeWorker:
+    """Daemon side of the worker. Every call has a timeout and names the operation that failed."""
+
+    name = "nbv-worker"
+
+    def __init__(self, call_timeout_s: float = 300.0) -> None:
+        self.call_timeout_s = call_timeout_s
+        self._pool: ProcessPoolExecutor | None = None
+        self.pid: int | None = None
+
+    async def start(self, timeout_s: float = 60.0) -> None:
+        self._pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_worker_init)
+        self.pid = await self._call("start", _w_ping, timeout_s=timeout_s)
+
+    async def close(self) -> None:
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            await asyncio.to_thread(pool.shutdown, True, cancel_futures=True)
+
+    async def _call(self, op: str, fn, *args, timeout_s: float | None = None):
+        if self._pool is None:
+            raise ComputeError(f"{self.name}: {op}: worker not started")
+        loop = asyncio.get_running_loop()
+        fut = loop.run_in_executor(self._pool, fn, *args)
+        try:
+            return await asyncio.wait_for(fut, timeout_s or self.call_timeout_s)
+        except BrokenProcessPool as e:
+            raise ComputeError(f"{self.name}: {op}: the worker process died") from e
+        except (asyncio.TimeoutError, TimeoutError) as e:
+            raise ComputeError(f"{self.name}: {op}: no answer within {timeout_s or self.call_timeout_s:.0f} s") from e
+        except (WoundscanError, DeviceError):
+            raise
+        except Exception as e:
+            raise ComputeError(f"{self.name}: {op}: {type(e).__name__}: {e}") from e
+
+    async def new_scan(self, setup: ScanSetup) -> None:
+        await self._call("new_scan", _w_new_scan, setup)
+
+    async def initial_view(self, center, normal, q_seed):
+        return await self._call("initial_view", _w_initial_view, center, normal, q_seed)
+
+    async def add_view(self, index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
+        return await self._call("add_view", _w_add_view, index, scan, rgbd, T_base_scanner_prior)
+
+    async def plan(self, elapsed_s: float, q_current):
+        return await self._call("plan", _w_plan, elapsed_s, q_current)
+
+    async def setup_evaluator(self, scene_ref: str, seed: int) -> None:
+        """Simulated bench only: load the phantom's ground truth in the worker for ``evaluate``."""
+        await self._call("setup_evaluator", _w_setup_evaluator, scene_ref, seed)
+
+    async def evaluate(self, points, voi) -> dict[str, Any]:
+        return await self._call("evaluate", _w_evaluate, points, voi)
+
+    async def fused_cloud(self, voxel_m: float = 0.001):
+        return await self._call("fused_cloud", _w_fused, voxel_m)

@@ -1,0 +1,361 @@
+"""The acquisition daemon: owns the devices, the safety layer and the bus; runs scans.
+
+States: unconfigured → connecting → ready ⇄ scanning; any safety stop → safe (latched until an
+operator acknowledges); an unrecoverable device error at start → fault.
+
+The same class serves the one-shot ``woundscan scan`` and the long-running ``woundscan daemon``
+(commands over Zenoh). Devices are connected concurrently; if several fail, one error names every
+one of them, so an engineer at a new station sees the whole picture at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import logging
+import time
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acquisition import schemas
+from acquisition.compute import ComputeWorker
+from acquisition.bus import AbortCommand, AckFaultCommand, Bus, BusLogHandler, CommandError, StartCommand
+from acquisition.detection import WoundDetector, make_detector
+from acquisition.looplag import LoopLagMonitor
+from acquisition.scan import JOINT_NAMES, Progress, ScanOutcome, ScanRequest, ScanRun, StationContext
+from acquisition.settings import WoundscanConfig
+from drivers.device import Device
+from drivers.errors import DeviceError, WoundscanError
+from drivers.kinova.client import ArmClient
+from drivers.kinova.collision import CollisionModel
+from drivers.kinova.kinematics import Gen3Kinematics
+from drivers.sensors import RgbdCamera, Scanner
+from drivers.types import Calibration
+from safety.estop import EstopConfig, EstopReader
+from safety.gate import TrajectoryGate
+from safety.supervisor import ArmStateSample as SupervisedSample
+from safety.supervisor import Supervisor
+
+log = logging.getLogger(__name__)
+
+
+class DaemonState(str, enum.Enum):
+    UNCONFIGURED = "unconfigured"
+    CONNECTING = "connecting"
+    READY = "ready"
+    SCANNING = "scanning"
+    SAFE = "safe"
+    FAULT = "fault"
+    CLOSED = "closed"
+
+
+class ConnectError(WoundscanError):
+    """One or more devices failed to connect. ``failures`` maps device name → error."""
+
+    def __init__(self, failures: dict[str, BaseException]) -> None:
+        self.failures = failures
+        super().__init__("could not connect: " + "; ".join(f"{k}: {_short(v)}" for k, v in failures.items()))
+
+
+def _short(e: BaseException) -> str:
+    s = str(e)
+    return s if s else type(e).__name__
+
+
+@dataclass
+class DeviceSet:
+    """What the daemon drives. ``arm_address`` is the arm server's HOST:PORT."""
+
+    arm_address: str
+    scanner: Scanner
+    camera: RgbdCamera
+    estop: EstopConfig | None
+    calibration: Calibration  # nominal (what the station was calibrated to)
+
+
+class Daemon:
+    def __init__(self, cfg: WoundscanConfig, devices: DeviceSet, *, bus: Bus | None = None,
+                 detector: WoundDetector | None = None, sim_info: dict[str, Any] | None = None,
+                 evaluate: Callable | None = None) -> None:
+        self.cfg = cfg
+        self.devices = devices
+        self.bus = bus
+        self.state = DaemonState.UNCONFIGURED
+        self.detector = detector or make_detector(cfg.detection)
+        self.sim_info = sim_info
+        self.evaluate = evaluate
+        self.kinematics = Gen3Kinematics(calibration=devices.calibration, config=cfg.kinematics)
+        env_model = CollisionModel(self.kinematics)
+        self.gate = TrajectoryGate(cfg.safety, self.kinematics, env_model)
+        # registration and planning run in a worker process (Open3D holds the GIL); the planner's
+        # reachability there uses the same keep-out volumes the gate enforces
+        self.compute = ComputeWorker()
+        self.arm = ArmClient(devices.arm_address, verifier=self.gate, state_rate_hz=cfg.arm.state_rate_hz)
+        self.estop: EstopReader | None = EstopReader(devices.estop) if devices.estop is not None else None
+        self.supervisor: Supervisor | None = None
+        self.lag = LoopLagMonitor()
+        self.run: ScanRun | None = None
+        self._scan_task: asyncio.Task | None = None
+        self.last_outcome: ScanOutcome | None = None
+        self.last_progress: Progress | None = None
+        self._telemetry_task: asyncio.Task | None = None
+        self._log_handler: logging.Handler | None = None
+        self._progress_listeners: list[Callable[[Progress], None]] = []
+        self.fault = ""
+
+    # ------------------------------------------------------------------ lifecycle
+    async def start(self) -> None:
+        self.state = DaemonState.CONNECTING
+        self.lag.start()
+        named: list[tuple[str, Any]] = [
+            (self.arm.name, self.arm.connect(self.cfg.arm.connect_timeout_s)),
+            (self.devices.scanner.name, self.devices.scanner.connect()),
+            (self.devices.camera.name, self.devices.camera.connect()),
+        ]
+        if self.estop is not None:
+            named.append((f"estop@{self.devices.estop.port}", self.estop.open()))
+        if self.bus is not None:
+            named.append((f"zenoh-bus[{self.bus.station}]", self.bus.start()))
+        named.append((self.compute.name, self.compute.start()))
+        results = await asyncio.gather(*(aw for _, aw in named), return_exceptions=True)
+        failures = {name: r for (name, _), r in zip(named, results) if isinstance(r, BaseException)}
+        if failures:
+            self.state = DaemonState.FAULT
+            self.fault = str(ConnectError(failures))
+            await self._close_devices()
+            raise ConnectError(failures)
+        info = self.arm.info
+        # The arm's own hard limits, when tighter than the model's, win (DESIGN.md).
+        self.kinematics.tighten_limits(info.position_min_rad, info.position_max_rad, info.velocity_max_rad_s)
+        await self.arm.wait_state(timeout_s=self.cfg.arm.connect_timeout_s)
+
+        self.supervisor = Supervisor(self.cfg.supervisor, self._stop_arm, arm_states=self._arm_samples(),
+                                     estop_events=self.estop.subscribe() if self.estop is not None else None,
+                                     output_dir=self._out_dir())
+        self.supervisor.add_stop_listener(self.gate.revoke_all)
+        self.supervisor.add_stop_listener(self._on_safety_stop)
+        await self.supervisor.start()
+        await self._wait_supervised_state()
+        if self.bus is not None:
+            self.bus.serve_commands(self._on_command)
+            self._log_handler = BusLogHandler(self.bus)
+            self._log_handler.setLevel(logging.INFO)
+            logging.getLogger().addHandler(self._log_handler)
+        self._telemetry_task = asyncio.get_running_loop().create_task(self._telemetry(), name="daemon-telemetry")
+        self.state = DaemonState.READY
+        log.info("daemon ready: arm %s (%s), scanner %s, camera %s", self.arm.name, info.backend,
+                 self.devices.scanner.name, self.devices.camera.name)
+
+    async def _wait_supervised_state(self) -> None:
+        """Ready means the supervisor already watches a live state stream (moves start from it)."""
+        deadline = time.monotonic() + self.cfg.arm.connect_timeout_s
+        while True:
+            try:
+                self.supervisor.measured_q()
+                return
+            except WoundscanError as e:
+                if time.monotonic() > deadline:
+                    raise ConnectError({self.arm.name: e}) from None
+            await asyncio.sleep(0.01)
+
+    def _out_dir(self) -> Path:
+        p = Path(self.cfg.station.out_dir)
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+
+    async def close(self) -> None:
+        if self.state == DaemonState.CLOSED:
+            return
+        if self._scan_task is not None and not self._scan_task.done():
+            self.run.abort("daemon shutting down")
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(asyncio.shield(self._scan_task), 30.0)
+        if self._telemetry_task is not None:
+            self._telemetry_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._telemetry_task
+        if self._log_handler is not None:
+            logging.getLogger().removeHandler(self._log_handler)
+        if self.supervisor is not None:
+            await self.supervisor.close()
+        await self._close_devices()
+        await self.lag.stop()
+        self.state = DaemonState.CLOSED
+
+    async def _close_devices(self) -> None:
+        if self.arm.connected:
+            with contextlib.suppress(Exception):
+                await self.arm.stop(timeout_s=1.0)
+        devs: list[Device] = [self.devices.scanner, self.devices.camera, self.arm]
+        await asyncio.gather(*(d.close() for d in devs), return_exceptions=True)
+        if self.estop is not None:
+            with contextlib.suppress(Exception):
+                await self.estop.close()
+        if self.bus is not None:
+            with contextlib.suppress(Exception):
+                await self.bus.close()
+        with contextlib.suppress(Exception):
+            await self.compute.close()
+
+    async def _stop_arm(self, reason: str) -> None:
+        await self.arm.stop(timeout_s=self.cfg.supervisor.stop_timeout_s)
+
+    async def _arm_samples(self) -> AsyncIterator[SupervisedSample]:
+        """ArmClient's state cache → the supervisor's samples (one per new state message)."""
+        last = -1
+        while True:
+            try:
+                s = await self.arm.wait_state(lambda s: s.sequence != last, timeout_s=0.5)
+            except DeviceError:
+                continue  # the supervisor's own stale-state timer trips; keep waiting for the link
+            last = s.sequence
+            yield SupervisedSample(q_measured=s.q, active_faults=tuple(f.reason for f in s.faults),
+                                   timestamp=s.capture_time_s)
+
+    def _on_safety_stop(self, rec) -> None:
+        self.state = DaemonState.SAFE
+        self.fault = f"{rec.source}: {rec.message}"
+        if self.run is not None:
+            self.run.abort(f"safety stop: {rec.message}")
+
+    # ------------------------------------------------------------------ scans
+    def add_progress_listener(self, cb: Callable[[Progress], None]) -> None:
+        self._progress_listeners.append(cb)
+
+    def _progress(self, p: Progress) -> None:
+        self.last_progress = p
+        for cb in self._progress_listeners:
+            cb(p)
+        self._publish_status()
+
+    def _context(self) -> StationContext:
+        return StationContext(cfg=self.cfg, arm=self.arm, scanner=self.devices.scanner, camera=self.devices.camera,
+                              detector=self.detector, kinematics=self.kinematics, compute=self.compute,
+                              gate=self.gate, supervisor=self.supervisor, calibration=self.devices.calibration,
+                              publish=self._publish, sim_info=self.sim_info, evaluate=self.evaluate)
+
+    def start_scan(self, request: ScanRequest | None = None) -> ScanRun:
+        """Begin a scan in the background. Refused (CommandError) while one runs or while SAFE."""
+        if self.state in (DaemonState.UNCONFIGURED, DaemonState.CONNECTING, DaemonState.CLOSED, DaemonState.FAULT):
+            raise CommandError(f"station is {self.state.value}, cannot scan")
+        if self._scan_task is not None and not self._scan_task.done():
+            raise CommandError(f"a scan is already running ({self.run.scan_id}, {self.run.stage.value}); "
+                               "abort it first")
+        if self.supervisor.is_safe_state:
+            raise CommandError(f"station is SAFE after '{self.supervisor.reason}'; acknowledge the fault first")
+        ok, why = self.supervisor.motion_permitted()
+        if not ok:
+            raise CommandError(f"motion not permitted: {why}")
+        self.run = ScanRun(self._context(), request, self._progress)
+        self.state = DaemonState.SCANNING
+        self._scan_task = asyncio.get_running_loop().create_task(self._run_scan(self.run), name="scan")
+        return self.run
+
+    async def _run_scan(self, run: ScanRun) -> ScanOutcome:
+        self.lag.reset()
+        try:
+            outcome = await run.run()
+        finally:
+            self.state = DaemonState.SAFE if self.supervisor.is_safe_state else DaemonState.READY
+        outcome.loop_lag = self.lag.stats()
+        if self.bus is not None:
+            outcome.published = {k: v.get("published", 0) for k, v in self.bus.stats().items()}
+        self.last_outcome = outcome
+        self._publish_status()
+        return outcome
+
+    async def scan(self, request: ScanRequest | None = None) -> ScanOutcome:
+        self.start_scan(request)
+        return await self._scan_task
+
+    def abort(self, reason: str = "operator") -> bool:
+        if self.run is not None and self._scan_task is not None and not self._scan_task.done():
+            self.run.abort(reason)
+            return True
+        return False
+
+    def acknowledge(self, operator: str) -> str:
+        rec = self.supervisor.acknowledge(operator)
+        if not self.supervisor.is_safe_state and self.state == DaemonState.SAFE:
+            self.state = DaemonState.READY
+            self.fault = ""
+        self._publish_status()
+        return rec.message if rec is not None else "not in SAFE"
+
+    # ------------------------------------------------------------------ bus
+    async def _on_command(self, name: str, cmd) -> dict[str, Any]:
+        if isinstance(cmd, StartCommand):
+            if cmd.scene is not None or cmd.seed is not None:
+                raise CommandError("scene/seed can only be chosen when the bench starts (woundscan scan --scene)")
+            run = self.start_scan(ScanRequest(cmd.max_views, cmd.time_budget_s, cmd.request_id))
+            return {"scan_id": run.scan_id, "state": self.state.value}
+        if isinstance(cmd, AbortCommand):
+            if not self.abort(cmd.reason):
+                raise CommandError("no scan is running")
+            return {"aborted": self.run.scan_id}
+        if isinstance(cmd, AckFaultCommand):
+            if self.supervisor.state.value == "normal":
+                raise CommandError("no fault to acknowledge")
+            if cmd.fault.strip() not in (self.supervisor.reason, self.fault):
+                raise CommandError(f"the latched fault is '{self.supervisor.reason}', not '{cmd.fault}'")
+            try:
+                msg = self.acknowledge(f"zenoh:{cmd.request_id or 'operator'}")
+            except WoundscanError as e:
+                raise CommandError(str(e)) from None
+            return {"acknowledged": msg, "state": self.state.value}
+        raise CommandError(f"unknown command {name!r}")
+
+    def _publish(self, topic: str, msg: Any) -> None:
+        if self.bus is not None:
+            self.bus.publish(topic, msg)
+
+    def status(self) -> dict[str, Any]:
+        p = self.last_progress
+        return {"station": self.cfg.station.name, "state": self.state.value,
+                "scan_id": self.run.scan_id if self.run else "", "stage": p.stage.value if p else "",
+                "views": p.view if p else 0, "fault": self.fault}
+
+    def _publish_status(self) -> None:
+        if self.bus is None:
+            return
+        p = self.last_progress
+        metrics = {"elapsed_s": p.elapsed_s if p else 0.0, "loop_lag_ms": self.lag.current_lag_s * 1000}
+        if p is not None and p.coverage_estimate is not None:
+            metrics["coverage_estimate"] = p.coverage_estimate
+        self.bus.publish("status", schemas.make_status(
+            station=self.cfg.station.name, state=self.state.value, timestamp=time.time(),
+            scan_id=self.run.scan_id if self.run else "", views_done=p.view if p else 0,
+            fault=self.fault, message=(f"{p.stage.value}: {p.message}" if p else ""), metrics=metrics))
+
+    async def _telemetry(self) -> None:
+        """Joint states and the status at a modest rate for monitors (the recorder gets them per view)."""
+        period = 0.05
+        n = 0
+        while True:
+            await asyncio.sleep(period)
+            n += 1
+            if self.bus is None:
+                continue
+            try:
+                s = self.arm.state(max_age_s=1.0)
+            except DeviceError:
+                s = None
+            if s is not None:
+                self.bus.publish("joint_states", schemas.make_joint_state(
+                    JOINT_NAMES, s.q, velocity_rad_s=s.dq, timestamp=s.capture_time_s))
+                if n % 2 == 0:
+                    T = self.kinematics.fk(s.q)
+                    self.bus.publish("tf", schemas.transforms_to_frame_transforms(
+                        [("base", "flange", T), ("flange", "scanner", self.devices.calibration.T_flange_scanner),
+                         ("flange", "color", self.devices.calibration.T_flange_color)], timestamp=s.capture_time_s))
+            if n % 10 == 0:
+                self._publish_status()
+
+
+def q_str(q: np.ndarray) -> str:
+    return "[" + ", ".join(f"{x:+.3f}" for x in q) + "]"

@@ -1,0 +1,501 @@
+"""One scan, seed 001 sections 3–5, as an explicit sequence of stages:
+
+initial RGB-D capture → wound detection → 3D wound centre and volume of interest → initial pose
+perpendicular to the skin at the scanner's best standoff → NBV loop (move through the safety gate,
+RGB + PhoXi scan, colour and masks onto the scan, register and fuse, plan) → finalize (1 mm fused
+cloud, bundle, recording).
+
+Every stage can end the scan: an abort (operator), a safety stop (the supervisor latched SAFE), a
+device fault or a planning stop. Whatever ends it, the views acquired so far stay in the bundle
+and the recording, and the arm is left stopped. Heavy work runs in threads so the event loop stays
+free for keep-alives, the supervisor and telemetry.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acquisition import schemas
+from acquisition.bundle import BundleCloud, BundleWriter, new_scan_id
+from acquisition.compute import ComputeError, ComputeWorker, ScanSetup, ViewOutcome
+from acquisition.detection import Detection, WoundDetector
+from acquisition.localize import LocalizationError, WoundLocation, locate_wound
+from acquisition.recorder import Recorder
+from acquisition.settings import WoundscanConfig
+from drivers.errors import DeviceError, WoundscanError
+from drivers.kinova.client import ArmAborted, ArmClient
+from drivers.kinova.collision import ViewIKConfig
+from drivers.kinova.kinematics import Gen3Kinematics
+from drivers.kinova.motion import MotionError, plan_ptp
+from drivers.sensors import RgbdCamera, Scanner
+from drivers.types import Calibration, RgbdFrame, ScanFrame
+from nbv.types import RegistrationResult, ViewHypothesis
+from safety.gate import GateContext, GateRejection, TrajectoryGate
+from safety.limits import SafetyError
+from safety.supervisor import Supervisor
+
+log = logging.getLogger(__name__)
+
+JOINT_NAMES = [f"joint_{i}" for i in range(1, 8)]
+
+
+class Stage(str, enum.Enum):
+    INITIAL_CAPTURE = "initial_capture"
+    DETECT = "detect"
+    LOCATE = "locate"
+    INITIAL_POSE = "initial_pose"
+    MOVE = "move"
+    ACQUIRE = "acquire"
+    REGISTER = "register"
+    PLAN = "plan"
+    FINALIZE = "finalize"
+    DONE = "done"
+
+
+class ScanEnded(WoundscanError):
+    """Raised inside a scan to end it early; ``reason`` is recorded as the termination reason."""
+
+    def __init__(self, reason: str, detail: str = "", fault: bool = False) -> None:
+        self.reason = reason
+        self.detail = detail
+        self.fault = fault
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+@dataclass
+class ScanRequest:
+    max_views: int | None = None
+    time_budget_s: float | None = None
+    request_id: str | None = None
+
+
+@dataclass
+class Progress:
+    stage: Stage
+    view: int
+    elapsed_s: float
+    coverage_estimate: float | None = None
+    message: str = ""
+
+
+@dataclass
+class ViewRecord:
+    index: int
+    q_measured: np.ndarray
+    T_base_flange: np.ndarray
+    registration: RegistrationResult
+    hypothesis: ViewHypothesis
+    points: int
+    timings_s: dict[str, float]
+
+
+@dataclass
+class ScanOutcome:
+    scan_id: str
+    bundle_dir: Path
+    reason: str
+    completed: bool  # the NBV loop ended by one of its own stop rules and the bundle is complete
+    fault: str = ""
+    views: list[ViewRecord] = field(default_factory=list)
+    rejected_views: int = 0
+    timings_s: dict[str, float] = field(default_factory=dict)
+    planning_s: list[float] = field(default_factory=list)
+    joint_travel_rad: float = 0.0
+    fused_points: int = 0
+    wall_time_s: float = 0.0
+    loop_lag: dict[str, float] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)  # simulated bench: against ground truth
+    published: dict[str, int] = field(default_factory=dict)
+    recorded: dict[str, int] = field(default_factory=dict)
+
+
+# Planner stop reasons that mean "the scan is complete" (seed 001's rules and our budgets).
+COMPLETE_REASONS = {"no_hypotheses", "none_reachable", "all_too_similar", "view_budget", "time_budget"}
+
+
+@dataclass
+class StationContext:
+    """Everything a scan uses. Built once by the daemon; a scan never constructs devices."""
+
+    cfg: WoundscanConfig
+    arm: ArmClient
+    scanner: Scanner
+    camera: RgbdCamera
+    detector: WoundDetector
+    kinematics: Gen3Kinematics
+    compute: ComputeWorker
+    gate: TrajectoryGate
+    supervisor: Supervisor
+    calibration: Calibration  # nominal
+    publish: Callable[[str, Any], None] = lambda topic, msg: None
+    sim_info: dict[str, Any] | None = None  # simulated bench: scene name, ground truth hook
+    evaluate: Callable[[np.ndarray, Any], Awaitable[dict[str, Any]]] | None = None  # sim: metrics vs truth
+
+
+class ScanRun:
+    def __init__(self, ctx: StationContext, request: ScanRequest | None = None,
+                 on_progress: Callable[[Progress], None] | None = None) -> None:
+        self.ctx = ctx
+        self.cfg = ctx.cfg
+        self.request = request or ScanRequest()
+        self._on_progress = on_progress or (lambda p: None)
+        self.scan_id = new_scan_id()
+        self._abort = asyncio.Event()
+        self._abort_reason = ""
+        self.stage = Stage.INITIAL_CAPTURE
+        self.views: list[ViewRecord] = []
+        self.rejected = 0
+        self.coverage_estimate: float | None = None
+        self._t0 = time.monotonic()
+        self._bundle: BundleWriter | None = None
+        self._recorder: Recorder | None = None
+        self._preview: np.ndarray = np.zeros((0, 3))
+        self._skin_points: np.ndarray | None = None
+        self.timings: dict[str, float] = {}
+        self._bundle_voi = None
+
+    # ------------------------------------------------------------------ control
+    def abort(self, reason: str) -> None:
+        if not self._abort.is_set():
+            self._abort_reason = reason
+            self._abort.set()
+
+    @property
+    def elapsed_s(self) -> float:
+        return time.monotonic() - self._t0
+
+    def _progress(self, stage: Stage, message: str = "") -> None:
+        self.stage = stage
+        self._on_progress(Progress(stage, len(self.views), self.elapsed_s, self.coverage_estimate, message))
+
+    def _check_abort(self) -> None:
+        sup = self.ctx.supervisor
+        if sup.is_safe_state:
+            raise ScanEnded("safety_stop", sup.reason, fault=True)
+        if self._abort.is_set():
+            raise ScanEnded("aborted", self._abort_reason)
+
+    async def _interruptible(self, aw):
+        """Await ``aw`` but end early on abort or a safety stop (the arm is stopped by whoever tripped)."""
+        task = asyncio.ensure_future(aw)
+        waiter = asyncio.ensure_future(self._abort.wait())
+        try:
+            done, _ = await asyncio.wait({task, waiter}, return_when=asyncio.FIRST_COMPLETED)
+            if task in done:
+                return task.result()
+            task.cancel()
+            try:
+                await task
+            except (asyncio.CancelledError, Exception):
+                pass
+            self._check_abort()
+            raise ScanEnded("aborted", self._abort_reason)
+        finally:
+            waiter.cancel()
+
+    def _timed(self, key: str, dt: float) -> None:
+        self.timings[key] = self.timings.get(key, 0.0) + dt
+
+    # ------------------------------------------------------------------ the scan
+    async def run(self) -> ScanOutcome:
+        ctx, cfg = self.ctx, self.cfg
+        out_dir = Path(cfg.station.out_dir)
+        bundle = BundleWriter(out_dir / self.scan_id, self.scan_id, config=cfg.model_dump(mode="json"),
+                              calibration=ctx.calibration, sim=ctx.sim_info)
+        self._bundle = bundle
+        recorder = Recorder(bundle.recording_path, cfg.recorder).start()
+        self._recorder = recorder
+        recorder.add_metadata("scan", {"scan_id": self.scan_id, "station": cfg.station.name,
+                                       "mode": cfg.mode})
+        recorder.add_calibration(ctx.calibration)
+        reason, fault, completed = "completed", "", False
+        outcome_metrics: dict[str, Any] = {}
+        fused_n = 0
+        planning_s: list[float] = []
+        self._planning_s = planning_s
+        try:
+            try:
+                reason = await self._scan()
+                completed = reason in COMPLETE_REASONS
+                self._progress(Stage.FINALIZE, "fusing and writing the bundle")
+                fused_n, outcome_metrics = await self._finalize(reason)
+            except ScanEnded as e:
+                reason = e.reason
+                fault = e.detail if e.fault else ""
+                log.warning("scan %s ended: %s", self.scan_id, e)
+                await self._safe_stop()
+                fused_n, outcome_metrics = await self._finalize(reason, detail=e.detail)
+            except (DeviceError, SafetyError, MotionError, LocalizationError, ComputeError) as e:
+                reason, fault = "fault", str(e)
+                log.error("scan %s failed: %s", self.scan_id, e)
+                self.ctx.supervisor.trip("daemon", type(e).__name__, str(e)) \
+                    if not self.ctx.supervisor.is_safe_state else None
+                await self._safe_stop()
+                fused_n, outcome_metrics = await self._finalize(reason, detail=str(e))
+        finally:
+            await recorder.close()
+        self._progress(Stage.DONE, reason)
+        return ScanOutcome(
+            scan_id=self.scan_id, bundle_dir=bundle.dir, reason=reason, completed=completed, fault=fault,
+            views=self.views, rejected_views=self.rejected, timings_s=dict(self.timings), planning_s=planning_s,
+            joint_travel_rad=self._joint_travel(), fused_points=fused_n, wall_time_s=self.elapsed_s,
+            metrics=outcome_metrics, recorded=recorder.counts())
+
+    async def _safe_stop(self) -> None:
+        try:
+            await self.ctx.arm.stop(timeout_s=2.0)
+        except Exception as e:  # the supervisor also stops; log, never mask the original reason
+            log.warning("stop after scan end failed: %s", e)
+
+    def _joint_travel(self) -> float:
+        qs = [v.q_measured for v in self.views]
+        return float(sum(np.abs(b - a).sum() for a, b in zip(qs, qs[1:])))
+
+    async def _scan(self) -> str:
+        ctx, cfg = self.ctx, self.cfg
+        self._check_abort()
+        # --- initial capture and detection (seed 001 §3) ---
+        self._progress(Stage.INITIAL_CAPTURE, "RGB-D capture from the clinician's start pose")
+        q0 = self._measured_q()
+        rgbd = await self._interruptible(ctx.camera.capture(cfg.scan.capture_timeout_s, cfg.scan.capture_max_age_s))
+        self._record_rgbd(rgbd, q0)
+        self._progress(Stage.DETECT, "wound detection")
+        t = time.perf_counter()
+        det: Detection = await asyncio.to_thread(ctx.detector.detect, rgbd.color)
+        self._timed("detect", time.perf_counter() - t)
+        if det.mask is None or not det.mask.any():
+            raise ScanEnded("no_wound_detected", "no wound found in the vision module's image; aim the scanner "
+                                                 "at the wound and start again")
+        self._progress(Stage.LOCATE, f"{len(det.candidates)} wound candidate(s), scanning the largest")
+        T_base_color = ctx.kinematics.fk(q0) @ ctx.calibration.T_flange_color
+        loc: WoundLocation = await asyncio.to_thread(
+            locate_wound, rgbd, det.mask, T_base_color, ctx.calibration.T_color_depth,
+            cfg.scan.voi_margin_m, cfg.scan.voi_depth_m)
+        self._bundle.set_volume_of_interest(loc.voi)
+        self._bundle_voi = loc.voi
+        self._skin_points = np.vstack([loc.skin_points_base, loc.wound_points_base])
+        self._skin_initial = self._skin_points
+        log.info("wound at %s, normal %s, extent %.0f mm", loc.center_base.round(3), loc.normal_base.round(3),
+                 loc.extent_m * 1000)
+
+        planner_cfg = cfg.planner
+        upd = {}
+        if self.request.max_views is not None:
+            upd["max_views"] = self.request.max_views
+        if self.request.time_budget_s is not None:
+            upd["time_budget_s"] = self.request.time_budget_s
+        if upd:
+            planner_cfg = planner_cfg.model_copy(update=upd)
+        info = ctx.arm.info
+        await ctx.compute.new_scan(ScanSetup(
+            voi_lo=np.asarray(loc.voi.lo), voi_hi=np.asarray(loc.voi.hi), calibration=ctx.calibration,
+            kinematics_cfg=cfg.kinematics,
+            limits=(info.position_min_rad, info.position_max_rad, info.velocity_max_rad_s),
+            obstacles=list(ctx.gate.collision.obstacles),
+            view_ik_cfg=ViewIKConfig(min_standoff_m=cfg.safety.zones.min_standoff_m),
+            skin_points=self._skin_points, model_cfg=cfg.model, planner_cfg=planner_cfg, convert_cfg=cfg.convert,
+            detector_cfg=cfg.detection, mask_inflate_px=cfg.scan.mask_inflate_px,
+            preview_voxel_m=cfg.scan.live_model_voxel_m))
+
+        # --- initial recording pose (perpendicular to the skin at the best standoff) ---
+        self._progress(Stage.INITIAL_POSE, "initial recording pose")
+        t = time.perf_counter()
+        plan = await self._interruptible(ctx.compute.initial_view(loc.center_base, loc.normal_base, q0))
+        self._planning_s.append(time.perf_counter() - t)
+        if plan.next_view is None:
+            raise ScanEnded("initial_pose_unreachable", "no reachable, collision-free pose looks at the wound "
+                                                        "perpendicular to the skin (or any spherical alternative)")
+        hyp = plan.next_view
+        # --- NBV loop ---
+        while True:
+            self._check_abort()
+            await self._move(hyp)
+            await self._acquire(hyp)
+            self._check_abort()
+            self._progress(Stage.PLAN, "next best view")
+            t = time.perf_counter()
+            plan = await self._interruptible(ctx.compute.plan(self.elapsed_s, self._measured_q()))
+            dt = time.perf_counter() - t
+            self._planning_s.append(dt)
+            self._timed("plan", dt)
+            self._publish_hypotheses(plan.hypotheses, plan.next_view)
+            if plan.stop.stop:
+                log.info("NBV stop: %s after %d views", plan.stop.reason, len(self.views))
+                return plan.stop.reason
+            hyp = plan.next_view
+
+    # ------------------------------------------------------------------ stages
+    def _measured_q(self) -> np.ndarray:
+        return self.ctx.arm.state(self.cfg.arm.state_max_age_s).q.copy()
+
+    async def _move(self, hyp: ViewHypothesis) -> None:
+        ctx, cfg = self.ctx, self.cfg
+        self._progress(Stage.MOVE, f"moving to view {len(self.views) + 1} ({hyp.kind})")
+        t = time.perf_counter()
+        q_from = ctx.supervisor.measured_q(cfg.arm.state_max_age_s)
+        if hyp.q is None:
+            raise ScanEnded("planner_error", "planner returned a view without a joint solution", fault=True)
+        label = f"view {len(self.views) + 1} ({hyp.kind})"
+
+        def plan_and_gate():
+            traj = plan_ptp(q_from, hyp.q, cfg.motion, dt=0.01, near_patient=True)
+            return ctx.gate.check(traj, q_from, GateContext(skin_points=self._skin_points, label=label))
+
+        try:
+            traj = await asyncio.to_thread(plan_and_gate)
+        except (GateRejection, MotionError) as e:
+            # a refused move is not a fault of the arm: skip that view by ending the scan cleanly
+            raise ScanEnded("move_refused", f"{label}: {e}") from e
+        try:
+            async with ctx.supervisor.motion(traj):
+                await self._interruptible(ctx.arm.execute(traj))
+        except ArmAborted as e:
+            self._check_abort()
+            raise ScanEnded("arm_aborted", str(e), fault=True) from e
+        self._timed("move", time.perf_counter() - t)
+        await self._settle()
+
+    async def _settle(self) -> None:
+        cfg = self.cfg.arm
+        try:
+            await self.ctx.arm.wait_state(lambda s: float(np.abs(s.dq).max()) < cfg.settle_speed_rad_s,
+                                          timeout_s=cfg.settle_timeout_s)
+        except DeviceError as e:
+            raise ScanEnded("arm_not_settled", str(e), fault=True) from e
+
+    async def _acquire(self, hyp: ViewHypothesis) -> None:
+        ctx, cfg = self.ctx, self.cfg
+        index = len(self.views) + self.rejected
+        self._progress(Stage.ACQUIRE, f"view {index + 1}: RGB + PhoXi scan")
+        t = time.perf_counter()
+        q = self._measured_q()
+        T_base_flange = ctx.kinematics.fk(q)
+        try:
+            rgbd = await self._interruptible(ctx.camera.capture(cfg.scan.capture_timeout_s, cfg.scan.capture_max_age_s))
+        except DeviceError as e:
+            ctx.supervisor.sensor_lost("camera", str(e))
+            raise
+        try:
+            scan = await self._interruptible(ctx.scanner.scan(cfg.scan.scan_timeout_s))
+        except DeviceError as e:
+            ctx.supervisor.sensor_lost("scanner", str(e))
+            raise
+        self._timed("acquire", time.perf_counter() - t)
+        self._check_abort()
+
+        self._progress(Stage.REGISTER, f"view {index + 1}: colour, masks and registration")
+        t = time.perf_counter()
+        T_base_scanner_prior = T_base_flange @ ctx.calibration.T_flange_scanner
+        out: ViewOutcome = await self._interruptible(ctx.compute.add_view(index, scan, rgbd, T_base_scanner_prior))
+        self._timed("register", time.perf_counter() - t)
+        result = out.registration
+        T_base_scanner = result.T_base_scanner if result.accepted else T_base_scanner_prior
+        pts, nrm, inten = scan.valid_points()
+        await asyncio.to_thread(
+            self._bundle.add_view, time_s=scan.timestamp, q_measured=q, T_base_flange=T_base_flange,
+            T_base_scanner=T_base_scanner, T_base_scanner_prior=T_base_scanner_prior, scan_points=pts,
+            scan_normals=nrm, scan_intensity=inten, color=rgbd.color, depth=rgbd.depth, mask=out.mask,
+            tissue=out.tissue, registration=_registration_dict(result), coverage=out.coverage_estimate,
+            extra={"hypothesis": hyp.kind, "score": float(hyp.score), "wound_detected": out.detected})
+        self._record_view(scan, rgbd, q, T_base_flange, T_base_scanner)
+        if result.accepted:
+            self.views.append(ViewRecord(index, q, T_base_flange, result, hyp, out.view_points,
+                                         {"register": result.time_s, "process": out.time_s}))
+            self._preview = out.preview
+            # the gate keeps the scanner clear of everything scanned so far, not only the first estimate
+            self._skin_points = np.vstack([self._skin_initial, out.preview])
+            self.coverage_estimate = out.coverage_estimate
+        else:
+            self.rejected += 1
+            log.warning("view %d rejected: %s", index, result.reason)
+        self._publish_model()
+
+    async def _finalize(self, reason: str, detail: str = "") -> tuple[int, dict[str, Any]]:
+        """Fuse at 1 mm, write cloud.ply and the report; if nothing was fused, close the bundle incomplete."""
+        bundle = self._bundle
+        for k, v in self.timings.items():
+            bundle.add_timing(k, v)
+        if not self.views:
+            await asyncio.to_thread(bundle.close_incomplete, reason if not detail else f"{reason}: {detail}")
+            return 0, {}
+        t = time.perf_counter()
+        fused = await self.ctx.compute.fused_cloud(0.001)
+        metrics: dict[str, Any] = {}
+        if self.ctx.evaluate is not None:
+            metrics = await self.ctx.evaluate(fused.points, self._bundle_voi)
+        cloud = BundleCloud(points=fused.points, normals=fused.normals, colors=fused.colors, labels=fused.labels)
+        await asyncio.to_thread(bundle.finish, cloud, reason, metrics=metrics or None)
+        self._timed("finalize", time.perf_counter() - t)
+        self._publish_model(final=fused.points)
+        return len(fused.points), metrics
+
+    # ------------------------------------------------------------------ telemetry and recording
+    def _emit(self, topic: str, msg: Any, record: bool = True, publish: bool = True) -> None:
+        if record and self._recorder is not None:
+            self._recorder.write(topic, msg)
+        if publish:
+            self.ctx.publish(topic, msg)
+
+    def _record_rgbd(self, rgbd: RgbdFrame, q: np.ndarray) -> None:
+        self._emit("camera/color_raw", schemas.rgb_to_raw_image(rgbd.color, timestamp=rgbd.color_timestamp),
+                   publish=False)
+        self._emit("camera/depth", schemas.depth_to_raw_image(rgbd.depth, timestamp=rgbd.depth_timestamp),
+                   publish=False)
+        self._emit("camera/color", schemas.rgb_to_compressed_image(rgbd.color, timestamp=rgbd.color_timestamp,
+                                                                   fmt="jpeg"), record=False)
+
+    def _record_view(self, scan: ScanFrame, rgbd: RgbdFrame, q, T_base_flange, T_base_scanner) -> None:
+        ctx = self.ctx
+        ts = scan.timestamp
+        self._emit("scanner/cloud_full", schemas.scanframe_to_pointcloud(scan, stride=1, timestamp=ts), publish=False)
+        self._emit("scanner/cloud", schemas.scanframe_to_pointcloud(
+            scan, stride=self.cfg.scan.live_cloud_stride, timestamp=ts), record=False)
+        self._record_rgbd(rgbd, q)
+        self._emit("tf", schemas.transforms_to_frame_transforms([
+            ("base", "flange", T_base_flange),
+            ("flange", "scanner", ctx.calibration.T_flange_scanner),
+            ("flange", "color", ctx.calibration.T_flange_color),
+            ("color", "depth", ctx.calibration.T_color_depth),
+            ("base", "scanner_registered", T_base_scanner)], timestamp=ts))
+        self._emit("scanner/pose", schemas.pose_in_frame(T_base_scanner, frame_id="base", timestamp=ts),
+                   publish=False)
+
+    def _publish_model(self, final: np.ndarray | None = None) -> None:
+        pts = self._preview if final is None else final
+        if len(pts) == 0:
+            return
+        if final is not None:
+            keys = np.floor(np.asarray(pts) / self.cfg.scan.live_model_voxel_m).astype(np.int64)
+            _, first = np.unique(keys, axis=0, return_index=True)
+            pts = np.asarray(pts)[first]
+        msg = schemas.points_to_pointcloud(pts, timestamp=time.time(), frame_id="base")
+        self._emit("model", msg, record=final is not None)
+
+    def _publish_hypotheses(self, hyps: list[ViewHypothesis], chosen: ViewHypothesis | None) -> None:
+        if not hyps and chosen is None:
+            return
+        hyps = list(hyps)
+        selected = None
+        if chosen is not None:
+            selected = next((i for i, h in enumerate(hyps) if h is chosen), None)
+            if selected is None:  # a spherical alternative replaced the scored hypothesis
+                hyps.append(chosen)
+                selected = len(hyps) - 1
+        msg = schemas.hypotheses_to_scene_update(hyps, timestamp=time.time(), selected=selected)
+        self._emit("nbv/hypotheses", msg)
+
+
+def _registration_dict(r: RegistrationResult) -> dict[str, Any]:
+    return {"accepted": r.accepted, "fitness": r.fitness, "inlier_rmse_m": r.inlier_rmse_m,
+            "correction_translation_m": r.correction_translation_m,
+            "correction_rotation_rad": r.correction_rotation_rad, "used_global": r.used_global,
+            "reason": r.reason, "time_s": r.time_s}

@@ -1,0 +1,117 @@
+"""The station's configuration file (TOML), one section per part, each validated by the model that
+lives beside the code it configures. ``woundscan scan`` without ``--config`` uses these defaults,
+which describe the simulated bedside bench.
+
+Sections: ``[station]`` ``[arm]`` ``[scan]`` ``[motion]`` ``[kinematics]`` ``[safety]``
+``[supervisor]`` ``[estop]`` ``[bus]`` ``[recorder]`` ``[detection]`` ``[planner]`` ``[model]``
+``[convert]`` ``[sim]`` (present → simulated bench). See ``station.example.toml``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import Field
+
+from acquisition.bus import BusConfig
+from acquisition.config import StrictModel, load_toml, validate
+from acquisition.detection import DetectorConfig
+from acquisition.recorder import RecorderConfig
+from drivers.kinova.kinematics import KinematicsConfig
+from drivers.kinova.motion import MotionLimitsConfig
+from mocks.phoxi_sim import PhoxiSimConfig
+from mocks.vision_sim import VisionSimConfig
+from mocks.world import SimErrorConfig
+from nbv.convert import ConvertConfig
+from nbv.model import ModelConfig
+from nbv.planner import PlannerConfig
+from safety.estop import EstopConfig
+from safety.limits import SafetyConfig
+from safety.supervisor import SupervisorConfig
+
+STATION_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,31}$"
+
+
+class StationSection(StrictModel):
+    name: str = Field("bench", pattern=STATION_PATTERN,
+                      description="station name in Zenoh keys and file names — never a patient identifier")
+    out_dir: Path = Field(Path("scans"), description="where scan bundles are written (one directory per scan)")
+
+
+class ArmSection(StrictModel):
+    address: str | None = Field(None, description="HOST:PORT of a running arm server; empty on the simulated "
+                                                  "bench, which launches its own")
+    connect_timeout_s: float = Field(15.0, gt=0.0, le=300.0)
+    state_rate_hz: float = Field(250.0, ge=10.0, le=1000.0, description="state stream rate asked of the server")
+    state_max_age_s: float = Field(0.1, gt=0.0, le=2.0, description="a measured pose older than this is not used")
+    settle_speed_rad_s: float = Field(0.005, gt=0.0, le=0.1, description="arm counts as at rest below this |dq|")
+    settle_timeout_s: float = Field(2.0, gt=0.0, le=30.0)
+
+
+class ScanSection(StrictModel):
+    scan_timeout_s: float = Field(15.0, gt=0.0, le=120.0, description="one PhoXi acquisition, incl. transfer")
+    capture_timeout_s: float = Field(5.0, gt=0.0, le=60.0, description="one vision-module RGB-D capture")
+    capture_max_age_s: float = Field(0.5, gt=0.0, le=5.0)
+    mask_inflate_px: int = Field(25, ge=0, le=300, description="detection mask dilation before it is projected "
+                                                               "onto the scan (seed 000 §4.2.2)")
+    voi_margin_m: float = Field(0.03, ge=0.0, le=0.3, description="volume of interest: margin around the wound")
+    voi_depth_m: float = Field(0.06, gt=0.0, le=0.3, description="volume of interest: depth below the skin")
+    live_cloud_stride: int = Field(4, ge=1, le=32, description="live scanner cloud: every n-th pixel per axis")
+    live_model_voxel_m: float = Field(0.003, gt=0.0, le=0.05, description="live fused model voxel")
+
+
+class SimSection(StrictModel):
+    """``[sim]``: the simulated bench. Its presence selects the simulated devices."""
+
+    scene: str = Field("seymour-stage3", min_length=1, description="built-in phantom name or a scene .ply path")
+    seed: int = Field(0, ge=0, le=2**32 - 1)
+    time_scale: float = Field(1.0, ge=0.05, le=50.0, description="sim seconds per wall second (arm and scans)")
+    half_resolution: bool = Field(True, description="PhoXi 1032×772 (faster) instead of 2064×1544")
+    errors: SimErrorConfig = SimErrorConfig()
+    phoxi: PhoxiSimConfig = PhoxiSimConfig()
+    vision: VisionSimConfig = VisionSimConfig()
+    arm: dict[str, Any] = Field(default_factory=dict, description="[sim] section of the arm server "
+                                                                  "(mocks.arm_sim.ArmSimConfig)")
+    start_offset_deg: float = Field(8.0, ge=0.0, le=30.0, description="how far the clinician's rough aim is off "
+                                                                      "the wound normal at start")
+    estop_device: bool = Field(True, description="simulate the serial e-stop/enabling device on a pty")
+
+
+class WoundscanConfig(StrictModel):
+    station: StationSection = StationSection()
+    arm: ArmSection = ArmSection()
+    scan: ScanSection = ScanSection()
+    motion: MotionLimitsConfig = MotionLimitsConfig()
+    kinematics: KinematicsConfig = KinematicsConfig()
+    safety: SafetyConfig = SafetyConfig()
+    supervisor: SupervisorConfig = SupervisorConfig()
+    estop: EstopConfig | None = None
+    bus: BusConfig = BusConfig()
+    recorder: RecorderConfig = RecorderConfig()
+    detection: DetectorConfig = DetectorConfig()
+    planner: PlannerConfig = PlannerConfig()
+    model: ModelConfig = ModelConfig()
+    convert: ConvertConfig = ConvertConfig()
+    sim: SimSection | None = None
+    mode: Literal["sim", "hardware"] = Field("sim", description="sim: simulated bench; hardware: real devices")
+
+
+def load_config(path: str | Path | None, overrides: dict[str, Any] | None = None) -> WoundscanConfig:
+    """Load ``path`` (or the simulated-bench defaults when None) and apply dotted-key overrides."""
+    if path is None:
+        data: dict[str, Any] = {"sim": {}}
+        source = "defaults"
+    else:
+        data = load_toml(WoundscanConfig, path).model_dump(exclude_unset=True, mode="python")
+        source = str(path)
+    for key, value in (overrides or {}).items():
+        d = data
+        parts = key.split(".")
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+        d[parts[-1]] = value
+    cfg = validate(WoundscanConfig, data, source)
+    if cfg.mode == "sim" and cfg.sim is None:
+        cfg = validate(WoundscanConfig, {**data, "sim": {}}, source)
+    return cfg

@@ -1,0 +1,186 @@
+"""Wiring of the simulated bedside bench: what ``woundscan scan --sim`` launches.
+
+The bench is assembled from the same parts a real station has, with simulators behind the
+device interfaces: the arm server runs as its own process (``woundscan arm-server --backend sim``)
+and is reached over gRPC exactly like the Kortex bridge; the PhoXi and vision-module simulators
+render from a ``SimWorld`` that pulls the arm's *true* joint state from the server's sim-only
+``SimTruth`` service before each render; the e-stop device simulator speaks the serial protocol
+on a pseudo-terminal. The daemon itself only sees measured joints and the nominal calibration.
+
+This module is the only place outside ``tests/`` that imports ``mocks``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import numpy as np
+
+from acquisition.settings import WoundscanConfig
+from drivers.errors import ConfigError, WoundscanError
+from drivers.kinova._pb import arm_pb2 as pb
+from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from drivers.kinova.kinematics import Gen3Kinematics
+from drivers.kinova.launcher import ArmServerProcess
+from drivers.transforms import look_at
+from drivers.types import Calibration, default_calibration
+from mocks.estop_sim import EstopSim
+from mocks.phantoms import resolve_scene
+from mocks.phoxi_sim import PhoxiSim
+from mocks.scene import Scene
+from mocks.sensor_process import ProcessPhoxiSim, ProcessVisionSim, SensorProcess
+from mocks.vision_sim import VisionModuleSim
+from mocks.world import SimWorld, make_world
+from safety.estop import EstopConfig
+
+log = logging.getLogger(__name__)
+
+
+class BenchError(WoundscanError):
+    """The simulated bench could not be set up (scene, arm server, start pose)."""
+
+
+@dataclass
+class BenchDevices:
+    arm_address: str
+    scanner: PhoxiSim
+    camera: VisionModuleSim
+    estop_config: EstopConfig | None
+    world: SimWorld
+    scene: Scene
+    calibration: Calibration  # nominal: what the daemon is told
+    q_start: np.ndarray
+
+
+def wound_normal(scene: Scene) -> np.ndarray:
+    n = scene.ground_truth.get("wound_normal_base")
+    if n is None:
+        return np.array([0.0, 0.0, 1.0])
+    n = np.asarray(n, dtype=np.float64)
+    return n / np.linalg.norm(n)
+
+
+def clinician_start_pose(kin: Gen3Kinematics, scene: Scene, standoff_m: float, offset_deg: float,
+                         rng: np.random.Generator) -> np.ndarray:
+    """The one manual step of seed 001: the clinician aims the end effector roughly at the wound.
+
+    We model "roughly" as the vision module's colour camera looking at the scene's start point from
+    about the scanner's standoff, tilted ``offset_deg`` off the skin normal in a random direction.
+    """
+    target = np.asarray(scene.start_look_at, dtype=np.float64)
+    n = wound_normal(scene)
+    tries = []
+    for k in range(24):
+        a = rng.normal(size=3)
+        a -= a.dot(n) * n
+        a /= np.linalg.norm(a)
+        ang = math.radians(offset_deg) * (1.0 if k < 12 else 0.5)
+        d = n * math.cos(ang) + a * math.sin(ang)
+        T = look_at(target + d * standoff_m, target, up_hint=(1.0, 0.0, 0.0))
+        res = kin.solve_view(T, None, frame="color")
+        if res.success:
+            return res.q
+        tries.append(res)
+    raise BenchError(f"scene {scene.name!r}: no arm pose aims the vision module at start_look_at "
+                     f"{target.round(3).tolist()} (is the scene within the arm's reach? see DESIGN.md bench geometry)")
+
+
+class SimBench:
+    """Owns the simulated devices and the arm-server process for one run."""
+
+    def __init__(self, cfg: WoundscanConfig, workdir: Path) -> None:
+        if cfg.sim is None:
+            raise ConfigError("the simulated bench needs a [sim] section")
+        self.cfg = cfg
+        self.sim = cfg.sim
+        self.workdir = Path(workdir)
+        self.server: ArmServerProcess | None = None
+        self.estop: EstopSim | None = None
+        self._truth_channel: grpc.aio.Channel | None = None
+        self.truth: pb_grpc.SimTruthStub | None = None
+        self.devices: BenchDevices | None = None
+        self.renderer: SensorProcess | None = None
+
+    async def start(self) -> BenchDevices:
+        sim = self.sim
+        scene = await asyncio.to_thread(resolve_scene, sim.scene, sim.seed)
+        nominal = default_calibration()
+        kin = Gen3Kinematics(calibration=nominal, config=self.cfg.kinematics)
+        rng = np.random.default_rng(sim.seed)
+        q_start = await asyncio.to_thread(clinician_start_pose, kin, scene, 0.60, sim.start_offset_deg, rng)
+
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        arm_cfg = self.workdir / "arm-server.toml"
+        arm_section = {"initial_positions_rad": [float(x) for x in q_start], **sim.arm}
+        arm_cfg.write_text("[sim]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in arm_section.items()))
+        self.server = ArmServerProcess(backend="sim", time_scale=sim.time_scale, seed=sim.seed, config=arm_cfg,
+                                       log_path=self.workdir / "arm-server.log")
+        try:
+            address = await asyncio.to_thread(self.server.start, 60.0)
+        except WoundscanError:
+            raise
+        except Exception as e:
+            raise BenchError(f"arm server did not start: {e}\n{self.server.log_text()[-2000:]}") from e
+
+        self._truth_channel = grpc.aio.insecure_channel(address)
+        self.truth = pb_grpc.SimTruthStub(self._truth_channel)
+        world = make_world(scene, sim.errors, seed=sim.seed, calib_nominal=nominal, fk=kin.fk)
+        world.set_truth_source(self._true_q)
+        duration_factor = 1.0 / sim.time_scale  # the sims' time_scale multiplies durations
+        phoxi_cfg = sim.phoxi.model_copy(update={"resolution": "half" if sim.half_resolution else sim.phoxi.resolution,
+                                                 "time_scale": sim.phoxi.time_scale * duration_factor})
+        vision_cfg = sim.vision.model_copy(update={"time_scale": sim.vision.time_scale * duration_factor})
+        # the physics runs in its own process (Open3D ray casting holds the GIL)
+        self.renderer = await asyncio.to_thread(
+            SensorProcess(sim.scene, sim.seed, sim.errors, phoxi_cfg, vision_cfg, nominal).start)
+        scanner = ProcessPhoxiSim(world, self.renderer, phoxi_cfg, seed=sim.seed)
+        camera = ProcessVisionSim(world, self.renderer, vision_cfg, seed=sim.seed)
+        estop_cfg = None
+        if sim.estop_device:
+            self.estop = EstopSim(link=self.workdir / "estop-tty").start()
+            base = self.cfg.estop.model_dump() if self.cfg.estop else {}
+            estop_cfg = EstopConfig(**{**base, "port": self.estop.port})
+        self.devices = BenchDevices(address, scanner, camera, estop_cfg, world, scene, nominal, q_start)
+        return self.devices
+
+    async def _true_q(self) -> np.ndarray:
+        assert self.truth is not None
+        st = await self.truth.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
+        return np.asarray(st.positions_rad, dtype=np.float64)
+
+    async def close(self) -> None:
+        if self._truth_channel is not None:
+            await self._truth_channel.close()
+            self._truth_channel = None
+        if self.server is not None:
+            await asyncio.to_thread(self.server.close)
+            self.server = None
+        if self.estop is not None:
+            self.estop.close()
+            self.estop = None
+        if self.renderer is not None:
+            await asyncio.to_thread(self.renderer.close)
+            self.renderer = None
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    raise ConfigError(f"[sim.arm]: cannot write {v!r} to the arm server's config")
+
+
+def default_workdir() -> Path:
+    return Path(tempfile.mkdtemp(prefix="woundscan-bench-"))
