@@ -345,16 +345,29 @@ class Daemon:
                 s = self.arm.state(max_age_s=1.0)
             except DeviceError:
                 s = None
+            run = self.run if self._scan_task is not None and not self._scan_task.done() else None
             if s is not None:
-                self.bus.publish("joint_states", schemas.make_joint_state(
-                    JOINT_NAMES, s.q, velocity_rad_s=s.dq, timestamp=s.capture_time_s))
+                js = schemas.make_joint_state(JOINT_NAMES, s.q, velocity_rad_s=s.dq, effort_nm=s.tau,
+                                              timestamp=s.capture_time_s)
+                self.bus.publish("joint_states", js)
+                if run is not None:
+                    run.record("joint_states", js)
                 if n % 2 == 0:
-                    T = self.kinematics.fk(s.q)
-                    self.bus.publish("tf", schemas.transforms_to_frame_transforms(
-                        [("base", "flange", T), ("flange", "scanner", self.devices.calibration.T_flange_scanner),
-                         ("flange", "color", self.devices.calibration.T_flange_color)], timestamp=s.capture_time_s))
+                    tf = self._tf_tree(s.q, s.capture_time_s)
+                    self.bus.publish("tf", tf)
+                    if run is not None:
+                        run.record("tf", tf)
             if n % 10 == 0:
                 self._publish_status()
+
+    def _tf_tree(self, q: np.ndarray, stamp: float):
+        """base → every link → flange → scanner / colour → depth, from the measured joints."""
+        poses = self.kinematics.link_poses(q)
+        cal = self.devices.calibration
+        items = [("base", name, T) for name, T in poses.items() if name.endswith("_link")]
+        items += [("base", "flange", self.kinematics.fk(q)), ("flange", "scanner", cal.T_flange_scanner),
+                  ("flange", "color", cal.T_flange_color), ("color", "depth", cal.T_color_depth)]
+        return schemas.transforms_to_frame_transforms(items, timestamp=stamp)
 
 
 def q_str(q: np.ndarray) -> str:

@@ -267,7 +267,7 @@ class ScanRun:
         self._progress(Stage.INITIAL_CAPTURE, "RGB-D capture from the clinician's start pose")
         q0 = self._measured_q()
         rgbd = await self._interruptible(ctx.camera.capture(cfg.scan.capture_timeout_s, cfg.scan.capture_max_age_s))
-        self._record_rgbd(rgbd, q0)
+        await asyncio.to_thread(self._record_rgbd, rgbd, q0)
         self._progress(Stage.DETECT, "wound detection")
         t = time.perf_counter()
         det: Detection = await asyncio.to_thread(ctx.detector.detect, rgbd.color)
@@ -406,7 +406,8 @@ class ScanRun:
             scan_normals=nrm, scan_intensity=inten, color=rgbd.color, depth=rgbd.depth, mask=out.mask,
             tissue=out.tissue, registration=_registration_dict(result), coverage=out.coverage_estimate,
             extra={"hypothesis": hyp.kind, "score": float(hyp.score), "wound_detected": out.detected})
-        self._record_view(scan, rgbd, q, T_base_flange, T_base_scanner)
+        # building a full-resolution PointCloud takes 0.2–0.4 s: never on the event loop
+        await asyncio.to_thread(self._record_view, scan, rgbd, q, T_base_flange, T_base_scanner)
         if result.accepted:
             self.views.append(ViewRecord(index, q, T_base_flange, result, hyp, out.view_points,
                                          {"register": result.time_s, "process": out.time_s}))
@@ -435,11 +436,17 @@ class ScanRun:
         cloud = BundleCloud(points=fused.points, normals=fused.normals, colors=fused.colors, labels=fused.labels)
         await asyncio.to_thread(bundle.finish, cloud, reason, metrics=metrics or None)
         self._timed("finalize", time.perf_counter() - t)
-        self._publish_model(final=fused.points)
+        await asyncio.to_thread(self._publish_model, fused.points)
         return len(fused.points), metrics
 
     # ------------------------------------------------------------------ telemetry and recording
+    def record(self, topic: str, msg: Any) -> None:
+        """Record a message of the running scan (the daemon's telemetry: joint states, tf, status)."""
+        if self._recorder is not None and self.stage is not Stage.DONE:
+            self._recorder.write(topic, msg)
+
     def _emit(self, topic: str, msg: Any, record: bool = True, publish: bool = True) -> None:
+        """Record and/or publish one message. Thread-safe (Recorder.write and Bus.publish are)."""
         if record and self._recorder is not None:
             self._recorder.write(topic, msg)
         if publish:

@@ -117,18 +117,11 @@ class SimBench:
         q_start = await asyncio.to_thread(clinician_start_pose, kin, scene, 0.60, sim.start_offset_deg, rng)
 
         self.workdir.mkdir(parents=True, exist_ok=True)
-        arm_cfg = self.workdir / "arm-server.toml"
-        arm_section = {"initial_positions_rad": [float(x) for x in q_start], **sim.arm}
-        arm_cfg.write_text("[sim]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in arm_section.items()))
-        self.server = ArmServerProcess(backend="sim", time_scale=sim.time_scale, seed=sim.seed, config=arm_cfg,
-                                       log_path=self.workdir / "arm-server.log")
-        try:
-            address = await asyncio.to_thread(self.server.start, 60.0)
-        except WoundscanError:
-            raise
-        except Exception as e:
-            raise BenchError(f"arm server did not start: {e}\n{self.server.log_text()[-2000:]}") from e
-
+        if self.cfg.arm.address:
+            # an arm server someone else runs (e.g. `woundscan arm-server --backend sim` on the bench PC)
+            address = self.cfg.arm.address
+        else:
+            address = await self._launch_arm_server(q_start)
         self._truth_channel = grpc.aio.insecure_channel(address)
         self.truth = pb_grpc.SimTruthStub(self._truth_channel)
         world = make_world(scene, sim.errors, seed=sim.seed, calib_nominal=nominal, fk=kin.fk)
@@ -149,6 +142,22 @@ class SimBench:
             estop_cfg = EstopConfig(**{**base, "port": self.estop.port})
         self.devices = BenchDevices(address, scanner, camera, estop_cfg, world, scene, nominal, q_start)
         return self.devices
+
+    async def _launch_arm_server(self, q_start: np.ndarray) -> str:
+        sim = self.sim
+        arm_cfg = self.workdir / "arm-server.toml"
+        arm_section = {"initial_positions_rad": [float(x) for x in q_start], **sim.arm}
+        arm_cfg.write_text("[sim]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in arm_section.items()))
+        self.server = ArmServerProcess(backend="sim", time_scale=sim.time_scale, seed=sim.seed, config=arm_cfg,
+                                       log_path=self.workdir / "arm-server.log")
+        try:
+            address = await asyncio.to_thread(self.server.start, 60.0)
+        except WoundscanError:
+            raise
+        except Exception as e:
+            raise BenchError(f"arm server did not start: {e}\n{self.server.log_text()[-2000:]}") from e
+
+        return address
 
     async def _true_q(self) -> np.ndarray:
         assert self.truth is not None

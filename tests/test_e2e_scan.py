@@ -1,0 +1,144 @@
+"""End to end: ``woundscan scan`` on the simulated bench, through real processes (the CLI process, its
+arm server over gRPC, the sensor and NBV worker processes) and a second Zenoh session on loopback
+watching the scan live."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from acquisition.bus import BusClient, loopback_config
+from drivers.kinova.launcher import free_port
+
+REPO = Path(__file__).resolve().parents[1]
+WOUNDSCAN = [sys.executable, "-m", "acquisition.cli"]
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO)
+    return env
+
+
+def _scan_cmd(tmp_path: Path, scene: str, port: int, *extra: str) -> list[str]:
+    return [*WOUNDSCAN, "scan", "--sim", "--scene", scene, "--seed", "1", "--time-scale", "2",
+            "--out", str(tmp_path / "scans"), "--json", str(tmp_path / "summary.json"), "--quiet",
+            "--station", "e2e", "--zenoh-listen", f"tcp/127.0.0.1:{port}", *extra]
+
+
+async def _watch(port: int, stop: asyncio.Event) -> Counter:
+    """A second Zenoh session (client of the daemon's peer) counting what it sees live."""
+    seen: Counter = Counter()
+    cfg = loopback_config(connect_port=port, mode="client", station="e2e")
+    client = BusClient("e2e", cfg)
+    deadline = time.monotonic() + 60
+    while True:  # the daemon's listener comes up a few seconds after the process starts
+        try:
+            await client.start(timeout_s=2.0)
+            break
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.5)
+    subs = {t: client.subscribe(t, capacity=64, callback=lambda m, t=t: seen.update([t]))
+            for t in ("status", "joint_states", "scanner/cloud", "model", "camera/color", "nbv/hypotheses")}
+    try:
+        await stop.wait()
+    finally:
+        for s in subs.values():
+            s.close()
+        await client.close()
+    return seen
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("scene", ["seymour-stage3", "vinnie-neuropathic"])
+async def test_full_scan_on_the_bench(tmp_path, scene):
+    port = free_port()
+    proc = await asyncio.create_subprocess_exec(*_scan_cmd(tmp_path, scene, port, "--max-views", "6"),
+                                                env=_env(), stdout=asyncio.subprocess.PIPE,
+                                                stderr=asyncio.subprocess.PIPE)
+    stop = asyncio.Event()
+    watcher = asyncio.create_task(_watch(port, stop))
+    try:
+        out, err = await asyncio.wait_for(proc.communicate(), 800)
+    finally:
+        stop.set()
+        seen = await watcher
+    assert proc.returncode == 0, f"scan failed ({proc.returncode}):\n{out.decode()}\n{err.decode()[-4000:]}"
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["completed"], summary
+    assert summary["views"] >= 1
+    bundle = Path(summary["bundle_dir"])
+
+    # the bundle, read with Open3D and the standard library only
+    manifest = json.loads((bundle / "manifest.json").read_text())
+    assert manifest["termination_reason"] == summary["reason"]
+    assert len(manifest["views"]) == summary["views"] + summary["rejected_views"]
+    pcd = o3d.io.read_point_cloud(str(bundle / "cloud.ply"))
+    pts = np.asarray(pcd.points)
+    assert len(pts) == summary["fused_points"] > 1000
+    assert pcd.has_normals() and pcd.has_colors()
+    for v in manifest["views"]:
+        for f in v["files"].values():
+            assert (bundle / f).is_file(), f
+        assert (os.stat(bundle / v["files"]["color"]).st_mode & 0o077) == 0  # owner-only
+    metrics = summary["metrics"]
+    # An honest floor on the absolute coverage of the true wound surface (the reachable-visible
+    # ceiling is below 100 % for undermined phantoms; nbv-eval reports the share of it).
+    assert metrics["coverage@2mm"] >= 0.80, metrics
+    assert metrics["accuracy_rms_mm"] <= 1.0, metrics
+
+    # the recording: readable with the mcap reader, expected topics and Foxglove schema names,
+    # and every message the recorder accepted is in the file
+    from mcap.reader import make_reader
+
+    with open(bundle / "recording.mcap", "rb") as f:
+        reader = make_reader(f)
+        summ = reader.get_summary()
+        schemas = {c.topic: summ.schemas[c.schema_id].name for c in summ.channels.values()}
+        counts = Counter()
+        for _, channel, _ in reader.iter_messages():
+            counts[channel.topic] += 1
+    assert schemas["scanner/cloud_full"] == "foxglove.PointCloud"
+    assert schemas["camera/color_raw"] == "foxglove.RawImage"
+    assert schemas["tf"] == "foxglove.FrameTransforms"
+    assert schemas["nbv/hypotheses"] == "foxglove.SceneUpdate"
+    assert schemas["joint_states"] == "woundscan.JointState"
+    assert dict(counts) == summary["recorded"]
+    assert counts["scanner/cloud_full"] == len(manifest["views"])
+    assert os.stat(bundle / "recording.mcap").st_mode & 0o077 == 0
+
+    # the second Zenoh session saw the scan live
+    for topic in ("status", "joint_states", "scanner/cloud", "model", "camera/color"):
+        assert seen[topic] > 0, (topic, seen)
+
+
+@pytest.mark.timeout(120)
+def test_bad_inputs_give_one_line_errors(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[planner]\nmax_views = 0\n")
+    r = subprocess.run([*WOUNDSCAN, "scan", "--config", str(bad)], env=_env(), capture_output=True, text=True,
+                       timeout=100)
+    assert r.returncode != 0
+    assert "planner.max_views" in r.stderr and len(r.stderr.strip().splitlines()) <= 2, r.stderr
+    r = subprocess.run([*WOUNDSCAN, "scan", "--scene", str(tmp_path / "missing.ply")], env=_env(),
+                       capture_output=True, text=True, timeout=100)
+    assert r.returncode != 0 and "missing.ply" in r.stderr and "does not exist" in r.stderr, r.stderr
+    cfg = tmp_path / "hw.toml"
+    cfg.write_text('mode = "hardware"\n[arm]\naddress = "127.0.0.1:1"\n')
+    r = subprocess.run([*WOUNDSCAN, "scan", "--config", str(cfg)], env=_env(), capture_output=True, text=True,
+                       timeout=100)
+    assert r.returncode != 0 and "error" in r.stderr, r.stderr
