@@ -138,6 +138,13 @@ class ReconstructionModel:
         if len(nrm) != len(pts) or len(view.pixels) != len(pts):
             raise ValueError(f"view {view.index}: points, normals and pixels differ in length")
         finite = np.isfinite(pts).all(axis=1) & np.isfinite(nrm).all(axis=1)
+        crop = self.registration.crop
+        if crop is not None:
+            # One pass over the full scan. Registration only uses points inside its box under the
+            # initial guess, and the VOI sits crop_margin_m inside that box, so nothing the model
+            # keeps is lost; the box test is repeated with the registered pose when storing.
+            T_guess = T_prior @ self.registration.hand_eye
+            finite[finite] = crop.contains(apply(T_guess, pts[finite].astype(np.float64)))
         res = self.registration.register(view.index, pts[finite], nrm[finite], T_prior)
         self.results.append(res)
         if not res.accepted:

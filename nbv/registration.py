@@ -430,14 +430,13 @@ class MultiViewRegistration:
             cfg = self.cfg
             src, dst = self.clouds[i], self.clouds[j]
             T0 = inv(self.poses[j]) @ self.poses[i]
-            ev = reg.evaluate_registration(src.fine, dst.fine, cfg.icp_distances_m[-1], T0)
+            # both views are registered to the model already: only the final stage is needed
+            r = icp_chain(src, dst.fine, dst.final, T0, cfg, distances=())
             edge = None
-            if ev.fitness >= cfg.pair_min_fitness:
-                r = icp_chain(src, dst.fine, dst.final, T0, cfg, distances=cfg.icp_distances_m[-1:])
-                if r.fitness >= cfg.pair_min_fitness:
-                    T = np.asarray(r.transformation).copy()
-                    info = reg.get_information_matrix_from_point_clouds(src.final, dst.final, cfg.final_distance_m, T)
-                    edge = PairEdge(i, j, T, np.asarray(info).copy(), float(r.fitness))
+            if r.fitness >= cfg.pair_min_fitness:
+                T = np.asarray(r.transformation).copy()
+                info = reg.get_information_matrix_from_point_clouds(src.final, dst.final, cfg.final_distance_m, T)
+                edge = PairEdge(i, j, T, np.asarray(info).copy(), float(r.fitness))
             self.edges[key] = edge
         return self.edges[key]
 
