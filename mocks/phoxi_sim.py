@@ -47,7 +47,7 @@ from drivers.phoxi.convert import (
 from drivers.sensors import Scanner
 from drivers.transforms import look_at
 from drivers.types import CameraIntrinsics, ScanFrame
-from mocks.world import FailureInjector, FailureKind, SimWorld, Workspace, WorldPose
+from mocks.world import FailureInjector, FailureKind, SimWorld, Workspace, WorldPose, srgb_to_linear
 
 
 class PhoxiSimConfig(StrictModel):
@@ -106,11 +106,6 @@ class PhoxiSimConfig(StrictModel):
         return self
 
 
-def _srgb_to_linear(c: NDArray[np.float32]) -> NDArray[np.float32]:
-    c = np.asarray(c, dtype=np.float32)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
 class PhoxiSim(Scanner):
     """``Scanner`` backend rendering from a ``SimWorld``. See the module docstring for the physics."""
 
@@ -129,7 +124,7 @@ class PhoxiSim(Scanner):
 
         intr = self.intrinsics
         self._rays_cam_T = np.ascontiguousarray(intr.pixel_rays().reshape(-1, 3).T, dtype=np.float32)
-        lin = _srgb_to_linear(world.vertex_rgb)
+        lin = srgb_to_linear(world.vertex_rgb)
         lum = (lin @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)).astype(np.float32)
         self._lum_corners = world.corner_table(lum)
 
@@ -170,17 +165,22 @@ class PhoxiSim(Scanner):
         self._scanning = True
         try:
             await self.failures.check("scan")
+            t0 = time.monotonic()
             await self.world.sync()
             pose = self.world.snapshot()
             t_capture = time.time()
-            t0 = time.monotonic()
-            native = await asyncio.to_thread(self.render, pose, t_capture)
+            # render and convert off the event loop: a full frame is ~1 s of CPU and the daemon's
+            # loop must keep serving the arm watchdog meanwhile
+            frame = await asyncio.to_thread(self._render_frame, pose, t_capture)
             remaining = self.config.scan_duration_s * self.config.time_scale - (time.monotonic() - t0)
             if remaining > 0:
                 await asyncio.sleep(remaining)
-            return native_to_scanframe(native, self.intrinsics, device=self.name)
+            return frame
         finally:
             self._scanning = False
+
+    def _render_frame(self, pose: WorldPose, timestamp: float) -> ScanFrame:
+        return native_to_scanframe(self.render(pose, timestamp), self.intrinsics, device=self.name)
 
     # ---- the physics ---------------------------------------------------------------------------------
     def render(self, pose: WorldPose | None = None, timestamp: float | None = None) -> PhoxiNativeFrame:

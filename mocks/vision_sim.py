@@ -33,7 +33,7 @@ from pydantic import Field, model_validator
 from acquisition.config import StrictModel
 from drivers.sensors import RgbdCamera
 from drivers.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270, CameraIntrinsics, RgbdFrame
-from mocks.world import FailureInjector, FailureKind, SimWorld, WorldPose
+from mocks.world import FailureInjector, FailureKind, SimWorld, WorldPose, srgb_to_linear
 
 
 class VisionSimConfig(StrictModel):
@@ -105,11 +105,6 @@ def light_color(temperature_k: float) -> NDArray[np.float64]:
     return rgb / ref
 
 
-def _srgb_to_linear(c: NDArray) -> NDArray[np.float32]:
-    c = np.asarray(c, dtype=np.float32)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
 def _linear_to_srgb(c: NDArray) -> NDArray[np.float32]:
     c = np.clip(np.asarray(c, dtype=np.float32), 0.0, 1.0)
     return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(c, 1 / 2.4) - 0.055).astype(np.float32)
@@ -137,7 +132,7 @@ class VisionModuleSim(RgbdCamera):
         ci, di = self.color_intrinsics, self.depth_intrinsics
         self._rays_color_T = np.ascontiguousarray(ci.pixel_rays().reshape(-1, 3).T, dtype=np.float32)
         self._rays_depth_T = np.ascontiguousarray(di.pixel_rays().reshape(-1, 3).T, dtype=np.float32)
-        self._albedo_corners = world.corner_table(_srgb_to_linear(world.vertex_rgb))
+        self._albedo_corners = world.corner_table(srgb_to_linear(world.vertex_rgb))
         c = self.config
         cos_bins = (np.arange(1024, dtype=np.float64) + 0.5) / 1023
         ang = np.degrees(np.arccos(np.clip(cos_bins, 0.0, 1.0)))
@@ -247,7 +242,7 @@ class VisionModuleSim(RgbdCamera):
             ndh = np.maximum(np.einsum("ij,ij->j", n[:, gi], half), 0.0)
             lin[gi] += (c.specular_strength * ndh ** c.specular_shininess)[:, None] * light_rgb[None, :]
         img = np.empty((H * W, 3), dtype=np.float32)
-        img[:] = _srgb_to_linear(np.asarray(c.background_rgb, dtype=np.float32) / 255.0)
+        img[:] = srgb_to_linear(np.asarray(c.background_rgb, dtype=np.float32) / 255.0)
         img[hits.index] = lin
         img = img.reshape(H, W, 3)
         if c.color_blur_sigma_px > 0:

@@ -113,6 +113,11 @@ class RayHits:
         return len(self.t_m)
 
 
+# Rays per Open3D call: ~10–50 ms of ray casting each, so the GIL (which Open3D's bindings hold
+# throughout) is free often enough for an event loop, while each call still feeds Embree's threads.
+_RAY_CHUNK = 1 << 16
+
+
 class Workspace:
     """Scratch arrays a renderer reuses from one render to the next (it renders one frame at a time).
 
@@ -284,18 +289,36 @@ class SimWorld:
         return np.asarray(T_base_scanner, dtype=np.float64) @ inv(c.T_flange_scanner)
 
     # ---- ray casting ------------------------------------------------------------------------------
-    def cast(self, rays: NDArray[np.float32]) -> dict[str, NDArray]:
-        """Open3D ``cast_rays`` on N×6 float32 rays; returns numpy arrays (t_hit inf on a miss)."""
-        r = o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32))
-        out = self._rc.cast_rays(r)
-        return {"t_hit": out["t_hit"].numpy(), "primitive_ids": out["primitive_ids"].numpy(),
-                "primitive_uvs": out["primitive_uvs"].numpy(), "primitive_normals": out["primitive_normals"].numpy()}
+    def cast(self, rays: NDArray[np.float32], workspace: Workspace | None = None) -> dict[str, NDArray]:
+        """Open3D ``cast_rays`` on N×6 float32 rays; returns numpy arrays (t_hit inf on a miss).
+
+        Open3D's bindings hold the GIL for the whole call, so a PhoXi frame (3.2 M rays) would
+        freeze the daemon's event loop for up to a second; the rays go in chunks so other threads
+        run in between. With a ``workspace`` the outputs live in its buffers.
+        """
+        r = np.ascontiguousarray(rays, dtype=np.float32)
+        n = len(r)
+        ws = workspace or Workspace()
+        out = {"t_hit": ws.get("cast.t", (n,)), "primitive_ids": ws.get("cast.ids", (n,), np.uint32),
+               "primitive_uvs": ws.get("cast.uv", (n, 2)), "primitive_normals": ws.get("cast.n", (n, 3))}
+        for i in range(0, n, _RAY_CHUNK):
+            res = self._rc.cast_rays(o3d.core.Tensor.from_numpy(r[i:i + _RAY_CHUNK]))
+            for k, a in out.items():
+                a[i:i + _RAY_CHUNK] = res[k].numpy()
+        return out
 
     def occluded(self, rays: NDArray[np.float32], tnear: float = 0.0, tfar: float = math.inf) -> NDArray[np.bool_]:
         """Open3D ``test_occlusions``: does anything lie on each ray between tnear and tfar
-        (in units of the ray direction's length)?"""
-        r = o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32))
-        return self._rc.test_occlusions(r, tnear=tnear, tfar=tfar).numpy().astype(bool)
+        (in units of the ray direction's length)?
+
+        Chunked for the same reason as ``cast``.
+        """
+        r = np.ascontiguousarray(rays, dtype=np.float32)
+        out = np.empty(len(r), dtype=bool)
+        for i in range(0, len(r), _RAY_CHUNK):
+            chunk = o3d.core.Tensor.from_numpy(r[i:i + _RAY_CHUNK])
+            out[i:i + _RAY_CHUNK] = self._rc.test_occlusions(chunk, tnear=tnear, tfar=tfar).numpy()
+        return out
 
     def distance_to_surface(self, points: ArrayLike) -> NDArray[np.float32]:
         """Unsigned distance of base-frame points to the scene mesh (ground-truth checks)."""
@@ -317,7 +340,7 @@ class SimWorld:
         rays = ws.get("hits.rays", (n_rays, 6))
         rays[:, :3] = C
         rays[:, 3:] = d_T.T
-        out = self.cast(rays)
+        out = self.cast(rays, ws)
         t = out["t_hit"]
         hit = np.isfinite(t)
         nrm, tri, uv = out["primitive_normals"], out["primitive_ids"], out["primitive_uvs"]
@@ -369,6 +392,12 @@ class SimWorld:
         v0 += v1
         v0 += v2
         return v0
+
+
+def srgb_to_linear(c: ArrayLike) -> NDArray[np.float32]:
+    """sRGB-encoded 0..1 values (scene vertex colours) to linear light, where shading is physical."""
+    c = np.asarray(c, dtype=np.float32)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
 # ---- failure injection, shared by the simulated sensors ---------------------------------------------

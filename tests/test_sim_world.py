@@ -191,3 +191,37 @@ async def test_failure_injector_kinds_and_validation():
     with pytest.raises(asyncio.TimeoutError):
         await asyncio.wait_for(f.check("connect"), 0.05)
     assert f.pending() == 0
+
+
+@pytest.mark.parametrize("call", ["cast", "occluded"])
+def test_ray_casting_lets_other_threads_run(call):
+    """Open3D holds the GIL per call; the world casts in chunks so an event loop keeps running."""
+    import threading
+    import time
+
+    w = SimWorld(floor_scene(), default_calibration(), default_calibration())
+    n = 1_200_000
+    rays = np.zeros((n, 6), np.float32)
+    rays[:, 0] = np.linspace(-0.55, 1.45, n)  # the 1 m floor spans x = -0.05..0.95
+    rays[:, 2] = 0.5
+    rays[:, 5] = -1.0
+    stamps = []
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set():
+            stamps.append(time.monotonic())
+            time.sleep(0.001)
+
+    th = threading.Thread(target=spin, name="gil-probe", daemon=True)
+    th.start()
+    time.sleep(0.02)
+    t0 = time.monotonic()
+    out = w.cast(rays) if call == "cast" else w.occluded(rays)
+    t1 = time.monotonic()
+    stop.set()
+    th.join()
+    inside = [t for t in stamps if t0 < t < t1]
+    assert inside and max(inside) - min(inside) > 0.5 * (t1 - t0)
+    hit = np.isfinite(out["t_hit"]) if call == "cast" else out
+    assert hit.mean() == pytest.approx(0.5, abs=0.01)
