@@ -83,30 +83,32 @@ def _jsonable(x: Any) -> Any:
 
 def cmd_phantoms(args: argparse.Namespace) -> int:
     phantoms = _phantoms_module()
+
+    def f(v: Any, nd: int) -> str:
+        return "-" if v is None else f"{float(v):.{nd}f}"
+
+    if not args.json:
+        print(f"{'name':<22} {'perimeter mm':>12} {'area mm²':>10} {'volume mm³':>11} {'depth mm':>9} "
+              f"{'seed views':>10}  description", flush=True)
     rows = []
     for info in phantoms.list_phantoms():
+        # each phantom is built (and its ground truth measured) on first use: print as we go
         gt = phantoms.build_phantom(info.name).ground_truth
-        rows.append({"name": info.name, "description": info.description, "body_part": info.body_part,
-                     "ground_truth": {k: gt.get(k) for k in ("perimeter_mm", "area_mm2", "volume_mm3",
-                                                             "max_depth_mm")},
-                     "reference": info.reference, "reference_source": info.reference_source,
-                     "seed_view_count": info.seed_view_count})
+        row = {"name": info.name, "description": info.description, "body_part": info.body_part,
+               "ground_truth": {k: gt.get(k) for k in ("perimeter_mm", "area_mm2", "volume_mm3", "max_depth_mm")},
+               "reference": info.reference, "reference_source": info.reference_source,
+               "seed_view_count": info.seed_view_count}
+        rows.append(row)
+        if not args.json:
+            g = row["ground_truth"]
+            print(f"{info.name:<22} {f(g['perimeter_mm'], 1):>12} {f(g['area_mm2'], 1):>10} "
+                  f"{f(g['volume_mm3'], 0):>11} {f(g['max_depth_mm'], 1):>9} {info.seed_view_count:>10}  "
+                  f"{info.description}", flush=True)
     if args.json:
         print(json.dumps(_jsonable(rows), indent=2))
-        return 0
-    print(f"{'name':<22} {'perimeter mm':>12} {'area mm²':>10} {'volume mm³':>11} {'depth mm':>9} "
-          f"{'seed views':>10}  description")
-    for r in rows:
-        g = r["ground_truth"]
-
-        def f(v: Any, nd: int) -> str:
-            return "-" if v is None else f"{float(v):.{nd}f}"
-
-        print(f"{r['name']:<22} {f(g['perimeter_mm'], 1):>12} {f(g['area_mm2'], 1):>10} "
-              f"{f(g['volume_mm3'], 0):>11} {f(g['max_depth_mm'], 1):>9} {r['seed_view_count']:>10}  "
-              f"{r['description']}")
-    print("ground truth is measured on each phantom's mesh; 'woundscan sim phantoms --json' adds the "
-          "published reference values")
+    else:
+        print("ground truth is measured on each phantom's mesh; 'woundscan sim phantoms --json' adds the "
+              "published reference values")
     return 0
 
 
