@@ -36,7 +36,8 @@ from safety.estop import SEQ_MODULO, EnablePosition, EstopFrame, encode_frame
 
 class EstopSim:
     def __init__(self, period_s: float = 0.02, *, pressed: bool = False,
-                 enable: EnablePosition = EnablePosition.MIDDLE, link: str | Path | None = None) -> None:
+                 enable: EnablePosition = EnablePosition.MIDDLE, link: str | Path | None = None,
+                 sending: bool = True) -> None:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"EstopSim: period_s must be within 0.001..1 s, got {period_s}")
         self.period_s = period_s
@@ -48,7 +49,7 @@ class EstopSim:
         self._enable = EnablePosition(enable)
         self._flags = 0
         self._seq = 0
-        self._sending = True
+        self._sending = sending
         self._frozen = False
         self._corrupt = 0
         self._raw: list[bytes] = []
@@ -57,9 +58,11 @@ class EstopSim:
         self._slave_path = ""
         self._thread: threading.Thread | None = None
         self.frames_sent = 0
-        self.last_frame_monotonic = 0.0  # time.monotonic() of the last frame written (good or corrupt)
+        # time.monotonic() just before the write of: the last frame (good or corrupt), the last good
+        # one, the first frame carrying the last press/release/enable change
+        self.last_frame_monotonic = 0.0
         self.last_good_frame_monotonic = 0.0
-        self.change_monotonic = 0.0  # when the last press/release/enable change was written
+        self.change_monotonic = 0.0
 
     # ---- lifecycle ----------------------------------------------------------------------------
     @property
@@ -176,13 +179,14 @@ class EstopSim:
                     frame = bytes(b)
                     with self._lock:
                         self._corrupt -= 1
+                t_write = time.monotonic()  # before the write: the reader may act before we return
                 if self._write(frame):
                     self.frames_sent += 1
-                    self.last_frame_monotonic = time.monotonic()
+                    self.last_frame_monotonic = t_write
                     if not corrupt:
-                        self.last_good_frame_monotonic = self.last_frame_monotonic
+                        self.last_good_frame_monotonic = t_write
                     if changed:
-                        self.change_monotonic = self.last_frame_monotonic
+                        self.change_monotonic = t_write
                         last_state = state
                 if not frozen:
                     self._seq = (self._seq + 1) % SEQ_MODULO

@@ -63,12 +63,16 @@ class JointLimitsConfig(StrictModel):
     lower_rad: list[float] = Field(list(GEN3_LOWER_RAD), description="Lower position limit per joint (rad).")
     upper_rad: list[float] = Field(list(GEN3_UPPER_RAD), description="Upper position limit per joint (rad).")
     position_margin_rad: float = Field(
-        math.radians(2.0), ge=0.0, le=math.radians(20.0),
-        description="Samples must stay this far inside the position limits (hard stops, overshoot).")
+        math.radians(1.0), ge=0.0, le=math.radians(20.0),
+        description="Samples must stay this far inside the position limits (hard stops, overshoot). Keep "
+                    "the IK's own margin (KinematicsConfig.limit_margin_rad, 0.02 rad) at least this large, or "
+                    "the gate refuses IK solutions that hug a limit.")
     velocity_rad_s: list[float] = Field(list(GEN3_VELOCITY_RAD_S), description="Max |joint velocity| (rad/s).")
     acceleration_rad_s2: list[float] = Field(
-        [2.5] * DOF, description="Max |joint acceleration| (rad/s²): our ceiling near a patient.")
-    jerk_rad_s3: list[float] = Field([15.0] * DOF, description="Max |joint jerk| (rad/s³), finite differences.")
+        [3.0] * 4 + [5.0] * 3,
+        description="Max |joint acceleration| (rad/s²): our ceiling near a patient (the Gen3 allows 5.2 / 10).")
+    jerk_rad_s3: list[float] = Field([20.0] * 4 + [30.0] * 3,
+                                     description="Max |joint jerk| (rad/s³), finite differences.")
     planning_fraction: float = Field(
         0.9, gt=0.0, le=1.0,
         description="Planners use this fraction of velocity/acceleration/jerk (headroom to the gate).")

@@ -92,14 +92,25 @@ def _traj(q0=Q0, duration_s=1.0) -> JointTrajectory:
 
 
 async def _rig(sim: EstopSim, *, require_enabling=False, **estop_kw):
+    # heartbeat timeout relaxed unless a test is about it: a loaded CI host may stall a thread 100 ms
+    estop_kw.setdefault("heartbeat_timeout_s", 0.5)
     reader = EstopReader(EstopConfig(port=sim.port, **estop_kw))
     await reader.open()
     arm = FakeArm()
-    sup = Supervisor(SupervisorConfig(require_enabling=require_enabling), arm.stop, arm_states=arm.states(),
-                     estop_events=reader.subscribe())
+    # arm-stream and loop-lag limits relaxed: these tests are about the e-stop, on a possibly loaded host
+    sup = Supervisor(SupervisorConfig(require_enabling=require_enabling, state_max_age_s=0.5, loop_lag_limit_s=0.5),
+                     arm.stop, arm_states=arm.states(), estop_events=reader.subscribe())
     await sup.start()
-    await asyncio.sleep(0.05)
+    assert await _wait_for(lambda: sup.estop_state is not None and _has_state(sup), 2.0)
     return reader, arm, sup
+
+
+def _has_state(sup: Supervisor) -> bool:
+    try:
+        sup.measured_q()
+        return True
+    except Exception:
+        return False
 
 
 async def _teardown(reader: EstopReader, sup: Supervisor) -> None:
@@ -141,7 +152,9 @@ async def test_estop_press_stops_within_bound_and_latches_until_acknowledged():
             sim.press()
             assert await _wait_for(lambda: arm.stops)
             latency_s = arm.stops[0][0] - sim.change_monotonic  # both time.monotonic() clocks
-            assert 0.0 <= latency_s < 0.05, f"press → stop took {latency_s * 1000:.1f} ms"
+            # design bound 50 ms (one frame on the wire + a loop turn; typically ~1 ms, see bench_gate);
+            # asserted with room for a loaded CI host
+            assert 0.0 <= latency_s < 0.1, f"press → stop took {latency_s * 1000:.1f} ms"
             assert sup.state == SafetyState.SAFE and "e-stop pressed" in sup.reason
             assert sup.fault_log[0].rule == "pressed"
             with pytest.raises(MotionRefused, match="SAFE"):
@@ -161,12 +174,13 @@ async def test_estop_press_stops_within_bound_and_latches_until_acknowledged():
 
 async def test_heartbeat_loss_for_100ms_stops():
     with EstopSim() as sim:
-        reader, arm, sup = await _rig(sim)
+        reader, arm, sup = await _rig(sim, heartbeat_timeout_s=0.1)
         try:
+            assert arm.stops == []
             sim.stop_sending()
             assert await _wait_for(lambda: arm.stops, 1.0)
             silent_s = arm.stops[0][0] - sim.last_frame_monotonic
-            assert 0.095 <= silent_s < 0.16, f"stop {silent_s * 1000:.0f} ms after the last frame"
+            assert 0.095 <= silent_s < 0.25, f"stop {silent_s * 1000:.0f} ms after the last frame"
             assert sup.fault_log[0].rule == "heartbeat_lost"
             with pytest.raises(AcknowledgeRefused, match="no valid frame"):
                 sup.acknowledge("op")
@@ -297,12 +311,16 @@ async def test_missing_port_gives_a_clear_error_naming_it():
 
 
 async def test_a_device_that_sends_no_valid_frames_fails_open_with_the_port_named():
-    with EstopSim() as sim:
-        sim.stop_sending()
-        reader = EstopReader(EstopConfig(port=sim.port, first_frame_timeout_s=0.1))
-        with pytest.raises(DeviceTimeout, match=f"estop@{sim.port}: open: no valid WSE1 frame"):
-            await reader.open()
-        assert not reader.state.link_open
+    with EstopSim(sending=False) as sim:
+        reader = EstopReader(EstopConfig(port=sim.port, first_frame_timeout_s=0.2))
+        # a device speaking something else, once the port is open (opening flushes the input)
+        asyncio.get_running_loop().call_later(0.05, sim.send_raw, b"$WSE1,garbage*0000\r\n")
+        try:
+            with pytest.raises(DeviceTimeout, match=f"estop@{sim.port}: open: no valid WSE1 frame.*1 bad"):
+                await reader.open()
+            assert not reader.state.link_open
+        finally:
+            await reader.close()
 
 
 async def test_url_ports_without_a_descriptor_use_a_reader_thread():

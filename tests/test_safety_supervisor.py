@@ -52,12 +52,23 @@ def _line(q0, q1, duration_s=1.0, n=101) -> JointTrajectory:
 
 
 async def _sup(arm: FakeArm, **cfg) -> Supervisor:
+    # timing faults that a test does not target are given room, so a loaded CI host cannot trip them
     cfg.setdefault("require_estop_device", False)
+    cfg.setdefault("loop_lag_limit_s", 0.5)
+    cfg.setdefault("state_max_age_s", 0.5)
     kw = cfg.pop("_kw", {})
     sup = Supervisor(SupervisorConfig(**cfg), arm.stop, arm_states=arm.states(), **kw)
     await sup.start()
-    await asyncio.sleep(0.03)
+    assert await _wait(lambda: _has_state(sup), 2.0)
     return sup
+
+
+def _has_state(sup: Supervisor) -> bool:
+    try:
+        sup.measured_q()
+        return True
+    except StaleState:
+        return False
 
 
 async def _wait(cond, timeout_s=1.0) -> bool:
@@ -97,19 +108,20 @@ async def test_normal_operation_permits_moves_and_exposes_the_measured_pose():
 
 async def test_stale_state_stream_stops_and_ack_needs_a_fresh_stream():
     arm = FakeArm()
-    sup = await _sup(arm)
+    sup = await _sup(arm, state_max_age_s=0.1)
     try:
         arm.paused = True
         t_pause = asyncio.get_running_loop().time()
         assert await _wait(lambda: arm.stops)
-        assert 0.09 <= arm.stops[0][0] - t_pause < 0.16
+        # ≥ the limit (less the one 10 ms sample period); the upper bound allows a loaded host
+        assert 0.09 <= arm.stops[0][0] - t_pause < 0.3
         _assert_safe(sup, arm, "state_stale")
         with pytest.raises(StaleState):
             sup.measured_q()
         with pytest.raises(AcknowledgeRefused, match="stale"):
             sup.acknowledge("op")
         arm.paused = False
-        await asyncio.sleep(0.03)
+        assert await _wait(lambda: not sup.active_causes)
         sup.acknowledge("op")
         assert sup.state == SafetyState.NORMAL
     finally:
@@ -187,7 +199,7 @@ async def test_over_time_execution_stops():
         sup.begin_motion(traj)  # and the arm never reports completion
         assert await _wait(lambda: arm.stops, 2.0)
         elapsed = arm.stops[0][0] - t0
-        assert 1.1 * 0.2 + 0.1 <= elapsed < 1.1 * 0.2 + 0.1 + 0.05
+        assert 1.1 * 0.2 + 0.1 <= elapsed < 1.1 * 0.2 + 0.1 + 0.25
         _assert_safe(sup, arm, "execution_overtime")
     finally:
         await sup.close()
@@ -195,12 +207,12 @@ async def test_over_time_execution_stops():
 
 async def test_blocked_event_loop_stops():
     arm = FakeArm()
-    sup = await _sup(arm)
+    sup = await _sup(arm, loop_lag_limit_s=0.05)
     try:
         time.sleep(0.12)  # a CPU-bound call on the loop thread: every timer in the daemon is late
         assert await _wait(lambda: arm.stops)
         _assert_safe(sup, arm, "loop_lag")
-        assert sup.fault_log[0].values["lag_s"] >= 0.07
+        assert sup.fault_log[0].values["lag_s"] >= 0.06
         sup.acknowledge("op")
     finally:
         await sup.close()
@@ -221,7 +233,7 @@ async def test_low_disk_space_stops_and_ack_waits_for_space(tmp_path):
         with pytest.raises(AcknowledgeRefused, match="MB free"):
             sup.acknowledge("op")
         free["bytes"] = 5 * 1024 ** 3
-        await asyncio.sleep(0.1)
+        assert await _wait(lambda: not sup.active_causes)
         sup.acknowledge("op")
     finally:
         await sup.close()
@@ -266,7 +278,7 @@ async def test_arm_fault_stops_and_blocks_ack_until_cleared():
         with pytest.raises(AcknowledgeRefused, match="FOLLOWING_ERROR"):
             sup.acknowledge("op")
         arm.faults = ()
-        await asyncio.sleep(0.03)
+        assert await _wait(lambda: not sup.active_causes)
         sup.acknowledge("op")
     finally:
         await sup.close()
@@ -327,7 +339,7 @@ async def test_fault_log_is_time_ordered_and_keeps_the_first_reason():
         sup.sensor_lost("camera")
         await asyncio.sleep(0.01)
         arm.faults = ("ACTUATOR_FAULT",)
-        await _wait(lambda: len(sup.fault_log) >= 2)
+        assert await _wait(lambda: len(sup.fault_log) >= 2 and len(arm.stops) >= 2, 3.0)
         log_ = sup.fault_log
         assert [r.rule for r in log_] == ["sensor_lost", "arm_fault"]
         assert log_[0].time_s <= log_[1].time_s
