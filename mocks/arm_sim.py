@@ -129,6 +129,7 @@ class SimGen3Backend(ArmBackend):
         self._rng = np.random.default_rng(seed)
         self._threaded = threaded
         self._lock = threading.RLock()
+        self._deliver_lock = threading.Lock()
         self._q = np.array(cfg.initial_positions_rad, dtype=np.float64)
         self._dq = np.zeros(DOF)
         self._ddq = np.zeros(DOF)
@@ -202,12 +203,7 @@ class SimGen3Backend(ArmBackend):
                 self._step()
                 self._history.append((self._t, wall, self._q.copy(), self._dq.copy(), self._ddq.copy(), self._mode,
                                       self._exec is not None, tuple(self._faults), tuple(self._warnings)))
-            pending, self._pending = self._pending, []
-        for listener, ev in pending:  # outside the lock: listeners may call back into us
-            try:
-                listener(ev)
-            except Exception:
-                pass
+        self._flush()
 
     # --- physics ------------------------------------------------------------------------------
 
@@ -434,10 +430,15 @@ class SimGen3Backend(ArmBackend):
         self._flush()
 
     def _flush(self) -> None:
-        with self._lock:
-            pending, self._pending = self._pending, []
-        for listener, ev in pending:
-            listener(ev)
+        """Deliver events outside the state lock (listeners may call back) but in order across threads."""
+        with self._deliver_lock:
+            with self._lock:
+                pending, self._pending = self._pending, []
+            for listener, ev in pending:
+                try:
+                    listener(ev)
+                except Exception:  # a listener's failure must not stop the physics
+                    pass
 
     def emergency_stop(self) -> None:
         with self._lock:

@@ -1,6 +1,7 @@
 """The arm server as a real process on loopback (``woundscan arm-server --backend sim --time-scale 4``
 via the launcher), driven by ``ArmClient`` — and by a separate client process that the tests kill
-(SIGKILL) or freeze (SIGSTOP) mid-move to check that the server brings the arm to rest.
+(SIGKILL) or freeze (SIGSTOP) mid-move to check that the server, with its default 100 ms watchdog,
+brings the arm to rest within 300 ms (sim) of the last keep-alive.
 
 Run as a script (``python tests/test_arm_integration.py child ADDRESS``) this file is that client.
 """
@@ -65,8 +66,9 @@ def quintic(q0, q1, T, dt=0.001) -> JointTrajectory:
 
 
 def next_target(q: np.ndarray, scale: float = 1.0) -> np.ndarray:
-    """Alternate between home and home + delta so the tests never wander toward a limit."""
-    return HOME if np.linalg.norm(q - HOME) > 0.05 else HOME + scale * DELTA
+    """The farther of home and home + delta: the tests never wander toward a limit, and every move
+    is long enough to be seen moving whatever the previous test left."""
+    return max((HOME, HOME + scale * DELTA), key=lambda t: float(np.max(np.abs(t - q))))
 
 
 class Truth:
@@ -151,16 +153,19 @@ def boosted():
             pass
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    # the real CLI entry point, as a user would start it; a long lease so a starved test process
-    # does not lose control between tests (the watchdog stays at its 100 ms default)
-    cfg = tmp_path_factory.mktemp("arm") / "arm.toml"
-    cfg.write_text("[server]\nlease_timeout_s = 2.0\n")
-    proc = ArmServerProcess(backend="sim", time_scale=TIME_SCALE, seed=11, via_cli=True, config=cfg,
+def _start_server(cfg_text: str | None, tmp_path_factory, seed: int) -> ArmServerProcess:
+    cfg = None
+    if cfg_text is not None:
+        cfg = tmp_path_factory.mktemp("arm") / "arm.toml"
+        cfg.write_text(cfg_text)
+    # the real CLI entry point, as a user would start it
+    proc = ArmServerProcess(backend="sim", time_scale=TIME_SCALE, seed=seed, via_cli=True, config=cfg,
                             log_path=os.environ.get("WOUNDSCAN_TEST_ARM_LOG"), realtime_priority=RT_PRIORITY)
     proc.start(timeout_s=60.0)
-    yield proc
+    return proc
+
+
+def _stop_server(proc: ArmServerProcess) -> None:
     rc = proc.stop()
     log = proc.log_text()
     proc.close()
@@ -168,9 +173,34 @@ def server(tmp_path_factory):
     assert "ARM-SERVER STOPPED" in log
 
 
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    """For the tests driven from this (big, busy) pytest process: a 300 ms watchdog, so that a
+    scheduling hiccup here (25 ms of wall time at time scale 4) does not abort a move that the test
+    is about. The watchdog itself is tested on ``strict_server`` with its defaults."""
+    proc = _start_server("[server]\nwatchdog_timeout_s = 0.3\nlease_timeout_s = 2.0\n", tmp_path_factory, 11)
+    yield proc
+    _stop_server(proc)
+
+
+@pytest.fixture(scope="module")
+def strict_server(tmp_path_factory):
+    """Defaults: 100 ms watchdog, 0.5 s lease."""
+    proc = _start_server(None, tmp_path_factory, 12)
+    yield proc
+    _stop_server(proc)
+
+
 @pytest.fixture
 def truth(server):
     t = Truth(server.address)
+    yield t
+    t.close()
+
+
+@pytest.fixture
+def strict_truth(strict_server):
+    t = Truth(strict_server.address)
     yield t
     t.close()
 
@@ -222,6 +252,17 @@ async def test_move_completes_within_half_degree(arm, truth):
     s = await arm.wait_state()
     assert np.max(np.abs(s.q - q1)) < 0.5 * DEG and s.arm_state == "ARM_STATE_READY"
     assert s.T_base_flange is None or s.T_base_flange.shape == (4, 4)
+
+
+async def test_ruckig_move_from_the_motion_planner_is_accepted_and_completes(arm, truth):
+    from drivers.kinova.motion import MotionLimitsConfig, plan_ptp
+
+    q0 = (await arm.wait_state()).q
+    q1 = next_target(q0)
+    tr = arm.gate.issue(plan_ptp(q0, q1, MotionLimitsConfig(speed_scale=1.0)))
+    res = await arm.execute(tr)
+    assert res.elapsed_s == pytest.approx(tr.duration_s, abs=0.1)
+    assert np.max(np.abs(np.array((await truth.aget()).positions_rad) - q1)) < 0.5 * DEG
 
 
 async def test_unissued_trajectory_never_reaches_the_server(arm, truth):
@@ -336,7 +377,9 @@ def _rest_after_last_keepalive(truth: Truth, threshold_rad_s: float = 0.01) -> t
 
 
 @pytest.mark.parametrize("how", ["SIGKILL", "SIGSTOP"])
-def test_dead_or_frozen_client_leaves_the_arm_at_rest(server, truth, how):
+def test_dead_or_frozen_client_leaves_the_arm_at_rest(strict_server, strict_truth, how):
+    server, truth = strict_server, strict_truth
+    assert "watchdog_timeout_s" not in (server.config or "")  # the 100 ms default
     child = _start_child(server.address)
     try:
         before = truth.get()
@@ -365,8 +408,10 @@ def test_dead_or_frozen_client_leaves_the_arm_at_rest(server, truth, how):
 
 async def test_sigterm_stops_the_arm_then_the_client_reconnects_to_a_new_server(tmp_path):
     port = free_port()
+    cfg = tmp_path / "arm.toml"
+    cfg.write_text("[server]\nwatchdog_timeout_s = 0.3\n")  # see the server fixture
     first = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=1, via_cli=False,
-                             realtime_priority=RT_PRIORITY)
+                             realtime_priority=RT_PRIORITY, config=cfg)
     first.start(timeout_s=60.0)
     gate = _TestGate()
     c = ArmClient(first.address, gate, client_name="reconnect", backoff_initial_s=0.02, backoff_max_s=0.2)
@@ -387,7 +432,7 @@ async def test_sigterm_stops_the_arm_then_the_client_reconnects_to_a_new_server(
         with pytest.raises(Exception, match="old|no state"):
             c.state(max_age_s=0.1)
         second = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=2, via_cli=False,
-                                  realtime_priority=RT_PRIORITY)
+                                  realtime_priority=RT_PRIORITY, config=cfg)
         await asyncio.to_thread(second.start, 60.0)
         await c.wait_link(timeout_s=10.0)
         s = await c.wait_state(timeout_s=5.0)
@@ -420,8 +465,7 @@ async def _child(address: str) -> None:
     if (await c.wait_state()).arm_state != "ARM_STATE_READY":
         await c.clear_faults()
     q0 = (await c.wait_state()).q
-    # the farther of home and home + 1.4 delta, so the move is long whatever the previous test left
-    q1 = max((HOME, HOME + 1.4 * DELTA), key=lambda q: float(np.max(np.abs(q - q0))))
+    q1 = next_target(q0, scale=1.4)
     task = asyncio.create_task(c.execute(gate.issue(quintic(q0, q1, 3.0))))
     await c.wait_state(lambda s: s.executing and np.max(np.abs(s.dq)) > 0.08, timeout_s=10.0)
     print("MOVING", flush=True)

@@ -81,7 +81,9 @@ class Events:
 
     def last(self):
         assert self.done.wait(10.0), f"no terminal event: {self.phases()}"
-        return self.items[-1]
+        terminal = [e for e in self.items if e.phase in (pb.EXECUTION_PHASE_COMPLETED, pb.EXECUTION_PHASE_ABORTED)]
+        assert len(terminal) == 1 and self.items[-1] is terminal[0], self.phases()  # exactly one, and last
+        return terminal[0]
 
 
 @pytest.fixture

@@ -520,8 +520,11 @@ class KortexBackend(ArmBackend):
                                    f"of the trajectory's end ({run.duration_s:.2f} s)")
                 break
             s = self._sample
-            run.listener(ExecEvent(phase=pb.EXECUTION_PHASE_PROGRESS, progress=min(elapsed / run.duration_s, 1.0),
-                                   elapsed_s=elapsed, q=tuple(s.q.tolist()) if s is not None else ()))
+            with self._lock:  # never after the terminal event (_finish sets done under this lock)
+                if not run.done.is_set():
+                    run.listener(ExecEvent(phase=pb.EXECUTION_PHASE_PROGRESS,
+                                           progress=min(elapsed / run.duration_s, 1.0), elapsed_s=elapsed,
+                                           q=tuple(s.q.tolist()) if s is not None else ()))
         self._unsubscribe(run)
 
     def _timeout(self, run: _Run, text: str) -> None:

@@ -105,7 +105,9 @@ def run(args: argparse.Namespace) -> int:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("arm-server", help="run the Kinova Gen3 arm server (sim or Kortex bridge)",
-                              description=__doc__.split("\n\n")[0])
+                              description="Run the Kinova Gen3 arm server (gRPC arm.proto) with one backend. "
+                                          "Prints 'ARM-SERVER READY HOST:PORT backend=NAME' once it listens; "
+                                          "SIGTERM stops the arm, then the server.")
     p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="what moves: sim or kortex")
     p.add_argument("--listen", default="127.0.0.1:50151", help="HOST:PORT to serve on (port 0 = any free)")
     p.add_argument("--config", type=Path, default=None, help="TOML file with [server] / [sim] / [kortex]")
