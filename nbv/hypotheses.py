@@ -44,6 +44,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 from scipy.spatial import cKDTree
+from sklearn.cluster import KMeans
+from threadpoolctl import threadpool_limits
 
 from acquisition.config import StrictModel
 from drivers.phoxi.convert import PHOXI_M_BEST_STANDOFF_M
@@ -80,6 +82,10 @@ class HypothesisConfig(StrictModel):
     dplane_cell_m: float = Field(0.003, ge=0.0005, le=0.05)
     dplane_cover_fraction: float = Field(0.75, gt=0.0, le=1.0,
                                          description="a DPlane retires when this share of its region's cells has points")
+    dplane_progress_min: float = Field(0.05, ge=0.0, le=1.0,
+                                       description="a view aimed into a DPlane must raise its coverage this much ...")
+    dplane_max_attempts: int = Field(2, ge=1, le=100,
+                                     description="... or after this many such views the DPlane retires")
     dplane_merge_distance_m: float = Field(0.012, ge=0.0, le=0.2)
     dplane_merge_angle_rad: float = Field(math.radians(20.0), ge=0.0, le=math.pi)
     seed: int = Field(0, ge=0, description="seed of K-means and RANSAC (results are deterministic)")
@@ -102,18 +108,20 @@ def cluster_count(n: int, per_cluster: int, max_clusters: int, min_points: int) 
 
 
 def _kmeans_labels(features: NDArray, k: int, cfg: HypothesisConfig) -> NDArray[np.int64]:
-    from sklearn.cluster import KMeans
-
     n = len(features)
     if k <= 1:
         return np.zeros(n, dtype=np.int64)
     km = KMeans(n_clusters=k, n_init=cfg.kmeans_n_init, random_state=cfg.seed)
-    if n > cfg.kmeans_max_fit_points:
-        rng = np.random.default_rng(cfg.seed)
-        fit_idx = np.sort(rng.choice(n, cfg.kmeans_max_fit_points, replace=False))
-        km.fit(features[fit_idx])
-        return km.predict(features).astype(np.int64)
-    return km.fit_predict(features).astype(np.int64)
+    # One thread: these fits are small (ms), and OpenMP workers spinning against the registration's
+    # threads on a 2-core station made them take up to a second; a fixed thread count is also
+    # what makes the clustering reproducible.
+    with threadpool_limits(1):
+        if n > cfg.kmeans_max_fit_points:
+            rng = np.random.default_rng(cfg.seed)
+            fit_idx = np.sort(rng.choice(n, cfg.kmeans_max_fit_points, replace=False))
+            km.fit(features[fit_idx])
+            return km.predict(features).astype(np.int64)
+        return km.fit_predict(features).astype(np.int64)
 
 
 def _unit_rows(v: NDArray) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
@@ -125,9 +133,12 @@ def _unit_rows(v: NDArray) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     return out, ok
 
 
-def frontier_hypotheses(points: NDArray, normals: NDArray, config: HypothesisConfig | None = None
-                        ) -> list[ViewHypothesis]:
-    """Cluster the per-frontier-point poses; one hypothesis per cluster (``kind="frontier"``)."""
+def frontier_hypotheses(points: NDArray, normals: NDArray, config: HypothesisConfig | None = None,
+                        kind: str = "frontier") -> list[ViewHypothesis]:
+    """Cluster the per-point poses (each point viewed along its normal); one hypothesis per cluster.
+
+    Used for the seed's frontier points and, with ``kind="grazing"``, for points that were only
+    ever seen at a grazing angle (the planner's extension, see ``nbv.planner``)."""
     cfg = config or HypothesisConfig()
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n, ok = _unit_rows(np.asarray(normals).reshape(-1, 3))
@@ -147,7 +158,7 @@ def frontier_hypotheses(points: NDArray, normals: NDArray, config: HypothesisCon
         if np.linalg.norm(axis) < 1e-6 * size:  # normals cancel: no consistent viewing side
             continue
         target = p[m].mean(axis=0)
-        out.append(ViewHypothesis(view_pose(target, axis, cfg.standoff_m), target, "frontier", size=size,
+        out.append(ViewHypothesis(view_pose(target, axis, cfg.standoff_m), target, kind, size=size,
                                   source_id=c))
     return out
 
@@ -180,6 +191,8 @@ class DPlane:
     retired_reason: str = ""
     created_at_update: int = 0
     points: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))
+    open_cells: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 3)))  # uncovered cell centres
+    attempts: int = 0  # views taken that were predicted to see into this DPlane without covering it
 
     @property
     def size(self) -> int:
@@ -212,8 +225,14 @@ def fit_dplane(points: NDArray, normals: NDArray, camera_position: NDArray, cfg:
         line_fit = True
     else:
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
-        o3d.utility.random.seed(cfg.seed)
-        plane, inl = pcd.segment_plane(cfg.dplane_distance_m, 3, cfg.dplane_ransac_iterations)
+        # Open3D's RANSAC samples per worker thread: only one thread makes the seed reproduce the plane
+        prev_threads = o3d.utility.get_max_threads()
+        o3d.utility.set_max_threads(1)
+        try:
+            o3d.utility.random.seed(cfg.seed)
+            plane, inl = pcd.segment_plane(cfg.dplane_distance_m, 3, cfg.dplane_ransac_iterations)
+        finally:
+            o3d.utility.set_max_threads(prev_threads)
         inliers = np.asarray(inl, dtype=np.int64)
         if len(inliers) < cfg.min_cluster_points:
             return None
@@ -244,10 +263,12 @@ def _patch_axes(dp: DPlane) -> tuple[NDArray, NDArray]:
     return a, b
 
 
-def dplane_coverage(dp: DPlane, tree: cKDTree | None, cover_points: NDArray, cfg: HypothesisConfig) -> float:
-    """Share of the DPlane's hidden-region cells that hold a covering model point (see module doc)."""
-    if tree is None or len(cover_points) == 0 or len(dp.points) == 0:
-        return 0.0
+def dplane_cells(dp: DPlane, tree: cKDTree | None, cover_points: NDArray, cfg: HypothesisConfig
+                 ) -> tuple[float, NDArray[np.float64]]:
+    """(share of the DPlane's hidden-region cells that hold a covering model point, centres of the
+    cells that do not — the still-open part of the gap, on the plane; see module doc)."""
+    if len(dp.points) == 0:
+        return 0.0, np.zeros((0, 3))
     a, b = _patch_axes(dp)
     rel = dp.points - dp.center
     ca, cb = rel @ a, rel @ b
@@ -258,22 +279,33 @@ def dplane_coverage(dp: DPlane, tree: cKDTree | None, cover_points: NDArray, cfg
         a_lo, a_hi = mid - cfg.dplane_min_patch_m / 2, mid + cfg.dplane_min_patch_m / 2
     if b_hi - b_lo < cfg.dplane_min_patch_m:
         b_hi = b_lo + cfg.dplane_min_patch_m  # grow away from the camera, where the hidden surface is
-    radius = math.hypot(max(abs(a_lo), abs(a_hi)), max(abs(b_lo), abs(b_hi))) + cfg.dplane_slab_m
-    idx = tree.query_ball_point(dp.center, radius)
     na = max(1, int(math.ceil((a_hi - a_lo) / cfg.dplane_cell_m)))
     nb = max(1, int(math.ceil((b_hi - b_lo) / cfg.dplane_cell_m)))
-    if not idx:
+    occupied = np.zeros(na * nb, dtype=bool)
+    if tree is not None and len(cover_points):
+        radius = math.hypot(max(abs(a_lo), abs(a_hi)), max(abs(b_lo), abs(b_hi))) + cfg.dplane_slab_m
+        idx = tree.query_ball_point(dp.center, radius)
+        if idx:
+            q = cover_points[np.asarray(idx, dtype=np.int64)] - dp.center
+            s = q @ dp.normal
+            qa, qb = q @ a, q @ b
+            m = (s >= -cfg.dplane_slab_m) & (s <= cfg.dplane_distance_m / 3) & (qa >= a_lo) & (qa < a_hi) \
+                & (qb >= b_lo) & (qb < b_hi)
+            ia = np.minimum(((qa[m] - a_lo) / cfg.dplane_cell_m).astype(np.int64), na - 1)
+            ib = np.minimum(((qb[m] - b_lo) / cfg.dplane_cell_m).astype(np.int64), nb - 1)
+            occupied[ia * nb + ib] = True
+    open_idx = np.flatnonzero(~occupied)
+    ua = a_lo + (open_idx // nb + 0.5) * cfg.dplane_cell_m
+    ub = b_lo + (open_idx % nb + 0.5) * cfg.dplane_cell_m
+    centres = dp.center + ua[:, None] * a + ub[:, None] * b
+    return float(occupied.mean()), centres
+
+
+def dplane_coverage(dp: DPlane, tree: cKDTree | None, cover_points: NDArray, cfg: HypothesisConfig) -> float:
+    """Share of the DPlane's hidden-region cells that hold a covering model point (see module doc)."""
+    if tree is None or len(cover_points) == 0:
         return 0.0
-    q = cover_points[np.asarray(idx, dtype=np.int64)] - dp.center
-    s = q @ dp.normal
-    qa, qb = q @ a, q @ b
-    m = (s >= -cfg.dplane_slab_m) & (s <= cfg.dplane_distance_m / 3) & (qa >= a_lo) & (qa < a_hi) \
-        & (qb >= b_lo) & (qb < b_hi)
-    if not m.any():
-        return 0.0
-    ia = np.minimum(((qa[m] - a_lo) / cfg.dplane_cell_m).astype(np.int64), na - 1)
-    ib = np.minimum(((qb[m] - b_lo) / cfg.dplane_cell_m).astype(np.int64), nb - 1)
-    return float(len(np.unique(ia * nb + ib)) / (na * nb))
+    return dplane_cells(dp, tree, cover_points, cfg)[0]
 
 
 class DPlaneSet:
@@ -285,6 +317,7 @@ class DPlaneSet:
         self._views_done: set[int] = set()
         self._next_id = 0
         self.updates = 0
+        self._looked_at: set[int] = set()
 
     @property
     def active(self) -> list[DPlane]:
@@ -375,9 +408,22 @@ class DPlaneSet:
         cover = np.asarray(cover_points, dtype=np.float64).reshape(-1, 3)
         tree = cKDTree(cover) if len(cover) else None
         for dp in self.active:
-            dp.coverage = dplane_coverage(dp, tree, cover, cfg)
+            before = dp.coverage
+            dp.coverage, dp.open_cells = dplane_cells(dp, tree, cover, cfg)
             if dp.coverage >= cfg.dplane_cover_fraction:
                 dp.retired, dp.retired_reason = True, "covered"
+            elif dp.id in self._looked_at:
+                # a view was taken that should have seen into this gap; if it did not close it the
+                # hidden surface is out of the scanner's reach (tunnel, undermining, gloss)
+                if dp.coverage - before < cfg.dplane_progress_min:
+                    dp.attempts += 1
+                    if dp.attempts >= cfg.dplane_max_attempts:
+                        dp.retired, dp.retired_reason = True, "unreachable_gap"
+        self._looked_at = set()
+
+    def looked_at(self, ids) -> None:
+        """The view just issued is predicted to see into these DPlanes (judged at the next update)."""
+        self._looked_at = set(int(i) for i in ids)
 
     def hypotheses(self) -> list[ViewHypothesis]:
         return [p.hypothesis(self.config.standoff_m) for p in self.active]

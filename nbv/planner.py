@@ -17,8 +17,9 @@ a view whose scan failed to register is not proposed again.
 
 from __future__ import annotations
 
+import math
 import time
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,7 +30,7 @@ from nbv.hypotheses import DPlaneSet, HypothesisConfig, cover_mask, frontier_hyp
 from nbv.reachability import ReachabilityChecker, ReachabilityConfig, SelectionStats
 from nbv.scoring import ScoringConfig, score_hypotheses
 from nbv.types import Box, EdgePoints, PlanResult, PointClass, StopDecision, ViewData, ViewHypothesis, ViewReachability
-from nbv.visibility import VisibilityConfig
+from nbv.visibility import VisibilityConfig, visible_mask
 
 
 class PlannerModel(Protocol):
@@ -62,6 +63,26 @@ class PlannerConfig(StrictModel):
                                         "(0 = use every point)")
     voi_margin_m: float = Field(0.005, ge=0.0, le=0.2,
                                 description="frontier/edge points this far outside the volume of interest still count")
+    nv_mode: Literal["gain", "seed"] = Field(
+        "gain", description="what Nv counts: 'seed' = frontier points + live DPlanes' edge points visible (seed "
+                            "001); 'gain' = frontier points + the still-open cells of live DPlanes visible, i.e. "
+                            "the gap behind a discontinuity seen from the side it can be scanned from")
+    min_gain_fraction: float = Field(0.01, ge=0.0, le=1.0,
+                                     description="stop when no reachable view is predicted to add this share of "
+                                                 "the model's points (and at least min_visible_points)")
+    rescore_top_k: int = Field(4, ge=1, le=50,
+                               description="resolve this many hypotheses to reachable poses and take the best "
+                                           "scoring one (1 = the seed's first reachable)")
+    novelty_rad: float = Field(math.radians(20.0), ge=0.0, le=math.pi,
+                               description="gain rule: a target counts only for views looking at it from at least "
+                                           "this far from every earlier view direction")
+    grazing_rad: float = Field(math.radians(60.0), gt=0.0, le=math.pi / 2,
+                               description="gain rule: model points never seen closer to their normal than this are "
+                                           "'grazing' (under-sampled: sample density falls with cos θ); they make "
+                                           "hypotheses and count for views that see them within this angle "
+                                           "(π/2 disables)")
+    model_point_spacing_m: float = Field(0.001, gt=0.0, le=0.01,
+                                         description="model sampling; an open DPlane cell weighs (cell/spacing)² points")
     use_frontier: bool = Field(True, description="generate frontier hypotheses")
     use_dplanes: bool = Field(True, description="generate DPlane hypotheses")
 
@@ -157,6 +178,14 @@ class NbvPlanner:
         hyps: list[ViewHypothesis] = []
         if cfg.use_frontier:
             hyps += frontier_hypotheses(pts[front], nrm[front], cfg.hypotheses)
+        cams = np.array([view_T(v)[:3, 3] for v in model.views]).reshape(-1, 3)
+        grazing = np.zeros(len(pts), dtype=bool)
+        best_cos = np.ones(len(pts))
+        if cfg.nv_mode == "gain" and cfg.grazing_rad < math.pi / 2 and len(cams):
+            dense = in_voi & ((cls == PointClass.CORE) | (cls == PointClass.FRONTIER))
+            best_cos = best_cos_incidence(pts, nrm, cams)
+            grazing = dense & ~front & (best_cos < math.cos(cfg.grazing_rad))
+            hyps += frontier_hypotheses(pts[grazing], nrm[grazing], cfg.hypotheses, kind="grazing")
         timings["frontier"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -166,11 +195,13 @@ class NbvPlanner:
             e_in = voi.contains(np.asarray(edges.points))
             edges = EdgePoints(np.asarray(edges.points)[e_in], np.asarray(edges.normals)[e_in],
                                np.asarray(edges.view_index)[e_in], np.asarray(edges.pixels)[e_in])
-            cams = {int(v.index): view_T(v)[:3, 3] for v in model.views}
-            self.dplanes.update(edges, pts[in_voi & cover_mask(cls)], cams)
+        if edges is not None:
+            cam_by_view = {int(v.index): view_T(v)[:3, 3] for v in model.views}
+            self.dplanes.update(edges, pts[in_voi & cover_mask(cls)], cam_by_view)
             hyps += self.dplanes.hypotheses()
-            live = self.dplanes.edge_mask(edges)
-            edge_targets = np.asarray(edges.points)[live], np.asarray(edges.normals)[live]
+            if len(edges):
+                live = self.dplanes.edge_mask(edges)
+                edge_targets = np.asarray(edges.points)[live], np.asarray(edges.normals)[live]
         timings["dplanes"] = time.perf_counter() - t
 
         if not hyps:
@@ -178,14 +209,19 @@ class NbvPlanner:
             return self._stop("no_hypotheses", timings)
 
         t = time.perf_counter()
-        targets = np.vstack([pts[front], edge_targets[0]])
-        target_normals = np.vstack([nrm[front], edge_targets[1]])
+        # a point seen only at incidence θ stands for ~1/cos θ points' worth of under-sampled surface
+        graze_w = 1.0 / np.maximum(best_cos[grazing], 0.15) if grazing.any() else np.zeros(0)
+        targets, target_normals, weights, owner, kinds = self._targets(pts[front], nrm[front], edge_targets,
+                                                                       pts[grazing], nrm[grazing], graze_w)
         occluders = thin_points(pts, cfg.occluder_voxel_m)
         prev = view_T(model.views[-1])[:3, 3] if model.views else (
             self.issued[-1].T_base_scanner[:3, 3] if self.issued else None)
+        eyes = np.vstack([cams, np.array([h.T_base_scanner[:3, 3] for h in self.issued]).reshape(-1, 3)])
+        gain = self._gain_filter(targets, target_normals, kinds, eyes) if cfg.nv_mode == "gain" else None
         ranked = score_hypotheses(hyps, targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
-                                  seed=cfg.hypotheses.seed)
-        useful = [h for h in ranked if h.visible >= cfg.min_visible_points]
+                                  seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
+        min_gain = max(cfg.min_visible_points, cfg.min_gain_fraction * int(in_voi.sum()))
+        useful = [h for h in ranked if h.visible >= min_gain]
         timings["scoring"] = time.perf_counter() - t
         if not useful:
             timings["total"] = time.perf_counter() - t_start
@@ -193,13 +229,102 @@ class NbvPlanner:
 
         t = time.perf_counter()
         previous = [view_T(v) for v in model.views] + [h.T_base_scanner for h in self.issued]
-        chosen, stop, stats = self.checker.select(useful, previous, self._last_q(q_current))
+        found, stop, stats = self.checker.candidates(useful, previous, self._last_q(q_current),
+                                                     max(1, cfg.rescore_top_k))
+        chosen = None
+        if found:
+            if len(found) > 1 or found[0].kind == "spherical":
+                # the seed takes the first reachable one; an alternative stand-in or a lower-ranked
+                # hypothesis may see more from where the robot can actually go — score what is reachable
+                score_hypotheses(found, targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
+                                 seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
+                best = max(range(len(found)), key=lambda i: (found[i].score, -i))
+                chosen = found[best]
+            else:
+                chosen = found[0]
+            if chosen.visible < min_gain:
+                chosen, stop = None, StopDecision(True, "no_hypotheses")
         timings["reachability"] = time.perf_counter() - t
-        timings["total"] = time.perf_counter() - t_start
         self.last_stats = stats
         if chosen is None:
+            timings["total"] = time.perf_counter() - t_start
             return PlanResult(None, stop, ranked, timings)
+        if (owner >= 0).any():
+            seen = visible_mask(chosen.T_base_scanner, targets, target_normals, occluders, cfg.visibility)
+            if gain is not None:
+                seen &= gain(chosen.T_base_scanner, np.arange(len(targets)))
+            self.dplanes.looked_at(np.unique(owner[seen & (owner >= 0)]))
+        timings["total"] = time.perf_counter() - t_start
         return PlanResult(self._issue(chosen), stop, ranked, timings)
 
+    def _targets(self, front_p: NDArray, front_n: NDArray, edge_targets: tuple[NDArray, NDArray],
+                 graze_p: NDArray, graze_n: NDArray, graze_w: NDArray
+                 ) -> tuple[NDArray, NDArray, NDArray, NDArray[np.int64], NDArray[np.int8]]:
+        """What a hypothesis should see: (points, normals, weights, owning DPlane id or -1, kind).
 
-__all__ = ["NbvPlanner", "PlannerConfig", "PlannerModel", "view_T", "thin_points"]
+        kind: 0 frontier point, 1 DPlane edge point (seed mode) or open DPlane cell, 2 grazing point.
+        """
+        cfg = self.config
+        P, N, W, O, K = [front_p], [front_n], [np.ones(len(front_p))], [np.full(len(front_p), -1)], \
+            [np.zeros(len(front_p))]
+        if cfg.nv_mode == "seed":
+            P.append(edge_targets[0])
+            N.append(edge_targets[1])
+            W.append(np.ones(len(edge_targets[0])))
+            O.append(np.full(len(edge_targets[0]), -1))
+            K.append(np.ones(len(edge_targets[0])))
+        else:
+            w = (cfg.hypotheses.dplane_cell_m / cfg.model_point_spacing_m) ** 2
+            for dp in self.dplanes.active:
+                c = dp.open_cells
+                P.append(c)
+                N.append(np.tile(dp.normal, (len(c), 1)))
+                W.append(np.full(len(c), w))
+                O.append(np.full(len(c), dp.id))
+                K.append(np.ones(len(c)))
+            P.append(graze_p)
+            N.append(graze_n)
+            W.append(np.asarray(graze_w, dtype=np.float64).reshape(-1))
+            O.append(np.full(len(graze_p), -1))
+            K.append(np.full(len(graze_p), 2))
+        return (np.vstack(P).reshape(-1, 3), np.vstack(N).reshape(-1, 3), np.concatenate(W),
+                np.concatenate(O).astype(np.int64), np.concatenate(K).astype(np.int8))
+
+    def _gain_filter(self, targets: NDArray, normals: NDArray, kinds: NDArray, eyes: NDArray):
+        """The 'gain' rule: a target counts for a view only if that view looks at it from a direction
+        at least ``novelty_rad`` away from every earlier view's (the same look does not fill a hole
+        or a gap twice), and a grazing point only if the view sees it within ``grazing_rad``."""
+        cfg = self.config
+        cos_nov = math.cos(cfg.novelty_rad)
+        cos_graze = math.cos(cfg.grazing_rad)
+
+        def accept(T: NDArray, idx: NDArray) -> NDArray[np.bool_]:
+            t = targets[idx]
+            ray = T[:3, 3] - t
+            ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+            ok = np.ones(len(idx), dtype=bool)
+            if len(eyes):
+                prev = eyes[None, :, :] - t[:, None, :]
+                prev /= np.linalg.norm(prev, axis=2, keepdims=True)
+                ok &= np.einsum("nk,nvk->nv", ray, prev).max(axis=1) <= cos_nov
+            g = kinds[idx] == 2
+            if g.any():
+                ok[g] &= np.einsum("ij,ij->i", ray[g], normals[idx][g]) >= cos_graze
+            return ok
+
+        return accept
+
+
+def best_cos_incidence(points: NDArray, normals: NDArray, eyes: NDArray) -> NDArray[np.float64]:
+    """Per point, the cosine of the smallest incidence angle from any of ``eyes`` (facing only)."""
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) == 0 or len(eyes) == 0:
+        return np.full(len(p), -1.0)
+    best = np.full(len(p), -1.0)
+    for e in np.asarray(eyes, dtype=np.float64):
+        r = e - p
+        best = np.maximum(best, np.einsum("ij,ij->i", normals, r) / np.linalg.norm(r, axis=1))
+    return best
+
+
+__all__ = ["NbvPlanner", "PlannerConfig", "PlannerModel", "view_T", "thin_points", "best_cos_incidence"]

@@ -32,7 +32,7 @@ class ReachabilityConfig(StrictModel):
     min_axis_change_rad: float = Field(math.radians(10.0), ge=0.0, le=math.pi,
                                        description="... and with its axis within this angle of that view's is omitted")
     ring_offsets_rad: tuple[float, ...] = Field(
-        tuple(math.radians(a) for a in (10.0, 20.0, 30.0, 40.0, 50.0)),
+        tuple(math.radians(a) for a in (10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0)),
         min_length=0, max_length=20, description="angular offsets of the spherical alternative rings, ascending")
     poses_per_ring: int = Field(8, ge=1, le=72)
     max_hypotheses_checked: int = Field(40, ge=1, le=10000,
@@ -122,21 +122,36 @@ class ReachabilityChecker:
                 return alt, "spherical"
         return None, "unreachable"
 
-    def select(self, ranked: list[ViewHypothesis], previous: list[NDArray], q_seed: NDArray | None
-               ) -> tuple[ViewHypothesis | None, StopDecision, SelectionStats]:
-        """The first reachable hypothesis in ``ranked`` order, or the stop reason of seed 001."""
+    def candidates(self, ranked: list[ViewHypothesis], previous: list[NDArray], q_seed: NDArray | None,
+                   count: int = 1) -> tuple[list[ViewHypothesis], StopDecision, SelectionStats]:
+        """Up to ``count`` reachable hypotheses (or their closest alternatives) in ``ranked`` order; if
+        there is none, the stop reason of seed 001."""
         st = SelectionStats()
         if not ranked:
-            return None, StopDecision(True, "no_hypotheses"), st
+            return [], StopDecision(True, "no_hypotheses"), st
+        found: list[ViewHypothesis] = []
         for hyp in ranked[: self.config.max_hypotheses_checked]:
             st.checked += 1
-            chosen, status = self.resolve(hyp, previous, q_seed, st)
+            chosen, status = self.resolve(hyp, previous + [f.T_base_scanner for f in found], q_seed, st)
             if chosen is not None:
-                st.spherical_used = status == "spherical"
-                return chosen, StopDecision(False, ""), st
+                found.append(chosen)
+                if len(found) >= count:
+                    break
+                continue
             if status == "too_similar":
                 st.too_similar += 1
             else:
                 st.unreachable += 1
+        if found:
+            return found, StopDecision(False, ""), st
         reason = "all_too_similar" if st.unreachable == 0 else "none_reachable"
-        return None, StopDecision(True, reason), st
+        return [], StopDecision(True, reason), st
+
+    def select(self, ranked: list[ViewHypothesis], previous: list[NDArray], q_seed: NDArray | None
+               ) -> tuple[ViewHypothesis | None, StopDecision, SelectionStats]:
+        """The first reachable hypothesis in ``ranked`` order (seed 001), or the stop reason."""
+        found, stop, st = self.candidates(ranked, previous, q_seed, 1)
+        if found:
+            st.spherical_used = found[0].kind == "spherical"
+            return found[0], stop, st
+        return None, stop, st

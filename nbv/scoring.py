@@ -26,7 +26,7 @@ evaluation harness can compare them on the phantoms.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,7 +34,7 @@ from pydantic import Field
 
 from acquisition.config import StrictModel
 from nbv.types import ViewHypothesis
-from nbv.visibility import VisibilityConfig, visible_mask
+from nbv.visibility import VisibilityConfig, visible_fraction, visible_mask
 
 
 class ScoringConfig(StrictModel):
@@ -46,6 +46,10 @@ class ScoringConfig(StrictModel):
     distance_term: Literal["exp_decay", "gaussian", "exp_growth"] = Field(
         "exp_decay", description="f(d): exp(-d/d0) | exp(-(d/d0)^2) | exp(2d) (see module docstring)")
     distance_scale_m: float = Field(0.5, gt=0.0, le=10.0, description="d0 of the decaying distance terms")
+    projector_roll_samples: int = Field(4, ge=0, le=36,
+                                        description="Nv is the expected count over this many rolls about the optical "
+                                                    "axis (the IK picks the roll, the roll puts the projector — and "
+                                                    "its shadows — on one side); 0 = the hypothesis' own roll")
     max_target_points: int = Field(20000, ge=100, le=10_000_000,
                                    description="visibility is evaluated on at most this many target points "
                                        "(fixed-seed subsample; Nv is scaled back to the full count)")
@@ -66,27 +70,49 @@ def hypothesis_score(visible: float, size: float, d_m: float, config: ScoringCon
     return cfg.alpha * float(visible) + cfg.beta * distance_term(d_m, cfg) + cfg.gamma * float(size)
 
 
+GainFilter = Callable[[NDArray[np.float64], NDArray[np.int64]], NDArray[np.bool_]]
+
+
 def score_hypotheses(hypotheses: list[ViewHypothesis], targets: NDArray, target_normals: NDArray,
                      occluders: NDArray | None, previous_position: NDArray | None,
                      config: ScoringConfig | None = None, visibility: VisibilityConfig | None = None,
-                     seed: int = 0) -> list[ViewHypothesis]:
+                     seed: int = 0, weights: NDArray | None = None,
+                     gain_filter: GainFilter | None = None) -> list[ViewHypothesis]:
     """Set ``visible`` and ``score`` on every hypothesis; return them best first (stable for ties).
 
-    ``previous_position`` None (no view yet) makes d = 0 for all, i.e. the distance term neutral.
+    ``weights`` (one per target, default 1) lets a target stand for several points (an open DPlane
+    cell stands for the model points that would fill it). ``gain_filter(T_base_scanner, idx)``
+    (optional) says which of the targets ``idx`` a view from that pose would actually learn
+    something about (e.g. not from the direction they were already seen from); only visible
+    targets it accepts count towards Nv. ``previous_position`` None (no view yet) makes d = 0 for
+    all, i.e. the distance term neutral.
     """
     cfg = config or ScoringConfig()
     vis = visibility or VisibilityConfig()
     t = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     tn = np.asarray(target_normals, dtype=np.float64).reshape(-1, 3)
+    w = np.ones(len(t)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    if len(w) != len(t):
+        raise ValueError(f"score_hypotheses: {len(w)} weights for {len(t)} targets")
     scale = 1.0
+    sel = np.arange(len(t))
     if len(t) > cfg.max_target_points:
         rng = np.random.default_rng(seed)
         sel = np.sort(rng.choice(len(t), cfg.max_target_points, replace=False))
-        scale = len(t) / cfg.max_target_points
-        t, tn = t[sel], tn[sel]
+        scale = float(w.sum() / w[sel].sum())
+        t, tn, w = t[sel], tn[sel], w[sel]
     prev = None if previous_position is None else np.asarray(previous_position, dtype=np.float64)
     for h in hypotheses:
-        nv = int(visible_mask(h.T_base_scanner, t, tn, occluders, vis).sum()) if len(t) else 0
+        if len(t):
+            if cfg.projector_roll_samples > 0:
+                f = visible_fraction(h.T_base_scanner, t, tn, occluders, vis, roll_samples=cfg.projector_roll_samples)
+            else:
+                f = visible_mask(h.T_base_scanner, t, tn, occluders, vis).astype(np.float64)
+            if gain_filter is not None and f.any():
+                f = f * gain_filter(h.T_base_scanner, sel)
+            nv = float(w @ f)
+        else:
+            nv = 0.0
         h.visible = int(round(nv * scale))
         d = 0.0 if prev is None else float(np.linalg.norm(h.T_base_scanner[:3, 3] - prev))
         h.score = hypothesis_score(h.visible, h.size, d, cfg)

@@ -168,6 +168,31 @@ class ZBuffer:
         return out
 
 
+def _stage(T_eye: NDArray, K_full: CameraIntrinsics, pts: NDArray, nrm: NDArray, occ: NDArray | None,
+           cfg: VisibilityConfig, camera: bool) -> NDArray[np.bool_]:
+    """One optical centre's test: frustum (+ range for the camera), incidence, then occlusion."""
+    uv, z = K_full.project(_to_frame(T_eye, pts))
+    m = _in_image(uv, z, K_full, cfg.image_margin_px if camera else 0.0)
+    if camera:
+        m &= (z >= cfg.min_range_m) & (z <= cfg.max_range_m)
+    cos_i = _cos_incidence(pts, nrm, T_eye[:3, 3])
+    m &= cos_i >= math.cos(cfg.max_incidence_rad)
+    if occ is None or not m.any():
+        return m
+    idx = np.flatnonzero(m)
+    zb = ZBuffer(T_eye, occ, _lowres(K_full, cfg.zbuffer_width_px))
+    ok = zb.unoccluded(pts[idx], cos_i[idx], cfg.depth_tolerance_m, cfg.max_incidence_rad)
+    m[idx[~ok]] = False
+    return m
+
+
+def _prep(points, normals, occluders):
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    occ = None if occluders is None else np.asarray(occluders, dtype=np.float64).reshape(-1, 3)
+    return pts, nrm, occ
+
+
 def visible_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals: NDArray,
                  occluders: NDArray | None = None, config: VisibilityConfig | None = None,
                  intrinsics: CameraIntrinsics = PHOXI_M_FULL) -> NDArray[np.bool_]:
@@ -177,27 +202,47 @@ def visible_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals: 
     (the points may be part of it). ``None`` skips the occlusion test.
     """
     cfg = config or VisibilityConfig()
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    pts, nrm, occ = _prep(points, normals, occluders)
     T = np.asarray(T_base_scanner, dtype=np.float64)
-    m = geometric_mask(T, pts, nrm, cfg, intrinsics)
-    if occluders is None or not m.any():
-        return m
-    occ = np.asarray(occluders, dtype=np.float64).reshape(-1, 3)
-    K = _lowres(intrinsics, cfg.zbuffer_width_px)
-    idx = np.flatnonzero(m)
-    sub, sub_n = pts[idx], nrm[idx]
-    eyes = [(T, K)]
-    if cfg.projector_rule:
-        eyes.append((T @ T_SCANNER_PROJECTOR,
-                     _lowres(projector_intrinsics(intrinsics, cfg.projector_fov_scale), cfg.zbuffer_width_px)))
-    ok = np.ones(len(idx), dtype=bool)
-    for Te, Ke in eyes:
-        zb = ZBuffer(Te, occ, Ke)
-        ok &= zb.unoccluded(sub, _cos_incidence(sub, sub_n, Te[:3, 3]), cfg.depth_tolerance_m,
-                            cfg.max_incidence_rad)
-    m[idx[~ok]] = False
+    m = _stage(T, intrinsics, pts, nrm, occ, cfg, camera=True)
+    if cfg.projector_rule and m.any():
+        idx = np.flatnonzero(m)
+        Kp = projector_intrinsics(intrinsics, cfg.projector_fov_scale)
+        lit = _stage(T @ T_SCANNER_PROJECTOR, Kp, pts[idx], nrm[idx], occ, cfg, camera=False)
+        m[idx[~lit]] = False
     return m
+
+
+def roll_about_axis(T: NDArray[np.float64], roll_rad: float) -> NDArray[np.float64]:
+    """The same optical axis and centre, rotated by ``roll_rad`` about the axis."""
+    c, s = math.cos(roll_rad), math.sin(roll_rad)
+    return np.asarray(T, dtype=np.float64) @ make_T(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]))
+
+
+def visible_fraction(T_base_scanner: NDArray[np.float64], points: NDArray, normals: NDArray,
+                     occluders: NDArray | None = None, config: VisibilityConfig | None = None,
+                     intrinsics: CameraIntrinsics = PHOXI_M_FULL, roll_samples: int = 4) -> NDArray[np.float64]:
+    """Expected visibility (0..1) when the roll about the optical axis is not known yet.
+
+    The view IK leaves the roll free, and the roll decides on which side of the camera the
+    projector sits — i.e. which walls it shadows. The camera test is done once; the projector
+    test is averaged over ``roll_samples`` rolls evenly spread over the full turn.
+    """
+    cfg = config or VisibilityConfig()
+    pts, nrm, occ = _prep(points, normals, occluders)
+    T = np.asarray(T_base_scanner, dtype=np.float64)
+    cam = _stage(T, intrinsics, pts, nrm, occ, cfg, camera=True)
+    out = cam.astype(np.float64)
+    if not cfg.projector_rule or not cam.any() or roll_samples < 1:
+        return out
+    idx = np.flatnonzero(cam)
+    Kp = projector_intrinsics(intrinsics, cfg.projector_fov_scale)
+    lit = np.zeros(len(idx))
+    for k in range(roll_samples):
+        Tr = roll_about_axis(T, 2.0 * math.pi * k / roll_samples)
+        lit += _stage(Tr @ T_SCANNER_PROJECTOR, Kp, pts[idx], nrm[idx], occ, cfg, camera=False)
+    out[idx] = lit / roll_samples
+    return out
 
 
 class MeshVisibility:
@@ -255,5 +300,6 @@ def optical_axis(T_base_scanner: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.asarray(T_base_scanner, dtype=np.float64)[:3, 2].copy()
 
 
-__all__ = ["VisibilityConfig", "ZBuffer", "MeshVisibility", "visible_mask", "geometric_mask",
+__all__ = ["VisibilityConfig", "ZBuffer", "MeshVisibility", "visible_mask", "visible_fraction", "geometric_mask",
+           "roll_about_axis",
            "T_SCANNER_PROJECTOR", "scanner_T_projector", "camera_position", "optical_axis"]

@@ -274,7 +274,7 @@ def test_spherical_alternatives_geometry():
         assert np.allclose(a.T_base_scanner[:3, 2], (WOUND - eye) / 0.65)
         offs.append(math.degrees(math.acos(np.clip((eye - WOUND) @ UP / 0.65, -1, 1))))
     assert np.all(np.diff(offs) >= -1e-9)  # closest first
-    assert offs[0] == pytest.approx(10.0) and offs[-1] == pytest.approx(50.0)
+    assert offs[0] == pytest.approx(10.0) and offs[-1] == pytest.approx(70.0)
 
 
 # ------------------------------------------------------------------------------------ baselines

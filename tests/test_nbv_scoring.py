@@ -10,7 +10,8 @@ import pytest
 from drivers.transforms import look_at
 from nbv.scoring import ScoringConfig, distance_term, hypothesis_score, score_hypotheses
 from nbv.types import ViewHypothesis
-from nbv.visibility import T_SCANNER_PROJECTOR, MeshVisibility, VisibilityConfig, geometric_mask, visible_mask
+from nbv.visibility import (T_SCANNER_PROJECTOR, MeshVisibility, VisibilityConfig, geometric_mask, roll_about_axis,
+                            visible_fraction, visible_mask)
 from test_nbv_hypotheses import WOUND, heightfield_mesh, step_z
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -140,7 +141,8 @@ def test_scoring_ranks_the_view_of_the_uncovered_region_first():
     sees_hole = _hyp(hole_c + [0.15, 0, 0.63], hole_c)  # from +x, above the hole
     blocked = _hyp(hole_c + [-0.45, 0, 0.45], hole_c)  # from −x, behind the wall
     covered = _hyp(WOUND + [-0.45, 0, 0.0] + [0, 0, 0.65], WOUND + [-0.45, 0, 0.0])  # looks at covered skin
-    ranked = score_hypotheses([covered, blocked, sees_hole], rim, rim_n, occ, previous_position=None)
+    ranked = score_hypotheses([covered, blocked, sees_hole], rim, rim_n, occ, previous_position=None,
+                              config=ScoringConfig(projector_roll_samples=0))
     assert ranked[0] is sees_hole
     assert sees_hole.visible == 300
     assert blocked.visible < 30  # the wall hides the rim
@@ -153,10 +155,11 @@ def test_distance_term_breaks_ties_towards_the_nearer_view():
     prev = WOUND + [0.0, 0.0, 0.65]
     near = _hyp(WOUND + 0.65 * np.array([math.sin(0.3), 0, math.cos(0.3)]), WOUND)
     far = _hyp(WOUND + 0.65 * np.array([-math.sin(0.9), 0, math.cos(0.9)]), WOUND)
-    ranked = score_hypotheses([far, near], p, n, None, prev)
+    ranked = score_hypotheses([far, near], p, n, None, prev, ScoringConfig(projector_roll_samples=0))
     assert near.visible == far.visible == len(p)
     assert ranked[0] is near
-    grow = score_hypotheses([far, near], p, n, None, prev, ScoringConfig(distance_term="exp_growth"))
+    grow = score_hypotheses([far, near], p, n, None, prev,
+                            ScoringConfig(distance_term="exp_growth", projector_roll_samples=0))
     assert grow[0] is far
 
 
@@ -184,3 +187,22 @@ def test_projector_field_of_view_overfills_the_camera_and_its_zbuffer_too():
     # the occlusion test must not reject what only the wider projector frustum lights (flat skin: no occluder)
     vis = visible_mask(T, p, n, p, VisibilityConfig(projector_fov_scale=1.1))
     assert (vis == wide).mean() > 0.995 and vis[extra].mean() > 0.99
+
+
+def test_expected_visibility_averages_the_projector_over_the_unknown_roll():
+    # skin with a 4 cm tall wall 1.5 cm beside a test spot: the wall shadows the spot from a projector
+    # on its side, not from one on the other side
+    skin, skin_n = grid(half=0.08, step=0.001)
+    wy, wz = np.meshgrid(np.arange(-0.08, 0.08, 0.001), np.arange(0.0, 0.04, 0.001))
+    wall = np.stack([np.full(wy.size, WOUND[0] + 0.015), wy.ravel() + WOUND[1], wz.ravel() + WOUND[2]], 1)
+    occ = np.vstack([skin, wall])
+    spot = WOUND[None] + [[0.0, 0.0, 0.0]]
+    T = look_at(WOUND + [0, 0, 0.65], WOUND)
+    cfg = VisibilityConfig()
+    lit = [bool(visible_mask(roll_about_axis(T, r), spot, UP[None], occ, cfg)[0])
+           for r in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    assert any(lit) and not all(lit)  # the roll decides
+    f = visible_fraction(T, spot, UP[None], occ, cfg, roll_samples=8)[0]
+    assert f == pytest.approx(np.mean(lit))
+    # the camera alone sees it from every roll
+    assert visible_fraction(T, spot, UP[None], occ, VisibilityConfig(projector_rule=False))[0] == 1.0
