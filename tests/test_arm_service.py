@@ -258,3 +258,29 @@ def test_arm_server_cli_rejects_bad_options(tmp_path, capsys):
     cfg.write_text("[server]\nwatchdog_timout_s = 0.2\n")
     assert server_main.main(["arm-server", "--config", str(cfg)]) == 1
     assert "watchdog_timout_s: unknown setting" in capsys.readouterr().err
+
+
+async def test_connect_to_nothing_names_device_and_operation():
+    from drivers.errors import DeviceError
+    from drivers.kinova.launcher import free_port
+
+    c = ArmClient(f"127.0.0.1:{free_port()}", Gate(), call_timeout_s=0.3)
+    with pytest.raises(DeviceError) as e:
+        await c.connect(timeout_s=2.0)
+    assert e.value.operation == "connect" and e.value.device.startswith("kinova-arm@127.0.0.1:")
+    assert not c.connected
+
+
+async def test_connect_times_out_cleanly_when_no_state_arrives(host):
+    host.backend.inject(pb.INJECTED_FAULT_STALL_STATE, 0, 4.0)  # 1 s of wall time without state
+    c = ArmClient(host.address, Gate())
+    from drivers.errors import DeviceTimeout
+
+    with pytest.raises(DeviceTimeout, match="connect"):
+        await c.connect(timeout_s=0.3)
+    # nothing left running (the leak fixture checks tasks); control was handed back
+    c2 = ArmClient(host.address, Gate())
+    host.backend.inject(pb.INJECTED_FAULT_NONE, 0, 0.0)
+    await c2.connect(timeout_s=3.0)
+    assert c2.has_control
+    await c2.close()

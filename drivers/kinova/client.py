@@ -238,9 +238,16 @@ class ArmClient(Device):
 
     async def _connect(self) -> None:
         self._closing = False
-        await self._open_link()
+        try:
+            await self._open_link()
+        except grpc.aio.AioRpcError as e:
+            raise self._rpc_error("connect", e) from e
         self._supervisor = asyncio.create_task(self._supervise(), name=f"{self.name} link")
-        await self._wait_first_state()
+        try:
+            await self._wait_first_state()
+        except BaseException:  # timed out or cancelled: leave nothing running behind
+            await self._close()
+            raise
 
     async def _wait_first_state(self) -> None:
         while self._latest is None:
