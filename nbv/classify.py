@@ -69,7 +69,8 @@ class ClassifyConfig(StrictModel):
     frontier_min_each: int = Field(1, ge=1, le=1000,
                                    description="a frontier point has at least this many core and this many outlier "
                                                "neighbours")
-    workers: int = Field(1, ge=-1, le=64, description="cKDTree query threads (-1 = all cores)")
+    workers: int = Field(-1, ge=-1, le=64, description="cKDTree query threads (-1 = all cores; counts do not "
+                                                     "depend on it)")
 
     def min_neighbors(self) -> int:
         if self.core_min_neighbors is not None:
@@ -189,10 +190,15 @@ def classify_points(points: NDArray[np.floating], edge: NDArray[np.bool_] | None
 
     cand = np.flatnonzero(analyse & ~edge)
     if len(cand) and core.any() and outlier.any():
-        # minus the point itself: a frontier point needs *other* core and outlier points around it
-        n_core = density_counts(p[core], r, p[cand], None, cfg.workers) - core[cand]
+        # Outlier and edge points are few, so their trees are small and cheap to query from every
+        # candidate; core neighbours are what is left of the full count. Minus the point itself:
+        # a frontier point needs *other* core and outlier points around it.
         n_out = density_counts(p[outlier], r, p[cand], None, cfg.workers) - outlier[cand]
-        frontier = (n_core >= cfg.frontier_min_each) & (n_out >= cfg.frontier_min_each)
+        near = n_out >= cfg.frontier_min_each
+        cand, n_out = cand[near], n_out[near]
+        n_edge = density_counts(p[edge], r, p[cand], None, cfg.workers) if edge.any() else 0
+        n_core = counts[cand] - n_out - outlier[cand] - n_edge
+        frontier = n_core >= cfg.frontier_min_each
         classes[cand[frontier]] = PointClass.FRONTIER
     classes[~analyse] = PointClass.OUTLIER
     return classes, counts
