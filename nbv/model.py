@@ -6,7 +6,7 @@ idea of the wound (seed 001). Every view goes through ``add_view``: it is regist
 views accepted so far (``nbv.registration``), and only if accepted does it join the model.
 
 Representation — the model keeps each accepted view's own points (scanner frame, cropped to the
-registration box) and its registered pose, so a pose-graph update simply re-fuses. The *model
+VOI and a context band around it) and its registered pose, so a pose-graph update simply re-fuses. The *model
 points* the planner works on are one measured point per ``classify.point_voxel_m`` voxel (default
 1 mm) inside the VOI: a real sample with a source view and pixel (DPlanes need both), a density
 that does not grow with the number of overlapping views, and a size bounded by the wound's area
@@ -83,7 +83,7 @@ class FusedCloud:
 
 @dataclass
 class _Stored:
-    """One accepted view as the model keeps it (cropped to the registration box, scanner frame)."""
+    """One accepted view as the model keeps it (cropped to the VOI and its context band, scanner frame)."""
 
     view: ViewData  # cropped copy with T_base_scanner set
     pos: int  # position in the accepted list (pose index of the registration)
@@ -95,6 +95,8 @@ class _Stored:
 
 class ReconstructionModel:
     """Fused, classified reconstruction of the volume of interest (see module docstring)."""
+
+    STORE_MARGIN_M = 0.005
 
     def __init__(self, detection_box: Box, config: ModelConfig | None = None) -> None:
         self.config = config or ModelConfig()
@@ -119,7 +121,8 @@ class ReconstructionModel:
     # ------------------------------------------------------------------ views
     @property
     def views(self) -> list[ViewData]:
-        """Accepted views (cropped to the registration box) with their registered ``T_base_scanner``."""
+        """Accepted views (cropped to the VOI and its context band; pixels keep their scan-grid
+        coordinates) with their registered ``T_base_scanner``."""
         return [s.view for s in self._stored]
 
     @property
@@ -159,10 +162,11 @@ class ReconstructionModel:
 
     def _store(self, view: ViewData, finite: NDArray[np.bool_], pos: int) -> None:
         T = self.registration.poses[pos]
-        crop = self.registration.crop
+        # the registration keeps its own clouds; the model needs the VOI and its context band
+        # (plus room for later pose-graph / anchoring adjustments, which are sub-millimetre)
         keep = finite.copy()
-        if crop is not None:
-            keep[finite] = crop.contains(apply(T, np.asarray(view.points, dtype=np.float64)[finite]))
+        keep[finite] = self.context.inflated(self.STORE_MARGIN_M).contains(
+            apply(T, np.asarray(view.points, dtype=np.float64)[finite]))
         edge_full = view.edge
         if edge_full is None:
             edge_full = self._edges_from_grid(view)

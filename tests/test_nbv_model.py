@@ -93,6 +93,21 @@ def test_model_points_are_measured_points_with_provenance(fused):
     assert np.mean(m.classes == PointClass.CORE) > 0.8 and m.density.min() >= 1
 
 
+def test_fused_cloud_round_trips_through_a_ply_file(fused, tmp_path):
+    import open3d as o3d
+
+    m, _ = fused
+    cloud = m.fused_cloud(0.001)
+    path = str(tmp_path / "cloud.ply")
+    assert o3d.t.io.write_point_cloud(path, cloud.to_open3d())
+    back = o3d.t.io.read_point_cloud(path)
+    np.testing.assert_allclose(back.point.positions.numpy(), cloud.points, atol=1e-9)
+    np.testing.assert_array_equal(back.point.labels.numpy().ravel(), cloud.labels)
+    # the same input gives the same cloud, point for point
+    again = m.fused_cloud(0.001)
+    np.testing.assert_array_equal(again.points, cloud.points)
+
+
 def test_a_rejected_view_never_touches_the_model(torso, fused):
     b, poses, rendered = torso
     m, _ = fused
@@ -108,6 +123,10 @@ def test_a_rejected_view_never_touches_the_model(torso, fused):
         np.testing.assert_array_equal(v.T_base_scanner, T)
     with pytest.raises(ValueError, match="already accepted"):
         m.add_view(scan_to_view(rendered[0][0], 0, poses[0]))
+    # a scan with nothing valid in it is rejected, not an exception
+    empty = dataclasses.replace(rendered[0][0], points=np.full_like(rendered[0][0].points, np.nan))
+    r = m.add_view(scan_to_view(empty, 8, poses[0]))
+    assert not r.accepted and r.reason.startswith("too few points") and m.revision == before[3]
 
 
 # ---------------------------------------------------------------- edges on a step
