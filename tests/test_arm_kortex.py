@@ -278,6 +278,13 @@ async def test_bridge_end_to_end_through_the_arm_server(device):
         assert np.max(np.abs(res.final_positions_rad - (s.q + 0.2))) < 0.5 * DEG
         cal = await c.camera_calibration()
         assert cal.depth.width == 480
+        from drivers.kinova.client import ArmError
+
+        device.vision_present = False
+        with pytest.raises(ArmError, match="0 vision modules") as e:
+            await c.camera_calibration()
+        assert not isinstance(e.value, DeviceDisconnected) and e.value.operation == "camera_calibration"
+        device.vision_present = True
         import asyncio
         s = await c.wait_state()
         tr = quintic(s.q, s.q + 0.3, 3.0)

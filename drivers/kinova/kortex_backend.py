@@ -345,8 +345,9 @@ class KortexBackend(ArmBackend):
                 faults.append(FaultInfo(pb.REASON_ACTUATOR_FAULT, j, f"actuator {j + 1} fault banks "
                                                                      f"A=0x{a.fault_bank_a:x} B=0x{a.fault_bank_b:x}"))
         with self._lock:
-            executing = self._run is not None
+            run = self._run
             estop = self._estop_latched
+        executing = run is not None
         state = fb.base.active_state
         if estop:
             arm_state = pb.ARM_STATE_EMERGENCY_STOPPED
@@ -354,7 +355,7 @@ class KortexBackend(ArmBackend):
         elif state == k.Common_pb2.ARMSTATE_IN_FAULT:
             arm_state = pb.ARM_STATE_IN_FAULT
         elif executing:
-            arm_state = pb.ARM_STATE_MOVING if self._run.start_t is not None else pb.ARM_STATE_PREPROCESSING
+            arm_state = pb.ARM_STATE_MOVING if run.start_t is not None else pb.ARM_STATE_PREPROCESSING
         elif state in (k.Common_pb2.ARMSTATE_SERVOING_READY, k.Common_pb2.ARMSTATE_IDLE):
             arm_state = pb.ARM_STATE_READY
         else:

@@ -548,6 +548,11 @@ class ArmServiceHost(pb_grpc.ArmServicer):
                 finished = True
                 yield refused(e.reason, e.text)
                 return
+            except Exception as e:  # the backend failed (link lost, vendor error): nothing was started
+                finished = True
+                log.exception("arm server: execution %d: backend failed to start it", exec_id)
+                yield refused(pb.REASON_BACKEND_ERROR, f"{type(e).__name__}: {e}")
+                return
             log.info("arm server: execution %d accepted (%d samples, %.3f s, fingerprint %s)", exec_id,
                      len(traj.t_s), traj.duration_s, request.fingerprint.hex()[:12])
             yield pb.ExecutionUpdate(phase=pb.EXECUTION_PHASE_ACCEPTED, execution_id=exec_id)
@@ -602,6 +607,6 @@ class ArmServiceHost(pb_grpc.ArmServicer):
         try:
             cal = await asyncio.to_thread(self.backend.camera_calibration)
         except BackendRejected as e:
-            await context.abort(grpc.StatusCode.UNAVAILABLE, f"{pb.ReasonCode.Name(e.reason)}: {e.text}")
+            await context.abort(grpc.StatusCode.FAILED_PRECONDITION, f"{pb.ReasonCode.Name(e.reason)}: {e.text}")
         return pb.CameraCalibrationReply(color=_intrinsics_msg(cal.color), depth=_intrinsics_msg(cal.depth),
                                          T_color_depth=_transform(cal.T_color_depth))
