@@ -153,6 +153,7 @@ class SimGen3Backend(ArmBackend):
         self._halt = threading.Event()
         self._pending: list[tuple[ExecListener, ExecEvent]] = []
         self._debt_s = 0.0
+        self._resting = False
         # 1 kHz (sim) history of the true state, noise added when read: what the encoders reported
         self._history: collections.deque = collections.deque(maxlen=512)
 
@@ -186,7 +187,8 @@ class SimGen3Backend(ArmBackend):
     def _run(self) -> None:
         last = time.monotonic()
         while not self._halt.is_set():
-            time.sleep(0.001)
+            # at rest the history is filled in 5 ms batches (still 1 kHz of sim time); moving, every ms
+            time.sleep(0.005 if self._resting else 0.001)
             now = time.monotonic()
             gap = min(now - last, self.config.max_wall_gap_s)
             last = now
@@ -199,11 +201,33 @@ class SimGen3Backend(ArmBackend):
             n = int(self._debt_s / self.DT_S + 1e-9)
             self._debt_s -= n * self.DT_S
             wall = time.time()
+            self._resting = self._at_rest()
+            if n and self._resting:
+                # nothing moves and nothing is commanded: integrating would change nothing, so only
+                # time advances (an idle simulator must not eat a core of a shared test machine)
+                q, dq, ddq = self._q.copy(), self._dq.copy(), self._ddq.copy()
+                faults, warnings = tuple(self._faults), tuple(self._warnings)
+                for _ in range(min(n, self._history.maxlen)):
+                    self._t += self.DT_S
+                    self._history.append((self._t, wall, q, dq, ddq, self._mode, False, faults, warnings))
+                self._t += self.DT_S * max(n - self._history.maxlen, 0)
+                n = 0
             for _ in range(n):
                 self._step()
                 self._history.append((self._t, wall, self._q.copy(), self._dq.copy(), self._ddq.copy(), self._mode,
                                       self._exec is not None, tuple(self._faults), tuple(self._warnings)))
         self._flush()
+
+    def _at_rest(self) -> bool:
+        if self._exec is not None or self._mode not in (_READY, _FAULT, _ESTOP):
+            return False
+        if self._mode == _READY:
+            if np.max(np.abs(self._dq)) > 1e-9 or np.max(np.abs(self._r - self._q)) > 1e-9 or np.any(self._rd):
+                return False
+            self._q = self._r.copy()  # settled to within 1e-9 rad: snap, so the state is exactly constant
+        self._dq = np.zeros(DOF)
+        self._ddq = np.zeros(DOF)
+        return True
 
     # --- physics ------------------------------------------------------------------------------
 
