@@ -37,6 +37,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--scene", default="seymour-stage4", help="built-in phantom or scene .ply (default %(default)s)")
     ap.add_argument("--repeats", type=int, default=3, help="timed renders after one warm-up (default %(default)s)")
     ap.add_argument("--half", action="store_true", help="1032x772 instead of full resolution")
+    ap.add_argument("--threads", type=int, default=2, help="PhoxiSimConfig.render_threads (default %(default)s)")
     args = ap.parse_args(argv)
 
     from drivers.phoxi.convert import native_to_scanframe
@@ -57,7 +58,8 @@ def main(argv: list[str]) -> int:
     normal = scene.ground_truth.get("wound_normal_base")
     world.set_T_base_flange(world.flange_for_scanner_pose(
         SimWorld.scanner_pose_looking_at(scene.start_look_at, 0.65, normal)))
-    sim = PhoxiSim(world, PhoxiSimConfig(resolution="half" if args.half else "full", time_scale=0.0))
+    sim = PhoxiSim(world, PhoxiSimConfig(resolution="half" if args.half else "full", time_scale=0.0,
+                                         render_threads=args.threads))
     intr = sim.intrinsics
     pose = world.snapshot()
     print(f"scene {scene.name}: {len(world.triangles)} triangles (built in {t_scene:.2f} s); "
@@ -100,8 +102,10 @@ def main(argv: list[str]) -> int:
     print(f"cast_rays baseline      : {c * 1000:8.1f} ms (median of {len(cast_s)})")
     print(f"full render             : {r * 1000:8.1f} ms (median of {len(render_s)}; "
           f"min {min(render_s) * 1000:.1f}, max {max(render_s) * 1000:.1f})")
-    for k in ("cast_s", "projector_s", "shadow_s", "texture_s", "decode_s", "scatter_s", "normals_s", "pack_s"):
-        print(f"  of which {k[:-2]:<13}: {med(p[k] for p in parts) * 1000:8.1f} ms")
+    for k in ("cast_s", "shade_s", "band0_projector_s", "band0_shadow_s", "band0_texture_s", "band0_decode_s",
+              "band0_scatter_s", "normals_s", "pack_s"):
+        label = k[:-2].replace("band0_", "  band 0: ")
+        print(f"  of which {label:<20}: {med(p[k] for p in parts) * 1000:8.1f} ms")
     print(f"native_to_scanframe     : {med(convert_s) * 1000:8.1f} ms")
     print(f"valid pixels            : {int(parts[-1]['valid'])} of {int(parts[-1]['rays'])} "
           f"({parts[-1]['valid'] / parts[-1]['rays']:.1%})")

@@ -47,7 +47,7 @@ from drivers.phoxi.convert import (
 from drivers.sensors import Scanner
 from drivers.transforms import look_at
 from drivers.types import CameraIntrinsics, ScanFrame
-from mocks.world import FailureInjector, FailureKind, SimWorld, Workspace, WorldPose, srgb_to_linear
+from mocks.world import FailureInjector, FailureKind, RayHits, SimWorld, Workspace, WorldPose, srgb_to_linear
 
 
 class PhoxiSimConfig(StrictModel):
@@ -96,6 +96,8 @@ class PhoxiSimConfig(StrictModel):
     texture_noise_dn: float = Field(8.0, ge=0.0, le=500.0, description="texture read noise σ")
     confidence_max: float = Field(4.0, gt=0.0, le=100.0,
                                   description="confidence = σ_ref/σ (1 = reference quality), clipped to this")
+    render_threads: int = Field(2, ge=1, le=16,
+                                description="image bands shaded in parallel (frames are reproducible per value)")
 
     @model_validator(mode="after")
     def _check(self) -> "PhoxiSimConfig":
@@ -114,7 +116,7 @@ class PhoxiSim(Scanner):
         super().__init__(name)
         self.world = world
         self.config = config or PhoxiSimConfig()
-        self._rng = np.random.default_rng(np.random.SeedSequence([world.seed if seed is None else seed, 0x9400]))
+        self._seed = int(world.seed if seed is None else seed)
         self._render_lock = threading.Lock()  # a cancelled scan's render thread may still be running
         self._scanning = False
         self._frame_index = 0
@@ -192,23 +194,88 @@ class PhoxiSim(Scanner):
         c = self.config
         intr = self.intrinsics
         H, W = intr.height, intr.width
-        rng = self._rng
-        f32 = np.float32
+        n_px = H * W
         timing: dict[str, float] = {}
         t_start = time.perf_counter()
+        mark = _Stopwatch(timing, t_start)
+        ws = self._ws
+        frame_index = self._frame_index + 1
 
         T_bs = pose.T_base_scanner
-        ws = self._ws
         hits = self.world.hits_from(T_bs, self._rays_cam_T, dense=True, workspace=ws)  # one entry per pixel
-        mark = _Stopwatch(timing, t_start)
         mark("cast_s")
-        n_px = H * W
-        nrm, d_c = hits.normals, hits.directions  # 3×N
+
+        # Per-pixel physics in row bands on parallel threads (numpy and Embree release the GIL);
+        # every band draws from its own generator seeded by (seed, frame, band), so a frame does
+        # not depend on thread timing.
+        n_bands = max(1, min(c.render_threads, H))
+        rows = np.linspace(0, H, n_bands + 1).astype(int)
+        pc_T = ws.get("pc", (3, n_px))
+        conf = np.empty(n_px, dtype=np.float32)
+        tex = np.empty(n_px, dtype=np.float32)
+        keep = np.empty(n_px, dtype=bool)
+        T_bp = T_bs @ self.T_scanner_projector
+        band_timing: list[dict[str, float]] = [{} for _ in range(n_bands)]
+
+        def band(k: int) -> None:
+            a, b = rows[k] * W, rows[k + 1] * W
+            rng = np.random.default_rng([self._seed, 0x9400, frame_index, k])
+            self._shade(hits, slice(a, b), T_bp, rng, pc_T[:, a:b], conf[a:b], tex[a:b], keep[a:b],
+                        ws, f"band{k}", band_timing[k])
+
+        errors: list[BaseException] = []
+
+        def run(k: int) -> None:
+            try:
+                band(k)
+            except BaseException as e:  # re-raised in the rendering thread below
+                errors.append(e)
+
+        helpers = [threading.Thread(target=run, args=(k,), name=f"{self.name}-band{k}", daemon=True)
+                   for k in range(1, n_bands)]
+        for t in helpers:
+            t.start()
+        run(0)
+        for t in helpers:
+            t.join()
+        if errors:
+            raise errors[0]
+        mark("shade_s")
+        for k, v in band_timing[0].items():
+            timing[f"band0_{k}"] = v
+
+        valid = keep.reshape(H, W)
+        pc_planes = pc_T.reshape(3, H, W)
+        normals = grid_normals(pc_planes[2], valid, intr, c.normal_window_px, c.normal_depth_jump_m * 1000.0, ws)
+        mark("normals_s")
+        pc = np.ascontiguousarray(np.moveaxis(pc_planes, 0, -1))
+        mark("pack_s")
+        timing["total_s"] = time.perf_counter() - t_start
+        timing["rays"] = float(n_px)
+        timing["hits"] = float(np.count_nonzero(hits.hit))
+        timing["valid"] = float(np.count_nonzero(keep))
+        self.last_timing = timing
+        self._frame_index = frame_index
+        return PhoxiNativeFrame(point_cloud_mm=pc, normal_map=normals, confidence_map=conf.reshape(H, W),
+                                texture=tex.reshape(H, W), depth_map_mm=pc[..., 2].copy(),
+                                frame_index=frame_index, timestamp=timestamp)
+
+    def _shade(self, hits: RayHits, px: slice, T_bp: NDArray[np.float64], rng: np.random.Generator,
+               pc_out: NDArray[np.float32], conf_out: NDArray[np.float32], tex_out: NDArray[np.float32],
+               keep_out: NDArray[np.bool_], ws: Workspace, tag: str, timing: dict[str, float]) -> None:
+        """Projector visibility, texture, decoding, noise and range gate for the pixels ``px``;
+        writes the band's point cloud (mm, 0 where invalid), confidence, texture and validity."""
+        c = self.config
+        f32 = np.float32
+        mark = _Stopwatch(timing, time.perf_counter())
+        nrm, d_c, pts = hits.normals[:, px], hits.directions[:, px], hits.points[:, px]
+        t_m, cos_c, tri, hit = hits.t_m[px], hits.cos_incidence[px], hits.triangle[px], hits.hit[px]
+        rays_cam = self._rays_cam_T[:, px]
+        n = len(t_m)
 
         # --- the projector: lit = inside its frustum, facing it, and nothing in between --------------
-        T_bp = T_bs @ self.T_scanner_projector
         P = T_bp[:3, 3].astype(f32)
-        to_proj = np.subtract(P[:, None], hits.points, out=ws.get("to_proj", (3, n_px)))  # surface → projector
+        to_proj = np.subtract(P[:, None], pts, out=ws.get(f"{tag}.to_proj", (3, n)))  # surface → projector
         d2_proj = to_proj[0] * to_proj[0]
         d2_proj += to_proj[1] * to_proj[1]
         d2_proj += to_proj[2] * to_proj[2]
@@ -218,7 +285,7 @@ class PhoxiSim(Scanner):
         cos_p += nrm[2] * to_proj[2]
         cos_p /= np.maximum(d_proj, f32(1e-9))
         # surface point in the projector frame
-        in_proj = np.matmul((-T_bp[:3, :3].T).astype(f32), to_proj, out=ws.get("in_proj", (3, n_px)))
+        in_proj = np.matmul((-T_bp[:3, :3].T).astype(f32), to_proj, out=ws.get(f"{tag}.in_proj", (3, n)))
         zp = in_proj[2]
         lit = cos_p > 0  # (a miss has a zero normal: never lit)
         lit &= np.abs(in_proj[0]) < self._proj_tan[0] * zp
@@ -227,20 +294,14 @@ class PhoxiSim(Scanner):
         li = np.flatnonzero(lit)
         mark("projector_s")
         if len(li):
-            shadow = ws.get("shadow", (n_px, 6))[:len(li)]
-            shadow[:, :3] = P
-            shadow[:, 3:] = (to_proj[:, li] if len(li) < n_px else to_proj).T
-            np.negative(shadow[:, 3:], out=shadow[:, 3:])  # unnormalised: t = 1 at the surface point
-            eps_rel = float(c.occlusion_epsilon_m / max(float(d_proj.max()), 1e-6))
-            lit[li[self.world.occluded(shadow, tnear=0.0, tfar=1.0 - eps_rel)]] = False
-            del shadow
+            # from each lit point towards the projector: anything in between shadows the point
+            lit[li[self.world.segments_blocked(pts, to_proj, li if len(li) < n else None,
+                                               skip_start_m=c.occlusion_epsilon_m)]] = False
         mark("shadow_s")
         np.clip(cos_p, 0.0, 1.0, out=cos_p)
-        cos_c = hits.cos_incidence
 
         # --- glossy surfaces: highlight where the projector's mirror ray enters the camera -----------
-        glossy = self.world.triangle_glossy[hits.triangle]
-        gi = np.flatnonzero(glossy)
+        gi = np.flatnonzero(self.world.triangle_glossy[tri])
         highlight = None
         if len(gi):
             w_in = to_proj[:, gi] / d_proj[gi]
@@ -251,7 +312,7 @@ class PhoxiSim(Scanner):
         del to_proj
 
         # --- texture: every pixel the camera sees, lit by the projector (plus ambient) ---------------
-        tex_v = self.world.interpolate(self._lum_corners, hits.triangle, hits.uv)  # linear albedo
+        tex_v = self.world.interpolate(self._lum_corners, tri, hits.uv[:, px])  # linear albedo
         irr = cos_p * f32(PHOXI_M_BEST_STANDOFF_M ** 2)
         irr /= np.maximum(d2_proj, f32(1e-6))
         irr *= lit
@@ -260,14 +321,14 @@ class PhoxiSim(Scanner):
         if highlight is not None:
             tex_v[gi] += f32(c.texture_specular_gain) * highlight
         tex_v *= f32(c.texture_exposure)
-        tex_v *= hits.hit
-        noise = rng.standard_normal(n_px, dtype=f32)
+        tex_v *= hit
+        noise = rng.standard_normal(n, dtype=f32)
         noise *= f32(c.texture_noise_dn)
         tex_v += noise
-        np.clip(tex_v, 0.0, TEXTURE_FULL_SCALE, out=tex_v)
-        del irr, d2_proj, d_proj
-
+        np.clip(tex_v, 0.0, TEXTURE_FULL_SCALE, out=tex_out)
+        del irr, d2_proj, d_proj, tex_v, noise
         mark("texture_s")
+
         # --- which pixels decode: incidence to camera and projector, gloss, specular saturation -------
         ic = (cos_c * f32(_TABLE_BINS - 1)).astype(np.int32)
         ip = (cos_p * f32(_TABLE_BINS - 1)).astype(np.int32)
@@ -277,50 +338,34 @@ class PhoxiSim(Scanner):
         if highlight is not None:
             p_keep[gi] *= f32((1.0 - c.dropout_glossy_base) / max(1.0 - c.dropout_base, 1e-9)) \
                 * (1.0 - f32(c.specular_dropout) * highlight)
-        keep = rng.random(n_px, dtype=f32) < p_keep
+        keep = keep_out
+        np.less(rng.random(n, dtype=f32), p_keep, out=keep)
         keep &= lit
         del p_keep, ip, lit
 
         # --- range noise along the ray, then the device's range gate on the measured depth -----------
-        sigma = hits.t_m * hits.t_m
+        sigma = t_m * t_m
         sigma *= self._noise_table[ic]  # = σ_ref/d_ref² · incidence factor, so σ = table · d²
         if highlight is not None:
             sigma[gi] *= f32(c.glossy_noise_factor)
-        r_meas = rng.standard_normal(n_px, dtype=f32)
+        r_meas = rng.standard_normal(n, dtype=f32)
         r_meas *= sigma
-        r_meas += hits.t_m
-        z_meas = r_meas * self._rays_cam_T[2]
+        r_meas += t_m
+        z_meas = r_meas * rays_cam[2]
         keep &= z_meas >= f32(c.range_min_m)
         keep &= z_meas <= f32(c.range_max_m)
         del z_meas
-
         mark("decode_s")
-        # --- scatter into the device's organised grid (mm, zeros where invalid) ----------------------
-        conf_v = np.maximum(sigma, f32(1e-12))
-        np.divide(f32(c.noise_sigma_ref_m), conf_v, out=conf_v)
-        np.minimum(conf_v, f32(c.confidence_max), out=conf_v)
+
+        # --- the device's organised output (mm, zeros where invalid) ---------------------------------
+        np.maximum(sigma, f32(1e-12), out=sigma)
+        np.divide(f32(c.noise_sigma_ref_m), sigma, out=conf_out)
+        np.minimum(conf_out, f32(c.confidence_max), out=conf_out)
+        conf_out *= keep
         r_meas *= f32(1000.0)
         r_meas *= keep
-        conf = conf_v
-        conf *= keep
-        tex = tex_v
-        pc_T = np.multiply(self._rays_cam_T, r_meas, out=ws.get("pc", (3, n_px)))
-        valid = keep.reshape(H, W)
-        pc_planes = pc_T.reshape(3, H, W)
+        np.multiply(rays_cam, r_meas, out=pc_out)
         mark("scatter_s")
-        normals = grid_normals(pc_planes[2], valid, intr, c.normal_window_px, c.normal_depth_jump_m * 1000.0, ws)
-        mark("normals_s")
-        pc = np.ascontiguousarray(np.moveaxis(pc_planes, 0, -1))
-        mark("pack_s")
-        timing["total_s"] = time.perf_counter() - t_start
-        timing["rays"] = float(H * W)
-        timing["hits"] = float(np.count_nonzero(hits.hit))
-        timing["valid"] = float(np.count_nonzero(keep))
-        self.last_timing = timing
-        self._frame_index += 1
-        return PhoxiNativeFrame(point_cloud_mm=pc, normal_map=normals, confidence_map=conf.reshape(H, W),
-                                texture=tex.reshape(H, W), depth_map_mm=pc[..., 2].copy(),
-                                frame_index=self._frame_index, timestamp=timestamp)
 
 
 class _Stopwatch:

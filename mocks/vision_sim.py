@@ -269,11 +269,7 @@ class VisionModuleSim(RgbdCamera):
             I2 = (T_base_depth @ np.array([c.stereo_baseline_m, 0.0, 0.0, 1.0]))[:3].astype(np.float32)
             to_i2 = I2[:, None] - hits.points
             facing = np.einsum("ij,ij->j", hits.normals, to_i2) > 0
-            rays = np.empty((n_hit, 6), dtype=np.float32)
-            rays[:, :3] = I2
-            rays[:, 3:] = -to_i2.T
-            eps_rel = c.occlusion_epsilon_m / max(float(np.linalg.norm(to_i2, axis=0).max()), 1e-6)
-            keep &= facing & ~self.world.occluded(rays, tnear=0.0, tfar=1.0 - eps_rel)
+            keep &= facing & ~self.world.segments_blocked(hits.points, to_i2, skip_start_m=c.occlusion_epsilon_m)
         noise = rng.standard_normal((H, W), dtype=np.float32)
         if c.depth_noise_correlation_px > 0:
             s = c.depth_noise_correlation_px

@@ -95,7 +95,7 @@ class RayHits:
     ``t_m`` range along the (unit) ray; ``points`` base frame; ``directions`` unit ray directions
     in the base frame; ``normals`` unit triangle normals in the base frame turned to face the
     camera; ``cos_incidence`` between the normal and the reversed ray; ``triangle`` hit triangle
-    ids; ``uv`` (N×2) Open3D's barycentric coordinates of the hit in its triangle.
+    ids; ``uv`` (2×N) Open3D's barycentric coordinates of the hit in its triangle.
     """
 
     index: NDArray[np.int64] | None
@@ -309,15 +309,46 @@ class SimWorld:
 
     def occluded(self, rays: NDArray[np.float32], tnear: float = 0.0, tfar: float = math.inf) -> NDArray[np.bool_]:
         """Open3D ``test_occlusions``: does anything lie on each ray between tnear and tfar
-        (in units of the ray direction's length)?
-
-        Chunked for the same reason as ``cast``.
-        """
+        (in units of the ray direction's length)? Chunked for the same reason as ``cast``."""
         r = np.ascontiguousarray(rays, dtype=np.float32)
         out = np.empty(len(r), dtype=bool)
         for i in range(0, len(r), _RAY_CHUNK):
             chunk = o3d.core.Tensor.from_numpy(r[i:i + _RAY_CHUNK])
             out[i:i + _RAY_CHUNK] = self._rc.test_occlusions(chunk, tnear=tnear, tfar=tfar).numpy()
+        return out
+
+    def segments_blocked(self, start: NDArray[np.float32], vec_T: NDArray[np.float32],
+                         index: NDArray[np.int64] | None = None, skip_start_m: float = 0.0,
+                         skip_end_m: float = 0.0) -> NDArray[np.bool_]:
+        """Does the scene cut the segment ``start → start + vec_T[:, i]`` (``vec_T`` 3×N; ``start``
+        a 3-vector or 3×N per-segment starts; optionally only the columns ``index``)?
+
+        At least ``skip_start_m`` / ``skip_end_m`` at either end are ignored (so the surface a
+        segment starts or ends on does not block it; longer segments skip proportionally more).
+        The rays are assembled chunk by chunk (cache-sized, no full N×6 copy) and cast
+        unnormalised, so every segment spans t ∈ [0, 1] and one scalar tnear/tfar serves all.
+        """
+        cols = np.arange(vec_T.shape[1]) if index is None else index
+        n = len(cols)
+        out = np.empty(n, dtype=bool)
+        if n == 0:
+            return out
+        v = vec_T if index is None else vec_T[:, cols]
+        length = np.sqrt(np.einsum("ij,ij->j", v, v))
+        tnear = skip_start_m / max(float(length.min()), 1e-9)
+        tfar = 1.0 - skip_end_m / max(float(length.max()), 1e-9)
+        per_ray_start = np.ndim(start) == 2
+        buf = np.empty((min(n, _RAY_CHUNK), 6), dtype=np.float32)
+        if not per_ray_start:
+            buf[:, :3] = start
+        for i in range(0, n, _RAY_CHUNK):
+            c = cols[i:i + _RAY_CHUNK]
+            b = buf[:len(c)]
+            if per_ray_start:
+                b[:, :3] = start[:, c].T
+            b[:, 3:] = vec_T[:, c].T
+            out[i:i + len(c)] = self._rc.test_occlusions(o3d.core.Tensor.from_numpy(b), tnear=tnear,
+                                                         tfar=tfar).numpy()
         return out
 
     def distance_to_surface(self, points: ArrayLike) -> NDArray[np.float32]:
@@ -331,19 +362,30 @@ class SimWorld:
         directions in the optical frame); see ``RayHits`` for the compressed and dense forms.
 
         With a ``workspace`` the dense result's vectors live in its buffers (valid until the next
-        call with that workspace)."""
+        call with that workspace). Rays are assembled and results transposed chunk by chunk, in
+        cache-sized pieces (Open3D takes and returns N×k arrays, the maths here wants k×N).
+        """
         ws = workspace or Workspace()
         R = np.asarray(T_base_cam[:3, :3], dtype=np.float32)
         C = np.asarray(T_base_cam[:3, 3], dtype=np.float32)
         n_rays = rays_cam_T.shape[1]
         d_T = np.matmul(R, rays_cam_T, out=ws.get("hits.d", (3, n_rays)))
-        rays = ws.get("hits.rays", (n_rays, 6))
-        rays[:, :3] = C
-        rays[:, 3:] = d_T.T
-        out = self.cast(rays, ws)
-        t = out["t_hit"]
+        t = ws.get("hits.t", (n_rays,))
+        tri = ws.get("hits.tri", (n_rays,), np.uint32)
+        uv = ws.get("hits.uv", (2, n_rays))
+        nrm = ws.get("hits.n", (3, n_rays))
+        buf = ws.get("hits.rays", (min(n_rays, _RAY_CHUNK), 6))
+        buf[:, :3] = C
+        for i in range(0, n_rays, _RAY_CHUNK):
+            j = min(i + _RAY_CHUNK, n_rays)
+            b = buf[:j - i]
+            b[:, 3:] = d_T[:, i:j].T
+            res = self._rc.cast_rays(o3d.core.Tensor.from_numpy(b))
+            t[i:j] = res["t_hit"].numpy()
+            tri[i:j] = res["primitive_ids"].numpy()
+            uv[:, i:j] = res["primitive_uvs"].numpy().T
+            nrm[:, i:j] = res["primitive_normals"].numpy().T
         hit = np.isfinite(t)
-        nrm, tri, uv = out["primitive_normals"], out["primitive_ids"], out["primitive_uvs"]
         idx = None
         if not hit.all():
             if dense:
@@ -352,7 +394,7 @@ class SimWorld:
                 tri[miss] = 0  # Open3D: zero normal and uv on a miss; the id must still index arrays
             else:
                 idx = np.flatnonzero(hit)
-                t, d_T, nrm, tri, uv = t[idx], d_T[:, idx], nrm[idx], tri[idx], uv[idx]
+                t, d_T, nrm, tri, uv = t[idx], d_T[:, idx], nrm[:, idx], tri[idx], uv[:, idx]
                 hit = np.ones(len(idx), dtype=bool)
         if idx is None and not dense:
             idx = np.arange(n_rays)
@@ -360,15 +402,14 @@ class SimWorld:
         pts += C[:, None]
         # Open3D returns unit geometric normals; triangle winding is arbitrary in scene files, and
         # the surface we see faces us.
-        nT = nrm.T
-        cos_i = nT[0] * d_T[0]
-        cos_i += nT[1] * d_T[1]
-        cos_i += nT[2] * d_T[2]
-        sign = np.where(cos_i > 0, np.float32(-1.0), np.float32(1.0))
-        n_T = np.multiply(nT, sign, out=ws.get("hits.n", d_T.shape))
+        cos_i = nrm[0] * d_T[0]
+        cos_i += nrm[1] * d_T[1]
+        cos_i += nrm[2] * d_T[2]
+        flip = np.where(cos_i > 0, np.float32(-1.0), np.float32(1.0))
+        nrm *= flip
         np.abs(cos_i, out=cos_i)
         np.minimum(cos_i, np.float32(1.0), out=cos_i)
-        return RayHits(idx, hit, t, pts, d_T, n_T, cos_i, tri, uv, n_rays)
+        return RayHits(idx, hit, t, pts, d_T, nrm, cos_i, tri, uv, n_rays)
 
     def corner_table(self, values: ArrayLike) -> NDArray:
         """A per-vertex quantity (N or N×C) laid out per triangle corner (3×M or 3×M×C), so that
@@ -378,11 +419,10 @@ class SimWorld:
 
     @staticmethod
     def interpolate(corners: NDArray, triangle: NDArray[np.int64], uv: NDArray[np.float32]) -> NDArray:
-        """Barycentric interpolation of a ``corner_table`` at hit points
-        (Embree/Open3D convention: p = (1-u-v)·v0 + u·v1 + v·v2)."""
+        """Barycentric interpolation of a ``corner_table`` at hit points (``uv`` 2×N, Embree/Open3D
+        convention: p = (1-u-v)·v0 + u·v1 + v·v2)."""
         v0, v1, v2 = corners[0][triangle], corners[1][triangle], corners[2][triangle]
-        u = np.ascontiguousarray(uv[:, 0])
-        w = np.ascontiguousarray(uv[:, 1])
+        u, w = uv[0], uv[1]
         if v0.ndim == 2:
             u, w = u[:, None], w[:, None]
         v1 -= v0

@@ -189,21 +189,23 @@ def test_hand_eye_error_shows_between_nominal_and_true_conversion():
     w.set_T_base_flange(w.flange_for_scanner_pose(T_BS, nominal=True))  # commanded with the nominal model
     sim = PhoxiSim(w, HALF)
     f = native_to_scanframe(sim.render(), sim.intrinsics)
-    p_s = f.points[f.valid].astype(np.float64)[::5]
+    p_s = f.points[f.valid].astype(np.float64)[::6]
     T_bf = w.T_base_flange_true
     T_true, T_nom = T_bf @ w.calib_true.T_flange_scanner, T_bf @ w.calib_nominal.T_flange_scanner
     p_true, p_nom = apply(T_true, p_s), apply(T_nom, p_s)
     assert np.median(w.distance_to_surface(p_true)) < 2.5e-4  # the sensor really looked from the true pose
 
     # registering the nominal cloud to the true surface recovers exactly the injected error
-    target = o3d.geometry.PointCloud()
-    samples = []
-    for part in parts:
+    pts, nrms = [], []
+    for part in parts:  # the true surface, sampled densely, with its exact normals
         tri = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(part.vertices),
                                         o3d.utility.Vector3iVector(part.triangles))
-        samples.append(np.asarray(tri.sample_points_uniformly(30000).points))
-    target.points = o3d.utility.Vector3dVector(np.concatenate(samples))
-    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.005, max_nn=30))
+        tri.compute_triangle_normals()
+        sample = tri.sample_points_uniformly(15000, use_triangle_normal=True)
+        pts.append(np.asarray(sample.points))
+        nrms.append(np.asarray(sample.normals))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate(pts)))
+    target.normals = o3d.utility.Vector3dVector(np.concatenate(nrms))
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p_nom))
     res = o3d.pipelines.registration.registration_icp(
         source, target, 0.01, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPlane(),
