@@ -7,8 +7,9 @@ Every simulated sensor renders from here. The daemon is only ever told the *nomi
 do (DESIGN.md "The sim must be honest").
 
 The scene is converted to the base frame once and put into one Open3D ``RaycastingScene``;
-all ray casting (PhoXi camera and projector rays, vision-module colour and depth rays) goes
-through :meth:`SimWorld.cast` / :meth:`SimWorld.occluded`.
+all ray casting (PhoXi camera and projector rays, vision-module colour, depth and second-imager
+rays) goes through :meth:`SimWorld.hits_from` / :meth:`SimWorld.segments_blocked` (or the plain
+:meth:`SimWorld.cast` / :meth:`SimWorld.occluded`), in chunks that let other threads run.
 
 The simulated arm runs in its own process; the bench wiring hands the world a coroutine that
 fetches the arm's true joint state (``set_truth_source``) and each sensor calls ``await sync()``
@@ -122,7 +123,7 @@ class Workspace:
     """Scratch arrays a renderer reuses from one render to the next (it renders one frame at a time).
 
     A fresh array of tens of MB is mapped anew by the allocator on every render and costs a page
-    fault per page on first touch; at PhoXi resolution that was a third of the render time.
+    fault per page on first touch; at PhoXi resolution that was about a third of the render's CPU time.
     """
 
     def __init__(self) -> None:
