@@ -5,7 +5,10 @@ message the bench takes ``time.time()`` on receipt minus the message's ``capture
 same clock). Baseline, measured in the same run: a raw TCP socket echo of the same message size and
 rate through another process (one-way latency = round trip / 2).
 
-    python -m bench.bench_arm_stream [--seconds 3] [--rates 100,1000]
+    python -m bench.bench_arm_stream [--seconds 3] [--rates 100,1000] [--realtime 10]
+
+``--realtime P`` runs the server, the echo process and the bench at SCHED_RR priority P (as a station
+runs the arm server), so a loaded machine measures the stream rather than the scheduler.
 """
 
 from __future__ import annotations
@@ -115,16 +118,23 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.bench_arm_stream")
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--rates", default="100,1000")
+    ap.add_argument("--realtime", type=int, default=None, help="SCHED_RR priority for all processes")
     ap.add_argument("--echo-server", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.realtime is not None:
+        try:  # this process; the children inherit it
+            os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(args.realtime))
+        except OSError as e:
+            print(f"--realtime: not permitted here ({e}); normal scheduling")
     if args.echo_server is not None:
         _echo_server(args.echo_server)
         return 0
     from drivers.kinova.launcher import ArmServerProcess
 
     rates = [float(r) for r in args.rates.split(",")]
-    print(f"arm state stream on loopback, {os.cpu_count()} CPUs, {args.seconds:g} s per rate")
-    server = ArmServerProcess(backend="sim", time_scale=1.0, seed=0, via_cli=False)
+    print(f"arm state stream on loopback, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
+          f"{args.seconds:g} s per rate, {'SCHED_RR ' + str(args.realtime) if args.realtime else 'normal scheduling'}")
+    server = ArmServerProcess(backend="sim", time_scale=1.0, seed=0, via_cli=False, realtime_priority=args.realtime)
     server.start(timeout_s=60.0)
     try:
         for rate in rates:

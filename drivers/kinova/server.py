@@ -429,7 +429,7 @@ class ArmServiceHost(pb_grpc.ArmServicer):
             batch = self.backend.read_states_since(last_t)
             if batch:
                 # after a stall send what is current, not a replay of what the subscriber missed
-                oldest_useful = batch[-1].backend_time_s - 5 * step
+                oldest_useful = batch[-1].backend_time_s - max(5 * step, 0.02 * self._info.time_scale)
                 batch = [s for s in batch if s.backend_time_s >= oldest_useful]
             for s in batch:
                 last_t = s.backend_time_s
