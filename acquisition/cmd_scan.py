@@ -194,7 +194,9 @@ def run_daemon(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         daemon.add_progress_listener(ProgressDisplay(quiet=args.quiet))
-        print(f"DAEMON READY station={cfg.station.name} state={daemon.state.value}", flush=True)
+        arm_pid = bench.server.pid if bench is not None and bench.server is not None else ""
+        print(f"DAEMON READY station={cfg.station.name} state={daemon.state.value} arm_server_pid={arm_pid}",
+              flush=True)
         await stop.wait()
         daemon.abort("daemon stopping (signal)")
         return 0

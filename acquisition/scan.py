@@ -209,14 +209,17 @@ class ScanRun:
     async def run(self) -> ScanOutcome:
         ctx, cfg = self.ctx, self.cfg
         out_dir = Path(cfg.station.out_dir)
-        bundle = BundleWriter(out_dir / self.scan_id, self.scan_id, config=cfg.model_dump(mode="json"),
-                              calibration=ctx.calibration, sim=ctx.sim_info)
-        self._bundle = bundle
-        recorder = Recorder(bundle.recording_path, cfg.recorder).start()
-        self._recorder = recorder
-        recorder.add_metadata("scan", {"scan_id": self.scan_id, "station": cfg.station.name,
-                                       "mode": cfg.mode})
-        recorder.add_calibration(ctx.calibration)
+        def open_outputs() -> tuple[BundleWriter, Recorder]:
+            # file creation, fsyncs and version lookups: tens of ms, so not on the event loop
+            bundle = BundleWriter(out_dir / self.scan_id, self.scan_id, config=cfg.model_dump(mode="json"),
+                                  calibration=ctx.calibration, sim=ctx.sim_info)
+            recorder = Recorder(bundle.recording_path, cfg.recorder).start()
+            recorder.add_metadata("scan", {"scan_id": self.scan_id, "station": cfg.station.name, "mode": cfg.mode})
+            recorder.add_calibration(ctx.calibration)
+            return bundle, recorder
+
+        bundle, recorder = await asyncio.to_thread(open_outputs)
+        self._bundle, self._recorder = bundle, recorder
         reason, fault, completed = "completed", "", False
         outcome_metrics: dict[str, Any] = {}
         fused_n = 0
@@ -280,7 +283,7 @@ class ScanRun:
         loc: WoundLocation = await asyncio.to_thread(
             locate_wound, rgbd, det.mask, T_base_color, ctx.calibration.T_color_depth,
             cfg.scan.voi_margin_m, cfg.scan.voi_depth_m)
-        self._bundle.set_volume_of_interest(loc.voi)
+        await asyncio.to_thread(self._bundle.set_volume_of_interest, loc.voi)
         self._bundle_voi = loc.voi
         self._skin_points = np.vstack([loc.skin_points_base, loc.wound_points_base])
         self._skin_initial = self._skin_points
@@ -424,7 +427,7 @@ class ScanRun:
         """Fuse at 1 mm, write cloud.ply and the report; if nothing was fused, close the bundle incomplete."""
         bundle = self._bundle
         for k, v in self.timings.items():
-            bundle.add_timing(k, v)
+            await asyncio.to_thread(bundle.add_timing, k, v)
         if not self.views:
             await asyncio.to_thread(bundle.close_incomplete, reason if not detail else f"{reason}: {detail}")
             return 0, {}

@@ -1,0 +1,35 @@
+from pathlib import Path
+
+import pytest
+
+from acquisition.settings import load_config
+from drivers.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_example_station_config_is_valid():
+    cfg = load_config(REPO / "station.example.toml")
+    assert cfg.mode == "sim" and cfg.sim.scene == "seymour-stage3"
+    assert cfg.planner.max_views == 12
+    assert cfg.safety.zones.min_standoff_m == pytest.approx(0.40)
+
+
+def test_defaults_are_the_simulated_bench():
+    cfg = load_config(None, {"sim.seed": 7, "station.out_dir": "/tmp/x"})
+    assert cfg.sim is not None and cfg.sim.seed == 7 and str(cfg.station.out_dir) == "/tmp/x"
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("[planner]\nmax_views = 0\n", "planner.max_views = 0"),
+    ("[station]\nname = \"Patient Smith\"\n", "station.name"),
+    ("[sim]\ntime_scale = 500\n", "sim.time_scale = 500"),
+    ("[scan]\nscan_timeout = 3\n", "scan.scan_timeout: unknown setting"),
+    ("mode = \"cloud\"\n", "mode"),
+])
+def test_invalid_config_names_the_field(tmp_path, text, needle):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert needle in str(e.value) and str(p) in str(e.value)
