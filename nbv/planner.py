@@ -81,6 +81,9 @@ class PlannerConfig(StrictModel):
                                            "'grazing' (under-sampled: sample density falls with cos θ); they make "
                                            "hypotheses and count for views that see them within this angle "
                                            "(π/2 disables)")
+    gap_view_rad: float = Field(math.radians(45.0), gt=0.0, le=math.pi / 2,
+                                description="gain rule: an open DPlane cell counts only for views within this "
+                                            "angle of the DPlane normal")
     model_point_spacing_m: float = Field(0.001, gt=0.0, le=0.01,
                                          description="model sampling; an open DPlane cell weighs (cell/spacing)² points")
     use_frontier: bool = Field(True, description="generate frontier hypotheses")
@@ -229,21 +232,26 @@ class NbvPlanner:
 
         t = time.perf_counter()
         previous = [view_T(v) for v in model.views] + [h.T_base_scanner for h in self.issued]
+        def useful_pose(h: ViewHypothesis) -> bool:
+            # a stand-in pose (spherical alternative) must itself still see enough
+            if h.kind != "spherical":
+                return True
+            score_hypotheses([h], targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
+                             seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
+            return h.visible >= min_gain
+
         found, stop, stats = self.checker.candidates(useful, previous, self._last_q(q_current),
-                                                     max(1, cfg.rescore_top_k))
+                                                     max(1, cfg.rescore_top_k),
+                                                     useful_pose if cfg.nv_mode == "gain" else None)
         chosen = None
         if found:
-            if len(found) > 1 or found[0].kind == "spherical":
-                # the seed takes the first reachable one; an alternative stand-in or a lower-ranked
-                # hypothesis may see more from where the robot can actually go — score what is reachable
-                score_hypotheses(found, targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
-                                 seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
+            if len(found) > 1:
+                # the seed takes the first reachable one; a lower-ranked hypothesis may see more from
+                # where the robot can actually go than the top one's stand-in — compare what is reachable
                 best = max(range(len(found)), key=lambda i: (found[i].score, -i))
                 chosen = found[best]
             else:
                 chosen = found[0]
-            if chosen.visible < min_gain:
-                chosen, stop = None, StopDecision(True, "no_hypotheses")
         timings["reachability"] = time.perf_counter() - t
         self.last_stats = stats
         if chosen is None:
@@ -297,6 +305,7 @@ class NbvPlanner:
         cfg = self.config
         cos_nov = math.cos(cfg.novelty_rad)
         cos_graze = math.cos(cfg.grazing_rad)
+        cos_gap = math.cos(cfg.gap_view_rad)
 
         def accept(T: NDArray, idx: NDArray) -> NDArray[np.bool_]:
             t = targets[idx]
@@ -307,9 +316,12 @@ class NbvPlanner:
                 prev = eyes[None, :, :] - t[:, None, :]
                 prev /= np.linalg.norm(prev, axis=2, keepdims=True)
                 ok &= np.einsum("nk,nvk->nv", ray, prev).max(axis=1) <= cos_nov
-            g = kinds[idx] == 2
-            if g.any():
-                ok[g] &= np.einsum("ij,ij->i", ray[g], normals[idx][g]) >= cos_graze
+            k = kinds[idx]
+            cos_i = np.einsum("ij,ij->i", ray, normals[idx])
+            ok &= np.where(k == 2, cos_i >= cos_graze, True)
+            # the surface hidden behind a DPlane is steeper than the plane (which contains the grazing
+            # ray of the view that saw the jump): only a view well in front of the plane sees it
+            ok &= np.where(k == 1, cos_i >= cos_gap, True)
             return ok
 
         return accept

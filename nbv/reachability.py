@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,6 +23,9 @@ from pydantic import Field
 from acquisition.config import StrictModel
 from drivers.transforms import look_at
 from nbv.types import StopDecision, ViewHypothesis, ViewReachability
+
+
+Accept = Callable[[ViewHypothesis], bool]
 
 
 class ReachabilityConfig(StrictModel):
@@ -35,6 +39,11 @@ class ReachabilityConfig(StrictModel):
         tuple(math.radians(a) for a in (10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0)),
         min_length=0, max_length=20, description="angular offsets of the spherical alternative rings, ascending")
     poses_per_ring: int = Field(8, ge=1, le=72)
+    extra_standoffs_m: tuple[float, ...] = Field(
+        (0.55, 0.80), max_length=10,
+        description="each ring is also tried on spheres of these radii (after the hypothesis' own standoff): "
+                    "the arm reaches some directions only nearer or farther, and the PhoXi measures "
+                    "0.46-1.12 m")
     max_hypotheses_checked: int = Field(40, ge=1, le=10000,
                                         description="IK effort cap: hypotheses (with their rings) tried per iteration")
 
@@ -47,23 +56,26 @@ def _perp_basis(a: NDArray) -> tuple[NDArray, NDArray]:
 
 
 def spherical_alternatives(hyp: ViewHypothesis, config: ReachabilityConfig | None = None) -> list[ViewHypothesis]:
-    """Poses around ``hyp.target`` at ``hyp``'s standoff, ordered by angular offset (closest first)."""
+    """Poses around ``hyp.target`` looking at it, ordered by angular offset from ``hyp`` (closest first);
+    within a ring ``hyp``'s own standoff first, then ``extra_standoffs_m``."""
     cfg = config or ReachabilityConfig()
     target = np.asarray(hyp.target, dtype=np.float64)
     eye = hyp.T_base_scanner[:3, 3]
     radius = float(np.linalg.norm(eye - target))
     a = (eye - target) / radius
     e1, e2 = _perp_basis(a)
+    radii = [radius] + [float(r) for r in cfg.extra_standoffs_m if abs(float(r) - radius) > 1e-6]
     out: list[ViewHypothesis] = []
     for ring, theta in enumerate(sorted(cfg.ring_offsets_rad)):
         n = cfg.poses_per_ring
-        for j in range(n):
-            # stagger alternate rings so successive rings probe new azimuths
-            phi = 2 * math.pi * (j + 0.5 * (ring % 2)) / n
-            d = math.cos(theta) * a + math.sin(theta) * (math.cos(phi) * e1 + math.sin(phi) * e2)
-            out.append(ViewHypothesis(look_at(target + radius * d, target), target.copy(), "spherical",
-                                      size=hyp.size, visible=hyp.visible, score=hyp.score,
-                                      source_id=hyp.source_id))
+        for r in radii:
+            for j in range(n):
+                # stagger alternate rings so successive rings probe new azimuths
+                phi = 2 * math.pi * (j + 0.5 * (ring % 2)) / n
+                d = math.cos(theta) * a + math.sin(theta) * (math.cos(phi) * e1 + math.sin(phi) * e2)
+                out.append(ViewHypothesis(look_at(target + r * d, target), target.copy(), "spherical",
+                                          size=hyp.size, visible=hyp.visible, score=hyp.score,
+                                          source_id=hyp.source_id))
     return out
 
 
@@ -101,38 +113,51 @@ class ReachabilityChecker:
         return None if q is None else np.asarray(q, dtype=np.float64)
 
     def resolve(self, hyp: ViewHypothesis, previous: list[NDArray], q_seed: NDArray | None,
-                stats: SelectionStats | None = None) -> tuple[ViewHypothesis | None, str]:
+                stats: SelectionStats | None = None, accept: Accept | None = None
+                ) -> tuple[ViewHypothesis | None, str]:
         """(the hypothesis or its closest reachable alternative with ``q`` set, status).
 
-        status: "reachable" | "spherical" | "too_similar" | "unreachable".
+        ``accept`` (optional) vets a reachable pose (e.g. "still sees enough"); a rejected one does
+        not end the search, the next alternative is tried.
+        status: "reachable" | "spherical" | "too_similar" | "unreachable" | "useless" (reachable
+        poses existed but ``accept`` rejected them all).
         """
         st = stats or SelectionStats()
         if too_similar(hyp.T_base_scanner, previous, self.config):
             return None, "too_similar"
+        rejected = False
         q = self._solve(hyp.T_base_scanner, q_seed, st)
         if q is not None:
             hyp.q = q
-            return hyp, "reachable"
+            if accept is None or accept(hyp):
+                return hyp, "reachable"
+            rejected = True
         for alt in spherical_alternatives(hyp, self.config):
             if too_similar(alt.T_base_scanner, previous, self.config):
                 continue
             q = self._solve(alt.T_base_scanner, q_seed, st)
             if q is not None:
                 alt.q = q
-                return alt, "spherical"
-        return None, "unreachable"
+                if accept is None or accept(alt):
+                    return alt, "spherical"
+                rejected = True
+        return None, "useless" if rejected else "unreachable"
 
     def candidates(self, ranked: list[ViewHypothesis], previous: list[NDArray], q_seed: NDArray | None,
-                   count: int = 1) -> tuple[list[ViewHypothesis], StopDecision, SelectionStats]:
-        """Up to ``count`` reachable hypotheses (or their closest alternatives) in ``ranked`` order; if
-        there is none, the stop reason of seed 001."""
+                   count: int = 1, accept: Accept | None = None
+                   ) -> tuple[list[ViewHypothesis], StopDecision, SelectionStats]:
+        """Up to ``count`` reachable (and accepted) hypotheses or closest alternatives, in ``ranked``
+        order; if there is none, the stop reason: ``none_reachable`` if some hypothesis had no
+        reachable pose at all, else ``no_hypotheses`` if reachable poses were all rejected by
+        ``accept``, else ``all_too_similar``."""
         st = SelectionStats()
         if not ranked:
             return [], StopDecision(True, "no_hypotheses"), st
         found: list[ViewHypothesis] = []
+        useless = 0
         for hyp in ranked[: self.config.max_hypotheses_checked]:
             st.checked += 1
-            chosen, status = self.resolve(hyp, previous + [f.T_base_scanner for f in found], q_seed, st)
+            chosen, status = self.resolve(hyp, previous + [f.T_base_scanner for f in found], q_seed, st, accept)
             if chosen is not None:
                 found.append(chosen)
                 if len(found) >= count:
@@ -140,11 +165,13 @@ class ReachabilityChecker:
                 continue
             if status == "too_similar":
                 st.too_similar += 1
+            elif status == "useless":
+                useless += 1
             else:
                 st.unreachable += 1
         if found:
             return found, StopDecision(False, ""), st
-        reason = "all_too_similar" if st.unreachable == 0 else "none_reachable"
+        reason = "none_reachable" if st.unreachable else ("no_hypotheses" if useless else "all_too_similar")
         return [], StopDecision(True, reason), st
 
     def select(self, ranked: list[ViewHypothesis], previous: list[NDArray], q_seed: NDArray | None

@@ -144,16 +144,18 @@ def test_initial_view_falls_back_to_the_closest_reachable_spherical_pose():
     h = r.next_view
     assert h.kind == "spherical" and h.q is not None
     eye = h.T_base_scanner[:3, 3]
-    assert np.linalg.norm(eye - WOUND) == pytest.approx(0.65)
+    assert np.linalg.norm(eye - WOUND) == pytest.approx(0.65)  # the own standoff comes first in a ring
     assert np.allclose(h.T_base_scanner[:3, 2], (WOUND - eye) / 0.65)  # looks at the wound
     # it is the first reachable alternative in ring order, and no smaller ring had one
     base = ViewHypothesis(look_at(WOUND + 0.65 * normal, WOUND), WOUND, "initial")
     alts = spherical_alternatives(base)
     ok = [a for a in alts if -a.T_base_scanner[2, 2] >= math.cos(math.radians(25))]
     assert np.allclose(ok[0].T_base_scanner, h.T_base_scanner)
-    off = math.degrees(math.acos(np.clip((eye - WOUND) @ normal / 0.65, -1, 1)))
+    r_eye = np.linalg.norm(eye - WOUND)
+    off = math.degrees(math.acos(np.clip((eye - WOUND) @ normal / r_eye, -1, 1)))
     assert off == pytest.approx(20.0, abs=1e-6) or off == pytest.approx(30.0, abs=1e-6)
-    first_ok_ring = min(math.degrees(math.acos(np.clip((a.T_base_scanner[:3, 3] - WOUND) @ normal / 0.65, -1, 1)))
+    first_ok_ring = min(math.degrees(math.acos(np.clip((a.T_base_scanner[:3, 3] - WOUND) @ normal
+                                                       / np.linalg.norm(a.T_base_scanner[:3, 3] - WOUND), -1, 1)))
                         for a in ok)
     assert off == pytest.approx(first_ok_ring, abs=1e-6)
 
@@ -266,15 +268,22 @@ def test_spherical_alternatives_geometry():
     h = _h(WOUND + [0, 0, 0.65])
     cfg = ReachabilityConfig()
     alts = spherical_alternatives(h, cfg)
-    assert len(alts) == len(cfg.ring_offsets_rad) * cfg.poses_per_ring
-    offs = []
+    radii = (0.65,) + tuple(cfg.extra_standoffs_m)
+    assert len(alts) == len(cfg.ring_offsets_rad) * cfg.poses_per_ring * len(radii)
+    offs, rs = [], []
     for a in alts:
         eye = a.T_base_scanner[:3, 3]
-        assert np.linalg.norm(eye - WOUND) == pytest.approx(0.65)
-        assert np.allclose(a.T_base_scanner[:3, 2], (WOUND - eye) / 0.65)
-        offs.append(math.degrees(math.acos(np.clip((eye - WOUND) @ UP / 0.65, -1, 1))))
+        r = np.linalg.norm(eye - WOUND)
+        rs.append(round(float(r), 9))
+        assert np.allclose(a.T_base_scanner[:3, 2], (WOUND - eye) / r)  # looks at the target
+        offs.append(math.degrees(math.acos(np.clip((eye - WOUND) @ UP / r, -1, 1))))
     assert np.all(np.diff(offs) >= -1e-9)  # closest first
     assert offs[0] == pytest.approx(10.0) and offs[-1] == pytest.approx(70.0)
+    assert sorted(set(rs)) == sorted(radii)
+    ring1 = rs[: cfg.poses_per_ring * len(radii)]
+    assert ring1[: cfg.poses_per_ring] == [0.65] * cfg.poses_per_ring  # own standoff first in each ring
+    only_own = spherical_alternatives(h, ReachabilityConfig(extra_standoffs_m=()))
+    assert len(only_own) == len(cfg.ring_offsets_rad) * cfg.poses_per_ring
 
 
 # ------------------------------------------------------------------------------------ baselines
