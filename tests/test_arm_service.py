@@ -104,7 +104,12 @@ async def test_state_stream_rate_sequence_and_tool_pose(host):
             if loop.time() - t0 >= 0.5:
                 break
         call.cancel()
-        assert 40 <= len(msgs) <= 62  # ~50 in 0.5 s
+        # 100 messages per second of wall time = one every 40 ms of sim time at time scale 4; sim time
+        # slows down with a starved host (see arm_sim), so count on the sim clock
+        bt = np.array([m.backend_time_s for m in msgs])
+        assert len(msgs) >= 10
+        assert np.median(np.diff(bt)) == pytest.approx(0.04, abs=0.0015)
+        assert abs(len(msgs) - ((bt[-1] - bt[0]) / 0.04 + 1)) <= 3
         seqs = [m.sequence for m in msgs]
         assert seqs == list(range(1, len(msgs) + 1))
         assert all(b.backend_time_s > a.backend_time_s for a, b in zip(msgs, msgs[1:]))
