@@ -1,0 +1,65 @@
+"""``woundscan nbv-eval``: run the NBV planner and the baselines on the simulated bench, print one table."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from drivers.errors import ConfigError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "nbv-eval", help="evaluate the next-best-view planner on the simulated phantoms",
+        description="Runs the NBV loop against the PhoXi simulator on every built-in phantom (or the given "
+                    "scenes) with calibration error injected, plus the 21-view hemisphere and random "
+                    "baselines, and prints views, coverage, accuracy, joint travel, planning time and stop "
+                    "reason per method.")
+    p.add_argument("--scene", action="append", metavar="NAME_OR_PATH",
+                   help="built-in phantom name or scene .ply (repeatable; default: every built-in phantom)")
+    p.add_argument("--json", metavar="OUT", help="also write every figure (and the config) to this JSON file")
+    p.add_argument("--seed", type=int, default=0, help="seed of phantoms, bench errors, noise, baselines")
+    res = p.add_mutually_exclusive_group()
+    res.add_argument("--half", dest="resolution", action="store_const", const="half",
+                     help="scan at 1032x772 (default)")
+    res.add_argument("--full", dest="resolution", action="store_const", const="full", help="scan at 2064x1544")
+    p.set_defaults(resolution="half")
+    p.add_argument("--no-baselines", action="store_true", help="only run the NBV planner")
+    p.add_argument("--max-views", type=int, default=None, help="NBV view budget (default: planner config)")
+    p.add_argument("--nv-mode", choices=("gain", "seed"), default=None,
+                   help="what Nv counts: 'gain' (default) or seed 001's literal frontier + edge points")
+    p.add_argument("--reference-directions", type=int, default=None,
+                   help="directions of the dense reachable-visible view set (default 150)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines, only the table")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from acquisition.nbv_eval import EvalConfig, format_table, run_eval, write_json
+    from nbv.planner import PlannerConfig
+
+    if args.seed < 0:
+        raise ConfigError(f"--seed must be >= 0, got {args.seed}")
+    planner_kw = {}
+    if args.max_views is not None:
+        planner_kw["max_views"] = args.max_views
+    if args.nv_mode is not None:
+        planner_kw["nv_mode"] = args.nv_mode
+    kw = {"resolution": args.resolution, "seed": args.seed, "baselines": not args.no_baselines}
+    if args.reference_directions is not None:
+        kw["reference_directions"] = args.reference_directions
+    from acquisition.config import validate
+
+    cfg = validate(EvalConfig, {**kw, "planner": validate(PlannerConfig, planner_kw, "nbv-eval").model_dump()},
+                   "nbv-eval")
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    reports = run_eval(args.scene, cfg, log)
+    print(format_table(reports))
+    if args.json:
+        write_json(args.json, reports, cfg)
+        log(f"wrote {args.json}")
+    return 0

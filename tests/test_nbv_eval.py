@@ -1,0 +1,72 @@
+"""The NBV evaluation harness on one small phantom (few views, coarse reference) and its CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from acquisition.cli import main as cli_main
+from acquisition.nbv_eval import EvalConfig, format_table, reports_to_json, run_eval
+from nbv.planner import PlannerConfig
+
+
+@pytest.fixture(scope="module")
+def report():
+    cfg = EvalConfig(reference_directions=12, reference_standoffs_m=(0.55, 0.7), planner=PlannerConfig(max_views=2),
+                     baseline_methods=("random",), random_views=1)
+    reps = run_eval(["vinnie-venous-small"], cfg, log=lambda msg: None)
+    return cfg, reps[0]
+
+
+def test_harness_runs_nbv_and_a_baseline_on_the_sim_bench(report):
+    cfg, r = report
+    assert r.scene == "vinnie-venous-small" and r.seed_view_count == 1
+    assert [m.method for m in r.methods] == ["nbv", "random"]
+    assert 0 < r.reference_poses_reachable < r.reference_poses_total == 12 * 2
+    assert 0.9 <= r.reachable_visible_share <= 1.0  # a flat ulcer: nearly everything is visible
+    nbv, rnd = r.methods
+    assert 1 <= nbv.metrics.views <= 2 and rnd.metrics.views == 1
+    assert nbv.stop_reason in ("view_budget", "no_hypotheses", "none_reachable", "all_too_similar")
+    for m in r.methods:
+        assert all(s.accepted for s in m.scans)
+        a, al = m.metrics.absolute, m.metrics.aligned
+        assert 0.0 <= a.coverage["0.5"] <= a.coverage["1"] <= a.coverage["2"] <= 1.0
+        assert al.coverage_of_reachable["1"] >= 0.9  # one scan of a flat ulcer covers it
+        assert al.accuracy_rms_mm < 0.5
+        # the injected 1 mm / 0.2 deg calibration error shows as the registered pose's error vs truth
+        assert all(0.2 < s.true_pose_error_mm < 6.0 for s in m.scans)
+        assert m.metrics.alignment_mm < 6.0
+        assert len(m.coverage_curve_1mm) == m.metrics.views
+    assert nbv.plan_time_per_iter_s is not None and nbv.plan_time_per_iter_s > 0
+    # poses went through the kinematic model: every scan has a 7-joint solution
+    assert all(len(s.q) == 7 and np.all(np.isfinite(s.q)) for s in nbv.scans)
+    assert nbv.scans[0].kind == "initial"
+
+
+def test_table_and_json_carry_the_figures(report):
+    cfg, r = report
+    table = format_table([r])
+    lines = table.splitlines()
+    assert lines[0].split()[:4] == ["scene", "method", "views", "seed"]
+    row = next(line for line in lines if line.startswith("vinnie-venous-small") and " nbv " in line)
+    assert row.split()[2] == str(r.methods[0].metrics.views) and row.split()[3] == "1"
+    d = json.loads(json.dumps(reports_to_json([r], cfg)))
+    m = d["scenes"][0]["methods"][0]
+    assert m["method"] == "nbv"
+    assert math.isclose(m["metrics"]["aligned"]["coverage"]["1"], r.methods[0].metrics.aligned.coverage["1"])
+    assert d["config"]["planner"]["max_views"] == 2
+
+
+def test_cli_rejects_an_unknown_scene_in_one_line(capsys):
+    rc = cli_main(["nbv-eval", "--scene", "no-such-wound", "--no-baselines", "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1 and "no-such-wound" in err[0] and "nbv-eval" in err[0]
+
+
+def test_cli_validates_its_numbers(capsys):
+    rc = cli_main(["nbv-eval", "--max-views", "0", "--no-baselines", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "max_views" in err
