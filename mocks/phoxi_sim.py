@@ -18,6 +18,11 @@ What the model reproduces, and why each part matters to the NBV loop:
 
 The frame is produced in device-native form (``PhoxiNativeFrame``: millimetres, zeros where
 invalid) and converted by the same ``native_to_scanframe`` every real backend uses.
+
+Cost: two Embree passes over the frame (camera rays, then shadow rays to the projector) plus
+per-pixel numpy in ``render_threads`` row bands; scratch buffers are reused between frames.
+``bench/bench_phoxi_render.py`` prints the breakdown against a bare ``cast_rays`` of the same rays.
+Frames are reproducible: the noise of frame k comes from generators seeded by (seed, k, band).
 """
 
 from __future__ import annotations
