@@ -283,6 +283,18 @@ def test_frames_do_not_share_buffers_between_renders():
     assert np.median(second.depth_map_mm[second.depth_map_mm > 0]) > 700.0 > np.median(kept["depth_map_mm"])
 
 
+def test_frames_are_reproducible_per_seed_whatever_the_thread_timing():
+    part, _, _ = plane_facing_scanner(0.65, tilt_deg=30.0)
+    w = world_at(scene_from_parts("p", [part]))
+    a = PhoxiSim(w, HALF, seed=3).render().point_cloud_mm
+    b = PhoxiSim(w, HALF, seed=3).render().point_cloud_mm
+    np.testing.assert_array_equal(a, b)
+    one_band = PhoxiSim(w, PhoxiSimConfig(resolution="half", time_scale=0.0, render_threads=1), seed=3).render()
+    assert not np.array_equal(one_band.point_cloud_mm, a)  # other bands, other streams ...
+    va, vb = a[..., 2] > 0, one_band.point_cloud_mm[..., 2] > 0
+    assert abs(va.mean() - vb.mean()) < 0.005  # ... same physics
+
+
 def test_config_validation():
     with pytest.raises(ValidationError, match="range_min_m"):
         PhoxiSimConfig(range_min_m=1.2, range_max_m=1.0)
