@@ -228,30 +228,26 @@ class PhoxiSim(Scanner):
             self._shade(hits, slice(a, b), T_bp, rng, pc_T[:, a:b], conf[a:b], tex[a:b], keep[a:b],
                         ws, f"band{k}", band_timing[k])
 
-        errors: list[BaseException] = []
-
-        def run(k: int) -> None:
-            try:
-                band(k)
-            except BaseException as e:  # re-raised in the rendering thread below
-                errors.append(e)
-
-        helpers = [threading.Thread(target=run, args=(k,), name=f"{self.name}-band{k}", daemon=True)
-                   for k in range(1, n_bands)]
-        for t in helpers:
-            t.start()
-        run(0)
-        for t in helpers:
-            t.join()
-        if errors:
-            raise errors[0]
+        _in_parallel(n_bands, band, self.name)
         mark("shade_s")
         for k, v in band_timing[0].items():
             timing[f"band0_{k}"] = v
 
         valid = keep.reshape(H, W)
         pc_planes = pc_T.reshape(3, H, W)
-        normals = grid_normals(pc_planes[2], valid, intr, c.normal_window_px, c.normal_depth_jump_m * 1000.0, ws)
+        depth = pc_planes[2]
+        normals = np.empty((H, W, 3), dtype=np.float32)
+        halo = 2 * (c.normal_window_px // 2)  # box filter + central difference reach
+
+        def band_normals(k: int) -> None:
+            r0, r1 = rows[k], rows[k + 1]
+            s0, s1 = max(0, r0 - halo), min(H, r1 + halo)
+            sub = CameraIntrinsics(W, s1 - s0, intr.fx, intr.fy, intr.cx, intr.cy - s0)
+            n_sub = grid_normals(depth[s0:s1], valid[s0:s1], sub, c.normal_window_px,
+                                 c.normal_depth_jump_m * 1000.0, ws, tag=f"band{k}")
+            normals[r0:r1] = n_sub[r0 - s0:r1 - s0]
+
+        _in_parallel(n_bands, band_normals, self.name)
         mark("normals_s")
         pc = np.ascontiguousarray(np.moveaxis(pc_planes, 0, -1))
         mark("pack_s")
@@ -373,6 +369,26 @@ class PhoxiSim(Scanner):
         mark("scatter_s")
 
 
+def _in_parallel(n: int, fn, name: str) -> None:
+    """``fn(0) … fn(n-1)`` on n threads (this one included); the first exception is re-raised here."""
+    errors: list[BaseException] = []
+
+    def run(k: int) -> None:
+        try:
+            fn(k)
+        except BaseException as e:
+            errors.append(e)
+
+    helpers = [threading.Thread(target=run, args=(k,), name=f"{name}-band{k}", daemon=True) for k in range(1, n)]
+    for t in helpers:
+        t.start()
+    run(0)
+    for t in helpers:
+        t.join()
+    if errors:
+        raise errors[0]
+
+
 class _Stopwatch:
     """Records the time since the previous mark under a name (the bench prints the breakdown)."""
 
@@ -391,7 +407,8 @@ _TABLE_BINS = 1024
 
 
 def grid_normals(depth: NDArray[np.float32], valid: NDArray[np.bool_], intrinsics: CameraIntrinsics,
-                 window_px: int, depth_jump: float, workspace: Workspace | None = None) -> NDArray[np.float32]:
+                 window_px: int, depth_jump: float, workspace: Workspace | None = None,
+                 tag: str = "normals") -> NDArray[np.float32]:
     """Normals of an organised cloud the way a structured-light device computes them: from the
     measured depth map, smoothed over ``window_px`` (valid pixels only), differentiated
     ``h = window_px // 2`` pixels either side (one-sided where a neighbour has no data or lies
@@ -408,14 +425,14 @@ def grid_normals(depth: NDArray[np.float32], valid: NDArray[np.bool_], intrinsic
     k = (window_px, window_px)
     ws = workspace or Workspace()
     f32 = np.float32
-    cnt = cv2.boxFilter(valid.view(np.uint8).astype(f32), -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    cnt = cv2.boxFilter(valid.astype(f32), -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
     zs = cv2.boxFilter(np.ascontiguousarray(depth), -1, k, normalize=False,
                        borderType=cv2.BORDER_CONSTANT)  # depth is 0 where invalid
     ok = cnt > 0.5
     np.maximum(cnt, f32(1.0), out=cnt)
     zs /= cnt
-    zp = ws.get("normals.zp", (H + 2 * h, W + 2 * h))
-    okp = ws.get("normals.okp", (H + 2 * h, W + 2 * h), bool)
+    zp = ws.get(f"{tag}.zp", (H + 2 * h, W + 2 * h))
+    okp = ws.get(f"{tag}.okp", (H + 2 * h, W + 2 * h), bool)
     zp[:h], zp[H + h:], zp[:, :h], zp[:, W + h:] = 0.0, 0.0, 0.0, 0.0
     okp[:h], okp[H + h:], okp[:, :h], okp[:, W + h:] = False, False, False, False
     zp[h:H + h, h:W + h] = zs

@@ -15,7 +15,7 @@ from drivers.errors import DeviceBusy, DeviceDisconnected, DeviceTimeout
 from drivers.phoxi.convert import PHOXI_M_HALF, PHOXI_M_RANGE_M, native_to_scanframe
 from drivers.transforms import apply, inv, look_at, rotate
 from drivers.types import default_calibration
-from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig, grid_normals
 from mocks.world import SimErrorConfig, SimWorld, box_part, make_world, plane_part, scene_from_parts
 
 FLOOR_Z = -0.30
@@ -231,6 +231,19 @@ def test_normals_are_estimated_from_the_noisy_cloud():
     ang = np.degrees(np.arccos(np.clip(n @ n_s, -1, 1)))
     assert np.median(ang) < 2.0
     assert np.mean(ang) > 0.05  # not the mesh normal copied through: noise shows
+
+
+def test_banded_normals_equal_whole_frame_normals():
+    parts = [plane_part((0.45, 0.0, FLOOR_Z), (0, 0, 1), 1.5),
+             box_part((0.40, -0.06, FLOOR_Z - 0.01), (0.50, 0.06, FLOOR_Z + 0.05))]
+    w = world_at(scene_from_parts("b", parts))
+    sim = PhoxiSim(w, PhoxiSimConfig(resolution="half", time_scale=0.0, render_threads=3))
+    native = sim.render()
+    valid = native.depth_map_mm > 0
+    whole = grid_normals(native.depth_map_mm, valid, sim.intrinsics, sim.config.normal_window_px,
+                         sim.config.normal_depth_jump_m * 1000.0)
+    np.testing.assert_allclose(native.normal_map, whole, atol=1e-6)
+    assert np.count_nonzero(np.abs(whole[..., 2]) < 0.9) > 500  # the box edges really bend normals
 
 
 def test_confidence_falls_with_distance_and_incidence_and_texture_follows_albedo():
