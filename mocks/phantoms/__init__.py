@@ -140,6 +140,11 @@ def _build(spec: PhantomSpec, seed: int) -> tuple[Scene, PhantomGeometry]:
         labels[lo:hi] = lab
         wound_ids[lo:hi] = w.spec.wound_id
         colors[lo:hi] = texture.tissue_colors(lab, w.cavity_xyz, tex_rng)
+    # A vertex-coloured mesh cannot change colour abruptly at the shared rim vertices: give them
+    # the mean of the skin and the first wall ring so the visible colour edge is at the rim itself.
+    for w, ridx, (lo, _) in zip(wounds, rim_idx, cavity_ranges):
+        first_ring = lo + np.arange(len(ridx))  # wall ring 1 follows the rim index by index
+        colors[ridx] = 0.5 * (colors[ridx] + colors[first_ring])
 
     V_scene = V - c[None, :]
     T_base_scene = make_T(R, p_base)
