@@ -15,9 +15,13 @@ clouds in the base frame (``MultiViewRegistration.register``):
    RANSAC happily finds it upside down). ICP is then run from both the prior and the RANSAC
    answer and the better one (higher final fitness within the correction limits) is kept.
 3. **Coarse-to-fine ICP** — point-to-plane (``TransformationEstimationPointToPlane`` with a
-   robust kernel) at ``icp_distances_m`` = 10 mm then 5 mm as in the seed, then a last stage at
-   2 mm on the ``final_voxel_m`` cloud: the PhoXi's ≈ 0.1 mm noise allows far better than the
-   5 mm stage's ~0.2 mm, and the last stage gets it (~0.02–0.05 mm on the synthetic bench).
+   robust kernel) at ``icp_distances_m`` = 10 mm then 5 mm on the fine clouds as in the seed,
+   then a last stage at 2 mm on the *fine scan* (``final_voxel_m`` = 1.5 mm): the PhoXi's
+   ≈ 0.1 mm noise allows far better than the 5 mm stage's ~0.2 mm, and 2 mm voxels leave
+   0.1–0.2 mm of sampling slack on smooth skin. Measured on the PhoXi simulator (two views 25°
+   apart, 5 mm / 3° prior error, 4 trials each): worst pose error 0.09 / 0.02 / 0.18 mm
+   (stage 3 / neuropathic / dehisced) against 0.22 / 0.02 / 0.22 mm with a 2 mm final cloud,
+   at ~1.1× the time (1 mm: similar accuracy at 1.6×).
 4. **Acceptance** — a view is rejected, and never touches the model, when it has too few points,
    its final fitness or RMSE is poor, or the correction to the prior exceeds what the arm's
    calibration can be off by. The reason is in ``RegistrationResult.reason``.
@@ -81,8 +85,12 @@ class RegistrationConfig(StrictModel):
 
     fine_voxel_m: float = Field(0.002, ge=0.0005, le=0.02, description="fine cloud voxel (seed: 2 mm)")
     coarse_voxel_m: float = Field(0.020, ge=0.005, le=0.1, description="coarse cloud voxel for FPFH (seed: 20 mm)")
-    final_voxel_m: float = Field(0.002, ge=0.0005, le=0.02,
+    final_voxel_m: float = Field(0.0015, ge=0.0005, le=0.02,
                                  description="voxel of the cloud used by the last ICP stage (the fine scan)")
+    final_crop_margin_m: float = Field(0.12, ge=0.0, le=1.0,
+                                       description="the last ICP stage uses the VOI inflated by this (at most "
+                                                   "crop_margin_m); tighter crops leave the rotation weakly "
+                                                   "constrained (measured: 6 cm doubles the pose error)")
     crop_margin_m: float = Field(0.12, ge=0.0, le=1.0,
                                  description="views are registered inside the volume of interest inflated by this")
     fpfh_radius_factor: float = Field(5.0, ge=1.0, le=20.0, description="FPFH radius in coarse voxels")
@@ -107,7 +115,8 @@ class RegistrationConfig(StrictModel):
     min_points: int = Field(500, ge=3, le=10_000_000, description="fewer fine points in the crop → rejected")
     min_fitness: float = Field(0.25, ge=0.0, le=1.0,
                                description="final fitness (share of the view within final_distance_m of the model)")
-    min_overlap_points: int = Field(300, ge=3, le=10_000_000, description="absolute overlap needed (fine points)")
+    min_overlap_points: int = Field(300, ge=3, le=10_000_000,
+                                    description="absolute overlap needed (final-cloud points)")
     max_inlier_rmse_m: float = Field(0.0015, gt=0.0, le=0.02)
     max_correction_translation_m: float = Field(0.03, gt=0.0, le=1.0,
                                                 description="largest accepted |registered − prior| scanner translation")
@@ -217,17 +226,27 @@ def _down(pc: o3d.geometry.PointCloud, voxel_m: float) -> o3d.geometry.PointClou
 
 
 def prepare_view_clouds(points_scanner: NDArray, normals_scanner: NDArray, cfg: RegistrationConfig,
-                        T_base_scanner: NDArray | None = None, crop: Box | None = None) -> ViewClouds:
-    """Fine/final clouds of one view (scanner frame), cropped to ``crop`` (base frame) through the pose."""
+                        T_base_scanner: NDArray | None = None, crop: Box | None = None,
+                        final_crop: Box | None = None) -> ViewClouds:
+    """Fine/final clouds of one view (scanner frame), cropped to ``crop`` / ``final_crop`` (base frame)
+    through the pose. Without a usable final crop the final cloud is the fine cloud's region."""
     p = np.asarray(points_scanner, dtype=np.float64)
     n = np.asarray(normals_scanner, dtype=np.float64)
-    if crop is not None and T_base_scanner is not None and len(p):
-        keep = crop.contains(apply(T_base_scanner, p))
-        p, n = p[keep], n[keep]
+    pb = apply(T_base_scanner, p) if T_base_scanner is not None and len(p) else None
+    if crop is not None and pb is not None:
+        keep = crop.contains(pb)
+        p, n, pb = p[keep], n[keep], pb[keep]
     raw = _to_pcd(p, n)
     fine = _down(raw, cfg.fine_voxel_m)
-    final = fine if math.isclose(cfg.final_voxel_m, cfg.fine_voxel_m) else _down(raw, cfg.final_voxel_m)
-    return ViewClouds(fine, final)
+    fp, fn = p, n
+    if final_crop is not None and pb is not None:
+        keep = final_crop.contains(pb)
+        if keep.sum() >= cfg.min_points:
+            fp, fn = p[keep], n[keep]
+    if math.isclose(cfg.final_voxel_m, cfg.fine_voxel_m) and len(fp) == len(p):
+        return ViewClouds(fine, fine)
+    final = _down(_to_pcd(fp, fn), cfg.final_voxel_m)
+    return ViewClouds(fine, final if len(final.points) >= 3 else fine)
 
 
 def _kernel(cfg: RegistrationConfig, distance_m: float):
@@ -281,6 +300,8 @@ class MultiViewRegistration:
     def __init__(self, cfg: RegistrationConfig | None = None, crop: Box | None = None) -> None:
         self.cfg = cfg or RegistrationConfig()
         self.crop = crop.inflated(self.cfg.crop_margin_m) if crop is not None else None
+        self.final_crop = crop.inflated(min(self.cfg.final_crop_margin_m, self.cfg.crop_margin_m)) \
+            if crop is not None else None
         self.pivot = crop.center if crop is not None else None  # the wound: where pose changes are measured
         self.view_ids: list[int] = []
         self.poses: list[NDArray[np.float64]] = []
@@ -299,11 +320,9 @@ class MultiViewRegistration:
             fine, final = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
             for c, T in zip(self.clouds, self.poses):
                 fine += o3d.geometry.PointCloud(c.fine).transform(T)
-                if c.final is not c.fine:
-                    final += o3d.geometry.PointCloud(c.final).transform(T)
+                final += o3d.geometry.PointCloud(c.final).transform(T)
             fine = _down(fine, self.cfg.fine_voxel_m)
-            final = fine if math.isclose(self.cfg.final_voxel_m, self.cfg.fine_voxel_m) else \
-                _down(final, self.cfg.final_voxel_m)
+            final = _down(final, self.cfg.final_voxel_m)
             self._target = (fine, final)
             self._target_coarse = None
         return self._target
@@ -329,7 +348,7 @@ class MultiViewRegistration:
         T_prior = np.asarray(T_base_scanner_prior, dtype=np.float64)
         # the best guess: the measured pose with the hand-eye error estimated from earlier views
         T_init = T_prior @ self.hand_eye
-        clouds = prepare_view_clouds(points_scanner, normals_scanner, cfg, T_init, self.crop)
+        clouds = prepare_view_clouds(points_scanner, normals_scanner, cfg, T_init, self.crop, self.final_crop)
 
         def result(accepted: bool, T: NDArray, fitness: float, rmse: float, used_global: bool, reason: str):
             dt, dr = pose_error(T_prior, T)
@@ -363,12 +382,13 @@ class MultiViewRegistration:
         for r, used_global in candidates:
             T = np.asarray(r.transformation)
             dt, dr = pose_error(T_init, T)
-            overlap = int(round(r.fitness * clouds.n_points))
+            overlap = int(round(r.fitness * len(clouds.final.points)))
             if dt > cfg.max_correction_translation_m or dr > max_rot:
                 why = (f"correction too large: {dt * 1e3:.1f} mm / {math.degrees(dr):.2f}° "
                        f"(limits {cfg.max_correction_translation_m * 1e3:.0f} mm / {cfg.max_correction_rotation_deg}°)")
             elif r.fitness < cfg.min_fitness or overlap < cfg.min_overlap_points:
-                why = (f"low fitness: {r.fitness:.3f} ({overlap} points) within {cfg.final_distance_m * 1e3:.1f} mm "
+                why = (f"low fitness: {r.fitness:.3f} ({overlap} final-cloud points) within "
+                       f"{cfg.final_distance_m * 1e3:.1f} mm "
                        f"(need {cfg.min_fitness} and {cfg.min_overlap_points} points)")
             elif r.inlier_rmse > cfg.max_inlier_rmse_m:
                 why = f"inlier RMSE {r.inlier_rmse * 1e3:.2f} mm above {cfg.max_inlier_rmse_m * 1e3:.2f} mm"

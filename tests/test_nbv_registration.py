@@ -145,6 +145,47 @@ def test_recovers_5mm_3deg_perturbation_to_sub_0_2mm(bench):
     assert r1.fitness > 0.5 and 0 < r1.inlier_rmse_m < 1.5e-3
 
 
+@pytest.fixture(scope="module")
+def phantom_pair():
+    """Two overlapping PhoXi-simulator scans (half resolution) of a built-in phantom, 25° apart."""
+    from drivers.phoxi.convert import native_to_scanframe
+    from mocks.phantoms import build_phantom, phantom_geometry
+    from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+    from mocks.world import SimErrorConfig, make_world
+
+    name = "vinnie-neuropathic"
+    g = phantom_geometry(name, 0)
+    c, n = g.wound_center_base, g.wound_normal_base / np.linalg.norm(g.wound_normal_base)
+    world = make_world(build_phantom(name, 0), SimErrorConfig.none(), seed=1, fk=lambda q: np.eye(4))
+    sim = PhoxiSim(world, PhoxiSimConfig(resolution="half", time_scale=0.0))
+    side = np.cross(n, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    tilt = math.radians(25.0)
+    poses = [look_at(c + 0.65 * d, c, (1.0, 0.0, 0.0)) for d in (n, math.cos(tilt) * n + math.sin(tilt) * side)]
+    frames = []
+    for P in poses:
+        world.set_T_base_flange(world.flange_for_scanner_pose(P, nominal=False))
+        frames.append(native_to_scanframe(sim.render(), sim.intrinsics))
+    voi = Box(np.minimum(g.rim_base.min(axis=0), c - 0.02) - 0.005, np.maximum(g.rim_base.max(axis=0), c) + 0.005)
+    return poses, frames, voi
+
+
+def test_recovers_5mm_3deg_on_simulated_phantom_scans(phantom_pair):
+    poses, frames, voi = phantom_pair
+    T_bad = perturb(poses[1], 0.005, math.radians(3.0), np.random.default_rng(2))
+    answers = []
+    for _ in range(2):
+        mvr = MultiViewRegistration(RegistrationConfig(), voi)
+        _register(mvr, 0, frames[0], poses[0])
+        r = _register(mvr, 1, frames[1], T_bad)
+        assert r.accepted, r.reason
+        dt, dr = pose_error(r.T_base_scanner, poses[1])
+        assert dt <= 0.2e-3 and math.degrees(dr) <= 0.05, (dt, math.degrees(dr))
+        answers.append(r.T_base_scanner)
+    dt, dr = pose_error(answers[0], answers[1])
+    assert dt <= 1e-6 and dr <= 1e-6
+
+
 def test_same_answer_across_runs_including_ransac(bench):
     _, poses, frames = bench
     T_bad = perturb(poses[1], 0.005, math.radians(3.0), np.random.default_rng(7))
