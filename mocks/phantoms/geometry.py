@@ -166,7 +166,10 @@ def require_loop_edges(tris: NDArray, loop_idx: NDArray, n: int, what: str) -> N
     a = loop_idx.astype(np.int64)
     b = np.roll(a, -1)
     keys = np.minimum(a, b) * n + np.maximum(a, b)
-    missing = ~np.isin(keys, edge_keys(tris, n))
+    on_loop = np.zeros(n, bool)
+    on_loop[a] = True
+    near = tris[on_loop[tris].sum(axis=1) >= 2]  # only triangles that can hold a loop edge
+    missing = ~np.isin(keys, edge_keys(near, n))
     if missing.any():
         raise MeshingError(f"{what}: {int(missing.sum())} of {len(a)} loop edges missing from the triangulation")
 
@@ -400,8 +403,10 @@ def build_wound(H: Heightfield, spec: WoundSpec, h: float, rng: np.random.Genera
 @dataclass(frozen=True)
 class SkinSpacing:
     fine_m: float = 0.0006  # at the rims
-    fine_band_m: float = 0.025  # fine spacing this far out from every rim
-    growth: float = 0.25  # spacing increase per metre of distance beyond the band
+    fine_band_m: float = 0.012  # finest spacing this far out from every rim
+    near_band_m: float = 0.018  # then slowly coarser over this distance (≈ 1 mm at 30 mm from the rim)
+    near_growth: float = 0.025  # spacing increase per metre of distance in the near band
+    growth: float = 0.25  # spacing increase per metre of distance beyond both bands
     body_max_m: float = 0.008
     bed_max_m: float = 0.025
     body_height_m: float = 0.012  # above this height a point counts as body, not bed
@@ -435,7 +440,9 @@ def build_skin(H: Heightfield, wounds: list[WoundMesh], domain_xy: NDArray, spac
 
     def target_spacing(p: NDArray) -> NDArray:
         d, _ = rim_tree.query(p)
-        s = spacing.fine_m + spacing.growth * np.maximum(0.0, d - spacing.fine_band_m)
+        beyond = d - spacing.fine_band_m
+        s = spacing.fine_m + spacing.near_growth * np.clip(beyond, 0.0, spacing.near_band_m) + \
+            spacing.growth * np.maximum(0.0, beyond - spacing.near_band_m)
         on_body = H(p[:, 0], p[:, 1]) > spacing.body_height_m
         s = np.minimum(s, np.where(on_body, spacing.body_max_m, spacing.bed_max_m))
         # spacing is meant along the surface: steep flanks need proportionally denser xy samples
