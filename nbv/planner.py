@@ -24,6 +24,7 @@ from typing import Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
+from threadpoolctl import threadpool_limits
 
 from acquisition.config import StrictModel
 from nbv.hypotheses import DPlaneSet, HypothesisConfig, cover_mask, frontier_hypotheses, view_pose
@@ -58,9 +59,13 @@ class PlannerConfig(StrictModel):
     time_budget_s: float = Field(900.0, gt=0.0, le=86400.0, description="stop planning once the scan ran this long")
     min_visible_points: int = Field(15, ge=0, le=1_000_000,
                                     description="a hypothesis must see at least this many target points to be useful")
-    occluder_voxel_m: float = Field(0.001, ge=0.0, le=0.02,
+    occluder_voxel_m: float = Field(0.002, ge=0.0, le=0.02,
                                     description="the model is thinned to one point per voxel this size for the z-buffer "
                                         "(0 = use every point)")
+    occluder_margin_m: float = Field(0.15, ge=0.0, le=2.0,
+                                     description="model points farther than this from the box around all targets "
+                                                 "are not used as occluders (0 = use all); at the PhoXi's viewing "
+                                                 "angles a surface that far away would have to tower over the wound")
     voi_margin_m: float = Field(0.005, ge=0.0, le=0.2,
                                 description="frontier/edge points this far outside the volume of interest still count")
     nv_mode: Literal["gain", "seed"] = Field(
@@ -96,15 +101,15 @@ def view_T(view: ViewData) -> NDArray[np.float64]:
     return np.asarray(T if T is not None else view.T_base_scanner_prior, dtype=np.float64)
 
 
-def thin_points(points: NDArray, voxel_m: float) -> NDArray[np.float64]:
-    """One point per occupied voxel (Open3D voxel grid), for occlusion tests."""
+def thin_points(points: NDArray, voxel_m: float) -> NDArray[np.float32]:
+    """One point per occupied voxel (Open3D voxel grid), float32, for occlusion tests."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if voxel_m <= 0 or len(p) == 0:
-        return p
+        return p.astype(np.float32)
     import open3d as o3d
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
-    return np.asarray(pcd.voxel_down_sample(voxel_m).points)
+    return np.asarray(pcd.voxel_down_sample(voxel_m).points, dtype=np.float32)
 
 
 class NbvPlanner:
@@ -157,6 +162,14 @@ class NbvPlanner:
 
     # ------------------------------------------------------------------ one iteration
     def plan(self, model: PlannerModel, elapsed_s: float = 0.0, q_current: NDArray | None = None) -> PlanResult:
+        """One NBV iteration on ``model`` (see the module docstring for the stop rules)."""
+        # The planner's arithmetic is thousands of skinny (N×3)·(3×3) products: one BLAS thread does
+        # them in well under a millisecond; OpenBLAS's worker threads, spinning against the
+        # registration and the sensors on a 2-core station, made each of them 20-30× slower.
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._plan(model, elapsed_s, q_current)
+
+    def _plan(self, model: PlannerModel, elapsed_s: float, q_current: NDArray | None) -> PlanResult:
         cfg = self.config
         timings: dict[str, float] = {}
         t_start = time.perf_counter()
@@ -217,6 +230,9 @@ class NbvPlanner:
         targets, target_normals, weights, owner, kinds = self._targets(pts[front], nrm[front], edge_targets,
                                                                        pts[grazing], nrm[grazing], graze_w)
         occluders = thin_points(pts, cfg.occluder_voxel_m)
+        if len(targets) and len(occluders) and cfg.occluder_margin_m > 0:
+            near = Box(targets.min(axis=0), targets.max(axis=0)).inflated(cfg.occluder_margin_m)
+            occluders = occluders[near.contains(occluders)]
         prev = view_T(model.views[-1])[:3, 3] if model.views else (
             self.issued[-1].T_base_scanner[:3, 3] if self.issued else None)
         eyes = np.vstack([cams, np.array([h.T_base_scanner[:3, 3] for h in self.issued]).reshape(-1, 3)])

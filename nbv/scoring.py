@@ -46,7 +46,7 @@ class ScoringConfig(StrictModel):
     distance_term: Literal["exp_decay", "gaussian", "exp_growth"] = Field(
         "exp_decay", description="f(d): exp(-d/d0) | exp(-(d/d0)^2) | exp(2d) (see module docstring)")
     distance_scale_m: float = Field(0.5, gt=0.0, le=10.0, description="d0 of the decaying distance terms")
-    projector_roll_samples: int = Field(4, ge=0, le=36,
+    projector_roll_samples: int = Field(2, ge=0, le=36,
                                         description="Nv is the expected count over this many rolls about the optical "
                                                     "axis (the IK picks the roll, the roll puts the projector — and "
                                                     "its shadows — on one side); 0 = the hypothesis' own roll")

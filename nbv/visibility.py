@@ -44,10 +44,10 @@ class VisibilityConfig(StrictModel):
     projector_fov_scale: float = Field(1.1, ge=0.3, le=3.0,
                                        description="projector field of view relative to the camera's (the "
                                                    "pattern overfills the camera image slightly)")
-    zbuffer_width_px: int = Field(516, ge=16, le=2064,
-                                  description="width of the occlusion z-buffer; 516 px ≈ 1.4 mm cells at 0.65 m, "
-                                              "matched to a 1 mm occluder spacing (coarser cells hide the far "
-                                              "side of every depth jump, finer ones leak through the gaps)")
+    zbuffer_width_px: int = Field(344, ge=16, le=2064,
+                                  description="width of the occlusion z-buffer; 344 px ≈ 2 mm cells at 0.65 m, "
+                                              "matched to the planner's 2 mm occluder spacing (coarser cells hide "
+                                              "the far side of every depth jump, finer ones leak through the gaps)")
     depth_tolerance_m: float = Field(0.003, ge=0.0, le=0.05,
                                      description="a point this far behind the z-buffer surface still counts as that surface")
     image_margin_px: float = Field(0.0, ge=0.0, le=200.0,
@@ -131,15 +131,28 @@ class ZBuffer:
     def __init__(self, T_base_cam: NDArray[np.float64], occluders_base: NDArray, K: CameraIntrinsics) -> None:
         self.T_base_cam = np.asarray(T_base_cam, dtype=np.float64)
         self.K = K
-        self.depth = np.full(K.width * K.height, np.inf)
+        self.depth = np.full(K.width * K.height, np.inf, dtype=np.float32)
         if len(occluders_base):
-            oc = _to_frame(self.T_base_cam, occluders_base)
-            ok = oc[:, 2] > 0.05
-            oc = oc[ok]
-            col, row = self._pixel(oc)
-            inside = (col >= 0) & (col < K.width) & (row >= 0) & (row < K.height)
+            # float32 and a pinhole folded into one 3×3: this runs once per eye per hypothesis on
+            # every model point, so it is the planner's hot loop
+            occ = np.asarray(occluders_base)
+            if occ.dtype != np.float32:
+                occ = occ.astype(np.float32)
+            R = self.T_base_cam[:3, :3]
+            t = self.T_base_cam[:3, 3]
+            P = (K.K @ R.T).astype(np.float32)  # base → homogeneous pixel (u·z, v·z, z)
+            off = (-(K.K @ R.T) @ t).astype(np.float32)
+            h = occ @ P.T
+            h += off
+            z = h[:, 2]
+            ok = z > 0.05
+            with np.errstate(invalid="ignore", divide="ignore"):
+                col = np.floor(h[:, 0] / z + 0.5)
+                row = np.floor(h[:, 1] / z + 0.5)
+            ok &= (col >= 0) & (col < K.width) & (row >= 0) & (row < K.height)
+            cell = row[ok].astype(np.int64) * K.width + col[ok].astype(np.int64)
             # ufunc.at is the unbuffered scatter-min: repeated cells keep the smallest depth
-            np.minimum.at(self.depth, row[inside] * K.width + col[inside], oc[inside, 2])
+            np.minimum.at(self.depth, cell, z[ok])
 
     def _pixel(self, pc: NDArray) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         uv, _ = self.K.project(pc)
