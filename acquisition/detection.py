@@ -404,6 +404,7 @@ class ColorWoundDetector(WoundDetector):
         gains = np.full(3, gain, np.float32)
         if c.normalize == "adaptive":
             gains *= self.white_balance_gains(img, gain)
+        log.debug("colour detector: brightness gain %.2f, channel gains %s", gain, np.round(gains / gain, 3).tolist())
         return np.clip(img.astype(np.float32) * gains[None, None, :], 0, 255).astype(np.uint8)
 
     def _nearest(self, lab: NDArray[np.float32]) -> tuple[NDArray[np.intp], NDArray[np.float32]]:

@@ -244,7 +244,13 @@ def _read_ply(path: Path):
     from plyfile import PlyData, PlyParseError
 
     try:
-        return PlyData.read(str(path))
+        # fast path: triangle faces read as one fixed-size array (plyfile checks every face really
+        # has 3 vertices and raises otherwise); any other layout takes the general reader below
+        return PlyData.read(str(path), known_list_len={"face": {"vertex_indices": 3, "vertex_index": 3}})
+    except (PlyParseError, ValueError, KeyError):
+        pass
+    try:
+        return PlyData.read(str(path), mmap=False)
     except PlyParseError as e:
         raise _fail(str(path), f"not a valid PLY file: {e}") from None
     except (ValueError, OSError, EOFError) as e:

@@ -165,8 +165,6 @@ def _build(spec: PhantomSpec, seed: int) -> tuple[Scene, PhantomGeometry]:
     tissue = {texture_name: float(areas[tgt & (tl == lab)].sum() / wound_area)
               for lab, texture_name in ((1, "granulation"), (2, "fibrin"), (3, "necrosis"))}
     depth_max = float(target.cavity_depth.max())
-    # how much of the cavity lies outside the opening's footprint (undermining), by volume share:
-    # vertices whose tangent-plane position falls outside the rim polygon
     gt: dict[str, Any] = {
         "perimeter_mm": closed_length(target.rim_xyz) * 1e3,
         "area_mm2": cap_area * 1e6,

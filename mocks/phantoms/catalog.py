@@ -148,8 +148,8 @@ VENOUS_LARGE = PhantomSpec(
     reference={"perimeter_mm": 130.18, "area_mm2": 1324.47, "volume_mm3": None},
     reference_source=VINNIE_SOURCE, seed_view_count=2,
     glossy_labels=(LABEL_GRANULATION, LABEL_FIBRIN), skin_tone="vinnie", staining=0.4,
-    notes="shallow: 1.2 mm at the wall foot, 1.5 mm deepest (the model's ulcers are nearly flat; seed 000 "
-          "measures no volume); a second lesion (wound_id 2) is the small venous ulcer",
+    notes="shallow: 1.2 mm deep at the wall foot, ~1.9 mm at most in the bed (the model's ulcers are nearly "
+          "flat; seed 000 measures no volume); a second lesion (wound_id 2) is the small venous ulcer",
 )
 
 _LDS = Bump(_VS_NEIGHBOUR[0] - 0.004, _VS_NEIGHBOUR[1] + 0.032, 0.007, 0.016, 0.0025)
@@ -166,7 +166,8 @@ VENOUS_SMALL = PhantomSpec(
     reference_source=VINNIE_SOURCE, seed_view_count=1,
     glossy_labels=(LABEL_GRANULATION, LABEL_FIBRIN), skin_tone="vinnie", staining=0.4,
     stains=((_LDS, texture.LIPODERMATOSCLEROSIS_RGB, 0.7),),
-    notes="shallow: 1.0 mm at the wall foot; the lipodermatosclerosis ridge is skin (label 0), 2.5 mm high",
+    notes="shallow: 1.0 mm deep at the wall foot, ~1.5 mm at most in the bed; the lipodermatosclerosis ridge "
+          "is skin (label 0), 2.5 mm high",
 )
 
 _NP = _on_leg(_leg, 0.04, 20.0)
