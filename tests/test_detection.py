@@ -22,6 +22,7 @@ from mocks.phantoms.preview import Lighting, PreviewCamera, view_pose
 NAMES = ["seymour-stage3", "seymour-stage4", "seymour-dehisced", "vinnie-venous-large", "vinnie-venous-small",
          "vinnie-neuropathic"]
 INTR = VISION_COLOR_1280x720.scaled(960, 540)
+INTR_SMALL = VISION_COLOR_1280x720.scaled(640, 360)  # where boundary precision does not matter
 # neutral; dim and warm (3500 K-like cast) with a side light; bright and cool with hard shadows
 LIGHTS = [Lighting(),
           Lighting(gain=0.6, cast=(1.12, 1.0, 0.85), direction=(-0.5, 0.2, -1.0)),
@@ -41,11 +42,12 @@ def camera(name: str) -> PreviewCamera:
     return _cams[name]
 
 
-def render(name: str, light: int, distance_m: float = 0.40, tilt_deg: float = 15.0, azimuth_deg: float | None = None):
+def render(name: str, light: int, distance_m: float = 0.40, tilt_deg: float = 15.0, azimuth_deg: float | None = None,
+           intr=INTR):
     cam = camera(name)
     az = 40.0 + 110.0 * light if azimuth_deg is None else azimuth_deg
     T = view_pose(cam.scene, distance_m, np.radians(tilt_deg), np.radians(az))
-    return cam.render(T, INTR, LIGHTS[light], np.random.default_rng(light))
+    return cam.render(T, intr, LIGHTS[light], np.random.default_rng(light))
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +109,7 @@ def test_no_wound_in_a_view_of_plain_skin(detector):
     cam = camera("seymour-dehisced")
     c = np.asarray(cam.scene.start_look_at) + np.array([0.0, 0.22, 0.0])
     T = view_pose(cam.scene, 0.35, 0.0, 0.0, target=c)
-    r = cam.render(T, INTR, LIGHTS[1], np.random.default_rng(5))
+    r = cam.render(T, INTR_SMALL, LIGHTS[1], np.random.default_rng(5))
     assert not (r.label >= 1).any()
     det = detector.detect(r.rgb)
     assert not det.found and det.bbox is None and not det.mask.any() and det.candidates == []
@@ -117,7 +119,7 @@ def test_no_wound_in_a_view_of_plain_skin(detector):
 def test_learned_prototypes_detect_an_unseen_phantom():
     imgs, maps = [], []
     for name in ("seymour-stage3", "vinnie-venous-small"):
-        r = render(name, 0)
+        r = render(name, 0, intr=INTR_SMALL)
         lm = np.where(r.label >= 1, r.label, 0).astype(np.int32)
         lm[r.label < 0] = 0
         imgs.append(r.rgb)
