@@ -294,10 +294,12 @@ class PhoxiSim(Scanner):
         del in_proj, zp
         li = np.flatnonzero(lit)
         mark("projector_s")
-        if len(li):
-            # from each lit point towards the projector: anything in between shadows the point
-            lit[li[self.world.segments_blocked(pts, to_proj, li if len(li) < n else None,
-                                               skip_start_m=c.occlusion_epsilon_m)]] = False
+        if len(li) > 0.8 * n:
+            # from each point towards the projector: anything in between shadows the point (when
+            # nearly every pixel is a candidate, testing them all beats gathering the candidates)
+            lit &= ~self.world.segments_blocked(pts, to_proj, None, skip_start_m=c.occlusion_epsilon_m)
+        elif len(li):
+            lit[li[self.world.segments_blocked(pts, to_proj, li, skip_start_m=c.occlusion_epsilon_m)]] = False
         mark("shadow_s")
         np.clip(cos_p, 0.0, 1.0, out=cos_p)
 
