@@ -1,7 +1,7 @@
 """NBV planning time per iteration against model size (≈ 50k, 150k, 300k model points).
 
 A real reconstruction (``nbv.model.ReconstructionModel``) of the Seymour stage-4 phantom is built
-from three simulated half-resolution PhoXi scans with the calibration error of the bench; the
+from five simulated half-resolution PhoXi scans with the calibration error of the bench; the
 volume of interest is grown until the model holds the wanted number of (1 mm) points. Each size is
 planned with a fresh ``NbvPlanner`` over the real Gen3 view IK, several times; the median of every
 stage is printed, plus
@@ -35,7 +35,7 @@ def _build_views(bench, center, normal, n_views: int):
 
     views = []
     dirs = [normal]
-    for az in (0.0, math.pi):
+    for az in (0.0, math.pi / 2, math.pi, 1.5 * math.pi):
         e = [math.cos(az), math.sin(az), 0.0]
         d = np.cos(math.radians(25)) * normal + np.sin(math.radians(25)) * np.cross(normal, e)
         dirs.append(d / np.linalg.norm(d))
@@ -59,13 +59,13 @@ def _model_with_points(views, center, target_points: int):
     from nbv.types import Box
 
     def build(half_m: float):
-        box = Box(center - [half_m, half_m, 0.08], center + [half_m, half_m, 0.08])
+        box = Box(center - [half_m, half_m, 0.25], center + [half_m, half_m, 0.25])
         m = ReconstructionModel(box, ModelConfig(voi_margin_m=0.0))
         for v in views:
             m.add_view(v)
         return m, len(m.points)
 
-    lo, hi = 0.02, 0.40
+    lo, hi = 0.02, 0.60
     best = None
     for _ in range(7):
         mid = (lo + hi) / 2
@@ -109,7 +109,7 @@ def main(argv: list[str]) -> int:
     scene = resolve_scene(args.phantom)
     bench = SimBench(scene, EvalConfig())
     center, normal = _wound_geometry(scene, 0)
-    views = _build_views(bench, center, normal, 3)
+    views = _build_views(bench, center, normal, 5)
     print(f"{args.phantom}: {len(views)} half-resolution scans in {time.perf_counter() - t0:.1f} s")
 
     gain_cfg = PlannerConfig()

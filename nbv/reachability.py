@@ -44,6 +44,12 @@ class ReachabilityConfig(StrictModel):
         description="each ring is also tried on spheres of these radii (after the hypothesis' own standoff): "
                     "the arm reaches some directions only nearer or farther, and the PhoXi measures "
                     "0.46-1.12 m")
+    unreachable_cache_m: float = Field(0.002, ge=0.0, le=0.05,
+                                       description="poses the IK failed on are remembered for the scan, on a grid of "
+                                                   "this size (and unreachable_cache_axis for the axis); the same "
+                                                   "DPlane proposes the same alternatives every iteration (0 = off)")
+    unreachable_cache_axis: float = Field(0.01, gt=0.0, le=0.5,
+                                          description="axis grid (unit-vector components) of that memory")
     max_hypotheses_checked: int = Field(40, ge=1, le=10000,
                                         description="IK effort cap: hypotheses (with their rings) tried per iteration")
 
@@ -106,11 +112,28 @@ class ReachabilityChecker:
     def __init__(self, reachability: ViewReachability, config: ReachabilityConfig | None = None) -> None:
         self.reachability = reachability
         self.config = config or ReachabilityConfig()
+        self._unreachable: set[tuple] = set()
+
+    def _key(self, T: NDArray) -> tuple:
+        c = self.config
+        return (tuple(np.round(T[:3, 3] / c.unreachable_cache_m).astype(np.int64)),
+                tuple(np.round(T[:3, 2] / c.unreachable_cache_axis).astype(np.int64)))
 
     def _solve(self, T: NDArray, q_seed: NDArray | None, stats: SelectionStats) -> NDArray | None:
+        key = self._key(T) if self.config.unreachable_cache_m > 0 else None
+        if key is not None and key in self._unreachable:
+            return None
         stats.ik_calls += 1
         q = self.reachability.solve(T, q_seed)
-        return None if q is None else np.asarray(q, dtype=np.float64)
+        if q is None:
+            if key is not None:
+                self._unreachable.add(key)
+            return None
+        return np.asarray(q, dtype=np.float64)
+
+    def forget_unreachable(self) -> None:
+        """Drop the remembered failures (e.g. after the collision model changed)."""
+        self._unreachable.clear()
 
     def resolve(self, hyp: ViewHypothesis, previous: list[NDArray], q_seed: NDArray | None,
                 stats: SelectionStats | None = None, accept: Accept | None = None

@@ -50,7 +50,7 @@ class ScoringConfig(StrictModel):
                                         description="Nv is the expected count over this many rolls about the optical "
                                                     "axis (the IK picks the roll, the roll puts the projector — and "
                                                     "its shadows — on one side); 0 = the hypothesis' own roll")
-    max_target_points: int = Field(20000, ge=100, le=10_000_000,
+    max_target_points: int = Field(8000, ge=100, le=10_000_000,
                                    description="visibility is evaluated on at most this many target points "
                                        "(fixed-seed subsample; Nv is scaled back to the full count)")
 
