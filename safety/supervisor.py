@@ -117,6 +117,26 @@ def reference_at(trajectory: JointTrajectory, t_s: float) -> NDArray[np.float64]
     return np.array([np.interp(t_s, t, trajectory.q[:, j]) for j in range(trajectory.dof)])
 
 
+async def arm_client_states(client: Any, timeout_s: float = 1.0):
+    """The supervisor's arm input from an ``drivers.kinova.client.ArmClient`` (duck-typed: anything
+    with ``wait_state(predicate, timeout_s)`` returning samples with ``sequence``, ``q``, ``faults``
+    and ``capture_time_s``). It never ends on its own: while the client has no new state it keeps
+    waiting (the supervisor's staleness rule is what reacts), so the supervisor gets the arm back
+    when the link recovers."""
+    from drivers.errors import DeviceError
+
+    last = None
+    while True:
+        try:
+            s = await client.wait_state(lambda st: st.sequence != last, timeout_s=timeout_s)
+        except DeviceError:
+            await asyncio.sleep(min(timeout_s, 0.1))  # link down or not connected yet: retry
+            continue
+        last = s.sequence
+        yield ArmStateSample(np.asarray(s.q, dtype=np.float64), None,
+                             tuple(f.reason for f in s.faults), float(s.capture_time_s))
+
+
 class MotionRefused(SafetyError):
     """A move was asked for while the supervisor does not permit one. The message says why."""
 
@@ -188,19 +208,26 @@ class Supervisor:
 
     async def close(self) -> None:
         self._closing = True
+        # cancel until done: asyncio.wait_for (3.11) can swallow a cancellation that races with
+        # its inner future completing, and an input stream may sit in such a call
         for t in self._tasks:
-            t.cancel()
-        for t in self._tasks:
-            with contextlib.suppress(asyncio.CancelledError):
-                await t
+            for _ in range(50):
+                if t.done():
+                    break
+                t.cancel()
+                await asyncio.wait([t], timeout=0.1)
+            if t.done() and not t.cancelled() and t.exception() is not None:
+                log.debug("supervisor task ended with %r", t.exception())
         self._tasks.clear()
         # a stop in flight is allowed to finish: it is the one call that must not be cut short
         if self._stop_tasks:
             await asyncio.wait(list(self._stop_tasks), timeout=self.config.stop_timeout_s * self.config.stop_attempts)
         for t in list(self._stop_tasks):
-            t.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await t
+            for _ in range(50):
+                if t.done():
+                    break
+                t.cancel()
+                await asyncio.wait([t], timeout=0.1)
 
     async def __aenter__(self) -> "Supervisor":
         await self.start()
@@ -473,6 +500,8 @@ class Supervisor:
         assert self._arm_states is not None
         try:
             async for s in self._arm_states:
+                if self._closing:
+                    return
                 self._on_arm_sample(s)
         except asyncio.CancelledError:
             raise
@@ -541,6 +570,8 @@ class Supervisor:
         assert self._estop_events is not None
         try:
             async for ev in self._estop_events:
+                if self._closing:
+                    return
                 self._on_estop(ev)
         except asyncio.CancelledError:
             raise
