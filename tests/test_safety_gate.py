@@ -125,33 +125,23 @@ def test_covering_spheres_contain_the_collision_shapes(kin, gate):
 
 
 # ---------------------------------------------------------------- issuing and the seal
-def test_a_valid_move_is_issued_and_arm_client_refuses_everything_else(gate, view_q):
+async def test_a_valid_move_is_issued_and_arm_client_refuses_everything_else(gate, view_q):
     traj = plan_ptp(HOME, view_q, LIMITS)
     issued = gate.check(traj, HOME, GateContext(skin_patch(), label="initial view"))
     assert issued is traj
     client = ArmClient("127.0.0.1:9", gate)  # never connected: verify runs before any I/O
-
-    async def run(t):
-        return await client.execute(t)
-
-    import asyncio
-
-    loop = asyncio.new_event_loop()
-    try:
-        hand_made = _copy(traj)  # same samples, but never issued... identical content is the same trajectory
-        forged = plan_ptp(HOME, view_q + 0.01, LIMITS)
-        with pytest.raises(GateBypassError, match="not issued"):
-            loop.run_until_complete(run(forged))
-        mutated = _copy(traj, q=np.array(traj.q) + np.where(np.arange(len(traj.t_s))[:, None] == 100, 1e-9, 0.0))
-        with pytest.raises(GateBypassError):
-            loop.run_until_complete(run(mutated))
-        # the issued one passes the seal (and then fails only because this client has no server)
-        with pytest.raises(DeviceDisconnected):
-            loop.run_until_complete(run(hand_made))
-        with pytest.raises(GateBypassError, match="already executed"):  # a replay
-            loop.run_until_complete(run(traj))
-    finally:
-        loop.close()
+    forged = plan_ptp(HOME, view_q + 0.01, LIMITS)
+    with pytest.raises(GateBypassError, match="not issued"):
+        await client.execute(forged)
+    mutated = _copy(traj, q=np.array(traj.q) + np.where(np.arange(len(traj.t_s))[:, None] == 100, 1e-9, 0.0))
+    with pytest.raises(GateBypassError):
+        await client.execute(mutated)
+    # identical samples are the same trajectory: the seal is the content, and it opens once; this
+    # client has no server, so getting past the seal ends in DeviceDisconnected
+    with pytest.raises(DeviceDisconnected):
+        await client.execute(_copy(traj))
+    with pytest.raises(GateBypassError, match="already executed"):  # a replay
+        await client.execute(traj)
 
 
 def test_editing_an_issued_trajectory_in_place_breaks_the_seal(gate, view_q):

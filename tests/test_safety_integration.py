@@ -39,10 +39,16 @@ DELTA = np.array([0.15, -0.10, 0.10, 0.15, -0.15, 0.10, 0.20])
 
 @pytest.fixture(scope="module", autouse=True)
 def grpc_aio_engine():
-    # one grpc.aio poller thread for the module (a persistent library thread, not a per-test leak)
-    grpc.aio.init_grpc_aio()
+    # hold grpc.aio's engine for the rest of the process, as the arm tests do: its poller thread is
+    # then a persistent library thread, not one per test (the first init needs a current loop)
+    loop = asyncio.new_event_loop()
+    asyncio.set_event_loop(loop)
+    try:
+        grpc.aio.init_grpc_aio()
+    finally:
+        asyncio.set_event_loop(None)
+        loop.close()
     yield
-    grpc.aio.shutdown_grpc_aio()
 
 
 @pytest.fixture(scope="module")
