@@ -26,7 +26,9 @@ Rules (names as reported in ``GateRejection.rule``), in the order they are evalu
 ``keep_out``           every body sphere ≥ ``keep_out_margin_m`` from bed, patient, fixtures
 ``standoff``           scanner body ≥ ``min_standoff_m`` from every skin / scanned-cloud point
 ``patient_speed``      TCP and scanner-body speed ≤ limits while any of them is in the
-                       patient zone (within ``patient_zone_distance_m`` of patient or skin)
+                       patient zone: within ``patient_zone_distance_m`` of a patient volume
+                       or of the skin points' bounding box (a box, not the points: cheaper,
+                       and it can only make the zone larger)
 ``collision``          self and environment collision (coal) incl. the scanned cloud octree
 =====================  =====================================================================
 
@@ -296,7 +298,13 @@ class TrajectoryGate:
         self._sph_radius = np.asarray(radii)
         self._sph_name = names
         self._sph_scanner = np.asarray([n == "scanner_body" for n in names])
-        self._frame_groups = [(int(f), np.flatnonzero(self._sph_frame == f)) for f in np.unique(self._sph_frame)]
+        order = np.argsort(self._sph_frame, kind="stable")  # group by frame: contiguous column slices
+        self._sph_frame, self._sph_local, self._sph_radius = (self._sph_frame[order], self._sph_local[order],
+                                                              self._sph_radius[order])
+        self._sph_name = [self._sph_name[i] for i in order]
+        self._sph_scanner = self._sph_scanner[order]
+        self._frame_groups = [(int(f), int(np.searchsorted(self._sph_frame, f, "left")),
+                               int(np.searchsorted(self._sph_frame, f, "right"))) for f in np.unique(self._sph_frame)]
 
         # motion bound: R_k ≥ distance from joint k's origin to any point downstream of it, in
         # every configuration: the chain of (constant) distances between joint origins, then the
@@ -319,9 +327,9 @@ class TrajectoryGate:
         """Base-frame sphere centres for N configurations as three N×S arrays (one matmul per frame)."""
         n, S = R.shape[0], len(self._sph_radius)
         out = np.empty((3, n, S))
-        for f, cols in self._frame_groups:
-            W = R[:, f] @ self._sph_local[cols].T + p[:, f, :, None]  # N×3×k
-            out[:, :, cols] = W.transpose(1, 0, 2)
+        for f, a, b in self._frame_groups:
+            W = R[:, f] @ self._sph_local[a:b].T + p[:, f, :, None]  # N×3×k
+            out[:, :, a:b] = W.transpose(1, 0, 2)
         return out[0], out[1], out[2]
 
     # ------------------------------------------------------------------ issuing / verifying
@@ -572,11 +580,13 @@ class TrajectoryGate:
         sX, sY, sZ = X[:, scols], Y[:, scols], Z[:, scols]  # N×K scanner spheres
         sr = radii[scols]
         skin_d = None
-        if tree is not None and (want("standoff") or want("patient_speed")):
-            bound = max(zones.min_standoff_m, zones.patient_zone_distance_m) + float(sr.max()) + skin_corr + 1e-6
+        if tree is not None and want("standoff"):
+            # only distances below the standoff matter exactly: a small search radius keeps the
+            # KD-tree query cheap (farther points come back as inf)
+            bound = zones.min_standoff_m + float(sr.max()) + skin_corr + 1e-6
             pts = np.stack([sX.ravel(), sY.ravel(), sZ.ravel()], axis=1)
             dist, _ = tree.query(pts, k=1, distance_upper_bound=bound)
-            skin_d = dist.reshape(sX.shape) - sr - skin_corr  # inf where farther than the bound
+            skin_d = dist.reshape(sX.shape) - sr - skin_corr
         if want("standoff") and skin_d is not None:
             rep.min_standoff_m = float(skin_d.min())
             bad = skin_d < zones.min_standoff_m
@@ -592,8 +602,13 @@ class TrajectoryGate:
                 in_zone |= ((dz - sr) <= zones.patient_zone_distance_m).any(axis=1)
                 dz_tcp, _ = min_signed_distance(list(zones.patient), tcp)
                 in_zone |= dz_tcp <= zones.patient_zone_distance_m
-            if skin_d is not None:
-                in_zone |= (skin_d <= zones.patient_zone_distance_m).any(axis=1)
+            if tree is not None:
+                # measured from the skin points' bounding box: never farther than from the points,
+                # so the zone can only come out larger (stricter), never smaller
+                skin_box = BoxZone(name="skin", lo=tuple(tree.mins - 1e-6), hi=tuple(tree.maxes + 1e-6))
+                dz = skin_box.signed_distance_xyz(sX, sY, sZ) - sr
+                in_zone |= (dz <= zones.patient_zone_distance_m).any(axis=1)
+                in_zone |= skin_box.signed_distance(tcp) <= zones.patient_zone_distance_m
             if in_zone.any():
                 # the fastest point of a rigid box is one of its corners
                 corners = R[:, 7] @ self._scanner_corners_f.T + tcp[:, :, None]  # N×3×8

@@ -20,7 +20,9 @@ Any stop condition → ``stop_arm(reason)`` (an injected async callable, retried
 or the retries run out), every stop listener is called (the gate revokes what it issued), and the
 state latches SAFE with the reason; every fault goes to a time-ordered log. Leaving SAFE needs
 ``acknowledge(operator)``, which is refused while a cause persists (e-stop still pressed, stream
-still stale, disk still full, ...). After that the next move must start from the *measured* pose:
+still stale, disk still full, ...). With a ``latch_path`` SAFE also survives a restart, and a run
+that ended without ``close()`` (a crash, SIGKILL) makes the next one start SAFE. After an
+acknowledgement the next move must start from the *measured* pose:
 ``measured_q()`` is what the gate checks against, and ``begin_motion`` re-checks it.
 
 The arm keeps moving if this process freezes; the arm server's own keep-alive watchdog covers
@@ -168,7 +170,8 @@ class Supervisor:
                  arm_states: AsyncIterable[ArmStateSample] | None = None,
                  estop_events: AsyncIterable[EstopEvent] | None = None,
                  output_dir: str | Path | None = None,
-                 disk_free_bytes: Callable[[Path], int] | None = None) -> None:
+                 disk_free_bytes: Callable[[Path], int] | None = None,
+                 latch_path: str | Path | None = None) -> None:
         self.config = config
         self._stop_arm = stop_arm
         self._arm_states = arm_states
@@ -193,6 +196,9 @@ class Supervisor:
         self._next_disk_check = 0.0
         self._closing = False
         self.stop_calls = 0  # completed stop_arm() calls (for tests and the status topic)
+        # SAFE survives a restart: the latch file says "running" while we run and "safe" once
+        # latched; a new supervisor finding either starts SAFE (a crash mid-move must not resume)
+        self._latch_path = Path(latch_path) if latch_path is not None else None
 
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
@@ -200,6 +206,7 @@ class Supervisor:
         self._loop = loop
         self._started_at = loop.time()
         self._next_disk_check = self._started_at
+        self._restore_latch()
         self._tasks.append(loop.create_task(self._watchdog(), name="supervisor-watchdog"))
         if self._arm_states is not None:
             self._tasks.append(loop.create_task(self._consume_arm(), name="supervisor-arm-states"))
@@ -228,6 +235,49 @@ class Supervisor:
                     break
                 t.cancel()
                 await asyncio.wait([t], timeout=0.1)
+        if self._latch_path is not None and self._state == SafetyState.NORMAL:
+            self._latch_path.unlink(missing_ok=True)  # a clean shutdown leaves nothing latched
+
+    # ------------------------------------------------------------------ the latch file
+    def _write_latch(self, state: str) -> None:
+        if self._latch_path is None:
+            return
+        import json
+        import os
+
+        data = {"state": state, "reason": self._reason, "wall_time": time.time(), "pid": os.getpid()}
+        tmp = self._latch_path.with_name(self._latch_path.name + ".tmp")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                json.dump(data, f)
+            os.replace(tmp, self._latch_path)
+        except OSError as e:  # the latch is a second line of defence; a write failure is logged
+            self._log.append(FaultRecord(self._now(), time.time(), "supervisor", "latch_write_failed",
+                                         f"cannot write {self._latch_path}: {e}"))
+
+    def _restore_latch(self) -> None:
+        if self._latch_path is None:
+            return
+        import json
+
+        try:
+            data = json.loads(self._latch_path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            data = None
+        except (OSError, ValueError) as e:
+            data = {"state": "unreadable", "reason": str(e)}
+        if data is None:
+            self._write_latch("running")
+        elif data.get("state") == "safe":
+            self.trip("supervisor", "latched_from_previous_run",
+                      f"the previous run ended SAFE and was not acknowledged ({data.get('reason', '')})")
+        elif data.get("state") == "running":
+            self.trip("supervisor", "unclean_shutdown",
+                      f"the previous run (pid {data.get('pid')}) ended without shutting down: it may have "
+                      f"crashed mid-move")
+        else:
+            self.trip("supervisor", "latch_unreadable", f"latch file {self._latch_path}: {data.get('reason')}")
 
     async def __aenter__(self) -> "Supervisor":
         await self.start()
@@ -288,6 +338,7 @@ class Supervisor:
             self._state = SafetyState.SAFE
             self._reason = f"{source}: {message}"
             log.error("SAFE: %s", self._reason)
+            self._write_latch("safe")
         else:
             log.warning("fault while SAFE: %s: %s", source, message)
         self._motion = None
@@ -432,6 +483,7 @@ class Supervisor:
         self._seen.clear()
         self._state = SafetyState.NORMAL
         self._reason = ""
+        self._write_latch("running")
         log.warning("%s", rec.message)
         return rec
 

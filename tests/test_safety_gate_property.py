@@ -292,7 +292,9 @@ class Oracle:
         ps_cfg = self.cfg.patient_speed
         ratio = np.maximum(v_body / ps_cfg.max_body_speed_m_s, v_tcp / ps_cfg.max_tcp_speed_m_s)
         body = np.concatenate([self._points(parts["scanner"]), T_f[:, None, :3, 3]], axis=1)
-        near = d_skin.min(axis=1)
+        # the rule's patient zone: within the distance of a patient volume or of the skin points'
+        # bounding box
+        near = _box_sd(body, self.skin.min(axis=0), self.skin.max(axis=0)).min(axis=1)
         for zn in z.patient:
             near = np.minimum(near, _zone_sd(zn, body).min(axis=1))
         zd = z.patient_zone_distance_m

@@ -395,3 +395,37 @@ async def test_commanded_reference_from_execution_progress():
         assert sup.fault_log[0].values["joint"] == 6
     finally:
         await sup.close()
+
+
+async def test_safe_survives_a_restart_and_a_crash_starts_safe(tmp_path):
+    import json
+    import os
+    import stat
+
+    latch = tmp_path / "safety.latch"
+    arm = FakeArm()
+    sup = await _sup(arm, _kw={"latch_path": latch})
+    assert json.loads(latch.read_text())["state"] == "running"
+    assert stat.S_IMODE(os.stat(latch).st_mode) == 0o600
+    sup.trip("daemon", "manual", "stopped from the UI")
+    await sup.close()
+    assert json.loads(latch.read_text())["state"] == "safe"
+    # the daemon restarts: still SAFE, the arm is stopped again, an operator must acknowledge
+    arm2 = FakeArm()
+    sup2 = await _sup(arm2, _kw={"latch_path": latch})
+    try:
+        assert sup2.state == SafetyState.SAFE and sup2.fault_log[0].rule == "latched_from_previous_run"
+        assert "stopped from the UI" in sup2.reason
+        assert await _wait(lambda: arm2.stops)
+        sup2.acknowledge("op")
+        assert json.loads(latch.read_text())["state"] == "running"
+        crashed = latch.read_text()  # what a SIGKILL would leave behind
+    finally:
+        await sup2.close()
+    assert not latch.exists()  # clean shutdown in NORMAL
+    latch.write_text(crashed)
+    sup3 = await _sup(FakeArm(), _kw={"latch_path": latch})
+    try:
+        assert sup3.state == SafetyState.SAFE and sup3.fault_log[0].rule == "unclean_shutdown"
+    finally:
+        await sup3.close()
