@@ -252,6 +252,11 @@ class NbvPlanner:
             # a stand-in pose (spherical alternative) must itself still see enough
             if h.kind != "spherical":
                 return True
+            # the occlusion-free count bounds the real one: most stand-ins fail already on it
+            score_hypotheses([h], targets, target_normals, None, prev, cfg.scoring, cfg.visibility,
+                             seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
+            if h.visible < min_gain:
+                return False
             score_hypotheses([h], targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
                              seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
             return h.visible >= min_gain

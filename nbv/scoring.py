@@ -50,6 +50,10 @@ class ScoringConfig(StrictModel):
                                         description="Nv is the expected count over this many rolls about the optical "
                                                     "axis (the IK picks the roll, the roll puts the projector — and "
                                                     "its shadows — on one side); 0 = the hypothesis' own roll")
+    max_exact_hypotheses: int = Field(16, ge=0, le=10000,
+                                      description="at most this many hypotheses (the best by an occlusion-free upper "
+                                                  "bound) get the full visibility test; the others keep the bound and "
+                                                  "rank after them (0 = test all)")
     max_target_points: int = Field(8000, ge=100, le=10_000_000,
                                    description="visibility is evaluated on at most this many target points "
                                        "(fixed-seed subsample; Nv is scaled back to the full count)")
@@ -102,18 +106,34 @@ def score_hypotheses(hypotheses: list[ViewHypothesis], targets: NDArray, target_
         scale = float(w.sum() / w[sel].sum())
         t, tn, w = t[sel], tn[sel], w[sel]
     prev = None if previous_position is None else np.asarray(previous_position, dtype=np.float64)
-    for h in hypotheses:
-        if len(t):
-            if cfg.projector_roll_samples > 0:
-                f = visible_fraction(h.T_base_scanner, t, tn, occluders, vis, roll_samples=cfg.projector_roll_samples)
-            else:
-                f = visible_mask(h.T_base_scanner, t, tn, occluders, vis).astype(np.float64)
-            if gain_filter is not None and f.any():
-                f = f * gain_filter(h.T_base_scanner, sel)
-            nv = float(w @ f)
+
+    def nv_of(h: ViewHypothesis, occ: NDArray | None, rolls: int) -> float:
+        if not len(t):
+            return 0.0
+        if rolls > 0:
+            f = visible_fraction(h.T_base_scanner, t, tn, occ, vis, roll_samples=rolls)
         else:
-            nv = 0.0
-        h.visible = int(round(nv * scale))
+            f = visible_mask(h.T_base_scanner, t, tn, occ, vis).astype(np.float64)
+        if gain_filter is not None and f.any():
+            f = f * gain_filter(h.T_base_scanner, sel)
+        return float(w @ f) * scale
+
+    def finish(h: ViewHypothesis, nv: float) -> None:
+        h.visible = int(round(nv))
         d = 0.0 if prev is None else float(np.linalg.norm(h.T_base_scanner[:3, 3] - prev))
         h.score = hypothesis_score(h.visible, h.size, d, cfg)
+
+    exact = list(hypotheses)
+    rest: list[ViewHypothesis] = []
+    if cfg.max_exact_hypotheses and len(hypotheses) > cfg.max_exact_hypotheses and occluders is not None:
+        # Occlusion is what costs (a z-buffer of the model per eye). Without it the count is an upper
+        # bound: score exactly only the most promising, the rest keep their bound and rank after.
+        for h in hypotheses:
+            finish(h, nv_of(h, None, 0))
+        order = sorted(hypotheses, key=lambda h: -h.score)
+        exact, rest = order[: cfg.max_exact_hypotheses], order[cfg.max_exact_hypotheses:]
+    for h in exact:
+        finish(h, nv_of(h, occluders, cfg.projector_roll_samples))
+    if rest:
+        return sorted(exact, key=lambda h: -h.score) + rest
     return sorted(hypotheses, key=lambda h: -h.score)

@@ -206,3 +206,26 @@ def test_expected_visibility_averages_the_projector_over_the_unknown_roll():
     assert f == pytest.approx(np.mean(lit))
     # the camera alone sees it from every roll
     assert visible_fraction(T, spot, UP[None], occ, VisibilityConfig(projector_rule=False))[0] == 1.0
+
+
+def test_only_the_most_promising_hypotheses_get_the_occlusion_test():
+    skin, _ = grid(half=0.25, step=0.003)
+    hole_c = WOUND + [0.15, 0.0, 0.0]
+    ang = np.linspace(0, 2 * np.pi, 300, endpoint=False)
+    rim = hole_c + np.stack([0.02 * np.cos(ang), 0.02 * np.sin(ang), np.zeros_like(ang)], 1)
+    rim_n = np.tile(UP, (len(rim), 1))
+    wy, wz = np.meshgrid(np.arange(-0.06, 0.06, 0.002), np.arange(0.0, 0.12, 0.002))
+    wall = np.stack([np.full(wy.size, hole_c[0] - 0.04), wy.ravel() + hole_c[1], wz.ravel() + hole_c[2]], 1)
+    occ = np.vstack([skin, rim, wall])
+
+    def hyps():
+        return [_hyp(WOUND + [-0.45, 0, 0.65], WOUND + [-0.45, 0, 0.0]),  # covered skin: bound 0
+                _hyp(hole_c + [-0.45, 0, 0.45], hole_c),  # behind the wall: bound 300, really < 30
+                _hyp(hole_c + [0.15, 0, 0.63], hole_c)]  # sees the rim: 300
+    cfg = ScoringConfig(projector_roll_samples=0, max_exact_hypotheses=2)
+    ranked = score_hypotheses(hyps(), rim, rim_n, occ, None, cfg)
+    full = score_hypotheses(hyps(), rim, rim_n, occ, None, ScoringConfig(projector_roll_samples=0,
+                                                                          max_exact_hypotheses=0))
+    assert [h.visible for h in ranked[:2]] == [h.visible for h in full[:2]]  # the two with a bound were tested
+    assert ranked[0].visible == 300 and ranked[1].visible < 30
+    assert ranked[2].visible == 0  # kept its (exact-anyway) bound, ranked after the tested ones
