@@ -387,3 +387,12 @@ def test_estop_sim_runs_standalone_for_process_level_tests(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_the_readme_examples_are_valid_frames():
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parent.parent / "safety" / "README.md").read_text(encoding="utf-8")
+    for line, pressed in ((b"$WSE1,1234,0,1,00*4F53", False), (b"$WSE1,1235,1,1,00*4D20", True)):
+        assert line.decode() in text
+        assert decode_frame(line).pressed is pressed
