@@ -104,7 +104,9 @@ class Violation:
 class GateContext:
     """Per-move inputs. ``skin_points``: N×3 base-frame points of the patient's skin — the scanned
     cloud plus any early estimate (vision-module depth) — for the standoff, the patient zone and
-    the collision octree. ``label`` names the move in messages."""
+    the collision octree. Without skin points the standoff rule has nothing to measure against and
+    only the keep-out volumes protect the patient: pass them for every move near the patient.
+    ``label`` names the move in messages."""
 
     skin_points: NDArray[np.float64] | None = None
     label: str = ""
@@ -260,7 +262,8 @@ class TrajectoryGate:
             env_margin_m=self._collision_margin_m, self_margin_m=self._collision_margin_m,
             cloud_resolution_m=g.cloud_resolution_m))
         self.check_spacing_m = self._collision_margin_m / 2.0
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the issued set (verify runs in the client's context)
+        self._eval_lock = threading.Lock()
         self._issued: dict[bytes, _Issued] = {}
         self._skin_key: bytes | None = None
         self._skin_tree: cKDTree | None = None
@@ -421,7 +424,15 @@ class TrajectoryGate:
 
     def evaluate(self, trajectory: JointTrajectory, measured_q: ArrayLike, context: GateContext | None = None,
                  *, stop_at_first: bool = False, rules: set[str] | None = None) -> GateReport:
-        """Run the rules without issuing. ``stop_at_first`` returns at the first broken rule."""
+        """Run the rules without issuing. ``stop_at_first`` returns at the first broken rule.
+
+        Evaluations are serialised: a new skin cloud rebuilds the private collision model, which
+        must not happen under another thread's collision checks."""
+        with self._eval_lock:
+            return self._evaluate(trajectory, measured_q, context, stop_at_first, rules)
+
+    def _evaluate(self, trajectory: JointTrajectory, measured_q: ArrayLike, context: GateContext | None,
+                  stop_at_first: bool, rules: set[str] | None) -> GateReport:
         ctx = context or GateContext()
         rep = GateReport([])
         t_start = time.perf_counter()
