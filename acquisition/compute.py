@@ -53,6 +53,7 @@ class ScanSetup:
     detector_cfg: Any
     mask_inflate_px: int
     preview_voxel_m: float
+    max_joint_step_rad: float = 2.0
 
 
 @dataclass
@@ -94,10 +95,32 @@ def _w_new_scan(setup: ScanSetup) -> None:
     if setup.limits is not None:
         kin.tighten_limits(*setup.limits)
     ik = ViewIK(kin, CollisionModel(kin, setup.obstacles), setup.view_ik_cfg, skin_points=setup.skin_points)
+    reach = NearbyViewIK(ik, setup.max_joint_step_rad)
     _STATE.clear()
     _STATE.update(setup=setup, kin=kin, ik=ik, detector=make_detector(setup.detector_cfg),
                   model=ReconstructionModel(Box(setup.voi_lo, setup.voi_hi), setup.model_cfg),
-                  planner=NbvPlanner(setup.planner_cfg, ik))
+                  planner=NbvPlanner(setup.planner_cfg, reach))
+
+
+class NearbyViewIK:
+    """The planner's reachability, restricted to joint solutions near the arm's current pose.
+
+    A view IK may answer with a solution on another branch (elbow or wrist flipped) when the nearby
+    one collides; the joint-space move between branches sweeps the long scanner bar through the
+    workspace and the gate refuses it. Treating such views as unreachable lets the planner pick the
+    spherical alternative that *is* reachable from here (seed 001's own fallback)."""
+
+    def __init__(self, ik, max_joint_step_rad: float) -> None:
+        self.ik = ik
+        self.max_step = max_joint_step_rad
+
+    def solve(self, T_base_scanner, q_seed=None):
+        q = self.ik.solve(T_base_scanner, q_seed)
+        if q is None or q_seed is None:
+            return q
+        if float(np.max(np.abs(np.asarray(q) - np.asarray(q_seed)))) > self.max_step:
+            return None
+        return q
 
 
 def _w_initial_view(center, normal, q_seed):

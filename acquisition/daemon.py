@@ -112,6 +112,12 @@ class Daemon:
     # ------------------------------------------------------------------ lifecycle
     async def start(self) -> None:
         self.state = DaemonState.CONNECTING
+        # Everything imported and built so far lives for the whole run: move it out of the cyclic
+        # collector's reach, whose full passes over Open3D/Pinocchio-sized heaps took >150 ms here
+        # (the keep-alives and the supervisor share this loop).
+        # (before any device with a heartbeat is opened: the collection itself is such a pause)
+        gc.collect()
+        gc.freeze()
         self.lag.start()
         named: list[tuple[str, Any]] = [
             (self.arm.name, self.arm.connect(self.cfg.arm.connect_timeout_s)),
@@ -148,11 +154,6 @@ class Daemon:
             self._log_handler.setLevel(logging.INFO)
             logging.getLogger().addHandler(self._log_handler)
         self._telemetry_task = asyncio.get_running_loop().create_task(self._telemetry(), name="daemon-telemetry")
-        # Everything imported and built so far lives for the whole run: move it out of the cyclic
-        # collector's reach, whose full passes over Open3D/Pinocchio-sized heaps took >150 ms here
-        # (the keep-alives and the supervisor share this loop).
-        gc.collect()
-        gc.freeze()
         self.state = DaemonState.READY
         log.info("daemon ready: arm %s (%s), scanner %s, camera %s", self.arm.name, info.backend,
                  self.devices.scanner.name, self.devices.camera.name)

@@ -55,11 +55,17 @@ def project_onto_points(points_scanner: NDArray[np.floating], T_color_scanner: N
     out_tissue = np.zeros(n, dtype=np.uint8) if tissue is not None else None
     vi = np.flatnonzero(visible)
     if len(vi):
-        map_x = uv[vi, 0].astype(np.float32).reshape(-1, 1)
-        map_y = uv[vi, 1].astype(np.float32).reshape(-1, 1)
+        # cv2.remap takes maps of < 32767 rows/cols: lay the samples out as a W-wide image
+        m, width = len(vi), 1024
+        rows = -(-m // width)
+        map_x = np.zeros(rows * width, np.float32)
+        map_y = np.zeros(rows * width, np.float32)
+        map_x[:m] = uv[vi, 0]
+        map_y[:m] = uv[vi, 1]
         # bilinear for colour; nearest for label images so classes are never blended
-        sampled = cv2.remap(color, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        colors[vi] = sampled.reshape(-1, 3).astype(np.float32) / 255.0
+        sampled = cv2.remap(color, map_x.reshape(rows, width), map_y.reshape(rows, width), cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REPLICATE)
+        colors[vi] = sampled.reshape(-1, 3)[:m].astype(np.float32) / 255.0
         ui = np.rint(uv[vi, 0]).astype(np.int64).clip(0, w - 1)
         vj = np.rint(uv[vi, 1]).astype(np.int64).clip(0, h - 1)
         if mask is not None:

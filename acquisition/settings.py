@@ -59,6 +59,8 @@ class ScanSection(StrictModel):
     voi_depth_m: float = Field(0.06, gt=0.0, le=0.3, description="volume of interest: depth below the skin")
     live_cloud_stride: int = Field(4, ge=1, le=32, description="live scanner cloud: every n-th pixel per axis")
     live_model_voxel_m: float = Field(0.003, gt=0.0, le=0.05, description="live fused model voxel")
+    max_joint_step_rad: float = Field(2.0, gt=0.1, le=6.3, description="views whose joint solution is further "
+                                      "than this from the current pose (any joint) count as unreachable")
 
 
 class SimSection(StrictModel):

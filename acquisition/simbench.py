@@ -16,6 +16,8 @@ import asyncio
 import logging
 import math
 import os
+import subprocess
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,11 +29,11 @@ from acquisition.settings import WoundscanConfig
 from drivers.errors import ConfigError, WoundscanError
 from drivers.kinova._pb import arm_pb2 as pb
 from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from drivers.kinova.collision import CollisionModel
 from drivers.kinova.kinematics import Gen3Kinematics
 from drivers.kinova.launcher import ArmServerProcess
 from drivers.transforms import look_at
 from drivers.types import Calibration, default_calibration
-from mocks.estop_sim import EstopSim
 from mocks.phantoms import resolve_scene
 from mocks.phoxi_sim import PhoxiSim
 from mocks.scene import Scene
@@ -39,8 +41,12 @@ from mocks.sensor_process import ProcessPhoxiSim, ProcessVisionSim, SensorProces
 from mocks.vision_sim import VisionModuleSim
 from mocks.world import SimWorld, make_world
 from safety.estop import EstopConfig
+from safety.gate import TrajectoryGate
 
 log = logging.getLogger(__name__)
+
+# Kinova's "Home" position of the Gen3 7-DoF (degrees 0, 15, 180, 230, 0, 55, 90)
+HOME_RAD = np.radians([0.0, 15.0, 180.0, 230.0 - 360.0, 0.0, 55.0, 90.0])
 
 
 class BenchError(WoundscanError):
@@ -68,7 +74,7 @@ def wound_normal(scene: Scene) -> np.ndarray:
 
 
 def clinician_start_pose(kin: Gen3Kinematics, scene: Scene, standoff_m: float, offset_deg: float,
-                         rng: np.random.Generator) -> np.ndarray:
+                         rng: np.random.Generator, collision: CollisionModel | None = None) -> np.ndarray:
     """The one manual step of seed 001: the clinician aims the end effector roughly at the wound.
 
     We model "roughly" as the vision module's colour camera looking at the scene's start point from
@@ -84,7 +90,11 @@ def clinician_start_pose(kin: Gen3Kinematics, scene: Scene, standoff_m: float, o
         ang = math.radians(offset_deg) * (1.0 if k < 12 else 0.5)
         d = n * math.cos(ang) + a * math.sin(ang)
         T = look_at(target + d * standoff_m, target, up_hint=(1.0, 0.0, 0.0))
-        res = kin.solve_view(T, None, frame="color")
+        # a pose a person can put the arm in: inside the limits and free of (self-)collision
+        # seeded from the arm's home pose: a person moves the arm from there, elbow up, without
+        # flipping the wrist (a random IK branch would put the scanner bar next to the shoulder)
+        res = kin.solve_view(T, HOME_RAD, frame="color",
+                             accept=None if collision is None else (lambda q: not collision.in_collision(q)))
         if res.success:
             return res.q
         tries.append(res)
@@ -102,7 +112,7 @@ class SimBench:
         self.sim = cfg.sim
         self.workdir = Path(workdir)
         self.server: ArmServerProcess | None = None
-        self.estop: EstopSim | None = None
+        self.estop: subprocess.Popen | None = None
         self._truth_channel: grpc.aio.Channel | None = None
         self.truth: pb_grpc.SimTruthStub | None = None
         self.devices: BenchDevices | None = None
@@ -114,7 +124,10 @@ class SimBench:
         nominal = default_calibration()
         kin = Gen3Kinematics(calibration=nominal, config=self.cfg.kinematics)
         rng = np.random.default_rng(sim.seed)
-        q_start = await asyncio.to_thread(clinician_start_pose, kin, scene, 0.60, sim.start_offset_deg, rng)
+        # the gate's collision model: the station's keep-out zones with the gate's margins
+        collision = TrajectoryGate(self.cfg.safety, kin, CollisionModel(kin)).collision
+        q_start = await asyncio.to_thread(clinician_start_pose, kin, scene, 0.60, sim.start_offset_deg, rng,
+                                          collision)
 
         self.workdir.mkdir(parents=True, exist_ok=True)
         if self.cfg.arm.address:
@@ -137,9 +150,11 @@ class SimBench:
         camera = ProcessVisionSim(world, self.renderer, vision_cfg, seed=sim.seed)
         estop_cfg = None
         if sim.estop_device:
-            self.estop = EstopSim(link=self.workdir / "estop-tty").start()
+            # its own process, like the real device: a heartbeat thread inside the daemon would
+            # share the daemon's GIL and hide (or fake) the very stalls the heartbeat detects
+            port = await asyncio.to_thread(self._start_estop_device)
             base = self.cfg.estop.model_dump() if self.cfg.estop else {}
-            estop_cfg = EstopConfig(**{**base, "port": self.estop.port})
+            estop_cfg = EstopConfig(**{**base, "port": port})
         self.devices = BenchDevices(address, scanner, camera, estop_cfg, world, scene, nominal, q_start)
         return self.devices
 
@@ -159,6 +174,24 @@ class SimBench:
 
         return address
 
+    def _start_estop_device(self) -> str:
+        link = self.workdir / "estop-tty"
+        self.estop = subprocess.Popen([sys.executable, "-m", "mocks.estop_sim", "--link", str(link)],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
+        line = self.estop.stdout.readline().strip()
+        if not line.startswith("PORT "):
+            self.estop.kill()
+            raise BenchError(f"e-stop device simulator did not start (said {line!r})")
+        return str(link)
+
+    def estop_command(self, command: str) -> str:
+        """Fault injection on the simulated e-stop device: press, release, silence, resume, corrupt N, …"""
+        if self.estop is None or self.estop.poll() is not None:
+            raise BenchError("the simulated e-stop device is not running")
+        self.estop.stdin.write(command + "\n")
+        self.estop.stdin.flush()
+        return self.estop.stdout.readline().strip()
+
     async def _true_q(self) -> np.ndarray:
         assert self.truth is not None
         st = await self.truth.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
@@ -172,8 +205,14 @@ class SimBench:
             await asyncio.to_thread(self.server.close)
             self.server = None
         if self.estop is not None:
-            self.estop.close()
-            self.estop = None
+            proc, self.estop = self.estop, None
+            try:
+                proc.stdin.write("quit\n")
+                proc.stdin.flush()
+                await asyncio.to_thread(proc.wait, 5.0)
+            except (OSError, subprocess.TimeoutExpired):
+                proc.kill()
+                await asyncio.to_thread(proc.wait)
         if self.renderer is not None:
             await asyncio.to_thread(self.renderer.close)
             self.renderer = None
