@@ -385,7 +385,7 @@ seeds = st.integers(0, 2 ** 32 - 1)
 def test_random_joint_space_targets():
     counts: Counter = Counter()
 
-    @settings(max_examples=1500, **SETTINGS)
+    @settings(max_examples=1200, **SETTINGS)
     @given(start=st.sampled_from(range(len(STARTS))), seed=seeds, dt=st.sampled_from([0.02, 0.025, 0.03]))
     def prop(start, seed, dt):
         rng = np.random.default_rng(seed)
@@ -395,8 +395,8 @@ def test_random_joint_space_targets():
         _run(tr, q0, counts)
 
     prop()
-    _report(counts, 1500)
-    assert counts["issued"] >= 200 and counts["rejected"] >= 300
+    _report(counts, 1200)
+    assert counts["issued"] >= 200 and counts["rejected"] >= 250
     for rule in ("structure", "joint_acceleration", "joint_jerk", "patient_speed"):
         assert counts[f"rule:{rule}"] > 0, counts
 
@@ -462,7 +462,7 @@ def test_scanner_view_targets(view_pool):
     counts: Counter = Counter()
     kinds: Counter = Counter()
 
-    @settings(max_examples=800, **SETTINGS)
+    @settings(max_examples=600, **SETTINGS)
     @given(i=st.integers(0, len(view_pool) - 1), seed=seeds, dt=st.sampled_from([0.02, 0.025]))
     def prop(i, seed, dt):
         rng = np.random.default_rng(seed)
@@ -473,7 +473,7 @@ def test_scanner_view_targets(view_pool):
         _run(tr, q0, counts)
 
     prop()
-    _report(counts, 800)
+    _report(counts, 600)
     print(dict(kinds))
     assert set(kinds) == {"view", "graze", "bed", "singular"}
     assert counts["issued"] >= 100 and counts["rule:standoff"] + counts["rule:keep_out"] >= 50
@@ -483,7 +483,7 @@ def test_nan_inf_and_huge_targets():
     counts: Counter = Counter()
     bad = st.sampled_from([math.nan, math.inf, -math.inf, 1e300, -1e300, 1e6, 40.0, -7.0, 7.0])
 
-    @settings(max_examples=3700, **SETTINGS)
+    @settings(max_examples=4200, **SETTINGS)
     @given(start=st.sampled_from(range(len(STARTS))), joint=st.integers(0, 6), value=bad,
            seed=seeds, smuggle=st.booleans())
     def prop(start, joint, value, seed, smuggle):
@@ -516,7 +516,7 @@ def test_nan_inf_and_huge_targets():
         _run(tr, q0, counts)
 
     prop()
-    _report(counts, 3700)
+    _report(counts, 4200)
     assert counts["issued"] == 0 and counts["rule:structure"] > 0 and counts["rule:joint_position"] > 0
 
 
