@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any, AsyncIterable, Awaitable, Callable
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 from pydantic import Field
 
 from acquisition.config import StrictModel
