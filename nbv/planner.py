@@ -6,10 +6,27 @@ iteration on the current reconstruction and returns the next view or a stop deci
 
 * ``view_budget`` — the configured number of views has been issued;
 * ``time_budget`` — the scan has run longer than the configured time;
-* ``no_hypotheses`` — no frontier or live-DPlane hypothesis sees at least ``min_visible_points``
-  target points (seed: "no recording hypotheses are generated");
+* ``no_hypotheses`` — no hypothesis (or reachable stand-in) is predicted to see enough: at least
+  ``min_visible_points`` and ``min_gain_fraction`` of the model (seed: "no recording hypotheses
+  are generated");
 * ``all_too_similar`` — every hypothesis (and its spherical alternatives) is near a previous view;
 * ``none_reachable`` — every remaining hypothesis and all its alternatives are unreachable.
+
+Two ways to count Nv (``nv_mode``):
+
+* ``"seed"`` — seed 001 literally: frontier points plus the edge points of live DPlanes visible
+  from the pose; the first reachable hypothesis in score order is taken.
+* ``"gain"`` (default) — what the view is predicted to *add*: frontier points; the still-open
+  cells of live DPlanes (the hidden region behind a depth jump, each weighing the points that
+  would fill it) seen from in front of the plane; and *grazing* points — model points every view
+  so far met at more than ``grazing_rad`` from their normal (sample density falls with cos θ, so a
+  steep wall the first view skimmed is under-sampled although dense in voxels), which also make
+  their own clustered hypotheses like frontier points. A target only counts for a view that looks
+  at it at least ``novelty_rad`` away from every earlier view direction (the same look does not fill
+  a hole twice), visibility is the expectation over the roll about the axis the IK will choose
+  (it puts the projector, hence the shadows, on one side), stand-in poses must themselves see
+  enough, and the best of the first ``rescore_top_k`` reachable candidates is taken. The
+  evaluation harness (``woundscan nbv-eval --nv-mode seed|gain``) measures both.
 
 The planner remembers every view it issued (also ones that were not accepted into the model), so
 a view whose scan failed to register is not proposed again.
@@ -242,28 +259,35 @@ class NbvPlanner:
         min_gain = max(cfg.min_visible_points, cfg.min_gain_fraction * int(in_voi.sum()))
         useful = [h for h in ranked if h.visible >= min_gain]
         timings["scoring"] = time.perf_counter() - t
-        if not useful:
+        if not useful and cfg.nv_mode == "seed":
             timings["total"] = time.perf_counter() - t_start
             return self._stop("no_hypotheses", timings, ranked)
 
         t = time.perf_counter()
         previous = [view_T(v) for v in model.views] + [h.T_base_scanner for h in self.issued]
-        def useful_pose(h: ViewHypothesis) -> bool:
-            # a stand-in pose (spherical alternative) must itself still see enough
+        def bound_ok(h: ViewHypothesis) -> bool:
+            # cheap, before the IK: a hypothesis' own pose is scored already; a stand-in gets the
+            # occlusion-free count, which bounds the real one — most stand-ins fail on it
             if h.kind != "spherical":
-                return True
-            # the occlusion-free count bounds the real one: most stand-ins fail already on it
+                return h.visible >= min_gain
             score_hypotheses([h], targets, target_normals, None, prev, cfg.scoring, cfg.visibility,
                              seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
-            if h.visible < min_gain:
-                return False
+            return h.visible >= min_gain
+
+        def sees_enough(h: ViewHypothesis) -> bool:
+            if h.kind != "spherical":
+                return True
             score_hypotheses([h], targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
                              seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
             return h.visible >= min_gain
 
-        found, stop, stats = self.checker.candidates(useful, previous, self._last_q(q_current),
-                                                     max(1, cfg.rescore_top_k),
-                                                     useful_pose if cfg.nv_mode == "gain" else None)
+        if cfg.nv_mode == "gain":
+            # every hypothesis goes in: one whose own pose repeats an earlier look (and so adds
+            # nothing) may still have a stand-in on its rings that does
+            found, stop, stats = self.checker.candidates(ranked, previous, self._last_q(q_current),
+                                                         max(1, cfg.rescore_top_k), sees_enough, bound_ok)
+        else:
+            found, stop, stats = self.checker.candidates(useful, previous, self._last_q(q_current), 1)
         chosen = None
         if found:
             if len(found) > 1:

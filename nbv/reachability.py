@@ -50,6 +50,9 @@ class ReachabilityConfig(StrictModel):
                                                    "DPlane proposes the same alternatives every iteration (0 = off)")
     unreachable_cache_axis: float = Field(0.01, gt=0.0, le=0.5,
                                           description="axis grid (unit-vector components) of that memory")
+    max_ik_calls: int = Field(400, ge=1, le=100000,
+                              description="IK effort cap per iteration (≈ 3 ms each); when it runs out the "
+                                          "search ends with what it found")
     max_hypotheses_checked: int = Field(40, ge=1, le=10000,
                                         description="IK effort cap: hypotheses (with their rings) tried per iteration")
 
@@ -136,38 +139,40 @@ class ReachabilityChecker:
         self._unreachable.clear()
 
     def resolve(self, hyp: ViewHypothesis, previous: list[NDArray], q_seed: NDArray | None,
-                stats: SelectionStats | None = None, accept: Accept | None = None
-                ) -> tuple[ViewHypothesis | None, str]:
+                stats: SelectionStats | None = None, accept: Accept | None = None,
+                prefilter: Accept | None = None) -> tuple[ViewHypothesis | None, str]:
         """(the hypothesis or its closest reachable alternative with ``q`` set, status).
 
-        ``accept`` (optional) vets a reachable pose (e.g. "still sees enough"); a rejected one does
-        not end the search, the next alternative is tried.
+        ``prefilter`` (optional, cheap) vets a pose before the IK is asked, ``accept`` (optional)
+        vets a reachable pose (e.g. "still sees enough"); a rejected pose does not end the search,
+        the next alternative is tried.
         status: "reachable" | "spherical" | "too_similar" | "unreachable" | "useless" (reachable
-        poses existed but ``accept`` rejected them all).
+        poses existed but were all rejected) | "budget" (the IK call budget ran out).
         """
         st = stats or SelectionStats()
         if too_similar(hyp.T_base_scanner, previous, self.config):
             return None, "too_similar"
-        rejected = False
-        q = self._solve(hyp.T_base_scanner, q_seed, st)
-        if q is not None:
-            hyp.q = q
-            if accept is None or accept(hyp):
-                return hyp, "reachable"
-            rejected = True
-        for alt in spherical_alternatives(hyp, self.config):
-            if too_similar(alt.T_base_scanner, previous, self.config):
+        tried = rejected = False
+        for pose in [hyp] + spherical_alternatives(hyp, self.config):
+            if pose is not hyp and too_similar(pose.T_base_scanner, previous, self.config):
                 continue
-            q = self._solve(alt.T_base_scanner, q_seed, st)
-            if q is not None:
-                alt.q = q
-                if accept is None or accept(alt):
-                    return alt, "spherical"
-                rejected = True
-        return None, "useless" if rejected else "unreachable"
+            if prefilter is not None and not prefilter(pose):
+                continue
+            if st.ik_calls >= self.config.max_ik_calls:
+                return None, "budget"
+            tried = True
+            q = self._solve(pose.T_base_scanner, q_seed, st)
+            if q is None:
+                continue
+            pose.q = q
+            if accept is None or accept(pose):
+                return pose, "reachable" if pose is hyp else "spherical"
+            rejected = True
+        # useless: reachable poses were turned down, or none was worth asking the IK about
+        return None, "unreachable" if tried and not rejected else "useless"
 
     def candidates(self, ranked: list[ViewHypothesis], previous: list[NDArray], q_seed: NDArray | None,
-                   count: int = 1, accept: Accept | None = None
+                   count: int = 1, accept: Accept | None = None, prefilter: Accept | None = None
                    ) -> tuple[list[ViewHypothesis], StopDecision, SelectionStats]:
         """Up to ``count`` reachable (and accepted) hypotheses or closest alternatives, in ``ranked``
         order; if there is none, the stop reason: ``none_reachable`` if some hypothesis had no
@@ -180,12 +185,16 @@ class ReachabilityChecker:
         useless = 0
         for hyp in ranked[: self.config.max_hypotheses_checked]:
             st.checked += 1
-            chosen, status = self.resolve(hyp, previous + [f.T_base_scanner for f in found], q_seed, st, accept)
+            chosen, status = self.resolve(hyp, previous + [f.T_base_scanner for f in found], q_seed, st, accept,
+                                          prefilter)
             if chosen is not None:
                 found.append(chosen)
                 if len(found) >= count:
                     break
                 continue
+            if status == "budget":
+                st.unreachable += 1
+                break
             if status == "too_similar":
                 st.too_similar += 1
             elif status == "useless":

@@ -324,3 +324,29 @@ def test_dense_view_samples_span_the_cap_and_the_standoffs():
     pol = [math.degrees(math.acos((v.T_base_scanner[:3, 3] - WOUND) @ UP / np.linalg.norm(v.T_base_scanner[:3, 3] - WOUND)))
            for v in vs]
     assert max(pol) <= 70 and min(pol) < 6 and max(pol) > 64
+
+
+def test_prefilter_skips_the_ik_for_useless_poses_and_accept_vets_reachable_ones():
+    reach = FakeReach()
+    chk = ReachabilityChecker(reach, ReachabilityConfig(extra_standoffs_m=()))
+    top = _h(WOUND + [0, 0, 0.65])
+
+    def off(h):  # angular offset from straight down
+        e = h.T_base_scanner[:3, 3] - WOUND
+        return math.degrees(math.acos(np.clip(e @ UP / np.linalg.norm(e), -1, 1)))
+
+    # the hypothesis' own pose (and the 10° ring) would only repeat the last look: worth nothing
+    chosen, status = chk.resolve(top, [], None, prefilter=lambda h: off(h) > 15)
+    assert status == "spherical" and off(chosen) == pytest.approx(20.0) and reach.calls == 1
+    # reachable but turned down by accept → the next alternative is tried
+    reach.calls = 0
+    chosen, status = chk.resolve(_h(WOUND + [0, 0, 0.65]), [], None, accept=lambda h: off(h) > 25)
+    assert status == "spherical" and off(chosen) == pytest.approx(30.0)
+    assert reach.calls == 1 + 2 * 8 + 1  # itself, the 10° and 20° rings, then the first 30° pose
+    # nothing worth asking the IK about
+    chosen, status = chk.resolve(_h(WOUND + [0, 0, 0.65]), [], None, prefilter=lambda h: False)
+    assert chosen is None and status == "useless"
+    # an IK budget ends the search
+    tight = ReachabilityChecker(FakeReach(max_polar_deg=-1), ReachabilityConfig(max_ik_calls=5))
+    found, stop, st = tight.candidates([_h(WOUND + [0, 0, 0.65]), _h(WOUND + [0.3, 0, 0.5])], [], None)
+    assert not found and stop.reason == "none_reachable" and st.ik_calls == 5
