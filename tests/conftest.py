@@ -52,3 +52,24 @@ async def fail_on_leaked_tasks():
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "allow_thread_leak: the test deliberately leaves a thread running")
+
+
+# The shared 2-core CI host runs many processes at once; under that load the product's timing limits
+# (50 ms loop lag, 100 ms state age and e-stop heartbeat) trip on scheduling noise alone. End-to-end
+# scans check the scan, not those limits — the safety tests inject each fault against the real
+# thresholds. The product defaults are unchanged.
+E2E_TIMING = """
+[supervisor]
+loop_lag_limit_s = 0.25
+state_max_age_s = 0.25
+[estop]
+heartbeat_timeout_s = 1.0
+[sim]
+"""
+
+
+@pytest.fixture
+def e2e_timing_config(tmp_path):
+    p = tmp_path / "e2e.toml"
+    p.write_text(E2E_TIMING)
+    return p

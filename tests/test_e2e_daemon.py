@@ -40,11 +40,11 @@ async def _readline_until(stream, prefix: str, timeout_s: float) -> str:
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)
-async def test_daemon_commands_kill_and_recover(tmp_path):
+async def test_daemon_commands_kill_and_recover(tmp_path, e2e_timing_config):
     port = free_port()
     out = tmp_path / "scans"
     proc = await asyncio.create_subprocess_exec(
-        *WOUNDSCAN, "daemon", "--sim", "--scene", "vinnie-venous-large", "--seed", "2", "--time-scale", "2",
+        *WOUNDSCAN, "daemon", "--sim", "--config", str(e2e_timing_config), "--scene", "vinnie-venous-large", "--seed", "2", "--time-scale", "2",
         "--out", str(out), "--quiet", "--station", "ward3", "--zenoh-listen", f"tcp/127.0.0.1:{port}",
         env=_env(), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, start_new_session=True)
     arm_pid = None
