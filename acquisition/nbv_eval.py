@@ -136,6 +136,8 @@ class ScanRecord:
     true_pose_error_deg: float
     render_s: float
     register_s: float
+    predicted_gain: int = 0  # the planner's Nv for this view (0 for the initial and baseline views)
+    model_points_before: int = 0  # model points in the VOI when it was planned
 
 
 class SimBench:
@@ -356,7 +358,10 @@ def run_nbv(bench: SimBench, detection_box: Box, center: NDArray, normal: NDArra
     while result.next_view is not None:
         q = np.asarray(result.next_view.q)
         qs.append(q)
+        n_before = len(model.points) if model.views else 0
         rec = bench.scan(q, result.next_view.kind, model)
+        rec.predicted_gain = int(result.next_view.visible)
+        rec.model_points_before = int(n_before)
         scans.append(rec)
         curve.append(_coverage_1mm(model, cov, truth))
         q_meas = q
