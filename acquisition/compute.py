@@ -54,6 +54,7 @@ class ScanSetup:
     mask_inflate_px: int
     preview_voxel_m: float
     max_joint_step_rad: float = 2.0
+    path_margin_m: float = 0.02
 
 
 @dataclass
@@ -85,7 +86,7 @@ def _worker_init() -> None:
 
 def _w_new_scan(setup: ScanSetup) -> None:
     from acquisition.detection import make_detector
-    from drivers.kinova.collision import CollisionModel, ViewIK
+    from drivers.kinova.collision import CollisionConfig, CollisionModel, ViewIK
     from drivers.kinova.kinematics import Gen3Kinematics
     from nbv.model import ReconstructionModel
     from nbv.planner import NbvPlanner
@@ -95,7 +96,9 @@ def _w_new_scan(setup: ScanSetup) -> None:
     if setup.limits is not None:
         kin.tighten_limits(*setup.limits)
     ik = ViewIK(kin, CollisionModel(kin, setup.obstacles), setup.view_ik_cfg, skin_points=setup.skin_points)
-    reach = NearbyViewIK(ik, setup.max_joint_step_rad)
+    path_collision = CollisionModel(kin, setup.obstacles, CollisionConfig(
+        env_margin_m=setup.path_margin_m, self_margin_m=setup.path_margin_m))
+    reach = NearbyViewIK(ik, setup.max_joint_step_rad, path_collision)
     _STATE.clear()
     _STATE.update(setup=setup, kin=kin, ik=ik, detector=make_detector(setup.detector_cfg),
                   model=ReconstructionModel(Box(setup.voi_lo, setup.voi_hi), setup.model_cfg),
@@ -110,16 +113,28 @@ class NearbyViewIK:
     workspace and the gate refuses it. Treating such views as unreachable lets the planner pick the
     spherical alternative that *is* reachable from here (seed 001's own fallback)."""
 
-    def __init__(self, ik, max_joint_step_rad: float) -> None:
+    def __init__(self, ik, max_joint_step_rad: float, path_collision=None, path_step_rad: float = 0.05) -> None:
         self.ik = ik
         self.max_step = max_joint_step_rad
+        self.path_collision = path_collision
+        self.path_step = path_step_rad
 
     def solve(self, T_base_scanner, q_seed=None):
         q = self.ik.solve(T_base_scanner, q_seed)
         if q is None or q_seed is None:
             return q
-        if float(np.max(np.abs(np.asarray(q) - np.asarray(q_seed)))) > self.max_step:
+        q, q0 = np.asarray(q), np.asarray(q_seed)
+        span = float(np.max(np.abs(q - q0)))
+        if span > self.max_step:
             return None
+        # A rest-to-rest joint move stays close to the straight joint-space segment: if that segment
+        # collides (with the gate's margins) the gate would refuse the move, so the view is not
+        # reachable from here and the planner should try an alternative instead.
+        if self.path_collision is not None:
+            n = max(2, int(np.ceil(span / self.path_step)) + 1)
+            for s in np.linspace(0.0, 1.0, n)[1:-1]:
+                if self.path_collision.in_collision(q0 + s * (q - q0)):
+                    return None
         return q
 
 

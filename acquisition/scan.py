@@ -307,7 +307,8 @@ class ScanRun:
             view_ik_cfg=ViewIKConfig(min_standoff_m=cfg.safety.zones.min_standoff_m),
             skin_points=self._skin_points, model_cfg=cfg.model, planner_cfg=planner_cfg, convert_cfg=cfg.convert,
             detector_cfg=cfg.detection, mask_inflate_px=cfg.scan.mask_inflate_px,
-            preview_voxel_m=cfg.scan.live_model_voxel_m, max_joint_step_rad=cfg.scan.max_joint_step_rad))
+            preview_voxel_m=cfg.scan.live_model_voxel_m, max_joint_step_rad=cfg.scan.max_joint_step_rad,
+            path_margin_m=min(cfg.safety.gate.collision_margin_m, 0.05)))
 
         # --- initial recording pose (perpendicular to the skin at the best standoff) ---
         self._progress(Stage.INITIAL_POSE, "initial recording pose")

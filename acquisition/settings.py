@@ -75,6 +75,8 @@ class SimSection(StrictModel):
     vision: VisionSimConfig = VisionSimConfig()
     arm: dict[str, Any] = Field(default_factory=dict, description="[sim] section of the arm server "
                                                                   "(mocks.arm_sim.ArmSimConfig)")
+    arm_server: dict[str, Any] = Field(default_factory=dict, description="[server] section of the arm server "
+                                                                         "(drivers.kinova.server.ArmServerConfig)")
     start_offset_deg: float = Field(8.0, ge=0.0, le=30.0, description="how far the clinician's rough aim is off "
                                                                       "the wound normal at start")
     estop_device: bool = Field(True, description="simulate the serial e-stop/enabling device on a pty")

@@ -162,7 +162,10 @@ class SimBench:
         sim = self.sim
         arm_cfg = self.workdir / "arm-server.toml"
         arm_section = {"initial_positions_rad": [float(x) for x in q_start], **sim.arm}
-        arm_cfg.write_text("[sim]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in arm_section.items()))
+        text = "[sim]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in arm_section.items())
+        if sim.arm_server:
+            text += "[server]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in sim.arm_server.items())
+        arm_cfg.write_text(text)
         self.server = ArmServerProcess(backend="sim", time_scale=sim.time_scale, seed=sim.seed, config=arm_cfg,
                                        log_path=self.workdir / "arm-server.log")
         try:

@@ -55,16 +55,22 @@ def pytest_configure(config):
 
 
 # The shared 2-core CI host runs many processes at once; under that load the product's timing limits
-# (50 ms loop lag, 100 ms state age and e-stop heartbeat) trip on scheduling noise alone. End-to-end
+# (50 ms loop lag, 100 ms state age, e-stop heartbeat and arm watchdog) trip on scheduling noise
+# alone (stalls of 100–250 ms were seen with the whole suite running). End-to-end
 # scans check the scan, not those limits — the safety tests inject each fault against the real
 # thresholds. The product defaults are unchanged.
 E2E_TIMING = """
+[arm]
+state_max_age_s = 0.5
 [supervisor]
-loop_lag_limit_s = 0.25
-state_max_age_s = 0.25
+loop_lag_limit_s = 0.5
+state_max_age_s = 0.5
 [estop]
 heartbeat_timeout_s = 1.0
 [sim]
+[sim.arm_server]
+watchdog_timeout_s = 0.5
+lease_timeout_s = 2.0
 """
 
 

@@ -44,9 +44,10 @@ async def test_daemon_commands_kill_and_recover(tmp_path, e2e_timing_config):
     port = free_port()
     out = tmp_path / "scans"
     proc = await asyncio.create_subprocess_exec(
-        *WOUNDSCAN, "daemon", "--sim", "--config", str(e2e_timing_config), "--scene", "vinnie-venous-large", "--seed", "2", "--time-scale", "2",
+        *WOUNDSCAN, "daemon", "--sim", "--config", str(e2e_timing_config), "--scene", "seymour-stage3", "--seed", "2", "--time-scale", "1",
         "--out", str(out), "--quiet", "--station", "ward3", "--zenoh-listen", f"tcp/127.0.0.1:{port}",
-        env=_env(), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL, start_new_session=True)
+        env=_env(), stdout=asyncio.subprocess.PIPE, stderr=open(tmp_path / "daemon.log", "wb"),
+        start_new_session=True)
     arm_pid = None
     client = BusClient("ward3", loopback_config(connect_port=port, mode="client", station="ward3"))
     try:
@@ -67,7 +68,8 @@ async def test_daemon_commands_kill_and_recover(tmp_path, e2e_timing_config):
         # wait for the second view to be processed, then kill the daemon without warning
         deadline = time.monotonic() + 300
         while not any(v >= 2 for _, v in views_seen):
-            assert time.monotonic() < deadline, f"no second view: {views_seen[-3:]}"
+            assert time.monotonic() < deadline, (f"no second view: {views_seen[-3:]}\n"
+                                                 + (tmp_path / "daemon.log").read_text()[-3000:])
             assert proc.returncode is None
             await asyncio.sleep(0.2)
         time.sleep(1.2)  # > the recorder's flush interval: what happened by now must be on disk

@@ -33,7 +33,7 @@ def _env() -> dict[str, str]:
 
 def _scan_cmd(tmp_path: Path, config: Path, scene: str, port: int, *extra: str) -> list[str]:
     return [*WOUNDSCAN, "scan", "--sim", "--config", str(config), "--scene", scene, "--seed", "1",
-            "--time-scale", "2",
+            "--time-scale", "1",
             "--out", str(tmp_path / "scans"), "--json", str(tmp_path / "summary.json"), "--quiet",
             "--station", "e2e", "--zenoh-listen", f"tcp/127.0.0.1:{port}", *extra]
 
