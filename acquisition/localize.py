@@ -58,7 +58,8 @@ def locate_wound(frame: RgbdFrame, mask: NDArray[np.bool_], T_base_color: NDArra
     ring = cv2.dilate(m, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * ring_px + 1, 2 * ring_px + 1))) > 0
     in_wound = m[vi, ui] > 0
     in_ring = ring[vi, ui] & ~in_wound
-    if in_wound.sum() < 20:
+    # a 14 mm ulcer seen from 0.6 m covers only ~50 pixels of the 480×270 depth image
+    if in_wound.sum() < 5:
         raise LocalizationError(f"only {int(in_wound.sum())} depth pixels fall on the detected wound; "
                                 "is the wound within the depth camera's range (0.2–3 m)?")
     if in_ring.sum() < 30:
