@@ -487,19 +487,27 @@ class Bus:
             await asyncio.gather(*self._command_tasks, return_exceptions=True)
         if self._session is None:
             return
+        def _step(what: str, fn) -> None:
+            # one failing undeclare must not leave the worker threads running (the process
+            # would then never exit) or the session open
+            try:
+                fn()
+            except Exception as e:  # zenoh raises ZError
+                log.warning("bus close: %s failed: %s", what, e)
+
         for q in self._queryables:
-            q.undeclare()
+            _step("undeclare queryable", q.undeclare)
         self._queryables.clear()
 
         def _shutdown() -> None:
             for box in (self._state, self._frames, self._reply_thread):
                 if box is not None:
-                    box.close(timeout_s)
+                    _step("drain outbox", lambda b=box: b.close(timeout_s))
             if self._token is not None:
-                self._token.undeclare()
+                _step("undeclare liveliness token", self._token.undeclare)
             for pub in self._publishers.values():
-                pub.undeclare()
-            self._session.close()
+                _step("undeclare publisher", pub.undeclare)
+            _step("close session", self._session.close)
 
         await asyncio.to_thread(_shutdown)
 

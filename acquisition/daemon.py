@@ -203,11 +203,14 @@ class Daemon:
         if self.estop is not None:
             with contextlib.suppress(Exception):
                 await self.estop.close()
-        if self.bus is not None:
-            with contextlib.suppress(Exception):
-                await self.bus.close()
-        with contextlib.suppress(Exception):
-            await self.compute.close()
+        for what, closer in (("bus", self.bus.close if self.bus is not None else None),
+                             ("nbv worker", self.compute.close)):
+            if closer is None:
+                continue
+            try:
+                await closer()
+            except Exception as e:  # keep closing the rest; say what failed
+                log.warning("closing the %s failed: %s", what, e)
 
     async def _stop_arm(self, reason: str) -> None:
         await self.arm.stop(timeout_s=self.cfg.supervisor.stop_timeout_s)
