@@ -90,7 +90,8 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
     assert len(manifest["views"]) == summary["views"] + summary["rejected_views"]
     pcd = o3d.io.read_point_cloud(str(bundle / "cloud.ply"))
     pts = np.asarray(pcd.points)
-    assert len(pts) == summary["fused_points"] > 1000
+    # the bundle's cloud is the fused cloud cropped to the detection's volume of interest
+    assert 1000 < len(pts) <= summary["fused_points"]
     assert pcd.has_normals() and pcd.has_colors()
     for v in manifest["views"]:
         for f in v["files"].values():
