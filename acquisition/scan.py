@@ -71,6 +71,13 @@ class ScanEnded(WoundscanError):
         super().__init__(f"{reason}: {detail}" if detail else reason)
 
 
+class ViewRefused(WoundscanError):
+    """The safety gate (or the motion planner) refused the move to a view; the arm did not move."""
+
+
+MAX_REFUSED_MOVES = 3
+
+
 @dataclass
 class ScanRequest:
     max_views: int | None = None
@@ -320,9 +327,25 @@ class ScanRun:
                                                         "perpendicular to the skin (or any spherical alternative)")
         hyp = plan.next_view
         # --- NBV loop ---
+        refused = 0
         while True:
             self._check_abort()
-            await self._move(hyp)
+            try:
+                await self._move(hyp)
+            except ViewRefused as e:
+                # The gate refused the move to this view (e.g. the joint path grazes a margin):
+                # the planner already counts it as issued, so replanning from the measured pose
+                # yields a different view. The scan ends only if that keeps happening.
+                refused += 1
+                if not self.views or refused > MAX_REFUSED_MOVES:
+                    raise ScanEnded("move_refused", str(e)) from e
+                log.warning("move refused, replanning (%d/%d): %s", refused, MAX_REFUSED_MOVES, e)
+                plan = await self._interruptible(ctx.compute.plan(self.elapsed_s, self._measured_q()))
+                if plan.stop.stop:
+                    return plan.stop.reason
+                hyp = plan.next_view
+                continue
+            refused = 0
             await self._acquire(hyp)
             self._check_abort()
             self._progress(Stage.PLAN, "next best view")
@@ -357,8 +380,8 @@ class ScanRun:
         try:
             traj = await asyncio.to_thread(plan_and_gate)
         except (GateRejection, MotionError) as e:
-            # a refused move is not a fault of the arm: skip that view by ending the scan cleanly
-            raise ScanEnded("move_refused", f"{label}: {e}") from e
+            # a refused move is not a fault of the arm: nothing moved; the loop picks another view
+            raise ViewRefused(f"{label}: {e}") from e
         try:
             async with ctx.supervisor.motion(traj):
                 await self._interruptible(ctx.arm.execute(traj))
