@@ -195,33 +195,65 @@ async def test_failure_injector_kinds_and_validation():
 
 @pytest.mark.parametrize("call", ["cast", "occluded"])
 def test_ray_casting_lets_other_threads_run(call):
-    """Open3D holds the GIL per call; the world casts in chunks so an event loop keeps running."""
+    """Open3D holds the GIL per call; the world casts in chunks so an event loop keeps running.
+
+    Deterministic form: a proxy around the raycasting scene records every Open3D call's size,
+    and between calls a waiting thread must get the GIL (it is handed over through a condition,
+    not left to the OS scheduler, so a loaded CI host cannot make this flaky).
+    """
     import threading
-    import time
+
+    from mocks.world import _RAY_CHUNK
 
     w = SimWorld(floor_scene(), default_calibration(), default_calibration())
+    real = w._rc
+    sizes: list[int] = []
+    handoffs: list[bool] = []
+    ran = threading.Event()
+    want = threading.Event()
+    stop = threading.Event()
+
+    def other_thread():
+        while not stop.is_set():
+            if want.wait(0.01):
+                want.clear()
+                ran.set()
+
+    class Proxy:
+        def _between(self):
+            # Ask the other thread to run; it can only do so if this thread is in Python, not
+            # inside one long Open3D call.
+            ran.clear()
+            want.set()
+            handoffs.append(ran.wait(5.0))
+
+        def cast_rays(self, t):
+            sizes.append(int(t.shape[0]))
+            out = real.cast_rays(t)
+            self._between()
+            return out
+
+        def test_occlusions(self, t, **kw):
+            sizes.append(int(t.shape[0]))
+            out = real.test_occlusions(t, **kw)
+            self._between()
+            return out
+
+    w._rc = Proxy()
+    th = threading.Thread(target=other_thread, name="gil-probe", daemon=True)
+    th.start()
     n = 1_200_000
     rays = np.zeros((n, 6), np.float32)
     rays[:, 0] = np.linspace(-0.55, 1.45, n)  # the 1 m floor spans x = -0.05..0.95
     rays[:, 2] = 0.5
     rays[:, 5] = -1.0
-    stamps = []
-    stop = threading.Event()
-
-    def spin():
-        while not stop.is_set():
-            stamps.append(time.monotonic())
-            time.sleep(0.001)
-
-    th = threading.Thread(target=spin, name="gil-probe", daemon=True)
-    th.start()
-    time.sleep(0.02)
-    t0 = time.monotonic()
-    out = w.cast(rays) if call == "cast" else w.occluded(rays)
-    t1 = time.monotonic()
-    stop.set()
-    th.join()
-    inside = [t for t in stamps if t0 < t < t1]
-    assert inside and max(inside) - min(inside) > 0.5 * (t1 - t0)
+    try:
+        out = w.cast(rays) if call == "cast" else w.occluded(rays)
+    finally:
+        stop.set()
+        th.join()
+    assert sum(sizes) == n
+    assert max(sizes) <= _RAY_CHUNK and len(sizes) >= n // _RAY_CHUNK
+    assert all(handoffs)
     hit = np.isfinite(out["t_hit"]) if call == "cast" else out
     assert hit.mean() == pytest.approx(0.5, abs=0.01)
