@@ -9,6 +9,15 @@ SYSTEM_PACKAGES=(
   libusb-1.0-0          # open3d's wheel links it
   libgomp1              # open3d / scikit-learn OpenMP
   python3-venv
+  # Gen3 vision module over RTSP (drivers/realsense/rtsp.py) and the loopback RTSP test server
+  gstreamer1.0-tools gstreamer1.0-plugins-base gstreamer1.0-plugins-good  # rtspsrc, rtph264depay, rtpgstpay/depay
+  gstreamer1.0-plugins-bad        # h264parse, openh264dec
+  gstreamer1.0-libav              # avdec_h264
+  gstreamer1.0-plugins-ugly       # x264enc (test server's encoder)
+  gstreamer1.0-rtsp               # gst-rtsp-server library
+  gir1.2-gstreamer-1.0 gir1.2-gst-plugins-base-1.0 gir1.2-gst-rtsp-server-1.0
+  # building PyGObject (pip, no wheel) in the venv
+  libgirepository1.0-dev libcairo2-dev pkg-config gcc python3-dev
 )
 
 need_apt=0
