@@ -107,6 +107,10 @@ TOPICS: dict[str, TopicSpec] = {t.suffix: t for t in (
     TopicSpec("nbv/hypotheses", "foxglove.SceneUpdate", "frame", "scored view hypotheses, base frame"),
 )}
 
+# Topics that carry images or surface scans of the patient (personal health data): a site's
+# router sends them only to monitors granted ``images`` (acquisition/router.py).
+PATIENT_DATA_TOPICS = frozenset({"camera/color", "scanner/cloud", "model"})
+
 
 class StartCommand(StrictModel):
     """``cmd/start``: begin one scan from the current (operator-set) arm pose."""
@@ -320,6 +324,18 @@ def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
         except Exception as e:  # zenoh raises ZError; name the setting
             raise ConfigError(f"bus.zenoh_settings: cannot set {key} = {value!r}: {e}") from e
     return c
+
+
+def site_client_config(router: list[str] | str, tls: BusTlsConfig, *, station: str = "bench",
+                       **kw: Any) -> BusConfig:
+    """A client of a site router (``woundscan router``): client mode, scouting off, mutual TLS.
+
+    Daemons, operator consoles and monitors of a site all use this; the router's ACL decides what
+    each may do by the common name of ``tls.certificate``. Zenoh clients reconnect to the router
+    by themselves after it restarts, and re-declare their subscribers, queryables and tokens.
+    """
+    return BusConfig(station=station, mode="client", connect=[router] if isinstance(router, str) else list(router),
+                     tls=tls, **kw)
 
 
 def loopback_config(*, listen_port: int | None = None, connect_port: int | None = None,

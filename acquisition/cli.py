@@ -17,6 +17,8 @@ from drivers.errors import WoundscanError
 COMMAND_MODULES = [
     "acquisition.cmd_scan",  # scan, daemon
     "acquisition.cmd_monitor",  # monitor
+    "acquisition.cmd_router",  # router
+    "acquisition.cmd_pki",  # pki init, pki issue
     "acquisition.cmd_recover",  # recover
     "mocks.cli",  # sim phantoms, sim snapshot
     "drivers.kinova.server_main",  # arm-server

@@ -1,0 +1,399 @@
+"""Remote monitor (``woundscan monitor --connect ENDPOINT``): every station it can see, live.
+
+One zenoh session watches ``woundscan/*/alive`` (or the stations named with ``--station``, for a
+monitor whose grant lists stations), and for every station that appears subscribes to its
+telemetry on exact keys. The view per station: daemon state, view n, coverage estimate,
+per-stage timings, faults and their reasons, data rate per topic, a log tail.
+
+Never slowing the daemon: every subscription is a ``zenoh.handlers.RingChannel``. Zenoh's receive
+threads only push into the ring (newest kept, oldest dropped); nothing of ours runs on them, so a
+stalled monitor cannot back-pressure the link. The rings are drained by one asyncio task here.
+Together with the daemon's side (frames put with ``CongestionControl.DROP`` from worker threads,
+``acquisition/bus.py``) a monitor costs the daemon a serialisation it does anyway and a put.
+
+Restarts: subscriptions are on exact keys and stay declared when a station goes away, so a
+restarted daemon's telemetry flows into the same view (its liveliness token comes back too).
+If the router restarts, the zenoh client reconnects on its own and re-declares everything.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from acquisition import schemas
+from acquisition.bus import (
+    KEY_ROOT, PATIENT_DATA_TOPICS, STATION_PATTERN, TOPICS, BusConfig, _init_zenoh_logging, alive_key,
+    check_station, make_zenoh_config, topic_key,
+)
+from drivers.errors import WoundscanError
+
+log = logging.getLogger(__name__)
+
+# sink(station, topic, schema, payload, log_time_ns): e.g. the Foxglove bridge. Called on the
+# monitor's event loop; it must not block (the bridge only hands the bytes to its Rust server).
+Sink = Callable[[str, str, str, bytes, int], None]
+
+_LEVELS = {1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "FATAL"}
+_RATE_WINDOW_S = 5.0
+
+
+@dataclass
+class TopicStats:
+    received: int = 0
+    bytes: int = 0
+    last_time: float = 0.0
+    window: deque = field(default_factory=deque)  # (monotonic time, bytes) of the last _RATE_WINDOW_S
+
+    def add(self, now: float, n: int) -> None:
+        self.received += 1
+        self.bytes += n
+        self.last_time = now
+        self.window.append((now, n))
+        self._trim(now)
+
+    def _trim(self, now: float) -> None:
+        while self.window and self.window[0][0] < now - _RATE_WINDOW_S:
+            self.window.popleft()
+
+    def rates(self, now: float) -> tuple[float, float]:
+        """(messages/s, bytes/s) over the last few seconds."""
+        self._trim(now)
+        if not self.window:
+            return 0.0, 0.0
+        span = max(now - self.window[0][0], 1.0)
+        return len(self.window) / span, sum(n for _, n in self.window) / span
+
+
+@dataclass
+class StationView:
+    name: str
+    alive: bool = False
+    alive_changes: int = 0
+    status: schemas.Status | None = None
+    stage: str = ""
+    stage_since: float = 0.0
+    stage_observed_s: dict[str, float] = field(default_factory=dict)  # wall time seen per stage
+    faults: deque = field(default_factory=lambda: deque(maxlen=20))  # (wall time, fault text)
+    log: deque = field(default_factory=lambda: deque(maxlen=20))  # (wall time, level, logger, message)
+    topics: dict[str, TopicStats] = field(default_factory=lambda: {t: TopicStats() for t in TOPICS})
+    cloud_points: int = 0
+    model_points: int = 0
+    image: str = ""
+    hypotheses: int = 0
+    decode_errors: int = 0
+
+    def on_status(self, st: schemas.Status, now: float) -> None:
+        self.status = st
+        stage = st.message.split(":", 1)[0] if st.state == "scanning" and st.message else st.state
+        if stage != self.stage:
+            if self.stage and self.stage_since:
+                self.stage_observed_s[self.stage] = self.stage_observed_s.get(self.stage, 0.0) + now - self.stage_since
+            self.stage, self.stage_since = stage, now
+        if st.fault and (not self.faults or self.faults[-1][1] != st.fault):
+            self.faults.append((st.timestamp.seconds + st.timestamp.nanos * 1e-9, st.fault))
+
+    def snapshot(self, now: float) -> dict[str, Any]:
+        st = self.status
+        metrics = dict(st.metrics) if st is not None else {}
+        rates = {}
+        for t, s in self.topics.items():
+            hz, bps = s.rates(now)
+            rates[t] = {"received": s.received, "hz": round(hz, 2), "bytes_per_s": round(bps, 1)}
+        observed = dict(self.stage_observed_s)
+        if self.stage and self.stage_since:
+            observed[self.stage] = observed.get(self.stage, 0.0) + now - self.stage_since
+        return {
+            "station": self.name, "alive": self.alive, "alive_changes": self.alive_changes,
+            "state": st.state if st else "", "scan_id": st.scan_id if st else "",
+            "views_done": st.views_done if st else 0, "message": st.message if st else "",
+            "fault": st.fault if st else "",
+            "coverage_estimate": metrics.get("coverage_estimate"),
+            "loop_lag_ms": metrics.get("loop_lag_ms"),
+            # the daemon's own accumulated stage timings (metrics stage_<name>_s), when it sends them
+            "stage_timings_s": {k[len("stage_"):-2]: v for k, v in metrics.items()
+                                if k.startswith("stage_") and k.endswith("_s")},
+            "stage_observed_s": {k: round(v, 2) for k, v in observed.items()},
+            "faults": [{"time": t, "fault": f} for t, f in self.faults],
+            "log": [{"time": t, "level": lv, "name": n, "message": m} for t, lv, n, m in self.log],
+            "topics": rates, "cloud_points": self.cloud_points, "model_points": self.model_points,
+            "image": self.image, "hypotheses": self.hypotheses, "decode_errors": self.decode_errors,
+        }
+
+
+class MonitorError(WoundscanError):
+    pass
+
+
+class Monitor:
+    """The monitor's data side; ``woundscan monitor`` renders its ``snapshot()``.
+
+    ``stations``: watch exactly these (needed when the site grants this monitor a station list,
+    since a wildcard liveliness subscription is then denied); None = discover every station.
+    ``images`` False: never subscribe to the patient-data topics at all.
+    """
+
+    def __init__(self, bus_config: BusConfig | zenoh.Config, *, stations: list[str] | None = None,
+                 images: bool = True, sink: Sink | None = None, poll_interval_s: float = 0.05,
+                 frame_capacity: int = 2, state_capacity: int = 256) -> None:
+        if isinstance(bus_config, BusConfig):
+            # keep retrying the router instead of failing at start: the monitor may come up first
+            settings = {"connect/exit_on_failure": False, **bus_config.zenoh_settings}
+            self._zconfig = make_zenoh_config(bus_config.model_copy(update={"zenoh_settings": settings}))
+        else:
+            self._zconfig = bus_config
+        self.fixed_stations = [check_station(s) for s in stations] if stations else None
+        self.images = images
+        self.sink = sink
+        self.poll_interval_s = poll_interval_s
+        self.frame_capacity = frame_capacity
+        self.state_capacity = state_capacity
+        self.stations: dict[str, StationView] = {}
+        self._subs: dict[str, list[tuple[str, Any]]] = {}
+        self._alive_subs: list[Any] = []
+        self._session: zenoh.Session | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._poll_task: asyncio.Task | None = None
+        self._status_tasks: set[asyncio.Task] = set()
+        self._changed = asyncio.Event()
+        self.started_at = 0.0
+
+    # lifecycle -------------------------------------------------------------------------------
+    async def start(self, timeout_s: float = 15.0) -> None:
+        _init_zenoh_logging()
+        self._loop = asyncio.get_running_loop()
+        try:
+            self._session = await asyncio.wait_for(asyncio.to_thread(zenoh.open, self._zconfig), timeout_s)
+        except (asyncio.TimeoutError, TimeoutError) as e:
+            raise MonitorError(f"monitor: zenoh session did not open within {timeout_s:.3g} s") from e
+        except Exception as e:
+            raise MonitorError(f"monitor: cannot open zenoh session: {e}") from e
+        self.started_at = time.monotonic()
+        keys = [alive_key(s) for s in self.fixed_stations] if self.fixed_stations else [f"{KEY_ROOT}/*/alive"]
+        for s in self.fixed_stations or []:
+            self._ensure_station(s)
+        for k in keys:
+            self._alive_subs.append(self._session.liveliness().declare_subscriber(k, self._on_alive, history=True))
+        self._poll_task = self._loop.create_task(self._poll(), name="monitor-poll")
+
+    async def close(self) -> None:
+        if self._poll_task is not None:
+            self._poll_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._poll_task
+            self._poll_task = None
+        for t in list(self._status_tasks):
+            t.cancel()
+        if self._status_tasks:
+            await asyncio.gather(*self._status_tasks, return_exceptions=True)
+        if self._session is None:
+            return
+        session, self._session = self._session, None
+        subs = [s for lst in self._subs.values() for _, s in lst] + self._alive_subs
+        self._subs.clear()
+        self._alive_subs.clear()
+
+        def _shutdown() -> None:
+            for s in subs:
+                with contextlib.suppress(Exception):
+                    s.undeclare()
+            session.close()
+
+        await asyncio.to_thread(_shutdown)
+
+    async def __aenter__(self) -> "Monitor":
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()
+
+    # discovery -------------------------------------------------------------------------------
+    def _on_alive(self, sample: zenoh.Sample) -> None:  # zenoh thread: hand over, nothing else
+        parts = str(sample.key_expr).split("/")
+        if len(parts) != 3 or parts[0] != KEY_ROOT or parts[2] != "alive":
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with contextlib.suppress(RuntimeError):  # loop closed
+            self._loop.call_soon_threadsafe(self._set_alive, parts[1], alive)
+
+    def _set_alive(self, station: str, alive: bool) -> None:
+        try:
+            check_station(station)
+        except WoundscanError:
+            log.warning("monitor: ignoring liveliness of a key that is not a station name: %r", station)
+            return
+        view = self._ensure_station(station)
+        if view.alive != alive:
+            view.alive = alive
+            view.alive_changes += 1
+        if alive and self._session is not None:
+            t = self._loop.create_task(self._query_status(station), name=f"monitor-status-{station}")
+            self._status_tasks.add(t)
+            t.add_done_callback(self._status_tasks.discard)
+        self._changed.set()
+
+    def _ensure_station(self, station: str) -> StationView:
+        view = self.stations.get(station)
+        if view is not None:
+            return view
+        view = self.stations[station] = StationView(station)
+        subs = []
+        for topic, spec in TOPICS.items():
+            if topic in PATIENT_DATA_TOPICS and not self.images:
+                continue
+            cap = self.frame_capacity if spec.kind == "frame" else self.state_capacity
+            subs.append((topic, self._session.declare_subscriber(topic_key(station, topic),
+                                                                 zenoh.handlers.RingChannel(cap))))
+        self._subs[station] = subs
+        return view
+
+    async def _query_status(self, station: str) -> None:
+        """Fill the view at once from the status queryable (telemetry may be seconds apart)."""
+        session = self._session
+        if session is None:
+            return
+
+        def _get() -> bytes | None:
+            for r in session.get(topic_key(station, "status"), timeout=2.0):
+                if r.ok is not None:
+                    return r.ok.payload.to_bytes()
+            return None
+
+        try:
+            data = await asyncio.to_thread(_get)
+        except Exception as e:  # the session closing under us, a denied query: only a head start lost
+            log.debug("monitor: status query of %s failed: %s", station, e)
+            return
+        if data is not None and station in self.stations and self.stations[station].status is None:
+            self._handle(station, "status", data, time.monotonic())
+
+    # reading ----------------------------------------------------------------------------------
+    async def _poll(self) -> None:
+        while True:
+            await asyncio.sleep(self.poll_interval_s)
+            now = time.monotonic()
+            for station, subs in list(self._subs.items()):
+                for topic, sub in subs:
+                    for _ in range(self.state_capacity):  # bounded: one burst never starves the others
+                        sample = sub.handler.try_recv()
+                        if sample is None:
+                            break
+                        self._handle(station, topic, sample.payload.to_bytes(), now,
+                                     sample.timestamp)
+
+    def _handle(self, station: str, topic: str, data: bytes, now: float, ts=None) -> None:
+        view = self.stations[station]
+        spec = TOPICS[topic]
+        view.topics[topic].add(now, len(data))
+        try:
+            if topic == "status":
+                view.on_status(schemas.decode(spec.schema, data), now)
+            elif topic == "log":
+                m = schemas.decode(spec.schema, data)
+                view.log.append((m.timestamp.seconds + m.timestamp.nanos * 1e-9, _LEVELS.get(m.level, str(m.level)),
+                                 m.name, m.message))
+            elif topic in ("scanner/cloud", "model"):
+                m = schemas.decode(spec.schema, data)
+                n = len(m.data) // m.point_stride if m.point_stride else 0
+                if topic == "model":
+                    view.model_points = n
+                else:
+                    view.cloud_points = n
+            elif topic == "camera/color":
+                m = schemas.decode(spec.schema, data)
+                view.image = f"{m.format} {len(m.data)} B"
+            elif topic == "nbv/hypotheses":
+                m = schemas.decode(spec.schema, data)
+                view.hypotheses = sum(1 for e in m.entities if e.cubes)
+        except schemas.PayloadError as e:
+            view.decode_errors += 1
+            log.warning("monitor: %s/%s: %s", station, topic, e)
+            return
+        if self.sink is not None:
+            log_time = int(time.time() * 1e9)
+            if ts is not None:
+                with contextlib.suppress(Exception):
+                    log_time = int(ts.get_time().timestamp() * 1e9)
+            try:
+                self.sink(station, topic, spec.schema, data, log_time)
+            except Exception:  # a broken sink must not stop the view
+                log.exception("monitor: sink failed for %s/%s", station, topic)
+
+    def snapshot(self) -> dict[str, Any]:
+        now = time.monotonic()
+        return {"time": time.time(), "stations": {n: v.snapshot(now) for n, v in sorted(self.stations.items())}}
+
+
+# --- terminal view ---------------------------------------------------------------------------
+
+def _fmt_rate(bps: float) -> str:
+    for unit, div in (("MB/s", 1e6), ("kB/s", 1e3)):
+        if bps >= div:
+            return f"{bps / div:.1f} {unit}"
+    return f"{bps:.0f} B/s"
+
+
+def render(snapshot: dict[str, Any], *, width: int = 110) -> str:
+    """The terminal view: stations side by side is too wide for a terminal, so one block each."""
+    lines = [f"woundscan monitor  {time.strftime('%H:%M:%S', time.localtime(snapshot['time']))}  "
+             f"stations: {len(snapshot['stations'])}"]
+    if not snapshot["stations"]:
+        lines.append("  (no station seen yet: waiting for woundscan/*/alive)")
+    for name, s in snapshot["stations"].items():
+        cov = f"{s['coverage_estimate']:.0%}" if s["coverage_estimate"] is not None else "-"
+        lag = f"{s['loop_lag_ms']:.1f} ms" if s["loop_lag_ms"] is not None else "-"
+        lines.append("")
+        lines.append(f"[{name}] {'ALIVE' if s['alive'] else 'GONE '}  state {s['state'] or '?':<9} "
+                     f"view {s['views_done']:<3} coverage≈{cov:<5} loop lag {lag}  scan {s['scan_id'] or '-'}")
+        if s["message"]:
+            lines.append(f"  stage: {s['message']}"[:width])
+        timings = s["stage_timings_s"] or s["stage_observed_s"]
+        if timings:
+            lines.append("  timings: " + "  ".join(f"{k} {v:.1f}s" for k, v in timings.items())[:width - 11])
+        for f in list(s["faults"])[-3:]:
+            lines.append(f"  FAULT {time.strftime('%H:%M:%S', time.localtime(f['time']))} {f['fault']}"[:width])
+        rates = [f"{t} {r['hz']:.1f}/s {_fmt_rate(r['bytes_per_s'])}" for t, r in s["topics"].items() if r["received"]]
+        lines.append("  data: " + (", ".join(rates) if rates else "nothing received"))
+        if s["cloud_points"] or s["model_points"] or s["image"]:
+            lines.append(f"  last cloud {s['cloud_points']} pts, model {s['model_points']} pts, image "
+                         f"{s['image'] or '-'}, hypotheses {s['hypotheses']}")
+        for e in s["log"][-5:]:
+            lines.append(f"  {time.strftime('%H:%M:%S', time.localtime(e['time']))} {e['level']:<5} "
+                         f"{e['message']}"[:width])
+    return "\n".join(lines)
+
+
+async def run_monitor(monitor: Monitor, *, refresh_s: float = 0.5, json_lines: bool = False,
+                      duration_s: float | None = None, out=sys.stdout, stop: asyncio.Event | None = None) -> None:
+    """Render until ``stop`` is set (or ``duration_s`` passes): a redrawn screen on a terminal,
+    otherwise one JSON snapshot per line (``json_lines``) or plain text blocks."""
+    stop = stop or asyncio.Event()
+    deadline = None if duration_s is None else time.monotonic() + duration_s
+    tty = out.isatty() and not json_lines
+    while not stop.is_set():
+        snap = monitor.snapshot()
+        if json_lines:
+            out.write(json.dumps(snap) + "\n")
+        elif tty:
+            out.write("\033[H\033[2J" + render(snap) + "\n")
+        else:
+            out.write(render(snap) + "\n\n")
+        out.flush()
+        if deadline is not None and time.monotonic() >= deadline:
+            return
+        with contextlib.suppress(asyncio.TimeoutError, TimeoutError):
+            await asyncio.wait_for(stop.wait(), refresh_s)
+
+
+__all__ = ["Monitor", "MonitorError", "StationView", "render", "run_monitor", "STATION_PATTERN"]
