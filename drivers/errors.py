@@ -43,3 +43,11 @@ class DeviceBusy(DeviceError):
 
 class BadFrame(DeviceError):
     """The device returned data that cannot be used (wrong shape, corrupt, all invalid)."""
+
+
+class DeviceNotFound(DeviceDisconnected):
+    """The device (or what is needed to reach it: a GenTL producer, PhoXi Control) is not there.
+
+    A subclass of ``DeviceDisconnected`` so code that handles a lost link handles this too; the
+    message says what was looked for and what was found instead.
+    """
