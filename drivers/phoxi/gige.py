@@ -94,7 +94,7 @@ def _gentl_errors():
 
 
 @dataclass
-class _Part:
+class Part:
     name: str
     data_format: str
     width: int
@@ -283,35 +283,52 @@ class PhoxiGige(PhoxiBackend):
     def _trigger_blocking(self) -> None:
         self._ia.remote_device.node_map.TriggerSoftware.execute()
 
-    def _fetch_blocking(self) -> list[_Part]:
+    def _fetch_blocking(self) -> list[Part]:
         with self._ia.fetch(timeout=self.config.fetch_timeout_s) as buffer:
             comps = list(buffer.payload.components)
             if len(comps) != len(self._order):
                 raise BadFrame(self.name, "scan", f"expected {len(self._order)} parts {self._order}, "
                                                   f"got {len(comps)}")
-            return [_Part(name, c.data_format, int(c.width), int(c.height), int(c.num_components_per_pixel),
+            return [Part(name, c.data_format, int(c.width), int(c.height), int(c.num_components_per_pixel),
                           np.array(c.data, copy=True)) for name, c in zip(self._order, comps)]
 
-    def _to_native(self, parts: list[_Part], timestamp: float) -> PhoxiNativeFrame:
-        arrays: dict[str, np.ndarray] = {}
-        for p in parts:
-            fmts = _FORMATS[p.name]
-            if p.data_format not in fmts:
-                raise BadFrame(self.name, "scan", f"{p.name} arrived as {p.data_format}, expected one of "
-                                                  f"{sorted(fmts)}")
-            n, scale = fmts[p.data_format]
-            if p.per_pixel != n or p.data.size != p.width * p.height * n:
-                raise BadFrame(self.name, "scan", f"{p.name}: {p.data.size} values for {p.width}x{p.height}x{n} "
-                                                  f"({p.per_pixel} per pixel reported): truncated or wrong layout")
-            a = p.data.reshape((p.height, p.width, n) if n > 1 else (p.height, p.width)).astype(np.float32)
-            if p.name == "Confidence":
-                scale *= self.config.confidence_full_scale
-            if scale != 1.0:
-                a *= np.float32(scale)
-            arrays[p.name] = a
-        return PhoxiNativeFrame(point_cloud_mm=arrays["Range"], normal_map=arrays["Normal"],
-                                confidence_map=arrays["Confidence"], texture=arrays["Intensity"],
-                                frame_index=self._next_frame_id(), timestamp=timestamp)
+    def _to_native(self, parts: list[Part], timestamp: float) -> PhoxiNativeFrame:
+        return decode_parts(parts, self.config.confidence_full_scale, self._next_frame_id(), timestamp, self.name)
+
+
+def decode_parts(parts: list[Part], confidence_full_scale: float, frame_index: int, timestamp: float,
+                 device: str = "phoxi-gige") -> PhoxiNativeFrame:
+    """GigE Vision component buffers (named, in any order) → ``PhoxiNativeFrame`` in PhoXi native units.
+
+    Raises ``BadFrame`` (operation "scan") for an unexpected pixel format or a buffer whose size
+    does not match its width × height × values per pixel.
+    """
+    arrays: dict[str, np.ndarray] = {}
+    for p in parts:
+        fmts = _FORMATS[p.name]
+        if p.data_format not in fmts:
+            raise BadFrame(device, "scan", f"{p.name} arrived as {p.data_format}, expected one of {sorted(fmts)}")
+        n, scale = fmts[p.data_format]
+        if p.per_pixel != n or p.data.size != p.width * p.height * n:
+            raise BadFrame(device, "scan", f"{p.name}: {p.data.size} values for {p.width}x{p.height}x{n} "
+                                           f"({p.per_pixel} per pixel reported): truncated or wrong layout")
+        shape = (p.height, p.width, n) if n > 1 else (p.height, p.width)
+        if p.name == "Confidence":
+            scale *= confidence_full_scale
+        if scale != 1.0:
+            a = p.data.reshape(shape).astype(np.float32)  # integer formats: one converting copy, then scale
+            a *= np.float32(scale)
+        else:
+            # float32 parts (or Mono12, already in native units) are reinterpreted, not copied again:
+            # the fetch copied them out of the acquirer's buffer already
+            a = p.data.reshape(shape).astype(np.float32, copy=False)
+        arrays[p.name] = a
+    missing = [c for c in COMPONENTS if c not in arrays]
+    if missing:
+        raise BadFrame(device, "scan", f"frame has no {missing} part(s)")
+    return PhoxiNativeFrame(point_cloud_mm=arrays["Range"], normal_map=arrays["Normal"],
+                            confidence_map=arrays["Confidence"], texture=arrays["Intensity"],
+                            frame_index=frame_index, timestamp=timestamp)
 
 
 def _read(nm, feature: str) -> Any:
@@ -321,4 +338,4 @@ def _read(nm, feature: str) -> Any:
         return None
 
 
-__all__ = ["PhoxiGige", "find_producer", "list_devices", "probe"]
+__all__ = ["Part", "PhoxiGige", "decode_parts", "find_producer", "list_devices", "probe"]
