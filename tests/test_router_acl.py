@@ -1,0 +1,219 @@
+"""The site router as a real process (``woundscan router``) with mutual TLS and the role ACL,
+clients with certificates from ``woundscan pki``'s code: what each role may and may not do."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import subprocess
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from acquisition import schemas
+from acquisition.bus import (
+    Bus, BusClient, BusConfig, BusError, BusTimeout, BusTlsConfig, make_zenoh_config, site_client_config,
+)
+from acquisition.config import validate
+from acquisition.pki import SitePki
+from acquisition.router import SiteConfig, load_site, site_acl
+from drivers.errors import ConfigError
+from site_fixtures import WOUNDSCAN, env, make_site, start_router, tls
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    d = tmp_path_factory.mktemp("site")
+    pki, site_file, endpoint = make_site(
+        d, stations=["ward1", "ward2"], operators={"op1": ["ward1"]},
+        monitors={"mon": (["*"], False), "img": (["*"], True), "w2only": (["ward2"], True)},
+        extra_certs=[("monitor", "stranger")])  # signed by the site CA, absent from the site file
+    router = start_router(site_file, d)
+    yield pki, site_file, endpoint, router, d
+    router.stop()
+
+
+def _sub(session: zenoh.Session, key: str, got: list) -> zenoh.Subscriber:
+    return session.declare_subscriber(key, lambda s: got.append(str(s.key_expr)))
+
+
+async def _open(endpoint: str, t: BusTlsConfig | None, **kw) -> zenoh.Session:
+    cfg = site_client_config(endpoint, t, **kw) if t is not None else BusConfig(mode="client", connect=[endpoint], **kw)
+    return await asyncio.to_thread(zenoh.open, make_zenoh_config(cfg))
+
+
+async def _until(pred, timeout_s: float, what: str, step=None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < deadline, what
+        if step is not None:
+            step()
+        await asyncio.sleep(0.05)
+
+
+def test_site_file_is_validated(tmp_path):
+    base = {"router": {"listen": ["tls/localhost:7447"], "tls": {"ca_certificate": "a", "certificate": "b",
+                                                                  "private_key": "c"}},
+            "stations": [{"name": "ward1"}]}
+    validate(SiteConfig, base)
+    with pytest.raises(ConfigError, match="tls/ or quic/ only"):
+        validate(SiteConfig, {**base, "router": {**base["router"], "listen": ["tcp/0.0.0.0:7447"]}})
+    with pytest.raises(ConfigError, match=r"operators desk: unknown stations \['ward9'\]"):
+        validate(SiteConfig, {**base, "operators": [{"name": "desk", "stations": ["ward9"]}]})
+    with pytest.raises(ConfigError, match="used by two entries"):
+        validate(SiteConfig, {**base, "monitors": [{"name": "a", "common_name": "station-ward1"}]})
+    with pytest.raises(ConfigError, match="stations.0.name"):
+        validate(SiteConfig, {**base, "stations": [{"name": "Bed 12"}]})
+    (tmp_path / "site.toml").write_text('[router]\nlisten=["tls/localhost:1"]\n[router.tls]\nca_certificate="no.pem"\n'
+                                        'certificate="x.pem"\nprivate_key="x.key"\n')
+    with pytest.raises(ConfigError, match="router.tls.ca_certificate.*does not exist"):
+        load_site(tmp_path / "site.toml")
+
+
+def test_acl_grants_exactly_the_roles(site):
+    _, site_file, *_ = site
+    acl = site_acl(load_site(site_file))
+    assert acl["default_permission"] == "deny"
+    rules = {r["id"]: r for r in acl["rules"]}
+    # monitors without the image grant never get a patient-data key, in either direction
+    mon_keys = {k for rid, r in rules.items() if rid.startswith("monitor-mon-") for k in r["key_exprs"]}
+    assert "woundscan/*/status" in mon_keys and "woundscan/*/tf" in mon_keys
+    assert not {k for k in mon_keys if re.search(r"/(camera/color|scanner/cloud|model)$", k)}
+    assert "woundscan/*/camera/color" in rules["monitor-img-receive"]["key_exprs"]
+    # no monitor rule mentions a command key; the operator's cover only its station
+    assert not any("/cmd/" in k for rid, r in rules.items() if rid.startswith("monitor-") for k in r["key_exprs"])
+    assert rules["operator-op1-commands"]["key_exprs"] == ["woundscan/ward1/status", "woundscan/ward1/cmd/start",
+                                                          "woundscan/ward1/cmd/abort", "woundscan/ward1/cmd/ack_fault"]
+    subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    assert subjects["station-ward2"] == ["station-ward2"] and "monitor-stranger" not in str(subjects)
+    r = subprocess.run([*WOUNDSCAN, "router", "--config", str(site_file), "--print-acl"], env=env(),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) == acl
+
+
+@pytest.mark.timeout(150)
+async def test_roles_through_the_router(site):
+    pki, _, endpoint, router, _ = site
+    bus = Bus("ward1", site_client_config(endpoint, tls(pki, "station", "ward1"), station="ward1"))
+    seen: list[str] = []
+
+    async def handler(name, cmd):
+        seen.append(name)
+        return {"accepted": name}
+
+    await bus.start()
+    bus.serve_commands(handler)
+    sessions: dict[str, zenoh.Session] = {}
+    subs = []
+    clients: list[BusClient] = []
+    try:
+        for who in ("mon", "img", "w2only", "stranger"):
+            sessions[who] = await _open(endpoint, tls(pki, "monitor", who))
+        got: dict[str, list[str]] = {who: [] for who in sessions}
+        for who, s in sessions.items():
+            for topic in ("status", "camera/color", "model", "cmd/start"):
+                subs.append(_sub(s, f"woundscan/ward1/{topic}", got[who]))
+        # a subscription wider than any grant is refused as a whole (own session: a session hands
+        # every sample it receives to all its matching subscribers)
+        wide: list[str] = []
+        sessions["wide"] = await _open(endpoint, tls(pki, "monitor", "img"))
+        subs.append(_sub(sessions["wide"], "woundscan/ward1/**", wide))
+
+        img = np.zeros((16, 16, 3), np.uint8)
+        pts = np.zeros((10, 3), np.float32)
+
+        def publish():
+            bus.publish("status", schemas.make_status(station="ward1", state="ready", timestamp=time.time()))
+            bus.publish("camera/color", schemas.rgb_to_compressed_image(img, timestamp=1.0, frame_id="color",
+                                                                        fmt="jpeg"))
+            bus.publish("model", schemas.points_to_pointcloud(pts, timestamp=1.0, frame_id="base"))
+
+        await _until(lambda: {"woundscan/ward1/status", "woundscan/ward1/camera/color", "woundscan/ward1/model"}
+                     <= set(got["img"]) and "woundscan/ward1/status" in got["mon"], 10, "telemetry never arrived",
+                     publish)
+        for _ in range(10):
+            publish()
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.5)
+        # the image grant decides; a monitor of ward2 only and a certificate without a role get nothing
+        assert set(got["mon"]) == {"woundscan/ward1/status"}, got["mon"]
+        assert got["w2only"] == [] and got["stranger"] == [] and wide == []
+
+        # monitors may not command: a query on cmd/* gets no answer, a put is not delivered
+        # (not even to a subscriber of that key), a spoofed status never reaches anyone
+        operator = BusClient("ward1", site_client_config(endpoint, tls(pki, "operator", "op1"), station="ward1"))
+        monitor = BusClient("ward1", site_client_config(endpoint, tls(pki, "monitor", "mon"), station="ward1"))
+        stranger = BusClient("ward1", site_client_config(endpoint, tls(pki, "monitor", "stranger"), station="ward1"))
+        for c in (operator, monitor, stranger):
+            await c.start()
+            clients.append(c)
+        assert await operator.command("start", {"max_views": 2}, timeout_s=10) == {"accepted": "start"}
+        assert await operator.command("abort", {}, timeout_s=5) == {"accepted": "abort"}
+        with pytest.raises(BusTimeout):
+            await monitor.command("start", {}, timeout_s=1.5)
+        n_status = got["img"].count("woundscan/ward1/status")
+        sessions["mon"].put("woundscan/ward1/cmd/start", b"{}")
+        sessions["mon"].put("woundscan/ward1/status", b"spoofed")
+        sessions["stranger"].put("woundscan/ward1/status", b"spoofed")
+        await asyncio.sleep(0.8)
+        assert seen == ["start", "abort"], seen
+        # (the putting session's own subscribers see its puts locally; the others must not)
+        assert "woundscan/ward1/cmd/start" not in got["img"] + got["w2only"]
+        assert got["img"].count("woundscan/ward1/status") == n_status  # the spoofed samples never arrived
+        # ...while the monitor reads status and liveliness
+        assert (await monitor.get_status(timeout_s=5)).state == "ready"
+        assert await monitor.is_alive(timeout_s=5)
+        # the operator of ward1 cannot command ward2; the stranger is refused everything
+        other = BusClient("ward2", site_client_config(endpoint, tls(pki, "operator", "op1"), station="ward2"))
+        await other.start()
+        clients.append(other)
+        with pytest.raises(BusTimeout):
+            await other.command("start", {}, timeout_s=1.0)
+        with pytest.raises(BusTimeout):
+            await stranger.get_status(timeout_s=1.5)
+        assert not await stranger.is_alive(timeout_s=1.0)
+        with pytest.raises(BusTimeout):
+            await stranger.command("start", {}, timeout_s=1.0)
+        assert seen == ["start", "abort"]
+
+        # without a certificate, with one from another CA, or over plain TCP: no session at all
+        rogue = SitePki.init(site[4] / "rogue")
+        rogue.issue("operator", "op1")  # the right common name, the wrong CA
+        bad_cfgs = [
+            BusConfig(mode="client", connect=[endpoint], zenoh_settings={
+                "transport/link/tls/root_ca_certificate": str(pki.ca_certificate), "connect/timeout_ms": 1500}),
+            site_client_config(endpoint, tls(rogue, "operator", "op1"), zenoh_settings={"connect/timeout_ms": 1500}),
+            BusConfig(mode="client", connect=[endpoint.replace("tls/localhost", "tcp/127.0.0.1")],
+                      zenoh_settings={"connect/timeout_ms": 1500}),
+        ]
+        for cfg in bad_cfgs:
+            c = BusClient("ward1", cfg)
+            with pytest.raises(BusError, match="cannot open zenoh session"):
+                await c.start()
+
+        # the router's audit log names the denials and the certificate without a role
+        await asyncio.sleep(0.3)
+        log = router.out.read_text(errors="replace")  # zenoh logs to stdout
+        log = re.sub(r"\x1b\[[0-9;]*m", "", log)
+        assert re.search(r"CertCommonName\(monitor-mon\).* is unauthorized to Query \(ingress\) on "
+                         r"woundscan/ward1/cmd/start", log), log[-3000:]
+        assert re.search(r"CertCommonName\(monitor-mon\).* is unauthorized to Put \(ingress\) on "
+                         r"woundscan/ward1/cmd/start", log)
+        assert "did not match any configured ACL subject" in log
+        assert not re.search(r"monitor-stranger\).* is authorized", log)
+    finally:
+        for c in clients:
+            await c.close()
+
+        def _close():
+            for s in subs:
+                s.undeclare()
+            for s in sessions.values():
+                s.close()
+
+        await asyncio.to_thread(_close)
+        await bus.close()
