@@ -278,18 +278,22 @@ async def test_phoxi_control_scan_errors(pxc, kind, want, text):
 
 
 async def test_scan_needs_connect_and_refuses_overlap(gige):
+    import threading
+
     dev, _ = gige
-    sc = make_scanner(gige_cfg())
+    sc = make_scanner(gige_cfg(fetch_timeout_s=2.0))
     with pytest.raises(DeviceDisconnected, match="not connected"):
         await sc.scan()
     await sc.connect()
     try:
-        dev.fail_next("late")
-        dev.late_s = 0.2
+        dev.hold_fetch = threading.Event()
         first = asyncio.create_task(sc.scan())
-        await asyncio.sleep(0.05)
-        with pytest.raises(DeviceBusy, match="already running"):
+        while not dev.fetch_waiting.is_set():
+            await asyncio.sleep(0.005)
+        with pytest.raises(DeviceBusy, match="already running") as ei:
             await sc.scan()
+        assert ei.value.device == sc.name
+        dev.hold_fetch.set()
         assert np.count_nonzero((await first).valid) > 100_000
     finally:
         await sc.close()
