@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from drivers.errors import ConfigError, WoundscanError
+from drivers.priority import raise_priority, set_realtime
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +46,15 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
         o["bus.listen"] = list(args.zenoh_listen)
     if getattr(args, "zenoh_connect", None):
         o["bus.connect"] = list(args.zenoh_connect)
+    for item in getattr(args, "set", None) or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. supervisor.max_loop_lag_s=0.1")
+        try:
+            value: Any = json.loads(raw)  # numbers, booleans, lists, quoted strings
+        except ValueError:
+            value = raw  # a bare word is a string
+        o[key.strip()] = value
     if getattr(args, "station", None):
         o["station.name"] = args.station
         o["bus.station"] = args.station
@@ -154,6 +164,8 @@ def run_scan(args: argparse.Namespace) -> int:
 
     _check_scene_arg(args.scene)
     cfg = load_config(args.config, _overrides(args))
+    raise_priority(cfg.station.nice, "woundscan scan")
+    set_realtime(cfg.station.realtime_priority, "woundscan scan")
     display = ProgressDisplay(quiet=args.quiet)
 
     async def body(daemon, bench):
@@ -187,6 +199,8 @@ def run_daemon(args: argparse.Namespace) -> int:
 
     _check_scene_arg(args.scene)
     cfg = load_config(args.config, _overrides(args))
+    raise_priority(cfg.station.nice, "woundscan daemon")
+    set_realtime(cfg.station.realtime_priority, "woundscan daemon")
 
     async def body(daemon, bench):
         stop = asyncio.Event()
@@ -214,6 +228,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--station", default=None, help="station name (Zenoh keys; never a patient identifier)")
     p.add_argument("--zenoh-listen", action="append", help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-connect", action="append", help="Zenoh endpoint (router) to connect to")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override one config value (JSON value or a bare string); repeatable")
     p.add_argument("-q", "--quiet", action="store_true", help="no live progress display")
 
 

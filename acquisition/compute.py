@@ -80,7 +80,10 @@ def _worker_init() -> None:
     logging.basicConfig(level=logging.WARNING)
     # Below the daemon and the arm server: on a loaded host the safety-relevant processes (state
     # stream, keep-alives, supervisor) must get the CPU first; heavy compute only gets slower.
-    os.nice(10)
+    # Absolute, not relative: the daemon that spawned this runs at a raised priority.
+    from drivers.priority import lower_priority
+
+    lower_priority()
 
 
 

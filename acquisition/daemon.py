@@ -99,7 +99,9 @@ class Daemon:
         self.arm = ArmClient(devices.arm_address, verifier=self.gate, state_rate_hz=cfg.arm.state_rate_hz)
         self.estop: EstopReader | None = EstopReader(devices.estop) if devices.estop is not None else None
         self.supervisor: Supervisor | None = None
-        self.lag = LoopLagMonitor()
+        d = cfg.diagnostics
+        self._stall_trace = open(d.stall_trace_file, "a", encoding="utf-8") if d.stall_trace_file else None
+        self.lag = LoopLagMonitor(stall_trace=self._stall_trace, stall_trace_after_s=d.stall_trace_after_s)
         self.run: ScanRun | None = None
         self._scan_task: asyncio.Task | None = None
         self.last_outcome: ScanOutcome | None = None
@@ -192,6 +194,8 @@ class Daemon:
             await self.supervisor.close()
         await self._close_devices()
         await self.lag.stop()
+        if self._stall_trace is not None:
+            self._stall_trace.close()
         self.state = DaemonState.CLOSED
 
     async def _close_devices(self) -> None:

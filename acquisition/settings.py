@@ -37,6 +37,12 @@ class StationSection(StrictModel):
     name: str = Field("bench", pattern=STATION_PATTERN,
                       description="station name in Zenoh keys and file names — never a patient identifier")
     out_dir: Path = Field(Path("scans"), description="where scan bundles are written (one directory per scan)")
+    nice: int | None = Field(-10, ge=-20, le=19, description="scheduling priority the daemon asks for at start "
+                             "(its keep-alive, heartbeat and supervisor deadlines are tens of ms); needs root or "
+                             "CAP_SYS_NICE, else it runs at the default with a warning. Compute workers run at +10")
+    realtime_priority: int | None = Field(None, ge=1, le=99, description="SCHED_RR priority for the daemon (a "
+                                          "dedicated station may want it; heavy compute runs in workers that "
+                                          "drop back to time-sharing); none = time-shared at `nice`")
 
 
 class ArmSection(StrictModel):
@@ -80,6 +86,17 @@ class SimSection(StrictModel):
     start_offset_deg: float = Field(8.0, ge=0.0, le=30.0, description="how far the clinician's rough aim is off "
                                                                       "the wound normal at start")
     estop_device: bool = Field(True, description="simulate the serial e-stop/enabling device on a pty")
+    device_realtime_priority: int | None = Field(10, ge=1, le=99, description="SCHED_RR priority of the processes "
+                                                 "that stand in for hardware (arm server, e-stop device), which "
+                                                 "on a real station are never late; none = time-shared")
+
+
+class DiagnosticsSection(StrictModel):
+    """``[diagnostics]``: tools for the engineer hunting a problem on a station."""
+
+    stall_trace_file: Path | None = Field(None, description="append every thread's stack here whenever the "
+                                          "event loop stalls longer than stall_trace_after_s (faulthandler)")
+    stall_trace_after_s: float = Field(0.04, ge=0.005, le=5.0, description="stall length that triggers a trace")
 
 
 class WoundscanConfig(StrictModel):
@@ -98,6 +115,7 @@ class WoundscanConfig(StrictModel):
     model: ModelConfig = ModelConfig()
     convert: ConvertConfig = ConvertConfig()
     sim: SimSection | None = None
+    diagnostics: DiagnosticsSection = DiagnosticsSection()
     mode: Literal["sim", "hardware"] = Field("sim", description="sim: simulated bench; hardware: real devices")
 
 

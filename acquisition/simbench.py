@@ -167,7 +167,8 @@ class SimBench:
             text += "[server]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in sim.arm_server.items())
         arm_cfg.write_text(text)
         self.server = ArmServerProcess(backend="sim", time_scale=sim.time_scale, seed=sim.seed, config=arm_cfg,
-                                       log_path=self.workdir / "arm-server.log")
+                                       log_path=self.workdir / "arm-server.log",
+                                       realtime_priority=sim.device_realtime_priority)
         try:
             address = await asyncio.to_thread(self.server.start, 60.0)
         except WoundscanError:
@@ -179,7 +180,9 @@ class SimBench:
 
     def _start_estop_device(self) -> str:
         link = self.workdir / "estop-tty"
-        self.estop = subprocess.Popen([sys.executable, "-m", "mocks.estop_sim", "--link", str(link)],
+        rt = [] if self.sim.device_realtime_priority is None else [
+            "--realtime-priority", str(self.sim.device_realtime_priority)]
+        self.estop = subprocess.Popen([sys.executable, "-m", "mocks.estop_sim", "--link", str(link), *rt],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
         line = self.estop.stdout.readline().strip()
         if not line.startswith("PORT "):

@@ -41,6 +41,7 @@ class EstopSim:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"EstopSim: period_s must be within 0.001..1 s, got {period_s}")
         self.period_s = period_s
+        self.late_warn_s = 2.0 * period_s
         self._link = Path(link) if link is not None else None
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -171,6 +172,10 @@ class EstopSim:
             changed = state != last_state
             if not (now >= next_t or (woke and changed)):
                 continue
+            if now - next_t > self.late_warn_s:
+                # the device process itself was late (a real device never is): say so, or a
+                # heartbeat loss on the host side is a mystery
+                sys.stderr.write(f"estop-sim: frame {self._seq} sent {(now - next_t) * 1000:.0f} ms late\n")
             if sending:
                 frame = encode_frame(EstopFrame(self._seq, state[0], state[1], state[2]))
                 if corrupt:
@@ -211,7 +216,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--period-s", type=float, default=0.02)
     ap.add_argument("--enable", choices=["released", "middle", "panic"], default="middle")
     ap.add_argument("--pressed", action="store_true")
+    ap.add_argument("--realtime-priority", type=int, default=None, metavar="N",
+                    help="SCHED_RR priority 1..99: a real device is never late, a time-shared process can be")
     args = ap.parse_args(argv)
+    if args.realtime_priority is not None:
+        from drivers.priority import set_realtime
+
+        set_realtime(args.realtime_priority, "estop-sim")  # before the device thread starts: it inherits
     sim = EstopSim(args.period_s, pressed=args.pressed, enable=EnablePosition[args.enable.upper()], link=args.link)
     sim.start()
     print(f"PORT {sim.port}", flush=True)

@@ -29,7 +29,10 @@ def _init(scene_ref: str, seed: int, errors: SimErrorConfig, phoxi: PhoxiSimConf
     os.environ.setdefault("OMP_NUM_THREADS", "2")
     # Below the daemon and the arm server: on a loaded host the safety-relevant processes (state
     # stream, keep-alives, supervisor) must get the CPU first; heavy compute only gets slower.
-    os.nice(10)
+    # Absolute, not relative: the daemon that spawned this runs at a raised priority.
+    from drivers.priority import lower_priority
+
+    lower_priority()
     from drivers.kinova.kinematics import Gen3Kinematics
     from mocks.phantoms import resolve_scene
 

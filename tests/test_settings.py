@@ -33,3 +33,21 @@ def test_invalid_config_names_the_field(tmp_path, text, needle):
     with pytest.raises(ConfigError) as e:
         load_config(p)
     assert needle in str(e.value) and str(p) in str(e.value)
+
+
+def test_set_overrides_parse_json_values_and_reject_malformed_items():
+    import argparse
+
+    from acquisition.cmd_scan import _overrides
+
+    def ns(*items):
+        return argparse.Namespace(sim=True, scene=None, seed=None, time_scale=None, out=None, set=list(items))
+
+    o = _overrides(ns("supervisor.loop_lag_limit_s=0.2", "station.name=ward3", "sim.estop_device=false"))
+    assert o["supervisor.loop_lag_limit_s"] == 0.2 and o["station.name"] == "ward3" and o["sim.estop_device"] is False
+    cfg = load_config(None, o)
+    assert cfg.supervisor.loop_lag_limit_s == 0.2 and cfg.sim.estop_device is False
+    with pytest.raises(ConfigError, match="expected SECTION.KEY=VALUE"):
+        _overrides(ns("supervisor.loop_lag_limit_s"))
+    with pytest.raises(ConfigError, match="loop_lag_limit_s"):
+        load_config(None, _overrides(ns("supervisor.loop_lag_limit_s=99")))

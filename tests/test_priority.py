@@ -1,0 +1,69 @@
+"""Scheduling priority: the daemon raises its own, workers drop theirs, bench devices go real-time.
+
+Run in a child process each, so the test process's own priority is untouched.
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+needs_root = pytest.mark.skipif(os.geteuid() != 0, reason="raising priority needs root or CAP_SYS_NICE")
+
+
+def _run(code: str) -> str:
+    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=60,
+                       cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert r.returncode == 0, r.stderr
+    return r.stdout.strip()
+
+
+@needs_root
+def test_raise_priority_sets_every_existing_thread_and_children_inherit():
+    out = _run("""
+        import os, threading, time
+        from drivers.priority import raise_priority
+        ev = threading.Event()
+        t = threading.Thread(target=ev.wait); t.start()          # exists before the call
+        assert raise_priority(-7, "test")
+        tids = [int(x) for x in os.listdir('/proc/self/task')]
+        seen = {os.getpriority(os.PRIO_PROCESS, tid) for tid in tids}
+        t2 = threading.Thread(target=lambda: print('child', os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
+        t2.start(); t2.join(); ev.set(); t.join()
+        print('all', sorted(seen))
+    """)
+    assert "all [-7]" in out and "child -7" in out
+
+
+@needs_root
+def test_worker_drops_to_time_sharing_and_nice_10_whatever_it_inherited():
+    out = _run("""
+        import os
+        from drivers.priority import raise_priority, set_realtime, lower_priority
+        assert raise_priority(-10, "test") and set_realtime(3, "test")
+        before = (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
+        lower_priority()
+        after = (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
+        print(before[0] == os.SCHED_RR, before[1], after[0] == os.SCHED_OTHER, after[1])
+    """)
+    assert out == "True -10 True 10"
+
+
+def test_not_permitted_is_a_warning_not_a_crash():
+    # nobody may run at nice -20 after dropping to +19 without CAP_SYS_NICE: emulate with an unprivileged
+    # setuid child when root, else the plain call already lacks the privilege
+    code = """
+        import logging, os
+        logging.basicConfig(level=logging.WARNING)
+        if os.geteuid() == 0:
+            os.setgid(65534); os.setuid(65534)
+        from drivers.priority import raise_priority, set_realtime
+        print(raise_priority(-20, 'test'), set_realtime(10, 'test'))
+    """
+    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=60,
+                       cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False False"
+    assert "cannot set scheduling priority" in r.stderr and "real-time priority 10 not permitted" in r.stderr
