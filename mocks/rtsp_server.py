@@ -15,6 +15,7 @@ time (RFC 3550 §6.4.1), which ``rtpbin add-reference-timestamp-meta`` hands to 
 Run it as a tool::
 
     python -m mocks.rtsp_server --port 8554 --fps 30 --dump frames.npz
+    python -m mocks.rtsp_server --port 8554 --frames-from frames.npz   # no rendering: starts in ~1 s
 
 It prints ``READY rtsp://127.0.0.1:8554`` once it accepts connections, and serves until killed.
 ``--dump`` writes the served frames (``color`` K×H×W×3 uint8, ``depth`` K×h×w uint16) for tests.
@@ -146,18 +147,31 @@ class SimRtspServer:
         pipeline = media.get_element()
         appsrc = pipeline.get_child_by_name("src")
         sink = _Sink(kind, appsrc, pipeline)
-        media.connect("new-stream", self._on_new_stream)
+        media.connect("prepared", self._on_prepared)
         media.connect("unprepared", self._on_unprepared, sink)
         with self._lock:
             self._sinks.append(sink)
 
     @staticmethod
-    def _on_new_stream(media, stream) -> None:
-        # Send RTCP (and so the SR that carries the capture-time mapping) soon after a client joins,
-        # instead of the RFC's 5 s minimum interval: clients pair streams by it.
-        sess = stream.get_rtpsession()
-        if sess is not None:
-            sess.set_property("rtcp-min-interval", 200_000_000)
+    def _on_prepared(media) -> None:
+        Gst = require_gst()[0]
+        # RTCP SRs must map RTP time to the *capture* time: rtpbin's default maps it to the send time,
+        # which would date colour frames late by the encoder's delay and pair them with later depth.
+        pipeline = media.get_element().get_parent()
+        it = pipeline.iterate_recurse() if pipeline is not None else None
+        while it is not None:
+            res, el = it.next()
+            if res != Gst.IteratorResult.OK:
+                break
+            if el.find_property("rtcp-sync-send-time") is not None:
+                el.set_property("rtcp-sync-send-time", False)
+        for i in range(media.n_streams()):
+            sess = media.get_stream(i).get_rtpsession()
+            # RTCP soon after a client joins instead of the RFC's 5 s minimum: clients pair on the SR
+            if sess is not None and sess.find_property("rtcp-min-interval") is not None:
+                sess.set_property("rtcp-min-interval", 200_000_000)
+            if sess is not None and sess.find_property("rtcp-sync-send-time") is not None:
+                sess.set_property("rtcp-sync-send-time", False)
 
     def _on_unprepared(self, media, sink: _Sink) -> None:
         with self._lock:
@@ -212,8 +226,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--encoder", default="x264enc")
     ap.add_argument("--bitrate-kbps", type=int, default=20000)
     ap.add_argument("--dump", default=None, help="write the served frames to this .npz")
+    ap.add_argument("--frames-from", default=None,
+                    help="serve the frames of an .npz written by --dump instead of rendering (fast restart)")
     a = ap.parse_args(argv)
-    colors, depths = render_sim_frames(a.frames, a.scene)
+    if a.frames_from:
+        with np.load(a.frames_from) as z:
+            colors, depths = list(z["color"]), list(z["depth"])
+    else:
+        colors, depths = render_sim_frames(a.frames, a.scene)
     if a.dump:
         np.savez(a.dump, color=np.stack(colors), depth=np.stack(depths))
     srv = SimRtspServer(colors, depths, a.port, a.host, a.fps, a.encoder, a.bitrate_kbps)

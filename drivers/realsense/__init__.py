@@ -1,1 +1,49 @@
-"""Gen3 vision module (RTSP colour + 16-bit depth) and USB RealSense (pyrealsense2)."""
+"""Gen3 vision module (RTSP colour + 16-bit depth) and USB RealSense (pyrealsense2).
+
+``make_camera(cfg, calibration)`` builds the backend a ``CameraConfig`` names; ``list_devices()``
+and ``probe(cfg)`` are what a ``woundscan devices`` command shows. Backends are imported lazily: a
+station with only a USB camera does not need GStreamer, and one with the vision module does not
+need a RealSense SDK that can see USB.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from drivers.realsense.config import CameraConfig, RtspCameraConfig, UsbCameraConfig
+
+if TYPE_CHECKING:
+    from drivers.realsense.rtsp import ProbeResult
+    from drivers.realsense.usb import RealSenseInfo
+    from drivers.sensors import RgbdCamera
+
+__all__ = ["CameraConfig", "RtspCameraConfig", "UsbCameraConfig", "make_camera", "list_devices", "probe"]
+
+
+def make_camera(cfg: RtspCameraConfig | UsbCameraConfig, calibration: Any = None, name: str | None = None,
+                **backend_kw) -> "RgbdCamera":
+    """The ``RgbdCamera`` for ``cfg``. ``calibration``: a ``Calibration``, the arm service's
+    ``VisionCalibration`` (``ArmClient.camera_calibration()``), or None (config file, else defaults)."""
+    if isinstance(cfg, RtspCameraConfig):
+        from drivers.realsense.rtsp import RtspVisionCamera
+
+        return RtspVisionCamera(cfg, calibration, name=name, **backend_kw)
+    if isinstance(cfg, UsbCameraConfig):
+        from drivers.realsense.usb import RealSenseUsbCamera
+
+        return RealSenseUsbCamera(cfg, calibration, name=name, **backend_kw)
+    raise TypeError(f"make_camera: expected RtspCameraConfig or UsbCameraConfig, got {type(cfg).__name__}")
+
+
+def list_devices(context=None) -> "list[RealSenseInfo]":
+    """RealSense cameras on USB (serial, name, firmware, USB type) via a pyrealsense2 context."""
+    from drivers.realsense.usb import list_devices as _list
+
+    return _list(context)
+
+
+async def probe(cfg: RtspCameraConfig, timeout_s: float = 5.0) -> "list[ProbeResult]":
+    """Whether the vision module's RTSP URLs answer with decodable RGB / GRAY16_LE frames in ``timeout_s``."""
+    from drivers.realsense.rtsp import probe as _probe
+
+    return await _probe(cfg, timeout_s)

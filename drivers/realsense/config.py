@@ -33,6 +33,8 @@ class RtspCameraConfig(StrictModel):
                                     description="max |t_color - t_depth| of a pair (a frame period is 33 ms)")
     use_sender_clock: bool = Field(
         True, description="timestamp frames with the sender's capture time from RTCP SRs when it sends them")
+    sender_clock_wait_s: float = Field(2.0, ge=0.0, le=30.0,
+                                       description="connect waits this long for the first RTCP sender report")
     color_latency_s: float = Field(0.0, ge=0.0, le=5.0,
                                    description="subtracted from the arrival time when the sender gives no clock")
     depth_latency_s: float = Field(0.0, ge=0.0, le=5.0,

@@ -54,6 +54,7 @@ class DecodedFrame:
     t_arrival: float
     t_sender: float | None
     seq: int
+    source: str = "arrival"  # "sender" (RTCP SR capture time) or "arrival" (host clock at the appsink)
 
 
 @dataclass
@@ -178,7 +179,7 @@ class RtspStream:
             if gen != self._generation:
                 return Gst.FlowReturn.OK
             self._seq += 1
-            self.ring.append(DecodedFrame(frame, t, t_arrival, t_sender, self._seq))
+            self.ring.append(DecodedFrame(frame, t, t_arrival, t_sender, self._seq, src))
             st = self.status
             st.frames += 1
             st.last_frame_monotonic = time.monotonic()
@@ -296,9 +297,17 @@ class RtspVisionCamera(RgbdCamera):
                     await asyncio.wait_for(self._wake.wait(), 0.05)
                 except (asyncio.TimeoutError, TimeoutError):
                     pass
+            # The first RTCP SR comes a moment after the first frames; until then only arrival stamps exist.
+            deadline = time.monotonic() + (c.sender_clock_wait_s if c.use_sender_clock else 0.0)
+            while time.monotonic() < deadline and \
+                    not all(s.status.timestamp_source == "sender" for s in self.streams.values()):
+                await asyncio.sleep(0.02)
         except BaseException:
             await self._stop_streams()
             raise
+        if c.use_sender_clock and not all(s.status.timestamp_source == "sender" for s in self.streams.values()):
+            log.warning("%s: no RTCP sender clock after %.3g s; pairing on arrival times minus configured latencies",
+                        self.name, c.sender_clock_wait_s)
         self._supervisor = asyncio.create_task(self._supervise(), name=f"{self.name}-supervisor")
 
     async def _close(self) -> None:
@@ -371,7 +380,11 @@ class RtspVisionCamera(RgbdCamera):
         if not colors or not depths:
             return None
         for d in reversed(depths):
-            best = min(colors, key=lambda c: abs(c.t - d.t))
+            # never pair a sender-clock stamp with an arrival stamp: they differ by the (unequal) latencies
+            same = [c for c in colors if c.source == d.source]
+            if not same:
+                continue
+            best = min(same, key=lambda c: abs(c.t - d.t))
             if abs(best.t - d.t) <= tol:
                 return best, d
         return None
