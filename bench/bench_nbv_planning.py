@@ -3,16 +3,21 @@
 A real reconstruction (``nbv.model.ReconstructionModel``) of the Seymour stage-4 phantom is built
 from five simulated half-resolution PhoXi scans with the calibration error of the bench; the
 volume of interest is grown until the model holds the wanted number of (1 mm) points. Each size is
-planned with a fresh ``NbvPlanner`` over the real Gen3 view IK, several times; the median of every
-stage is printed, plus
+planned over the real Gen3 view IK in two ways, several times (median of every stage printed):
 
-* the growth of the planning time from the smallest to the largest model (vs the growth in points);
-* the ratio against the seed-literal configuration measured in the same run (``nv_mode="seed"``,
-  first reachable hypothesis, projector at the hypothesis' own roll) — what the extensions cost.
+* ``iter`` — what one iteration of a scan costs: a planner that has already planned on the model
+  of the first views (its DPlanes, its memory of unreachable poses) plans on the model after the
+  last view was added; fusing and classifying that model is counted too (``classify``);
+* ``cold`` — a fresh planner's first plan on the full model (nothing remembered yet; every DPlane
+  is new and every stand-in pose goes to the IK), classification counted as well.
 
-``classify`` is the model's own point classification (``nbv.model``), which every plan runs first;
-the planner's own part is ``total − classify``. Target: ≤ 0.5 s per iteration at 300k points on
-2 cores.
+Both are measured for the planner configuration (``gain``) and, as the baseline of the same run,
+the seed-literal one (``seed``: ``nv_mode="seed"``, first reachable hypothesis, projector at the
+hypothesis' own roll). Printed: the growth of the time per iteration from the smallest to the
+largest model (against the growth in points) and the gain/seed ratio per size. ``planner`` is the
+planner's own part (``total − classify``): in the daemon the classes are computed when the view is
+added (its progress figure) and ``plan`` reuses them. Target: ≤ 0.5 s per iteration at 300k points
+on 2 cores.
 
 Run: ``.venv/bin/python -m bench.bench_nbv_planning [--repeats N] [--sizes 50000,150000,300000]``
 """
@@ -51,44 +56,57 @@ def _build_views(bench, center, normal, n_views: int):
     return views
 
 
-def _model_with_points(views, center, target_points: int):
-    """A model whose VOI (a box about the wound, grown by bisection) holds ≈ target_points points."""
-    import numpy as np
-
-    from nbv.model import ModelConfig, ReconstructionModel
+def _box(center, half_m: float):
     from nbv.types import Box
 
-    def build(half_m: float):
-        box = Box(center - [half_m, half_m, 0.25], center + [half_m, half_m, 0.25])
-        m = ReconstructionModel(box, ModelConfig(voi_margin_m=0.0))
-        for v in views:
-            m.add_view(v)
-        return m, len(m.points)
+    return Box(center - [half_m, half_m, 0.25], center + [half_m, half_m, 0.25])
 
+
+def _build(views, box):
+    from nbv.model import ModelConfig, ReconstructionModel
+
+    m = ReconstructionModel(box, ModelConfig(voi_margin_m=0.0))
+    for v in views:
+        m.add_view(v)
+    return m
+
+
+def _box_for_points(views, center, target_points: int) -> tuple[float, int]:
+    """Half-width of a box about the wound (grown by bisection) whose model holds ≈ target_points."""
     lo, hi = 0.02, 0.60
     best = None
     for _ in range(7):
         mid = (lo + hi) / 2
-        m, n = build(mid)
+        n = len(_build(views, _box(center, mid)).points)
         if best is None or abs(n - target_points) < abs(best[1] - target_points):
-            best = (m, n)
+            best = (mid, n)
         if abs(n - target_points) < 0.05 * target_points:
             break
         lo, hi = (mid, hi) if n < target_points else (lo, mid)
     return best
 
 
-def _time_plans(model, bench, config, repeats: int) -> dict[str, float]:
+def _time_plans(views, box, bench, config, repeats: int, mode: str) -> dict[str, float]:
+    """Median stage timings of ``repeats`` plans (``mode`` "iter" or "cold", see module doc)."""
+    import copy
+
     from nbv.planner import NbvPlanner
 
+    before = _build(views[:-1], box)
+    full = copy.deepcopy(before)
+    full.add_view(views[-1])
     runs: dict[str, list[float]] = {}
     for _ in range(repeats):
         bench.kin.clear_cache()
         planner = NbvPlanner(config, bench.ik)
+        if mode == "iter":
+            planner.plan(copy.deepcopy(before), elapsed_s=0.0)
+        model = copy.deepcopy(full)  # nothing fused or classified yet: ``classify`` counts both
         r = planner.plan(model, elapsed_s=0.0)
         for k, v in r.timings_s.items():
             runs.setdefault(k, []).append(v)
         runs.setdefault("hypotheses", []).append(float(len(r.hypotheses)))
+        runs.setdefault("n", []).append(float(len(model.points)))
     return {k: statistics.median(v) for k, v in runs.items()}
 
 
@@ -97,8 +115,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sizes", default="50000,150000,300000")
     ap.add_argument("--phantom", default="seymour-stage4")
+    ap.add_argument("--modes", default="iter,cold", help="comma list of iter, cold")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
+    modes = [m for m in args.modes.split(",") if m]
+    if not sizes or any(n < 1000 for n in sizes) or args.repeats < 1 or not set(modes) <= {"iter", "cold"}:
+        ap.error("--sizes must be >= 1000 each, --repeats >= 1, --modes from iter,cold")
 
     from acquisition.nbv_eval import EvalConfig, SimBench, _wound_geometry
     from mocks.phantoms import resolve_scene
@@ -111,32 +133,41 @@ def main(argv: list[str]) -> int:
     center, normal = _wound_geometry(scene, 0)
     views = _build_views(bench, center, normal, 5)
     print(f"{args.phantom}: {len(views)} half-resolution scans in {time.perf_counter() - t0:.1f} s")
+    if len(views) < 2:
+        print("fewer than two reachable bench views: nothing to measure")
+        return 1
 
     gain_cfg = PlannerConfig()
     seed_cfg = PlannerConfig(nv_mode="seed", rescore_top_k=1, scoring=ScoringConfig(projector_roll_samples=0))
     stages = ("classify", "frontier", "dplanes", "scoring", "reachability", "total")
-    print(f"{'points':>8} {'config':>6} " + " ".join(f"{s:>12}" for s in stages) + f" {'planner':>8} {'hyps':>5}")
+    print(f"{'points':>8} {'mode':>4} {'config':>6} " + " ".join(f"{s:>12}" for s in stages)
+          + f" {'planner':>8} {'hyps':>5}")
     rows = []
     for target in sizes:
-        model, n = _model_with_points(views, center, target)
-        for name, cfg in (("gain", gain_cfg), ("seed", seed_cfg)):
-            t = _time_plans(model, bench, cfg, args.repeats)
-            own = t.get("total", math.nan) - t.get("classify", 0.0)
-            rows.append((n, name, t, own))
-            print(f"{n:>8} {name:>6} " + " ".join(f"{t.get(s, math.nan):>12.3f}" for s in stages)
-                  + f" {own:>8.3f} {int(t.get('hypotheses', 0)):>5}", flush=True)
-    gain_rows = [r for r in rows if r[1] == "gain"]
-    seed_rows = [r for r in rows if r[1] == "seed"]
-    if len(gain_rows) >= 2:
-        (n0, _, t_a, o_a), (n1, _, t_b, o_b) = gain_rows[0], gain_rows[-1]
-        print(f"growth {n0} -> {n1} points (x{n1 / n0:.1f}): total x{t_b['total'] / t_a['total']:.2f}, "
-              f"planner without classify x{o_b / o_a:.2f}")
-    for g, s in zip(gain_rows, seed_rows):
-        print(f"{g[0]:>8} points: gain/seed total time ratio {g[2]['total'] / s[2]['total']:.2f} "
-              f"(planner part {g[3] / s[3]:.2f})")
-    largest = gain_rows[-1]
-    print(f"largest model {largest[0]} points: {largest[2]['total']:.3f} s per iteration "
-          f"(target <= 0.5 s: {'met' if largest[2]['total'] <= 0.5 else 'NOT met'})")
+        half, _ = _box_for_points(views, center, target)
+        box = _box(center, half)
+        for mode in modes:
+            for name, cfg in (("gain", gain_cfg), ("seed", seed_cfg)):
+                t = _time_plans(views, box, bench, cfg, args.repeats, mode)
+                n = int(t["n"])
+                own = t.get("total", math.nan) - t.get("classify", 0.0)
+                rows.append((n, mode, name, t, own))
+                print(f"{n:>8} {mode:>4} {name:>6} " + " ".join(f"{t.get(s, math.nan):>12.3f}" for s in stages)
+                      + f" {own:>8.3f} {int(t.get('hypotheses', 0)):>5}", flush=True)
+    for mode in modes:
+        sel = [r for r in rows if r[1] == mode]
+        g = [r for r in sel if r[2] == "gain"]
+        if len(g) >= 2:
+            (n0, _, _, t_a, o_a), (n1, _, _, t_b, o_b) = g[0], g[-1]
+            print(f"[{mode}] growth {n0} -> {n1} points (x{n1 / n0:.1f}): total x{t_b['total'] / t_a['total']:.2f}, "
+                  f"planner without classify x{o_b / o_a:.2f}")
+        for a, b in zip(g, [r for r in sel if r[2] == "seed"]):
+            print(f"[{mode}] {a[0]:>8} points: gain/seed total time ratio {a[3]['total'] / b[3]['total']:.2f} "
+                  f"(planner part {a[4] / b[4]:.2f})")
+    for mode in modes:
+        big = [r for r in rows if r[1] == mode and r[2] == "gain"][-1]
+        print(f"[{mode}] largest model {big[0]} points: {big[3]['total']:.3f} s per iteration, "
+              f"{big[4]:.3f} s without classify (target <= 0.5 s: {'met' if big[3]['total'] <= 0.5 else 'NOT met'})")
     return 0
 
 

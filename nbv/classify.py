@@ -13,9 +13,9 @@ Two kinds of evidence, computed in two places:
 * **Core / outlier / frontier** come from the fused model: core points have at least
   ``core_min_neighbors`` model points within ``radius_m``, outliers fewer; frontier points are
   non-edge points with both core and outlier points in their neighbourhood — the border of
-  under-sampled surface (a hole's rim, a grazing-angle strip). Counting is vectorised
-  (``cKDTree.query_ball_point(..., return_length=True)``), which is what the seed means by
-  "simplified to be easily parallelisable".
+  under-sampled surface (a hole's rim, a grazing-angle strip). Counting is vectorised (one
+  ``cKDTree.query_pairs`` for every neighbour pair, then bincounts per class), which is what the
+  seed means by "simplified to be easily parallelisable".
 
 The model (``nbv.model``) samples the fused surface on a ``point_voxel_m`` grid (one point per
 occupied voxel), so densities do not grow with the number of overlapping views and the default
@@ -181,24 +181,29 @@ def classify_points(points: NDArray[np.floating], edge: NDArray[np.bool_] | None
         return classes, np.zeros(0, dtype=np.int64)
     tree = tree if tree is not None else cKDTree(p)
     r = cfg.radius_m
-    counts = density_counts(p, r, None, tree, cfg.workers)
+    # Every neighbour pair once (a dual-tree traversal, about half the work of one ball query per
+    # point); the per-point counts and the per-class neighbour counts below are then bincounts over
+    # the same pairs instead of further tree queries. Same ``<= r`` rule as ``query_ball_point``.
+    pairs = tree.query_pairs(r, output_type="ndarray")
+    i, j = pairs[:, 0], pairs[:, 1]
+    counts = np.bincount(i, minlength=n) + np.bincount(j, minlength=n) + 1
     dense = counts >= cfg.min_neighbors()
     core = dense & ~edge
     outlier = ~dense & ~edge
     classes[core] = PointClass.CORE
     classes[edge] = PointClass.EDGE
 
-    cand = np.flatnonzero(analyse & ~edge)
-    if len(cand) and core.any() and outlier.any():
-        # Outlier and edge points are few, so their trees are small and cheap to query from every
-        # candidate; core neighbours are what is left of the full count. Minus the point itself:
-        # a frontier point needs *other* core and outlier points around it.
-        n_out = density_counts(p[outlier], r, p[cand], None, cfg.workers) - outlier[cand]
-        near = n_out >= cfg.frontier_min_each
-        cand, n_out = cand[near], n_out[near]
-        n_edge = density_counts(p[edge], r, p[cand], None, cfg.workers) if edge.any() else 0
-        n_core = counts[cand] - n_out - outlier[cand] - n_edge
-        frontier = n_core >= cfg.frontier_min_each
-        classes[cand[frontier]] = PointClass.FRONTIER
+    cand = analyse & ~edge
+    if cand.any() and core.any() and outlier.any():
+        # a frontier point needs *other* core and outlier points around it (pairs never hold the
+        # point itself; ``counts`` does, hence the correction of n_core for an outlier point)
+        def neighbours_in(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
+            return np.bincount(i[mask[j]], minlength=n) + np.bincount(j[mask[i]], minlength=n)
+
+        n_out = neighbours_in(outlier)
+        n_edge = neighbours_in(edge) if edge.any() else 0
+        n_core = counts - n_out - outlier - n_edge
+        frontier = cand & (n_out >= cfg.frontier_min_each) & (n_core >= cfg.frontier_min_each)
+        classes[frontier] = PointClass.FRONTIER
     classes[~analyse] = PointClass.OUTLIER
     return classes, counts

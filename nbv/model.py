@@ -305,8 +305,14 @@ class ReconstructionModel:
         return out
 
     # ------------------------------------------------------------------ classes
-    def classify(self) -> NDArray[np.int8]:
-        """(Re)compute the point classes of the model points (``PointClass`` values, one per point)."""
+    def classify(self, force: bool = False) -> NDArray[np.int8]:
+        """The point classes of the model points (``PointClass`` values, one per point).
+
+        Computed once per model revision: the daemon reads the classes right after a view is added
+        (progress figure) and the planner asks again when it plans — the second call is free.
+        ``force`` recomputes anyway (benchmarks)."""
+        if self._classes is not None and not force:
+            return self._classes
         t0 = time.perf_counter()
         f = self._fuse()
         classes, counts = classify_points(f["p"], f["edge"], self.config.classify, f["in_voi"])

@@ -352,15 +352,20 @@ class NbvPlanner:
         cos_graze = math.cos(cfg.grazing_rad)
         cos_gap = math.cos(cfg.gap_view_rad)
 
+        # unit directions from every target to every earlier eye, once per iteration: the filter is
+        # asked about the same targets for every hypothesis and every stand-in pose
+        prev_dirs: NDArray | None = None
+        if len(eyes):
+            prev_dirs = eyes[None, :, :] - targets[:, None, :]
+            prev_dirs /= np.linalg.norm(prev_dirs, axis=2, keepdims=True)
+
         def accept(T: NDArray, idx: NDArray) -> NDArray[np.bool_]:
             t = targets[idx]
             ray = T[:3, 3] - t
             ray /= np.linalg.norm(ray, axis=1, keepdims=True)
             ok = np.ones(len(idx), dtype=bool)
-            if len(eyes):
-                prev = eyes[None, :, :] - t[:, None, :]
-                prev /= np.linalg.norm(prev, axis=2, keepdims=True)
-                ok &= np.einsum("nk,nvk->nv", ray, prev).max(axis=1) <= cos_nov
+            if prev_dirs is not None:
+                ok &= np.einsum("nk,nvk->nv", ray, prev_dirs[idx]).max(axis=1) <= cos_nov
             k = kinds[idx]
             cos_i = np.einsum("ij,ij->i", ray, normals[idx])
             ok &= np.where(k == 2, cos_i >= cos_graze, True)

@@ -26,6 +26,7 @@ evaluation harness can compare them on the phantoms.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from typing import Callable, Literal
 
 import numpy as np
@@ -74,6 +75,22 @@ def hypothesis_score(visible: float, size: float, d_m: float, config: ScoringCon
     return cfg.alpha * float(visible) + cfg.beta * distance_term(d_m, cfg) + cfg.gamma * float(size)
 
 
+@lru_cache(maxsize=16)
+def _subsample(n: int, k: int, seed: int) -> NDArray[np.int64]:
+    a = np.sort(np.random.default_rng(seed).choice(n, k, replace=False))
+    a.flags.writeable = False
+    return a
+
+
+def target_subsample(n: int, k: int, seed: int) -> NDArray[np.int64]:
+    """The fixed-seed subsample (sorted indices) of ``k`` out of ``n`` targets that visibility is
+    evaluated on. Cached: the planner scores its hypotheses and then hundreds of stand-in poses
+    against the same targets in one iteration, and drawing the sample is a permutation of ``n``."""
+    if k >= n:
+        return np.arange(n)
+    return _subsample(int(n), int(k), int(seed))
+
+
 GainFilter = Callable[[NDArray[np.float64], NDArray[np.int64]], NDArray[np.bool_]]
 
 
@@ -101,8 +118,7 @@ def score_hypotheses(hypotheses: list[ViewHypothesis], targets: NDArray, target_
     scale = 1.0
     sel = np.arange(len(t))
     if len(t) > cfg.max_target_points:
-        rng = np.random.default_rng(seed)
-        sel = np.sort(rng.choice(len(t), cfg.max_target_points, replace=False))
+        sel = target_subsample(len(t), cfg.max_target_points, seed)
         scale = float(w.sum() / w[sel].sum())
         t, tn, w = t[sel], tn[sel], w[sel]
     prev = None if previous_position is None else np.asarray(previous_position, dtype=np.float64)
@@ -114,8 +130,11 @@ def score_hypotheses(hypotheses: list[ViewHypothesis], targets: NDArray, target_
             f = visible_fraction(h.T_base_scanner, t, tn, occ, vis, roll_samples=rolls)
         else:
             f = visible_mask(h.T_base_scanner, t, tn, occ, vis).astype(np.float64)
-        if gain_filter is not None and f.any():
-            f = f * gain_filter(h.T_base_scanner, sel)
+        if gain_filter is not None:
+            # only visible targets can count: ask the filter about those alone
+            nz = np.flatnonzero(f)
+            if len(nz):
+                f[nz] *= gain_filter(h.T_base_scanner, sel[nz])
         return float(w @ f) * scale
 
     def finish(h: ViewHypothesis, nv: float) -> None:
