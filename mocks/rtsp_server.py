@@ -28,7 +28,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,14 +42,6 @@ class _Sink:
     appsrc: object
     pipeline: object
     pushed: int = 0
-
-
-@dataclass
-class ServedFrames:
-    color: list[NDArray[np.uint8]]
-    depth: list[NDArray[np.uint16]]
-    fps: float = 30.0
-    sinks: list[_Sink] = field(default_factory=list)
 
 
 def render_sim_frames(n: int = 4, scene: str | None = None, seed: int = 3) -> tuple[list, list]:

@@ -27,6 +27,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -179,7 +180,8 @@ class RtspStream:
             if gen != self._generation:
                 return Gst.FlowReturn.OK
             self._seq += 1
-            self.ring.append(DecodedFrame(frame, t, t_arrival, t_sender, self._seq, src))
+            decoded = DecodedFrame(frame, t, t_arrival, t_sender, self._seq, src)
+            self.ring.append(decoded)
             st = self.status
             st.frames += 1
             st.last_frame_monotonic = time.monotonic()
@@ -191,7 +193,7 @@ class RtspStream:
                              self.location, st.reinits)
                 st.state, st.reason = "ok", ""
         if self._on_frame is not None:
-            self._on_frame(self)
+            self._on_frame(self, decoded)
         return Gst.FlowReturn.OK
 
     def _to_numpy(self, sample) -> tuple[NDArray, str]:
@@ -268,6 +270,7 @@ class RtspVisionCamera(RgbdCamera):
         self._last_reinit: dict[str, float] = {}
         self._frame_id = 0
         self._intr_cache: dict[tuple[str, int, int], CameraIntrinsics] = {}
+        self._listeners: list[Callable[[str, DecodedFrame], None]] = []
 
     # ---- Device primitives ------------------------------------------------------------------------------
     async def _connect(self) -> None:
@@ -324,7 +327,13 @@ class RtspVisionCamera(RgbdCamera):
         for s in self.streams.values():
             await asyncio.to_thread(s.stop)
 
-    def _frame_arrived(self, stream: RtspStream) -> None:
+    def add_listener(self, fn: Callable[[str, DecodedFrame], None]) -> None:
+        """Call ``fn(kind, frame)`` for every decoded frame, on GStreamer's thread (keep it short)."""
+        self._listeners.append(fn)
+
+    def _frame_arrived(self, stream: RtspStream, frame: DecodedFrame) -> None:
+        for fn in self._listeners:
+            fn(stream.kind, frame)
         loop, ev = self._loop, self._wake
         if loop is None or ev is None:
             return
@@ -435,7 +444,7 @@ async def probe(cfg: RtspCameraConfig, timeout_s: float = 5.0) -> list[ProbeResu
     for kind, loc in (("color", cfg.color_location), ("depth", cfg.depth_location)):
         got = threading.Event()
         try:
-            s = RtspStream(kind, loc, cfg, name, on_frame=lambda _s: got.set())
+            s = RtspStream(kind, loc, cfg, name, on_frame=lambda _s, _f: got.set())
             await asyncio.to_thread(s.start)
         except DeviceError as e:
             results.append(ProbeResult(kind, loc, False, error=str(e)))
