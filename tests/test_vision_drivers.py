@@ -202,6 +202,30 @@ async def test_rtsp_stream_loss_is_reported_and_recovers_on_the_same_port(served
             stop_server(proc)
 
 
+async def test_rtsp_other_stream_modes_scale_intrinsics_and_keep_all_16_bits(tmp_path):
+    # 424x240 depth (the module's other depth mode) with values over the whole uint16 range, 640x360 colour
+    rng = np.random.default_rng(5)
+    depth = rng.integers(0, 65536, size=(2, 240, 424), dtype=np.uint16)
+    depth[0, 0, :4] = (0, 1, 32768, 65535)
+    yy, xx = np.mgrid[0:360, 0:640]
+    color = np.stack([np.stack([(xx + 40 * k) % 256, yy % 256, (xx + yy) % 256], -1) for k in range(2)]).astype(np.uint8)
+    npz = tmp_path / "modes.npz"
+    np.savez(npz, color=color, depth=depth)
+    port = free_port()
+    proc = await asyncio.to_thread(start_server, port, None, npz)
+    cam = RtspVisionCamera(cfg_for(port))
+    try:
+        await cam.connect(timeout_s=15)
+        f = await cam.capture()
+        assert any(np.array_equal(f.depth, d) for d in depth)
+        assert f.depth_intrinsics == VISION_DEPTH_480x270.scaled(424, 240)
+        assert f.color_intrinsics == VISION_COLOR_1280x720.scaled(640, 360)
+        assert f.color.shape == (360, 640, 3)
+    finally:
+        await cam.close()
+        stop_server(proc)
+
+
 def test_rtsp_config_is_validated_and_names_the_field():
     with pytest.raises(ValidationError, match="color_url"):
         RtspCameraConfig(color_url="http://x/color")
