@@ -415,7 +415,8 @@ class RtspVisionCamera(RgbdCamera):
         self._frame_id += 1
         ch, cw = c.data.shape[:2]
         dh, dw = d.data.shape
-        return RgbdFrame(color=c.data, depth=d.data, color_intrinsics=self._intrinsics("color", cw, ch),
+        # copies: the ring's arrays may be handed out again by the next capture(); each frame owns its pixels
+        return RgbdFrame(color=c.data.copy(), depth=d.data.copy(), color_intrinsics=self._intrinsics("color", cw, ch),
                          depth_intrinsics=self._intrinsics("depth", dw, dh), color_timestamp=c.t,
                          depth_timestamp=d.t, frame_id=self._frame_id, device=self.name)
 
