@@ -25,6 +25,7 @@ Run: ``.venv/bin/python -m bench.bench_nbv_planning [--repeats N] [--sizes 50000
 from __future__ import annotations
 
 import argparse
+import copy
 import math
 import statistics
 import sys
@@ -86,15 +87,13 @@ def _box_for_points(views, center, target_points: int) -> tuple[float, int]:
     return best
 
 
-def _time_plans(views, box, bench, config, repeats: int, mode: str) -> dict[str, float]:
-    """Median stage timings of ``repeats`` plans (``mode`` "iter" or "cold", see module doc)."""
+def _time_plans(before, full, bench, config, repeats: int, mode: str) -> dict[str, float]:
+    """Median stage timings of ``repeats`` plans (``mode`` "iter" or "cold", see module doc) on copies
+    of the models of all views but the last (``before``) and of all views (``full``)."""
     import copy
 
     from nbv.planner import NbvPlanner
 
-    before = _build(views[:-1], box)
-    full = copy.deepcopy(before)
-    full.add_view(views[-1])
     runs: dict[str, list[float]] = {}
     for _ in range(repeats):
         bench.kin.clear_cache()
@@ -145,10 +144,12 @@ def main(argv: list[str]) -> int:
     rows = []
     for target in sizes:
         half, _ = _box_for_points(views, center, target)
-        box = _box(center, half)
+        before = _build(views[:-1], _box(center, half))
+        full = copy.deepcopy(before)
+        full.add_view(views[-1])
         for mode in modes:
             for name, cfg in (("gain", gain_cfg), ("seed", seed_cfg)):
-                t = _time_plans(views, box, bench, cfg, args.repeats, mode)
+                t = _time_plans(before, full, bench, cfg, args.repeats, mode)
                 n = int(t["n"])
                 own = t.get("total", math.nan) - t.get("classify", 0.0)
                 rows.append((n, mode, name, t, own))

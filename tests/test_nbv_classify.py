@@ -140,3 +140,42 @@ def test_min_neighbors_rule_and_ranges():
     assert ClassifyConfig(core_min_neighbors=5).min_neighbors() == 5
     with pytest.raises(ConfigError, match="radius_m"):
         validate(ClassifyConfig, {"radius_m": -1.0})
+
+
+def _classes_by_ball_queries(P, edge, cfg, analyse):
+    """The rule written out with one ball query per point (independent of classify_points' pair counting)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(P)
+    nbrs = tree.query_ball_point(P, cfg.radius_m)
+    counts = np.array([len(n) for n in nbrs])
+    dense = counts >= cfg.min_neighbors()
+    cls = np.full(len(P), PointClass.OUTLIER, dtype=np.int8)
+    cls[dense & ~edge] = PointClass.CORE
+    cls[edge] = PointClass.EDGE
+    for i in np.flatnonzero(analyse & ~edge):
+        others = [j for j in nbrs[i] if j != i]
+        n_core = sum(1 for j in others if dense[j] and not edge[j])
+        n_out = sum(1 for j in others if not dense[j] and not edge[j])
+        if n_core >= cfg.frontier_min_each and n_out >= cfg.frontier_min_each:
+            cls[i] = PointClass.FRONTIER
+    cls[~analyse] = PointClass.OUTLIER
+    return cls, counts
+
+
+@pytest.mark.parametrize("min_each", [1, 3])
+def test_pair_counting_gives_the_classes_of_the_per_point_rule(min_each):
+    cfg = ClassifyConfig(frontier_min_each=min_each)
+    P, _ = _plane_with_hole(hole_radius_m=0.006, half_size_m=0.02)
+    rng = np.random.default_rng(5)
+    strip = (P[:, 0] > 0.004) & (P[:, 0] < 0.01)
+    P = P[~strip | (rng.random(len(P)) < 0.4)]
+    edge = rng.random(len(P)) < 0.03
+    analyse = np.all(np.abs(P[:, :2]) < 0.015, axis=1)
+    classes, counts = classify_points(P, edge, cfg, analyse)
+    ref_classes, ref_counts = _classes_by_ball_queries(P, edge, cfg, analyse)
+    np.testing.assert_array_equal(counts, ref_counts)
+    np.testing.assert_array_equal(classes, ref_classes)
+    # the mix is not trivial: every class occurs in the analysed part
+    assert set(np.unique(classes[analyse])) == {PointClass.CORE, PointClass.FRONTIER, PointClass.OUTLIER,
+                                                 PointClass.EDGE}

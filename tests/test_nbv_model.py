@@ -189,6 +189,44 @@ def test_edges_persist_until_a_view_sees_the_hidden_surface(step):
     assert m.classes.size and np.mean(m.classes == PointClass.CORE) > 0.9
 
 
+
+def test_classes_are_computed_once_per_revision(step, monkeypatch):
+    import nbv.model as model_mod
+
+    m = _step_model(step, ["above"])
+    calls = []
+    real = model_mod.classify_points
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(model_mod, "classify_points", counting)
+    first = m.classify()
+    again = m.classify()
+    assert len(calls) == 1 and again is first and m.classes is first  # the planner's call is free
+    forced = m.classify(force=True)
+    assert len(calls) == 2 and np.array_equal(forced, first)
+    n_edges = len(m.edge_points())
+    _, poses, frames = step
+    assert m.add_view(scan_to_view(frames["into_wall"], 1, poses["into_wall"])).accepted
+    after = m.classify()  # a new view: new points, new classes (the step's edges are resolved)
+    assert len(calls) == 3 and len(after) == len(m.points) != len(first)
+    assert len(m.edge_points()) < n_edges
+
+
+@pytest.mark.parametrize("big", [False, True])
+def test_voxel_order_is_the_lexsort_order(big):
+    from nbv.model import _voxel_order
+
+    rng = np.random.default_rng(3)
+    n = 20000
+    key = rng.integers(0, 2 ** 40 if big else 3000, n)  # 2**40 voxels: too wide to pack, lexsort fallback
+    edge = rng.random(n) < 0.1
+    pos = rng.integers(0, 6, n).astype(np.int32)
+    local = rng.permutation(2 ** 22)[:n].astype(np.int64)
+    np.testing.assert_array_equal(_voxel_order(key, edge, pos, local), np.lexsort((local, pos, ~edge, key)))
+
 # ---------------------------------------------------------------- conversion
 def test_scan_to_view_keeps_pixels_normals_colours_and_labels(torso):
     _, poses, rendered = torso
