@@ -221,6 +221,17 @@ async def test_rtsp_other_stream_modes_scale_intrinsics_and_keep_all_16_bits(tmp
         assert f.depth_intrinsics == VISION_DEPTH_480x270.scaled(424, 240)
         assert f.color_intrinsics == VISION_COLOR_1280x720.scaled(640, 360)
         assert f.color.shape == (360, 640, 3)
+        await cam.close()
+        # a colour sender offset moves colour stamps: 30 ms is beyond the 12 ms pairing tolerance
+        cam = RtspVisionCamera(cfg_for(port, color_sender_offset_s=0.030))
+        await cam.connect(timeout_s=15)
+        await wait_sender_clock(cam)
+        await asyncio.sleep(0.6)  # the rings (6 frames at 15 fps) now hold sender-stamped frames only
+        with pytest.raises(DeviceError, match="no answer within"):
+            await cam.capture(timeout_s=1.0)
+        assert all(s.timestamp_source == "sender" for s in cam.status().values())
+        dts = [d.t - c.t for d in cam.streams["depth"].newest() for c in cam.streams["color"].newest()]
+        assert min(abs(dt - 0.030) for dt in dts) < 0.002  # colour of one instant is stamped exactly 30 ms early
     finally:
         await cam.close()
         stop_server(proc)

@@ -35,6 +35,9 @@ class RtspCameraConfig(StrictModel):
         True, description="timestamp frames with the sender's capture time from RTCP SRs when it sends them")
     sender_clock_wait_s: float = Field(2.0, ge=0.0, le=30.0,
                                        description="connect waits this long for the first RTCP sender report")
+    color_sender_offset_s: float = Field(
+        0.0, ge=-1.0, le=1.0, description="subtracted from colour sender times: a sender whose SRs map RTP time to "
+                                          "send time (GStreamer's default) dates colour late by its encoder delay")
     color_latency_s: float = Field(0.0, ge=0.0, le=5.0,
                                    description="subtracted from the arrival time when the sender gives no clock")
     depth_latency_s: float = Field(0.0, ge=0.0, le=5.0,

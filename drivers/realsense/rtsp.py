@@ -171,6 +171,8 @@ class RtspStream:
             if m is not None:
                 t_sender = m.timestamp / 1e9 - _NTP_UNIX_OFFSET_S
         lo, hi = _SENDER_CLOCK_PLAUSIBLE_S
+        if t_sender is not None and self.kind == "color":
+            t_sender -= self.cfg.color_sender_offset_s
         if t_sender is not None and lo <= t_arrival - t_sender <= hi:
             t, src = t_sender, "sender"
         else:
