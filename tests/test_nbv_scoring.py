@@ -177,6 +177,30 @@ def test_target_subsampling_scales_nv_back():
     assert h.visible == pytest.approx(len(p), rel=0.01)
 
 
+
+def test_gain_filter_is_asked_about_visible_targets_only_and_the_subsample_is_fixed():
+    from nbv.scoring import target_subsample
+
+    p, n = grid(half=0.6, step=0.004)  # most of it outside the frustum of a view of the centre
+    h = _hyp(WOUND + [0, 0, 0.65], WOUND)
+    cfg = ScoringConfig(projector_roll_samples=0, max_target_points=5000)
+    sel = target_subsample(len(p), 5000, 0)
+    assert np.array_equal(sel, np.sort(np.random.default_rng(0).choice(len(p), 5000, replace=False)))
+    assert target_subsample(len(p), 5000, 0) is sel and not sel.flags.writeable  # drawn once
+    seen = visible_mask(h.T_base_scanner, p[sel], n[sel])
+    assert 0 < seen.sum() < 0.5 * len(sel)
+    asked = []
+
+    def even_only(T, idx):
+        asked.append(np.array(idx))
+        return idx % 2 == 0
+
+    score_hypotheses([h], p, n, None, None, cfg, gain_filter=even_only)
+    idx = np.concatenate(asked)
+    assert np.array_equal(np.sort(idx), sel[seen])  # exactly the visible targets, by index into ``p``
+    expect = (seen & (sel % 2 == 0)).sum() * len(p) / len(sel)
+    assert h.visible == round(expect)
+
 def test_projector_field_of_view_overfills_the_camera_and_its_zbuffer_too():
     T = top_view(0.65)
     p, n = grid(half=0.45, step=0.005)
