@@ -44,6 +44,7 @@ def _stats(lat: list[float]) -> str:
 
 
 async def bench_rtsp(port: int, seconds: float) -> dict:
+    from drivers.errors import DeviceTimeout
     from drivers.realsense.config import RtspCameraConfig
     from drivers.realsense.rtsp import RtspVisionCamera
 
@@ -61,9 +62,13 @@ async def bench_rtsp(port: int, seconds: float) -> dict:
         src = {k: s.timestamp_source for k, s in cam.status().items()}
         counting.set()
         t0 = time.perf_counter()
-        pairs, last_id = 0, None
+        pairs, last_id, misses = 0, None, []
         while time.perf_counter() - t0 < seconds:
-            f = await cam.capture(max_age_s=0.5)
+            try:
+                f = await cam.capture(timeout_s=2.0, max_age_s=0.5)
+            except DeviceTimeout as e:  # a loaded host: the encoder falls behind; report, do not abort
+                misses.append(e.detail)
+                continue
             if f.depth_timestamp != last_id:
                 pairs += 1
                 last_id = f.depth_timestamp
@@ -72,7 +77,8 @@ async def bench_rtsp(port: int, seconds: float) -> dict:
         counting.clear()
     finally:
         await cam.close()
-    return {"lat": lat, "fps": {k: len(v) / dt for k, v in lat.items()}, "pairs_per_s": pairs / dt, "source": src}
+    return {"lat": lat, "fps": {k: len(v) / dt for k, v in lat.items()}, "pairs_per_s": pairs / dt, "source": src,
+            "misses": misses}
 
 
 def bench_baseline(colors, depths, fps: float, seconds: float) -> dict:
@@ -166,7 +172,8 @@ def main(argv: list[str]) -> int:
         print(f"{kind:>6} baseline: {_stats(bl)}, {b['fps'][kind]:5.1f} fps   (appsrc ! appsink, same frames)")
         print(f"{kind:>6} ratio RTSP/baseline: latency {ratio:.1f}x, throughput "
               f"{r['fps'][kind] / max(b['fps'][kind], 1e-9):.2f}x")
-    print(f"capture() pairs: {r['pairs_per_s']:.1f} /s (served {args.fps:g} /s)")
+    print(f"capture() pairs: {r['pairs_per_s']:.1f} /s (served {args.fps:g} /s), {len(r['misses'])} capture "
+          f"timeout(s) of 2 s" + (f"; first: {r['misses'][0]}" if r["misses"] else ""))
     return 0
 
 

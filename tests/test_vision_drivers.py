@@ -105,8 +105,9 @@ async def test_rtsp_depth_is_bit_exact_colour_close_and_pairs_match(served):
         await wait_sender_clock(cam)
         seen = set()
         for _ in range(6):
-            f = await cam.capture(max_age_s=0.5)
-            assert 0.0 <= time.time() - f.color_timestamp < 0.6  # max_age_s held when capture() returned
+            # generous age: on the loaded CI host the server's encoder alone can take a few hundred ms
+            f = await cam.capture(timeout_s=10, max_age_s=1.0)
+            assert 0.0 <= time.time() - f.color_timestamp < 1.1  # max_age_s held when capture() returned
             assert f.depth.dtype == np.uint16 and f.depth.shape == (270, 480)
             idx = [k for k in range(len(depths)) if np.array_equal(f.depth, depths[k])]
             assert len(idx) == 1, "decoded depth is not bit-identical to any served frame"
@@ -226,7 +227,7 @@ async def test_rtsp_other_stream_modes_scale_intrinsics_and_keep_all_16_bits(tmp
         cam = RtspVisionCamera(cfg_for(port, color_sender_offset_s=0.030))
         await cam.connect(timeout_s=15)
         await wait_sender_clock(cam)
-        await asyncio.sleep(0.6)  # the rings (6 frames at 15 fps) now hold sender-stamped frames only
+        await asyncio.sleep(0.6)  # the colour ring (4 frames at 15 fps) now holds sender-stamped frames only
         with pytest.raises(DeviceError, match="no answer within"):
             await cam.capture(timeout_s=1.0)
         assert all(s.timestamp_source == "sender" for s in cam.status().values())

@@ -28,7 +28,10 @@ class RtspCameraConfig(StrictModel):
     latency_ms: int = Field(0, ge=0, le=2000, description="rtspsrc jitter buffer (0 = hand frames on at once)")
     appsink_max_buffers: int = Field(1, ge=1, le=16,
                                      description="decoded frames GStreamer holds before dropping the oldest")
-    ring_size: int = Field(6, ge=2, le=64, description="decoded frames kept per stream for pairing")
+    ring_size: int = Field(4, ge=2, le=64, description="decoded colour frames kept for pairing")
+    depth_ring_size: int = Field(
+        32, ge=2, le=256, description="decoded depth frames kept for pairing: depth arrives 20-250 ms before its "
+                                      "colour (H.264 encode + decode), the ring must span that lag (~8 MB at 32)")
     pair_tolerance_s: float = Field(0.012, ge=0.0, le=1.0,
                                     description="max |t_color - t_depth| of a pair (a frame period is 33 ms)")
     use_sender_clock: bool = Field(

@@ -32,7 +32,7 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.errors import DeviceDisconnected, DeviceError
+from drivers.errors import DeviceDisconnected, DeviceError, DeviceTimeout
 from drivers.realsense.calibration import resolve_calibration
 from drivers.realsense.config import RtspCameraConfig
 from drivers.realsense.gst import first_available, require_elements, require_gst
@@ -81,7 +81,7 @@ class RtspStream:
             raise ValueError(f"RtspStream: kind must be 'color' or 'depth', got {kind!r}")
         self.kind, self.location, self.cfg, self.device = kind, location, cfg, device
         self.status = StreamStatus(kind, location)
-        self.ring: deque[DecodedFrame] = deque(maxlen=cfg.ring_size)
+        self.ring: deque[DecodedFrame] = deque(maxlen=cfg.ring_size if kind == "color" else cfg.depth_ring_size)
         self._lock = threading.Lock()
         self._on_frame = on_frame
         self._pipeline = None
@@ -368,6 +368,26 @@ class RtspVisionCamera(RgbdCamera):
     # ---- capture -----------------------------------------------------------------------------------------
     def status(self) -> dict[str, StreamStatus]:
         return {k: s.status for k, s in self.streams.items()}
+
+    async def capture(self, timeout_s: float | None = None, max_age_s: float = 0.5) -> RgbdFrame:
+        try:
+            return await super().capture(timeout_s, max_age_s)
+        except DeviceTimeout as e:
+            # "no answer" alone hides the usual cause: frames flow but never pair within the tolerance
+            raise DeviceTimeout(self.name, "capture", f"{e.detail}; {self._pair_diagnosis(max_age_s)}") from e
+
+    def _pair_diagnosis(self, max_age_s: float) -> str:
+        now = time.time()
+        fresh = {k: [f for f in s.newest() if f.t >= now - max_age_s] for k, s in self.streams.items()}
+        parts = [f"{k}: {len(v)} frame(s) younger than {max_age_s:.3g} s "
+                 f"({self.streams[k].status.timestamp_source or 'no'} timestamps)" for k, v in fresh.items()]
+        if fresh.get("color") and fresh.get("depth"):
+            dt = min(abs(c.t - d.t) for c in fresh["color"] for d in fresh["depth"])
+            hint = " (arrival timestamps: set color_latency_s)" if any(
+                s.status.timestamp_source == "arrival" for s in self.streams.values()) else ""
+            parts.append(f"closest colour/depth stamps {dt * 1e3:.1f} ms apart, pair_tolerance_s "
+                         f"{self.config.pair_tolerance_s * 1e3:.1f} ms{hint}")
+        return "; ".join(parts)
 
     async def _capture(self, max_age_s: float) -> RgbdFrame:
         assert self._wake is not None
