@@ -168,7 +168,7 @@ class SimBench:
         arm_cfg.write_text(text)
         self.server = ArmServerProcess(backend="sim", time_scale=sim.time_scale, seed=sim.seed, config=arm_cfg,
                                        log_path=self.workdir / "arm-server.log",
-                                       realtime_priority=sim.device_realtime_priority)
+                                       realtime_priority=sim.device_realtime_priority, exit_with_parent=True)
         try:
             address = await asyncio.to_thread(self.server.start, 60.0)
         except WoundscanError:

@@ -452,3 +452,42 @@ async def _child(address: str) -> None:
 
 if __name__ == "__main__" and len(sys.argv) >= 3 and sys.argv[1] == "child":
     asyncio.run(_child(sys.argv[2]))
+
+
+def test_a_bench_launched_server_exits_when_its_parent_is_killed(tmp_path):
+    """A bench SIGKILLed mid-run must not leave its arm server (own session, on purpose) behind."""
+    import contextlib
+    import textwrap
+
+    code = textwrap.dedent("""
+        import sys, time
+        from drivers.kinova.launcher import ArmServerProcess
+        s = ArmServerProcess(backend="sim", exit_with_parent=True)
+        s.start(60.0)
+        print(s.pid, flush=True)
+        time.sleep(600)
+    """)
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, cwd=REPO,
+                              env={**os.environ, "PYTHONPATH": str(REPO)})
+    try:
+        server_pid = int(parent.stdout.readline())
+        os.kill(server_pid, 0)  # running
+        parent.kill()
+        parent.wait()
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline:
+            try:
+                os.kill(server_pid, 0)
+            except ProcessLookupError:
+                break
+            # reap it if it was re-parented to us (a subreaper); otherwise init does
+            with contextlib.suppress(ChildProcessError):
+                os.waitpid(server_pid, os.WNOHANG)
+            time.sleep(0.1)
+        else:
+            os.kill(server_pid, signal.SIGKILL)
+            raise AssertionError("the arm server outlived its killed parent by 15 s")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        parent.stdout.close()

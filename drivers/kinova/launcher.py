@@ -49,7 +49,7 @@ class ArmServerProcess:
                  time_scale: float = 1.0, seed: int | None = None, config: str | Path | None = None,
                  via_cli: bool = True, log_path: str | Path | None = None, verbose: bool = False,
                  python: str = sys.executable, nice: int | None = None,
-                 realtime_priority: int | None = None) -> None:
+                 realtime_priority: int | None = None, exit_with_parent: bool = False) -> None:
         self.backend = backend
         self.host = host
         self.port = port if port is not None else free_port(host)
@@ -61,6 +61,7 @@ class ArmServerProcess:
         self.python = python
         self.nice = nice
         self.realtime_priority = realtime_priority
+        self.exit_with_parent = exit_with_parent
         self._own_log = log_path is None
         self.log_path = Path(log_path) if log_path else Path(tempfile.mkstemp(prefix="arm-server-", suffix=".log")[1])
         self.proc: subprocess.Popen | None = None
@@ -85,6 +86,8 @@ class ArmServerProcess:
             cmd += ["--seed", str(self.seed)]
         if self.config is not None:
             cmd += ["--config", str(self.config)]
+        if self.exit_with_parent:
+            cmd += ["--parent-pid", str(os.getpid())]
         return cmd
 
     def log_text(self) -> str:

@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import importlib
 import logging
+import os
 import signal
 import sys
 import tomllib
@@ -84,15 +85,32 @@ async def serve(args: argparse.Namespace) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
+    watcher = None
+    if getattr(args, "parent_pid", None):
+        watcher = loop.create_task(_exit_with_parent(args.parent_pid, stop), name="parent-watch")
     bind_host = listen.rpartition(":")[0]
     print(f"ARM-SERVER READY {bind_host}:{port} backend={args.backend}", flush=True)
     try:
         await stop.wait()
     finally:
+        if watcher is not None:
+            watcher.cancel()
         log.info("arm server: shutting down")
         await host.stop()
         print("ARM-SERVER STOPPED", flush=True)
     return 0
+
+
+async def _exit_with_parent(pid: int, stop: asyncio.Event, period_s: float = 0.5) -> None:
+    """A server a bench started runs in its own session (so a Ctrl-C at the terminal reaches the
+    bench, which stops the arm first); if that bench dies without cleaning up (SIGKILL), nothing
+    else would ever stop this server. Once the parent is gone, shut down as on SIGTERM."""
+    while True:
+        await asyncio.sleep(period_s)
+        if os.getppid() != pid:
+            log.warning("arm server: parent process %d is gone; shutting down", pid)
+            stop.set()
+            return
 
 
 def run(args: argparse.Namespace) -> int:
@@ -113,6 +131,8 @@ def register(subparsers) -> None:
     p.add_argument("--config", type=Path, default=None, help="TOML file with [server] / [sim] / [kortex]")
     p.add_argument("--time-scale", type=float, default=1.0, help="sim seconds per wall second (sim only)")
     p.add_argument("--seed", type=int, default=None, help="seed of the simulator's noise")
+    p.add_argument("--parent-pid", type=int, default=None, metavar="PID",
+                   help="shut down when this parent process exits (bench launches; not for a station's service)")
     p.set_defaults(func=run)
 
 
