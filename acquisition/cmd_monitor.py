@@ -62,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
             bridge = FoxgloveBridge(args.foxglove, host=args.foxglove_host)
             print(f"monitor: Foxglove live server at {bridge.url}", file=sys.stderr, flush=True)
         monitor = Monitor(cfg, stations=args.station or None, images=not args.no_images,
-                          sink=bridge.forward if bridge is not None else None)
+                          sink=bridge.forward if bridge is not None else None,
+                          on_station=bridge.add_station if bridge is not None else None)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -9,7 +9,7 @@ no re-encode. Each channel carries its schema's FileDescriptorSet, as in the MCA
 
 Channels: ``/<station>/<suffix>`` for every bus topic (``/ward3/tf``, ``/ward3/scanner/cloud``,
 ``/ward3/camera/color``, ``/ward3/model``, ``/ward3/nbv/hypotheses``, ``/ward3/log``,
-``/ward3/status``, ``/ward3/joint_states``). A channel appears when its first message arrives.
+``/ward3/status``, ``/ward3/joint_states``), advertised as soon as the monitor sees the station.
 Frame ids are the daemon's (``base``, ``flange``, ``scanner`` …): with several stations, look at
 one station's topics per 3D panel.
 
@@ -27,6 +27,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_protobuf.schema import build_file_descriptor_set
 
 from acquisition import schemas
+from acquisition.bus import TOPICS
 from drivers.errors import WoundscanError
 
 log = logging.getLogger(__name__)
@@ -69,6 +70,12 @@ class FoxgloveBridge:
                                                         message_encoding=MessageEncoding.Protobuf,
                                                         metadata={"station": station}, context=self._ctx)
         return ch
+
+    def add_station(self, station: str) -> None:
+        """Advertise every topic of a station as soon as it is seen, so a client can subscribe
+        before the first frame (a channel created by its first message would miss that message)."""
+        for topic, spec in TOPICS.items():
+            self.channel(station, topic, spec.schema)
 
     def forward(self, station: str, topic: str, schema: str, payload: bytes, log_time_ns: int) -> None:
         ch = self.channel(station, topic, schema)

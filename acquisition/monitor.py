@@ -144,7 +144,8 @@ class Monitor:
     """
 
     def __init__(self, bus_config: BusConfig | zenoh.Config, *, stations: list[str] | None = None,
-                 images: bool = True, sink: Sink | None = None, poll_interval_s: float = 0.05,
+                 images: bool = True, sink: Sink | None = None, on_station: Callable[[str], None] | None = None,
+                 poll_interval_s: float = 0.05,
                  frame_capacity: int = 2, state_capacity: int = 256) -> None:
         if isinstance(bus_config, BusConfig):
             # keep retrying the router instead of failing at start: the monitor may come up first
@@ -155,6 +156,7 @@ class Monitor:
         self.fixed_stations = [check_station(s) for s in stations] if stations else None
         self.images = images
         self.sink = sink
+        self.on_station = on_station  # called once per newly seen station (the bridge advertises it)
         self.poll_interval_s = poll_interval_s
         self.frame_capacity = frame_capacity
         self.state_capacity = state_capacity
@@ -165,7 +167,6 @@ class Monitor:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._poll_task: asyncio.Task | None = None
         self._status_tasks: set[asyncio.Task] = set()
-        self._changed = asyncio.Event()
         self.started_at = 0.0
 
     # lifecycle -------------------------------------------------------------------------------
@@ -241,7 +242,6 @@ class Monitor:
             t = self._loop.create_task(self._query_status(station), name=f"monitor-status-{station}")
             self._status_tasks.add(t)
             t.add_done_callback(self._status_tasks.discard)
-        self._changed.set()
 
     def _ensure_station(self, station: str) -> StationView:
         view = self.stations.get(station)
@@ -256,6 +256,11 @@ class Monitor:
             subs.append((topic, self._session.declare_subscriber(topic_key(station, topic),
                                                                  zenoh.handlers.RingChannel(cap))))
         self._subs[station] = subs
+        if self.on_station is not None:
+            try:
+                self.on_station(station)
+            except Exception:
+                log.exception("monitor: on_station hook failed for %s", station)
         return view
 
     async def _query_status(self, station: str) -> None:

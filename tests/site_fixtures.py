@@ -104,7 +104,7 @@ class Proc:
         return "".join(p.read_text(errors="replace")[-n:] if p.exists() else "" for p in (self.out, self.err))
 
 
-def start_router(site: Path, workdir: Path, name: str = "router") -> Proc:
-    r = Proc(name, ["router", "--config", str(site), "--log-denials"], workdir).start()
+def start_router(site: Path, workdir: Path, name: str = "router", log_denials: bool = False) -> Proc:
+    r = Proc(name, ["router", "--config", str(site), *(["--log-denials"] if log_denials else [])], workdir).start()
     r.wait_ready("ROUTER READY", 30)
     return r

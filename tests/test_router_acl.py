@@ -31,7 +31,7 @@ def site(tmp_path_factory):
         d, stations=["ward1", "ward2"], operators={"op1": ["ward1"]},
         monitors={"mon": (["*"], False), "img": (["*"], True), "w2only": (["ward2"], True)},
         extra_certs=[("monitor", "stranger")])  # signed by the site CA, absent from the site file
-    router = start_router(site_file, d)
+    router = start_router(site_file, d, log_denials=True)
     yield pki, site_file, endpoint, router, d
     router.stop()
 
