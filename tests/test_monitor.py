@@ -155,27 +155,24 @@ async def test_monitor_survives_router_and_daemon_restarts(site):
     def status_count(st):
         return snapshot(mon)["stations"][st]["topics"]["status"]["received"]
 
-    # router restart: same site file and port; clients reconnect by themselves
+    # the router and the ward2 daemon go down together: the view keeps both stations, as gone
+    changes = snapshot(mon)["stations"]["ward2"]["alive_changes"]
     p["router"].stop()
+    p["ward2"].stop()
     await until(lambda: not any(s["alive"] for s in snapshot(mon)["stations"].values()), 30,
                 "stations still alive with the router down", mon)
+    assert set(snapshot(mon)["stations"]) == {"ward1", "ward2"}
+    # the router comes back (same site file and port): ward1 and the monitor reconnect by themselves;
+    # ward2 is a new daemon process whose telemetry flows into the same view
     p["router"] = start_router(site["site_file"], site["dir"], name="router2")
     n = {st: status_count(st) for st in ("ward1", "ward2")}
-    await until(lambda: all(snapshot(mon)["stations"][st]["alive"] and status_count(st) > n[st] + 2
-                            for st in ("ward1", "ward2")), 60, lambda: snapshot(mon), mon, p["router"])
-
-    # daemon restart: ward2 goes away and comes back into the same view
-    p["ward2"].stop()
-    await until(lambda: not snapshot(mon)["stations"]["ward2"]["alive"], 30, "ward2 still alive", mon)
-    changes = snapshot(mon)["stations"]["ward2"]["alive_changes"]
-    cfg = site["dir"] / "ward2.toml"
-    p["ward2"] = daemon(site["dir"], cfg, "ward2", name="daemon-ward2-restarted")
-    p["ward2"].start().wait_ready("DAEMON READY", 180)
-    n2 = status_count("ward2")
-    s = await until(lambda: (v := snapshot(mon)["stations"]["ward2"])["alive"] and status_count("ward2") > n2 + 2
-                    and v, 60, lambda: snapshot(mon)["stations"]["ward2"], mon)
-    assert s["alive_changes"] > changes and s["state"] == "ready"
-    # ward1 kept flowing all along
+    p["ward2"] = daemon(site["dir"], site["dir"] / "ward2.toml", "ward2", name="daemon-ward2-restarted").start()
+    await until(lambda: snapshot(mon)["stations"]["ward1"]["alive"] and status_count("ward1") > n["ward1"] + 2,
+                60, lambda: snapshot(mon), mon, p["router"])
+    p["ward2"].wait_ready("DAEMON READY", 180)
+    s = await until(lambda: (v := snapshot(mon)["stations"]["ward2"])["alive"] and status_count("ward2") > n["ward2"] + 2
+                    and v, 60, lambda: snapshot(mon)["stations"]["ward2"], mon, p["ward2"])
+    assert s["alive_changes"] >= changes + 2 and s["state"] == "ready"
     assert snapshot(mon)["stations"]["ward1"]["alive"]
 
 
