@@ -76,6 +76,11 @@ def render_sim_frames(n: int = 4, scene: str | None = None, seed: int = 3) -> tu
     return colors, depths
 
 
+# A camera drops frames its encoder cannot keep up with; an unbounded appsrc queue would instead
+# serve ever older frames (seconds behind on a loaded host).
+_APPSRC_QUEUE = "max-buffers=2 max-bytes=0 leaky-type=downstream"
+
+
 class SimRtspServer:
     """gst-rtsp-server with ``/color`` and ``/depth`` mounts fed from a list of frames at ``fps``."""
 
@@ -102,12 +107,12 @@ class SimRtspServer:
                        f"key-int-max={key} threads=1")
             else:
                 enc = f"{self.encoder}"
-            return (f"( appsrc name=src is-live=true format=time do-timestamp=false "
+            return (f"( appsrc name=src is-live=true format=time do-timestamp=false {_APPSRC_QUEUE} "
                     f"caps=video/x-raw,format=RGB,width={w},height={h},framerate={round(self.fps)}/1 "
                     f"! videoconvert ! video/x-raw,format=I420 ! {enc} ! video/x-h264,profile=baseline "
                     f"! rtph264pay name=pay0 pt=96 config-interval=-1 )")
         h, w = self.depths[0].shape
-        return (f"( appsrc name=src is-live=true format=time do-timestamp=false "
+        return (f"( appsrc name=src is-live=true format=time do-timestamp=false {_APPSRC_QUEUE} "
                 f"caps=video/x-raw,format=GRAY16_LE,width={w},height={h},framerate={round(self.fps)}/1 "
                 f"! rtpgstpay name=pay0 pt=96 config-interval=1 )")
 

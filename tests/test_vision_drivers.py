@@ -165,7 +165,8 @@ async def test_rtsp_stream_loss_is_reported_and_recovers_on_the_same_port(served
     dump, depths = served[3], served[2]
     port = free_port()
     proc = await asyncio.to_thread(start_server, port, None, dump)
-    cam = RtspVisionCamera(cfg_for(port, stale_after_s=0.5, reinit_period_s=0.5))
+    # stale_after_s: on the loaded CI host the server's encoder alone has stalled colour for > 0.5 s
+    cam = RtspVisionCamera(cfg_for(port, stale_after_s=1.5, reinit_period_s=0.5))
     try:
         await cam.connect(timeout_s=15)
         await cam.capture()

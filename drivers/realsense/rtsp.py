@@ -70,6 +70,8 @@ class StreamStatus:
     lost_since_monotonic: float = 0.0
     caps: str = ""
     timestamp_source: str = ""  # "sender" (RTCP SR) or "arrival"
+    no_sender_time: int = 0  # frames without a sender capture time (no SR yet, or the meta was lost)
+    implausible_sender_time: int = 0  # frames whose sender time was too far from the arrival time
 
 
 class RtspStream:
@@ -176,6 +178,10 @@ class RtspStream:
         if t_sender is not None and lo <= t_arrival - t_sender <= hi:
             t, src = t_sender, "sender"
         else:
+            if t_sender is None:
+                self.status.no_sender_time += 1
+            else:
+                self.status.implausible_sender_time += 1
             t = t_arrival - (self.cfg.color_latency_s if self.kind == "color" else self.cfg.depth_latency_s)
             src = "arrival"
         with self._lock:
