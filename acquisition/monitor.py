@@ -33,7 +33,7 @@ import zenoh
 
 from acquisition import schemas
 from acquisition.bus import (
-    KEY_ROOT, PATIENT_DATA_TOPICS, STATION_PATTERN, TOPICS, BusConfig, _init_zenoh_logging, alive_key,
+    KEY_ROOT, PATIENT_DATA_TOPICS, TOPICS, BusConfig, _init_zenoh_logging, alive_key,
     check_station, make_zenoh_config, topic_key,
 )
 from drivers.errors import WoundscanError
@@ -401,4 +401,4 @@ async def run_monitor(monitor: Monitor, *, refresh_s: float = 0.5, json_lines: b
             await asyncio.wait_for(stop.wait(), refresh_s)
 
 
-__all__ = ["Monitor", "MonitorError", "StationView", "render", "run_monitor", "STATION_PATTERN"]
+__all__ = ["Monitor", "MonitorError", "StationView", "render", "run_monitor"]
