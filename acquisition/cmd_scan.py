@@ -209,8 +209,8 @@ def run_daemon(args: argparse.Namespace) -> int:
             loop.add_signal_handler(sig, stop.set)
         daemon.add_progress_listener(ProgressDisplay(quiet=args.quiet))
         arm_pid = bench.server.pid if bench is not None and bench.server is not None else ""
-        print(f"DAEMON READY station={cfg.station.name} state={daemon.state.value} arm_server_pid={arm_pid}",
-              flush=True)
+        print(f"DAEMON READY station={cfg.station.name} state={daemon.state.value} "
+              f"arm_address={daemon.devices.arm_address} arm_server_pid={arm_pid}", flush=True)
         await stop.wait()
         daemon.abort("daemon stopping (signal)")
         return 0

@@ -39,8 +39,7 @@ from drivers.sensors import RgbdCamera, Scanner
 from drivers.types import Calibration
 from safety.estop import EstopConfig, EstopReader
 from safety.gate import TrajectoryGate
-from safety.supervisor import ArmStateSample as SupervisedSample
-from safety.supervisor import Supervisor
+from safety.supervisor import Supervisor, arm_client_states
 
 log = logging.getLogger(__name__)
 
@@ -143,9 +142,9 @@ class Daemon:
         self.kinematics.tighten_limits(info.position_min_rad, info.position_max_rad, info.velocity_max_rad_s)
         await self.arm.wait_state(timeout_s=self.cfg.arm.connect_timeout_s)
 
-        self.supervisor = Supervisor(self.cfg.supervisor, self._stop_arm, arm_states=self._arm_samples(),
+        self.supervisor = Supervisor(self.cfg.supervisor, self._stop_arm, arm_states=arm_client_states(self.arm, timeout_s=0.5),
                                      estop_events=self.estop.subscribe() if self.estop is not None else None,
-                                     output_dir=self._out_dir())
+                                     output_dir=self._out_dir(), latch_path=self._latch_path())
         self.supervisor.add_stop_listener(self.gate.revoke_all)
         self.supervisor.add_stop_listener(self._on_safety_stop)
         await self.supervisor.start()
@@ -156,7 +155,8 @@ class Daemon:
             self._log_handler.setLevel(logging.INFO)
             logging.getLogger().addHandler(self._log_handler)
         self._telemetry_task = asyncio.get_running_loop().create_task(self._telemetry(), name="daemon-telemetry")
-        self.state = DaemonState.READY
+        # a latched SAFE from the previous run (or a crash) holds until an operator acknowledges
+        self.state = DaemonState.SAFE if self.supervisor.is_safe_state else DaemonState.READY
         log.info("daemon ready: arm %s (%s), scanner %s, camera %s", self.arm.name, info.backend,
                  self.devices.scanner.name, self.devices.camera.name)
 
@@ -171,6 +171,14 @@ class Daemon:
                 if time.monotonic() > deadline:
                     raise ConnectError({self.arm.name: e}) from None
             await asyncio.sleep(0.01)
+
+    def _latch_path(self) -> Path | None:
+        st = self.cfg.station
+        if st.safety_latch_file is not None:
+            return Path(st.safety_latch_file)
+        if self.cfg.mode == "hardware":
+            return self._out_dir() / f".safety-latch-{st.name}.json"
+        return None
 
     def _out_dir(self) -> Path:
         p = Path(self.cfg.station.out_dir)
@@ -218,18 +226,6 @@ class Daemon:
 
     async def _stop_arm(self, reason: str) -> None:
         await self.arm.stop(timeout_s=self.cfg.supervisor.stop_timeout_s)
-
-    async def _arm_samples(self) -> AsyncIterator[SupervisedSample]:
-        """ArmClient's state cache → the supervisor's samples (one per new state message)."""
-        last = -1
-        while True:
-            try:
-                s = await self.arm.wait_state(lambda s: s.sequence != last, timeout_s=0.5)
-            except DeviceError:
-                continue  # the supervisor's own stale-state timer trips; keep waiting for the link
-            last = s.sequence
-            yield SupervisedSample(q_measured=s.q, active_faults=tuple(f.reason for f in s.faults),
-                                   timestamp=s.capture_time_s)
 
     def _on_safety_stop(self, rec) -> None:
         self.state = DaemonState.SAFE
@@ -293,7 +289,40 @@ class Daemon:
             return True
         return False
 
-    def acknowledge(self, operator: str) -> str:
+    async def reprobe_sensors(self) -> dict[str, str]:
+        """Re-connect every sensor the supervisor counts as lost; the ones that answer again are
+        restored (an acknowledgement is still needed). Returns sensor → what happened."""
+        out: dict[str, str] = {}
+        devices = {"scanner": self.devices.scanner, "camera": self.devices.camera}
+        for key in self.supervisor.active_causes:
+            if not key.startswith("sensor."):
+                continue
+            name = key.split(".", 1)[1]
+            dev = devices.get(name)
+            if dev is None:
+                continue
+            try:
+                await dev.close()
+                await dev.connect()
+            except Exception as e:  # still lost: the ack is refused naming it
+                out[name] = f"still lost: {e}"
+                continue
+            self.supervisor.sensor_restored(name)
+            out[name] = "answers again"
+            log.info("%s answers again after a loss", dev.name)
+        return out
+
+    async def acknowledge(self, operator: str) -> str:
+        """Leave SAFE for ``operator``: lost sensors are re-probed first; refused while a cause persists."""
+        if self.supervisor.is_safe_state:
+            await self.reprobe_sensors()
+            if "arm.fault" in self.supervisor.active_causes:
+                # the operator acknowledging is the decision to clear the arm's own fault (Kortex
+                # ClearFaults); the supervisor lets go once the state stream shows it cleared
+                with contextlib.suppress(WoundscanError):
+                    await self.arm.clear_faults(timeout_s=2.0)
+                    await self.arm.wait_state(lambda st: not st.faults, timeout_s=2.0)
+                    await asyncio.sleep(2 * self.cfg.supervisor.tick_s)
         rec = self.supervisor.acknowledge(operator)
         if not self.supervisor.is_safe_state and self.state == DaemonState.SAFE:
             self.state = DaemonState.READY
@@ -318,7 +347,7 @@ class Daemon:
             if cmd.fault.strip() not in (self.supervisor.reason, self.fault):
                 raise CommandError(f"the latched fault is '{self.supervisor.reason}', not '{cmd.fault}'")
             try:
-                msg = self.acknowledge(f"zenoh:{cmd.request_id or 'operator'}")
+                msg = await self.acknowledge(f"zenoh:{cmd.request_id or 'operator'}")
             except WoundscanError as e:
                 raise CommandError(str(e)) from None
             return {"acknowledged": msg, "state": self.state.value}

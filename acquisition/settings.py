@@ -37,6 +37,10 @@ class StationSection(StrictModel):
     name: str = Field("bench", pattern=STATION_PATTERN,
                       description="station name in Zenoh keys and file names — never a patient identifier")
     out_dir: Path = Field(Path("scans"), description="where scan bundles are written (one directory per scan)")
+    safety_latch_file: Path | None = Field(None, description="where SAFE is latched across restarts (a crash "
+                                           "mid-move starts SAFE). Default: <out_dir>/.safety-latch-<name>.json "
+                                           "on a hardware station; off on the simulated bench, whose arm is new "
+                                           "every run")
     nice: int | None = Field(-10, ge=-20, le=19, description="scheduling priority the daemon asks for at start "
                              "(its keep-alive, heartbeat and supervisor deadlines are tens of ms); needs root or "
                              "CAP_SYS_NICE, else it runs at the default with a warning. Compute workers run at +10")

@@ -180,8 +180,10 @@ class SimBench:
 
     def _start_estop_device(self) -> str:
         link = self.workdir / "estop-tty"
+        # one above the arm server: SCHED_RR peers share a CPU in 100 ms slices, and a busy arm
+        # server at the same priority made the heartbeat ~95 ms late here
         rt = [] if self.sim.device_realtime_priority is None else [
-            "--realtime-priority", str(self.sim.device_realtime_priority)]
+            "--realtime-priority", str(min(99, self.sim.device_realtime_priority + 1))]
         self.estop = subprocess.Popen([sys.executable, "-m", "mocks.estop_sim", "--link", str(link), *rt],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
         line = self.estop.stdout.readline().strip()

@@ -32,6 +32,7 @@ that (DESIGN.md "Safety"). This supervisor covers everything the host can see.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import dataclasses
 import enum
@@ -72,6 +73,10 @@ class SupervisorConfig(StrictModel):
     disk_check_period_s: float = Field(1.0, ge=0.05, le=60.0, description="How often free space is checked.")
     stop_timeout_s: float = Field(1.0, gt=0.0, le=10.0, description="Timeout of one stop_arm() call.")
     stop_attempts: int = Field(3, ge=1, le=20, description="stop_arm() attempts before giving up (logged).")
+    rest_speed_rad_s: float = Field(0.01, gt=0.0, le=0.5, description="An interrupted move counts as stopped "
+                                                                    "once every joint is slower than this.")
+    stop_settle_timeout_s: float = Field(3.0, gt=0.0, le=30.0, description="An interrupted move must come to "
+                                                                          "rest within this, else stop.")
     start_tolerance_rad: float = Field(math.radians(0.5), gt=0.0, le=math.radians(5.0),
                                        description="begin_motion: trajectory start vs measured pose.")
     require_estop_device: bool = Field(True, description="Refuse moves unless an e-stop device is attached "
@@ -110,6 +115,7 @@ class ArmStateSample:
     q_measured: NDArray[np.float64]
     q_commanded: NDArray[np.float64] | None = None
     active_faults: tuple[str, ...] = ()
+    dq_measured: NDArray[np.float64] | None = None  # rad/s; None = estimated from successive samples
     timestamp: float = 0.0  # capture time at the arm (informational; ages use the receive time)
 
 
@@ -135,8 +141,10 @@ async def arm_client_states(client: Any, timeout_s: float = 1.0):
             await asyncio.sleep(min(timeout_s, 0.1))  # link down or not connected yet: retry
             continue
         last = s.sequence
+        dq = getattr(s, "dq", None)
         yield ArmStateSample(np.asarray(s.q, dtype=np.float64), None,
-                             tuple(f.reason for f in s.faults), float(s.capture_time_s))
+                             tuple(f.reason for f in s.faults), float(s.capture_time_s),
+                             None if dq is None else np.asarray(dq, dtype=np.float64))
 
 
 class MotionRefused(SafetyError):
@@ -191,6 +199,10 @@ class Supervisor:
         self._last_rx: float | None = None
         self._started_at = 0.0
         self._hold_q: NDArray[np.float64] | None = None
+        # after an interrupted move (abort, error): when the wind-down began, and the last sample
+        # (time, q) for the speed estimate; the hold pose is the pose the arm actually stops at
+        self._winding_down_since: float | None = None
+        self._rest_window: collections.deque[tuple[float, NDArray[np.float64]]] = collections.deque()
         self._motion: _Motion | None = None
         self._estop: EstopState | None = None
         self._next_disk_check = 0.0
@@ -446,12 +458,20 @@ class Supervisor:
         deadline = now + self.config.execution_time_factor * trajectory.duration_s + self.config.execution_time_margin_s
         self._motion = _Motion(trajectory, now, deadline)
 
-    def end_motion(self) -> None:
-        """Call when the arm reports the move finished (or failed); the end pose becomes the hold pose."""
+    def end_motion(self, completed: bool = True) -> None:
+        """Call when the move finished: the trajectory's end pose becomes the hold pose. A move that
+        did not complete (aborted, failed, cancelled) stops somewhere on the way: the arm is then
+        watched until it comes to rest, and where it rests becomes the hold pose."""
         m = self._motion
         self._motion = None
-        if m is not None:
+        if m is None:
+            return
+        if completed:
             self._hold_q = np.array(m.trajectory.q[-1])
+        else:
+            self._hold_q = None
+            self._winding_down_since = self._now()
+            self._rest_window.clear()
 
     @contextlib.asynccontextmanager
     async def motion(self, trajectory: JointTrajectory):
@@ -459,8 +479,10 @@ class Supervisor:
         self.begin_motion(trajectory)
         try:
             yield
-        finally:
-            self.end_motion()
+        except BaseException:
+            self.end_motion(completed=False)
+            raise
+        self.end_motion()
 
     def acknowledge(self, operator: str) -> FaultRecord | None:
         """Leave SAFE. Refused (AcknowledgeRefused) while a cause persists. None if not SAFE."""
@@ -596,6 +618,17 @@ class Supervisor:
                                 f"(limit {math.degrees(limit):.2f}°)",
                                 {"error_rad": err, "joint": j + 1, "reference": what}, persistent=False)
             return
+        if self._winding_down_since is not None:
+            speed = self._speed(s, q, now)
+            if speed is not None and speed < self.config.rest_speed_rad_s:
+                self._winding_down_since = None
+                self._hold_q = q.copy()
+            elif now - self._winding_down_since > self.config.stop_settle_timeout_s:
+                self._winding_down_since = None
+                self._trip_once("arm.not_stopping", "arm", "not_stopping",
+                                f"arm still moving {self.config.stop_settle_timeout_s:g} s after an interrupted move",
+                                persistent=False)
+            return
         if self._hold_q is None:
             self._hold_q = q.copy()
             return
@@ -605,6 +638,24 @@ class Supervisor:
             self._trip_once("arm.unexpected_motion", "arm", "unexpected_motion",
                             f"arm moved {math.degrees(float(dev.max())):.2f}° at joint_{j + 1} with no move running",
                             {"error_rad": float(dev.max()), "joint": j + 1}, persistent=False)
+
+    _REST_WINDOW_S = 0.05
+
+    def _speed(self, s: ArmStateSample, q: NDArray[np.float64], now: float) -> float | None:
+        """Fastest joint speed (rad/s) while winding down: the largest of the measured one (if the
+        sample has it) and the displacement over the last 50 ms (samples can repeat a pose between
+        two measurements, so one step is not enough). None until the window is full."""
+        win = self._rest_window
+        win.append((now, q))
+        while len(win) > 2 and now - win[1][0] >= self._REST_WINDOW_S:
+            win.popleft()
+        t0, q0 = win[0]
+        if now - t0 < self._REST_WINDOW_S:
+            return None
+        speed = float(np.abs(q - q0).max() / (now - t0))
+        if s.dq_measured is not None:
+            speed = max(speed, float(np.abs(np.asarray(s.dq_measured, dtype=np.float64)).max()))
+        return speed
 
     @staticmethod
     def _path_error(m: _Motion, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:

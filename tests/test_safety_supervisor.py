@@ -429,3 +429,45 @@ async def test_safe_survives_a_restart_and_a_crash_starts_safe(tmp_path):
         assert sup3.state == SafetyState.SAFE and sup3.fault_log[0].rule == "unclean_shutdown"
     finally:
         await sup3.close()
+
+
+async def test_an_interrupted_move_holds_where_the_arm_stops_not_at_the_planned_end():
+    """Abort mid-move: the arm decelerates and rests part-way. That is not 'unexpected motion' (the
+    hold pose is where it rests), but drifting away after it rested is."""
+    arm = FakeArm()
+    sup = await _sup(arm)
+    try:
+        traj = _line(Q0, Q0 + 0.5)
+        with pytest.raises(asyncio.CancelledError):
+            async with sup.motion(traj):
+                for k in range(10):  # part of the way, then the abort
+                    arm.q = Q0 + 0.01 * k
+                    await asyncio.sleep(0.01)
+                raise asyncio.CancelledError()
+        base = arm.q.copy()
+        for k in range(1, 11):  # the stop ramp after the move ended: still moving, slowing
+            arm.q = base + 0.01 * k - 0.0005 * k ** 2
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.15)  # at rest, far from the planned end (0.5 rad away)
+        assert sup.state == SafetyState.NORMAL, sup.reason
+        arm.q = arm.q + 3 * DEG  # now it drifts away from where it rested
+        assert await _wait(lambda: sup.state == SafetyState.SAFE and arm.stops)
+        _assert_safe(sup, arm, "unexpected_motion")
+    finally:
+        await sup.close()
+
+
+async def test_an_interrupted_move_that_never_stops_trips():
+    arm = FakeArm()
+    sup = await _sup(arm, stop_settle_timeout_s=0.2)
+    try:
+        with pytest.raises(RuntimeError):
+            async with sup.motion(_line(Q0, Q0 + 0.5)):
+                raise RuntimeError("link lost")
+        for k in range(40):  # keeps going at 1 rad/s
+            arm.q = Q0 + 0.01 * k
+            await asyncio.sleep(0.01)
+        assert await _wait(lambda: arm.stops)
+        _assert_safe(sup, arm, "not_stopping")
+    finally:
+        await sup.close()

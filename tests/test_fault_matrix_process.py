@@ -1,0 +1,247 @@
+"""The fault-injection matrix, daemon-process rows: ``woundscan daemon`` frozen (SIGSTOP) or killed
+(SIGKILL) while the arm moves. Only the arm server can stop the arm then, so it runs as the
+station's own service here — started by the test, outliving every daemon — exactly as on a real
+station, and the daemon's e-stop device, sensors and workers share the daemon's process group
+(the signal freezes or kills the whole host side at once).
+
+Each row checks: the arm is at rest within the watchdog's bound (simulated time, from the arm
+server's truth service); the station is SAFE afterwards with the reason recorded; what was
+acquired before is still in the bundle; nothing moves again without an acknowledgement — across
+a restart too (the safety latch file).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+from acquisition.bus import BusClient, CommandRejected, loopback_config
+from drivers.kinova._pb import arm_pb2 as pb
+from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from drivers.kinova.launcher import ArmServerProcess, free_port
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
+
+REPO = Path(__file__).resolve().parents[1]
+SCENE, SEED = "seymour-stage3", 4
+WATCHDOG_S = 0.5  # the arm server's keep-alive watchdog (relaxed from 0.1 s for this shared host)
+DECEL_BOUND_S = 0.6  # after the watchdog fires: the stop ramp
+REST_SPEED = 1e-3
+
+STATION_TOML = """
+[arm]
+state_max_age_s = 0.5
+[supervisor]
+loop_lag_limit_s = 0.5
+state_max_age_s = 0.5
+[estop]
+heartbeat_timeout_s = 1.0
+[planner]
+max_views = 4
+"""
+
+
+def _start_pose():
+    from acquisition.settings import load_config
+    from acquisition.simbench import clinician_start_pose
+    from drivers.kinova.collision import CollisionModel
+    from drivers.kinova.kinematics import Gen3Kinematics
+    from drivers.types import default_calibration
+    from mocks.phantoms import resolve_scene
+    from safety.gate import TrajectoryGate
+
+    cfg = load_config(None)
+    kin = Gen3Kinematics(calibration=default_calibration(), config=cfg.kinematics)
+    collision = TrajectoryGate(cfg.safety, kin, CollisionModel(kin)).collision
+    return clinician_start_pose(kin, resolve_scene(SCENE, SEED), 0.60, cfg.sim.start_offset_deg,
+                                np.random.default_rng(SEED), collision)
+
+
+@pytest.fixture(scope="module")
+def arm_server(tmp_path_factory):
+    d = tmp_path_factory.mktemp("arm")
+    q = _start_pose()
+    toml = d / "arm-server.toml"
+    toml.write_text("[sim]\ninitial_positions_rad = [" + ", ".join(repr(float(x)) for x in q) + "]\n"
+                    f"[server]\nwatchdog_timeout_s = {WATCHDOG_S}\nlease_timeout_s = 2.0\n")
+    s = ArmServerProcess(backend="sim", seed=SEED, config=toml, log_path=d / "arm-server.log")
+    s.start(60.0)
+    try:
+        yield s
+    finally:
+        s.stop(timeout_s=5.0)
+
+
+class DaemonProc:
+    def __init__(self, tmp: Path, arm: ArmServerProcess, name: str) -> None:
+        self.tmp, self.arm, self.name = tmp, arm, name
+        self.port = free_port()
+        self.proc: asyncio.subprocess.Process | None = None
+        self.client: BusClient | None = None
+        self.views = 0
+        self.status = None
+
+    async def start(self) -> None:
+        cfg = self.tmp / "station.toml"
+        cfg.write_text(STATION_TOML + f'\n[station]\nsafety_latch_file = "{self.tmp / "latch.json"}"\n')
+        self.proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "acquisition.cli", "daemon", "--sim", "--config", str(cfg), "--scene", SCENE,
+            "--seed", str(SEED), "--out", str(self.tmp / "scans"), "--quiet", "--station", "matrix",
+            "--zenoh-listen", f"tcp/127.0.0.1:{self.port}", "--set", f'arm.address="{self.arm.address}"',
+            env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=asyncio.subprocess.PIPE,
+            stderr=open(self.tmp / f"{self.name}.log", "wb"), start_new_session=True)
+        deadline = time.monotonic() + 240
+        while True:
+            line = await asyncio.wait_for(self.proc.stdout.readline(), max(1.0, deadline - time.monotonic()))
+            assert line, "daemon exited before READY:\n" + (self.tmp / f"{self.name}.log").read_text()[-3000:]
+            if line.startswith(b"DAEMON READY"):
+                self.ready_line = line.decode()
+                break
+        self.client = BusClient("matrix", loopback_config(connect_port=self.port, mode="client", station="matrix"))
+        await self.client.start(timeout_s=10)
+        self.client.subscribe("status", capacity=64, callback=self._on_status)
+
+    def _on_status(self, m) -> None:
+        self.status = m
+        self.views = max(self.views, m.views_done)
+
+    async def close(self) -> None:
+        if self.client is not None:
+            await self.client.close()
+        if self.proc is not None and self.proc.returncode is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                await asyncio.wait_for(self.proc.wait(), 30)
+            except asyncio.TimeoutError:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                await self.proc.wait()
+
+    def signal(self, sig: int) -> None:
+        os.killpg(self.proc.pid, sig)
+
+    def bundle(self) -> Path:
+        bundles = sorted(d for d in (self.tmp / "scans").iterdir() if d.is_dir())
+        return bundles[-1]
+
+
+class Truth:
+    def __init__(self, address: str) -> None:
+        self.channel = grpc.aio.insecure_channel(address)
+        self.stub = pb_grpc.SimTruthStub(self.channel)
+
+    async def get(self) -> pb.TrueState:
+        return await self.stub.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
+
+    async def wait_moving(self, daemon: DaemonProc, timeout_s: float = 240.0) -> float:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            assert time.monotonic() < deadline, f"never moving to view 2 (views {daemon.views})"
+            assert daemon.proc.returncode is None
+            if daemon.views >= 1:
+                st = await self.get()
+                if max(abs(v) for v in st.velocities_rad_s) > 0.02:
+                    return st.backend_time_s
+            await asyncio.sleep(0.02)
+
+    async def rest_time(self, timeout_s: float = 15.0) -> float:
+        deadline = time.monotonic() + timeout_s
+        first = None
+        while time.monotonic() < deadline:
+            st = await self.get()
+            if max(abs(v) for v in st.velocities_rad_s) < REST_SPEED:
+                if first is None:
+                    first = st.backend_time_s
+                elif st.backend_time_s - first > 0.2:
+                    return first
+            else:
+                first = None
+            await asyncio.sleep(0.01)
+        raise AssertionError("the arm did not come to rest")
+
+    async def assert_still(self, seconds: float = 0.5) -> None:
+        q0 = np.array((await self.get()).positions_rad)
+        await asyncio.sleep(seconds)
+        q1 = np.array((await self.get()).positions_rad)
+        assert np.abs(q1 - q0).max() < 1e-4
+
+    async def close(self) -> None:
+        await self.channel.close()
+
+
+async def _wait_state(d: DaemonProc, state: str, timeout_s: float = 30.0):
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = await d.client.get_status()
+        if st.state == state:
+            return st
+        assert time.monotonic() < deadline, f"daemon state {st.state!r}, wanted {state!r} (fault {st.fault!r})"
+        await asyncio.sleep(0.1)
+
+
+async def test_daemon_frozen_mid_move(tmp_path, arm_server):
+    truth = Truth(arm_server.address)
+    d = DaemonProc(tmp_path, arm_server, "daemon")
+    try:
+        await d.start()
+        await d.client.command("start", {"request_id": "sigstop"})
+        t_fault = await truth.wait_moving(d)
+        d.signal(signal.SIGSTOP)  # the host side freezes; only the arm server is left running
+        t_rest = await truth.rest_time()
+        assert t_rest - t_fault <= WATCHDOG_S + DECEL_BOUND_S, f"at rest {t_rest - t_fault:.3f} s after the freeze"
+        await asyncio.sleep(1.0)
+        d.signal(signal.SIGCONT)
+        st = await _wait_state(d, "safe")
+        assert st.fault, "the reason must be recorded"
+        with pytest.raises(CommandRejected, match="SAFE"):
+            await d.client.command("start", {"request_id": "while-safe"})
+        await truth.assert_still()
+        manifest = json.loads((d.bundle() / "manifest.json").read_text())
+        assert len(manifest["views"]) >= 1  # view 1, acquired before the freeze
+        reply = await d.client.command("ack_fault", {"fault": st.fault, "request_id": "op"})
+        assert reply["state"] == "ready"
+    finally:
+        await d.close()
+        await truth.close()
+
+
+async def test_daemon_killed_mid_move_and_restarted(tmp_path, arm_server):
+    truth = Truth(arm_server.address)
+    d = DaemonProc(tmp_path, arm_server, "daemon")
+    d2 = DaemonProc(tmp_path, arm_server, "daemon-restarted")
+    try:
+        await d.start()
+        await d.client.command("start", {"request_id": "sigkill"})
+        t_fault = await truth.wait_moving(d)
+        await asyncio.sleep(1.1)  # past the recorder's 1 s flush: view 1's data is on disk
+        t_fault = (await truth.get()).backend_time_s
+        d.signal(signal.SIGKILL)
+        t_rest = await truth.rest_time()
+        assert t_rest - t_fault <= WATCHDOG_S + DECEL_BOUND_S, f"at rest {t_rest - t_fault:.3f} s after the kill"
+        await d.proc.wait()
+        await d.client.close()
+        d.client = None
+        manifest = json.loads((d.bundle() / "manifest.json").read_text())
+        assert len(manifest["views"]) >= 1
+
+        # the restarted daemon finds the latch ("running" when it died) and starts SAFE
+        await d2.start()
+        st = await _wait_state(d2, "safe")
+        assert "ended without shutting down" in st.fault, st.fault
+        with pytest.raises(CommandRejected, match="SAFE"):
+            await d2.client.command("start", {"request_id": "after-restart"})
+        await truth.assert_still()
+        reply = await d2.client.command("ack_fault", {"fault": st.fault, "request_id": "op"})
+        assert reply["state"] == "ready"
+    finally:
+        await d.close()
+        await d2.close()
+        await truth.close()
