@@ -88,17 +88,32 @@ class Proc:
         return self
 
     def wait_ready(self, prefix: str, timeout_s: float) -> str:
-        return wait_line(self.out, prefix, timeout_s, self.proc)
+        line = wait_line(self.out, prefix, timeout_s, self.proc)
+        if "arm_server_pid=" in line:  # a daemon's arm server runs in its own session
+            pid = line.split("arm_server_pid=")[1].split()[0]
+            self.children = [int(pid)] if pid else []
+        return line
+
+    children: list[int] = []
 
     def stop(self, timeout_s: float = 20.0) -> int | None:
-        if self.proc is None or self.proc.poll() is not None:
-            return self.proc.returncode if self.proc else None
-        os.killpg(self.proc.pid, signal.SIGTERM)
         try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            return self.proc.wait(5)
+            if self.proc is None or self.proc.poll() is not None:
+                return self.proc.returncode if self.proc else None
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                return self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                return self.proc.wait(5)
+        finally:
+            # a daemon that had to be killed leaves its arm server behind (own session)
+            for pid in self.children:
+                try:
+                    os.kill(pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+            self.children = []
 
     def tail(self, n: int = 3000) -> str:
         return "".join(p.read_text(errors="replace")[-n:] if p.exists() else "" for p in (self.out, self.err))
