@@ -378,30 +378,39 @@ class Daemon:
     async def _telemetry(self) -> None:
         """Joint states and the status at a modest rate for monitors (the recorder gets them per view)."""
         period = 0.05
-        n = 0
+        n = failures = 0
         while True:
             await asyncio.sleep(period)
             n += 1
             if self.bus is None:
                 continue
             try:
-                s = self.arm.state(max_age_s=1.0)
-            except DeviceError:
-                s = None
-            run = self.run if self._scan_task is not None and not self._scan_task.done() else None
-            if s is not None:
-                js = schemas.make_joint_state(JOINT_NAMES, s.q, velocity_rad_s=s.dq, effort_nm=s.tau,
-                                              timestamp=s.capture_time_s)
-                self.bus.publish("joint_states", js)
+                self._telemetry_tick(n)
+            except Exception as e:  # telemetry must outlive any one bad message; say so, rate-limited
+                failures += 1
+                if failures == 1 or failures % 200 == 0:
+                    log.warning("telemetry: %s: %s (%d so far)", type(e).__name__, e, failures)
+
+    def _telemetry_tick(self, n: int) -> None:
+        """One telemetry period: joint states (20 Hz), tf (10 Hz), status (2 Hz)."""
+        try:
+            s = self.arm.state(max_age_s=1.0)
+        except DeviceError:
+            s = None
+        run = self.run if self._scan_task is not None and not self._scan_task.done() else None
+        if s is not None:
+            js = schemas.make_joint_state(JOINT_NAMES, s.q, velocity_rad_s=s.dq, effort_nm=s.tau,
+                                          timestamp=s.capture_time_s)
+            self.bus.publish("joint_states", js)
+            if run is not None:
+                run.record("joint_states", js)
+            if n % 2 == 0:
+                tf = self._tf_tree(s.q, s.capture_time_s)
+                self.bus.publish("tf", tf)
                 if run is not None:
-                    run.record("joint_states", js)
-                if n % 2 == 0:
-                    tf = self._tf_tree(s.q, s.capture_time_s)
-                    self.bus.publish("tf", tf)
-                    if run is not None:
-                        run.record("tf", tf)
-            if n % 10 == 0:
-                self._publish_status()
+                    run.record("tf", tf)
+        if n % 10 == 0:
+            self._publish_status()
 
     def _tf_tree(self, q: np.ndarray, stamp: float):
         """base → every link → flange → scanner / colour → depth, from the measured joints."""

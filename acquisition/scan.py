@@ -165,6 +165,7 @@ class ScanRun:
         self._t0 = time.monotonic()
         self._bundle: BundleWriter | None = None
         self._recorder: Recorder | None = None
+        self._recording = True  # False once the scan's recording is being closed
         self._preview: np.ndarray = np.zeros((0, 3))
         self._skin_points: np.ndarray | None = None
         self.timings: dict[str, float] = {}
@@ -252,6 +253,7 @@ class ScanRun:
                 await self._safe_stop()
                 fused_n, outcome_metrics = await self._finalize(reason, detail=str(e))
         finally:
+            self._recording = False  # before the close: late telemetry must not write to a closed file
             await recorder.close()
         self._progress(Stage.DONE, reason)
         return ScanOutcome(
@@ -469,12 +471,12 @@ class ScanRun:
     # ------------------------------------------------------------------ telemetry and recording
     def record(self, topic: str, msg: Any) -> None:
         """Record a message of the running scan (the daemon's telemetry: joint states, tf, status)."""
-        if self._recorder is not None and self.stage is not Stage.DONE:
+        if self._recorder is not None and self._recording:
             self._recorder.write(topic, msg)
 
     def _emit(self, topic: str, msg: Any, record: bool = True, publish: bool = True) -> None:
         """Record and/or publish one message. Thread-safe (Recorder.write and Bus.publish are)."""
-        if record and self._recorder is not None:
+        if record and self._recorder is not None and self._recording:
             self._recorder.write(topic, msg)
         if publish:
             self.ctx.publish(topic, msg)

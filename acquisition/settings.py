@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from acquisition.bus import BusConfig
 from acquisition.config import StrictModel, load_toml, validate
@@ -20,6 +20,8 @@ from acquisition.detection import DetectorConfig
 from acquisition.recorder import RecorderConfig
 from drivers.kinova.kinematics import KinematicsConfig
 from drivers.kinova.motion import MotionLimitsConfig
+from drivers.phoxi.config import PhoxiConfig
+from drivers.realsense.config import CameraConfig
 from mocks.phoxi_sim import PhoxiSimConfig
 from mocks.vision_sim import VisionSimConfig
 from mocks.world import SimErrorConfig
@@ -95,6 +97,39 @@ class SimSection(StrictModel):
                                                  "on a real station are never late; none = time-shared")
 
 
+def _matrix4(v: Any, field: str) -> list[list[float]]:
+    import numpy as np
+
+    a = np.asarray(v, dtype=np.float64)
+    if a.shape != (4, 4) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{field} must be a 4×4 matrix of finite numbers (rows), got shape {a.shape}")
+    R = a[:3, :3]
+    if not np.allclose(a[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) \
+            or np.linalg.det(R) < 0.999:
+        raise ValueError(f"{field} is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)")
+    if np.abs(a[:3, 3]).max() > 2.0:
+        raise ValueError(f"{field}: translation {a[:3, 3].round(3).tolist()} m is beyond 2 m (mm instead of m?)")
+    return a.tolist()
+
+
+class CalibrationSection(StrictModel):
+    """``[calibration]``: the station's mount transforms (metres). On a hardware station the
+    scanner's hand-eye calibration is required: the safety gate models the scanner body from it,
+    and the measurements depend on it. The vision module's intrinsics and depth-to-colour
+    transform come from the arm service (Kortex), its mount from Kinova's published geometry unless
+    given here."""
+
+    T_flange_scanner: list[list[float]] | None = Field(None, description="PhoXi optical frame in the tool "
+                                                       "flange frame (hand-eye calibration), 4×4 rows")
+    T_flange_color: list[list[float]] | None = Field(None, description="vision-module colour frame in the flange "
+                                                     "frame (default: Kinova's published mount)")
+
+    @field_validator("T_flange_scanner", "T_flange_color")
+    @classmethod
+    def _rigid(cls, v, info):
+        return None if v is None else _matrix4(v, info.field_name)
+
+
 class DiagnosticsSection(StrictModel):
     """``[diagnostics]``: tools for the engineer hunting a problem on a station."""
 
@@ -119,6 +154,9 @@ class WoundscanConfig(StrictModel):
     model: ModelConfig = ModelConfig()
     convert: ConvertConfig = ConvertConfig()
     sim: SimSection | None = None
+    scanner: PhoxiConfig | None = Field(None, description="the real PhoXi M (mode = \"hardware\")")
+    camera: CameraConfig | None = Field(None, description="the real vision module or USB RealSense")
+    calibration: CalibrationSection = CalibrationSection()
     diagnostics: DiagnosticsSection = DiagnosticsSection()
     mode: Literal["sim", "hardware"] = Field("sim", description="sim: simulated bench; hardware: real devices")
 

@@ -556,3 +556,33 @@ class ArmClient(Device):
             pb.CameraCalibrationRequest(), timeout=t), timeout_s)
         T = np.array(m.T_color_depth.m).reshape(4, 4) if len(m.T_color_depth.m) == 16 else np.eye(4)
         return VisionCalibration(_intrinsics(m.color), _intrinsics(m.depth), T)
+
+
+async def query_arm_server(address: str, timeout_s: float = 5.0,
+                           name: str | None = None) -> tuple[ArmInfo, VisionCalibration | None]:
+    """Read-only look at an arm server (no control lease, no motion): its ``GetInfo`` and the
+    vision module's calibration (None if the backend has none). For ``woundscan devices`` and for
+    building a hardware station's calibration before the daemon connects."""
+    name = name or f"kinova-arm@{address}"
+    channel = grpc.aio.insecure_channel(address, options=[("grpc.enable_retries", 0)])
+    stub = pb_grpc.ArmStub(channel)
+    try:
+        try:
+            m = await stub.GetInfo(pb.InfoRequest(), timeout=timeout_s, wait_for_ready=True)
+        except grpc.aio.AioRpcError as e:
+            if e.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
+                raise DeviceTimeout(name, "get_info", f"no answer within {timeout_s:g} s (is `woundscan "
+                                                      "arm-server` running there?)") from None
+            raise DeviceDisconnected(name, "get_info", f"arm server unreachable ({e.details()})") from None
+        if m.protocol_version != PROTOCOL_VERSION:
+            raise ArmProtocolMismatch(name, "get_info", f"server speaks arm protocol v{m.protocol_version}, "
+                                                        f"this client v{PROTOCOL_VERSION}")
+        info = _info_from_msg(m)
+        try:
+            c = await stub.GetCameraCalibration(pb.CameraCalibrationRequest(), timeout=timeout_s)
+        except grpc.aio.AioRpcError:
+            return info, None
+        T = np.array(c.T_color_depth.m).reshape(4, 4) if len(c.T_color_depth.m) == 16 else np.eye(4)
+        return info, VisionCalibration(_intrinsics(c.color), _intrinsics(c.depth), T)
+    finally:
+        await channel.close(None)
