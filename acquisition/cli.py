@@ -17,6 +17,7 @@ from drivers.errors import WoundscanError
 COMMAND_MODULES = [
     "acquisition.cmd_scan",  # scan, daemon
     "acquisition.cmd_monitor",  # monitor
+    "acquisition.cmd_ctl",  # ctl status|start|abort|ack
     "acquisition.cmd_router",  # router
     "acquisition.cmd_pki",  # pki init, pki issue
     "acquisition.cmd_recover",  # recover

@@ -499,6 +499,7 @@ class Supervisor:
             except StaleState as e:
                 raise AcknowledgeRefused(f"cannot leave SAFE: {e}") from None
             self._hold_q = q
+        self._winding_down_since = None  # the arm is where it stopped: that is the hold pose now
         rec = FaultRecord(self._now(), time.time(), "operator", "acknowledged",
                           f"SAFE acknowledged by {operator} (was: {self._reason})", {"operator": operator})
         self._log.append(rec)

@@ -433,7 +433,7 @@ async def test_malformed_zenoh_command_mid_move(station):
     assert not station.daemon.supervisor.is_safe_state
     assert not station.daemon._scan_task.done() and station.daemon.state == DaemonState.SCANNING
     # the operator's well-formed abort still works and the arm comes to rest
-    reply = await station.client.command("abort", {"reason": "matrix test"})
+    reply = await station.client.command("abort", {"reason": "operator"})
     assert reply["aborted"] == run.scan_id
     outcome = await station.finish_scan()
     assert outcome.reason == "aborted" and len(outcome.views) >= 1

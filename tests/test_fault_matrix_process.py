@@ -16,6 +16,7 @@ import asyncio
 import json
 import os
 import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -206,8 +207,17 @@ async def test_daemon_frozen_mid_move(tmp_path, arm_server):
         await truth.assert_still()
         manifest = json.loads((d.bundle() / "manifest.json").read_text())
         assert len(manifest["views"]) >= 1  # view 1, acquired before the freeze
-        reply = await d.client.command("ack_fault", {"fault": st.fault, "request_id": "op"})
-        assert reply["state"] == "ready"
+        # the operator's CLI: status shows the fault, ack leaves SAFE
+        def ctl(action: str, *extra: str) -> subprocess.CompletedProcess:
+            return subprocess.run([sys.executable, "-m", "acquisition.cli", "ctl", action, "--station", "matrix",
+                                   "--connect", f"tcp/127.0.0.1:{d.port}", *extra], capture_output=True,
+                                  text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(REPO)})
+
+        r = await asyncio.to_thread(ctl, "status")
+        assert r.returncode == 0 and json.loads(r.stdout)["state"] == "safe", r.stdout + r.stderr
+        r = await asyncio.to_thread(ctl, "ack", "--operator", "nurse-1", "--yes")
+        assert r.returncode == 0, r.stdout + r.stderr
+        assert json.loads(r.stdout[r.stdout.index("{"):])["state"] == "ready"
     finally:
         await d.close()
         await truth.close()

@@ -471,3 +471,19 @@ async def test_an_interrupted_move_that_never_stops_trips():
         _assert_safe(sup, arm, "not_stopping")
     finally:
         await sup.close()
+
+
+async def test_acknowledging_after_a_stop_mid_move_does_not_inherit_the_wind_down_timer():
+    arm = FakeArm()
+    sup = await _sup(arm, stop_settle_timeout_s=0.2)
+    try:
+        with pytest.raises(RuntimeError):
+            async with sup.motion(_line(Q0, Q0 + 0.5)):
+                sup.trip("test", "injected", "fault mid-move")  # SAFE while moving
+                raise RuntimeError("stopped")
+        await asyncio.sleep(0.4)  # longer than the wind-down limit, while SAFE
+        sup.acknowledge("op")
+        await asyncio.sleep(0.2)
+        assert sup.state == SafetyState.NORMAL, sup.reason
+    finally:
+        await sup.close()
