@@ -100,6 +100,11 @@ def _time_plans(before, full, bench, config, repeats: int, mode: str) -> dict[st
         planner = NbvPlanner(config, bench.ik)
         if mode == "iter":
             planner.plan(copy.deepcopy(before), elapsed_s=0.0)
+            # the bench's last view stands for the one that plan issued: forget the issued pose
+            # (never scanned) and its DPlane bookkeeping, keep what a scan keeps (DPlanes, the
+            # memory of unreachable poses)
+            planner.issued.clear()
+            planner.dplanes.looked_at([])
         model = copy.deepcopy(full)  # nothing fused or classified yet: ``classify`` counts both
         r = planner.plan(model, elapsed_s=0.0)
         for k, v in r.timings_s.items():
