@@ -50,7 +50,14 @@ class Device(ABC):
         except DeviceError:
             raise
         except asyncio.CancelledError:
-            raise
+            task = asyncio.current_task()
+            if task is None or task.cancelling():
+                raise  # we are being cancelled: pass it on
+            # Nobody cancelled us: the library cancelled the call under us (grpc.aio does when its
+            # channel closes on a lost link). Letting that escape would cancel the caller's task
+            # (a whole scan, with its outcome) for what is a link failure.
+            raise DeviceDisconnected(self.name, operation, "the call was cancelled by the link (closed under it)") \
+                from None
         except Exception as e:  # vendor exceptions are translated at the boundary
             raise DeviceError(self.name, operation, f"{type(e).__name__}: {e}") from e
 

@@ -326,6 +326,9 @@ class SimGen3Backend(ArmBackend):
                 self._finish_abort(pb.REASON_ROBOT_IN_FAULT, "arm fault")
         elif mode == _STOPPING and not np.any(self._rd) and np.all(np.abs(self._dq) < 1e-3):
             self._mode = _READY
+            # a stopped Gen3 holds where it *is*: a joint that lagged its reference (obstructed)
+            # must not spring to it once the obstruction goes away
+            self._r = self._q.copy()
             self._finish_abort(pb.REASON_STOPPED, "stopped")
         self._supervise(t)
 

@@ -190,3 +190,22 @@ def test_stop_during_preprocessing_aborts_at_once(sim):
     sim.stop()
     assert phases(ev) == ["EXECUTION_PHASE_ABORTED"] and ev[0].reason == pb.REASON_STOPPED
     assert not sim.is_executing() and sim.read_state().arm_state == pb.ARM_STATE_READY
+
+
+def test_a_stopped_arm_holds_where_it_is_when_an_obstructed_joint_is_freed(sim):
+    """Stop while a joint lags (obstructed, below the fault threshold): once the obstruction goes
+    away the joint stays where it stopped instead of springing to its old reference."""
+    q0 = sim.true_state()[1]
+    ev = []
+    sim.begin_trajectory(quintic(q0, q0 + DELTA, 1.5), ev.append)
+    sim.inject(pb.INJECTED_FAULT_BLOCK_JOINT, 2, 3.0)  # blocked for 3 s of sim time
+    while not sim.read_state().warnings:  # lagging by 3°, not yet at the 5° fault
+        sim.advance(0.002)
+        assert sim.clock() < 2.0
+    assert sim.read_state().faults == ()
+    sim.stop()
+    sim.advance(1.0)  # stopped while the joint is still blocked
+    assert sim.read_state().arm_state == pb.ARM_STATE_READY
+    q_rest = sim.true_state()[1].copy()
+    sim.advance(3.0)  # the block lifts
+    assert np.abs(sim.true_state()[1] - q_rest).max() < 1e-6

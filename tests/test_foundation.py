@@ -82,3 +82,28 @@ async def test_scanner_timeout_names_device_and_operation():
     with pytest.raises(DeviceTimeout, match=r"phoxi-test: scan: no answer within 0.05 s"):
         await s.scan(timeout_s=0.05)
     await s.close()
+
+
+async def test_a_call_cancelled_under_us_is_a_link_failure_but_our_own_cancellation_passes():
+    """grpc.aio cancels pending calls when their channel closes (a lost link): that must surface as
+    DeviceDisconnected, not cancel the caller's task; a real cancellation of the caller still does."""
+
+    class _LinkDrop(_SlowScanner):
+        async def _scan(self):
+            fut = asyncio.get_running_loop().create_future()
+            asyncio.get_running_loop().call_later(0.01, fut.cancel)  # the library cancels it
+            return await fut
+
+    s = _LinkDrop("phoxi-test")
+    await s.connect()
+    with pytest.raises(DeviceDisconnected, match="phoxi-test: scan: the call was cancelled by the link"):
+        await s.scan(timeout_s=1.0)
+    await s.close()
+    slow = _SlowScanner("phoxi-slow")
+    await slow.connect()
+    task = asyncio.ensure_future(slow.scan(timeout_s=5.0))
+    await asyncio.sleep(0.05)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    await slow.close()
