@@ -14,13 +14,12 @@ import logging
 import math
 import signal
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivers.errors import ConfigError, WoundscanError
+from drivers.errors import ConfigError
 from drivers.priority import raise_priority, set_realtime
 
 log = logging.getLogger(__name__)
@@ -139,12 +138,11 @@ async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool =
                     "ground_truth": {k: scene.ground_truth[k] for k in ("perimeter_mm", "area_mm2", "volume_mm3")
                                      if k in scene.ground_truth},
                     "injected_errors": cfg.sim.errors.model_dump(mode="json"), "time_scale": cfg.sim.time_scale}
-        evaluate = None  # set once the daemon's worker runs (below)
     else:
         from acquisition.hardware import hardware_devices
 
         deviceset = await hardware_devices(cfg)
-        sim_info, evaluate = None, None
+        sim_info = None
     bus = Bus.from_config(cfg.bus.model_copy(update={"station": cfg.station.name}))
     daemon = Daemon(cfg, deviceset, bus=bus, sim_info=sim_info)
     try:

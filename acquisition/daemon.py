@@ -16,7 +16,7 @@ import enum
 import gc
 import logging
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -142,7 +142,8 @@ class Daemon:
         self.kinematics.tighten_limits(info.position_min_rad, info.position_max_rad, info.velocity_max_rad_s)
         await self.arm.wait_state(timeout_s=self.cfg.arm.connect_timeout_s)
 
-        self.supervisor = Supervisor(self.cfg.supervisor, self._stop_arm, arm_states=arm_client_states(self.arm, timeout_s=0.5),
+        self.supervisor = Supervisor(self.cfg.supervisor, self._stop_arm,
+                                     arm_states=arm_client_states(self.arm, timeout_s=0.5),
                                      estop_events=self.estop.subscribe() if self.estop is not None else None,
                                      output_dir=self._out_dir(), latch_path=self._latch_path())
         self.supervisor.add_stop_listener(self.gate.revoke_all)

@@ -33,7 +33,7 @@ def arm_server():
 
 
 def test_every_configured_device_answers_exit_0_else_1_naming_the_one(tmp_path, arm_server):
-    with EstopSim(link=tmp_path / "estop") as estop:
+    with EstopSim(link=tmp_path / "estop"):
         ok = tmp_path / "ok.toml"
         ok.write_text(f'mode = "hardware"\n[arm]\naddress = "{arm_server.address}"\n'
                       f'[estop]\nport = "{tmp_path / "estop"}"\n')
