@@ -24,6 +24,13 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
+if mp.parent_process() is not None:
+    # A spawned worker: give up the daemon's raised priority before the heavy imports below
+    # (Open3D, Pinocchio: seconds of CPU that would otherwise compete with the daemon's loop).
+    from drivers.priority import lower_priority
+
+    lower_priority()
+
 import numpy as np
 
 from drivers.errors import DeviceError, WoundscanError

@@ -15,6 +15,13 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
+if mp.parent_process() is not None:
+    # A spawned worker: give up the daemon's raised priority before the heavy imports below
+    # (Open3D, Pinocchio: seconds of CPU that would otherwise compete with the daemon's loop).
+    from drivers.priority import lower_priority
+
+    lower_priority()
+
 from drivers.phoxi.convert import PhoxiNativeFrame
 from drivers.types import RgbdFrame
 from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
