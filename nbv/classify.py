@@ -69,8 +69,9 @@ class ClassifyConfig(StrictModel):
     frontier_min_each: int = Field(1, ge=1, le=1000,
                                    description="a frontier point has at least this many core and this many outlier "
                                                "neighbours")
-    workers: int = Field(-1, ge=-1, le=64, description="cKDTree query threads (-1 = all cores; counts do not "
-                                                     "depend on it)")
+    workers: int = Field(-1, ge=-1, le=64, description="cKDTree ball-query threads of density_counts (-1 = all "
+                                                     "cores; counts do not depend on it); classify_points "
+                                                     "counts neighbour pairs on one thread")
 
     def min_neighbors(self) -> int:
         if self.core_min_neighbors is not None:
