@@ -254,11 +254,13 @@ class Daemon:
         """Begin a scan in the background. Refused (CommandError) while one runs or while SAFE."""
         if self.state in (DaemonState.UNCONFIGURED, DaemonState.CONNECTING, DaemonState.CLOSED, DaemonState.FAULT):
             raise CommandError(f"station is {self.state.value}, cannot scan")
+        # SAFE first: it is what the operator must act on (a scan still winding down after the
+        # stop would otherwise be the reason given)
+        if self.supervisor.is_safe_state:
+            raise CommandError(f"station is SAFE after '{self.supervisor.reason}'; acknowledge the fault first")
         if self._scan_task is not None and not self._scan_task.done():
             raise CommandError(f"a scan is already running ({self.run.scan_id}, {self.run.stage.value}); "
                                "abort it first")
-        if self.supervisor.is_safe_state:
-            raise CommandError(f"station is SAFE after '{self.supervisor.reason}'; acknowledge the fault first")
         ok, why = self.supervisor.motion_permitted()
         if not ok:
             raise CommandError(f"motion not permitted: {why}")

@@ -62,7 +62,7 @@ async def station_calibration(cfg: WoundscanConfig, timeout_s: float = 5.0) -> C
 async def hardware_devices(cfg: WoundscanConfig) -> DeviceSet:
     gaps = missing_for_hardware(cfg)
     if gaps:
-        raise ConfigError("mode = \"hardware\" needs:\n  " + "\n  ".join(gaps))
+        raise ConfigError("mode = \"hardware\" needs: " + "; ".join(gaps))
     from drivers.phoxi.config import make_scanner
     from drivers.realsense import make_camera
 

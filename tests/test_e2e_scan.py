@@ -63,6 +63,22 @@ async def _watch(port: int, stop: asyncio.Event) -> Counter:
     return seen
 
 
+def _coverage_of_reachable_visible(scene_name: str, seed: int, points: np.ndarray) -> dict[str, float]:
+    """Coverage at 0.5 / 1 / 2 mm of the wound samples that some reachable PhoXi pose can measure."""
+    from acquisition.nbv_eval import EvalConfig, SimBench, _wound_geometry, reachable_visible, wound_samples
+    from mocks.phantoms import resolve_scene
+    from nbv.metrics import coverage
+
+    cfg = EvalConfig(seed=seed)
+    scene = resolve_scene(scene_name, seed)
+    bench = SimBench(scene, cfg)
+    center, normal = _wound_geometry(scene, seed)
+    samples = wound_samples(bench.gt, cfg)
+    rv, _, _ = reachable_visible(bench, samples, center, normal, cfg)
+    cov = coverage(samples, points, (0.5e-3, 1e-3, 2e-3), mask=rv)
+    return dict(zip(("0.5", "1", "2"), (round(float(f), 4) for f in cov.fractions)))
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize("scene", ["seymour-stage3", "vinnie-neuropathic"])
@@ -102,6 +118,11 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
     # ceiling is below 100 % for undermined phantoms; nbv-eval reports the share of it).
     assert metrics["coverage@2mm"] >= 0.75, metrics
     assert metrics["accuracy_rms_mm"] <= 1.0, metrics
+    # ... and as a share of what the reachable views can see at all (issue #5's yardstick, computed
+    # independently of the scan by nbv-eval's dense reachable-view reference)
+    rv_cov = _coverage_of_reachable_visible(scene, 1, pts)
+    print(f"{scene}: coverage of the reachable-visible wound surface {rv_cov}")
+    assert rv_cov["1"] >= 0.80 and rv_cov["2"] >= 0.90, rv_cov
 
     # the recording: readable with the mcap reader, expected topics and Foxglove schema names,
     # and every message the recorder accepted is in the file
