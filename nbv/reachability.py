@@ -55,6 +55,22 @@ class ReachabilityConfig(StrictModel):
                                           "search ends with what it found")
     max_hypotheses_checked: int = Field(40, ge=1, le=10000,
                                         description="IK effort cap: hypotheses (with their rings) tried per iteration")
+    memory_radius_m: float = Field(0.08, ge=0.0, le=0.2,
+                                   description="reachability pre-filter (0 = off): a pose is taken as unreachable "
+                                               "without asking the IK when at least memory_min_failures poses the "
+                                               "IK failed on lie within this distance (eye) and memory_axis_rad "
+                                               "(optical axis) of it and no pose the IK solved lies within "
+                                               "memory_clear_factor times that neighbourhood")
+    memory_axis_rad: float = Field(math.radians(10.0), gt=0.0, le=math.pi / 2)
+    memory_min_failures: int = Field(2, ge=1, le=100)
+    memory_clear_factor: float = Field(2.5, ge=1.0, le=20.0)
+    memory_seed_tolerance_rad: float = Field(
+        0.25, ge=0.0, le=2 * math.pi,
+        description="an IK outcome only speaks for queries seeded within this joint distance (max |Δq|) of its "
+                    "own seed: the daemon's reachability refuses solutions far from the arm's current pose, so "
+                    "a failure seeded elsewhere says nothing about here")
+    audit_prefilter: bool = Field(False, description="measurement only: still ask the IK about every pose the "
+                                                     "pre-filter rejects and count the ones it could reach")
 
 
 def _perp_basis(a: NDArray) -> tuple[NDArray, NDArray]:
@@ -107,6 +123,64 @@ class SelectionStats:
     unreachable: int = 0
     ik_calls: int = 0
     spherical_used: bool = False
+    prefiltered: int = 0  # poses the reachability memory rejected without an IK call
+    prefilter_wrong: int = 0  # of those, reachable after all (only counted with audit_prefilter)
+
+
+class _OutcomeMemory:
+    """Every IK outcome of the scan (eye, optical axis, seed, solved?) for the pre-filter.
+
+    Why it is safe: the spherical rings of neighbouring hypotheses (and of the same hypothesis one
+    iteration later, its target moved by millimetres) put many poses into the same unreachable
+    region of view space — behind the arm's reach or its joint limits; the IK spends its whole
+    seed budget (~3-5 ms) on each before failing. A pose is only rejected inside a *cluster* of
+    failures (``memory_min_failures``) that has no success nearby (``memory_clear_factor`` times
+    the neighbourhood), i.e. well inside a failed region, never on its border, where reachability
+    actually changes. ``ReachabilityConfig.audit_prefilter`` measures what it would have lost."""
+
+    def __init__(self) -> None:
+        self._eye = np.zeros((0, 3))
+        self._axis = np.zeros((0, 3))
+        self._ok = np.zeros(0, dtype=bool)
+        self._seeds: list[NDArray | None] = []
+        self._seed_group = np.zeros(0, dtype=np.int64)  # index into _seeds
+
+    def _group(self, seed: NDArray | None) -> int:
+        for i, s in enumerate(self._seeds):
+            if (s is None and seed is None) or (s is not None and seed is not None and np.array_equal(s, seed)):
+                return i
+        self._seeds.append(None if seed is None else seed.copy())
+        return len(self._seeds) - 1
+
+    def add(self, T: NDArray, seed: NDArray | None, ok: bool) -> None:
+        self._eye = np.vstack([self._eye, T[:3, 3]])
+        self._axis = np.vstack([self._axis, T[:3, 2]])
+        self._ok = np.append(self._ok, ok)
+        self._seed_group = np.append(self._seed_group, self._group(seed))
+
+    def _compatible_groups(self, seed: NDArray | None, tol: float) -> NDArray[np.bool_]:
+        out = np.zeros(len(self._seeds), dtype=bool)
+        for i, s in enumerate(self._seeds):
+            if s is None or seed is None:
+                out[i] = s is None and seed is None
+            else:
+                out[i] = float(np.max(np.abs(s - seed))) <= tol
+        return out
+
+    def likely_unreachable(self, T: NDArray, seed: NDArray | None, cfg: ReachabilityConfig) -> bool:
+        if not len(self._ok):
+            return False
+        sel = self._compatible_groups(seed, cfg.memory_seed_tolerance_rad)[self._seed_group]
+        if not sel.any():
+            return False
+        d = np.linalg.norm(self._eye[sel] - T[:3, 3], axis=1)
+        ang = np.arccos(np.clip(self._axis[sel] @ T[:3, 2], -1.0, 1.0))
+        ok = self._ok[sel]
+        r, a, k = cfg.memory_radius_m, cfg.memory_axis_rad, cfg.memory_clear_factor
+        near_fail = int(np.count_nonzero(~ok & (d <= r) & (ang <= a)))
+        if near_fail < cfg.memory_min_failures:
+            return False
+        return not bool(np.any(ok & (d <= k * r) & (ang <= k * a)))
 
 
 class ReachabilityChecker:
@@ -116,27 +190,46 @@ class ReachabilityChecker:
         self.reachability = reachability
         self.config = config or ReachabilityConfig()
         self._unreachable: set[tuple] = set()
+        self._mem = _OutcomeMemory()
 
     def _key(self, T: NDArray) -> tuple:
         c = self.config
         return (tuple(np.round(T[:3, 3] / c.unreachable_cache_m).astype(np.int64)),
                 tuple(np.round(T[:3, 2] / c.unreachable_cache_axis).astype(np.int64)))
 
+    def _known_unreachable(self, T: NDArray, q_seed: NDArray | None, stats: SelectionStats) -> bool:
+        """Microseconds, before anything else is spent on the pose: failed before (same grid cell),
+        or deep inside a region the IK failed on (``_OutcomeMemory``)."""
+        c = self.config
+        if c.unreachable_cache_m > 0 and self._key(T) in self._unreachable:
+            return True
+        seed = None if q_seed is None else np.asarray(q_seed, dtype=np.float64)
+        if c.memory_radius_m > 0 and self._mem.likely_unreachable(T, seed, c):
+            stats.prefiltered += 1
+            if c.audit_prefilter and self.reachability.solve(T, q_seed) is not None:
+                stats.prefilter_wrong += 1
+            return True
+        return False
+
     def _solve(self, T: NDArray, q_seed: NDArray | None, stats: SelectionStats) -> NDArray | None:
-        key = self._key(T) if self.config.unreachable_cache_m > 0 else None
-        if key is not None and key in self._unreachable:
+        if self._known_unreachable(T, q_seed, stats):
             return None
+        return self._ik(T, q_seed, stats)
+
+    def _ik(self, T: NDArray, q_seed: NDArray | None, stats: SelectionStats) -> NDArray | None:
         stats.ik_calls += 1
         q = self.reachability.solve(T, q_seed)
+        self._mem.add(T, None if q_seed is None else np.asarray(q_seed, dtype=np.float64), q is not None)
         if q is None:
-            if key is not None:
-                self._unreachable.add(key)
+            if self.config.unreachable_cache_m > 0:
+                self._unreachable.add(self._key(T))
             return None
         return np.asarray(q, dtype=np.float64)
 
     def forget_unreachable(self) -> None:
         """Drop the remembered failures (e.g. after the collision model changed)."""
         self._unreachable.clear()
+        self._mem = _OutcomeMemory()
 
     def resolve(self, hyp: ViewHypothesis, previous: list[NDArray], q_seed: NDArray | None,
                 stats: SelectionStats | None = None, accept: Accept | None = None,
@@ -156,12 +249,15 @@ class ReachabilityChecker:
         for pose in [hyp] + spherical_alternatives(hyp, self.config):
             if pose is not hyp and too_similar(pose.T_base_scanner, previous, self.config):
                 continue
+            if self._known_unreachable(pose.T_base_scanner, q_seed, st):
+                tried = True  # an unreachable pose, known without the IK
+                continue
             if prefilter is not None and not prefilter(pose):
                 continue
             if st.ik_calls >= self.config.max_ik_calls:
                 return None, "budget"
             tried = True
-            q = self._solve(pose.T_base_scanner, q_seed, st)
+            q = self._ik(pose.T_base_scanner, q_seed, st)
             if q is None:
                 continue
             pose.q = q

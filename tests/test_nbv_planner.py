@@ -7,6 +7,7 @@ within a cone of straight down (and optionally not beyond some x), like an arm o
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -16,7 +17,8 @@ from scipy.spatial import cKDTree
 from drivers.transforms import look_at
 from nbv.baselines import dense_view_samples, hemisphere_views, random_views, reachable_views
 from nbv.planner import NbvPlanner, PlannerConfig
-from nbv.reachability import (ReachabilityChecker, ReachabilityConfig, spherical_alternatives, too_similar)
+from nbv.reachability import (ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives,
+                              too_similar)
 from nbv.types import Box, EdgePoints, PointClass, ViewData, ViewHypothesis
 from test_nbv_hypotheses import WOUND, SynthScan, heightfield_mesh
 
@@ -350,3 +352,64 @@ def test_prefilter_skips_the_ik_for_useless_poses_and_accept_vets_reachable_ones
     tight = ReachabilityChecker(FakeReach(max_polar_deg=-1), ReachabilityConfig(max_ik_calls=5))
     found, stop, st = tight.candidates([_h(WOUND + [0, 0, 0.65]), _h(WOUND + [0.3, 0, 0.5])], [], None)
     assert not found and stop.reason == "none_reachable" and st.ik_calls == 5
+
+
+# ------------------------------------------------------------------------ reachability memory
+
+def _ring_stream(rng, n_hyps=30):
+    """Hypotheses around the wound the way successive iterations propose them: targets a few mm
+    apart, viewing directions all over the cap."""
+    out = []
+    for _ in range(n_hyps):
+        t = WOUND + np.r_[rng.uniform(-0.01, 0.01, 2), 0.0]
+        pol, az = math.radians(rng.uniform(0, 75)), rng.uniform(0, 2 * math.pi)
+        d = np.array([math.sin(pol) * math.cos(az), math.sin(pol) * math.sin(az), math.cos(pol)])
+        out.append(_h(t + 0.65 * d, t))
+    return out
+
+
+def test_reachability_memory_skips_the_ik_deep_inside_failed_regions_and_never_loses_a_reachable_pose():
+    # reachable: within 35° of straight down and not on the +x side beyond 0.2 m
+    hyps = _ring_stream(np.random.default_rng(3))
+    audit = ReachabilityChecker(FakeReach(max_polar_deg=35.0, x_max=0.2), ReachabilityConfig(audit_prefilter=True))
+    off = ReachabilityChecker(FakeReach(max_polar_deg=35.0, x_max=0.2), ReachabilityConfig(memory_radius_m=0.0))
+    stats_on, stats_off = [], []
+    for h in hyps:  # every pose of every ring: the checker's whole search, hypothesis by hypothesis
+        st = SelectionStats()
+        audit.resolve(copy.deepcopy(h), [], None, st, accept=lambda p: False)
+        stats_on.append(st)
+        st = SelectionStats()
+        off.resolve(copy.deepcopy(h), [], None, st, accept=lambda p: False)
+        stats_off.append(st)
+    rejected = sum(s.prefiltered for s in stats_on)
+    assert sum(s.prefilter_wrong for s in stats_on) == 0  # no reachable pose was taken for unreachable
+    ik_on, ik_off = sum(s.ik_calls for s in stats_on), sum(s.ik_calls for s in stats_off)
+    # the same poses are looked at; a share of them never reaches the IK
+    assert rejected > 0 and ik_on + rejected >= ik_off and ik_on < 0.75 * ik_off
+    # both choose the same views
+    a = ReachabilityChecker(FakeReach(max_polar_deg=35.0, x_max=0.2))
+    b = ReachabilityChecker(FakeReach(max_polar_deg=35.0, x_max=0.2), ReachabilityConfig(memory_radius_m=0.0))
+    for h in hyps:
+        ca, sa = a.resolve(copy.deepcopy(h), [], None)
+        cb, sb = b.resolve(copy.deepcopy(h), [], None)
+        assert sa == sb and (ca is None) == (cb is None)
+        if ca is not None:
+            np.testing.assert_allclose(ca.T_base_scanner, cb.T_base_scanner)
+
+
+def test_reachability_memory_only_trusts_failures_seeded_near_the_current_arm_pose():
+    chk = ReachabilityChecker(FakeReach(max_polar_deg=-1), ReachabilityConfig(ring_offsets_rad=()))
+    far = [_h(WOUND + [0.3 + 0.005 * i, 0, 0.5]) for i in range(4)]
+    q_a, q_b = np.zeros(7), np.full(7, 1.0)
+    for h in far[:3]:
+        chk.resolve(h, [], q_a)
+    st = SelectionStats()
+    chk.resolve(far[3], [], q_b, st)  # seeded elsewhere: the IK is asked
+    assert st.ik_calls == 1 and st.prefiltered == 0
+    st = SelectionStats()
+    chosen, status = chk.resolve(_h(WOUND + [0.302, 0, 0.501]), [], q_a + 0.1, st)
+    assert chosen is None and status == "unreachable" and st.ik_calls == 0 and st.prefiltered == 1
+    chk.forget_unreachable()
+    st = SelectionStats()
+    chk.resolve(_h(WOUND + [0.302, 0, 0.501]), [], q_a, st)
+    assert st.ik_calls == 1
