@@ -108,6 +108,12 @@ class PlannerConfig(StrictModel):
                                             "angle of the DPlane normal")
     model_point_spacing_m: float = Field(0.001, gt=0.0, le=0.01,
                                          description="model sampling; an open DPlane cell weighs (cell/spacing)² points")
+    travel_gain_tolerance: float = Field(
+        0.0, ge=0.0, le=0.9,
+        description="among the reachable candidates, those predicted to add at least (1 - this) of the best "
+                    "one's gain compete on joint travel from the arm's pose (the shortest move wins); the seed's "
+                    "β·f(d) term is at most β = 100 against α·Nv of hundreds to thousands, so on its own it never "
+                    "decides (0 = the best score wins, as in the seed)")
     use_frontier: bool = Field(True, description="generate frontier hypotheses")
     use_dplanes: bool = Field(True, description="generate DPlane hypotheses")
 
@@ -265,18 +271,21 @@ class NbvPlanner:
 
         t = time.perf_counter()
         previous = [view_T(v) for v in model.views] + [h.T_base_scanner for h in self.issued]
-        def bound_ok(h: ViewHypothesis) -> bool:
-            # cheap, before the IK: a hypothesis' own pose is scored already; a stand-in gets the
-            # occlusion-free count, which bounds the real one — most stand-ins fail on it
-            if h.kind != "spherical":
-                return h.visible >= min_gain
-            score_hypotheses([h], targets, target_normals, None, prev, cfg.scoring, cfg.visibility,
-                             seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
-            return h.visible >= min_gain
+        def own_pose_ok(h: ViewHypothesis) -> bool:
+            # free, before the IK: a hypothesis' own pose is scored already
+            return h.kind == "spherical" or h.visible >= min_gain
 
         def sees_enough(h: ViewHypothesis) -> bool:
+            # after the IK (which turns down almost every stand-in, and whose failures the checker's
+            # memory mostly answers without it): first the occlusion-free count, which bounds the
+            # real one, then the real one. Measured at 300k points: the bound passed every stand-in
+            # the IK was asked about, so running it before the IK only cost ~3 ms a pose.
             if h.kind != "spherical":
                 return True
+            score_hypotheses([h], targets, target_normals, None, prev, cfg.scoring, cfg.visibility,
+                             seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
+            if h.visible < min_gain:
+                return False
             score_hypotheses([h], targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
                              seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
             return h.visible >= min_gain
@@ -285,7 +294,7 @@ class NbvPlanner:
             # every hypothesis goes in: one whose own pose repeats an earlier look (and so adds
             # nothing) may still have a stand-in on its rings that does
             found, stop, stats = self.checker.candidates(ranked, previous, self._last_q(q_current),
-                                                         max(1, cfg.rescore_top_k), sees_enough, bound_ok)
+                                                         max(1, cfg.rescore_top_k), sees_enough, own_pose_ok)
         else:
             found, stop, stats = self.checker.candidates(useful, previous, self._last_q(q_current), 1)
         chosen = None
@@ -295,6 +304,7 @@ class NbvPlanner:
                 # where the robot can actually go than the top one's stand-in — compare what is reachable
                 best = max(range(len(found)), key=lambda i: (found[i].score, -i))
                 chosen = found[best]
+                chosen = self._shortest_move(found, chosen, self._last_q(q_current))
             else:
                 chosen = found[0]
         timings["reachability"] = time.perf_counter() - t
@@ -309,6 +319,19 @@ class NbvPlanner:
             self.dplanes.looked_at(np.unique(owner[seen & (owner >= 0)]))
         timings["total"] = time.perf_counter() - t_start
         return PlanResult(self._issue(chosen), stop, ranked, timings)
+
+    def _shortest_move(self, found: list[ViewHypothesis], best: ViewHypothesis, q_from: NDArray | None
+                       ) -> ViewHypothesis:
+        """``travel_gain_tolerance``: of the candidates that add nearly as much as ``best``, the one
+        the arm reaches with the least joint travel (Σ|Δq|, what the move costs next to the patient)."""
+        tol = self.config.travel_gain_tolerance
+        if tol <= 0 or q_from is None:
+            return best
+        floor = (1.0 - tol) * best.visible
+        near = [h for h in found if h.visible >= floor and h.q is not None]
+        if len(near) < 2:
+            return best
+        return min(near, key=lambda h: (float(np.abs(np.asarray(h.q) - q_from).sum()), -h.score))
 
     def _targets(self, front_p: NDArray, front_n: NDArray, edge_targets: tuple[NDArray, NDArray],
                  graze_p: NDArray, graze_n: NDArray, graze_w: NDArray

@@ -90,18 +90,41 @@ def spherical_alternatives(hyp: ViewHypothesis, config: ReachabilityConfig | Non
     a = (eye - target) / radius
     e1, e2 = _perp_basis(a)
     radii = [radius] + [float(r) for r in cfg.extra_standoffs_m if abs(float(r) - radius) > 1e-6]
-    out: list[ViewHypothesis] = []
+    n = cfg.poses_per_ring
+    dirs, rads = [], []
     for ring, theta in enumerate(sorted(cfg.ring_offsets_rad)):
-        n = cfg.poses_per_ring
+        # stagger alternate rings so successive rings probe new azimuths
+        phi = 2 * np.pi * (np.arange(n) + 0.5 * (ring % 2)) / n
+        d = (math.cos(theta) * a[None, :]
+             + math.sin(theta) * (np.cos(phi)[:, None] * e1[None, :] + np.sin(phi)[:, None] * e2[None, :]))
         for r in radii:
-            for j in range(n):
-                # stagger alternate rings so successive rings probe new azimuths
-                phi = 2 * math.pi * (j + 0.5 * (ring % 2)) / n
-                d = math.cos(theta) * a + math.sin(theta) * (math.cos(phi) * e1 + math.sin(phi) * e2)
-                out.append(ViewHypothesis(look_at(target + r * d, target), target.copy(), "spherical",
-                                          size=hyp.size, visible=hyp.visible, score=hyp.score,
-                                          source_id=hyp.source_id))
+            dirs.append(d)
+            rads.append(np.full(n, r))
+    if not dirs:
+        return []
+    D = np.vstack(dirs)
+    eyes = target[None, :] + np.concatenate(rads)[:, None] * D
+    out: list[ViewHypothesis] = []
+    # drivers.transforms.look_at for all poses at once (hundreds per hypothesis, every iteration)
+    for T in _look_at_many(eyes, target):
+        out.append(ViewHypothesis(T, target.copy(), "spherical", size=hyp.size, visible=hyp.visible,
+                                  score=hyp.score, source_id=hyp.source_id))
     return out
+
+
+def _look_at_many(eyes: NDArray, target: NDArray) -> NDArray[np.float64]:
+    """``look_at(eye, target)`` (up hint +z, the same fallback) for every row of ``eyes``."""
+    z = target[None, :] - eyes
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    up = np.tile([0.0, 0.0, 1.0], (len(z), 1))
+    par = np.abs(z[:, 2]) > 0.99
+    up[par] = np.where((np.abs(z[par, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    x = np.cross(-up, z)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    T = np.zeros((len(z), 4, 4))
+    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2], T[:, :3, 3], T[:, 3, 3] = x, y, z, eyes, 1.0
+    return T
 
 
 def too_similar(T_base_scanner: NDArray, previous: list[NDArray], config: ReachabilityConfig | None = None) -> bool:
