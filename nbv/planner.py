@@ -10,7 +10,10 @@ iteration on the current reconstruction and returns the next view or a stop deci
   ``min_visible_points`` and ``min_gain_fraction`` of the model (seed: "no recording hypotheses
   are generated");
 * ``all_too_similar`` — every hypothesis (and its spherical alternatives) is near a previous view;
-* ``none_reachable`` — every remaining hypothesis and all its alternatives are unreachable.
+* ``none_reachable`` — every remaining hypothesis and all its alternatives are unreachable;
+* ``saturated`` — only with ``saturation_growth_fraction`` > 0 (off by default; not a seed rule,
+  and ``acquisition.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
+  model by less than that share.
 
 Two ways to count Nv (``nv_mode``):
 
@@ -114,6 +117,11 @@ class PlannerConfig(StrictModel):
                     "one's gain compete on joint travel from the arm's pose (the shortest move wins); the seed's "
                     "β·f(d) term is at most β = 100 against α·Nv of hundreds to thousands, so on its own it never "
                     "decides (0 = the best score wins, as in the seed)")
+    saturation_growth_fraction: float = Field(
+        0.0, ge=0.0, le=0.5,
+        description="not a seed rule (0 = off): stop ('saturated') once each of the last saturation_views "
+                    "views grew the model in the VOI by less than this share")
+    saturation_views: int = Field(1, ge=1, le=10)
     use_frontier: bool = Field(True, description="generate frontier hypotheses")
     use_dplanes: bool = Field(True, description="generate DPlane hypotheses")
 
@@ -148,6 +156,7 @@ class NbvPlanner:
         self.issued: list[ViewHypothesis] = []
         self.iterations = 0
         self.last_stats = SelectionStats()  # reachability bookkeeping of the latest iteration
+        self._model_sizes: dict[int, int] = {}  # model points in the VOI, by number of views in the model
 
     # ------------------------------------------------------------------ helpers
     def _stop(self, reason: str, timings: dict[str, float], hyps: list[ViewHypothesis] | None = None) -> PlanResult:
@@ -211,6 +220,9 @@ class NbvPlanner:
         cls = np.asarray(model.classes)
         voi = model.voi.inflated(cfg.voi_margin_m)
         in_voi = voi.contains(pts) if len(pts) else np.zeros(0, dtype=bool)
+        if self._saturated(len(model.views), len(pts)):
+            timings["total"] = time.perf_counter() - t_start
+            return self._stop("saturated", timings)
 
         t = time.perf_counter()
         front = in_voi & (cls == PointClass.FRONTIER)
@@ -271,21 +283,22 @@ class NbvPlanner:
 
         t = time.perf_counter()
         previous = [view_T(v) for v in model.views] + [h.T_base_scanner for h in self.issued]
-        def own_pose_ok(h: ViewHypothesis) -> bool:
-            # free, before the IK: a hypothesis' own pose is scored already
-            return h.kind == "spherical" or h.visible >= min_gain
-
-        def sees_enough(h: ViewHypothesis) -> bool:
-            # after the IK (which turns down almost every stand-in, and whose failures the checker's
-            # memory mostly answers without it): first the occlusion-free count, which bounds the
-            # real one, then the real one. Measured at 300k points: the bound passed every stand-in
-            # the IK was asked about, so running it before the IK only cost ~3 ms a pose.
+        def bound_ok(h: ViewHypothesis) -> bool:
+            # cheap, before the IK (and after the checker's memory of IK failures): a hypothesis' own
+            # pose is scored already; a stand-in gets the occlusion-free count, which bounds the real
+            # one. At 300k points on stage 4 it passed every stand-in the IK was asked about; moved
+            # after the IK all the same, the dehisced scan stopped after 7 views (none_reachable,
+            # 86.5 % of the reachable-visible surface instead of ~96 %): where it rejects, it keeps
+            # the IK's per-iteration budget for poses worth taking.
             if h.kind != "spherical":
-                return True
+                return h.visible >= min_gain
             score_hypotheses([h], targets, target_normals, None, prev, cfg.scoring, cfg.visibility,
                              seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
-            if h.visible < min_gain:
-                return False
+            return h.visible >= min_gain
+
+        def sees_enough(h: ViewHypothesis) -> bool:
+            if h.kind != "spherical":
+                return True
             score_hypotheses([h], targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
                              seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
             return h.visible >= min_gain
@@ -294,7 +307,7 @@ class NbvPlanner:
             # every hypothesis goes in: one whose own pose repeats an earlier look (and so adds
             # nothing) may still have a stand-in on its rings that does
             found, stop, stats = self.checker.candidates(ranked, previous, self._last_q(q_current),
-                                                         max(1, cfg.rescore_top_k), sees_enough, own_pose_ok)
+                                                         max(1, cfg.rescore_top_k), sees_enough, bound_ok)
         else:
             found, stop, stats = self.checker.candidates(useful, previous, self._last_q(q_current), 1)
         chosen = None
@@ -319,6 +332,19 @@ class NbvPlanner:
             self.dplanes.looked_at(np.unique(owner[seen & (owner >= 0)]))
         timings["total"] = time.perf_counter() - t_start
         return PlanResult(self._issue(chosen), stop, ranked, timings)
+
+    def _saturated(self, n_views: int, n_points: int) -> bool:
+        """``saturation_growth_fraction``: the last ``saturation_views`` views each added less than that
+        share to the model (points in the VOI). Only consecutive view counts are compared."""
+        self._model_sizes[n_views] = n_points
+        f, k = self.config.saturation_growth_fraction, self.config.saturation_views
+        if f <= 0:
+            return False
+        for i in range(n_views - k + 1, n_views + 1):
+            a, b = self._model_sizes.get(i - 1), self._model_sizes.get(i)
+            if a is None or b is None or a <= 0 or (b - a) >= f * a:
+                return False
+        return True
 
     def _shortest_move(self, found: list[ViewHypothesis], best: ViewHypothesis, q_from: NDArray | None
                        ) -> ViewHypothesis:

@@ -413,3 +413,39 @@ def test_reachability_memory_only_trusts_failures_seeded_near_the_current_arm_po
     st = SelectionStats()
     chk.resolve(_h(WOUND + [0.302, 0, 0.501]), [], q_a, st)
     assert st.ik_calls == 1
+
+
+# ------------------------------------------------------------------------ saturation, joint travel
+
+def test_saturation_stop_only_when_enabled_and_the_last_view_added_almost_nothing(pit):
+    v, t, _ = pit
+    for frac, expect in ((0.0, None), (0.02, "saturated")):
+        model = FakeModel(v, t, _voi())
+        model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
+        p = NbvPlanner(PlannerConfig(saturation_growth_fraction=frac), FakeReach())
+        first = p.plan(model)
+        assert first.next_view is not None
+        model.add_scan(first.next_view.T_base_scanner)  # a new look: the model grows
+        second = p.plan(model)
+        assert second.stop.reason != "saturated" and second.next_view is not None
+        model.views.append(copy.copy(model.views[-1]))  # a view that added no point
+        model.views[-1].index = len(model.views) - 1
+        third = p.plan(model)
+        assert (third.stop.reason == "saturated") == (expect == "saturated")
+
+
+def test_travel_tolerance_takes_the_shortest_move_among_nearly_as_good_candidates():
+    def cand(visible, q0):
+        h = _h(WOUND + [0, 0, 0.65])
+        h.visible, h.score, h.q = visible, 0.8 * visible, np.full(7, q0)
+        return h
+
+    best, close_far, close_near, poor = cand(1000, 2.0), cand(950, 1.0), cand(820, 0.1), cand(500, 0.0)
+    found = [best, close_far, close_near, poor]
+    q = np.zeros(7)
+    assert NbvPlanner(PlannerConfig(), FakeReach())._shortest_move(found, best, q) is best  # off: the seed's rule
+    p = NbvPlanner(PlannerConfig(travel_gain_tolerance=0.1), FakeReach())
+    assert p._shortest_move(found, best, q) is close_far  # 950 ≥ 900, 820 is not
+    p = NbvPlanner(PlannerConfig(travel_gain_tolerance=0.2), FakeReach())
+    assert p._shortest_move(found, best, q) is close_near
+    assert p._shortest_move(found, best, None) is best  # no arm pose known: nothing to compare
