@@ -406,6 +406,20 @@ class DPlaneSet:
             for dp in self.active:
                 dp.retired, dp.retired_reason = True, "edges_gone"
         cover = np.asarray(cover_points, dtype=np.float64).reshape(-1, 3)
+        live = self.active
+        if len(cover) and live:
+            # only the points near some live plane can cover it: a box around every plane's query
+            # ball (dplane_cells: its patch's bounding radius plus the slab, bounded here from the
+            # edge points' spread) — at 300k model points the tree over everything cost ~0.1 s
+            lo = np.full(3, np.inf)
+            hi = np.full(3, -np.inf)
+            for dp in live:
+                if len(dp.points) == 0:
+                    continue
+                spread = float(np.max(np.linalg.norm(dp.points - dp.center, axis=1)))
+                r = 1.5 * (spread + cfg.dplane_min_patch_m) + cfg.dplane_slab_m
+                lo, hi = np.minimum(lo, dp.center - r), np.maximum(hi, dp.center + r)
+            cover = cover[np.all((cover >= lo) & (cover <= hi), axis=1)] if np.all(np.isfinite(lo)) else cover[:0]
         tree = cKDTree(cover) if len(cover) else None
         for dp in self.active:
             before = dp.coverage
