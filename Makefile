@@ -7,7 +7,7 @@ bootstrap:
 	@bash scripts/bootstrap.sh
 
 sim: bootstrap
-	$(VENV)/woundscan scan --sim --out scans/latest
+	$(VENV)/woundscan scan --sim --config bench.toml --out scans/latest
 
 test: bootstrap
 	$(VENV)/python -m pytest -q -p no:cacheprovider

@@ -25,19 +25,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-RELAXED = """
-[arm]
-state_max_age_s = 0.5
-[supervisor]
-loop_lag_limit_s = 0.5
-state_max_age_s = 0.5
-[estop]
-heartbeat_timeout_s = 1.0
-[sim]
-[sim.arm_server]
-watchdog_timeout_s = 0.5
-lease_timeout_s = 2.0
-"""
+RELAXED = (REPO / "bench.toml").read_text()  # the shared-host timing of `make sim`
 ALL = ["seymour-stage3", "seymour-stage4", "seymour-dehisced", "vinnie-venous-large", "vinnie-venous-small",
        "vinnie-neuropathic"]
 

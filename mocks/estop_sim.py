@@ -202,12 +202,17 @@ class EstopSim:
         if fd is None:
             return False
         try:
-            os.write(fd, data)
-            return True
+            n = os.write(fd, data)
         except (BlockingIOError, InterruptedError):
-            return False  # nobody reading and the pty buffer is full: a real line just drops bytes
+            # nobody reading and the pty buffer is full: a real line just drops bytes (said, so a
+            # heartbeat loss on the host side can be told apart from a late host)
+            sys.stderr.write(f"estop-sim: frame dropped, the line is full ({len(data)} bytes)\n")
+            return False
         except OSError:
             return False
+        if n < len(data):
+            sys.stderr.write(f"estop-sim: short write {n} of {len(data)} bytes\n")
+        return True
 
 
 def main(argv: list[str]) -> int:

@@ -38,6 +38,7 @@ import contextlib
 import dataclasses
 import enum
 import logging
+import struct
 import threading
 from dataclasses import dataclass
 from typing import Callable, Literal
@@ -523,7 +524,21 @@ class EstopReader:
         self._state = dataclasses.replace(self._state, alive=False)
         self._emit(EstopEventKind.HEARTBEAT_LOST,
                    f"{self.name}: no valid frame for {self.config.heartbeat_timeout_s * 1000:.0f} ms "
-                   f"(last seq {self._state.last_seq})")
+                   f"(last seq {self._state.last_seq}{self._pending_note()})")
+
+    def _pending_note(self) -> str:
+        """Bytes already waiting on the port when the heartbeat timed out tell a late host (they
+        arrived but were not read in time) from a late device or line (nothing arrived)."""
+        if self._fd is None:
+            return ""
+        try:
+            import fcntl
+            import termios
+
+            n = struct.unpack("i", fcntl.ioctl(self._fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+        except (OSError, ImportError):
+            return ""
+        return f"; {n} bytes waiting unread" if n else "; nothing received since"
 
     def _emit(self, kind: EstopEventKind, detail: str) -> None:
         loop = self._loop

@@ -6,6 +6,7 @@ import asyncio
 import os
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -56,22 +57,11 @@ def pytest_configure(config):
 
 # The shared 2-core CI host runs many processes at once; under that load the product's timing limits
 # (50 ms loop lag, 100 ms state age, e-stop heartbeat and arm watchdog) trip on scheduling noise
-# alone (stalls of 100–250 ms were seen with the whole suite running). End-to-end
-# scans check the scan, not those limits — the safety tests inject each fault against the real
-# thresholds. The product defaults are unchanged.
-E2E_TIMING = """
-[arm]
-state_max_age_s = 0.5
-[supervisor]
-loop_lag_limit_s = 0.5
-state_max_age_s = 0.5
-[estop]
-heartbeat_timeout_s = 1.0
-[sim]
-[sim.arm_server]
-watchdog_timeout_s = 0.5
-lease_timeout_s = 2.0
-"""
+# alone (stalls of 100–250 ms were seen with the whole suite running). End-to-end scans check the
+# scan, not those limits — the safety tests inject each fault against the real thresholds. The
+# relaxed values are the repository's bench.toml (what `make sim` uses); product defaults are
+# unchanged.
+E2E_TIMING = (Path(__file__).resolve().parents[1] / "bench.toml").read_text()
 
 
 @pytest.fixture
