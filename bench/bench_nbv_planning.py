@@ -17,7 +17,8 @@ hypothesis' own roll). Printed: the growth of the time per iteration from the sm
 largest model (against the growth in points) and the gain/seed ratio per size. ``planner`` is the
 planner's own part (``total − classify``): in the daemon the classes are computed when the view is
 added (its progress figure) and ``plan`` reuses them. Target: ≤ 0.5 s per iteration at 300k points
-on 2 cores.
+on 2 cores. ``ik`` / ``pre``: view-IK calls of the timed plan and poses the reachability memory
+answered without one (``nbv.reachability``).
 
 Run: ``.venv/bin/python -m bench.bench_nbv_planning [--repeats N] [--sizes 50000,150000,300000]``
 """
@@ -110,6 +111,8 @@ def _time_plans(before, full, bench, config, repeats: int, mode: str) -> dict[st
         for k, v in r.timings_s.items():
             runs.setdefault(k, []).append(v)
         runs.setdefault("hypotheses", []).append(float(len(r.hypotheses)))
+        runs.setdefault("ik", []).append(float(planner.last_stats.ik_calls))
+        runs.setdefault("pre", []).append(float(planner.last_stats.prefiltered))
         runs.setdefault("n", []).append(float(len(model.points)))
     return {k: statistics.median(v) for k, v in runs.items()}
 
@@ -145,7 +148,7 @@ def main(argv: list[str]) -> int:
     seed_cfg = PlannerConfig(nv_mode="seed", rescore_top_k=1, scoring=ScoringConfig(projector_roll_samples=0))
     stages = ("classify", "frontier", "dplanes", "scoring", "reachability", "total")
     print(f"{'points':>8} {'mode':>4} {'config':>6} " + " ".join(f"{s:>12}" for s in stages)
-          + f" {'planner':>8} {'hyps':>5}")
+          + f" {'planner':>8} {'hyps':>5} {'ik':>4} {'pre':>4}")
     rows = []
     for target in sizes:
         half, _ = _box_for_points(views, center, target)
@@ -159,7 +162,8 @@ def main(argv: list[str]) -> int:
                 own = t.get("total", math.nan) - t.get("classify", 0.0)
                 rows.append((n, mode, name, t, own))
                 print(f"{n:>8} {mode:>4} {name:>6} " + " ".join(f"{t.get(s, math.nan):>12.3f}" for s in stages)
-                      + f" {own:>8.3f} {int(t.get('hypotheses', 0)):>5}", flush=True)
+                      + f" {own:>8.3f} {int(t.get('hypotheses', 0)):>5} {int(t['ik']):>4} {int(t['pre']):>4}",
+                      flush=True)
     for mode in modes:
         sel = [r for r in rows if r[1] == mode]
         g = [r for r in sel if r[2] == "gain"]

@@ -443,7 +443,8 @@ def test_travel_tolerance_takes_the_shortest_move_among_nearly_as_good_candidate
     best, close_far, close_near, poor = cand(1000, 2.0), cand(950, 1.0), cand(820, 0.1), cand(500, 0.0)
     found = [best, close_far, close_near, poor]
     q = np.zeros(7)
-    assert NbvPlanner(PlannerConfig(), FakeReach())._shortest_move(found, best, q) is best  # off: the seed's rule
+    off = NbvPlanner(PlannerConfig(travel_gain_tolerance=0.0), FakeReach())
+    assert off._shortest_move(found, best, q) is best  # off: the best score, as in the seed
     p = NbvPlanner(PlannerConfig(travel_gain_tolerance=0.1), FakeReach())
     assert p._shortest_move(found, best, q) is close_far  # 950 ≥ 900, 820 is not
     p = NbvPlanner(PlannerConfig(travel_gain_tolerance=0.2), FakeReach())
