@@ -162,7 +162,7 @@ def run_scan(args: argparse.Namespace) -> int:
 
     _check_scene_arg(args.scene)
     cfg = load_config(args.config, _overrides(args))
-    raise_priority(cfg.station.nice, "woundscan scan")
+    raise_priority(cfg.station.nice, "woundscan scan", quiet=cfg.mode == "sim")
     set_realtime(cfg.station.realtime_priority, "woundscan scan")
     display = ProgressDisplay(quiet=args.quiet)
 
@@ -197,7 +197,7 @@ def run_daemon(args: argparse.Namespace) -> int:
 
     _check_scene_arg(args.scene)
     cfg = load_config(args.config, _overrides(args))
-    raise_priority(cfg.station.nice, "woundscan daemon")
+    raise_priority(cfg.station.nice, "woundscan daemon", quiet=cfg.mode == "sim")
     set_realtime(cfg.station.realtime_priority, "woundscan daemon")
 
     async def body(daemon, bench):

@@ -28,16 +28,17 @@ def _threads() -> list[int]:
         return [0]
 
 
-def raise_priority(nice: int | None, what: str = "daemon") -> bool:
+def raise_priority(nice: int | None, what: str = "daemon", quiet: bool = False) -> bool:
     """Set every thread of this process to ``nice`` (negative = higher priority). Needs root or
-    CAP_SYS_NICE; without it the process keeps its priority and this says so in the log."""
+    CAP_SYS_NICE; without it the process keeps its priority and this says so in the log (at INFO
+    with ``quiet``, e.g. on the simulated bench, where a warning on every run would be noise)."""
     if nice is None:
         return False
     try:
         for tid in _threads():
             os.setpriority(os.PRIO_PROCESS, tid, nice)
     except PermissionError:
-        log.warning("%s: cannot set scheduling priority nice=%d (needs root or CAP_SYS_NICE); on a busy host "
+        (log.info if quiet else log.warning)("%s: cannot set scheduling priority nice=%d (needs root or CAP_SYS_NICE); on a busy host "
                     "the supervisor may stop scans for lateness", what, nice)
         return False
     except OSError as e:
