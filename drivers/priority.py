@@ -61,7 +61,7 @@ def lower_priority(nice: int = WORKER_NICE) -> None:
             pass  # raising one's nice value is always allowed; a vanished thread is not an error
 
 
-def set_realtime(priority: int | None, what: str) -> bool:
+def set_realtime(priority: int | None, what: str, quiet: bool = False) -> bool:
     """Put every thread of this process in SCHED_RR at ``priority`` (1..99).
 
     For the small processes that stand in for dedicated hardware on the simulated bench — the
@@ -76,7 +76,8 @@ def set_realtime(priority: int | None, what: str) -> bool:
         for tid in _threads():
             os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(priority))
     except (PermissionError, AttributeError) as e:
-        log.warning("%s: real-time priority %d not permitted (%s); running time-shared", what, priority, e)
+        (log.info if quiet else log.warning)("%s: real-time priority %d not permitted (%s); running time-shared",
+                                             what, priority, e)
         return False
     except OSError as e:
         log.warning("%s: real-time priority %d failed: %s", what, priority, e)

@@ -227,7 +227,7 @@ def main(argv: list[str]) -> int:
     if args.realtime_priority is not None:
         from drivers.priority import set_realtime
 
-        set_realtime(args.realtime_priority, "estop-sim")  # before the device thread starts: it inherits
+        set_realtime(args.realtime_priority, "estop-sim", quiet=True)  # before the device thread starts: it inherits
     sim = EstopSim(args.period_s, pressed=args.pressed, enable=EnablePosition[args.enable.upper()], link=args.link)
     sim.start()
     print(f"PORT {sim.port}", flush=True)
