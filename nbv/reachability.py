@@ -62,7 +62,9 @@ class ReachabilityConfig(StrictModel):
                                                "(optical axis) of it and no pose the IK solved lies within "
                                                "memory_clear_factor times that neighbourhood")
     memory_axis_rad: float = Field(math.radians(10.0), gt=0.0, le=math.pi / 2)
-    memory_min_failures: int = Field(1, ge=1, le=100)
+    memory_min_failures: int = Field(2, ge=1, le=100,
+                                     description="audited on all six phantoms (nbv-eval): 2 → 1192 poses answered "
+                                                 "without the IK, none of them reachable; 1 → 4827, 23 reachable")
     memory_clear_factor: float = Field(2.5, ge=1.0, le=20.0)
     memory_seed_tolerance_rad: float = Field(
         0.25, ge=0.0, le=2 * math.pi,
