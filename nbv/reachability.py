@@ -8,6 +8,13 @@ the hypothesis' standoff around its target, at increasing angular offsets from i
 direction, all looking at the target; the first reachable one on the smallest ring is the closest
 reachable alternative and replaces the hypothesis. The first hypothesis (or alternative) that is
 reachable is the next view.
+
+Most of the IK's time goes on poses it cannot solve (~3-5 ms each, every seed and restart spent):
+the rings of neighbouring hypotheses — and of the same hypothesis an iteration later — keep
+proposing poses in the same unreachable part of view space. The checker remembers every IK
+outcome of the scan and answers a pose without the IK when it lies among remembered failures
+with no remembered success anywhere near (``_OutcomeMemory``, ``memory_*`` settings); outcomes
+only count for queries seeded near their own seed. ``audit_prefilter`` measures what that costs.
 """
 
 from __future__ import annotations
