@@ -43,10 +43,10 @@ from acquisition.simbench import SimBench
 from drivers.kinova._pb import arm_pb2 as pb
 from drivers.kinova.launcher import free_port
 from drivers.priority import raise_priority
+from sim_truth import assert_still, moving, rest_time
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300), pytest.mark.asyncio(loop_scope="module")]
 
-REST_SPEED = 1e-3  # rad/s: every joint slower than this counts as at rest
 # Bounds, in simulated seconds from the injection to the arm at rest. A supervisor stop is one
 # Stop RPC plus the arm's deceleration; a lost link waits for the arm server's watchdog (0.5 s
 # relaxed here) first.
@@ -164,10 +164,8 @@ class Station:
         while True:
             assert time.monotonic() < deadline, f"never moving to view 2 (stage {run.stage}, views {len(run.views)})"
             assert not d._scan_task.done(), f"scan ended early: {d._scan_task.result()}"
-            if len(run.views) >= 1:
-                st = await self.truth()
-                if max(abs(v) for v in st.velocities_rad_s) > 0.02:
-                    return run
+            if len(run.views) >= 1 and await moving(self.truth):
+                return run
             await asyncio.sleep(0.02)
 
     async def wait_scanning_after_first_view(self, timeout_s: float = 180.0):
@@ -181,20 +179,7 @@ class Station:
         return run
 
     async def at_rest_time(self, timeout_s: float = 10.0) -> float:
-        """Simulated time at which the arm came to rest (polled at ~100 Hz wall)."""
-        deadline = time.monotonic() + timeout_s
-        first_rest: float | None = None
-        while time.monotonic() < deadline:
-            st = await self.truth()
-            if max(abs(v) for v in st.velocities_rad_s) < REST_SPEED:
-                if first_rest is None:
-                    first_rest = st.backend_time_s
-                elif st.backend_time_s - first_rest > 0.2:  # stayed at rest
-                    return first_rest
-            else:
-                first_rest = None
-            await asyncio.sleep(0.01)
-        raise AssertionError("the arm did not come to rest")
+        return await rest_time(self.truth, timeout_s)
 
     async def wait_safe(self, timeout_s: float = 15.0) -> str:
         sup = self.daemon.supervisor
@@ -236,10 +221,7 @@ class Station:
             self.daemon.start_scan(ScanRequest(max_views=1))
         with pytest.raises(CommandRejected, match="SAFE"):
             await self.client.command("start", {"request_id": "while-safe"})
-        q0 = np.array((await self.truth()).positions_rad)
-        await asyncio.sleep(0.3)
-        q1 = np.array((await self.truth()).positions_rad)
-        assert np.abs(q1 - q0).max() < 1e-4
+        await assert_still(self.truth)
 
     async def acknowledge(self) -> None:
         deadline = time.monotonic() + 20

@@ -29,6 +29,7 @@ from acquisition.bus import BusClient, CommandRejected, loopback_config
 from drivers.kinova._pb import arm_pb2 as pb
 from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
 from drivers.kinova.launcher import ArmServerProcess, free_port
+from sim_truth import assert_still, moving, rest_time
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
 
@@ -36,7 +37,6 @@ REPO = Path(__file__).resolve().parents[1]
 SCENE, SEED = "seymour-stage3", 4
 WATCHDOG_S = 0.5  # the arm server's keep-alive watchdog (relaxed from 0.1 s for this shared host)
 DECEL_BOUND_S = 0.6  # after the watchdog fires: the stop ramp
-REST_SPEED = 1e-3
 
 STATION_TOML = """
 [arm]
@@ -147,32 +147,15 @@ class Truth:
         while True:
             assert time.monotonic() < deadline, f"never moving to view 2 (views {daemon.views})"
             assert daemon.proc.returncode is None
-            if daemon.views >= 1:
-                st = await self.get()
-                if max(abs(v) for v in st.velocities_rad_s) > 0.02:
-                    return st.backend_time_s
+            if daemon.views >= 1 and await moving(self.get):
+                return (await self.get()).backend_time_s
             await asyncio.sleep(0.02)
 
     async def rest_time(self, timeout_s: float = 15.0) -> float:
-        deadline = time.monotonic() + timeout_s
-        first = None
-        while time.monotonic() < deadline:
-            st = await self.get()
-            if max(abs(v) for v in st.velocities_rad_s) < REST_SPEED:
-                if first is None:
-                    first = st.backend_time_s
-                elif st.backend_time_s - first > 0.2:
-                    return first
-            else:
-                first = None
-            await asyncio.sleep(0.01)
-        raise AssertionError("the arm did not come to rest")
+        return await rest_time(self.get, timeout_s)
 
     async def assert_still(self, seconds: float = 0.5) -> None:
-        q0 = np.array((await self.get()).positions_rad)
-        await asyncio.sleep(seconds)
-        q1 = np.array((await self.get()).positions_rad)
-        assert np.abs(q1 - q0).max() < 1e-4
+        await assert_still(self.get, seconds)
 
     async def close(self) -> None:
         await self.channel.close()
