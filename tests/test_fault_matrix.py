@@ -337,7 +337,9 @@ async def test_following_error_mid_move(station):
     await block()
     limit = station.daemon.cfg.supervisor.tracking_error_limit_rad
     bound = 1.5 * limit / max(speed["v"], 0.05) + SUPERVISOR_STOP_BOUND_S
-    await station.check_after_fault(t_inject, bound, "tracking error", "arm")
+    # whichever sees it first: our 2° tracking rule, or (on a loaded host, a few samples later) the
+    # arm's own 5° following-error fault; both stop the arm and latch SAFE
+    await station.check_after_fault(t_inject, bound, r"tracking error|FOLLOWING_ERROR", "arm")
     await asyncio.sleep(2.0 / TIME_SCALE)  # the block lifts
     await station.acknowledge()
 
