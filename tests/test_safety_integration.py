@@ -30,25 +30,13 @@ from safety.gate import TrajectoryGate
 from safety.limits import SafetyConfig
 from safety.supervisor import AcknowledgeRefused, SafetyState, Supervisor, SupervisorConfig, arm_client_states
 
+from arm_fixtures import grpc_aio_engine  # noqa: F401  (autouse: hold grpc.aio's engine, as the arm tests do)
+
 DEG = math.pi / 180
 TIME_SCALE = 4.0
 # slow enough for the 250 mm/s patient-zone limit on these moves
 LIMITS = MotionLimitsConfig(speed_scale=0.3)
 DELTA = np.array([0.15, -0.10, 0.10, 0.15, -0.15, 0.10, 0.20])
-
-
-@pytest.fixture(scope="module", autouse=True)
-def grpc_aio_engine():
-    # hold grpc.aio's engine for the rest of the process, as the arm tests do: its poller thread is
-    # then a persistent library thread, not one per test (the first init needs a current loop)
-    loop = asyncio.new_event_loop()
-    asyncio.set_event_loop(loop)
-    try:
-        grpc.aio.init_grpc_aio()
-    finally:
-        asyncio.set_event_loop(None)
-        loop.close()
-    yield
 
 
 @pytest.fixture(scope="module")
