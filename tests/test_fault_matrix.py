@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import os
 import re
 import subprocess
@@ -42,7 +43,9 @@ from acquisition.settings import load_config
 from acquisition.simbench import SimBench
 from drivers.kinova._pb import arm_pb2 as pb
 from drivers.kinova.launcher import free_port
+from drivers.kinova.motion import plan_ptp
 from drivers.priority import raise_priority
+from safety.gate import GateContext
 from sim_truth import assert_still, moving, rest_time
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300), pytest.mark.asyncio(loop_scope="module")]
@@ -99,6 +102,7 @@ class Station:
         self.daemon: Daemon | None = None
         self.proxy: TcpProxy | None = None
         self.client: BusClient | None = None
+        self.view1_q: np.ndarray | None = None
         self._nice_before = os.getpriority(os.PRIO_PROCESS, 0)
 
     async def start(self) -> None:
@@ -165,6 +169,7 @@ class Station:
             assert time.monotonic() < deadline, f"never moving to view 2 (stage {run.stage}, views {len(run.views)})"
             assert not d._scan_task.done(), f"scan ended early: {d._scan_task.result()}"
             if len(run.views) >= 1 and await moving(self.truth):
+                self.view1_q = np.array(run.views[0].q_measured)
                 return run
             await asyncio.sleep(0.02)
 
@@ -176,7 +181,30 @@ class Station:
             assert time.monotonic() < deadline, f"no first view (stage {run.stage})"
             assert not d._scan_task.done(), f"scan ended early: {d._scan_task.result()}"
             await asyncio.sleep(0.02)
+        self.view1_q = np.array(run.views[0].q_measured)
         return run
+
+    async def move_to(self, q_to: np.ndarray, label: str) -> None:
+        """A gate-checked, supervised move, like a scan's (the only way to move the arm)."""
+        d = self.daemon
+        await d.arm.wait_state(lambda st: float(np.abs(st.dq).max()) < 0.005, timeout_s=10.0)
+        q_from = d.supervisor.measured_q(1.0)
+
+        def plan():
+            traj = plan_ptp(q_from, q_to, d.cfg.motion, dt=0.01, near_patient=True)
+            return d.gate.check(traj, q_from, GateContext(label=label))
+
+        traj = await asyncio.to_thread(plan)
+        async with d.supervisor.motion(traj):
+            await d.arm.execute(traj)
+
+    async def back_to_start(self) -> None:
+        """Each row starts where the clinician put the arm: retrace the previous scan's moves
+        (its stop pose lies on the path from view 1, and view 1 was reached from the start)."""
+        if self.view1_q is not None:
+            await self.move_to(self.view1_q, "test: back to view 1")
+            self.view1_q = None
+        await self.move_to(self.devs.q_start, "test: back to the start pose")
 
     async def at_rest_time(self, timeout_s: float = 10.0) -> float:
         return await rest_time(self.truth, timeout_s)
@@ -265,10 +293,16 @@ async def station(shared_station):
     s.devs.camera.failures.clear()
     with contextlib.suppress(FileNotFoundError):
         (s.out / "filler.bin").unlink()
+    with contextlib.suppress(Exception):
+        await d.arm.wait_link(timeout_s=30)
     if d.supervisor.is_safe_state:
-        with contextlib.suppress(Exception):
-            await d.arm.wait_link(timeout_s=30)
+        with contextlib.suppress(AssertionError):
             await s.acknowledge()
+    if not d.supervisor.is_safe_state:
+        try:
+            await s.back_to_start()
+        except Exception as e:  # the next row then starts from here; say why rather than fail this one
+            logging.getLogger(__name__).warning("fault matrix: could not return to the start pose: %s", e)
 
 
 async def _row(station: Station, inject, *, bound_s: float, reason_has: str, source: str, restore=None):
