@@ -112,13 +112,15 @@ class PlannerConfig(StrictModel):
     model_point_spacing_m: float = Field(0.001, gt=0.0, le=0.01,
                                          description="model sampling; an open DPlane cell weighs (cell/spacing)² points")
     travel_gain_tolerance: float = Field(
-        0.25, ge=0.0, le=0.9,
+        0.0, ge=0.0, le=0.9,
         description="among the reachable candidates, those predicted to add at least (1 - this) of the best "
                     "one's gain compete on joint travel from the arm's pose (the shortest move wins); the seed's "
                     "β·f(d) term is at most β = 100 against α·Nv of hundreds to thousands, so on its own it never "
                     "decides (0 = the best score wins, as in the seed). 0.25, one nbv-eval run on the Seymour "
                     "phantoms: joint travel stage 3 51-58 → 31 rad, dehisced 59-71 → 31, stage 4 55-63 → 55; "
-                    "aligned coverage of the reachable-visible surface +1.0 / -1.1 / 0.0 points")
+                    "aligned coverage of the reachable-visible surface +1.0 / -1.1 / 0.0 points. Off by default "
+                    "for now: with 0.25 one of two end-to-end neuropathic scans fused to 1.33 mm RMS (a view "
+                    "registered off), against none in earlier runs with 0")
     saturation_growth_fraction: float = Field(
         0.0, ge=0.0, le=0.5,
         description="not a seed rule (0 = off): stop ('saturated') once each of the last saturation_views "
