@@ -7,7 +7,11 @@ import asyncio
 import time
 from collections.abc import Awaitable, Callable
 
+import grpc
 import numpy as np
+
+from drivers.kinova._pb import arm_pb2 as pb
+from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
 
 REST_SPEED = 1e-3  # rad/s: every joint slower than this counts as at rest
 
@@ -38,3 +42,27 @@ async def assert_still(get_truth: Callable[[], Awaitable], seconds: float = 0.3)
 
 async def moving(get_truth: Callable[[], Awaitable], threshold_rad_s: float = 0.02) -> bool:
     return max(abs(v) for v in (await get_truth()).velocities_rad_s) > threshold_rad_s
+
+
+class Truth:
+    """Sync SimTruth reader (the test's view of where the simulated arm really is)."""
+
+    def __init__(self, address: str) -> None:
+        self.channel = grpc.insecure_channel(address)
+        self.stub = pb_grpc.SimTruthStub(self.channel)
+
+    def get(self) -> pb.TrueState:
+        return self.stub.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
+
+    def inject(self, fault: int, joint: int = 0, duration_s: float = 0.0) -> None:
+        assert self.stub.InjectFault(pb.InjectFaultRequest(fault=fault, joint=joint, duration_s=duration_s),
+                                     timeout=2.0).ok
+
+    async def aget(self) -> pb.TrueState:
+        return await asyncio.to_thread(self.get)  # never block the loop that sends the keep-alives
+
+    async def ainject(self, fault: int, joint: int = 0, duration_s: float = 0.0) -> None:
+        await asyncio.to_thread(self.inject, fault, joint, duration_s)
+
+    def close(self) -> None:
+        self.channel.close()

@@ -9,7 +9,6 @@ Run as a script (``python tests/test_arm_integration.py child ADDRESS``) this fi
 from __future__ import annotations
 
 import asyncio
-import gc
 import math
 import os
 import signal
@@ -18,7 +17,6 @@ import sys
 import time
 from pathlib import Path
 
-import grpc
 import numpy as np
 import pytest
 
@@ -28,7 +26,6 @@ if str(REPO) not in sys.path:  # when run as the child script
 
 from drivers.errors import DeviceBusy  # noqa: E402
 from drivers.kinova._pb import arm_pb2 as pb  # noqa: E402
-from drivers.kinova._pb import arm_pb2_grpc as pb_grpc  # noqa: E402
 from drivers.kinova.client import (ArmClient, ArmEstopped, ArmFault, ArmStopped)  # noqa: E402
 from drivers.kinova.launcher import ArmServerProcess, free_port  # noqa: E402
 from drivers.kinova.trajectory import GateBypassError, JointTrajectory  # noqa: E402
@@ -71,32 +68,9 @@ def next_target(q: np.ndarray, scale: float = 1.0) -> np.ndarray:
     return max((HOME, HOME + scale * DELTA), key=lambda t: float(np.max(np.abs(t - q))))
 
 
-class Truth:
-    """Sync SimTruth reader (the test's view of where the simulated arm really is)."""
-
-    def __init__(self, address: str) -> None:
-        self.channel = grpc.insecure_channel(address)
-        self.stub = pb_grpc.SimTruthStub(self.channel)
-
-    def get(self) -> pb.TrueState:
-        return self.stub.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
-
-    def inject(self, fault: int, joint: int = 0, duration_s: float = 0.0) -> None:
-        assert self.stub.InjectFault(pb.InjectFaultRequest(fault=fault, joint=joint, duration_s=duration_s),
-                                     timeout=2.0).ok
-
-    async def aget(self) -> pb.TrueState:
-        return await asyncio.to_thread(self.get)  # never block the loop that sends the keep-alives
-
-    async def ainject(self, fault: int, joint: int = 0, duration_s: float = 0.0) -> None:
-        await asyncio.to_thread(self.inject, fault, joint, duration_s)
-
-    def close(self) -> None:
-        self.channel.close()
-
-
 # module fixtures shared by the arm-service tests (gc freeze, grpc.aio engine hold)
 from arm_fixtures import gc_frozen, grpc_aio_engine  # noqa: E402,F401
+from sim_truth import Truth  # noqa: E402
 
 
 RT_PRIORITY = 10

@@ -12,12 +12,10 @@ import asyncio
 import math
 import time
 
-import grpc
 import numpy as np
 import pytest
 
 from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
 from drivers.kinova.client import ArmAborted, ArmClient
 from drivers.kinova.collision import CollisionModel, bench_obstacles
 from drivers.kinova.kinematics import Gen3Kinematics
@@ -31,6 +29,7 @@ from safety.limits import SafetyConfig
 from safety.supervisor import AcknowledgeRefused, SafetyState, Supervisor, SupervisorConfig, arm_client_states
 
 from arm_fixtures import grpc_aio_engine  # noqa: F401  (autouse: hold grpc.aio's engine, as the arm tests do)
+from sim_truth import Truth
 
 DEG = math.pi / 180
 TIME_SCALE = 4.0
@@ -55,22 +54,6 @@ def server(tmp_path_factory):
 @pytest.fixture(scope="module")
 def kin():
     return Gen3Kinematics()
-
-
-class Truth:
-    def __init__(self, address: str) -> None:
-        self.channel = grpc.insecure_channel(address)
-        self.stub = pb_grpc.SimTruthStub(self.channel)
-
-    def get(self) -> pb.TrueState:
-        return self.stub.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
-
-    def inject(self, fault: int, joint: int = 0, duration_s: float = 0.0) -> None:
-        assert self.stub.InjectFault(pb.InjectFaultRequest(fault=fault, joint=joint, duration_s=duration_s),
-                                     timeout=2.0).ok
-
-    def close(self) -> None:
-        self.channel.close()
 
 
 @pytest.fixture
