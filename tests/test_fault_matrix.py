@@ -370,7 +370,8 @@ async def test_following_error_mid_move(station):
     t_inject = (await station.truth()).backend_time_s
     await block()
     limit = station.daemon.cfg.supervisor.tracking_error_limit_rad
-    bound = 1.5 * limit / max(speed["v"], 0.05) + SUPERVISOR_STOP_BOUND_S
+    # time for the error to reach the arm's own 5° fault (2.5× our 2° limit; whichever fires first), plus the stop
+    bound = 3.0 * limit / max(speed["v"], 0.05) + SUPERVISOR_STOP_BOUND_S
     # whichever sees it first: our 2° tracking rule, or (on a loaded host, a few samples later) the
     # arm's own 5° following-error fault; both stop the arm and latch SAFE
     await station.check_after_fault(t_inject, bound, r"tracking error|FOLLOWING_ERROR", "arm")
