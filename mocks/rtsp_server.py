@@ -6,7 +6,8 @@ module sends and what keeps 16-bit depth exact (an H.264 or 8-bit path would not
 
 Frames are rendered once at start (``VisionModuleSim.render`` costs ~0.3 s a frame on the bench host,
 far too slow for 30 fps) from a few camera poses and then served in a loop; colour frame *k* and depth
-frame *k* are pushed at the same instant with the same capture time, so a client that pairs by
+frame *k* are pushed at the same instant with the same capture time (an instant of a fixed 1/fps
+sensor-clock grid, see ``_feed``), so a client that pairs by
 timestamp gets matching indices. The capture time reaches the client through RTCP sender reports:
 the server's pipelines run on the realtime system clock and each buffer's PTS is its capture time
 minus the pipeline's base time, so the RTP-timestamp → NTP mapping of the SR is the wall-clock capture
@@ -86,7 +87,7 @@ class SimRtspServer:
 
     def __init__(self, colors: list[NDArray[np.uint8]], depths: list[NDArray[np.uint16]], port: int,
                  host: str = "127.0.0.1", fps: float = 30.0, encoder: str = "x264enc",
-                 bitrate_kbps: int = 20000) -> None:
+                 bitrate_kbps: int = 20000, clock_fault_every: int = 0) -> None:
         if not colors or len(colors) != len(depths):
             raise ValueError("SimRtspServer: need as many colour as depth frames, at least one")
         self.colors, self.depths = colors, depths
@@ -97,6 +98,9 @@ class SimRtspServer:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self.frame_index = 0
+        # Fault hook: every Nth depth frame is dated 0.9 frame periods early, as when the sender's
+        # RTP→clock mapping jumps (an SR computed across a stall, a clock step). 0 = off.
+        self.clock_fault_every = clock_fault_every
 
     def _launch(self, kind: str) -> str:
         if kind == "color":
@@ -176,19 +180,30 @@ class SimRtspServer:
                 self._sinks.remove(sink)
 
     def _feed(self) -> None:
+        """Push frames like a sensor with its own clock: capture instants on a fixed grid.
+
+        A real camera exposes every 1/fps whatever its host does, so capture stamps of one stream are
+        never closer than a frame period. When this process is stalled (loaded host, SIGSTOP in tests)
+        the frames due meanwhile are lost, as the device's would be, and the next one carries the
+        grid instant it was due at; stamping the push time instead would emit a burst of frames a few
+        ms apart after a stall, which no device does.
+        """
         Gst = require_gst()[0]
-        period = 1.0 / self.fps
-        t_next = time.monotonic()
+        period_ns = int(round(1e9 / self.fps))
+        t0_ns = time.time_ns()
         k = 0
         while not self._stop.is_set():
-            t_next += period
-            delay = t_next - time.monotonic()
+            due_ns = t0_ns + k * period_ns
+            delay = (due_ns - time.time_ns()) / 1e9
             if delay > 0:
                 self._stop.wait(delay)
-            elif delay < -period:
-                t_next = time.monotonic()  # fell behind (loaded host): skip, do not burst
+                continue
+            missed = (time.time_ns() - due_ns) // period_ns
+            if missed >= 1:  # stalled past the next grid instant: those exposures are gone
+                k += int(missed)
+                continue
             i = k % len(self.colors)
-            t_capture_ns = time.time_ns()
+            t_capture_ns = due_ns
             with self._lock:
                 sinks = list(self._sinks)
             for s in sinks:
@@ -197,8 +212,11 @@ class SimRtspServer:
                     continue  # not playing yet
                 data = (self.colors[i] if s.kind == "color" else self.depths[i]).tobytes()
                 buf = Gst.Buffer.new_wrapped(data)
-                buf.pts = max(0, t_capture_ns - base)
-                buf.duration = int(period * 1e9)
+                t_ns = t_capture_ns
+                if s.kind == "depth" and self.clock_fault_every and k % self.clock_fault_every == 0:
+                    t_ns -= int(0.9 * period_ns)
+                buf.pts = max(0, t_ns - base)
+                buf.duration = period_ns
                 buf.offset = k  # the served index, for debugging with GST_DEBUG
                 s.appsrc.emit("push-buffer", buf)
                 s.pushed += 1
@@ -225,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dump", default=None, help="write the served frames to this .npz")
     ap.add_argument("--frames-from", default=None,
                     help="serve the frames of an .npz written by --dump instead of rendering (fast restart)")
+    ap.add_argument("--clock-fault-every", type=int, default=0, metavar="N",
+                    help="fault hook: date every Nth depth frame 0.9 frame periods early (a sender clock jump)")
     a = ap.parse_args(argv)
     if a.frames_from:
         with np.load(a.frames_from) as z:
@@ -233,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         colors, depths = render_sim_frames(a.frames, a.scene)
     if a.dump:
         np.savez(a.dump, color=np.stack(colors), depth=np.stack(depths))
-    srv = SimRtspServer(colors, depths, a.port, a.host, a.fps, a.encoder, a.bitrate_kbps)
+    srv = SimRtspServer(colors, depths, a.port, a.host, a.fps, a.encoder, a.bitrate_kbps, a.clock_fault_every)
     srv.start()
     print(f"READY rtsp://{a.host}:{a.port}", flush=True)
     done = threading.Event()

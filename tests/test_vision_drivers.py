@@ -40,13 +40,14 @@ def free_port() -> int:
 
 
 def start_server(port: int, dump: Path | None = None, frames_from: Path | None = None,
-                 timeout_s: float = 60.0) -> subprocess.Popen:
+                 timeout_s: float = 60.0, extra: list[str] = ()) -> subprocess.Popen:
     """The sim RTSP server in its own process: renders 4 frames (and dumps them), or serves a dump."""
     cmd = [sys.executable, "-m", "mocks.rtsp_server", "--port", str(port), "--fps", str(FPS), "--frames", "4"]
     if dump is not None:
         cmd += ["--dump", str(dump)]
     if frames_from is not None:
         cmd += ["--frames-from", str(frames_from)]
+    cmd += list(extra)
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + timeout_s
     line = ""
@@ -126,6 +127,31 @@ async def test_rtsp_depth_is_bit_exact_colour_close_and_pairs_match(served):
         assert st["color"].state == st["depth"].state == "ok"
     finally:
         await cam.close()
+
+
+async def test_rtsp_sender_clock_jump_is_not_paired(served):
+    """Every 3rd depth frame dated 0.9 periods early lands 0.1 period after the previous colour frame.
+    Depth decodes far sooner than colour, so a naive newest-pair would pair it with the previous
+    colour frame; the driver must notice that the stamp is closer to its predecessor than a sensor can
+    expose and leave that frame unpaired."""
+    _, colors, depths, dump = served
+    port = free_port()
+    proc = start_server(port, frames_from=dump, extra=["--clock-fault-every", "3"])
+    cam = make_camera(cfg_for(port, pair_tolerance_s=0.3 / FPS))
+    try:
+        await cam.connect(timeout_s=15)
+        await wait_sender_clock(cam)
+        for _ in range(8):
+            f = await cam.capture(timeout_s=10, max_age_s=1.0)
+            k = [k for k in range(len(depths)) if np.array_equal(f.depth, depths[k])][0]
+            scores = [psnr(f.color, c) for c in colors]
+            assert int(np.argmax(scores)) == k, f"colour of served frame {np.argmax(scores)} paired with depth {k}"
+            await asyncio.sleep(0.7 / FPS)
+        assert cam.status()["depth"].clock_jumps >= 2
+        assert cam.status()["color"].clock_jumps == 0
+    finally:
+        await cam.close()
+        stop_server(proc)
 
 
 async def test_rtsp_probe_reports_expected_caps_and_dead_urls(served):

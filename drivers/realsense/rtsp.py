@@ -56,6 +56,10 @@ class DecodedFrame:
     t_sender: float | None
     seq: int
     source: str = "arrival"  # "sender" (RTCP SR capture time) or "arrival" (host clock at the appsink)
+    # Stamped closer to (or before) the previous frame of its stream than half a frame period: the
+    # sender's clock mapping jumped (an SR computed across a stall, a clock step). A sensor cannot
+    # expose twice within a period, so this stamp is not trusted for pairing.
+    clock_suspect: bool = False
 
 
 @dataclass
@@ -72,6 +76,7 @@ class StreamStatus:
     timestamp_source: str = ""  # "sender" (RTCP SR) or "arrival"
     no_sender_time: int = 0  # frames without a sender capture time (no SR yet, or the meta was lost)
     implausible_sender_time: int = 0  # frames whose sender time was too far from the arrival time
+    clock_jumps: int = 0  # frames stamped < half a frame period after the previous one (not paired)
 
 
 class RtspStream:
@@ -91,6 +96,7 @@ class RtspStream:
         self._generation = 0
         self.Gst, _, self.GstVideo = require_gst(device=device)
         self._ntp_caps = self.Gst.Caps.from_string("timestamp/x-ntp")
+        self._frame_period_s = 0.0  # from the caps' framerate; 0 = unknown (no spacing check)
 
     # ---- pipeline -------------------------------------------------------------------------------------
     def elements(self) -> list[str]:
@@ -188,7 +194,12 @@ class RtspStream:
             if gen != self._generation:
                 return Gst.FlowReturn.OK
             self._seq += 1
-            decoded = DecodedFrame(frame, t, t_arrival, t_sender, self._seq, src)
+            prev = self.ring[-1] if self.ring else None
+            suspect = (prev is not None and prev.source == src == "sender" and self._frame_period_s > 0
+                       and t - prev.t < 0.5 * self._frame_period_s)
+            if suspect:
+                self.status.clock_jumps += 1
+            decoded = DecodedFrame(frame, t, t_arrival, t_sender, self._seq, src, suspect)
             self.ring.append(decoded)
             st = self.status
             st.frames += 1
@@ -209,6 +220,8 @@ class RtspStream:
         caps = sample.get_caps()
         info = GstVideo.VideoInfo.new_from_caps(caps)
         w, h = info.width, info.height
+        if info.fps_n > 0 and info.fps_d > 0:
+            self._frame_period_s = info.fps_d / info.fps_n
         stride = info.stride[0]
         buf = sample.get_buffer()
         ok, mi = buf.map(Gst.MapFlags.READ)
@@ -386,7 +399,9 @@ class RtspVisionCamera(RgbdCamera):
         now = time.time()
         fresh = {k: [f for f in s.newest() if f.t >= now - max_age_s] for k, s in self.streams.items()}
         parts = [f"{k}: {len(v)} frame(s) younger than {max_age_s:.3g} s "
-                 f"({self.streams[k].status.timestamp_source or 'no'} timestamps)" for k, v in fresh.items()]
+                 f"({self.streams[k].status.timestamp_source or 'no'} timestamps"
+                 + (f", {n} stamped within half a frame period of the previous one and not paired"
+                    if (n := sum(f.clock_suspect for f in v)) else "") + ")" for k, v in fresh.items()]
         if fresh.get("color") and fresh.get("depth"):
             dt = min(abs(c.t - d.t) for c in fresh["color"] for d in fresh["depth"])
             hint = " (arrival timestamps: set color_latency_s)" if any(
@@ -412,8 +427,8 @@ class RtspVisionCamera(RgbdCamera):
 
     def _newest_pair(self, oldest_t: float) -> tuple[DecodedFrame, DecodedFrame] | None:
         tol = self.config.pair_tolerance_s
-        colors = [f for f in self.streams["color"].newest() if f.t >= oldest_t]
-        depths = [f for f in self.streams["depth"].newest() if f.t >= oldest_t]
+        colors = [f for f in self.streams["color"].newest() if f.t >= oldest_t and not f.clock_suspect]
+        depths = [f for f in self.streams["depth"].newest() if f.t >= oldest_t and not f.clock_suspect]
         if not colors or not depths:
             return None
         for d in reversed(depths):
