@@ -86,6 +86,42 @@ class RecorderConfig(StrictModel):
     fsync: bool = Field(True, description="fsync after each timed flush (survives power loss, not only a crash)")
     chunk_crcs: bool = Field(True, description="CRC every chunk so `recover` can tell a corrupt chunk from a good "
                                                "one (costs ~20 % of peak write throughput)")
+    writeback_every_bytes: int = Field(8 * 2**20, ge=0, le=512 * 2**20,
+                                       description="after this many bytes, start writing them to the disk without "
+                                                   "waiting (Linux sync_file_range); 0 leaves it to the kernel")
+
+
+_SYNC_FILE_RANGE_WRITE = 2  # <linux/fs.h>: start writeback of dirty pages, wait for nothing
+
+
+def _writeback_starter() -> Callable[[int], bool] | None:
+    """``start(fd)``: queue the file's dirty pages for writing to the disk and return at once.
+
+    Without it the kernel starts writeback only past ``dirty_background_ratio`` (GBs on a large
+    machine) or after ``dirty_expire_centisecs``, so the disk sits idle while we write and the
+    next fsync then waits for everything; started early, the disk writes while we produce the
+    next chunk and an fsync waits only for what is still in flight. Returns False where the file
+    cannot do it (not Linux, a pipe); raises OSError for a real I/O error (EIO, ENOSPC)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.sync_file_range
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = (ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint)
+    fn.restype = ctypes.c_int
+
+    def start(fd: int) -> bool:
+        # offset 0, length 0: the whole file; the kernel only visits pages tagged dirty
+        if fn(fd, 0, 0, _SYNC_FILE_RANGE_WRITE) == 0:
+            return True
+        err = ctypes.get_errno()
+        if err in (errno.EINVAL, errno.ESPIPE, errno.ENOSYS, errno.EOPNOTSUPP):
+            return False
+        raise OSError(err, os.strerror(err))
+
+    return start
 
 
 def _create_owner_only(path: Path) -> int:
@@ -396,6 +432,16 @@ class Recorder:
         first_unflushed: float | None = None
         writer = None
         operation = "open"
+        start_writeback = _writeback_starter() if self.config.writeback_every_bytes else None
+        not_started = 0  # bytes handed to the writer since writeback was last started
+
+        def wrote(n: int) -> None:
+            nonlocal not_started, start_writeback
+            not_started += n
+            if start_writeback is not None and not_started >= self.config.writeback_every_bytes:
+                not_started = 0
+                if not start_writeback(fd):
+                    start_writeback = None
 
         def flush() -> None:
             nonlocal first_unflushed
@@ -463,6 +509,7 @@ class Recorder:
                         # track size changes quickly upwards (memory safety), slowly downwards
                         self._size_estimate[item.topic] = max(len(data), int(0.8 * prev + 0.2 * len(data)))
                     self._log(ch, data, item.log_time_ns)
+                    wrote(len(data))
                     self._counts[item.topic] += 1
                     pending[item.topic] += 1
                     if first_unflushed is None:
@@ -473,6 +520,7 @@ class Recorder:
                     media_type, data = item.payload
                     writer.attach(log_time=item.log_time_ns, create_time=item.log_time_ns, name=item.topic,
                                   media_type=media_type, data=data)
+                    wrote(len(data))
                 if first_unflushed is not None and \
                         time.monotonic() - first_unflushed >= self.config.flush_interval_s:
                     flush()
