@@ -180,7 +180,9 @@ def classify_points(points: NDArray[np.floating], edge: NDArray[np.bool_] | None
     classes = np.full(n, PointClass.OUTLIER, dtype=np.int8)
     if n == 0:
         return classes, np.zeros(0, dtype=np.int64)
-    tree = tree if tree is not None else cKDTree(p)
+    # an unbalanced, non-compacted tree builds in half the time; query_pairs finds the same pairs
+    # (only their order differs, and everything below is a count over them)
+    tree = tree if tree is not None else cKDTree(p, balanced_tree=False, compact_nodes=False)
     r = cfg.radius_m
     # Every neighbour pair once (a dual-tree traversal, about half the work of one ball query per
     # point); the per-point counts and the per-class neighbour counts below are then bincounts over

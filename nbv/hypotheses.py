@@ -283,7 +283,10 @@ def dplane_cells(dp: DPlane, tree: cKDTree | None, cover_points: NDArray, cfg: H
     nb = max(1, int(math.ceil((b_hi - b_lo) / cfg.dplane_cell_m)))
     occupied = np.zeros(na * nb, dtype=bool)
     if tree is not None and len(cover_points):
-        radius = math.hypot(max(abs(a_lo), abs(a_hi)), max(abs(b_lo), abs(b_hi))) + cfg.dplane_slab_m
+        # the smallest ball about the centre holding the whole slab box below (a, b and the normal
+        # are orthonormal; the 1e-9 covers their rounding): only points inside it can fall in a cell
+        radius = math.sqrt(max(abs(a_lo), abs(a_hi)) ** 2 + max(abs(b_lo), abs(b_hi)) ** 2
+                           + max(cfg.dplane_slab_m, cfg.dplane_distance_m / 3) ** 2) * (1.0 + 1e-9)
         idx = tree.query_ball_point(dp.center, radius)
         if idx:
             q = cover_points[np.asarray(idx, dtype=np.int64)] - dp.center
@@ -420,7 +423,8 @@ class DPlaneSet:
                 r = 1.5 * (spread + cfg.dplane_min_patch_m) + cfg.dplane_slab_m
                 lo, hi = np.minimum(lo, dp.center - r), np.maximum(hi, dp.center + r)
             cover = cover[np.all((cover >= lo) & (cover <= hi), axis=1)] if np.all(np.isfinite(lo)) else cover[:0]
-        tree = cKDTree(cover) if len(cover) else None
+        # built once per update for a few dozen ball queries: the unbalanced tree builds in half the time
+        tree = cKDTree(cover, balanced_tree=False, compact_nodes=False) if len(cover) else None
         for dp in self.active:
             before = dp.coverage
             dp.coverage, dp.open_cells = dplane_cells(dp, tree, cover, cfg)

@@ -49,7 +49,7 @@ from threadpoolctl import threadpool_limits
 from acquisition.config import StrictModel
 from nbv.hypotheses import DPlaneSet, HypothesisConfig, cover_mask, frontier_hypotheses, view_pose
 from nbv.reachability import ReachabilityChecker, ReachabilityConfig, SelectionStats
-from nbv.scoring import ScoringConfig, score_hypotheses
+from nbv.scoring import ScoringConfig, prepare_targets, score_hypotheses
 from nbv.types import Box, EdgePoints, PlanResult, PointClass, StopDecision, ViewData, ViewHypothesis, ViewReachability
 from nbv.visibility import VisibilityConfig, visible_mask
 
@@ -276,8 +276,10 @@ class NbvPlanner:
             self.issued[-1].T_base_scanner[:3, 3] if self.issued else None)
         eyes = np.vstack([cams, np.array([h.T_base_scanner[:3, 3] for h in self.issued]).reshape(-1, 3)])
         gain = self._gain_filter(targets, target_normals, kinds, eyes) if cfg.nv_mode == "gain" else None
+        # every score below is against the same targets: subsample them once
+        prepared = prepare_targets(targets, target_normals, cfg.scoring, cfg.hypotheses.seed, weights)
         ranked = score_hypotheses(hyps, targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
-                                  seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
+                                  seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain, prepared=prepared)
         min_gain = max(cfg.min_visible_points, cfg.min_gain_fraction * int(in_voi.sum()))
         useful = [h for h in ranked if h.visible >= min_gain]
         timings["scoring"] = time.perf_counter() - t
@@ -297,14 +299,14 @@ class NbvPlanner:
             if h.kind != "spherical":
                 return h.visible >= min_gain
             score_hypotheses([h], targets, target_normals, None, prev, cfg.scoring, cfg.visibility,
-                             seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
+                             seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain, prepared=prepared)
             return h.visible >= min_gain
 
         def sees_enough(h: ViewHypothesis) -> bool:
             if h.kind != "spherical":
                 return True
             score_hypotheses([h], targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
-                             seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain)
+                             seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain, prepared=prepared)
             return h.visible >= min_gain
 
         if cfg.nv_mode == "gain":

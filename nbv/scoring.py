@@ -26,6 +26,7 @@ evaluation harness can compare them on the phantoms.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Callable, Literal
 
@@ -94,22 +95,24 @@ def target_subsample(n: int, k: int, seed: int) -> NDArray[np.int64]:
 GainFilter = Callable[[NDArray[np.float64], NDArray[np.int64]], NDArray[np.bool_]]
 
 
-def score_hypotheses(hypotheses: list[ViewHypothesis], targets: NDArray, target_normals: NDArray,
-                     occluders: NDArray | None, previous_position: NDArray | None,
-                     config: ScoringConfig | None = None, visibility: VisibilityConfig | None = None,
-                     seed: int = 0, weights: NDArray | None = None,
-                     gain_filter: GainFilter | None = None) -> list[ViewHypothesis]:
-    """Set ``visible`` and ``score`` on every hypothesis; return them best first (stable for ties).
+@dataclass(frozen=True)
+class ScoringTargets:
+    """The targets as ``score_hypotheses`` evaluates them: the fixed-seed subsample (``sel``, indices
+    into the full arrays) of points, normals and weights, and the factor that scales a subsample
+    count back to the full one. ``prepare_targets`` builds it once per planning iteration — the
+    planner scores its hypotheses and then up to hundreds of stand-in poses against the same targets."""
 
-    ``weights`` (one per target, default 1) lets a target stand for several points (an open DPlane
-    cell stands for the model points that would fill it). ``gain_filter(T_base_scanner, idx)``
-    (optional) says which of the targets ``idx`` a view from that pose would actually learn
-    something about (e.g. not from the direction they were already seen from); only visible
-    targets it accepts count towards Nv. ``previous_position`` None (no view yet) makes d = 0 for
-    all, i.e. the distance term neutral.
-    """
+    points: NDArray[np.float64]
+    normals: NDArray[np.float64]
+    weights: NDArray[np.float64]
+    sel: NDArray[np.int64]
+    scale: float
+
+
+def prepare_targets(targets: NDArray, target_normals: NDArray, config: ScoringConfig | None = None,
+                    seed: int = 0, weights: NDArray | None = None) -> ScoringTargets:
+    """The subsampled targets of ``score_hypotheses`` (see ``ScoringTargets``)."""
     cfg = config or ScoringConfig()
-    vis = visibility or VisibilityConfig()
     t = np.asarray(targets, dtype=np.float64).reshape(-1, 3)
     tn = np.asarray(target_normals, dtype=np.float64).reshape(-1, 3)
     w = np.ones(len(t)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
@@ -121,6 +124,29 @@ def score_hypotheses(hypotheses: list[ViewHypothesis], targets: NDArray, target_
         sel = target_subsample(len(t), cfg.max_target_points, seed)
         scale = float(w.sum() / w[sel].sum())
         t, tn, w = t[sel], tn[sel], w[sel]
+    return ScoringTargets(t, tn, w, sel, scale)
+
+
+def score_hypotheses(hypotheses: list[ViewHypothesis], targets: NDArray, target_normals: NDArray,
+                     occluders: NDArray | None, previous_position: NDArray | None,
+                     config: ScoringConfig | None = None, visibility: VisibilityConfig | None = None,
+                     seed: int = 0, weights: NDArray | None = None,
+                     gain_filter: GainFilter | None = None,
+                     prepared: ScoringTargets | None = None) -> list[ViewHypothesis]:
+    """Set ``visible`` and ``score`` on every hypothesis; return them best first (stable for ties).
+
+    ``weights`` (one per target, default 1) lets a target stand for several points (an open DPlane
+    cell stands for the model points that would fill it). ``gain_filter(T_base_scanner, idx)``
+    (optional) says which of the targets ``idx`` a view from that pose would actually learn
+    something about (e.g. not from the direction they were already seen from); only visible
+    targets it accepts count towards Nv. ``previous_position`` None (no view yet) makes d = 0 for
+    all, i.e. the distance term neutral. ``prepared`` (``prepare_targets`` of the same targets,
+    normals, weights, config and seed) saves subsampling them again on every call.
+    """
+    cfg = config or ScoringConfig()
+    vis = visibility or VisibilityConfig()
+    pt = prepared if prepared is not None else prepare_targets(targets, target_normals, cfg, seed, weights)
+    t, tn, w, sel, scale = pt.points, pt.normals, pt.weights, pt.sel, pt.scale
     prev = None if previous_position is None else np.asarray(previous_position, dtype=np.float64)
 
     def nv_of(h: ViewHypothesis, occ: NDArray | None, rolls: int) -> float:

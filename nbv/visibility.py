@@ -202,7 +202,14 @@ def _stage(T_eye: NDArray, K_full: CameraIntrinsics, pts: NDArray, nrm: NDArray,
 def _prep(points, normals, occluders):
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-    occ = None if occluders is None else np.asarray(occluders, dtype=np.float64).reshape(-1, 3)
+    occ = None
+    if occluders is not None:
+        # the z-buffer projects occluders in float32; a float32 cloud (the planner's thinned model)
+        # stays as it is instead of a float64 round trip per eye
+        occ = np.asarray(occluders)
+        if occ.dtype != np.float32:
+            occ = occ.astype(np.float64)
+        occ = occ.reshape(-1, 3)
     return pts, nrm, occ
 
 
