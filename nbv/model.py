@@ -239,9 +239,21 @@ class ReconstructionModel:
         self.revision += 1
 
     # ------------------------------------------------------------------ fusion
-    def _gather(self, box: Box) -> dict[str, NDArray]:
-        """Every stored point inside ``box`` in the base frame, with its provenance."""
-        parts: dict[str, list] = {k: [] for k in ("p", "n", "c", "l", "edge", "view", "pos", "local")}
+    @staticmethod
+    def _view_colors(v: ViewData, idx: NDArray[np.int64]) -> NDArray[np.float64]:
+        return np.asarray(v.colors, dtype=np.float64)[idx] if v.colors is not None else np.full((len(idx), 3), 0.5)
+
+    @staticmethod
+    def _view_labels(v: ViewData, idx: NDArray[np.int64]) -> NDArray[np.int64]:
+        return np.asarray(v.labels, dtype=np.int64)[idx] if v.labels is not None \
+            else np.full(len(idx), UNKNOWN_LABEL, dtype=np.int64)
+
+    def _gather(self, box: Box, extras: bool = True) -> dict[str, NDArray]:
+        """Every stored point inside ``box`` in the base frame, with its provenance; colours and
+        labels only with ``extras``."""
+        keys = ("p", "n", "c", "l", "edge", "view", "pos", "local") if extras else \
+            ("p", "n", "edge", "view", "pos", "local")
+        parts: dict[str, list] = {k: [] for k in keys}
         for s in self._stored:
             v, T = s.view, s.view.T_base_scanner
             pb = apply(T, v.points)
@@ -249,29 +261,31 @@ class ReconstructionModel:
             idx = np.flatnonzero(m)
             parts["p"].append(pb[idx])
             parts["n"].append(rotate(T, v.normals[idx]))
-            parts["c"].append(np.asarray(v.colors, dtype=np.float64)[idx] if v.colors is not None
-                              else np.full((len(idx), 3), 0.5))
-            parts["l"].append(np.asarray(v.labels, dtype=np.int64)[idx] if v.labels is not None
-                              else np.full(len(idx), UNKNOWN_LABEL, dtype=np.int64))
+            if extras:
+                parts["c"].append(self._view_colors(v, idx))
+                parts["l"].append(self._view_labels(v, idx))
             parts["edge"].append(s.edge[idx] & ~s.resolved[idx])
             parts["view"].append(np.full(len(idx), v.index, dtype=np.int32))
             parts["pos"].append(np.full(len(idx), s.pos, dtype=np.int32))
             parts["local"].append(idx.astype(np.int64))
         if not self._stored:
-            return {"p": np.zeros((0, 3)), "n": np.zeros((0, 3)), "c": np.zeros((0, 3)),
-                    "l": np.zeros(0, np.int64), "edge": np.zeros(0, bool), "view": np.zeros(0, np.int32),
-                    "pos": np.zeros(0, np.int32), "local": np.zeros(0, np.int64)}
+            empty = {"p": np.zeros((0, 3)), "n": np.zeros((0, 3)), "c": np.zeros((0, 3)),
+                     "l": np.zeros(0, np.int64), "edge": np.zeros(0, bool), "view": np.zeros(0, np.int32),
+                     "pos": np.zeros(0, np.int32), "local": np.zeros(0, np.int64)}
+            return {k: empty[k] for k in keys}
         return {k: np.concatenate(v) for k, v in parts.items()}
 
     def _fuse(self) -> dict[str, NDArray]:
         if self._fused is not None:
             return self._fused
         t0 = time.perf_counter()
-        g = self._gather(self.context)
+        # colours and labels (means / majorities over each voxel) wait until someone reads them
+        # (``_fuse_extras``): classes and the planner need neither, and they are a fifth of the fusion
+        g = self._gather(self.context, extras=False)
         vox = self.config.classify.point_voxel_m
         n = len(g["p"])
         if n == 0:
-            self._fused = {"p": g["p"], "n": g["n"], "c": g["c"], "l": g["l"].astype(np.int32),
+            self._fused = {"p": g["p"], "n": g["n"], "c": np.zeros((0, 3)), "l": np.zeros(0, np.int32),
                            "edge": g["edge"], "view": g["view"], "pixel": np.zeros((0, 2), np.int32),
                            "in_voi": np.zeros(0, bool)}
             return self._fused
@@ -290,9 +304,6 @@ class ReconstructionModel:
         inv_order = np.empty(n, dtype=np.int64)
         inv_order[order] = np.arange(n)
         gid = group[inv_order]  # voxel id of every gathered point
-        colors = np.column_stack([np.bincount(gid, g["c"][:, k], m) for k in range(3)]) / \
-            np.bincount(gid, minlength=m)[:, None]
-        labels = self._majority(gid, g["l"], m)
         nsum = np.column_stack([np.bincount(gid, g["n"][:, k], m) for k in range(3)])
         nlen = np.linalg.norm(nsum, axis=1)
         normals = np.where(nlen[:, None] > 1e-6, nsum / np.maximum(nlen, 1e-12)[:, None], g["n"][rep])
@@ -300,10 +311,30 @@ class ReconstructionModel:
         for s in self._stored:
             sel = g["pos"][rep] == s.pos
             pix[sel] = s.view.pixels[g["local"][rep][sel]]
-        self._fused = {"p": g["p"][rep], "n": normals, "c": colors, "l": labels, "edge": g["edge"][rep],
-                       "view": g["view"][rep], "pixel": pix, "in_voi": self.voi.contains(g["p"][rep])}
+        self._fused = {"p": g["p"][rep], "n": normals, "edge": g["edge"][rep],
+                       "view": g["view"][rep], "pixel": pix, "in_voi": self.voi.contains(g["p"][rep]),
+                       "_gid": gid, "_pos": g["pos"], "_local": g["local"]}
         self.timings_s["fuse"] = time.perf_counter() - t0
         return self._fused
+
+    def _fuse_extras(self) -> dict[str, NDArray]:
+        """``_fuse`` with the per-voxel mean colour ("c") and majority label ("l") filled in, from
+        the same gathered points in the same order as the rest of the fusion."""
+        f = self._fuse()
+        if "c" in f:
+            return f
+        gid, pos, local = f["_gid"], f["_pos"], f["_local"]
+        m = len(f["p"])
+        c_parts, l_parts = [], []
+        for s in self._stored:
+            idx = local[pos == s.pos]  # this view's gathered points, in gathering order
+            c_parts.append(self._view_colors(s.view, idx))
+            l_parts.append(self._view_labels(s.view, idx))
+        c, lab = np.concatenate(c_parts), np.concatenate(l_parts)
+        f["c"] = np.column_stack([np.bincount(gid, c[:, k], m) for k in range(3)]) / \
+            np.bincount(gid, minlength=m)[:, None]
+        f["l"] = self._majority(gid, lab, m)
+        return f
 
     @staticmethod
     def _majority(gid: NDArray[np.int64], labels: NDArray[np.int64], m: int) -> NDArray[np.int32]:
@@ -336,7 +367,7 @@ class ReconstructionModel:
         return self._classes
 
     def _get(self, k: str) -> NDArray:
-        f = self._fuse()
+        f = self._fuse_extras() if k in ("c", "l") else self._fuse()
         return f[k][f["in_voi"]]
 
     @property

@@ -51,7 +51,7 @@ from nbv.hypotheses import DPlaneSet, HypothesisConfig, cover_mask, frontier_hyp
 from nbv.reachability import ReachabilityChecker, ReachabilityConfig, SelectionStats
 from nbv.scoring import ScoringConfig, prepare_targets, score_hypotheses
 from nbv.types import Box, EdgePoints, PlanResult, PointClass, StopDecision, ViewData, ViewHypothesis, ViewReachability
-from nbv.visibility import VisibilityConfig, visible_mask
+from nbv.visibility import VisibilityConfig, row_norms, visible_mask
 
 
 class PlannerModel(Protocol):
@@ -417,7 +417,7 @@ class NbvPlanner:
         def accept(T: NDArray, idx: NDArray) -> NDArray[np.bool_]:
             t = targets[idx]
             ray = T[:3, 3] - t
-            ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+            ray /= row_norms(ray)[:, None]
             ok = np.ones(len(idx), dtype=bool)
             if prev_dirs is not None:
                 ok &= np.einsum("nk,nvk->nv", ray, prev_dirs[idx]).max(axis=1) <= cos_nov
@@ -440,7 +440,7 @@ def best_cos_incidence(points: NDArray, normals: NDArray, eyes: NDArray) -> NDAr
     best = np.full(len(p), -1.0)
     for e in np.asarray(eyes, dtype=np.float64):
         r = e - p
-        best = np.maximum(best, np.einsum("ij,ij->i", normals, r) / np.linalg.norm(r, axis=1))
+        best = np.maximum(best, np.einsum("ij,ij->i", normals, r) / row_norms(r))
     return best
 
 

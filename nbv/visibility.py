@@ -96,12 +96,35 @@ def _in_image(uv: NDArray, z: NDArray, K: CameraIntrinsics, margin_px: float) ->
             & (uv[:, 1] >= -0.5 + margin_px) & (uv[:, 1] <= K.height - 0.5 - margin_px))
 
 
+def row_norms(v: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.linalg.norm(v, axis=1)`` of N×3 rows, bit for bit (the same squares summed in the same
+    order), without its generic-axis overhead: this runs for every eye of every hypothesis."""
+    sq = v * v
+    return np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2])
+
+
+def _nan_to_minus_one(c: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.nan_to_num(c, nan=-1.0)``; the full conversion only runs when something is not finite."""
+    if not np.isfinite(c).all():
+        return np.nan_to_num(c, nan=-1.0)
+    return c
+
+
 def _cos_incidence(points: NDArray, normals: NDArray, eye: NDArray) -> NDArray[np.float64]:
     ray = eye - points
-    d = np.linalg.norm(ray, axis=1)
+    d = row_norms(ray)
     with np.errstate(invalid="ignore", divide="ignore"):
         c = np.einsum("ij,ij->i", normals, ray) / d
-    return np.nan_to_num(c, nan=-1.0)
+    return _nan_to_minus_one(c)
+
+
+def _cos_incidence_from_offsets(normals: NDArray, offsets: NDArray) -> NDArray[np.float64]:
+    """``_cos_incidence(points, normals, eye)`` given ``offsets = points − eye`` (the ray is their
+    negation, which IEEE arithmetic carries through the dot product and the division exactly)."""
+    d = row_norms(offsets)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = -(np.einsum("ij,ij->i", normals, offsets) / d)
+    return _nan_to_minus_one(c)
 
 
 def geometric_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals: NDArray,
@@ -150,7 +173,8 @@ class ZBuffer:
                 col = np.floor(h[:, 0] / z + 0.5)
                 row = np.floor(h[:, 1] / z + 0.5)
             ok &= (col >= 0) & (col < K.width) & (row >= 0) & (row < K.height)
-            cell = row[ok].astype(np.int64) * K.width + col[ok].astype(np.int64)
+            # row·W + col of in-image cells is an integer below W·H ≪ 2²⁴: exact in float32
+            cell = (row * np.float32(K.width) + col)[ok].astype(np.int64)
             # ufunc.at is the unbuffered scatter-min: repeated cells keep the smallest depth
             np.minimum.at(self.depth, cell, z[ok])
 
@@ -184,11 +208,20 @@ class ZBuffer:
 def _stage(T_eye: NDArray, K_full: CameraIntrinsics, pts: NDArray, nrm: NDArray, occ: NDArray | None,
            cfg: VisibilityConfig, camera: bool) -> NDArray[np.bool_]:
     """One optical centre's test: frustum (+ range for the camera), incidence, then occlusion."""
-    uv, z = K_full.project(_to_frame(T_eye, pts))
-    m = _in_image(uv, z, K_full, cfg.image_margin_px if camera else 0.0)
+    # _to_frame, CameraIntrinsics.project, _in_image and _cos_incidence inlined, same arithmetic in
+    # the same order: the offsets from the eye serve the frame change and the incidence alike
+    d = pts - T_eye[:3, 3]
+    pc = d @ T_eye[:3, :3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K_full.fx * pc[:, 0] / z + K_full.cx
+        v = K_full.fy * pc[:, 1] / z + K_full.cy
+    margin = cfg.image_margin_px if camera else 0.0
+    m = ((z > 1e-6) & (u >= -0.5 + margin) & (u <= K_full.width - 0.5 - margin)
+         & (v >= -0.5 + margin) & (v <= K_full.height - 0.5 - margin))
     if camera:
         m &= (z >= cfg.min_range_m) & (z <= cfg.max_range_m)
-    cos_i = _cos_incidence(pts, nrm, T_eye[:3, 3])
+    cos_i = _cos_incidence_from_offsets(nrm, d)
     m &= cos_i >= math.cos(cfg.max_incidence_rad)
     if occ is None or not m.any():
         return m
@@ -258,9 +291,10 @@ def visible_fraction(T_base_scanner: NDArray[np.float64], points: NDArray, norma
     idx = np.flatnonzero(cam)
     Kp = projector_intrinsics(intrinsics, cfg.projector_fov_scale)
     lit = np.zeros(len(idx))
+    p_cam, n_cam = pts[idx], nrm[idx]
     for k in range(roll_samples):
         Tr = roll_about_axis(T, 2.0 * math.pi * k / roll_samples)
-        lit += _stage(Tr @ T_SCANNER_PROJECTOR, Kp, pts[idx], nrm[idx], occ, cfg, camera=False)
+        lit += _stage(Tr @ T_SCANNER_PROJECTOR, Kp, p_cam, n_cam, occ, cfg, camera=False)
     out[idx] = lit / roll_samples
     return out
 
@@ -321,5 +355,5 @@ def optical_axis(T_base_scanner: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 __all__ = ["VisibilityConfig", "ZBuffer", "MeshVisibility", "visible_mask", "visible_fraction", "geometric_mask",
-           "roll_about_axis",
+           "roll_about_axis", "row_norms",
            "T_SCANNER_PROJECTOR", "scanner_T_projector", "camera_position", "optical_axis"]
