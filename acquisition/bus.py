@@ -228,6 +228,20 @@ class BusConfig(StrictModel):
                                                  "never use it. If enabled, size it above one frame "
                                                  "(zenoh's 16 MiB default is not)")
     frame_queue_depth: int = Field(2, ge=1, le=64, description="frames kept per frame topic before the oldest drops")
+    frame_send_timeout_s: float = Field(
+        0.5, gt=0.0, le=10.0,
+        description="how long a frame whose first fragment got onto the link may take to get all its "
+                    "fragments queued before zenoh drops it (DROP congestion control). zenoh's 50 ms default "
+                    "dropped 11 of 13 full-resolution frames on loopback: 38 MB are 600 fragments and take "
+                    ">= 40 ms to send, far more on a loaded host. A link that is full from the start still "
+                    "drops a frame after 1 ms; a monitor that stalls mid-frame costs the frames thread up to "
+                    "this long per frame (state and commands have their own thread and queue)")
+    malloc_keep_bytes: int = Field(
+        256 * 2**20, ge=0, le=2**31 - 1,
+        description="let glibc's malloc keep up to this much freed memory for reuse instead of returning "
+                    "frame-sized buffers to the kernel (process-wide; 0 = glibc defaults). With the defaults "
+                    "every 38 MB frame is serialised and copied into fresh pages the kernel must fault in and "
+                    "zero: 4-5x the cost of the copy itself (bench/bench_zenoh.py)")
     state_queue_depth: int = Field(1024, ge=16, le=100_000,
                                    description="state messages kept per topic while the link is stalled")
     command_timeout_s: float = Field(10.0, gt=0.0, le=600.0, description="longest a command handler may take")
@@ -298,6 +312,11 @@ def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
         "scouting/multicast/enabled": cfg.multicast_scouting,
         "scouting/gossip/enabled": cfg.gossip_scouting,
         "transport/shared_memory/enabled": cfg.shm_pool_size_bytes > 0,
+        # only frames use DROP: once a frame's first fragment is on the link, give the rest time
+        # to follow on a healthy link (zenoh's wait_before_drop, 1 ms, still drops a frame that
+        # meets a full queue)
+        "transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments": int(
+            cfg.frame_send_timeout_s * 1e6),
     }
     if cfg.shm_pool_size_bytes > 0:
         settings["transport/shared_memory/transport_optimization/pool_size"] = cfg.shm_pool_size_bytes
@@ -349,6 +368,42 @@ def loopback_config(*, listen_port: int | None = None, connect_port: int | None 
     return BusConfig(station=station, mode=mode, shm_pool_size_bytes=shm_pool_size_bytes,
                      listen=[f"tcp/127.0.0.1:{listen_port}"] if listen_port else [],
                      connect=[f"tcp/127.0.0.1:{connect_port}"] if connect_port else [])
+
+
+# --- process memory -------------------------------------------------------------------------
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -3, -8  # <malloc.h>
+_malloc_tuned = 0
+
+
+def keep_freed_memory(limit_bytes: int) -> bool:
+    """Make glibc's malloc reuse freed frame-sized buffers (process-wide, idempotent).
+
+    By default glibc serves allocations above 32 MiB with their own mmap and unmaps them on
+    free, and a thread's arena unmaps a sub-heap as soon as it is empty, so every frame's
+    serialised bytes, zenoh's copy of them and the subscriber's decoded copy arrive in fresh
+    pages that the kernel faults in and zeroes: SerializeToString of a 38 MB PointCloud took
+    100-120 ms instead of 20 ms, ``ZBytes(data)`` 50 ms instead of 10 ms. Allocations up to
+    ``limit_bytes`` now come from the heap, up to ``limit_bytes`` of free memory stays there,
+    and threads started from now on share the main arena, the one that keeps its memory
+    (threads that already allocated keep their arenas). Returns False if this is not glibc.
+    """
+    global _malloc_tuned
+    if limit_bytes <= 0 or limit_bytes <= _malloc_tuned:
+        return _malloc_tuned > 0
+    try:
+        import ctypes
+
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc (musl, macOS): nothing to tune
+        return False
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    limit = min(int(limit_bytes), 2**31 - 1)
+    ok = bool(mallopt(_M_MMAP_THRESHOLD, limit)) and bool(mallopt(_M_TRIM_THRESHOLD, limit)) \
+        and bool(mallopt(_M_ARENA_MAX, 1))
+    if ok:
+        _malloc_tuned = limit
+    return ok
 
 
 # --- the publisher side ---------------------------------------------------------------------
@@ -437,6 +492,8 @@ class Bus:
             raise ConfigError(f"bus: station {station!r} differs from bus.station {bc.station!r} (the ACL and "
                               "keys must agree)")
         self._zconfig = make_zenoh_config(bc) if bc else zenoh_config
+        # before start() creates the frame thread and zenoh's threads, so they share the main arena
+        keep_freed_memory(bc.malloc_keep_bytes if bc else BusConfig.model_fields["malloc_keep_bytes"].default)
         self.frame_queue_depth = frame_queue_depth or (bc.frame_queue_depth if bc else 2)
         self.state_queue_depth = state_queue_depth or (bc.state_queue_depth if bc else 1024)
         self.command_timeout_s = command_timeout_s or (bc.command_timeout_s if bc else 10.0)
@@ -850,6 +907,9 @@ class BusClient:
     def __init__(self, station: str, zenoh_config: zenoh.Config | BusConfig) -> None:
         self.station = check_station(station)
         self._zconfig = make_zenoh_config(zenoh_config) if isinstance(zenoh_config, BusConfig) else zenoh_config
+        # a monitor decodes every frame: the same fresh-page cost as on the publishing side
+        keep_freed_memory(zenoh_config.malloc_keep_bytes if isinstance(zenoh_config, BusConfig)
+                          else BusConfig.model_fields["malloc_keep_bytes"].default)
         self._session: zenoh.Session | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._subs: list[Subscription] = []

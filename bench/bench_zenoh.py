@@ -1,19 +1,22 @@
 """Zenoh publish throughput of full-resolution scanner frames over loopback vs a raw TCP socket.
 
-Payload: one serialised ``foxglove.PointCloud`` of a full PhoXi frame (2064×1544 points, xyz
-float32 ≈ 38 MB). The receiver is a separate process in every case:
+Payload: one ``foxglove.PointCloud`` of a full PhoXi frame (2064×1544 points, xyz float32
+≈ 38 MB). The receiver is a separate process in every case, a plain zenoh client with zenoh's
+default settings and shared memory off (a remote monitor's path):
 
-* raw TCP: length-prefixed frames with ``sendall`` → ``recv_into`` (the baseline);
-* zenoh put, ``CongestionControl.BLOCK`` (every frame delivered), shared memory off (a remote
-  monitor's path) and on (same-host peer with a pool that fits a frame);
-* ``Bus.publish`` on ``scanner/cloud`` as the daemon does it (``DROP``, ring of 2 newest):
-  delivered frames/s while offering frames as fast as they can be queued, for the full frame
-  and for the stride-4 live-view cloud the daemon actually publishes.
+* raw TCP: the serialised bytes, length-prefixed, ``sendall`` → ``recv_into`` (the baseline);
+* ``Bus.publish("scanner/cloud", msg)`` exactly as the daemon publishes: the protobuf message
+  goes through the frames ring (depth 2), is serialised on the bus's frames thread and put with
+  ``CongestionControl.DROP`` at ``DATA_LOW`` on a session built by ``make_zenoh_config`` from
+  the default ``BusConfig``. A new frame is offered whenever the ring has room (so none is
+  evicted unsent); zenoh may still drop a frame, so only frames the receiver got count;
+* for reference: ``Publisher.put`` of the already serialised bytes with ``BLOCK`` on the same
+  session config, without and with shared memory (same-host peer only).
 
 Throughput is measured from before the first send until the receiver reports the N-th frame.
-Target: zenoh (BLOCK, no SHM) ≥ 0.5× raw TCP.
+Target: ``Bus.publish`` (the daemon's path) ≥ 0.5× raw TCP.
 
-    .venv/bin/python -m bench.bench_zenoh [--frames 8] [--rounds 2]
+    .venv/bin/python -m bench.bench_zenoh [--frames 8] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -159,30 +162,39 @@ def bench_zenoh_put(data: bytes, n: int, shm: bool) -> float:
         session.close()
 
 
-async def _bench_bus(data_msg, duration_s: float) -> tuple[int, int, dict]:
-    from acquisition.bus import Bus, loopback_config, topic_key
+async def _bench_bus(msg, n: int, timeout_s: float = 60.0) -> tuple[float, int, dict]:
+    """``Bus.publish`` of ``msg`` until the receiver has ``n`` frames: (seconds, offered, bus stats)."""
+    from acquisition.bus import Bus, BusConfig, loopback_config, topic_key
 
     port = _free_port()
-    bus = Bus("bench", loopback_config(listen_port=port, station="bench"))
+    cfg = loopback_config(listen_port=port, station="bench")
+    bus = Bus("bench", cfg)
     await bus.start()
     p = await asyncio.create_subprocess_exec(
-        sys.executable, "-c", _ZENOH_RECEIVER, str(port), topic_key("bench", "scanner/cloud"), "0", "0",
+        sys.executable, "-c", _ZENOH_RECEIVER, str(port), topic_key("bench", "scanner/cloud"), str(n), "0",
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
     try:
         assert (await p.stdout.readline()).strip() == b"ready"
-        await asyncio.sleep(0.5)
-        p.stdin.write(b"count\n")
+        await asyncio.sleep(0.5)  # subscriber declaration reaches the publisher
+        p.stdin.write(b"wait\n")
         await p.stdin.drain()
+        done = asyncio.ensure_future(p.stdout.readline())
+        depth = BusConfig().frame_queue_depth
         offered = 0
-        t_end = time.monotonic() + duration_s
-        while time.monotonic() < t_end:
-            bus.publish("scanner/cloud", data_msg)
-            offered += 1
-            await asyncio.sleep(0.005)  # the loop stays free; the ring keeps the 2 newest
-        p.stdin.write(b"stop\n")
-        await p.stdin.drain()
-        got, nbytes = map(int, (await p.stdout.readline()).split())
-        return got, offered, bus.stats()["scanner/cloud"]
+        t0 = time.perf_counter()
+        while not done.done():
+            if time.perf_counter() - t0 > timeout_s:
+                raise RuntimeError(f"Bus.publish: the receiver got fewer than {n} frames in {timeout_s:.0f} s "
+                                   f"(offered {offered}, stats {bus.stats()['scanner/cloud']})")
+            if bus.pending() < depth:  # room in the ring: nothing offered is evicted unsent
+                bus.publish("scanner/cloud", msg)
+                offered += 1
+            await asyncio.wait({done}, timeout=0.001)  # the loop stays free
+        dt = time.perf_counter() - t0
+        line = done.result().decode()
+        if not line.startswith("done"):
+            raise RuntimeError(f"zenoh receiver failed: {line!r}")
+        return dt, offered, bus.stats()["scanner/cloud"]
     finally:
         p.stdin.close()
         await p.wait()
@@ -193,36 +205,48 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="bench_zenoh", description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--bus-seconds", type=float, default=3.0)
     args = ap.parse_args(argv)
     from acquisition import schemas
+    from acquisition.bus import BusConfig, keep_freed_memory
 
+    # what Bus() does in the daemon, before any of the measured threads exist, so every variant
+    # runs with the same allocator settings
+    keep_freed_memory(BusConfig().malloc_keep_bytes)
     data = _payload()
     mb = len(data) / 1e6
+    full = schemas.decode("foxglove.PointCloud", data)
     print(f"payload: foxglove.PointCloud {mb:.1f} MB (2064x1544 xyz float32), {args.frames} frames per run")
-    runs: dict[str, list[float]] = {"tcp": [], "zenoh": [], "zenoh_shm": []}
+    runs: dict[str, list[float]] = {"tcp": [], "bus": [], "zenoh": [], "zenoh_shm": []}
+    bus_info = []
     for _ in range(args.rounds):  # interleaved so machine load affects all alike
         runs["tcp"].append(bench_tcp(data, args.frames))
+        dt, offered, stats = asyncio.run(_bench_bus(full, args.frames))
+        runs["bus"].append(dt)
+        bus_info.append((offered, stats))
         runs["zenoh"].append(bench_zenoh_put(data, args.frames, shm=False))
         runs["zenoh_shm"].append(bench_zenoh_put(data, args.frames, shm=True))
     best = {k: min(v) for k, v in runs.items()}
     med = {k: float(np.median(v)) for k, v in runs.items()}
     total = mb * args.frames
-    labels = {"tcp": "raw TCP", "zenoh": "zenoh put (no SHM)", "zenoh_shm": "zenoh put (SHM 256 MiB)"}
+    labels = {"tcp": "raw TCP", "bus": "Bus.publish (daemon, DROP)", "zenoh": "zenoh put bytes (BLOCK)",
+              "zenoh_shm": "zenoh put (BLOCK, SHM)"}
     for k, label in labels.items():
         print(f"{label:>28}: best {best[k]:.3f} s {total / best[k]:7.1f} MB/s {args.frames / best[k]:5.1f} frames/s "
-              f"({best['tcp'] / best[k]:.2f}x TCP; median {med['tcp'] / med[k]:.2f}x)")
-    full = schemas.decode("foxglove.PointCloud", data)
+              f"({best['tcp'] / best[k]:.2f}x TCP; median {med['tcp'] / med[k]:.2f}x)  runs "
+              + " ".join(f"{x:.3f}" for x in runs[k]))
+    for offered, st in bus_info:
+        print(f"  Bus.publish run: offered {offered}, put {st['sent']}, evicted from the ring {st['dropped']}, "
+              f"failed {st['failed']} (frames put but not received were dropped by zenoh)")
     pts = schemas.pointcloud_to_arrays(full)["points"].reshape(1544, 2064, 3)[::4, ::4].reshape(-1, 3)
     live = schemas.points_to_pointcloud(pts, timestamp=1.0, frame_id="scanner")
-    for name, msg in (("full frame", full), ("live view, stride 4", live)):
-        size = msg.ByteSize() / 1e6
-        got, offered, stats = asyncio.run(_bench_bus(msg, args.bus_seconds))
-        print(f"Bus.publish {name} ({size:.1f} MB, DROP, ring 2): offered {offered}, put {stats['sent']}, "
-              f"dropped in ring {stats['dropped']}, received {got} in {args.bus_seconds:.1f} s = "
-              f"{got / args.bus_seconds:.1f} frames/s ({got * size / args.bus_seconds:.0f} MB/s)")
-    print(f"ratio zenoh/TCP throughput = {best['tcp'] / best['zenoh']:.2f} best, {med['tcp'] / med['zenoh']:.2f} median "
-          f"(target >= 0.5)")
+    n_live = 8 * args.frames
+    dt, offered, st = asyncio.run(_bench_bus(live, n_live))
+    size = live.ByteSize() / 1e6
+    print(f"Bus.publish live view, stride 4 ({size:.1f} MB, the daemon's default): {n_live} frames in {dt:.3f} s = "
+          f"{n_live / dt:.1f} frames/s ({n_live * size / dt:.0f} MB/s), offered {offered}, put {st['sent']}")
+    print(f"ratio Bus.publish/TCP throughput = {best['tcp'] / best['bus']:.2f} best, {med['tcp'] / med['bus']:.2f} "
+          f"median (target >= 0.5); zenoh put of bytes: {best['tcp'] / best['zenoh']:.2f} best, "
+          f"{med['tcp'] / med['zenoh']:.2f} median")
     return 0
 
 
