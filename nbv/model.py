@@ -413,7 +413,9 @@ class ReconstructionModel:
     def edge_points(self) -> EdgePoints:
         """Model points of class EDGE with the view and pixel that saw them."""
         m = self.classes == PointClass.EDGE
-        return EdgePoints(self.points[m], self.normals[m], self.view_index[m], self.pixels[m])
+        f = self._fuse()
+        idx = np.flatnonzero(f["in_voi"])[m]  # one selection instead of four whole-VOI copies
+        return EdgePoints(f["p"][idx], f["n"][idx], f["view"][idx], f["pixel"][idx])
 
     # ------------------------------------------------------------------ output
     def fused_cloud(self, voxel_m: float = 0.001) -> FusedCloud:

@@ -238,8 +238,9 @@ class NbvPlanner:
         best_cos = np.ones(len(pts))
         if cfg.nv_mode == "gain" and cfg.grazing_rad < math.pi / 2 and len(cams):
             dense = in_voi & ((cls == PointClass.CORE) | (cls == PointClass.FRONTIER))
-            best_cos = best_cos_incidence(pts, nrm, cams)
-            grazing = dense & ~front & (best_cos < math.cos(cfg.grazing_rad))
+            cand = dense & ~front  # only these can be grazing: the incidence of the rest is never read
+            best_cos[cand] = best_cos_incidence(pts[cand], nrm[cand], cams)
+            grazing = cand & (best_cos < math.cos(cfg.grazing_rad))
             hyps += frontier_hypotheses(pts[grazing], nrm[grazing], cfg.hypotheses, kind="grazing")
         timings["frontier"] = time.perf_counter() - t
 

@@ -28,7 +28,17 @@ class Box:
 
     def contains(self, p: NDArray[np.float64]) -> NDArray[np.bool_]:
         p = np.asarray(p)
-        return np.all((p >= self.lo) & (p <= self.hi), axis=-1)
+        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
+        if p.ndim == 2 and p.shape[1] == 3 and lo.shape == (3,) and hi.shape == (3,):
+            # column by column: the same comparisons without N×3 temporaries (the model and the
+            # planner crop 10⁵-10⁶ points per iteration)
+            m = p[:, 0] >= lo[0]
+            for k in range(3):
+                if k:
+                    m &= p[:, k] >= lo[k]
+                m &= p[:, k] <= hi[k]
+            return m
+        return np.all((p >= lo) & (p <= hi), axis=-1)
 
     def inflated(self, margin_m: float) -> "Box":
         return Box(np.asarray(self.lo) - margin_m, np.asarray(self.hi) + margin_m)
