@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "drivers.kinova.server_main",  # arm-server
     "acquisition.cmd_nbv_eval",  # nbv-eval
     "acquisition.cmd_devices",  # devices
+    "acquisition.cmd_calibrate",  # calibrate (PhoXi hand-eye)
 ]
 
 
@@ -46,8 +47,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    console_level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)]
+    logging.basicConfig(level=console_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # The console handler filters on its own, so a component may lower the root level for another
+    # handler (the daemon's bus log tail) without flooding the terminal.
+    for h in logging.getLogger().handlers:
+        h.setLevel(console_level)
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

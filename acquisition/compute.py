@@ -256,6 +256,10 @@ class ComputeWorker:
         except Exception as e:
             raise ComputeError(f"{self.name}: {op}: {type(e).__name__}: {e}") from e
 
+    async def call(self, op: str, fn, *args, timeout_s: float | None = None):
+        """Run a module-level function in the worker (heavy Open3D work off the event loop's GIL)."""
+        return await self._call(op, fn, *args, timeout_s=timeout_s)
+
     async def new_scan(self, setup: ScanSetup) -> None:
         await self._call("new_scan", _w_new_scan, setup)
 

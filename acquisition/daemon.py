@@ -107,6 +107,7 @@ class Daemon:
         self.last_progress: Progress | None = None
         self._telemetry_task: asyncio.Task | None = None
         self._log_handler: logging.Handler | None = None
+        self._root_level = logging.NOTSET
         self._progress_listeners: list[Callable[[Progress], None]] = []
         self.fault = ""
 
@@ -152,9 +153,15 @@ class Daemon:
         await self._wait_supervised_state()
         if self.bus is not None:
             self.bus.serve_commands(self._on_command)
-            self._log_handler = BusLogHandler(self.bus)
-            self._log_handler.setLevel(logging.INFO)
-            logging.getLogger().addHandler(self._log_handler)
+            level = logging.getLevelName(self.cfg.diagnostics.bus_log_level)
+            self._log_handler = BusLogHandler(self.bus, level)
+            root = logging.getLogger()
+            # The remote log tail must not depend on the console's -v: let the root logger pass the
+            # bus's level (the console handler keeps its own level, set by the CLI).
+            self._root_level = root.level
+            if root.getEffectiveLevel() > level:
+                root.setLevel(level)
+            root.addHandler(self._log_handler)
         self._telemetry_task = asyncio.get_running_loop().create_task(self._telemetry(), name="daemon-telemetry")
         # a latched SAFE from the previous run (or a crash) holds until an operator acknowledges
         self.state = DaemonState.SAFE if self.supervisor.is_safe_state else DaemonState.READY
@@ -199,6 +206,8 @@ class Daemon:
                 await self._telemetry_task
         if self._log_handler is not None:
             logging.getLogger().removeHandler(self._log_handler)
+            logging.getLogger().setLevel(self._root_level)
+            self._log_handler = None
         if self.supervisor is not None:
             await self.supervisor.close()
         await self._close_devices()

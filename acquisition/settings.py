@@ -136,6 +136,9 @@ class DiagnosticsSection(StrictModel):
     stall_trace_file: Path | None = Field(None, description="append every thread's stack here whenever the "
                                           "event loop stalls longer than stall_trace_after_s (faulthandler)")
     stall_trace_after_s: float = Field(0.04, ge=0.005, le=5.0, description="stall length that triggers a trace")
+    bus_log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(
+        "INFO", description="records at or above this level go to the bus's log topic (the monitors' log tail), "
+                            "whatever the console shows (-v)")
 
 
 class WoundscanConfig(StrictModel):

@@ -155,7 +155,13 @@ class SimBench:
             port = await asyncio.to_thread(self._start_estop_device)
             base = self.cfg.estop.model_dump() if self.cfg.estop else {}
             estop_cfg = EstopConfig(**{**base, "port": port})
-        self.devices = BenchDevices(address, scanner, camera, estop_cfg, world, scene, nominal, q_start)
+        # What the daemon is told: the nominal mounts, or the station's own hand-eye calibration (e.g.
+        # from `woundscan calibrate`). The simulated truth stays nominal ∘ injected error either way.
+        told = nominal
+        if self.cfg.calibration.T_flange_scanner is not None:
+            told = nominal.copy()
+            told.T_flange_scanner = np.array(self.cfg.calibration.T_flange_scanner, dtype=np.float64)
+        self.devices = BenchDevices(address, scanner, camera, estop_cfg, world, scene, told, q_start)
         return self.devices
 
     async def _launch_arm_server(self, q_start: np.ndarray) -> str:

@@ -48,8 +48,8 @@ private_key = "{t.private_key}"
 
 
 def daemon(d: Path, cfg: Path, station: str, name: str | None = None) -> Proc:
-    # -v: INFO records reach the daemon's bus log handler (without it only warnings pass the root logger)
-    return Proc(name or f"daemon-{station}", ["-v", "daemon", "--sim", "--config", str(cfg), "--station", station, "--scene",
+    # no -v: the bus log tail carries INFO ([diagnostics] bus_log_level) whatever the console shows
+    return Proc(name or f"daemon-{station}", ["daemon", "--sim", "--config", str(cfg), "--station", station, "--scene",
                                        "seymour-stage3", "--seed", "3", "--time-scale", "3", "--out",
                                        str(d / "scans"), "--quiet"], d)
 
@@ -237,7 +237,7 @@ async def test_scan_is_seen_live_and_an_operator_starts_and_aborts_it(site):
         assert s["state"] == "scanning" and s["coverage_estimate"] is not None
         assert s["topics"]["scanner/cloud"]["received"] >= 1 and s["topics"]["model"]["received"] >= 1
         assert any(k in s["stage_observed_s"] for k in ("acquire", "register", "plan", "move"))
-        assert s["log"], "the daemon's log tail is empty"
+        assert any(e["level"] == "INFO" for e in s["log"]), f"no INFO line in the daemon's log tail: {s['log']}"
         aborted = await operator.command("abort", {"reason": "operator"}, timeout_s=15)
         assert aborted == {"aborted": scan_id}
 
