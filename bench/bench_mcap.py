@@ -5,8 +5,12 @@ Payload: full-resolution PhoXi frames as ``foxglove.PointCloud`` (2064×1544 poi
 Baseline: the same serialised payloads written with ``os.write`` to a file in the same directory,
 fsynced once at the end. Recorder: ``Recorder.write_serialized`` for every message (the same
 bytes), timed from ``start`` until ``close`` returned (summary written, fsynced). Also shown:
-``Recorder.write`` with protobuf objects (it serialises on its writer thread) and the pure-Python
-``mcap`` writer on the same bytes. Target ≥ 0.8.
+``Recorder.write`` with protobuf objects (it serialises on its writer thread), the pure-Python
+``mcap`` writer on the same bytes, and, for reference, the raw write with the same early
+writeback the recorder starts (``sync_file_range`` after every message): the recorder's ratio to
+that one is its cost with the disk's idle time taken out of the baseline. Last, ``Recorder.write``
+once more after ``acquisition.bus.keep_freed_memory`` (process-wide; the daemon's ``Bus`` applies it
+before the recorder's thread starts), i.e. the daemon's own recording path. Target ≥ 0.8.
 
     .venv/bin/python -m bench.bench_mcap [--frames 6] [--dir /tmp] [--rounds 2] [--compression none]
 """
@@ -49,6 +53,28 @@ def _raw(dirpath: Path, blobs: list[bytes]) -> float:
             view = memoryview(b)
             while view:
                 view = view[os.write(fd, view):]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    dt = time.perf_counter() - t0
+    path.unlink()
+    return dt
+
+
+def _raw_writeback(dirpath: Path, blobs: list[bytes]) -> float:
+    from acquisition.recorder import _writeback_starter
+
+    start = _writeback_starter()
+    path = dirpath / "raw_wb.bin"
+    t0 = time.perf_counter()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        for b in blobs:
+            view = memoryview(b)
+            while view:
+                view = view[os.write(fd, view):]
+            if start is not None:
+                start(fd)
         os.fsync(fd)
     finally:
         os.close(fd)
@@ -120,7 +146,8 @@ def main(argv: list[str]) -> int:
     print(f"payload: {len(msgs)} messages, {total / 1e6:.1f} MB ({args.frames} full-resolution frames)")
     with tempfile.TemporaryDirectory(dir=args.dir) as d:
         dirpath = Path(d)
-        best = {k: float("inf") for k in ("raw", "mcap", "mcap_nofsync", "mcap_nocrc", "mcap_objects", "python_mcap")}
+        best = {k: float("inf") for k in ("raw", "mcap", "mcap_nofsync", "mcap_nocrc", "mcap_objects", "python_mcap",
+                                          "raw_wb")}
         tb = [(t, type(m), b) for (t, m), b in zip(msgs, blobs)]
         size = 0
         for r in range(args.rounds):  # alternate so page-cache / writeback state affects both alike
@@ -134,9 +161,20 @@ def main(argv: list[str]) -> int:
             dt, _ = _mcap(dirpath, msgs, blobs, args.compression, fsync=True, serialized=False)
             best["mcap_objects"] = min(best["mcap_objects"], dt)
             best["python_mcap"] = min(best["python_mcap"], _python_mcap(dirpath, tb))
+            best["raw_wb"] = min(best["raw_wb"], _raw_writeback(dirpath, blobs))
+        # last: process-wide and irreversible. The daemon's Bus does this before the recorder's
+        # writer thread exists, so this is the daemon's write() path
+        from acquisition.bus import BusConfig, keep_freed_memory
+
+        keep_freed_memory(BusConfig().malloc_keep_bytes)
+        best["mcap_objects_tuned"] = float("inf")
+        for r in range(args.rounds):
+            dt, _ = _mcap(dirpath, msgs, blobs, args.compression, fsync=True, serialized=False)
+            best["mcap_objects_tuned"] = min(best["mcap_objects_tuned"], dt)
     raw_mb_s = total / best["raw"] / 1e6
     names = {"raw": "raw os.write", "mcap": "Recorder (bytes)", "mcap_nofsync": "Recorder (bytes, no fsync)",
-             "mcap_nocrc": "Recorder (bytes, no CRCs)", "mcap_objects": "Recorder (objects)", "python_mcap": "python mcap (bytes)"}
+             "mcap_nocrc": "Recorder (bytes, no CRCs)", "mcap_objects": "Recorder (objects)", "python_mcap": "python mcap (bytes)",
+             "raw_wb": "raw os.write + writeback", "mcap_objects_tuned": "Recorder (objects, daemon)"}
     for k in names:
         print(f"{names[k]:>26}: {best[k]:.3f} s  {total / best[k] / 1e6:8.1f} MB/s  "
               f"({best['raw'] / best[k]:.2f}x raw)")
@@ -146,6 +184,7 @@ def main(argv: list[str]) -> int:
     print(f"ratio Recorder(write_serialized)/raw throughput = {ratio:.2f} (target >= 0.8; raw {raw_mb_s:.0f} MB/s; "
           f"chunk CRCs on; write() with protobuf objects also serialises on the writer thread: "
           f"{best['raw'] / best['mcap_objects']:.2f}x)")
+    print(f"ratio Recorder(write_serialized)/raw with the same early writeback = {best['raw_wb'] / best['mcap']:.2f}")
     return 0
 
 
