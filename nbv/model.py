@@ -308,9 +308,10 @@ class ReconstructionModel:
         nlen = np.linalg.norm(nsum, axis=1)
         normals = np.where(nlen[:, None] > 1e-6, nsum / np.maximum(nlen, 1e-12)[:, None], g["n"][rep])
         pix = np.zeros((m, 2), dtype=np.int32)
+        pos_rep, local_rep = g["pos"][rep], g["local"][rep]
         for s in self._stored:
-            sel = g["pos"][rep] == s.pos
-            pix[sel] = s.view.pixels[g["local"][rep][sel]]
+            sel = pos_rep == s.pos
+            pix[sel] = s.view.pixels[local_rep[sel]]
         self._fused = {"p": g["p"][rep], "n": normals, "edge": g["edge"][rep],
                        "view": g["view"][rep], "pixel": pix, "in_voi": self.voi.contains(g["p"][rep]),
                        "_gid": gid, "_pos": g["pos"], "_local": g["local"]}

@@ -419,15 +419,18 @@ class NbvPlanner:
             t = targets[idx]
             ray = T[:3, 3] - t
             ray /= row_norms(ray)[:, None]
-            ok = np.ones(len(idx), dtype=bool)
-            if prev_dirs is not None:
-                ok &= np.einsum("nk,nvk->nv", ray, prev_dirs[idx]).max(axis=1) <= cos_nov
             k = kinds[idx]
             cos_i = np.einsum("ij,ij->i", ray, normals[idx])
-            ok &= np.where(k == 2, cos_i >= cos_graze, True)
+            ok = np.where(k == 2, cos_i >= cos_graze, True)
             # the surface hidden behind a DPlane is steeper than the plane (which contains the grazing
             # ray of the view that saw the jump): only a view well in front of the plane sees it
             ok &= np.where(k == 1, cos_i >= cos_gap, True)
+            if prev_dirs is not None:
+                # the novelty test gathers every earlier eye's direction per target: only for the
+                # targets the incidence tests left (row by row the same products as on all of them)
+                live = np.flatnonzero(ok)
+                if len(live):
+                    ok[live] = np.einsum("nk,nvk->nv", ray[live], prev_dirs[idx[live]]).max(axis=1) <= cos_nov
             return ok
 
         return accept
