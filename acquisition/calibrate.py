@@ -393,7 +393,10 @@ class HandEyeCalibration:
 def calibration_toml(X: NDArray) -> str:
     rows = ",\n    ".join("[" + ", ".join(f"{x:.9f}" for x in row) + "]" for row in np.asarray(X))
     return ("# PhoXi hand-eye calibration written by `woundscan calibrate`; include in the station config\n"
-            f"[calibration]\nT_flange_scanner = [\n    {rows},\n]\n")
+            f"[calibration]\nT_flange_scanner = [\n    {rows},\n]\n\n"
+            "# The hand-eye is measured now: the scan's own estimate from its few, similar views is noisier\n"
+            "# than this (on the bench one such estimate moved a calibrated model by 2.6 mm).\n"
+            "[model.registration]\nself_calibrate_hand_eye = false\n")
 
 
 __all__ = ["HandEyeCalibration", "HandEyeConfig", "HandEyeResult", "CalibrationError", "solve_hand_eye",

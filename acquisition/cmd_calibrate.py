@@ -29,6 +29,10 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if not 4 <= args.poses <= 60:
         raise ConfigError(f"--poses {args.poses}: between 4 and 60 views (the first scan's pose included)")
     cfg = load_config(args.config, _overrides(args))
+    if cfg.mode == "hardware" and not args.no_patient:
+        # the views circle the scene at 0.6 m with tilts and rolls no scan would use: never with a patient
+        raise ConfigError("calibrate moves the arm round whatever is in front of the scanner; confirm with "
+                          "--no-patient that nobody is on the bed (use a rigid calibration object)")
     hc = HandEyeConfig(poses=args.poses, method=args.method)
     raise_priority(cfg.station.nice, "woundscan calibrate", quiet=cfg.mode == "sim")
     set_realtime(cfg.station.realtime_priority, "woundscan calibrate")
@@ -83,5 +87,7 @@ def register(subparsers) -> None:
                    help="OpenCV hand-eye solver")
     p.add_argument("--save", type=Path, default=None, metavar="FILE", help="write the result as a [calibration] TOML section")
     p.add_argument("--force", action="store_true", help="replace --save FILE if it exists")
+    p.add_argument("--no-patient", action="store_true",
+                   help="hardware station: confirm that nobody is on the bed (required there)")
     p.add_argument("--json", type=Path, default=None, help="also write the result and every view as JSON")
     p.set_defaults(func=run_calibrate)

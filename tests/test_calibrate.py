@@ -145,15 +145,17 @@ def test_calibrate_on_the_bench_finds_the_injected_error(tmp_path, e2e_timing_co
 
     cfg = load_config(out, {})
     assert np.allclose(cfg.calibration.T_flange_scanner, r["T_flange_scanner"], atol=1e-9)
+    assert cfg.model.registration.self_calibrate_hand_eye is False
     assert "sim: error to the bench's true calibration" in p.stdout
 
 
-def test_calibrate_refuses_to_overwrite_and_rejects_bad_pose_counts(tmp_path):
+def test_calibrate_refuses_to_overwrite_bad_pose_counts_and_an_unconfirmed_hardware_bed(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     existing = tmp_path / "handeye.toml"
     existing.write_text("# keep\n")
-    for extra, needle in ((["--save", str(existing)], "file exists"), (["--poses", "2"], "--poses 2")):
-        p = subprocess.run([sys.executable, "-m", "acquisition.cli", "calibrate", "--sim", *extra], cwd=REPO, env=env,
+    for args, needle in ((["--sim", "--save", str(existing)], "file exists"), (["--sim", "--poses", "2"], "--poses 2"),
+                         (["--config", str(REPO / "station.hardware.example.toml")], "--no-patient")):
+        p = subprocess.run([sys.executable, "-m", "acquisition.cli", "calibrate", *args], cwd=REPO, env=env,
                            capture_output=True, text=True, timeout=120)
         assert p.returncode != 0 and needle in p.stderr, (p.stdout, p.stderr)
         assert len(p.stderr.strip().splitlines()) == 1, p.stderr
