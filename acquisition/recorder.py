@@ -12,7 +12,10 @@ loss is unreadable by the normal reader. Two things keep such data safe:
 The writer is foxglove-sdk's (Rust) MCAP writer with its own ``foxglove.Context``, so only this
 recorder's channels reach the file. The pure-Python ``mcap`` writer copies every payload four
 times inside its chunk builder and reaches ~0.12× of a raw sequential write for 38 MB scanner
-frames; the Rust writer ~0.75× with chunk CRCs on (bench/bench_mcap.py).
+frames; the Rust writer 0.8-1.0× with chunk CRCs on (bench/bench_mcap.py), because writeback of
+each written chunk is started at once (``writeback_every_bytes``) so the disk works while the
+next chunk is produced. The chunk CRCs are computed by the Rust writer as it writes (no second
+pass over the data, no copy of the payload); the data-section CRC comes at no measurable cost.
 
 Writes never happen on the event loop: ``Recorder.write`` puts the message on a bounded queue
 (by bytes and count) drained by one writer thread that serialises and writes. Data is lossless
@@ -85,7 +88,7 @@ class RecorderConfig(StrictModel):
     queue_max_messages: int = Field(20_000, ge=10, le=10_000_000)
     fsync: bool = Field(True, description="fsync after each timed flush (survives power loss, not only a crash)")
     chunk_crcs: bool = Field(True, description="CRC every chunk so `recover` can tell a corrupt chunk from a good "
-                                               "one (costs ~20 % of peak write throughput)")
+                                               "one (~0.1 s of CPU per 250 MB, overlapped with the disk)")
     writeback_every_bytes: int = Field(8 * 2**20, ge=0, le=512 * 2**20,
                                        description="after this many bytes, start writing them to the disk without "
                                                    "waiting (Linux sync_file_range); 0 leaves it to the kernel")
