@@ -335,6 +335,13 @@ class HandEyeCalibration:
             v, pts = await self._scan_here(len(views))
             views.append(v)
             clouds.append(pts)
+        # back where the operator left the arm (the scene's first view), through the gate like any move
+        if len(views) > 1:
+            self._say("returning to the first view's pose")
+            try:
+                await self._move(first.q, skin, "calibration: return to start")
+            except (GateRejection, MotionError) as e:
+                log.warning("calibration: not returning to the start pose: %s", e)
         if len(views) < 4:
             raise CalibrationError(f"only {len(views)} views reachable through the gate (need 4); "
                                    "move the arm so the scene is centred at about 0.6 m and try again")
