@@ -229,13 +229,15 @@ class BusConfig(StrictModel):
                                                  "(zenoh's 16 MiB default is not)")
     frame_queue_depth: int = Field(2, ge=1, le=64, description="frames kept per frame topic before the oldest drops")
     frame_send_timeout_s: float = Field(
-        0.5, gt=0.0, le=10.0,
+        0.05, gt=0.0, le=10.0,
         description="how long a frame whose first fragment got onto the link may take to get all its "
-                    "fragments queued before zenoh drops it (DROP congestion control). zenoh's 50 ms default "
-                    "dropped 11 of 13 full-resolution frames on loopback: 38 MB are 600 fragments and take "
-                    ">= 40 ms to send, far more on a loaded host. A link that is full from the start still "
-                    "drops a frame after 1 ms; a monitor that stalls mid-frame costs the frames thread up to "
-                    "this long per frame (state and commands have their own thread and queue)")
+                    "fragments queued before zenoh drops it (DROP congestion control; zenoh's default 50 ms). "
+                    "Enough for the frames the daemon publishes (downsampled clouds, JPEG, the model: tens of "
+                    "fragments). Full-resolution 38 MB frames are 600 fragments: 50 ms dropped 11 of 13 on "
+                    "loopback, 0.5 s delivers them (bench/bench_zenoh.py). The price: a monitor that stalls "
+                    "mid-frame costs the frames thread up to this long per frame, and with 0.5 s the "
+                    "slow-subscriber test's live rate fell below 0.6x in 1 of 6 runs (state and commands have "
+                    "their own thread and queue)")
     malloc_keep_bytes: int = Field(
         256 * 2**20, ge=0, le=2**31 - 1,
         description="let glibc's malloc keep up to this much freed memory for reuse instead of returning "
@@ -359,15 +361,16 @@ def site_client_config(router: list[str] | str, tls: BusTlsConfig, *, station: s
 
 def loopback_config(*, listen_port: int | None = None, connect_port: int | None = None,
                     mode: Literal["peer", "client"] = "peer", station: str = "bench",
-                    shm_pool_size_bytes: int = 0) -> BusConfig:
+                    shm_pool_size_bytes: int = 0, frame_send_timeout_s: float | None = None) -> BusConfig:
     """A config for tests and the bench: scouting off, explicit ``tcp/127.0.0.1`` endpoints.
 
     Shared memory is off by default so loopback behaves like the network a remote monitor
     uses (with SHM, same-host frames bypass TCP and its back-pressure).
     """
+    extra = {} if frame_send_timeout_s is None else {"frame_send_timeout_s": frame_send_timeout_s}
     return BusConfig(station=station, mode=mode, shm_pool_size_bytes=shm_pool_size_bytes,
                      listen=[f"tcp/127.0.0.1:{listen_port}"] if listen_port else [],
-                     connect=[f"tcp/127.0.0.1:{connect_port}"] if connect_port else [])
+                     connect=[f"tcp/127.0.0.1:{connect_port}"] if connect_port else [], **extra)
 
 
 # --- process memory -------------------------------------------------------------------------

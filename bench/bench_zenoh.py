@@ -8,7 +8,8 @@ default settings and shared memory off (a remote monitor's path):
 * ``Bus.publish("scanner/cloud", msg)`` exactly as the daemon publishes: the protobuf message
   goes through the frames ring (depth 2), is serialised on the bus's frames thread and put with
   ``CongestionControl.DROP`` at ``DATA_LOW`` on a session built by ``make_zenoh_config`` from
-  the default ``BusConfig``. A new frame is offered whenever the ring has room (so none is
+  ``BusConfig`` with ``frame_send_timeout_s`` = 0.5 s (what a station publishing full frames
+  configures; the default 50 ms drops most 38 MB frames). A new frame is offered whenever the ring has room (so none is
   evicted unsent); zenoh may still drop a frame, so only frames the receiver got count;
 * for reference: ``Publisher.put`` of the already serialised bytes with ``BLOCK`` on the same
   session config, without and with shared memory (same-host peer only).
@@ -29,6 +30,8 @@ import sys
 import time
 
 import numpy as np
+
+FULL_FRAME_SEND_TIMEOUT_S = 0.5
 
 _TCP_RECEIVER = r"""
 import socket, struct, sys
@@ -167,7 +170,9 @@ async def _bench_bus(msg, n: int, timeout_s: float = 60.0) -> tuple[float, int, 
     from acquisition.bus import Bus, BusConfig, loopback_config, topic_key
 
     port = _free_port()
-    cfg = loopback_config(listen_port=port, station="bench")
+    # full-resolution frames need the longer fragment deadline (BusConfig.frame_send_timeout_s says why);
+    # the daemon's own frames are downsampled and keep zenoh's 50 ms
+    cfg = loopback_config(listen_port=port, station="bench", frame_send_timeout_s=FULL_FRAME_SEND_TIMEOUT_S)
     bus = Bus("bench", cfg)
     await bus.start()
     p = await asyncio.create_subprocess_exec(

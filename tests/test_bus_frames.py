@@ -16,8 +16,9 @@ from tests.test_bus import free_port
 def test_frame_drop_deadline_is_configured():
     c = make_zenoh_config(BusConfig(frame_send_timeout_s=0.75))
     assert c.get_json("transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments") == "750000"
-    # zenoh's default is 50 ms: too short for a 38 MB frame
-    assert BusConfig().frame_send_timeout_s >= 0.2
+    # the daemon's frames are downsampled: zenoh's 50 ms default stays, so a monitor stalled mid-frame
+    # holds the frames thread at most that long
+    assert BusConfig().frame_send_timeout_s == 0.05
 
 
 def _faults_of_second_allocation(nbytes: int) -> int:
@@ -48,7 +49,8 @@ def test_freed_frame_buffers_are_reused_by_new_threads():
 
 async def test_full_resolution_frames_are_delivered_on_an_idle_link():
     port = free_port()
-    bus = Bus("st1", loopback_config(listen_port=port, station="st1"))
+    # full-resolution frames need the longer deadline (BusConfig.frame_send_timeout_s); 50 ms drops most
+    bus = Bus("st1", loopback_config(listen_port=port, station="st1", frame_send_timeout_s=0.5))
     await bus.start()
     client = BusClient("st1", loopback_config(connect_port=port, mode="client", station="st1"))
     await client.start()
