@@ -119,7 +119,9 @@ class Station:
             "sim.scene": "seymour-stage3", "sim.seed": 3, "sim.time_scale": TIME_SCALE,
             "station.out_dir": str(self.out), "station.name": "matrix", "bus.station": "matrix",
             "bus.listen": [f"tcp/127.0.0.1:{port}"],
-            "planner.max_views": 4, "scan.scan_timeout_s": 3.0, "scan.capture_timeout_s": 3.0,
+            # 8 s: on a slow shared host one real RGB-D render took > 3 s and ended a row's scan before
+            # its fault (the timeout row injects its own timeout, it only waits this long)
+            "planner.max_views": 4, "scan.scan_timeout_s": 8.0, "scan.capture_timeout_s": 8.0,
             "arm.state_max_age_s": 1.0, "supervisor.loop_lag_limit_s": 1.0, "supervisor.state_max_age_s": 1.0,
             "supervisor.min_free_disk_bytes": 150 * 2**20, "supervisor.disk_check_period_s": 0.1,
             "estop.heartbeat_timeout_s": HEARTBEAT_S,
@@ -305,10 +307,15 @@ async def station(shared_station):
             logging.getLogger(__name__).warning("fault matrix: could not return to the start pose: %s", e)
 
 
-async def _row(station: Station, inject, *, bound_s: float, reason_has: str, source: str, restore=None):
+async def _row(station: Station, inject, *, bound_s: float, reason_has: str, source: str, restore=None,
+               fault_exists_after_inject: bool = False):
+    """``fault_exists_after_inject``: the injection itself takes time (filling a disk) and the fault
+    only exists once it returned, so the bound counts from then."""
     await station.wait_moving_to_second_view()
     t_inject = (await station.truth()).backend_time_s
     await inject()
+    if fault_exists_after_inject:
+        t_inject = (await station.truth()).backend_time_s
     await station.check_after_fault(t_inject, bound_s, reason_has, source)
     # still refused while the cause persists (where it does), then acknowledged once it is gone
     if restore is not None:
@@ -426,7 +433,8 @@ async def test_disk_full_mid_move(station):
     async def fill():
         free = os.statvfs(station.out).f_bavail * os.statvfs(station.out).f_frsize
         with open(filler, "wb") as f:
-            os.posix_fallocate(f.fileno(), 0, max(0, free - 100 * 2**20))  # leave 100 MiB < 150 MiB limit
+            # leave 100 MiB < 150 MiB limit; ~1 GB of tmpfs pages take a while: not on the daemon's loop
+            await asyncio.to_thread(os.posix_fallocate, f.fileno(), 0, max(0, free - 100 * 2**20))
 
     async def free_it():
         with pytest.raises(Exception, match="disk|cannot leave SAFE"):
@@ -436,7 +444,7 @@ async def test_disk_full_mid_move(station):
 
     period = station.daemon.cfg.supervisor.disk_check_period_s
     await _row(station, fill, bound_s=period * TIME_SCALE + SUPERVISOR_STOP_BOUND_S, reason_has="MB free",
-               source="disk", restore=free_it)
+               source="disk", restore=free_it, fault_exists_after_inject=True)
 
 
 async def test_malformed_zenoh_command_mid_move(station):
