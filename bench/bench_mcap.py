@@ -44,28 +44,13 @@ def _payloads(n_frames: int):
     return msgs
 
 
-def _raw(dirpath: Path, blobs: list[bytes]) -> float:
-    path = dirpath / "raw.bin"
-    t0 = time.perf_counter()
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    try:
-        for b in blobs:
-            view = memoryview(b)
-            while view:
-                view = view[os.write(fd, view):]
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    dt = time.perf_counter() - t0
-    path.unlink()
-    return dt
-
-
-def _raw_writeback(dirpath: Path, blobs: list[bytes]) -> float:
+def _raw(dirpath: Path, blobs: list[bytes], writeback: bool = False) -> float:
+    """Sequential os.write of ``blobs`` and one fsync; ``writeback``: start writeback after each blob
+    as the recorder does (``sync_file_range``), so the disk's idle time is out of the baseline."""
     from acquisition.recorder import _writeback_starter
 
-    start = _writeback_starter()
-    path = dirpath / "raw_wb.bin"
+    start = _writeback_starter() if writeback else None
+    path = dirpath / "raw.bin"
     t0 = time.perf_counter()
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     try:
@@ -161,7 +146,7 @@ def main(argv: list[str]) -> int:
             dt, _ = _mcap(dirpath, msgs, blobs, args.compression, fsync=True, serialized=False)
             best["mcap_objects"] = min(best["mcap_objects"], dt)
             best["python_mcap"] = min(best["python_mcap"], _python_mcap(dirpath, tb))
-            best["raw_wb"] = min(best["raw_wb"], _raw_writeback(dirpath, blobs))
+            best["raw_wb"] = min(best["raw_wb"], _raw(dirpath, blobs, writeback=True))
         # last: process-wide and irreversible. The daemon's Bus does this before the recorder's
         # writer thread exists, so this is the daemon's write() path
         from acquisition.bus import BusConfig, keep_freed_memory

@@ -15,8 +15,8 @@ from acquisition.recorder import Recorder, RecorderConfig
 
 def test_writeback_starter_on_a_file_and_on_a_pipe(tmp_path):
     start = recorder_mod._writeback_starter()
-    if start is None:
-        pytest.skip("no sync_file_range here (not Linux/glibc)")
+    # the station and the bench run Debian (glibc): early writeback must be available there
+    assert start is not None, "glibc sync_file_range not found: the recorder would fall back to the kernel"
     fd = os.open(tmp_path / "f.bin", os.O_WRONLY | os.O_CREAT, 0o600)
     try:
         os.write(fd, b"x" * (1 << 20))
@@ -35,11 +35,10 @@ def test_writeback_starter_on_a_file_and_on_a_pipe(tmp_path):
 def test_recorder_starts_writeback_and_the_file_verifies(tmp_path, monkeypatch, every):
     calls: list[int] = []
     real = recorder_mod._writeback_starter
+    assert real() is not None  # Debian/glibc, as the station runs
 
     def counting():
         start = real()
-        if start is None:
-            return None
 
         def wrapped(fd: int) -> bool:
             calls.append(os.fstat(fd).st_size)
@@ -54,7 +53,7 @@ def test_recorder_starts_writeback_and_the_file_verifies(tmp_path, monkeypatch, 
         pts[:] = i
         assert rec.write("/c", schemas.points_to_pointcloud(pts, timestamp=float(i), frame_id="scanner"))
     rec.close_sync()
-    if every and real() is not None:
+    if every:
         assert len(calls) == 10  # every message passed the 256 kB threshold
         assert calls == sorted(calls) and calls[-1] >= 10 * 360_000 * 0.9
     else:
