@@ -41,9 +41,10 @@ from pydantic import Field
 
 from acquisition.config import StrictModel
 from drivers.errors import WoundscanError
-from drivers.kinova.motion import MotionError, plan_ptp
+from acquisition.scan import gated_trajectory
+from drivers.kinova.motion import MotionError
 from drivers.transforms import inv, make_T, pose_error
-from safety.gate import GateContext, GateRejection
+from safety.gate import GateRejection
 
 log = logging.getLogger(__name__)
 
@@ -286,12 +287,7 @@ class HandEyeCalibration:
     async def _move(self, q_to: NDArray, skin: NDArray, label: str) -> None:
         ctx, cfg = self.ctx, self.ctx.cfg
         q_from = ctx.supervisor.measured_q(cfg.arm.state_max_age_s)
-
-        def plan_and_gate():
-            traj = plan_ptp(q_from, q_to, cfg.motion, dt=0.01, near_patient=True)
-            return ctx.gate.check(traj, q_from, GateContext(skin_points=skin, label=label))
-
-        traj = await asyncio.to_thread(plan_and_gate)
+        traj = await asyncio.to_thread(gated_trajectory, ctx, q_from, q_to, skin, label)
         async with ctx.supervisor.motion(traj):
             await ctx.arm.execute(traj)
         await ctx.arm.wait_state(lambda s: float(np.abs(s.dq).max()) < cfg.arm.settle_speed_rad_s,

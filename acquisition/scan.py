@@ -148,6 +148,14 @@ class StationContext:
     evaluate: Callable[[np.ndarray, Any], Awaitable[dict[str, Any]]] | None = None  # sim: metrics vs truth
 
 
+def gated_trajectory(ctx: StationContext, q_from: np.ndarray, q_to: np.ndarray, skin_points: np.ndarray | None,
+                     label: str):
+    """The one way a station move is made: a jerk-limited near-patient move, checked by the gate
+    (raises MotionError or GateRejection). Blocking: call it with ``asyncio.to_thread``."""
+    traj = plan_ptp(q_from, q_to, ctx.cfg.motion, dt=0.01, near_patient=True)
+    return ctx.gate.check(traj, q_from, GateContext(skin_points=skin_points, label=label))
+
+
 class ScanRun:
     def __init__(self, ctx: StationContext, request: ScanRequest | None = None,
                  on_progress: Callable[[Progress], None] | None = None) -> None:
@@ -375,12 +383,8 @@ class ScanRun:
             raise ScanEnded("planner_error", "planner returned a view without a joint solution", fault=True)
         label = f"view {len(self.views) + 1} ({hyp.kind})"
 
-        def plan_and_gate():
-            traj = plan_ptp(q_from, hyp.q, cfg.motion, dt=0.01, near_patient=True)
-            return ctx.gate.check(traj, q_from, GateContext(skin_points=self._skin_points, label=label))
-
         try:
-            traj = await asyncio.to_thread(plan_and_gate)
+            traj = await asyncio.to_thread(gated_trajectory, ctx, q_from, hyp.q, self._skin_points, label)
         except (GateRejection, MotionError) as e:
             # a refused move is not a fault of the arm: nothing moved; the loop picks another view
             raise ViewRefused(f"{label}: {e}") from e
