@@ -84,9 +84,9 @@ def _threads(pid: int) -> list[int]:
 
 
 def _boost(pid: int | None = None) -> None:
-    """Real-time round-robin scheduling for every thread of a process, where permitted. At time scale
-    4 the 100 ms watchdog is 25 ms of wall time: less than one scheduling hiccup on a loaded 2-core
-    machine. A station runs the arm server at real-time priority for the same reason."""
+    """Real-time round-robin scheduling for every thread of a process, where permitted: keep-alives
+    and the sim's ticks are then not starved by the rest of a loaded 2-core machine. A station runs
+    the arm server at real-time priority for the same reason."""
     for tid in _threads(pid or os.getpid()):
         try:
             os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(RT_PRIORITY))
@@ -105,13 +105,14 @@ def boosted():
             pass
 
 
-def _start_server(cfg_text: str | None, tmp_path_factory, seed: int) -> ArmServerProcess:
+def _start_server(cfg_text: str | None, tmp_path_factory, seed: int,
+                  time_scale: float = TIME_SCALE) -> ArmServerProcess:
     cfg = None
     if cfg_text is not None:
         cfg = tmp_path_factory.mktemp("arm") / "arm.toml"
         cfg.write_text(cfg_text)
     # the real CLI entry point, as a user would start it
-    proc = ArmServerProcess(backend="sim", time_scale=TIME_SCALE, seed=seed, via_cli=True, config=cfg,
+    proc = ArmServerProcess(backend="sim", time_scale=time_scale, seed=seed, via_cli=True, config=cfg,
                             log_path=os.environ.get("WOUNDSCAN_TEST_ARM_LOG"), realtime_priority=RT_PRIORITY)
     proc.start(timeout_s=60.0)
     return proc
@@ -137,8 +138,11 @@ def server(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def strict_server(tmp_path_factory):
-    """Defaults: 100 ms watchdog, 0.5 s lease."""
-    proc = _start_server(None, tmp_path_factory, 12)
+    """Defaults: 100 ms watchdog, 0.5 s lease — in real time, so the watchdog is the 100 ms of wall
+    time a station's host must meet. At time scale 4 it would be 25 ms of wall time, a budget no
+    Python client is held to, and one scheduling hiccup of the child client then aborts its move
+    before the fault is injected (seen in CI)."""
+    proc = _start_server(None, tmp_path_factory, 12, time_scale=1.0)
     yield proc
     _stop_server(proc)
 

@@ -126,6 +126,9 @@ class DaemonProc:
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 await self.proc.wait()
 
+    def log_tail(self, n: int = 3000) -> str:
+        return (self.tmp / f"{self.name}.log").read_text(errors="replace")[-n:]
+
     def signal(self, sig: int) -> None:
         os.killpg(self.proc.pid, sig)
 
@@ -145,8 +148,14 @@ class Truth:
     async def wait_moving(self, daemon: DaemonProc, timeout_s: float = 240.0) -> float:
         deadline = time.monotonic() + timeout_s
         while True:
-            assert time.monotonic() < deadline, f"never moving to view 2 (views {daemon.views})"
-            assert daemon.proc.returncode is None
+            st = daemon.status
+            where = f"views {daemon.views}, state {st.state if st else None!r}, fault {st.fault if st else None!r}"
+            # a scan that ended (SAFE on a load spike, a fault) before view 2 fails now, with its reason
+            # and the daemon's log, instead of waiting out the deadline
+            assert st is None or st.state not in ("safe", "fault"), \
+                f"the scan ended before view 2 ({where}):\n{daemon.log_tail()}"
+            assert time.monotonic() < deadline, f"never moving to view 2 ({where}):\n{daemon.log_tail()}"
+            assert daemon.proc.returncode is None, daemon.log_tail()
             if daemon.views >= 1 and await moving(self.get):
                 return (await self.get()).backend_time_s
             await asyncio.sleep(0.02)
