@@ -39,11 +39,13 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
+from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from acquisition.config import StrictModel
@@ -126,6 +128,42 @@ class PlannerConfig(StrictModel):
         description="not a seed rule (0 = off): stop ('saturated') once each of the last saturation_views "
                     "views grew the model in the VOI by less than this share")
     saturation_views: int = Field(1, ge=1, le=10)
+    step_radius_m: float = Field(
+        0.004, ge=0.0, le=0.02,
+        description="gain rule, 'step' targets (0 = off): model points this close whose separation drops by at "
+                    "least step_min_drop_m along the upper one's normal, steeper than step_min_slope_rad, span a "
+                    "steep wall between them (a punched-out rim, a crater wall). On a wall only a few mm high the "
+                    "scanner's normals are smoothed across rim and floor (vinnie-neuropathic: model normals 30° "
+                    "from the wound normal where the wall is at 89°), so the grazing test never sees it; the step "
+                    "gives the wall's normal from the two points instead. Each upper point with such a neighbour "
+                    "makes one target half way down, weighing the wall it stands for (drop / model spacing); it "
+                    "is open until a view has met that wall normal within grazing_rad, and counts like a grazing "
+                    "point")
+    step_min_drop_m: float = Field(0.001, gt=0.0, le=0.05,
+                                   description="step targets: smallest drop between the two points (above the "
+                                               "scanner noise and the 1 mm model sampling)")
+    step_min_slope_rad: float = Field(math.radians(30.0), gt=0.0, lt=math.pi / 2,
+                                      description="step targets: the chord between the points is at least this "
+                                                  "steep against the upper point's surface")
+    step_gap_m: float = Field(0.00075, gt=0.0, le=0.01,
+                              description="step targets: no model point within this of the chord's midpoint (the "
+                                          "surface between the points was not sampled; a surface sampled at the "
+                                          "1 mm model spacing has a point within ~0.71 mm of everywhere on it, a "
+                                          "smooth bowl's chord sags < 0.1 mm)")
+    step_wall_rad: float = Field(math.radians(80.0), gt=0.0, le=math.pi / 2,
+                                 description="step targets: the hidden wall is taken at least this steep (it was "
+                                             "too steep to sample, so steeper than the chord)")
+    step_points_per_cluster: int = Field(
+        10, ge=1, le=100000,
+        description="step hypotheses: one cluster per this many step targets (one per rim point). A wall "
+                    "ring around a pit needs a view per side (each sees the wall facing it), and the rim of "
+                    "a 15 mm ulcer is only ~45 points at the 1 mm model spacing, far fewer than a frontier "
+                    "cluster's 150")
+    step_view_rad: float = Field(math.radians(30.0), ge=0.0, le=math.pi / 2,
+                                 description="step hypotheses look at the wall from its upper point's normal "
+                                             "turned this far towards the wall normal (a vertical wall seen "
+                                             "along its own normal would be looked at across the pit, through "
+                                             "the opposite rim)")
     use_frontier: bool = Field(True, description="generate frontier hypotheses")
     use_dplanes: bool = Field(True, description="generate DPlane hypotheses")
 
@@ -157,6 +195,8 @@ class NbvPlanner:
         self.reachability = reachability
         self.checker = ReachabilityChecker(reachability, self.config.reachability)
         self.dplanes = DPlaneSet(self.config.hypotheses)
+        self._step_hcfg = self.config.hypotheses.model_copy(
+            update={"frontier_points_per_cluster": self.config.step_points_per_cluster})
         self.issued: list[ViewHypothesis] = []
         self.iterations = 0
         self.last_stats = SelectionStats()  # reachability bookkeeping of the latest iteration
@@ -242,6 +282,19 @@ class NbvPlanner:
             best_cos[cand] = best_cos_incidence(pts[cand], nrm[cand], cams)
             grazing = cand & (best_cos < math.cos(cfg.grazing_rad))
             hyps += frontier_hypotheses(pts[grazing], nrm[grazing], cfg.hypotheses, kind="grazing")
+        graze_w = 1.0 / np.maximum(best_cos[grazing], 0.15) if grazing.any() else np.zeros(0)
+        graze_p, graze_n = pts[grazing], nrm[grazing]
+        if cfg.nv_mode == "gain" and cfg.step_radius_m > 0 and len(cams):
+            upper = in_voi & (cover_mask(cls) | (cls == PointClass.EDGE))
+            st = step_targets(pts[upper], nrm[upper], cfg.step_radius_m, cfg.step_min_drop_m,
+                              cfg.step_min_slope_rad, cfg.step_gap_m, cfg.step_wall_rad, cfg.step_view_rad,
+                              cfg.model_point_spacing_m)
+            open_ = best_cos_incidence(st.points, st.normals, cams) < math.cos(cfg.grazing_rad)
+            if open_.any():
+                hyps += frontier_hypotheses(st.points[open_], st.view_axes[open_], self._step_hcfg, kind="step")
+                graze_p = np.vstack([graze_p, st.points[open_]])
+                graze_n = np.vstack([graze_n, st.normals[open_]])
+                graze_w = np.concatenate([graze_w, st.weights[open_]])
         timings["frontier"] = time.perf_counter() - t
 
         t = time.perf_counter()
@@ -266,9 +319,9 @@ class NbvPlanner:
 
         t = time.perf_counter()
         # a point seen only at incidence θ stands for ~1/cos θ points' worth of under-sampled surface
-        graze_w = 1.0 / np.maximum(best_cos[grazing], 0.15) if grazing.any() else np.zeros(0)
+        # (graze_w above); step targets weigh the wall they stand for
         targets, target_normals, weights, owner, kinds = self._targets(pts[front], nrm[front], edge_targets,
-                                                                       pts[grazing], nrm[grazing], graze_w)
+                                                                       graze_p, graze_n, graze_w)
         occluders = thin_points(pts, cfg.occluder_voxel_m)
         if len(targets) and len(occluders) and cfg.occluder_margin_m > 0:
             near = Box(targets.min(axis=0), targets.max(axis=0)).inflated(cfg.occluder_margin_m)
@@ -436,6 +489,82 @@ class NbvPlanner:
         return accept
 
 
+@dataclass
+class StepTargets:
+    """Steep walls inferred from pairs of model points (``step_targets``): one row per upper point."""
+
+    points: NDArray[np.float64]  # the chord's midpoint, in the unsampled gap beside the wall
+    normals: NDArray[np.float64]  # the wall's unit normal (outward, towards the open side)
+    view_axes: NDArray[np.float64]  # the direction to look at it from (upper normal turned towards the wall's)
+    weights: NDArray[np.float64]  # wall length / model spacing: the samples the wall would hold
+
+
+def step_targets(points: NDArray, normals: NDArray, radius_m: float, min_drop_m: float, min_slope_rad: float,
+                 gap_m: float, wall_rad: float, view_rad: float, spacing_m: float = 0.001) -> StepTargets:
+    """Walls hidden between model points (see ``PlannerConfig.step_radius_m``).
+
+    A pair (a, b) within ``radius_m`` makes a step when b lies ``h ≥ min_drop_m`` below a along a's
+    normal ``n``, the chord a→b is steeper than ``min_slope_rad`` against a's surface, and no model
+    point lies within ``gap_m`` of the chord's midpoint: a surface as gentle as the chord would have
+    been sampled there (on a smooth bowl the chord's sag is a fraction of a millimetre), so the surface
+    in between is steeper than any view so far could sample — a wall. Its slope is taken as
+    ``σ = max(chord slope, wall_rad)``, facing ``n·cos σ + d·sin σ`` (``d``: the unit tangential
+    direction a→b — a rim's wall faces into the pit); the target is the chord's midpoint, in the
+    gap (points a row or two behind the rim make targets too: a deeper wall has more of them). The view direction ``n·cos β + d·sin β``, ``β = min(σ, view_rad)``, meets it at ``σ − β``
+    without looking across the pit through the opposite rim. Per upper point the steepest step counts."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n, ok = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+    empty = StepTargets(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    if len(p) < 2 or radius_m <= 0:
+        return empty
+    tree = cKDTree(p, balanced_tree=False, compact_nodes=False)
+    pairs = tree.query_pairs(radius_m, output_type="ndarray")
+    if len(pairs) == 0:
+        return empty
+    a_all = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    b_all = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    D_all = p[b_all] - p[a_all]
+    h = -np.einsum("ij,ij->i", D_all, n[a_all])  # drop of b below a
+    keep = ok[a_all] & (h >= min_drop_m)
+    a, b, D, h = a_all[keep], b_all[keep], D_all[keep], h[keep]
+    tv = D + h[:, None] * n[a]
+    t = row_norms(tv)
+    keep = h >= t * math.tan(min_slope_rad)
+    a, b, h, t, tv = a[keep], b[keep], h[keep], t[keep], tv[keep]
+    if len(a) == 0:
+        return empty
+    # per upper point its steepest drop, the most local one (ties by the lower index: deterministic);
+    # only that chord is tested for a gap: from a rim, a chord out over the floor always floats in the
+    # air of the corner, while the steepest one runs down the wall where a sampled wall has points
+    order = np.lexsort((b, -np.round(np.arctan2(h, t), 9), a))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = a[order][1:] != a[order][:-1]
+    k = order[first]
+    a, b, h, t, tv = a[k], b[k], h[k], t[k], tv[k]
+    gap, _ = tree.query(0.5 * (p[a] + p[b]), k=1, distance_upper_bound=gap_m)
+    keep = ~np.isfinite(gap)  # nothing within gap_m of the midpoint
+    a, b, h, t, tv = a[keep], b[keep], h[keep], t[keep], tv[keep]
+    if len(a) == 0:
+        return empty
+    mid = 0.5 * (p[a] + p[b])
+    d = np.where(t[:, None] > 1e-9, tv / np.maximum(t, 1e-12)[:, None], 0.0)
+    sigma = np.maximum(np.arctan2(h, t), wall_rad)
+    cs, ss = np.cos(sigma)[:, None], np.sin(sigma)[:, None]
+    wall_n = n[a] * cs + d * ss
+    beta = np.minimum(sigma, view_rad)
+    axis = n[a] * np.cos(beta)[:, None] + d * np.sin(beta)[:, None]
+    length = h / np.maximum(ss[:, 0], 1e-9)
+    return StepTargets(mid, wall_n, axis, length / spacing_m)
+
+
+def _unit(v: NDArray) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    ln = np.linalg.norm(v, axis=1)
+    ok = np.isfinite(ln) & (ln > 1e-9)
+    out = np.zeros_like(v)
+    out[ok] = v[ok] / ln[ok, None]
+    return out, ok
+
+
 def best_cos_incidence(points: NDArray, normals: NDArray, eyes: NDArray) -> NDArray[np.float64]:
     """Per point, the cosine of the smallest incidence angle from any of ``eyes`` (facing only)."""
     p = np.asarray(points, dtype=np.float64)
@@ -448,4 +577,5 @@ def best_cos_incidence(points: NDArray, normals: NDArray, eyes: NDArray) -> NDAr
     return best
 
 
-__all__ = ["NbvPlanner", "PlannerConfig", "PlannerModel", "view_T", "thin_points", "best_cos_incidence"]
+__all__ = ["NbvPlanner", "PlannerConfig", "PlannerModel", "StepTargets", "view_T", "thin_points",
+           "best_cos_incidence", "step_targets"]

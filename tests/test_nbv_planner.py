@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from drivers.transforms import look_at
 from nbv.baselines import dense_view_samples, hemisphere_views, random_views, reachable_views
-from nbv.planner import NbvPlanner, PlannerConfig
+from nbv.planner import NbvPlanner, PlannerConfig, step_targets
 from nbv.reachability import (ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives,
                               too_similar)
 from nbv.types import Box, EdgePoints, PointClass, ViewData, ViewHypothesis
@@ -450,3 +450,108 @@ def test_travel_tolerance_takes_the_shortest_move_among_nearly_as_good_candidate
     p = NbvPlanner(PlannerConfig(travel_gain_tolerance=0.2), FakeReach())
     assert p._shortest_move(found, best, q) is close_near
     assert p._shortest_move(found, best, None) is best  # no arm pose known: nothing to compare
+
+
+# ------------------------------------------------------------------------------------ step targets
+
+def test_step_targets_find_the_wall_between_a_rim_and_the_floor_below_it():
+    # two terraces 1 mm apart on a 1 mm grid: the upper one ends at x = 0, the floor starts at
+    # x = 0.5 mm, 3 mm lower (a vertical wall the top view did not sample); normals all up
+    xs = np.arange(-0.006, 0.0061, 0.001)
+    top = np.array([(x, y, 0.0) for x in xs if x <= 0 for y in xs])
+    floor = np.array([(x + 0.0005, y, -0.003) for x in xs if x >= 0 for y in xs])
+    p = np.vstack([top, floor])
+    st = step_targets(p, np.tile(UP, (len(p), 1)), 0.004, 0.001, math.radians(30), 0.00075, math.radians(80),
+                      math.radians(30))
+    # the rim row and the rows just behind it (their chords also cross the gap), nothing from the
+    # terrace interiors or the floor
+    assert len(xs) <= len(st.points) <= 4 * len(xs)
+    # every target sits in the gap beside the wall: over the floor's edge, between rim and floor height
+    assert np.all((st.points[:, 0] > -0.003) & (st.points[:, 0] < 0.0005))
+    assert np.all((st.points[:, 2] < -0.0005) & (st.points[:, 2] > -0.0025))
+    # the wall faces +x (into the pit), taken at ≥ 80° (on the rim row the chord is 80.5°: 3 mm over 0.5 mm)
+    tilt = np.degrees(np.arccos(st.normals[:, 2]))
+    assert np.all((tilt >= 80 - 1e-6) & (tilt <= 90)) and np.allclose(st.normals[:, 1], 0, atol=1e-9)
+    assert np.all(st.normals[:, 0] > 0.98)
+    rim = np.isclose(st.points[:, 0], 0.00025)
+    assert rim.sum() == len(xs)
+    slope = math.atan2(0.003, 0.0005)
+    assert np.allclose(st.normals[rim], [math.sin(slope), 0, math.cos(slope)], atol=1e-9)
+    assert np.allclose(st.weights[rim], math.hypot(0.003, 0.0005) / 0.001)
+    # looked at from 30° off the rim's normal, towards the wall's side
+    assert np.allclose(st.view_axes, [0.5, 0, math.cos(math.radians(30))], atol=1e-9)
+    # the same step with its wall sampled (a view that looked at it): the rim's steepest chord runs
+    # down the sampled wall and finds points, so no target is left beside the wall (chords from
+    # further back may still cross the rim's corner; the planner drops those as the wall normal
+    # they give has been seen head-on by then)
+    wall = np.array([(0.00025, y, z) for y in xs for z in (-0.001, -0.002)])
+    p2 = np.vstack([top, floor, wall])
+    st2 = step_targets(p2, np.tile(UP, (len(p2), 1)), 0.004, 0.001, math.radians(30), 0.00075, math.radians(80),
+                       math.radians(30))
+    assert not np.any(st2.points[:, 0] > -0.0005)
+
+
+def test_step_targets_leave_a_smooth_steep_bowl_alone():
+    # a spherical bowl 40 mm across with walls up to ~50°, sampled at 1 mm: every chord's midpoint
+    # has a sample near it, so no step, although neighbours drop steeply
+    xs = np.arange(-0.02, 0.0201, 0.001)
+    X, Y = np.meshgrid(xs, xs)
+    R = 0.026
+    Z = -np.sqrt(np.maximum(R ** 2 - X ** 2 - Y ** 2, 0.0))
+    p = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
+    n = -p / np.linalg.norm(p, axis=1, keepdims=True)  # towards the centre: the open side
+    st = step_targets(p, n, 0.004, 0.001, math.radians(30), 0.00075, math.radians(80), math.radians(30))
+    assert len(st.points) == 0
+
+
+class SmoothedNormalsModel(FakeModel):
+    """A device whose normal window spans a whole low wall: every normal comes out as the skin's."""
+
+    def add_scan(self, T):
+        super().add_scan(T)
+        self.normals[:] = UP
+
+
+def _shallow_pit():
+    # a punched-out ulcer like vinnie-neuropathic: 7 mm radius, 4 mm deep, walls ≈ 86°
+    v, t = heightfield_mesh(pit_z(radius=0.007, depth=0.004, wall=0.0003), half_extent_m=0.025, step_m=0.0002)
+    wound = np.hypot(*(v[:, :2] - WOUND[:2]).T) < 0.0075
+    return v, t, v[wound]
+
+
+def test_a_low_steep_wall_under_smoothed_normals_makes_step_views_that_look_into_the_pit():
+    v, t, gt = _shallow_pit()
+    voi = Box(WOUND - [0.012, 0.012, 0.006], WOUND + [0.012, 0.012, 0.004])
+    walls = gt[(gt[:, 2] < WOUND[2] - 0.001) & (gt[:, 2] > WOUND[2] - 0.003)]  # more than 1 mm from rim and floor
+
+    def wall_coverage(m):
+        d, _ = cKDTree(m.points).query(walls)
+        return float((d < 0.001).mean())
+
+    results = {}
+    for radius in (0.0, 0.004):
+        model = SmoothedNormalsModel(v, t, voi, width_px=1032)
+        model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
+        top = wall_coverage(model)
+        planner = NbvPlanner(PlannerConfig(step_radius_m=radius, max_views=4), FakeReach())
+        r = planner.plan(model)
+        results[radius] = r
+        if radius == 0.0:
+            # the seed's targets and the grazing test see nothing left: the walls look done
+            assert r.stop.reason == "no_hypotheses" and r.next_view is None
+            continue
+        assert r.next_view is not None and any(h.kind == "step" for h in r.hypotheses)
+        steps = [h for h in r.hypotheses if h.kind == "step"]
+        # the step views look obliquely into the pit from every side: about 30° off the skin normal
+        polar = [math.degrees(math.acos(-h.T_base_scanner[2, 2])) for h in steps]
+        assert len(steps) >= 3 and all(20 < a < 45 for a in polar)
+        az = sorted(math.degrees(math.atan2(*(h.T_base_scanner[:3, 3] - WOUND)[[1, 0]])) for h in steps)
+        assert max(np.diff(az + [az[0] + 360])) < 180  # around the pit, not all from one side
+        covs = [top]
+        while r.next_view is not None:
+            model.add_scan(r.next_view.T_base_scanner)
+            covs.append(wall_coverage(model))
+            r = planner.plan(model)
+        # the top view skims the walls (this ray caster has no incidence limit; the PhoXi loses them),
+        # two step-led views fill them
+        assert covs[0] < 0.75 and covs[-1] > 0.93 and len(covs) <= 4
