@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 from drivers.errors import ConfigError
@@ -28,6 +29,9 @@ def register(subparsers) -> None:
     p.add_argument("--max-views", type=int, default=None, help="NBV view budget (default: planner config)")
     p.add_argument("--nv-mode", choices=("gain", "seed"), default=None,
                    help="what Nv counts: 'gain' (default) or seed 001's literal frontier + edge points")
+    p.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
+                   help="set a planner config field (repeatable; VALUE is JSON, e.g. step_radius_m=0 turns the "
+                        "step targets off, reachability='{\"max_ik_calls\": 200}')")
     p.add_argument("--reference-directions", type=int, default=None,
                    help="directions of the dense reachable-visible view set (default 150)")
     p.add_argument("--quiet", action="store_true", help="no progress lines, only the table")
@@ -45,6 +49,14 @@ def run(args: argparse.Namespace) -> int:
         planner_kw["max_views"] = args.max_views
     if args.nv_mode is not None:
         planner_kw["nv_mode"] = args.nv_mode
+    for item in args.planner:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--planner expects FIELD=VALUE, got {item!r}")
+        try:
+            planner_kw[key] = json.loads(value)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"--planner {key}: VALUE must be JSON ({e})") from e
     kw = {"resolution": args.resolution, "seed": args.seed, "baselines": not args.no_baselines}
     if args.reference_directions is not None:
         kw["reference_directions"] = args.reference_directions

@@ -70,3 +70,25 @@ def test_cli_validates_its_numbers(capsys):
     rc = cli_main(["nbv-eval", "--max-views", "0", "--no-baselines", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 1 and "max_views" in err
+
+
+def test_cli_planner_overrides_are_validated_fields(capsys, monkeypatch):
+    import acquisition.nbv_eval as ev
+
+    seen = {}
+
+    def fake_run_eval(scenes, cfg, log):
+        seen["cfg"] = cfg
+        return []
+
+    monkeypatch.setattr(ev, "run_eval", fake_run_eval)
+    rc = cli_main(["nbv-eval", "--scene", "x", "--no-baselines", "--quiet", "--planner", "step_radius_m=0",
+                   "--planner", 'reachability={"max_ik_calls": 50}'])
+    assert rc == 0
+    p = seen["cfg"].planner
+    assert p.step_radius_m == 0.0 and p.reachability.max_ik_calls == 50 and p.max_views == PlannerConfig().max_views
+    for bad, word in (("nosuch=1", "nosuch"), ("step_radius_m=abc", "JSON"), ("step_radius_m=1", "step_radius_m"),
+                      ("novalue", "FIELD=VALUE")):
+        rc = cli_main(["nbv-eval", "--scene", "x", "--no-baselines", "--quiet", "--planner", bad])
+        err = capsys.readouterr().err
+        assert rc == 1 and word in err, (bad, err)
