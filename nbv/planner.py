@@ -153,6 +153,11 @@ class PlannerConfig(StrictModel):
     step_wall_rad: float = Field(math.radians(80.0), gt=0.0, le=math.pi / 2,
                                  description="step targets: the hidden wall is taken at least this steep (it was "
                                              "too steep to sample, so steeper than the chord)")
+    step_voxel_m: float = Field(0.0, ge=0.0, le=0.01,
+                                description="step targets: pairs are formed between one model point per voxel "
+                                            "this size (0 = every point; see nbv.planner.step_targets). 2 mm, "
+                                            "one vinnie-neuropathic run: c1/RV after 4 views 96.5 → 90.1 % (a "
+                                            "2.4 mm wall's rim and floor points thin out of the pairs), so off")
     step_points_per_cluster: int = Field(
         10, ge=1, le=100000,
         description="step hypotheses: one cluster per this many step targets (one per rim point). A wall "
@@ -288,7 +293,7 @@ class NbvPlanner:
             upper = in_voi & (cover_mask(cls) | (cls == PointClass.EDGE))
             st = step_targets(pts[upper], nrm[upper], cfg.step_radius_m, cfg.step_min_drop_m,
                               cfg.step_min_slope_rad, cfg.step_gap_m, cfg.step_wall_rad, cfg.step_view_rad,
-                              cfg.model_point_spacing_m)
+                              cfg.model_point_spacing_m, cfg.step_voxel_m)
             open_ = best_cos_incidence(st.points, st.normals, cams) < math.cos(cfg.grazing_rad)
             if open_.any():
                 hyps += frontier_hypotheses(st.points[open_], st.view_axes[open_], self._step_hcfg, kind="step")
@@ -500,7 +505,8 @@ class StepTargets:
 
 
 def step_targets(points: NDArray, normals: NDArray, radius_m: float, min_drop_m: float, min_slope_rad: float,
-                 gap_m: float, wall_rad: float, view_rad: float, spacing_m: float = 0.001) -> StepTargets:
+                 gap_m: float, wall_rad: float, view_rad: float, spacing_m: float = 0.001,
+                 voxel_m: float = 0.0) -> StepTargets:
     """Walls hidden between model points (see ``PlannerConfig.step_radius_m``).
 
     A pair (a, b) within ``radius_m`` makes a step when b lies ``h ≥ min_drop_m`` below a along a's
@@ -511,22 +517,49 @@ def step_targets(points: NDArray, normals: NDArray, radius_m: float, min_drop_m:
     ``σ = max(chord slope, wall_rad)``, facing ``n·cos σ + d·sin σ`` (``d``: the unit tangential
     direction a→b — a rim's wall faces into the pit); the target is the chord's midpoint, in the
     gap (points a row or two behind the rim make targets too: a deeper wall has more of them). The view direction ``n·cos β + d·sin β``, ``β = min(σ, view_rad)``, meets it at ``σ − β``
-    without looking across the pit through the opposite rim. Per upper point the steepest step counts."""
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    n, ok = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
+    without looking across the pit through the opposite rim. Per upper point the steepest step counts.
+
+    ``voxel_m`` > 0: the pairs are formed between one measured point per voxel of that size (the first
+    in input order — real points, not averages, which would put a fake wall point in every voxel a
+    rim straddles); the gap test still asks every point, and each target weighs ``voxel_m / spacing_m``
+    times more (it stands for that many rim points). At 1 mm spacing the 4 mm pairs of 300k points
+    are ~14 M rows to gather; one point per 2 mm voxel makes them ~16× fewer."""
+    p_all = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n_all, ok_all = _unit(np.asarray(normals, dtype=np.float64).reshape(-1, 3))
     empty = StepTargets(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
-    if len(p) < 2 or radius_m <= 0:
+    if len(p_all) < 2 or radius_m <= 0:
         return empty
-    tree = cKDTree(p, balanced_tree=False, compact_nodes=False)
-    pairs = tree.query_pairs(radius_m, output_type="ndarray")
+    rep_w = 1.0
+    tree = None
+    if voxel_m > 0:
+        ijk = np.floor((p_all - p_all.min(axis=0)) / voxel_m).astype(np.int64)
+        dims = ijk.max(axis=0) + 1
+        _, first_idx = np.unique((ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2], return_index=True)
+        sel = np.sort(first_idx)
+        p, n, ok = p_all[sel], n_all[sel], ok_all[sel]
+        rep_w = voxel_m / spacing_m
+    else:
+        p, n, ok = p_all, n_all, ok_all
+        tree = cKDTree(p_all, balanced_tree=False, compact_nodes=False)
+    pairs = (tree if tree is not None else cKDTree(p, balanced_tree=False, compact_nodes=False)).query_pairs(
+        radius_m, output_type="ndarray")
     if len(pairs) == 0:
         return empty
-    a_all = np.concatenate([pairs[:, 0], pairs[:, 1]])
-    b_all = np.concatenate([pairs[:, 1], pairs[:, 0]])
-    D_all = p[b_all] - p[a_all]
-    h = -np.einsum("ij,ij->i", D_all, n[a_all])  # drop of b below a
-    keep = ok[a_all] & (h >= min_drop_m)
-    a, b, D, h = a_all[keep], b_all[keep], D_all[keep], h[keep]
+    # both directions of every pair, in blocks: only the few rows that drop far enough are kept (at
+    # 1 mm spacing a 4 mm ball holds ~50 points; the full 2 × pairs × 3 gathers would be GBs at 300k)
+    keep_a, keep_b = [], []
+    for s0 in range(0, len(pairs), 1 << 20):
+        blk = pairs[s0:s0 + (1 << 20)]
+        for i, j in ((blk[:, 0], blk[:, 1]), (blk[:, 1], blk[:, 0])):
+            h = -np.einsum("ij,ij->i", p[j] - p[i], n[i])  # drop of j below i
+            m = ok[i] & (h >= min_drop_m)
+            keep_a.append(i[m])
+            keep_b.append(j[m])
+    a, b = np.concatenate(keep_a), np.concatenate(keep_b)
+    if len(a) == 0:
+        return empty
+    D = p[b] - p[a]
+    h = -np.einsum("ij,ij->i", D, n[a])
     tv = D + h[:, None] * n[a]
     t = row_norms(tv)
     keep = h >= t * math.tan(min_slope_rad)
@@ -541,6 +574,8 @@ def step_targets(points: NDArray, normals: NDArray, radius_m: float, min_drop_m:
     first[1:] = a[order][1:] != a[order][:-1]
     k = order[first]
     a, b, h, t, tv = a[k], b[k], h[k], t[k], tv[k]
+    if tree is None:
+        tree = cKDTree(p_all, balanced_tree=False, compact_nodes=False)
     gap, _ = tree.query(0.5 * (p[a] + p[b]), k=1, distance_upper_bound=gap_m)
     keep = ~np.isfinite(gap)  # nothing within gap_m of the midpoint
     a, b, h, t, tv = a[keep], b[keep], h[keep], t[keep], tv[keep]
@@ -554,7 +589,7 @@ def step_targets(points: NDArray, normals: NDArray, radius_m: float, min_drop_m:
     beta = np.minimum(sigma, view_rad)
     axis = n[a] * np.cos(beta)[:, None] + d * np.sin(beta)[:, None]
     length = h / np.maximum(ss[:, 0], 1e-9)
-    return StepTargets(mid, wall_n, axis, length / spacing_m)
+    return StepTargets(mid, wall_n, axis, rep_w * length / spacing_m)
 
 
 def _unit(v: NDArray) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
