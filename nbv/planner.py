@@ -24,7 +24,13 @@ Two ways to count Nv (``nv_mode``):
   would fill it) seen from in front of the plane; and *grazing* points — model points every view
   so far met at more than ``grazing_rad`` from their normal (sample density falls with cos θ, so a
   steep wall the first view skimmed is under-sampled although dense in voxels), which also make
-  their own clustered hypotheses like frontier points. A target only counts for a view that looks
+  their own clustered hypotheses like frontier points; and *step* points (``step_radius_m``, on by
+  default) — a wall only a few millimetres high (a punched-out ulcer) gets the device's normals
+  smoothed across rim and floor, so the grazing test thinks it was seen head-on: instead, a rim point
+  whose steepest drop to a neighbour crosses an unsampled gap stands for a wall facing that way
+  (``step_targets``), open until a view met that wall within ``grazing_rad``; they count like
+  grazing points and make their own (smaller) clusters, looked at from 30° off the rim's normal
+  towards the wall. A target only counts for a view that looks
   at it at least ``novelty_rad`` away from every earlier view direction (the same look does not fill
   a hole twice), visibility is the expectation over the roll about the axis the IK will choose
   (it puts the projector, hence the shadows, on one side), stand-in poses must themselves see
