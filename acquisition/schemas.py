@@ -384,10 +384,33 @@ def frame_transform_to_matrix(msg: FrameTransform) -> NDArray[np.float64]:
 
 def transforms_to_frame_transforms(transforms: Iterable[tuple[str, str, ArrayLike]], *,
                                    timestamp: float) -> FrameTransforms:
-    """``[(parent, child, T_parent_child), …]`` → one FrameTransforms message (the ``tf`` topic)."""
+    """``[(parent, child, T_parent_child), …]`` → one FrameTransforms message (the ``tf`` topic).
+
+    The daemon builds one at 10 Hz on its event loop: the whole tree is checked and converted in
+    one vectorised pass (per transform, ``check_T`` and a scipy ``Rotation`` took 0.6 ms — 7 ms of
+    loop time per message). A transform that fails the check is then named by ``check_T``.
+    """
+    items = list(transforms)
     msg = FrameTransforms()
-    for parent, child, T in transforms:
-        msg.transforms.append(transform_to_frame_transform(T, parent=parent, child=child, timestamp=timestamp))
+    if not items:
+        return msg
+    Ts = np.stack([np.asarray(T, dtype=np.float64) if np.shape(T) == (4, 4) else np.full((4, 4), np.nan)
+                   for _, _, T in items])
+    R = Ts[:, :3, :3]
+    RtR = np.einsum("nji,njk->nik", R, R)
+    ok = (np.isfinite(Ts).all(axis=(1, 2)) & (np.abs(Ts[:, 3] - (0.0, 0.0, 0.0, 1.0)).max(axis=1) <= 1e-9)
+          & (np.abs(RtR - np.eye(3)).max(axis=(1, 2)) <= 1e-6))
+    ok[ok] &= np.linalg.det(R[ok]) >= 0
+    for k in np.flatnonzero(~ok):
+        parent, child, T = items[k]
+        check_T(T, f"T_{parent}_{child}")  # raises with the precise reason
+    quats = Rotation.from_matrix(R).as_quat()  # x, y, z, w
+    stamp = to_timestamp(timestamp)
+    for (parent, child, _), T, qt in zip(items, Ts.tolist(), quats.tolist()):
+        ft = msg.transforms.add(parent_frame_id=parent, child_frame_id=child)
+        ft.timestamp.CopyFrom(stamp)
+        ft.translation.x, ft.translation.y, ft.translation.z = T[0][3], T[1][3], T[2][3]
+        ft.rotation.x, ft.rotation.y, ft.rotation.z, ft.rotation.w = qt
     return msg
 
 

@@ -125,6 +125,18 @@ def test_transforms_poses_and_calibration():
     np.testing.assert_allclose(s.frame_transform_to_matrix(ft), T, atol=1e-12)
     many = s.transforms_to_frame_transforms([("base", "flange", T), ("flange", "scanner", np.eye(4))], timestamp=3.0)
     assert [t.child_frame_id for t in many.transforms] == ["flange", "scanner"]
+    # the tree is converted in one vectorised pass: the same bytes as one transform at a time
+    rng = np.random.default_rng(3)
+    tree = [("base", f"l{k}", tf.from_xyz_rpy(rng.uniform(-1, 1, 3), rng.uniform(-3, 3, 3))) for k in range(12)]
+    one_by_one = s.FrameTransforms()
+    for parent, child, Tk in tree:
+        one_by_one.transforms.append(s.transform_to_frame_transform(Tk, parent=parent, child=child, timestamp=3.0))
+    assert s.transforms_to_frame_transforms(tree, timestamp=3.0).SerializeToString() == one_by_one.SerializeToString()
+    # ... and a bad transform anywhere in it is named
+    for bad, why in ((np.diag([1.0, 1.0, -1.0, 1.0]), "det"), (np.full((4, 4), np.nan), "NaN"),
+                     (np.eye(3), "4x4"), (np.vstack([np.eye(4)[:3], [0.0, 0.0, 1e-3, 1.0]]), "last row")):
+        with pytest.raises(ValueError, match=f"T_base_l5.*{why}"):
+            s.transforms_to_frame_transforms(tree[:5] + [("base", "l5", bad)] + tree[6:], timestamp=3.0)
     np.testing.assert_allclose(s.pose_in_frame_to_matrix(s.pose_in_frame(T, frame_id="base", timestamp=1.0)), T,
                                atol=1e-12)
     with pytest.raises(ValueError, match="T_base_flange"):
