@@ -148,7 +148,7 @@ async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool =
     try:
         await daemon.start()
         if bench is not None:
-            await daemon.compute.setup_evaluator(cfg.sim.scene, cfg.sim.seed)
+            await daemon.compute.setup_evaluator(scene)
             daemon.evaluate = daemon.compute.evaluate
         return await body(daemon, bench)
     finally:

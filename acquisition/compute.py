@@ -203,11 +203,10 @@ def _w_fused(voxel_m: float):
     return _STATE["model"].fused_cloud(voxel_m)
 
 
-def _w_setup_evaluator(scene_ref: str, seed: int) -> None:
+def _w_setup_evaluator(scene) -> None:
     from acquisition.evaluate import Evaluator
-    from mocks.phantoms import resolve_scene
 
-    _STATE_EVAL["evaluator"] = Evaluator(resolve_scene(scene_ref, seed))
+    _STATE_EVAL["evaluator"] = Evaluator(scene)
 
 
 def _w_evaluate(points, voi) -> dict[str, Any]:
@@ -272,9 +271,10 @@ class ComputeWorker:
     async def plan(self, elapsed_s: float, q_current):
         return await self._call("plan", _w_plan, elapsed_s, q_current)
 
-    async def setup_evaluator(self, scene_ref: str, seed: int) -> None:
-        """Simulated bench only: load the phantom's ground truth in the worker for ``evaluate``."""
-        await self._call("setup_evaluator", _w_setup_evaluator, scene_ref, seed)
+    async def setup_evaluator(self, scene) -> None:
+        """Simulated bench only: the phantom's ground truth (the bench's ``Scene``, pickled in
+        milliseconds — rebuilding it here took seconds of the scan's start) for ``evaluate``."""
+        await self._call("setup_evaluator", _w_setup_evaluator, scene)
 
     async def evaluate(self, points, voi) -> dict[str, Any]:
         return await self._call("evaluate", _w_evaluate, points, voi)

@@ -119,40 +119,62 @@ class SimBench:
         self.renderer: SensorProcess | None = None
 
     async def start(self) -> BenchDevices:
-        sim = self.sim
-        scene = await asyncio.to_thread(resolve_scene, sim.scene, sim.seed)
-        nominal = default_calibration()
-        kin = Gen3Kinematics(calibration=nominal, config=self.cfg.kinematics)
-        rng = np.random.default_rng(sim.seed)
-        # the gate's collision model: the station's keep-out zones with the gate's margins
-        collision = TrajectoryGate(self.cfg.safety, kin, CollisionModel(kin)).collision
-        q_start = await asyncio.to_thread(clinician_start_pose, kin, scene, 0.60, sim.start_offset_deg, rng,
-                                          collision)
+        """Start the bench's device processes — sensor renderer, arm server, e-stop device — at once.
 
-        self.workdir.mkdir(parents=True, exist_ok=True)
-        if self.cfg.arm.address:
-            # an arm server someone else runs (e.g. `woundscan arm-server --backend sim` on the bench PC)
-            address = self.cfg.arm.address
-        else:
-            address = await self._launch_arm_server(q_start)
-        self._truth_channel = grpc.aio.insecure_channel(address)
-        self.truth = pb_grpc.SimTruthStub(self._truth_channel)
-        world = make_world(scene, sim.errors, seed=sim.seed, calib_nominal=nominal, fk=kin.fk)
-        world.set_truth_source(self._true_q)
+        Each spends seconds importing and building before it answers (the renderer ~9 s, the arm
+        server ~2 s here); started one after the other they were most of a scan's start-up. If
+        one fails, the others are still waited for, so ``close()`` stops every process that came up.
+        """
+        sim = self.sim
+        nominal = default_calibration()
         duration_factor = 1.0 / sim.time_scale  # the sims' time_scale multiplies durations
         phoxi_cfg = sim.phoxi.model_copy(update={"resolution": "half" if sim.half_resolution else sim.phoxi.resolution,
                                                  "time_scale": sim.phoxi.time_scale * duration_factor})
         vision_cfg = sim.vision.model_copy(update={"time_scale": sim.vision.time_scale * duration_factor})
-        # the physics runs in its own process (Open3D ray casting holds the GIL)
-        self.renderer = await asyncio.to_thread(
-            SensorProcess(sim.scene, sim.seed, sim.errors, phoxi_cfg, vision_cfg, nominal).start)
+
+        async def renderer(scene) -> None:
+            # the physics runs in its own process (Open3D ray casting holds the GIL); it gets the
+            # scene built here (pickled in milliseconds), so the whole bench sees one phantom
+            self.renderer = SensorProcess(scene, sim.seed, sim.errors, phoxi_cfg, vision_cfg, nominal)
+            await asyncio.to_thread(self.renderer.start)
+
+        async def estop_device() -> str | None:
+            if not sim.estop_device:
+                return None
+            # its own process, like the real device: a heartbeat thread inside the daemon would
+            # share the daemon's GIL and hide (or fake) the very stalls the heartbeat detects
+            return await asyncio.to_thread(self._start_estop_device)
+
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        scene = await asyncio.to_thread(resolve_scene, sim.scene, sim.seed)
+        started = [asyncio.create_task(renderer(scene)), asyncio.create_task(estop_device())]
+        try:
+            kin = Gen3Kinematics(calibration=nominal, config=self.cfg.kinematics)
+            rng = np.random.default_rng(sim.seed)
+            # the gate's collision model: the station's keep-out zones with the gate's margins
+            collision = TrajectoryGate(self.cfg.safety, kin, CollisionModel(kin)).collision
+            q_start = await asyncio.to_thread(clinician_start_pose, kin, scene, 0.60, sim.start_offset_deg, rng,
+                                              collision)
+            if self.cfg.arm.address:
+                # an arm server someone else runs (e.g. `woundscan arm-server --backend sim` on the bench PC)
+                address = self.cfg.arm.address
+            else:
+                address = await self._launch_arm_server(q_start)
+        finally:
+            # on success and on failure alike: nothing is left starting when this returns or raises
+            results = await asyncio.gather(*started, return_exceptions=True)
+        for r in results:
+            if isinstance(r, BaseException):
+                raise r
+        _, port = results
+        self._truth_channel = grpc.aio.insecure_channel(address)
+        self.truth = pb_grpc.SimTruthStub(self._truth_channel)
+        world = make_world(scene, sim.errors, seed=sim.seed, calib_nominal=nominal, fk=kin.fk)
+        world.set_truth_source(self._true_q)
         scanner = ProcessPhoxiSim(world, self.renderer, phoxi_cfg, seed=sim.seed)
         camera = ProcessVisionSim(world, self.renderer, vision_cfg, seed=sim.seed)
         estop_cfg = None
-        if sim.estop_device:
-            # its own process, like the real device: a heartbeat thread inside the daemon would
-            # share the daemon's GIL and hide (or fake) the very stalls the heartbeat detects
-            port = await asyncio.to_thread(self._start_estop_device)
+        if port is not None:
             base = self.cfg.estop.model_dump() if self.cfg.estop else {}
             estop_cfg = EstopConfig(**{**base, "port": port})
         # What the daemon is told: the nominal mounts, or the station's own hand-eye calibration (e.g.

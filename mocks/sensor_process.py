@@ -25,14 +25,29 @@ if mp.parent_process() is not None:
 from drivers.phoxi.convert import PhoxiNativeFrame
 from drivers.types import RgbdFrame
 from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+from mocks.scene import Scene
 from mocks.vision_sim import VisionModuleSim, VisionSimConfig
 from mocks.world import SimErrorConfig, SimWorld, WorldPose, make_world
 
 _W: dict[str, Any] = {}
 
 
-def _init(scene_ref: str, seed: int, errors: SimErrorConfig, phoxi: PhoxiSimConfig, vision: VisionSimConfig,
-          calib_nominal) -> None:
+def _init(*args) -> None:
+    # A failure here (a bad scene, say) is kept and raised by the first call, so the parent gets the
+    # error itself — not a broken pool and a worker traceback on the user's terminal.
+    try:
+        _build(*args)
+    except Exception as e:
+        _W["init_error"] = e
+
+
+def _world_ready() -> None:
+    if "init_error" in _W:
+        raise _W["init_error"]
+
+
+def _build(scene_ref: "str | Scene", seed: int, errors: SimErrorConfig, phoxi: PhoxiSimConfig,
+           vision: VisionSimConfig, calib_nominal) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "2")
     # Below the daemon and the arm server: on a loaded host the safety-relevant processes (state
     # stream, keep-alives, supervisor) must get the CPU first; heavy compute only gets slower.
@@ -43,7 +58,8 @@ def _init(scene_ref: str, seed: int, errors: SimErrorConfig, phoxi: PhoxiSimConf
     from drivers.kinova.kinematics import Gen3Kinematics
     from mocks.phantoms import resolve_scene
 
-    scene = resolve_scene(scene_ref, seed)
+    # the bench passes the scene it built (3.7 MB, pickled in milliseconds; building it takes seconds)
+    scene = scene_ref if isinstance(scene_ref, Scene) else resolve_scene(scene_ref, seed)
     kin = Gen3Kinematics(calibration=calib_nominal)
     world = make_world(scene, errors, seed=seed, calib_nominal=calib_nominal, fk=kin.fk)
     _W["world"] = world
@@ -52,21 +68,24 @@ def _init(scene_ref: str, seed: int, errors: SimErrorConfig, phoxi: PhoxiSimConf
 
 
 def _render_scan(pose: WorldPose, timestamp: float) -> PhoxiNativeFrame:
+    _world_ready()
     return _W["phoxi"].render(pose, timestamp)
 
 
 def _render_rgbd(pose: WorldPose, color_ts: float, depth_ts: float) -> RgbdFrame:
+    _world_ready()
     return _W["vision"].render(pose, color_ts, depth_ts)
 
 
 def _ping() -> int:
+    _world_ready()
     return os.getpid()
 
 
 class SensorProcess:
     """One spawned worker rendering both simulated sensors of one bench."""
 
-    def __init__(self, scene_ref: str, seed: int, errors: SimErrorConfig, phoxi: PhoxiSimConfig,
+    def __init__(self, scene_ref: "str | Scene", seed: int, errors: SimErrorConfig, phoxi: PhoxiSimConfig,
                  vision: VisionSimConfig, calib_nominal) -> None:
         self._pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_init,
                                          initargs=(scene_ref, seed, errors, phoxi, vision, calib_nominal))

@@ -23,6 +23,7 @@ from drivers.kinova.launcher import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 WOUNDSCAN = [sys.executable, "-m", "acquisition.cli"]
+E2E_TIME_SCALE = 2.0
 
 
 def _env() -> dict[str, str]:
@@ -32,8 +33,10 @@ def _env() -> dict[str, str]:
 
 
 def _scan_cmd(tmp_path: Path, config: Path, scene: str, port: int, *extra: str) -> list[str]:
+    # twice real time: the arm's moves (a third of a scan) take half the wall time. The arm server's
+    # watchdog counts sim seconds, so 1.0 s keeps bench.toml's 0.5 s of wall time.
     return [*WOUNDSCAN, "scan", "--sim", "--config", str(config), "--scene", scene, "--seed", "1",
-            "--time-scale", "1",
+            "--time-scale", str(E2E_TIME_SCALE), "--set", f"sim.arm_server.watchdog_timeout_s={0.5 * E2E_TIME_SCALE}",
             "--out", str(tmp_path / "scans"), "--json", str(tmp_path / "summary.json"), "--quiet",
             "--station", "e2e", "--zenoh-listen", f"tcp/127.0.0.1:{port}", *extra]
 
@@ -63,11 +66,11 @@ async def _watch(port: int, stop: asyncio.Event) -> Counter:
     return seen
 
 
-def _coverage_of_reachable_visible(scene_name: str, seed: int, points: np.ndarray) -> dict[str, float]:
-    """Coverage at 0.5 / 1 / 2 mm of the wound samples that some reachable PhoXi pose can measure."""
+def _reachable_visible(scene_name: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The wound samples and which of them some reachable PhoXi pose can measure (nbv-eval's dense
+    reachable-view reference, independent of the scan)."""
     from acquisition.nbv_eval import EvalConfig, SimBench, _wound_geometry, reachable_visible, wound_samples
     from mocks.phantoms import resolve_scene
-    from nbv.metrics import coverage
 
     cfg = EvalConfig(seed=seed)
     scene = resolve_scene(scene_name, seed)
@@ -75,6 +78,14 @@ def _coverage_of_reachable_visible(scene_name: str, seed: int, points: np.ndarra
     center, normal = _wound_geometry(scene, seed)
     samples = wound_samples(bench.gt, cfg)
     rv, _, _ = reachable_visible(bench, samples, center, normal, cfg)
+    return samples, rv
+
+
+def _coverage_of_reachable_visible(reference: tuple[np.ndarray, np.ndarray], points: np.ndarray) -> dict[str, float]:
+    """Coverage at 0.5 / 1 / 2 mm of the wound samples that some reachable PhoXi pose can measure."""
+    from nbv.metrics import coverage
+
+    samples, rv = reference
     cov = coverage(samples, points, (0.5e-3, 1e-3, 2e-3), mask=rv)
     return dict(zip(("0.5", "1", "2"), (round(float(f), 4) for f in cov.fractions)))
 
@@ -89,11 +100,14 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
                                                 stderr=asyncio.subprocess.PIPE)
     stop = asyncio.Event()
     watcher = asyncio.create_task(_watch(port, stop))
+    # the yardstick (16 s of ray casting and IK) is computed while the scan runs, not after it
+    reference = asyncio.create_task(asyncio.to_thread(_reachable_visible, scene, 1))
     try:
         out, err = await asyncio.wait_for(proc.communicate(), 800)
     finally:
         stop.set()
         seen = await watcher
+        rv_reference = await reference
     assert proc.returncode == 0, f"scan failed ({proc.returncode}):\n{out.decode()}\n{err.decode()[-4000:]}"
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["completed"], summary
@@ -120,7 +134,7 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
     assert metrics["accuracy_rms_mm"] <= 1.0, metrics
     # ... and as a share of what the reachable views can see at all (issue #5's yardstick, computed
     # independently of the scan by nbv-eval's dense reachable-view reference)
-    rv_cov = _coverage_of_reachable_visible(scene, 1, pts)
+    rv_cov = _coverage_of_reachable_visible(rv_reference, pts)
     print(f"{scene}: coverage of the reachable-visible wound surface {rv_cov}")
     assert rv_cov["1"] >= 0.78 and rv_cov["2"] >= 0.90, rv_cov  # measured 0.84 / 0.92 @1 mm (target 0.95)
 
