@@ -123,6 +123,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--sizes", default="50000,150000,300000")
     ap.add_argument("--phantom", default="seymour-stage4")
     ap.add_argument("--modes", default="iter,cold", help="comma list of iter, cold")
+    ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
+                    help="set a field of the 'gain' planner config (repeatable, VALUE is JSON), e.g. "
+                         "step_radius_m=0 to time it without the step targets")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
     modes = [m for m in args.modes.split(",") if m]
@@ -144,7 +147,15 @@ def main(argv: list[str]) -> int:
         print("fewer than two reachable bench views: nothing to measure")
         return 1
 
-    gain_cfg = PlannerConfig()
+    import json
+
+    overrides = {}
+    for item in args.planner:
+        key, sep, value = item.partition("=")
+        if not sep:
+            ap.error(f"--planner expects FIELD=VALUE, got {item!r}")
+        overrides[key] = json.loads(value)
+    gain_cfg = PlannerConfig(**overrides)
     seed_cfg = PlannerConfig(nv_mode="seed", rescore_top_k=1, scoring=ScoringConfig(projector_roll_samples=0))
     stages = ("classify", "frontier", "dplanes", "scoring", "reachability", "total")
     print(f"{'points':>8} {'mode':>4} {'config':>6} " + " ".join(f"{s:>12}" for s in stages)
