@@ -257,3 +257,21 @@ def test_ray_casting_lets_other_threads_run(call):
     assert all(handoffs)
     hit = np.isfinite(out["t_hit"]) if call == "cast" else out
     assert hit.mean() == pytest.approx(0.5, abs=0.01)
+
+
+def test_a_render_process_that_cannot_build_its_scene_raises_that_error_in_the_parent(tmp_path):
+    """The bench starts its render process beside the others; a scene the worker cannot load reaches
+    the caller as the scene's own error (not a broken pool and a worker traceback)."""
+    from mocks.phoxi_sim import PhoxiSimConfig
+    from mocks.scene import SceneError
+    from mocks.sensor_process import SensorProcess
+    from mocks.vision_sim import VisionSimConfig
+
+    bad = tmp_path / "bad.ply"
+    bad.write_text("ply\nformat ascii 1.0\nend_header\n")
+    proc = SensorProcess(str(bad), 0, SimErrorConfig(), PhoxiSimConfig(), VisionSimConfig(), default_calibration())
+    try:
+        with pytest.raises(SceneError, match="bad.ply"):
+            proc.start(timeout_s=120.0)
+    finally:
+        proc.close()
