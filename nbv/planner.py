@@ -24,8 +24,8 @@ Two ways to count Nv (``nv_mode``):
   would fill it) seen from in front of the plane; and *grazing* points — model points every view
   so far met at more than ``grazing_rad`` from their normal (sample density falls with cos θ, so a
   steep wall the first view skimmed is under-sampled although dense in voxels), which also make
-  their own clustered hypotheses like frontier points; and *step* points (``step_radius_m``, on by
-  default) — a wall only a few millimetres high (a punched-out ulcer) gets the device's normals
+  their own clustered hypotheses like frontier points; and *step* points (``step_radius_m``, off by
+  default until it is cheaper and keeps the seed's view counts, see the field) — a wall only a few millimetres high (a punched-out ulcer) gets the device's normals
   smoothed across rim and floor, so the grazing test thinks it was seen head-on: instead, a rim point
   whose steepest drop to a neighbour crosses an unsampled gap stands for a wall facing that way
   (``step_targets``), open until a view met that wall within ``grazing_rad``; they count like
@@ -135,8 +135,8 @@ class PlannerConfig(StrictModel):
                     "views grew the model in the VOI by less than this share")
     saturation_views: int = Field(1, ge=1, le=10)
     step_radius_m: float = Field(
-        0.004, ge=0.0, le=0.02,
-        description="gain rule, 'step' targets (0 = off): model points this close whose separation drops by at "
+        0.0, ge=0.0, le=0.02,
+        description="gain rule, 'step' targets (0 = off, the default; 0.004 is the evaluated setting): model points this close whose separation drops by at "
                     "least step_min_drop_m along the upper one's normal, steeper than step_min_slope_rad, span a "
                     "steep wall between them (a punched-out rim, a crater wall). On a wall only a few mm high the "
                     "scanner's normals are smoothed across rim and floor (vinnie-neuropathic: model normals 30° "
@@ -144,7 +144,10 @@ class PlannerConfig(StrictModel):
                     "gives the wall's normal from the two points instead. Each upper point with such a neighbour "
                     "makes one target half way down, weighing the wall it stands for (drop / model spacing); it "
                     "is open until a view has met that wall normal within grazing_rad, and counts like a grazing "
-                    "point")
+                    "point. nbv-eval, six phantoms, 0 → 0.004: mean c1/RV 93.3 → 97.7 % (vinnie-neuropathic 87.7 → "
+                    "96.4 % in its 4 views), but more views on seymour-dehisced (6 → 12) and vinnie-venous-small "
+                    "(2 → 3), seymour-stage4 99.0 → 96.0 %, and planning 4.2 → 9.7 s per iteration at 300k points: "
+                    "off until the pair search is cheaper and the stop rule keeps the view counts")
     step_min_drop_m: float = Field(0.001, gt=0.0, le=0.05,
                                    description="step targets: smallest drop between the two points (above the "
                                                "scanner noise and the 1 mm model sampling)")
