@@ -26,7 +26,7 @@ from drivers.errors import ConfigError, DeviceDisconnected, DeviceError
 from drivers.realsense import RtspCameraConfig, UsbCameraConfig, make_camera, probe
 from drivers.realsense.calibration import load_calibration_file, resolve_calibration
 from drivers.realsense.gst import GstUnavailable
-from drivers.realsense.rtsp import RtspVisionCamera
+from drivers.realsense.rtsp import RtspStream, RtspVisionCamera
 from drivers.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270, CameraIntrinsics
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -132,8 +132,8 @@ async def test_rtsp_depth_is_bit_exact_colour_close_and_pairs_match(served):
 async def test_rtsp_sender_clock_jump_is_not_paired(served):
     """Every 3rd depth frame dated 0.9 periods early lands 0.1 period after the previous colour frame.
     Depth decodes far sooner than colour, so a naive newest-pair would pair it with the previous
-    colour frame; the driver must notice that the stamp is closer to its predecessor than a sensor can
-    expose and leave that frame unpaired."""
+    colour frame; the driver must notice that the stamp is off the stream's frame grid and leave that
+    frame unpaired."""
     _, colors, depths, dump = served
     port = free_port()
     proc = start_server(port, frames_from=dump, extra=["--clock-fault-every", "3"])
@@ -141,17 +141,42 @@ async def test_rtsp_sender_clock_jump_is_not_paired(served):
     try:
         await cam.connect(timeout_s=15)
         await wait_sender_clock(cam)
+        # the first sender reports refine the clock mapping by a few ms (measured 8 ms on colour): the
+        # grid check sees a step there and re-locks; from then on colour must never be flagged
+        await asyncio.sleep(0.5)
+        color_jumps_settled = cam.status()["color"].clock_jumps
         for _ in range(8):
             f = await cam.capture(timeout_s=10, max_age_s=1.0)
             k = [k for k in range(len(depths)) if np.array_equal(f.depth, depths[k])][0]
             scores = [psnr(f.color, c) for c in colors]
-            assert int(np.argmax(scores)) == k, f"colour of served frame {np.argmax(scores)} paired with depth {k}"
+            assert int(np.argmax(scores)) == k, (f"colour of served frame {np.argmax(scores)} paired with depth {k}; "
+                                                 f"{cam.status()['depth']}")
             await asyncio.sleep(0.7 / FPS)
         assert cam.status()["depth"].clock_jumps >= 2
-        assert cam.status()["color"].clock_jumps == 0
+        assert cam.status()["color"].clock_jumps == color_jumps_settled, cam.status()["color"]
     finally:
         await cam.close()
         stop_server(proc)
+
+
+def test_rtsp_frame_grid_flags_a_jumped_stamp_whose_predecessor_was_lost():
+    """The CI flake of the clock-jump test: the frame before a jumped stamp was dropped, so the jumped
+    stamp sat 1.1 periods after the last frame the driver saw and was trusted. Only its phase tells."""
+    s = RtspStream("depth", "rtsp://127.0.0.1:1/depth", RtspCameraConfig(host="127.0.0.1:1"), "vision")
+    P = s._frame_period_s = 1 / 15
+    t0 = 1000.0
+    on_grid = [s._off_the_frame_grid(t0 + k * P + 2e-5 * (-1) ** k) for k in range(5)]  # µs jitter: trusted
+    assert on_grid == [False] * 5
+    assert s._off_the_frame_grid(t0 + 6 * P - 0.9 * P)  # frame 5 lost, frame 6 dated 0.9 periods early
+    assert not s._off_the_frame_grid(t0 + 7 * P)  # the grid still holds
+    assert s._off_the_frame_grid(t0 + 7.2 * P)  # same slot as the previous one: a second exposure is impossible
+    # a real clock step of 20 ms costs one frame: the second stamp in step re-locks the grid
+    step = [s._off_the_frame_grid(t0 + k * P + 0.02) for k in range(8, 12)]
+    assert step == [True, False, False, False], step
+    # after the step, a jumped stamp is still caught (the grid moved with the step)
+    assert s._off_the_frame_grid(t0 + 13 * P + 0.02 - 0.9 * P) and not s._off_the_frame_grid(t0 + 14 * P + 0.02)
+    # the first stamp after a second's gap is trusted (a nominal frame rate's phase drifts across it)
+    assert not s._off_the_frame_grid(t0 + 40 * P + 0.031)
 
 
 async def test_rtsp_probe_reports_expected_caps_and_dead_urls(served):

@@ -36,6 +36,9 @@ class RtspCameraConfig(StrictModel):
                                     description="max |t_color - t_depth| of a pair (a frame period is 33 ms)")
     use_sender_clock: bool = Field(
         True, description="timestamp frames with the sender's capture time from RTCP SRs when it sends them")
+    clock_phase_tolerance_s: float = Field(
+        0.004, gt=0.0, le=0.1, description="a sender-stamped frame more than this off its stream's frame grid (the "
+                                           "last trusted stamp + whole periods) is a clock jump and is not paired")
     sender_clock_wait_s: float = Field(2.0, ge=0.0, le=30.0,
                                        description="connect waits this long for the first RTCP sender report")
     color_sender_offset_s: float = Field(

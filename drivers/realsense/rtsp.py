@@ -56,9 +56,9 @@ class DecodedFrame:
     t_sender: float | None
     seq: int
     source: str = "arrival"  # "sender" (RTCP SR capture time) or "arrival" (host clock at the appsink)
-    # Stamped closer to (or before) the previous frame of its stream than half a frame period: the
-    # sender's clock mapping jumped (an SR computed across a stall, a clock step). A sensor cannot
-    # expose twice within a period, so this stamp is not trusted for pairing.
+    # Stamped off its stream's frame grid (closer than half a period to the last trusted frame, or off
+    # a whole number of periods from it): the sender's clock mapping jumped (an SR computed across a
+    # stall, a clock step). A sensor exposes once a period, so this stamp is not trusted for pairing.
     clock_suspect: bool = False
 
 
@@ -76,7 +76,7 @@ class StreamStatus:
     timestamp_source: str = ""  # "sender" (RTCP SR) or "arrival"
     no_sender_time: int = 0  # frames without a sender capture time (no SR yet, or the meta was lost)
     implausible_sender_time: int = 0  # frames whose sender time was too far from the arrival time
-    clock_jumps: int = 0  # frames stamped < half a frame period after the previous one (not paired)
+    clock_jumps: int = 0  # sender-stamped frames off the stream's frame grid (not paired)
 
 
 class RtspStream:
@@ -97,6 +97,8 @@ class RtspStream:
         self.Gst, _, self.GstVideo = require_gst(device=device)
         self._ntp_caps = self.Gst.Caps.from_string("timestamp/x-ntp")
         self._frame_period_s = 0.0  # from the caps' framerate; 0 = unknown (no spacing check)
+        self._grid_t: float | None = None  # the last trusted sender stamp: the frame grid passes through it
+        self._off_grid_t: float | None = None  # the last stamp off that grid (a second in step re-locks it)
 
     # ---- pipeline -------------------------------------------------------------------------------------
     def elements(self) -> list[str]:
@@ -136,6 +138,7 @@ class RtspStream:
         pipeline.get_by_name("sink").connect("new-sample", self._on_sample, gen)
         with self._lock:
             self._pipeline = pipeline
+            self._grid_t = self._off_grid_t = None  # a new session maps its clock afresh
             if self.status.state != "lost":  # a rebuilt stream stays lost until its first frame
                 self.status.state = "starting"
         if pipeline.set_state(Gst.State.PLAYING) == Gst.StateChangeReturn.FAILURE:
@@ -194,9 +197,7 @@ class RtspStream:
             if gen != self._generation:
                 return Gst.FlowReturn.OK
             self._seq += 1
-            prev = self.ring[-1] if self.ring else None
-            suspect = (prev is not None and prev.source == src == "sender" and self._frame_period_s > 0
-                       and t - prev.t < 0.5 * self._frame_period_s)
+            suspect = src == "sender" and self._off_the_frame_grid(t)
             if suspect:
                 self.status.clock_jumps += 1
             decoded = DecodedFrame(frame, t, t_arrival, t_sender, self._seq, src, suspect)
@@ -214,6 +215,44 @@ class RtspStream:
         if self._on_frame is not None:
             self._on_frame(self, decoded)
         return Gst.FlowReturn.OK
+
+    def _off_the_frame_grid(self, t: float) -> bool:
+        """Whether a sender stamp is off the stream's frame grid (caller holds the lock).
+
+        A sensor exposes once a period, so one stream's trusted stamps lie on a grid through the last
+        trusted one: a whole number (>= 1) of periods after it, to within ``clock_phase_tolerance_s``.
+        A stamp from a jumped clock mapping is off that grid. The grid, not the previous frame, is the
+        reference because frames go missing (the appsink drops under load, a frame may carry no sender
+        time): a stamp 0.9 periods early whose predecessor was lost is 1.1 periods after the frame
+        before it, and only its phase gives it away. A real clock step (the first sender reports refine
+        the mapping by a few ms; a clock is stepped) shows as two consecutive stamps that agree with
+        each other and not with the grid: the grid re-locks on the second, so a step costs one frame.
+        After a gap of over a second the first stamp re-locks at once: the phase of a rate given only
+        nominally in the caps (29.97 vs 30 fps) drifts across it.
+        """
+        P = self._frame_period_s
+        if P <= 0:
+            return False
+        ref = self._grid_t
+        if ref is None or abs(t - ref) > 1.0:
+            self._grid_t, self._off_grid_t = t, None
+            return False
+        tol = min(self.cfg.clock_phase_tolerance_s, 0.25 * P)
+
+        def on_grid(t0: float) -> bool:
+            d = t - t0
+            return d >= 0.5 * P and abs(d - round(d / P) * P) <= tol
+
+        if on_grid(ref):
+            self._grid_t, self._off_grid_t = t, None
+            return False
+        if self._off_grid_t is not None and on_grid(self._off_grid_t):
+            log.info("%s: %s stream %s sender clock stepped by %.1f ms; frame grid re-locked", self.device,
+                     self.kind, self.location, ((t - ref) - round((t - ref) / P) * P) * 1e3)
+            self._grid_t, self._off_grid_t = t, None
+            return False
+        self._off_grid_t = t
+        return True
 
     def _to_numpy(self, sample) -> tuple[NDArray, str]:
         Gst, GstVideo = self.Gst, self.GstVideo
