@@ -308,50 +308,58 @@ class HandEyeCalibration:
         c_s0, n_s0, skin = await ctx.compute.call("calibration: first view", first_view_geometry, pts0, T_b_s0)
         center = T_b_s0[:3, :3] @ c_s0 + T_b_s0[:3, 3]
         normal = T_b_s0[:3, :3] @ n_s0
-        views, clouds = [first], [pts0]
+        views = [first]
 
-        targets = view_targets(center, normal, T_b_s0[:3, 0], hc)
-        self._say(f"solving IK for {len(targets)} candidate views")
-        solutions = await ctx.compute.call("calibration IK", solve_view_batch, ctx.calibration,
-                                           ctx.cfg.kinematics, targets, first.q)
-        for k, q_k in enumerate(solutions):
-            if len(views) >= hc.poses:
-                break
-            label = f"calibration view {len(views) + 1}"
-            if q_k is None:
-                log.info("%s candidate %d: no IK solution", label, k)
-                continue
-            self._say(f"{label}: moving (candidate {k + 1})")
-            try:
-                await self._move(q_k, skin, label)
-            except (GateRejection, MotionError) as e:
-                log.info("%s candidate %d refused: %s", label, k, e)
-                continue
-            self._say(f"{label}: scanning")
-            v, pts = await self._scan_here(len(views))
-            views.append(v)
-            clouds.append(pts)
-        # back where the operator left the arm (the scene's first view), through the gate like any move
-        if len(views) > 1:
-            self._say("returning to the first view's pose")
-            try:
-                await self._move(first.q, skin, "calibration: return to start")
-            except (GateRejection, MotionError) as e:
-                log.warning("calibration: not returning to the start pose: %s", e)
-        if len(views) < 4:
-            raise CalibrationError(f"only {len(views)} views reachable through the gate (need 4); "
-                                   "move the arm so the scene is centred at about 0.6 m and try again")
-
-        self._say(f"registering {len(views) - 1} views to the first")
-        for v, pts in zip(views[1:], clouds[1:]):
+        async def register(v: ViewMeasurement, pts: NDArray) -> None:
             T_init = inv(first.T_base_flange @ X0) @ v.T_base_flange @ X0
             c_si = inv(T_init) @ np.append(c_s0, 1.0)
-            T, fit, rmse = await ctx.compute.call("calibration registration", register_to_first, clouds[0], pts, T_init,
+            T, fit, rmse = await ctx.compute.call("calibration registration", register_to_first, pts0, pts, T_init,
                                                   c_s0, c_si[:3], hc.crop_radius_m, hc.voxel_m)
             v.T_s0_si, v.fitness, v.rmse_m = T, fit, rmse
             v.used = fit >= hc.min_fitness
             if not v.used:
                 v.note = f"registration fitness {fit:.2f} < {hc.min_fitness}"
+
+        # each view registers in the worker process while the arm moves on to the next one
+        registrations: list[asyncio.Task] = []
+        try:
+            targets = view_targets(center, normal, T_b_s0[:3, 0], hc)
+            self._say(f"solving IK for {len(targets)} candidate views")
+            solutions = await ctx.compute.call("calibration IK", solve_view_batch, ctx.calibration,
+                                               ctx.cfg.kinematics, targets, first.q)
+            for k, q_k in enumerate(solutions):
+                if len(views) >= hc.poses:
+                    break
+                label = f"calibration view {len(views) + 1}"
+                if q_k is None:
+                    log.info("%s candidate %d: no IK solution", label, k)
+                    continue
+                self._say(f"{label}: moving (candidate {k + 1})")
+                try:
+                    await self._move(q_k, skin, label)
+                except (GateRejection, MotionError) as e:
+                    log.info("%s candidate %d refused: %s", label, k, e)
+                    continue
+                self._say(f"{label}: scanning")
+                v, pts = await self._scan_here(len(views))
+                views.append(v)
+                registrations.append(asyncio.create_task(register(v, pts)))
+            # back where the operator left the arm (the scene's first view), through the gate like any move
+            if len(views) > 1:
+                self._say("returning to the first view's pose")
+                try:
+                    await self._move(first.q, skin, "calibration: return to start")
+                except (GateRejection, MotionError) as e:
+                    log.warning("calibration: not returning to the start pose: %s", e)
+            if len(views) < 4:
+                raise CalibrationError(f"only {len(views)} views reachable through the gate (need 4); "
+                                       "move the arm so the scene is centred at about 0.6 m and try again")
+            self._say(f"registering {len(views) - 1} views to the first")
+            await asyncio.gather(*registrations)
+        finally:  # a failed or cancelled calibration leaves no registration running
+            for t in registrations:
+                t.cancel()
+            await asyncio.gather(*registrations, return_exceptions=True)
         first.T_s0_si, first.fitness, first.used = np.eye(4), 1.0, True
         return self._solve(views, X0, t0)
 
