@@ -74,7 +74,11 @@ def arm_server(tmp_path_factory):
     toml = d / "arm-server.toml"
     toml.write_text("[sim]\ninitial_positions_rad = [" + ", ".join(repr(float(x)) for x in q) + "]\n"
                     f"[server]\nwatchdog_timeout_s = {WATCHDOG_S}\nlease_timeout_s = 2.0\n")
-    s = ArmServerProcess(backend="sim", seed=SEED, config=toml, log_path=d / "arm-server.log")
+    # real-time, as the bench starts it (sim.device_realtime_priority): the arm server stands in for the
+    # arm's own controller, which no load on the host delays. At nice 0 next to a daemon at nice -10 its
+    # state stream was seen 500 ms late on a loaded host, and the daemon (rightly) stopped before view 2.
+    s = ArmServerProcess(backend="sim", seed=SEED, config=toml, log_path=d / "arm-server.log",
+                         realtime_priority=10)
     s.start(60.0)
     try:
         yield s
