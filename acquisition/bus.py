@@ -238,6 +238,13 @@ class BusConfig(StrictModel):
                     "mid-frame costs the frames thread up to this long per frame, and with 0.5 s the "
                     "slow-subscriber test's live rate fell below 0.6x in 1 of 6 runs (state and commands have "
                     "their own thread and queue)")
+    frame_tx_queue_batches: int = Field(
+        16, ge=1, le=16,
+        description="zenoh transmit queue of the frames' priority (DATA_LOW, used by frames only), in "
+                    "batches of up to 64 KiB per link; zenoh's default is 2, its maximum 16. A 38 MB frame is "
+                    "~600 batches: with 2 the put thread and zenoh's tx thread hand over every 128 KiB, with "
+                    "16 the sender's CPU per full frame fell ~30 % and Bus.publish went 0.31 -> 0.42x of "
+                    "loopback TCP (bench/bench_zenoh.py). Costs at most 1 MiB per link")
     malloc_keep_bytes: int = Field(
         256 * 2**20, ge=0, le=2**31 - 1,
         description="let glibc's malloc keep up to this much freed memory for reuse instead of returning "
@@ -319,6 +326,7 @@ def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
         # meets a full queue)
         "transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments": int(
             cfg.frame_send_timeout_s * 1e6),
+        "transport/link/tx/queue/size/data_low": cfg.frame_tx_queue_batches,
     }
     if cfg.shm_pool_size_bytes > 0:
         settings["transport/shared_memory/transport_optimization/pool_size"] = cfg.shm_pool_size_bytes
@@ -412,14 +420,28 @@ def keep_freed_memory(limit_bytes: int) -> bool:
 # --- the publisher side ---------------------------------------------------------------------
 
 class _Outbox:
-    """Per-topic bounded queues drained by one thread; when a topic is full its oldest item drops."""
+    """Per-topic bounded queues drained by one thread; when a topic is full its oldest item drops.
 
-    def __init__(self, name: str, capacity: dict[str, int], send: Callable[[str, Any], int]) -> None:
+    With ``prepare``, sending is a two-stage pipeline: the queue's thread runs ``prepare`` (for
+    frames: serialise and copy into a ``zenoh.ZBytes``, both holding the GIL) and hands the result
+    to a second thread that runs ``send`` (the ``put``, which waits for the link without the GIL).
+    Frame k+1 is then serialised while frame k is still going out, instead of after it: for 38 MB
+    frames serialising was ~40 % of the frames thread's wall time per frame (bench/bench_zenoh.py).
+    The hand-off holds one prepared item, and the next is prepared only once it is taken, so a
+    sent frame is at most one ``put`` older than the newest queued one and the ring still decides
+    what drops.
+    """
+
+    def __init__(self, name: str, capacity: dict[str, int], send: Callable[[str, Any], int],
+                 prepare: Callable[[str, Any], Any] | None = None) -> None:
         self._cv = threading.Condition()
         self._queues: dict[str, deque] = {t: deque() for t in capacity}
         self._capacity = capacity
         self._order: deque[str] = deque()  # one token per queued item: rough global FIFO
         self._send = send
+        self._prepare = prepare
+        self._ready: deque[tuple[str, Any]] = deque()  # prepared, waiting for the sender (at most one)
+        self._preparing_done = False  # the queue's thread has exited: the sender drains and exits too
         self._closing = False
         self.published: Counter[str] = Counter()  # accepted by put()
         self.sent: Counter[str] = Counter()
@@ -427,6 +449,10 @@ class _Outbox:
         self.failed: Counter[str] = Counter()
         self.bytes: Counter[str] = Counter()
         self._thread = threading.Thread(target=self._run, name=f"woundscan-bus-{name}", daemon=True)
+        self._sender: threading.Thread | None = None
+        if prepare is not None:
+            self._sender = threading.Thread(target=self._run_sender, name=f"woundscan-bus-{name}-put", daemon=True)
+            self._sender.start()
         self._thread.start()
 
     def put(self, topic: str, item: Any) -> bool:
@@ -443,37 +469,74 @@ class _Outbox:
             else:
                 self._order.append(topic)
             q.append(item)
-            self._cv.notify()
+            self._cv.notify_all()
         return not evicted
 
     def pending(self) -> int:
+        """Items queued or prepared and not yet being sent."""
         with self._cv:
-            return len(self._order)
+            return len(self._order) + len(self._ready)
+
+    def _send_counted(self, topic: str, item: Any) -> None:
+        try:
+            n = self._send(topic, item)
+            self.sent[topic] += 1
+            self.bytes[topic] += n
+        except Exception as e:  # a failed put must not kill the worker; it is counted and logged
+            self.failed[topic] += 1
+            log.warning("bus: put on %s failed: %s: %s", topic, type(e).__name__, e)
 
     def _run(self) -> None:
+        try:
+            while True:
+                with self._cv:
+                    while not self._order and not self._closing:
+                        self._cv.wait()
+                    if not self._order:
+                        return
+                    topic = self._order.popleft()
+                    item = self._queues[topic].popleft()
+                if self._prepare is None:
+                    self._send_counted(topic, item)
+                    continue
+                try:
+                    prepared = self._prepare(topic, item)
+                except Exception as e:  # e.g. a message that does not serialise: counted like a failed put
+                    self.failed[topic] += 1
+                    log.warning("bus: encoding %s failed: %s: %s", topic, type(e).__name__, e)
+                    continue
+                with self._cv:
+                    while self._ready:
+                        self._cv.wait()
+                    self._ready.append((topic, prepared))
+                    self._cv.notify_all()
+        finally:
+            with self._cv:
+                self._preparing_done = True
+                self._cv.notify_all()
+
+    def _run_sender(self) -> None:
         while True:
             with self._cv:
-                while not self._order and not self._closing:
+                while not self._ready and not self._preparing_done:
                     self._cv.wait()
-                if not self._order:
+                if not self._ready:
                     return
-                topic = self._order.popleft()
-                item = self._queues[topic].popleft()
-            try:
-                n = self._send(topic, item)
-                self.sent[topic] += 1
-                self.bytes[topic] += n
-            except Exception as e:  # a failed put must not kill the worker; it is counted and logged
-                self.failed[topic] += 1
-                log.warning("bus: put on %s failed: %s: %s", topic, type(e).__name__, e)
+                topic, prepared = self._ready.popleft()
+                self._cv.notify_all()  # the queue's thread may prepare the next item now
+            self._send_counted(topic, prepared)
 
     def close(self, timeout_s: float) -> None:
         with self._cv:
             self._closing = True
             self._cv.notify_all()
-        self._thread.join(timeout_s)
-        if self._thread.is_alive():
-            log.error("bus: %s did not drain within %.1f s", self._thread.name, timeout_s)
+        deadline = time.monotonic() + timeout_s
+        for t in (self._thread, self._sender):
+            if t is None:
+                continue
+            t.join(max(deadline - time.monotonic(), 0.0))
+            if t.is_alive():
+                log.error("bus: %s did not drain within %.1f s", t.name, timeout_s)
 
 
 def _encoding(schema: str) -> zenoh.Encoding:
@@ -545,7 +608,7 @@ class Bus:
                                           priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
             self._publishers[name] = pub
         self._frames = _Outbox("frames", {t: self.frame_queue_depth for t, sp in TOPICS.items() if sp.kind == "frame"},
-                               self._put)
+                               self._put_encoded, prepare=self._encode)
         self._state = _Outbox("state", {t: self.state_queue_depth for t, sp in TOPICS.items() if sp.kind == "state"},
                               self._put)
         self._reply_thread = _Outbox("replies", {"reply": 10_000}, self._send_reply)
@@ -617,6 +680,18 @@ class Bus:
             self._last_status = data
         self._publishers[topic].put(data)
         return len(data)
+
+    @staticmethod
+    def _encode(_topic: str, msg: Message) -> tuple[zenoh.ZBytes, int]:
+        # serialise and copy into zenoh's buffer here (both hold the GIL), so that the put
+        # thread only waits for the link; the serialised bytes are freed at once
+        data = msg.SerializeToString()
+        return zenoh.ZBytes(data), len(data)
+
+    def _put_encoded(self, topic: str, item: tuple[zenoh.ZBytes, int]) -> int:
+        payload, n = item
+        self._publishers[topic].put(payload)
+        return n
 
     def stats(self) -> dict[str, dict[str, int]]:
         """Per topic: ``published`` (publish() calls), ``sent`` (puts done), ``dropped`` (ring

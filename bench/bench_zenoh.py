@@ -6,7 +6,8 @@ default settings and shared memory off (a remote monitor's path):
 
 * raw TCP: the serialised bytes, length-prefixed, ``sendall`` → ``recv_into`` (the baseline);
 * ``Bus.publish("scanner/cloud", msg)`` exactly as the daemon publishes: the protobuf message
-  goes through the frames ring (depth 2), is serialised on the bus's frames thread and put with
+  goes through the frames ring (depth 2), is serialised on the bus's frames thread while the
+  previous frame is still being put by the frames-put thread, and put with
   ``CongestionControl.DROP`` at ``DATA_LOW`` on a session built by ``make_zenoh_config`` from
   ``BusConfig`` with ``frame_send_timeout_s`` = 0.5 s (what a station publishing full frames
   configures; the default 50 ms drops most 38 MB frames). A new frame is offered whenever the ring has room (so none is
