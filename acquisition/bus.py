@@ -427,9 +427,9 @@ class _Outbox:
     to a second thread that runs ``send`` (the ``put``, which waits for the link without the GIL).
     Frame k+1 is then serialised while frame k is still going out, instead of after it: for 38 MB
     frames serialising was ~40 % of the frames thread's wall time per frame (bench/bench_zenoh.py).
-    The hand-off holds one prepared item, and the next is prepared only once it is taken, so a
-    sent frame is at most one ``put`` older than the newest queued one and the ring still decides
-    what drops.
+    The hand-off holds one prepared item, and the next leaves the ring only once it is taken, so
+    a sent frame is at most one ``put`` older than it would be with one thread and the ring still
+    decides what drops.
     """
 
     def __init__(self, name: str, capacity: dict[str, int], send: Callable[[str, Any], int],
@@ -490,7 +490,9 @@ class _Outbox:
         try:
             while True:
                 with self._cv:
-                    while not self._order and not self._closing:
+                    # with two stages, take the next item only once the hand-off is free: until
+                    # then it stays in the ring, where a newer one can still replace it
+                    while (not self._order and not self._closing) or self._ready:
                         self._cv.wait()
                     if not self._order:
                         return
@@ -506,8 +508,6 @@ class _Outbox:
                     log.warning("bus: encoding %s failed: %s: %s", topic, type(e).__name__, e)
                     continue
                 with self._cv:
-                    while self._ready:
-                        self._cv.wait()
                     self._ready.append((topic, prepared))
                     self._cv.notify_all()
         finally:

@@ -5,11 +5,15 @@ from __future__ import annotations
 import asyncio
 import resource
 import threading
+import time
 
 import numpy as np
+import pytest
 
 from acquisition import schemas
-from acquisition.bus import Bus, BusClient, BusConfig, keep_freed_memory, loopback_config, make_zenoh_config
+from acquisition.bus import (
+    Bus, BusClient, BusConfig, _Outbox, keep_freed_memory, loopback_config, make_zenoh_config,
+)
 from tests.test_bus import free_port
 
 
@@ -19,6 +23,62 @@ def test_frame_drop_deadline_is_configured():
     # the daemon's frames are downsampled: zenoh's 50 ms default stays, so a monitor stalled mid-frame
     # holds the frames thread at most that long
     assert BusConfig().frame_send_timeout_s == 0.05
+
+
+def test_frames_tx_queue_is_configured():
+    # frames are the only DATA_LOW traffic; zenoh's default queue of 2 batches hands over every 128 KiB
+    assert make_zenoh_config(BusConfig()).get_json("transport/link/tx/queue/size/data_low") == "16"
+    assert make_zenoh_config(BusConfig(frame_tx_queue_batches=4)).get_json(
+        "transport/link/tx/queue/size/data_low") == "4"
+    with pytest.raises(ValueError):
+        BusConfig(frame_tx_queue_batches=17)  # zenoh's maximum is 16
+
+
+def test_frames_are_encoded_while_the_previous_one_is_sent():
+    """Two-stage outbox: item k+1 is prepared while send(k) is still running, one prepared item
+    waits at most, the ring still decides what drops, and close() drains both stages in order."""
+    events: list[tuple[str, int]] = []
+    lock = threading.Lock()
+    release = threading.Event()
+
+    def prepare(_topic, i):
+        with lock:
+            events.append(("prep", i))
+        if i == 13:
+            raise ValueError("does not serialise")
+        return i * 10
+
+    def send(_topic, v):
+        with lock:
+            events.append(("send", v // 10))
+        if v == 0:
+            release.wait(10)  # a put stuck behind a slow link
+        return v
+
+    box = _Outbox("t", {"f": 2}, send, prepare=prepare)
+    try:
+        box.put("f", 0)
+        deadline = time.monotonic() + 5
+        while ("send", 0) not in events and time.monotonic() < deadline:
+            time.sleep(0.005)
+        for i in (1, 2, 3, 4):
+            box.put("f", i)
+            time.sleep(0.05)
+        time.sleep(0.2)
+        with lock:
+            seen = list(events)
+        # 1 was prepared during send(0) and waits in the hand-off; the ring (depth 2) kept the
+        # newest two of 2, 3, 4: 2 was evicted unprepared, 3 and 4 wait unprepared
+        assert seen == [("prep", 0), ("send", 0), ("prep", 1)], seen
+        assert box.dropped["f"] == 1 and box.pending() == 3
+        box.put("f", 13)  # evicts 3; fails to encode: counted as failed, the worker goes on
+    finally:
+        release.set()
+        box.close(5.0)
+    assert events == [("prep", 0), ("send", 0), ("prep", 1), ("send", 1), ("prep", 4), ("send", 4),
+                      ("prep", 13)], events
+    assert box.sent["f"] == 3 and box.bytes["f"] == 50 and box.failed["f"] == 1 and box.dropped["f"] == 2
+    assert box.pending() == 0
 
 
 def _faults_of_second_allocation(nbytes: int) -> int:
