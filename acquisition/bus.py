@@ -245,6 +245,14 @@ class BusConfig(StrictModel):
                     "~600 batches: with 2 the put thread and zenoh's tx thread hand over every 128 KiB, with "
                     "16 the sender's CPU per full frame fell ~30 % and Bus.publish went 0.31 -> 0.42x of "
                     "loopback TCP (bench/bench_zenoh.py). Costs at most 1 MiB per link")
+    link_send_buffer_bytes: int = Field(
+        4 * 2**20, ge=0, le=2**30,
+        description="SO_SNDBUF of the session's tcp/ and tls/ links (0 = the OS default, autotuned from 16 KiB). "
+                    "The raw TCP baseline of bench/bench_zenoh.py uses the same 4 MiB (Linux caps it at "
+                    "net.core.wmem_max). With it zenoh's tx thread can hand a frame's batches to the kernel "
+                    "ahead of the receiver, so the frames queue empties sooner: Bus.publish of 38 MB frames "
+                    "0.41 -> 0.51x of loopback TCP (median of 8 runs on a loaded host), and no run had a "
+                    "frame dropped by zenoh (without: 4 of 8 runs put one frame more than arrived)")
     malloc_keep_bytes: int = Field(
         256 * 2**20, ge=0, le=2**31 - 1,
         description="let glibc's malloc keep up to this much freed memory for reuse instead of returning "
@@ -328,6 +336,9 @@ def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
             cfg.frame_send_timeout_s * 1e6),
         "transport/link/tx/queue/size/data_low": cfg.frame_tx_queue_batches,
     }
+    if cfg.link_send_buffer_bytes > 0:
+        settings["transport/link/tcp/so_sndbuf"] = cfg.link_send_buffer_bytes
+        settings["transport/link/tls/so_sndbuf"] = cfg.link_send_buffer_bytes
     if cfg.shm_pool_size_bytes > 0:
         settings["transport/shared_memory/transport_optimization/pool_size"] = cfg.shm_pool_size_bytes
     if cfg.tls is not None:

@@ -32,6 +32,10 @@ def test_frames_tx_queue_is_configured():
         "transport/link/tx/queue/size/data_low") == "4"
     with pytest.raises(ValueError):
         BusConfig(frame_tx_queue_batches=17)  # zenoh's maximum is 16
+    # the raw TCP baseline's send buffer, on plain and TLS links; 0 leaves the OS default
+    c = make_zenoh_config(BusConfig())
+    assert c.get_json("transport/link/tcp/so_sndbuf") == c.get_json("transport/link/tls/so_sndbuf") == str(4 << 20)
+    assert make_zenoh_config(BusConfig(link_send_buffer_bytes=0)).get_json("transport/link/tcp/so_sndbuf") == "null"
 
 
 def test_frames_are_encoded_while_the_previous_one_is_sent():
