@@ -243,8 +243,9 @@ class BusConfig(StrictModel):
         description="zenoh transmit queue of the frames' priority (DATA_LOW, used by frames only), in "
                     "batches of up to 64 KiB per link; zenoh's default is 2, its maximum 16. A 38 MB frame is "
                     "~600 batches: with 2 the put thread and zenoh's tx thread hand over every 128 KiB, with "
-                    "16 the sender's CPU per full frame fell ~30 % and Bus.publish went 0.31 -> 0.42x of "
-                    "loopback TCP (bench/bench_zenoh.py). Costs at most 1 MiB per link")
+                    "16 the sender's CPU per full frame fell 16-29 % and Bus.publish went 0.31 -> 0.42x of "
+                    "loopback TCP (bench/bench_zenoh.py, 4 runs, one frames thread). Costs at most 1 MiB "
+                    "per link")
     link_send_buffer_bytes: int = Field(
         4 * 2**20, ge=0, le=2**30,
         description="SO_SNDBUF of the session's tcp/ and tls/ links (0 = the OS default, autotuned from 16 KiB). "
