@@ -3,12 +3,13 @@
 Zenoh 1.x has no asyncio API and runs callbacks on its own threads, so this module is the one
 place that bridges threads and the event loop:
 
-* ``Bus.publish`` only enqueues (never blocks the loop, callable from any thread). Two worker
-  threads do the ``put``: one for *frames* (clouds, images, model, hypotheses: per-topic ring,
+* ``Bus.publish`` only enqueues (never blocks the loop, callable from any thread). Worker
+  threads do the ``put``: for *frames* (clouds, images, model, hypotheses: per-topic ring,
   newest wins, drops counted; ``CongestionControl.DROP`` at low priority, so a slow link or
-  monitor sheds frames instead of stalling the scan) and one for *state* (status, joints, tf,
-  log: deep bounded queue; ``BLOCK`` at ``INTERACTIVE_HIGH`` so state is never silently lost on a
-  healthy link). Serialisation happens in the workers too.
+  monitor sheds frames instead of stalling the scan) one thread serialises the next frame while
+  another puts the previous one; one thread for *state* (status, joints, tf, log: deep bounded
+  queue; ``BLOCK`` at ``INTERACTIVE_HIGH`` so state is never silently lost on a healthy link).
+  Serialisation happens in the workers too.
 * Commands are queryables (the caller gets an answer). The zenoh callback only parses and
   validates the JSON payload — a malformed command is answered at once with an error naming the
   field — and hands valid ones to the event loop with ``loop.call_soon_threadsafe``; the reply is

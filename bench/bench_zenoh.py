@@ -10,8 +10,10 @@ default settings and shared memory off (a remote monitor's path):
   previous frame is still being put by the frames-put thread, and put with
   ``CongestionControl.DROP`` at ``DATA_LOW`` on a session built by ``make_zenoh_config`` from
   ``BusConfig`` with ``frame_send_timeout_s`` = 0.5 s (what a station publishing full frames
-  configures; the default 50 ms drops most 38 MB frames). A new frame is offered whenever the ring has room (so none is
-  evicted unsent); zenoh may still drop a frame, so only frames the receiver got count;
+  configures; the default 50 ms drops most 38 MB frames) and the defaults for the frames' tx
+  queue (16 batches) and the links' send buffer (4 MiB, as the raw TCP sender's). A new frame is
+  offered whenever the ring has room (so none is evicted unsent); zenoh may still drop a frame,
+  so only frames the receiver got count;
 * for reference: ``Publisher.put`` of the already serialised bytes with ``BLOCK`` on the same
   session config, without and with shared memory (same-host peer only).
 
