@@ -201,12 +201,16 @@ class Station:
             await d.arm.execute(traj)
 
     async def back_to_start(self) -> None:
-        """Each row starts where the clinician put the arm: retrace the previous scan's moves
-        (its stop pose lies on the path from view 1, and view 1 was reached from the start)."""
+        """Put the arm where a scan can start: retrace the row's last move back to its view 1 (the
+        stop pose lies on the path from there). View 1 looks at the wound from the standoff, as a
+        clinician's start pose does, so the next row's scan starts from it (its first move is then
+        short: each row waits less for the arm, the rows' faults are the same). A row that stopped
+        before view 1 goes back to the bench's start pose."""
         if self.view1_q is not None:
             await self.move_to(self.view1_q, "test: back to view 1")
             self.view1_q = None
-        await self.move_to(self.devs.q_start, "test: back to the start pose")
+        else:
+            await self.move_to(self.devs.q_start, "test: back to the start pose")
 
     async def at_rest_time(self, timeout_s: float = 10.0) -> float:
         return await rest_time(self.truth, timeout_s)
