@@ -39,20 +39,40 @@ wound ~1–2 mm: coverage@1 mm and accuracy then fail no matter how well the vie
 measure better (``anchor = "priors"``):
 
 * *hand-eye self-calibration* — a hand-eye error ``E`` is the same in every view
-  (``T_true = T_prior · E``), so the registered relative motions and the priors' relative motions
-  form the classic AX = XB problem, solved by OpenCV's ``calibrateHandEye`` once the views have
-  rotated about two different axes (``anchor_min_rotation_deg``). It is solved in frames centred
-  on the wound, so small rotation errors do not turn into translation errors at the 0.65 m lever.
-  Views whose prior disagrees with the others by more than ``anchor_gate_m`` are dropped first.
+  (``T_true = T_prior · E``) while the registered model sits at an unknown rigid offset ``Z``, so
+  the registered poses and the priors form the robot-world/hand-eye problem AX = ZB, solved by
+  OpenCV's ``calibrateRobotWorldHandEye`` (Shah; ``hand_eye_method = "park"``: ``calibrateHandEye``
+  on the relative motions, AX = XB, which kinematic error biased more: 0.97 against 0.55 mm at the
+  wound after stage 3's 10 views). It is solved in frames centred on the wound, so small rotation
+  errors do not turn into translation errors at the 0.65 m lever. Views whose prior disagrees with the others by more than ``anchor_gate_m`` are dropped
+  first. From 3–5 similar views the solve is poorly conditioned (measured: run-to-run the absolute
+  placement moved, and on an already calibrated prior the estimate moved the model 2.6 mm the
+  wrong way), so it is *applied only when it is trustworthy*, else the priors are kept and
+  ``AnchorReport.reason`` says why:
+
+  - *conditioning* — the relative rotations must spread about two axes: the smallest singular
+    value of the stacked ``R_ij − I`` over every pair of views (what the translation of the
+    relative-motion form AX = XB divides by; zero for parallel axes), per pair as an angle, at least
+    ``anchor_min_rotation_deg``;
+  - *residual* — with ``E`` the views' priors must agree at the wound to within
+    ``hand_eye_max_residual_ratio`` of their disagreement without it: one constant ``E`` has to
+    explain what separates them. On an already calibrated station what is left is the arm's
+    pose-dependent kinematic error (measured on the bench: ~1 mm between views), which a
+    constant ``E`` fits only by error;
+  - *leave-one-out* — with each view left out in turn (``hand_eye_min_views`` ≥ 4, so three
+    remain) the re-solved estimate must move the wound by at most ``hand_eye_loo_tolerance_m``
+    or ``hand_eye_loo_ratio`` of the correction: an answer that hinges on one view is noise
+    amplified by the conditioning.
 * *consensus* — the model is then placed where the (corrected) priors of all consistent views
   put it on average (Open3D point-to-point estimation over the VOI's corners), not where one
-  view put it. Without enough rotation the consensus uses ``E = I``; a view whose prior is far off
+  view put it. Without a trusted estimate the consensus uses ``E = I``; a view whose prior is far off
   (a registration correction beyond the gate) does not pull the model.
 
 On the synthetic stage-3 phantom with the sim's 1 mm / 0.2° hand-eye error this takes the fused
 cloud's accuracy from 0.95 mm to 0.21 mm RMS (0.19 mm with perfect poses). ``anchor =
 "first_view"`` restores the seed's behaviour. The estimated ``hand_eye`` is also used as the
-initial guess of later views and is reported (``last_anchor``) so a drifting station is visible.
+initial guess of later views and is reported (``last_anchor``, and per accepted view in
+``anchor_reports``: conditioning, residual, leave-one-out spread) so a drifting station is visible.
 
 Reproducibility: ``o3d.utility.random.seed`` before RANSAC and a fixed Open3D thread count around
 it (``o3d.utility.set_max_threads``; RANSAC's per-thread sampling otherwise depends on scheduling).
@@ -135,8 +155,31 @@ class RegistrationConfig(StrictModel):
                                  description="views whose prior disagrees with the others by more than this at "
                                              "the VOI do not take part in anchoring")
     anchor_min_rotation_deg: float = Field(8.0, ge=0.5, le=90.0,
-                                           description="hand-eye needs the views to rotate this much about two "
-                                                       "different axes")
+                                           description="AX = XB conditioning the hand-eye estimate needs: the "
+                                                       "views' relative rotations must spread about two axes (the "
+                                                       "smallest singular value of the stacked R − I of every pair "
+                                                       "of views, per pair, as a rotation angle)")
+    hand_eye_method: str = Field("shah", description="shah | li: OpenCV calibrateRobotWorldHandEye (AX = ZB on "
+                                                     "the views' poses; measured on the bench: 0.55 mm at the "
+                                                     "wound after 10 views where park left 0.97 mm) | park: "
+                                                     "calibrateHandEye (AX = XB on relative motions)")
+    hand_eye_min_views: int = Field(4, ge=4, le=1000,
+                                    description="fewer consistent views → no estimate (each leave-one-out solve "
+                                                "needs three)")
+    hand_eye_loo_tolerance_m: float = Field(0.0002, gt=0.0, le=0.01,
+                                            description="leave-one-out: the estimate is applied only if leaving "
+                                                        "out any one view moves the model's probe points (the "
+                                                        "wound) by at most this, or by hand_eye_loo_ratio of the "
+                                                        "correction")
+    hand_eye_loo_ratio: float = Field(0.3, ge=0.0, le=1.0,
+                                      description="leave-one-out tolerance as a share of the correction at the "
+                                                  "probe points (a large correction is worth a proportionate "
+                                                  "uncertainty; a small one is not worth any)")
+    hand_eye_max_residual_ratio: float = Field(0.5, gt=0.0, le=1.0,
+                                               description="residual check: with the estimate, the worst view's "
+                                                           "disagreement at the probe points must be at most this "
+                                                           "share of the uncorrected priors' (else no constant "
+                                                           "hand-eye error is what separates them)")
     max_hand_eye_translation_m: float = Field(0.005, gt=0.0, le=0.05,
                                               description="a larger estimated hand-eye error (at the wound) is "
                                                           "not believed; the consensus falls back to E = I")
@@ -149,6 +192,13 @@ class RegistrationConfig(StrictModel):
     def _anchor(cls, v: str) -> str:
         if v not in ("first_view", "priors"):
             raise ValueError("must be first_view or priors")
+        return v
+
+    @field_validator("hand_eye_method")
+    @classmethod
+    def _he_method(cls, v: str) -> str:
+        if v not in ("shah", "li", "park"):
+            raise ValueError("must be one of shah, li, park")
         return v
 
     @field_validator("robust_kernel")
@@ -201,14 +251,20 @@ class PoseGraphReport:
 
 @dataclass
 class AnchorReport:
-    """Where the model was placed in the base frame after the latest view."""
+    """Where the model was placed in the base frame after the latest view, and whether (and why not)
+    the hand-eye estimate was applied."""
 
     n_views: int
     inliers: list[int]  # view ids whose priors placed the model
     hand_eye: NDArray[np.float64]  # estimated T_scannerNominal_scannerTrue (identity when not estimated)
     hand_eye_estimated: bool
     shift_m: float  # how far the wound point of the model moved in this step
-    reason: str = ""
+    reason: str = ""  # why the hand-eye estimate was not applied ("" when it was, or was not asked for)
+    conditioning_deg: float = 0.0  # AX = XB conditioning of the views the last solve used (0: not reached)
+    residual_m: float = float("nan")  # worst view's disagreement at the probe points under the estimate
+    loo_spread_m: float = float("nan")  # largest move of the probe points when one view is left out
+    loo_view: int | None = None  # the view whose omission moved them most
+    correction_m: float = float("nan")  # how far the estimate moves the probe points (in the scanner frame)
 
 
 def _to_pcd(points: NDArray, normals: NDArray | None = None) -> o3d.geometry.PointCloud:
@@ -309,6 +365,7 @@ class MultiViewRegistration:
         self.clouds: list[ViewClouds] = []
         self.hand_eye = np.eye(4)  # current estimate of T_scannerNominal_scannerTrue
         self.last_anchor: AnchorReport | None = None
+        self.anchor_reports: list[AnchorReport] = []  # one per accepted view (anchor = "priors")
         self.edges: dict[tuple[int, int], PairEdge | None] = {}
         self.last_pose_graph: PoseGraphReport | None = None
         self._target: tuple[o3d.geometry.PointCloud, o3d.geometry.PointCloud] | None = None
@@ -516,30 +573,45 @@ class MultiViewRegistration:
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         return np.vstack([box.center, corners])
 
-    def _rotation_spread_rad(self, idx: list[int]) -> float:
-        """Second singular value of the priors' relative rotation vectors: rotation about a second axis."""
-        from scipy.spatial.transform import Rotation
+    def _conditioning_deg(self, idx: list[int]) -> float:
+        """AX = XB conditioning of the priors' relative motions over every pair of views in ``idx``.
 
-        R0 = self.priors[idx[0]][:3, :3]
-        vecs = [Rotation.from_matrix(R0.T @ self.priors[i][:3, :3]).as_rotvec() for i in idx[1:]]
-        if len(vecs) < 2:
+        The translation part of AX = XB is (R_ij − I)·t = …: stacked over the pairs, its smallest
+        singular value is what a translation error is divided by — zero when all rotation axes are
+        parallel (nothing fixes the hand-eye translation along them, nor its rotation about them).
+        Reported per pair as the angle of a single rotation with that |R − I| (2·asin(s/2))."""
+        R = [self.priors[i][:3, :3] for i in idx]
+        M = [R[a].T @ R[b] - np.eye(3) for a in range(len(R)) for b in range(a + 1, len(R))]
+        if len(M) < 2:
             return 0.0
-        return float(np.linalg.svd(np.asarray(vecs), compute_uv=False)[1])
+        s = float(np.linalg.svd(np.vstack(M), compute_uv=False)[-1]) / math.sqrt(len(M))
+        return math.degrees(2.0 * math.asin(min(s / 2.0, 1.0)))
 
     def _solve_hand_eye(self, idx: list[int], Tc: NDArray) -> NDArray[np.float64] | None:
+        """The hand-eye error (nominal scanner frame) from views ``idx``, solved in wound-centred frames."""
         C = np.ascontiguousarray
+        cfg = self.cfg
         PW = [self.priors[i] @ Tc for i in idx]
         RW = [inv(self.poses[i] @ Tc) for i in idx]
         try:
-            R, t = cv2.calibrateHandEye([C(P[:3, :3]) for P in PW], [C(P[:3, 3:4]) for P in PW],
-                                        [C(Q[:3, :3]) for Q in RW], [C(Q[:3, 3:4]) for Q in RW],
-                                        method=cv2.CALIB_HAND_EYE_PARK)
+            if cfg.hand_eye_method == "park":
+                R, t = cv2.calibrateHandEye([C(P[:3, :3]) for P in PW], [C(P[:3, 3:4]) for P in PW],
+                                            [C(Q[:3, :3]) for Q in RW], [C(Q[:3, 3:4]) for Q in RW],
+                                            method=cv2.CALIB_HAND_EYE_PARK)
+                E_w = make_T(R, np.asarray(t).ravel())
+            else:
+                # AX = ZB on the absolute poses: model→true scanner · base→model = nominal→true scanner ·
+                # base→nominal scanner, both unknowns at once (no differenced relative motions)
+                BW = [inv(P) for P in PW]
+                method = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
+                _, _, R, t = cv2.calibrateRobotWorldHandEye(
+                    [C(Q[:3, :3]) for Q in RW], [C(Q[:3, 3:4]) for Q in RW],
+                    [C(B[:3, :3]) for B in BW], [C(B[:3, 3:4]) for B in BW], method=method[cfg.hand_eye_method])
+                E_w = inv(make_T(R, np.asarray(t).ravel()))
         except cv2.error:
             return None
-        E_w = make_T(R, np.asarray(t).ravel())
         if not np.all(np.isfinite(E_w)) or abs(np.linalg.det(E_w[:3, :3]) - 1.0) > 1e-6:
             return None
-        cfg = self.cfg
         ang = pose_error(np.eye(4), E_w)[1]
         if np.linalg.norm(E_w[:3, 3]) > cfg.max_hand_eye_translation_m or \
                 ang > math.radians(cfg.max_hand_eye_rotation_deg):
@@ -560,12 +632,25 @@ class MultiViewRegistration:
             """Where view i's prior (with hand-eye E) says the model's probe points really are."""
             return apply(self.priors[i] @ E @ inv(self.poses[i]), q)
 
+        def local(i: int) -> NDArray:
+            """The probe points in view i's (registered) scanner frame."""
+            return apply(inv(self.poses[i]), q)
+
         E, estimated, reason = np.eye(4), False, ""
+        cond, residual, loo, loo_view, correction = 0.0, float("nan"), float("nan"), None, float("nan")
         idx = list(range(n))
         if cfg.self_calibrate_hand_eye:
-            while len(idx) >= 3:
-                if self._rotation_spread_rad(idx) < math.radians(cfg.anchor_min_rotation_deg):
-                    reason = "hand-eye not estimated: views have not rotated about two axes yet"
+            need = cfg.hand_eye_min_views
+            if n < need:
+                reason = f"hand-eye not estimated: {n} views, the leave-one-out check needs {need}"
+            while n >= need:
+                if len(idx) < need:
+                    reason = reason or f"hand-eye not estimated: fewer than {need} mutually consistent views"
+                    break
+                cond = self._conditioning_deg(idx)
+                if cond < cfg.anchor_min_rotation_deg:
+                    reason = (f"hand-eye not estimated: poorly conditioned, the views' rotation axes spread "
+                              f"{cond:.1f}° (need {cfg.anchor_min_rotation_deg:g}°)")
                     break
                 E_try = self._solve_hand_eye(idx, Tc)
                 if E_try is None:
@@ -574,12 +659,36 @@ class MultiViewRegistration:
                 pts = np.stack([G_points(E_try, i) for i in idx])
                 res = np.linalg.norm(pts - pts.mean(axis=0), axis=2).max(axis=1)
                 worst = int(np.argmax(res))
-                if res[worst] <= cfg.anchor_gate_m:
-                    E, estimated = E_try, True
+                if res[worst] > cfg.anchor_gate_m:
+                    idx.pop(worst)  # that view's prior disagrees with the others: leave it out and retry
+                    continue
+                residual = float(res[worst])
+                pts_i = np.stack([G_points(np.eye(4), i) for i in idx])
+                residual_i = float(np.linalg.norm(pts_i - pts_i.mean(axis=0), axis=2).max())
+                if residual > cfg.hand_eye_max_residual_ratio * residual_i:
+                    reason = (f"hand-eye not applied: residual {residual * 1e3:.2f} mm at view "
+                              f"{self.view_ids[idx[worst]]} against {residual_i * 1e3:.2f} mm without it "
+                              f"(limit {cfg.hand_eye_max_residual_ratio:g}×)")
                     break
-                idx.pop(worst)  # that view's prior disagrees with the others: leave it out and retry
-            else:
-                reason = reason or "hand-eye not estimated: fewer than 3 mutually consistent views"
+                correction = max(float(np.linalg.norm(apply(E_try, local(i)) - local(i), axis=1).max())
+                                 for i in idx)
+                # leave-one-out: the answer must not hinge on any single view
+                loo = 0.0
+                for k in idx:
+                    E_k = self._solve_hand_eye([i for i in idx if i != k], Tc)
+                    d = math.inf if E_k is None else max(
+                        float(np.linalg.norm(apply(E_k, local(i)) - apply(E_try, local(i)), axis=1).max())
+                        for i in idx)
+                    if d > loo:
+                        loo, loo_view = d, self.view_ids[k]
+                tol = max(cfg.hand_eye_loo_tolerance_m, cfg.hand_eye_loo_ratio * correction)
+                if loo > tol:
+                    reason = (f"hand-eye not applied: inconsistent, leaving out view {loo_view} moves the wound "
+                              f"{loo * 1e3:.2f} mm (tolerance {tol * 1e3:.2f} mm for a "
+                              f"{correction * 1e3:.2f} mm correction)")
+                    break
+                E, estimated = E_try, True
+                break
         if estimated:
             inliers = idx
         else:
@@ -600,6 +709,8 @@ class MultiViewRegistration:
         self.poses = [G @ T for T in self.poses]
         self.hand_eye = E
         self._invalidate()
-        rep = AnchorReport(n, [self.view_ids[i] for i in inliers], E.copy(), estimated, shift, reason)
+        rep = AnchorReport(n, [self.view_ids[i] for i in inliers], E.copy(), estimated, shift, reason, cond,
+                           residual, loo, loo_view, correction)
         self.last_anchor = rep
+        self.anchor_reports.append(rep)
         return rep

@@ -111,8 +111,9 @@ class SynthBench:
 @pytest.fixture(scope="module")
 def bench():
     b = SynthBench.torso()
-    # the fourth view tilts about a second axis (hand-eye self-calibration needs two)
-    poses = [b.pose(0, 0), b.pose(90, 25), b.pose(-90, 25), b.pose(180, 25)]
+    # the fourth and fifth views tilt about a second axis (hand-eye self-calibration needs two, and
+    # the leave-one-out check needs either of them to be enough)
+    poses = [b.pose(0, 0), b.pose(90, 25), b.pose(-90, 25), b.pose(180, 25), b.pose(0, 25)]
     frames = [b.render(P, seed=k)[0] for k, P in enumerate(poses)]
     return b, poses, frames
 
@@ -256,12 +257,17 @@ def test_a_constant_hand_eye_error_is_estimated_from_the_views(bench):
     priors = [P @ inv(E_true) for P in poses]  # what the nominal calibration reports
     assert all(_wound_error(T, P) > 1.0e-3 for T, P in zip(priors, poses))
     mvr = _mvr()
-    for k in range(4):
+    for k in range(5):
         assert _register(mvr, k, frames[k], priors[k]).accepted
-        if k < 3:  # three views here only tilt about one axis: the consensus of the priors, E = I
-            assert not mvr.last_anchor.hand_eye_estimated
-    a = mvr.last_anchor
-    assert a.hand_eye_estimated and a.inliers == [0, 1, 2, 3], a
+        a = mvr.last_anchor
+        if k < 3:  # too few views for the leave-one-out check: the consensus of the priors, E = I
+            assert not a.hand_eye_estimated and "leave-one-out check needs 4" in a.reason, a
+        elif k == 3:  # only view 3 tilts about the second axis: without it the solve is degenerate
+            assert not a.hand_eye_estimated and "leaving out view 3" in a.reason, a
+            np.testing.assert_array_equal(mvr.hand_eye, np.eye(4))
+    assert len(mvr.anchor_reports) == 5
+    assert a.hand_eye_estimated and a.inliers == [0, 1, 2, 3, 4] and a.reason == "", a
+    assert a.conditioning_deg > 8.0 and a.residual_m <= 0.1e-3 and a.loo_spread_m <= 0.1e-3, a
     assert _wound_error(mvr.hand_eye, E_true) <= 0.15e-3
     assert math.degrees(pose_error(mvr.hand_eye, E_true)[1]) <= 0.02
     for T, P in zip(mvr.poses, poses):  # the seed's first-view anchoring would leave > 1 mm here
@@ -272,6 +278,96 @@ def test_a_constant_hand_eye_error_is_estimated_from_the_views(bench):
     np.testing.assert_allclose(first.poses[0], priors[0], atol=1e-12)
 
 
+def _anchored(view_dirs, E_true, noise=(0.0, 0.0), seed=0, **kw) -> tuple[MultiViewRegistration, list]:
+    """Anchoring alone on exact registrations: views looking at the wound from (azimuth, elevation)
+    in degrees, priors off by the constant hand-eye error ``E_true`` plus per-view pose noise
+    (translation m, rotation rad: the measured joints), the registered model off by an arbitrary
+    rigid offset (registration fixes the views only relative to each other)."""
+    rng = np.random.default_rng(seed)
+    truth = [SynthBench.pose(az, el) for az, el in view_dirs]
+    G = perturb(np.eye(4), 0.003, math.radians(0.5), rng)
+    mvr = _mvr(**kw)
+    for k, T in enumerate(truth):
+        P = T @ inv(E_true)
+        if noise[0] or noise[1]:
+            P = perturb(P, noise[0], noise[1], rng)
+        mvr.view_ids.append(k)
+        mvr.priors.append(P)
+        mvr.poses.append(G @ T)
+    mvr.anchor()
+    return mvr, truth
+
+
+E_BENCH = perturb(np.eye(4), 0.001, math.radians(0.2), np.random.default_rng(5))  # the bench's 1 mm / 0.2°
+WELL = [(0, 0), (90, 25), (-90, 25), (180, 25), (0, 25)]
+
+
+def test_a_well_conditioned_view_set_recovers_the_injected_hand_eye_error():
+    mvr, truth = _anchored(WELL, E_BENCH, noise=(0.05e-3, math.radians(0.005)))
+    a = mvr.last_anchor
+    assert a.hand_eye_estimated and a.reason == "" and a.inliers == [0, 1, 2, 3, 4], a
+    assert _wound_error(mvr.hand_eye, E_BENCH) <= 0.15e-3
+    assert math.degrees(pose_error(mvr.hand_eye, E_BENCH)[1]) <= 0.03
+    assert max(_wound_error(T, P) for T, P in zip(mvr.poses, truth)) <= 0.2e-3  # 2.2 mm before
+    # deterministic: the same inputs give the same placement bit for bit
+    again, _ = _anchored(WELL, E_BENCH, noise=(0.05e-3, math.radians(0.005)))
+    for T, T2 in zip(mvr.poses, again.poses):
+        np.testing.assert_array_equal(T, T2)
+
+
+def test_near_parallel_rotation_axes_are_refused_and_the_priors_kept():
+    # every view tilts in (nearly) one plane: the relative rotation axes are within a few degrees
+    near_parallel = [(0, 0), (90, 12), (90, 25), (-90, 12), (-88, 25), (92, 18)]
+    mvr, truth = _anchored(near_parallel, E_BENCH)
+    a = mvr.last_anchor
+    assert not a.hand_eye_estimated and "poorly conditioned" in a.reason, a
+    assert a.conditioning_deg < 8.0
+    np.testing.assert_array_equal(mvr.hand_eye, np.eye(4))
+    assert a.inliers == list(range(6))
+    # the model sits where the priors agree it is: off by the hand-eye error, not by a solver's noise
+    prior_err = [_wound_error(P, T) for P, T in zip(mvr.priors, truth)]
+    for T, P, e in zip(mvr.poses, truth, prior_err):
+        assert abs(_wound_error(T, P) - e) <= 0.2e-3
+    # the same views plus one about the second axis: now the estimate is made (or refused for its consistency)
+    ok, _ = _anchored(near_parallel + [(180, 25)], E_BENCH)
+    assert ok.last_anchor.conditioning_deg > a.conditioning_deg
+
+
+def test_the_estimate_is_refused_when_a_view_disagrees_or_it_hinges_on_one_view():
+    # one view's prior 0.8 mm off on top of the common error (below the anchoring gate): no single
+    # hand-eye error explains all priors, so the estimate is not applied
+    mvr, _ = _anchored(WELL, E_BENCH)
+    rng = np.random.default_rng(1)
+    mvr.priors[2] = perturb(mvr.priors[2], 0.0008, 0.0, rng)
+    a = mvr.anchor()
+    assert not a.hand_eye_estimated and a.reason.startswith("hand-eye not applied: residual"), a
+    assert a.residual_m > 0.5e-3
+    # per-view pose noise of the measured joints (0.15 mm / 0.015°) amplified by views only 10° apart:
+    # the leave-one-out answers disagree by more than the tolerance
+    small_tilt = [(0, 0), (90, 10), (-90, 10), (180, 10), (0, 10)]
+    noise = (0.15e-3, math.radians(0.015))
+    noisy, _ = _anchored(small_tilt, E_BENCH, noise=noise, seed=3)
+    b = noisy.last_anchor
+    assert not b.hand_eye_estimated and "inconsistent, leaving out view 2" in b.reason, b
+    assert b.loo_spread_m > max(0.2e-3, 0.3 * b.correction_m) and b.correction_m > 1.5e-3, b
+    np.testing.assert_array_equal(noisy.hand_eye, np.eye(4))
+
+
+def test_an_already_calibrated_prior_is_not_moved_by_the_noise_of_an_estimate():
+    small_tilt = [(0, 0), (90, 10), (-90, 10), (180, 10), (0, 10)]
+    noise = (0.15e-3, math.radians(0.015))
+    mvr, truth = _anchored(small_tilt, np.eye(4), noise=noise, seed=3)
+    a = mvr.last_anchor
+    # the priors disagree only by their noise: no constant hand-eye error explains that
+    assert not a.hand_eye_estimated and a.reason.startswith("hand-eye not applied: residual"), a
+    assert max(_wound_error(T, P) for T, P in zip(mvr.poses, truth)) <= 0.3e-3
+    # without the checks the estimate fits the noise and moves the model the wrong way
+    ungated, _ = _anchored(small_tilt, np.eye(4), noise=noise, seed=3, hand_eye_max_residual_ratio=1.0,
+                           hand_eye_loo_tolerance_m=0.01)
+    assert ungated.last_anchor.hand_eye_estimated
+    assert max(_wound_error(T, P) for T, P in zip(ungated.poses, truth)) > 0.6e-3
+
+
 def test_config_ranges_are_enforced():
     with pytest.raises(ConfigError, match="robust_kernel"):
         validate(RegistrationConfig, {"robust_kernel": "gauss"})
@@ -279,5 +375,9 @@ def test_config_ranges_are_enforced():
         validate(RegistrationConfig, {"icp_distances_m": [0.01, 0.5]})
     with pytest.raises(ConfigError, match="anchor"):
         validate(RegistrationConfig, {"anchor": "last_view"})
+    with pytest.raises(ConfigError, match="hand_eye_method"):
+        validate(RegistrationConfig, {"hand_eye_method": "tsai"})
+    with pytest.raises(ConfigError, match="hand_eye_min_views"):
+        validate(RegistrationConfig, {"hand_eye_min_views": 3})
     with pytest.raises(ConfigError, match="fine_voxel_m"):
         validate(RegistrationConfig, {"fine_voxel_m": 0.5})
