@@ -181,8 +181,10 @@ def classify_points(points: NDArray[np.floating], edge: NDArray[np.bool_] | None
     if n == 0:
         return classes, np.zeros(0, dtype=np.int64)
     # an unbalanced, non-compacted tree builds in half the time; query_pairs finds the same pairs
-    # (only their order differs, and everything below is a count over them)
-    tree = tree if tree is not None else cKDTree(p, balanced_tree=False, compact_nodes=False)
+    # (only their order differs, and everything below is a count over them). Leaves of 32 points:
+    # at the 1 mm model spacing a 3 mm ball holds ~28, and the pair search over 300k points took
+    # ~10 % less CPU than with the default 16 (same pairs)
+    tree = tree if tree is not None else cKDTree(p, leafsize=32, balanced_tree=False, compact_nodes=False)
     r = cfg.radius_m
     # Every neighbour pair once (a dual-tree traversal, about half the work of one ball query per
     # point); the per-point counts and the per-class neighbour counts below are then bincounts over
@@ -199,12 +201,20 @@ def classify_points(points: NDArray[np.floating], edge: NDArray[np.bool_] | None
     cand = analyse & ~edge
     if cand.any() and core.any() and outlier.any():
         # a frontier point needs *other* core and outlier points around it (pairs never hold the
-        # point itself; ``counts`` does, hence the correction of n_core for an outlier point)
-        def neighbours_in(mask: NDArray[np.bool_]) -> NDArray[np.int64]:
-            return np.bincount(i[mask[j]], minlength=n) + np.bincount(j[mask[i]], minlength=n)
+        # point itself; ``counts`` does, hence the correction of n_core for an outlier point).
+        # Outlier and edge points are a small share: one pass over the pairs keeps those with such
+        # a partner (each side), the two classes are told apart on that short remainder.
+        other = outlier | edge
 
-        n_out = neighbours_in(outlier)
-        n_edge = neighbours_in(edge) if edge.any() else 0
+        def partners(a: NDArray[np.int64], b: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+            sel = other[b]
+            return a[sel], outlier[b[sel]]
+
+        a1, o1 = partners(i, j)
+        a2, o2 = partners(j, i)
+        a, o = np.concatenate([a1, a2]), np.concatenate([o1, o2])
+        n_out = np.bincount(a[o], minlength=n)
+        n_edge = np.bincount(a[~o], minlength=n)  # the other kept partners are edge points
         n_core = counts - n_out - outlier - n_edge
         frontier = cand & (n_out >= cfg.frontier_min_each) & (n_core >= cfg.frontier_min_each)
         classes[frontier] = PointClass.FRONTIER

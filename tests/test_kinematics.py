@@ -224,6 +224,19 @@ def test_unreachable_target_reports_failure(kin):
     assert res.success == (res.pos_err_m <= 1e-3 and res.axis_err_rad <= math.radians(0.5))
 
 
+def test_ik_step_is_pinocchio_integrate_on_the_gen3(kin):
+    # the DLS steps with q + dq instead of pin.integrate: the same only while every joint is a
+    # one-DoF revolute (a continuous joint as Pinocchio's RUBZ would make nq = 2 for it)
+    import pinocchio as pin
+
+    assert kin.model.nq == kin.model.nv == DOF
+    assert all(j.shortname() == "JointModelRZ" for j in kin.model.joints[1:])
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        q, dq = rng.uniform(-2 * math.pi, 2 * math.pi, DOF), rng.normal(0.0, 0.3, DOF)
+        np.testing.assert_array_equal(pin.integrate(kin.model, q, dq), q + dq)
+
+
 def test_accept_predicate_keeps_searching(kin):
     q = np.array([0.2, 0.5, 0.1, 1.2, -0.2, 0.9, 0.3])
     T = kin.fk_frame(q, "scanner")

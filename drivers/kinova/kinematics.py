@@ -455,7 +455,6 @@ class Gen3Kinematics:
         # converge past the acceptance tolerance so the reported error has margin
         p_stop, a_stop = 0.1 * pos_tol_m, 0.1 * axis_tol_rad
         pref = q_pref
-        eye_r = np.eye(nrow)
         rhs = np.empty((nrow, 2))
         best_q, best_p, best_a, best_m = q.copy(), math.inf, math.inf, math.inf
         stall = 0
@@ -503,7 +502,7 @@ class Gen3Kinematics:
             # damping grows with the error: full Gauss-Newton steps near the solution, robust far away
             e = min(pe + theta, 1.0)
             A = rows @ rows.T
-            A += (1e-4 + 1e-2 * e * e) * eye_r
+            A.ravel()[::nrow + 1] += 1e-4 + 1e-2 * e * e  # λ on the diagonal, in place
             if pref is None:
                 _, y, info = _dposv(A, r)
                 dq = rows.T @ y
@@ -516,10 +515,14 @@ class Gen3Kinematics:
                 dq = rows.T @ (y[:, 0] - y[:, 1]) + z
             if info != 0:  # cannot happen with λ > 0, but never step on garbage
                 break
-            nrm = float(np.abs(dq).max())
+            nrm = max(map(abs, dq.tolist()))  # max |dq_i|: seven scalars, no temporaries
             if nrm > 0.6:
                 dq *= 0.6 / nrm
-            q = np.minimum(np.maximum(pin.integrate(model, q, dq), lo), hi)
+            # pin.integrate on the Gen3's seven revolute (RZ) joints is q + dq, bit for bit; the
+            # clamp runs in place on the new array (best_q still holds the previous one)
+            q = q + dq
+            np.maximum(q, lo, out=q)
+            np.minimum(q, hi, out=q)
         roll = math.nan
         if tgt.R is not None:
             pin.forwardKinematics(model, d, best_q)
