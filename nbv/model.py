@@ -41,7 +41,7 @@ from acquisition.config import StrictModel
 from drivers.transforms import apply, check_T, inv, rotate
 from nbv.classify import ClassifyConfig, classify_points, depth_edges, dilate_grid_flags
 from nbv.convert import UNKNOWN_LABEL
-from nbv.registration import MultiViewRegistration, PoseGraphReport, RegistrationConfig
+from nbv.registration import AnchorReport, MultiViewRegistration, PoseGraphReport, RegistrationConfig
 from nbv.types import Box, EdgePoints, PointClass, RegistrationResult, ViewData
 
 
@@ -142,6 +142,12 @@ class ReconstructionModel:
     @property
     def last_pose_graph(self) -> PoseGraphReport | None:
         return self.registration.last_pose_graph
+
+    @property
+    def last_anchor(self) -> AnchorReport | None:
+        """Where the latest accepted view left the model in the base frame: whether the in-scan hand-eye
+        estimate was applied, and if not, why (``reason``)."""
+        return self.registration.last_anchor
 
     def add_view(self, view: ViewData) -> RegistrationResult:
         """Register ``view``; if accepted, fuse it and update edge resolution. Never raises for bad data:

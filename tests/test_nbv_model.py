@@ -61,6 +61,16 @@ def test_views_fuse_accurately_and_cover_the_visible_wound(torso, fused):
     assert m.voi.contains(cloud.points).all()
 
 
+def test_the_anchor_report_says_why_the_priors_were_kept(fused):
+    m, _ = fused
+    a = m.last_anchor
+    # three views: too few for the hand-eye estimate's leave-one-out check, so the priors place the model
+    assert a is not None and a.n_views == 3 and not a.hand_eye_estimated, a
+    assert a.reason == "hand-eye not estimated: 3 views, the leave-one-out check needs 4"
+    np.testing.assert_array_equal(a.hand_eye, np.eye(4))
+    assert len(m.registration.anchor_reports) == 3
+
+
 def test_labels_follow_the_views_majority(torso, fused):
     b, _, _ = torso
     m, _ = fused
