@@ -18,7 +18,13 @@ default settings and shared memory off (a remote monitor's path):
   session config, without and with shared memory (same-host peer only).
 
 Throughput is measured from before the first send until the receiver reports the N-th frame.
-Target: ``Bus.publish`` (the daemon's path) ≥ 0.5× raw TCP.
+Target: ``Bus.publish`` (the daemon's path) ≥ 0.5× raw TCP. On a 2-core host shared with other
+jobs (load 8-9, nice 19), two interleaved runs each: 0.40 / 0.48x best, 0.27 / 0.39x median with
+one frames thread, zenoh's 2-batch queue and the OS send buffer; 0.77 / 0.68x best, 0.60 / 0.47x
+median with the frames pipeline, 16 batches and 4 MiB. Where the rest goes (measured): the put
+of one frame takes 40-180 ms of wall time (the link and the receiver: about as long as a raw TCP
+frame when the host is quiet), serialising it ~20 ms of CPU (upb copies twice) and the
+``ZBytes`` copy ~10 ms, now overlapped with the previous put.
 
     .venv/bin/python -m bench.bench_zenoh [--frames 8] [--rounds 3]
 """
