@@ -439,7 +439,8 @@ class _Outbox:
     frames: serialise and copy into a ``zenoh.ZBytes``, both holding the GIL) and hands the result
     to a second thread that runs ``send`` (the ``put``, which waits for the link without the GIL).
     Frame k+1 is then serialised while frame k is still going out, instead of after it: for 38 MB
-    frames serialising was ~40 % of the frames thread's wall time per frame (bench/bench_zenoh.py).
+    frames serialising and the copy were 30-55 % of the frames thread's wall time per frame
+    (bench/bench_zenoh.py).
     The hand-off holds one prepared item, and the next leaves the ring only once it is taken, so
     a sent frame is at most one ``put`` older than it would be with one thread and the ring still
     decides what drops.
