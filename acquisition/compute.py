@@ -75,6 +75,9 @@ class ViewOutcome:
     preview: np.ndarray  # model points thinned to preview_voxel_m (live view, gate's skin cloud)
     coverage_estimate: float | None
     time_s: float
+    # where the model sits in the base frame after this view: whether the in-scan hand-eye estimate
+    # was applied and, if not, why (nbv.registration.AnchorReport, as plain values; None = not anchored)
+    anchor: dict[str, Any] | None = None
 
 
 _STATE: dict[str, Any] = {}
@@ -191,8 +194,18 @@ def _w_add_view(index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
         cls = np.asarray(model.classes)
         # share of model points with a dense neighbourhood: a live, truth-free progress figure
         cov = float(np.mean(cls == 0)) if len(cls) else None
+    a = model.last_anchor if result.accepted else None
+    anchor = None
+    if a is not None:
+        def value(x: float) -> float | None:  # a check not reached is NaN: null in the bundle's JSON
+            return float(x) if np.isfinite(x) else None
+
+        anchor = {"hand_eye_applied": bool(a.hand_eye_estimated), "reason": a.reason, "views": int(a.n_views),
+                  "inlier_views": [int(i) for i in a.inliers], "shift_m": value(a.shift_m),
+                  "correction_m": value(a.correction_m), "conditioning_deg": value(a.conditioning_deg),
+                  "residual_m": value(a.residual_m), "loo_spread_m": value(a.loo_spread_m)}
     return ViewOutcome(result, mask, det.tissue, det.found, len(view.points), len(model_pts), preview, cov,
-                       time.perf_counter() - t0)
+                       time.perf_counter() - t0, anchor)
 
 
 def _w_plan(elapsed_s: float, q_current):

@@ -437,10 +437,20 @@ class ScanRun:
             self._bundle.add_view, time_s=scan.timestamp, q_measured=q, T_base_flange=T_base_flange,
             T_base_scanner=T_base_scanner, T_base_scanner_prior=T_base_scanner_prior, scan_points=pts,
             scan_normals=nrm, scan_intensity=inten, color=rgbd.color, depth=rgbd.depth, mask=out.mask,
-            tissue=out.tissue, registration=_registration_dict(result), coverage=out.coverage_estimate,
+            tissue=out.tissue, registration={**_registration_dict(result), "anchor": out.anchor},
+            coverage=out.coverage_estimate,
             extra={"hypothesis": hyp.kind, "score": float(hyp.score), "wound_detected": out.detected})
         # building a full-resolution PointCloud takes 0.2–0.4 s: never on the event loop
         await asyncio.to_thread(self._record_view, scan, rgbd, q, T_base_flange, T_base_scanner)
+        if out.anchor is not None:
+            a = out.anchor
+            if a["hand_eye_applied"] and a["reason"]:
+                log.info("view %d: model placed by views %s; %s", index, a["inlier_views"], a["reason"])
+            elif a["hand_eye_applied"]:
+                log.info("view %d: model placed with the in-scan hand-eye estimate (%.2f mm correction, views %s)",
+                         index, (a["correction_m"] or 0.0) * 1e3, a["inlier_views"])
+            elif a["reason"]:
+                log.info("view %d: model placed by the priors of views %s; %s", index, a["inlier_views"], a["reason"])
         if result.accepted:
             self.views.append(ViewRecord(index, q, T_base_flange, result, hyp, out.view_points,
                                          {"register": result.time_s, "process": out.time_s}))

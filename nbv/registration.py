@@ -259,7 +259,7 @@ class AnchorReport:
     hand_eye: NDArray[np.float64]  # estimated T_scannerNominal_scannerTrue (identity when not estimated)
     hand_eye_estimated: bool
     shift_m: float  # how far the wound point of the model moved in this step
-    reason: str = ""  # why the hand-eye estimate was not applied ("" when it was, or was not asked for)
+    reason: str = ""  # why the new hand-eye estimate was not applied ("" when it was, or was not asked for)
     conditioning_deg: float = 0.0  # AX = XB conditioning of the views the last solve used (0: not reached)
     residual_m: float = float("nan")  # worst view's disagreement at the probe points under the estimate
     loo_spread_m: float = float("nan")  # largest move of the probe points when one view is left out
@@ -364,6 +364,7 @@ class MultiViewRegistration:
         self.priors: list[NDArray[np.float64]] = []
         self.clouds: list[ViewClouds] = []
         self.hand_eye = np.eye(4)  # current estimate of T_scannerNominal_scannerTrue
+        self._applied_hand_eye: NDArray[np.float64] | None = None  # the last estimate that passed every check
         self.last_anchor: AnchorReport | None = None
         self.anchor_reports: list[AnchorReport] = []  # one per accepted view (anchor = "priors")
         self.edges: dict[tuple[int, int], PairEdge | None] = {}
@@ -689,7 +690,26 @@ class MultiViewRegistration:
                     break
                 E, estimated = E_try, True
                 break
+            if not estimated and self._applied_hand_eye is not None:
+                # A later solve that fails a check is no evidence against the estimate that passed
+                # them before: the leave-one-out spread of a view set can grow with a view (measured on
+                # stage 3: applied at 4 views, refused at 5 — and the priors left 1.3 mm RMS against
+                # 0.15). Keep the previous estimate while it still explains the priors' disagreement
+                # on every view, the new one included; drop it (priors) once it does not.
+                E_prev = self._applied_hand_eye
+                every = list(range(n))
+                dev_p = np.stack([G_points(E_prev, i) for i in every])
+                dev_p = np.linalg.norm(dev_p - dev_p.mean(axis=0), axis=2).max(axis=1)
+                dev_i = np.stack([G_points(np.eye(4), i) for i in every])
+                spread_i = float(np.linalg.norm(dev_i - dev_i.mean(axis=0), axis=2).max())
+                keep = [i for i in every if dev_p[i] <= cfg.anchor_gate_m]
+                spread_p = float(dev_p[keep].max()) if keep else math.inf
+                if len(keep) >= 2 and spread_p <= cfg.hand_eye_max_residual_ratio * spread_i:
+                    E, estimated, idx, residual = E_prev, True, keep, spread_p
+                    reason = (f"kept the previous hand-eye estimate ({spread_p * 1e3:.2f} mm residual against "
+                              f"{spread_i * 1e3:.2f} mm without it); the new solve was refused: {reason}")
         if estimated:
+            self._applied_hand_eye = E
             inliers = idx
         else:
             # the largest set of views whose priors agree with each other (ties: the earliest view)

@@ -128,6 +128,11 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
             assert (bundle / f).is_file(), f
         assert (os.stat(bundle / v["files"]["color"]).st_mode & 0o077) == 0  # owner-only
     metrics = summary["metrics"]
+    # how the model was placed after each view (the in-scan hand-eye estimate applied, or why not):
+    # the absolute accuracy hinges on it, so every accuracy failure says it
+    anchors = [(v["registration"].get("anchor") or {}).get("reason") or "hand-eye applied"
+               for v in manifest["views"] if v["registration"]["accepted"]]
+    metrics = {**metrics, "views": summary["views"], "anchoring": anchors}
     # An honest floor on the absolute coverage of the true wound surface (the reachable-visible
     # ceiling is below 100 % for undermined phantoms; nbv-eval reports the share of it).
     assert metrics["coverage@2mm"] >= 0.75, metrics
@@ -136,7 +141,7 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
     # independently of the scan by nbv-eval's dense reachable-view reference)
     rv_cov = _coverage_of_reachable_visible(rv_reference, pts)
     print(f"{scene}: coverage of the reachable-visible wound surface {rv_cov}")
-    assert rv_cov["1"] >= 0.78 and rv_cov["2"] >= 0.90, rv_cov  # measured 0.84 / 0.92 @1 mm (target 0.95)
+    assert rv_cov["1"] >= 0.78 and rv_cov["2"] >= 0.90, (rv_cov, metrics)  # measured 0.84 / 0.92 @1 mm (target 0.95)
 
     # the recording: readable with the mcap reader, expected topics and Foxglove schema names,
     # and every message the recorder accepted is in the file

@@ -353,6 +353,32 @@ def test_the_estimate_is_refused_when_a_view_disagrees_or_it_hinges_on_one_view(
     np.testing.assert_array_equal(noisy.hand_eye, np.eye(4))
 
 
+def test_an_applied_estimate_is_kept_while_it_explains_the_priors_and_dropped_when_not():
+    """Measured on the bench (stage 3): the estimate passed every check at 4 views, the 5-view solve
+    failed the leave-one-out check, and falling back to the priors left 1.3 mm RMS instead of 0.15."""
+    mvr, truth = _anchored(WELL, E_BENCH, noise=(0.05e-3, math.radians(0.005)))
+    assert mvr.last_anchor.hand_eye_estimated and mvr.last_anchor.reason == "", mvr.last_anchor
+    E_applied = mvr.hand_eye.copy()
+    # a sixth view; a leave-one-out tolerance no solve meets stands in for a noisy one
+    rng = np.random.default_rng(7)
+    T5 = SynthBench.pose(45, 20)
+    mvr.view_ids.append(5)
+    mvr.priors.append(perturb(T5 @ inv(E_BENCH), 0.05e-3, math.radians(0.005), rng))
+    mvr.poses.append(mvr.poses[0] @ inv(truth[0]) @ T5)
+    mvr.cfg = mvr.cfg.model_copy(update={"hand_eye_loo_tolerance_m": 1e-9, "hand_eye_loo_ratio": 1e-6})
+    a = mvr.anchor()
+    assert a.hand_eye_estimated and a.reason.startswith("kept the previous hand-eye estimate"), a
+    assert "inconsistent, leaving out view" in a.reason and a.inliers == [0, 1, 2, 3, 4, 5], a
+    np.testing.assert_array_equal(mvr.hand_eye, E_applied)
+    assert max(_wound_error(T, P) for T, P in zip(mvr.poses, truth + [T5])) <= 0.2e-3  # priors: > 2 mm
+    # the station's error is gone (priors now exact): the old estimate no longer explains them
+    mvr.priors = list(truth + [T5])
+    a = mvr.anchor()
+    assert not a.hand_eye_estimated and "kept" not in a.reason, a
+    np.testing.assert_array_equal(mvr.hand_eye, np.eye(4))
+    assert max(_wound_error(T, P) for T, P in zip(mvr.poses, truth + [T5])) <= 0.05e-3
+
+
 def test_an_already_calibrated_prior_is_not_moved_by_the_noise_of_an_estimate():
     small_tilt = [(0, 0), (90, 10), (-90, 10), (180, 10), (0, 10)]
     noise = (0.15e-3, math.radians(0.015))
