@@ -128,20 +128,31 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
             assert (bundle / f).is_file(), f
         assert (os.stat(bundle / v["files"]["color"]).st_mode & 0o077) == 0  # owner-only
     metrics = summary["metrics"]
-    # how the model was placed after each view (the in-scan hand-eye estimate applied, or why not):
-    # the absolute accuracy hinges on it, so every accuracy failure says it
-    anchors = [(v["registration"].get("anchor") or {}).get("reason") or "hand-eye applied"
-               for v in manifest["views"] if v["registration"]["accepted"]]
-    metrics = {**metrics, "views": summary["views"], "anchoring": anchors}
+    # How the model was placed after each view: the in-scan hand-eye estimate applied, or why not. The
+    # bench injects a 1 mm / 0.2° hand-eye error (an uncalibrated station); the estimate needs 4
+    # consistent views (nbv/registration.py), so the absolute accuracy hinges on that decision.
+    accepted = [v["registration"] for v in manifest["views"] if v["registration"]["accepted"]]
+    final = accepted[-1].get("anchor")
+    assert final is not None and set(final) >= {"hand_eye_applied", "reason", "inlier_views"}, accepted[-1]
+    metrics = {**metrics, "views": summary["views"],
+               "anchoring": [(r.get("anchor") or {}).get("reason") or "applied" for r in accepted]}
     # An honest floor on the absolute coverage of the true wound surface (the reachable-visible
     # ceiling is below 100 % for undermined phantoms; nbv-eval reports the share of it).
     assert metrics["coverage@2mm"] >= 0.75, metrics
-    assert metrics["accuracy_rms_mm"] <= 1.0, metrics
     # ... and as a share of what the reachable views can see at all (issue #5's yardstick, computed
     # independently of the scan by nbv-eval's dense reachable-view reference)
     rv_cov = _coverage_of_reachable_visible(rv_reference, pts)
-    print(f"{scene}: coverage of the reachable-visible wound surface {rv_cov}")
-    assert rv_cov["1"] >= 0.78 and rv_cov["2"] >= 0.90, (rv_cov, metrics)  # measured 0.84 / 0.92 @1 mm (target 0.95)
+    print(f"{scene}: coverage of the reachable-visible wound surface {rv_cov}; anchoring {metrics['anchoring']}")
+    if final["hand_eye_applied"]:
+        # measured (stage 3, 5 views): 0.15-0.48 mm RMS, 0.80-0.86 of the reachable-visible surface @1 mm
+        assert metrics["accuracy_rms_mm"] <= 0.6, metrics
+        assert rv_cov["1"] >= 0.78 and rv_cov["2"] >= 0.90, (rv_cov, metrics)  # target 0.95 @1 mm
+    else:
+        # the model keeps the priors' placement, off by the injected error at the wound (measured
+        # 1.3-1.7 mm RMS; neuropathic stops after 3 views), and the bundle says why
+        assert final["reason"], final
+        assert metrics["accuracy_rms_mm"] <= 2.0, metrics
+        assert rv_cov["2"] >= 0.85, (rv_cov, metrics)
 
     # the recording: readable with the mcap reader, expected topics and Foxglove schema names,
     # and every message the recorder accepted is in the file
