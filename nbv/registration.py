@@ -44,8 +44,8 @@ measure better (``anchor = "priors"``):
   OpenCV's ``calibrateRobotWorldHandEye`` (Shah; ``hand_eye_method = "park"``: ``calibrateHandEye``
   on the relative motions, AX = XB, which kinematic error biased more: 0.97 against 0.55 mm at the
   wound after stage 3's 10 views). It is solved in frames centred on the wound, so small rotation
-  errors do not turn into translation errors at the 0.65 m lever. Views whose prior disagrees with the others by more than ``anchor_gate_m`` are dropped
-  first. From 3–5 similar views the solve is poorly conditioned (measured: run-to-run the absolute
+  errors do not turn into translation errors at the 0.65 m lever. Views whose prior disagrees
+  with the others by more than ``anchor_gate_m`` are dropped first. From 3–5 similar views the solve is poorly conditioned (measured: run-to-run the absolute
   placement moved, and on an already calibrated prior the estimate moved the model 2.6 mm the
   wrong way), so it is *applied only when it is trustworthy*, else the priors are kept and
   ``AnchorReport.reason`` says why:
@@ -63,6 +63,10 @@ measure better (``anchor = "priors"``):
     remain) the re-solved estimate must move the wound by at most ``hand_eye_loo_tolerance_m``
     or ``hand_eye_loo_ratio`` of the correction: an answer that hinges on one view is noise
     amplified by the conditioning.
+
+  A later solve that fails a check does not undo an estimate that passed them: the last applied
+  estimate stays while it still explains the priors of every view (the residual check), and
+  ``reason`` then says it was kept and why the new solve was refused.
 * *consensus* — the model is then placed where the (corrected) priors of all consistent views
   put it on average (Open3D point-to-point estimation over the VOI's corners), not where one
   view put it. Without a trusted estimate the consensus uses ``E = I``; a view whose prior is far off
