@@ -6,12 +6,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import multiprocessing as mp
 import os
 import signal
 import subprocess
 import sys
 import time
 from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +83,10 @@ def _reachable_visible(scene_name: str, seed: int) -> tuple[np.ndarray, np.ndarr
     return samples, rv
 
 
+def _lowest_priority() -> None:
+    os.setpriority(os.PRIO_PROCESS, 0, 19)
+
+
 def _coverage_of_reachable_visible(reference: tuple[np.ndarray, np.ndarray], points: np.ndarray) -> dict[str, float]:
     """Coverage at 0.5 / 1 / 2 mm of the wound samples that some reachable PhoXi pose can measure."""
     from nbv.metrics import coverage
@@ -100,14 +106,20 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
                                                 stderr=asyncio.subprocess.PIPE)
     stop = asyncio.Event()
     watcher = asyncio.create_task(_watch(port, stop))
-    # the yardstick (16 s of ray casting and IK) is computed while the scan runs, not after it
-    reference = asyncio.create_task(asyncio.to_thread(_reachable_visible, scene, 1))
+    # The yardstick (16 s of ray casting and IK) is computed while the scan runs, not after it, in a
+    # process at nice 19: in this test's own process (nice 0) it starved the bench's renderer (nice
+    # 10) on a 2-core CI host, and the scan's first RGB-D capture timed out after 5 s.
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_lowest_priority)
+    reference = asyncio.get_running_loop().run_in_executor(pool, _reachable_visible, scene, 1)
     try:
         out, err = await asyncio.wait_for(proc.communicate(), 800)
     finally:
         stop.set()
         seen = await watcher
-        rv_reference = await reference
+        try:
+            rv_reference = await reference
+        finally:
+            pool.shutdown()
     assert proc.returncode == 0, f"scan failed ({proc.returncode}):\n{out.decode()}\n{err.decode()[-4000:]}"
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["completed"], summary

@@ -44,9 +44,7 @@ def server(tmp_path_factory):
     # it): 2 s of backend time, 0.5 s wall at this time scale, so a loaded host does not trip it
     cfg = tmp_path_factory.mktemp("arm") / "arm.toml"
     cfg.write_text("[server]\nwatchdog_timeout_s = 2.0\nlease_timeout_s = 4.0\n")
-    # real-time like the bench's (the arm's controller is never late; the daemon side is under test)
-    proc = ArmServerProcess(backend="sim", time_scale=TIME_SCALE, seed=5, via_cli=False, config=cfg,
-                            realtime_priority=10)
+    proc = ArmServerProcess(backend="sim", time_scale=TIME_SCALE, seed=5, via_cli=False, config=cfg)
     proc.start(timeout_s=60.0)
     yield proc
     proc.stop()
