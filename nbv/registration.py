@@ -637,6 +637,11 @@ class MultiViewRegistration:
             """Where view i's prior (with hand-eye E) says the model's probe points really are."""
             return apply(self.priors[i] @ E @ inv(self.poses[i]), q)
 
+        def deviations(E: NDArray, views: list[int]) -> NDArray:
+            """Per view: how far its prior (with hand-eye E) puts the probe points from the views' mean."""
+            pts = np.stack([G_points(E, i) for i in views])
+            return np.linalg.norm(pts - pts.mean(axis=0), axis=2).max(axis=1)
+
         def local(i: int) -> NDArray:
             """The probe points in view i's (registered) scanner frame."""
             return apply(inv(self.poses[i]), q)
@@ -661,15 +666,13 @@ class MultiViewRegistration:
                 if E_try is None:
                     reason = "hand-eye not estimated: no plausible solution"
                     break
-                pts = np.stack([G_points(E_try, i) for i in idx])
-                res = np.linalg.norm(pts - pts.mean(axis=0), axis=2).max(axis=1)
+                res = deviations(E_try, idx)
                 worst = int(np.argmax(res))
                 if res[worst] > cfg.anchor_gate_m:
                     idx.pop(worst)  # that view's prior disagrees with the others: leave it out and retry
                     continue
                 residual = float(res[worst])
-                pts_i = np.stack([G_points(np.eye(4), i) for i in idx])
-                residual_i = float(np.linalg.norm(pts_i - pts_i.mean(axis=0), axis=2).max())
+                residual_i = float(deviations(np.eye(4), idx).max())
                 if residual > cfg.hand_eye_max_residual_ratio * residual_i:
                     reason = (f"hand-eye not applied: residual {residual * 1e3:.2f} mm at view "
                               f"{self.view_ids[idx[worst]]} against {residual_i * 1e3:.2f} mm without it "
@@ -702,10 +705,8 @@ class MultiViewRegistration:
                 # on every view, the new one included; drop it (priors) once it does not.
                 E_prev = self._applied_hand_eye
                 every = list(range(n))
-                dev_p = np.stack([G_points(E_prev, i) for i in every])
-                dev_p = np.linalg.norm(dev_p - dev_p.mean(axis=0), axis=2).max(axis=1)
-                dev_i = np.stack([G_points(np.eye(4), i) for i in every])
-                spread_i = float(np.linalg.norm(dev_i - dev_i.mean(axis=0), axis=2).max())
+                dev_p = deviations(E_prev, every)
+                spread_i = float(deviations(np.eye(4), every).max())
                 keep = [i for i in every if dev_p[i] <= cfg.anchor_gate_m]
                 spread_p = float(dev_p[keep].max()) if keep else math.inf
                 if len(keep) >= 2 and spread_p <= cfg.hand_eye_max_residual_ratio * spread_i:
