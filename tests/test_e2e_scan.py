@@ -22,6 +22,7 @@ import pytest
 
 from acquisition.bus import BusClient, loopback_config
 from drivers.kinova.launcher import free_port
+from drivers.priority import lower_priority
 
 REPO = Path(__file__).resolve().parents[1]
 WOUNDSCAN = [sys.executable, "-m", "acquisition.cli"]
@@ -83,10 +84,6 @@ def _reachable_visible(scene_name: str, seed: int) -> tuple[np.ndarray, np.ndarr
     return samples, rv
 
 
-def _lowest_priority() -> None:
-    os.setpriority(os.PRIO_PROCESS, 0, 19)
-
-
 def _coverage_of_reachable_visible(reference: tuple[np.ndarray, np.ndarray], points: np.ndarray) -> dict[str, float]:
     """Coverage at 0.5 / 1 / 2 mm of the wound samples that some reachable PhoXi pose can measure."""
     from nbv.metrics import coverage
@@ -109,7 +106,8 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
     # The yardstick (16 s of ray casting and IK) is computed while the scan runs, not after it, in a
     # process at nice 19: in this test's own process (nice 0) it starved the bench's renderer (nice
     # 10) on a 2-core CI host, and the scan's first RGB-D capture timed out after 5 s.
-    pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_lowest_priority)
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=lower_priority,
+                               initargs=(19,))
     reference = asyncio.get_running_loop().run_in_executor(pool, _reachable_visible, scene, 1)
     try:
         out, err = await asyncio.wait_for(proc.communicate(), 800)
