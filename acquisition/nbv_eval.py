@@ -317,27 +317,54 @@ class MethodResult:
     scans: list[ScanRecord] = field(default_factory=list)
     coverage_curve_1mm: list[float] = field(default_factory=list)  # aligned, after each view
     extra: dict[str, Any] = field(default_factory=dict)
+    # covered at 1 mm as a share of the reachable-visible surface, after each view: as fused (base
+    # frame) and after the rigid fit to the truth; what a planner achieved with k views
+    rv_curve_1mm: list[float] = field(default_factory=list)
+    rv_curve_1mm_aligned: list[float] = field(default_factory=list)
+
+    def rv_at(self, n_views: int | None, aligned: bool = False) -> float | None:
+        """c1/RV after ``n_views`` views (the last value if the method took fewer)."""
+        curve = self.rv_curve_1mm_aligned if aligned else self.rv_curve_1mm
+        if n_views is None or not curve:
+            return None
+        return curve[min(n_views, len(curve)) - 1]
 
 
 def _travel(qs: list[NDArray]) -> float:
     return float(sum(np.abs(np.asarray(b) - np.asarray(a)).sum() for a, b in zip(qs[:-1], qs[1:])))
 
 
-def _coverage_1mm(model, samples_tree_query, truth=None) -> float:
-    """Aligned (if ``truth`` is given) coverage@1 mm of the model as it stands."""
-    from drivers.transforms import apply
+class _Curves:
+    """Coverage@1 mm of the model as it stands after each view: of the whole wound (aligned to the
+    truth when ``truth`` is given, as ``coverage_curve_1mm`` always was) and of the reachable-visible
+    surface, as fused and aligned."""
 
-    fused = model.fused_cloud(voxel_m=0.001)
-    if not len(fused):
-        return 0.0
-    pts = fused.points if truth is None else apply(align_to_truth(fused.points, truth), fused.points)
-    return samples_tree_query(pts)
+    def __init__(self, samples: SurfaceSamples, rv_mask: NDArray[np.bool_], truth=None) -> None:
+        self.samples, self.rv_mask, self.truth = samples, rv_mask, truth
+        self.whole: list[float] = []
+        self.rv: list[float] = []
+        self.rv_aligned: list[float] = []
 
+    def add(self, model) -> None:
+        from drivers.transforms import apply
 
-def _cov_fn(samples: SurfaceSamples):
-    def f(points: NDArray) -> float:
-        return coverage(samples, points, (1e-3,)).fractions[0]
-    return f
+        fused = model.fused_cloud(voxel_m=0.001)
+        if not len(fused):
+            self.whole.append(0.0)
+            self.rv.append(0.0)
+            self.rv_aligned.append(0.0)
+            return
+        aligned = fused.points if self.truth is None else apply(align_to_truth(fused.points, self.truth),
+                                                               fused.points)
+        self.whole.append(coverage(self.samples, aligned, (1e-3,)).fractions[0])
+        self.rv.append(coverage(self.samples, fused.points, (1e-3,), mask=self.rv_mask).fractions[0])
+        self.rv_aligned.append(coverage(self.samples, aligned, (1e-3,), mask=self.rv_mask).fractions[0])
+
+    def into(self, result: "MethodResult") -> "MethodResult":
+        result.coverage_curve_1mm = self.whole
+        result.rv_curve_1mm = self.rv
+        result.rv_curve_1mm_aligned = self.rv_aligned
+        return result
 
 
 def run_nbv(bench: SimBench, detection_box: Box, center: NDArray, normal: NDArray, samples: SurfaceSamples,
@@ -352,8 +379,7 @@ def run_nbv(bench: SimBench, detection_box: Box, center: NDArray, normal: NDArra
     scans: list[ScanRecord] = []
     qs: list[NDArray] = []
     plan_times: list[float] = []
-    curve: list[float] = []
-    cov = _cov_fn(samples)
+    curves = _Curves(samples, rv_mask, truth)
     q_meas = None
     while result.next_view is not None:
         q = np.asarray(result.next_view.q)
@@ -363,17 +389,18 @@ def run_nbv(bench: SimBench, detection_box: Box, center: NDArray, normal: NDArra
         rec.predicted_gain = int(result.next_view.visible)
         rec.model_points_before = int(n_before)
         scans.append(rec)
-        curve.append(_coverage_1mm(model, cov, truth))
+        curves.add(model)
         q_meas = q
         result = planner.plan(model, elapsed_s=time.perf_counter() - t_start, q_current=q_meas)
         if "total" in result.timings_s and "classify" in result.timings_s:
             plan_times.append(result.timings_s["total"])
     metrics = evaluate_model(model, bench, samples, rv_mask, len(scans), truth)
-    return MethodResult("nbv", metrics, _travel(qs), float(np.mean(plan_times)) if plan_times else None,
-                        float(np.max(plan_times)) if plan_times else None, result.stop.reason, scans, curve,
-                        {"dplanes_total": len(planner.dplanes.planes),
-                         "dplanes_retired": sum(p.retired for p in planner.dplanes.planes),
-                         "kinds": [s.kind for s in scans]})
+    return curves.into(MethodResult(
+        "nbv", metrics, _travel(qs), float(np.mean(plan_times)) if plan_times else None,
+        float(np.max(plan_times)) if plan_times else None, result.stop.reason, scans,
+        extra={"dplanes_total": len(planner.dplanes.planes),
+               "dplanes_retired": sum(p.retired for p in planner.dplanes.planes),
+               "kinds": [s.kind for s in scans]}))
 
 
 def run_fixed(name: str, bench: SimBench, views: list[ViewHypothesis], detection_box: Box, samples: SurfaceSamples,
@@ -381,14 +408,14 @@ def run_fixed(name: str, bench: SimBench, views: list[ViewHypothesis], detection
     from nbv.model import ReconstructionModel
 
     model = ReconstructionModel(detection_box)
-    scans, curve, qs = [], [], []
-    cov = _cov_fn(samples)
+    scans, qs = [], []
+    curves = _Curves(samples, rv_mask, truth)
     for v in views:
         qs.append(np.asarray(v.q))
         scans.append(bench.scan(v.q, v.kind, model))
-        curve.append(_coverage_1mm(model, cov, truth))
+        curves.add(model)
     metrics = evaluate_model(model, bench, samples, rv_mask, len(scans), truth)
-    return MethodResult(name, metrics, _travel(qs), None, None, stop_reason, scans, curve)
+    return curves.into(MethodResult(name, metrics, _travel(qs), None, None, stop_reason, scans))
 
 
 @dataclass
@@ -458,7 +485,8 @@ def run_eval(scenes: list[str] | None, cfg: EvalConfig, log=print) -> list[Scene
 
 def format_table(reports: list[SceneReport]) -> str:
     head = (f"{'scene':<20} {'method':<12} {'views':>5} {'seed':>4} {'RV':>6} {'cov.5':>6} {'cov1':>6} {'cov2':>6} "
-            f"{'c1/RV':>6} {'rms':>6} | {'a.cov1':>6} {'a.c1/RV':>7} {'a.rms':>6} | {'travel':>6} {'plan s':>6} stop")
+            f"{'c1/RV':>6} {'rms':>6} | {'a.cov1':>6} {'a.c1/RV':>7} {'a.rms':>6} | {'@seed':>6} {'a.@seed':>7} | "
+            f"{'travel':>6} {'plan s':>6} stop")
     lines = [head, "-" * len(head)]
     for r in reports:
         for m in r.methods:
@@ -469,8 +497,9 @@ def format_table(reports: list[SceneReport]) -> str:
                 f"{r.scene:<20} {m.method:<12} {m.metrics.views:>5} {seed:>4} {r.reachable_visible_share:>6.1%} "
                 f"{a.coverage['0.5']:>6.1%} {a.coverage['1']:>6.1%} {a.coverage['2']:>6.1%} "
                 f"{a.coverage_of_reachable['1']:>6.1%} {a.accuracy_rms_mm:>6.3f} | {al.coverage['1']:>6.1%} "
-                f"{al.coverage_of_reachable['1']:>7.1%} {al.accuracy_rms_mm:>6.3f} | {m.joint_travel_rad:>6.2f} "
-                f"{plan:>6} {m.stop_reason}")
+                f"{al.coverage_of_reachable['1']:>7.1%} {al.accuracy_rms_mm:>6.3f} | "
+                f"{_pct(m.rv_at(r.seed_view_count)):>6} {_pct(m.rv_at(r.seed_view_count, aligned=True)):>7} | "
+                f"{m.joint_travel_rad:>6.2f} {plan:>6} {m.stop_reason}")
         if r.hemisphere_reachable is not None:
             match = r.hemisphere_views_to_match_nbv
             lines.append(f"{'':<20} hemisphere21: {r.hemisphere_reachable}/21 reachable; views it needs to match "
@@ -478,9 +507,14 @@ def format_table(reports: list[SceneReport]) -> str:
     lines.append("RV = share of the true wound surface any reachable view can measure; cov.5/cov1/cov2 = share with a "
                  "fused point within 0.5/1/2 mm (base frame); c1/RV = covered at 1 mm as a share of RV; rms = fused "
                  "VOI points to the true surface (mm); a.* = the same after one rigid fit of the cloud to the truth "
-                 "(removes the first view's calibration offset); travel = summed |dq| between views (rad); plan s = "
-                 "planning time per iteration; seed = views seed 000 needed for this wound")
+                 "(removes the first view's calibration offset); @seed / a.@seed = c1/RV / a.c1/RV after the seed's view "
+                 "count (after all views if the method took fewer); travel = summed |dq| between views (rad); "
+                 "plan s = planning time per iteration; seed = views seed 000 needed for this wound")
     return "\n".join(lines)
+
+
+def _pct(f: float | None) -> str:
+    return "-" if f is None else f"{f:.1%}"
 
 
 def reports_to_json(reports: list[SceneReport], cfg: EvalConfig) -> dict:

@@ -39,7 +39,10 @@ def test_harness_runs_nbv_and_a_baseline_on_the_sim_bench(report):
         # the injected 1 mm / 0.2 deg calibration error shows as the registered pose's error vs truth
         assert all(0.2 < s.true_pose_error_mm < 6.0 for s in m.scans)
         assert m.metrics.alignment_mm < 6.0
-        assert len(m.coverage_curve_1mm) == m.metrics.views
+        assert len(m.coverage_curve_1mm) == len(m.rv_curve_1mm) == len(m.rv_curve_1mm_aligned) == m.metrics.views
+        # the curves' last point is the final model the metrics are taken on
+        assert math.isclose(m.rv_curve_1mm[-1], a.coverage_of_reachable["1"], abs_tol=1e-12)
+        assert math.isclose(m.rv_curve_1mm_aligned[-1], al.coverage_of_reachable["1"], abs_tol=1e-9)
     assert nbv.plan_time_per_iter_s is not None and nbv.plan_time_per_iter_s > 0
     # poses went through the kinematic model: every scan has a 7-joint solution
     assert all(len(s.q) == 7 and np.all(np.isfinite(s.q)) for s in nbv.scans)
@@ -53,6 +56,9 @@ def test_table_and_json_carry_the_figures(report):
     assert lines[0].split()[:4] == ["scene", "method", "views", "seed"]
     row = next(line for line in lines if line.startswith("vinnie-venous-small") and " nbv " in line)
     assert row.split()[2] == str(r.methods[0].metrics.views) and row.split()[3] == "1"
+    # the seed needed one view for this ulcer: @seed is what the first view alone covered
+    at_seed = row.split("|")[2].split()
+    assert at_seed == [f"{r.methods[0].rv_curve_1mm[0]:.1%}", f"{r.methods[0].rv_curve_1mm_aligned[0]:.1%}"]
     d = json.loads(json.dumps(reports_to_json([r], cfg)))
     m = d["scenes"][0]["methods"][0]
     assert m["method"] == "nbv"
