@@ -321,6 +321,25 @@ def command_acl(station: str, operator_common_names: list[str]) -> dict[str, Any
     }
 
 
+def frame_link_settings(frame_send_timeout_s: float, frame_tx_queue_batches: int,
+                        link_send_buffer_bytes: int) -> dict[str, Any]:
+    """The zenoh transport settings that decide how fast big frames cross a link (see the
+    ``BusConfig`` fields of the same names). A daemon's session and the site router both need them:
+    the router relays every frame from a station to its monitors over links of its own."""
+    settings: dict[str, Any] = {
+        # only frames use DROP: once a frame's first fragment is on the link, give the rest time
+        # to follow on a healthy link (zenoh's wait_before_drop, 1 ms, still drops a frame that
+        # meets a full queue)
+        "transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments": int(
+            frame_send_timeout_s * 1e6),
+        "transport/link/tx/queue/size/data_low": frame_tx_queue_batches,
+    }
+    if link_send_buffer_bytes > 0:
+        settings["transport/link/tcp/so_sndbuf"] = link_send_buffer_bytes
+        settings["transport/link/tls/so_sndbuf"] = link_send_buffer_bytes
+    return settings
+
+
 def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
     """Build the session config in code (``insert_json5`` per key), so nothing depends on a file."""
     c = zenoh.Config()
@@ -331,16 +350,8 @@ def make_zenoh_config(cfg: BusConfig) -> zenoh.Config:
         "scouting/multicast/enabled": cfg.multicast_scouting,
         "scouting/gossip/enabled": cfg.gossip_scouting,
         "transport/shared_memory/enabled": cfg.shm_pool_size_bytes > 0,
-        # only frames use DROP: once a frame's first fragment is on the link, give the rest time
-        # to follow on a healthy link (zenoh's wait_before_drop, 1 ms, still drops a frame that
-        # meets a full queue)
-        "transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments": int(
-            cfg.frame_send_timeout_s * 1e6),
-        "transport/link/tx/queue/size/data_low": cfg.frame_tx_queue_batches,
+        **frame_link_settings(cfg.frame_send_timeout_s, cfg.frame_tx_queue_batches, cfg.link_send_buffer_bytes),
     }
-    if cfg.link_send_buffer_bytes > 0:
-        settings["transport/link/tcp/so_sndbuf"] = cfg.link_send_buffer_bytes
-        settings["transport/link/tls/so_sndbuf"] = cfg.link_send_buffer_bytes
     if cfg.shm_pool_size_bytes > 0:
         settings["transport/shared_memory/transport_optimization/pool_size"] = cfg.shm_pool_size_bytes
     if cfg.tls is not None:

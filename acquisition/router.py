@@ -33,7 +33,8 @@ import zenoh
 from pydantic import Field, field_validator, model_validator
 
 from acquisition.bus import (
-    COMMANDS, KEY_ROOT, PATIENT_DATA_TOPICS, STATION_PATTERN, TOPICS, BusTlsConfig, _ENDPOINT_RE,
+    COMMANDS, KEY_ROOT, PATIENT_DATA_TOPICS, STATION_PATTERN, TOPICS, BusConfig, BusTlsConfig, _ENDPOINT_RE,
+    frame_link_settings,
 )
 from acquisition.config import StrictModel, load_toml
 from acquisition.pki import NAME_PATTERN, common_name
@@ -55,6 +56,12 @@ class RouterSection(StrictModel):
     tls: BusTlsConfig = Field(description="site CA, the router's certificate and key")
     log_denials: bool = Field(False, description="log the ACL's decision per key and message kind (zenoh's trace "
                                                  "log of the ACL: verbose, for audits and debugging a site file)")
+    # The router relays every frame from a station to its monitors over its own links: the same
+    # transport settings as the daemons' sessions (same defaults, limits and reasons as BusConfig's),
+    # or a frame that left the station quickly queues behind zenoh's defaults at the router.
+    frame_send_timeout_s: float = BusConfig.model_fields["frame_send_timeout_s"]
+    frame_tx_queue_batches: int = BusConfig.model_fields["frame_tx_queue_batches"]
+    link_send_buffer_bytes: int = BusConfig.model_fields["link_send_buffer_bytes"]
 
     @field_validator("listen")
     @classmethod
@@ -229,6 +236,8 @@ def router_zenoh_settings(site: SiteConfig) -> dict[str, Any]:
         "transport/link/tls/enable_mtls": True,
         "transport/link/tls/listen_certificate": tls.certificate,
         "transport/link/tls/listen_private_key": tls.private_key,
+        **frame_link_settings(site.router.frame_send_timeout_s, site.router.frame_tx_queue_batches,
+                              site.router.link_send_buffer_bytes),
         # the router never dials out; the admin space would answer `@/…` queries about the site
         "adminspace/enabled": False,
         "access_control": site_acl(site),

@@ -19,7 +19,7 @@ from acquisition.bus import (
 )
 from acquisition.config import validate
 from acquisition.pki import SitePki
-from acquisition.router import SiteConfig, load_site, site_acl
+from acquisition.router import SiteConfig, load_site, router_zenoh_settings, site_acl
 from drivers.errors import ConfigError
 from site_fixtures import WOUNDSCAN, env, make_site, start_router, tls
 
@@ -67,6 +67,14 @@ def test_site_file_is_validated(tmp_path):
         validate(SiteConfig, {**base, "monitors": [{"name": "a", "common_name": "station-ward1"}]})
     with pytest.raises(ConfigError, match="stations.0.name"):
         validate(SiteConfig, {**base, "stations": [{"name": "Bed 12"}]})
+    # the router relays frames: it gets the daemons' frame transport settings, validated the same way
+    with pytest.raises(ConfigError, match="router.frame_tx_queue_batches"):
+        validate(SiteConfig, {**base, "router": {**base["router"], "frame_tx_queue_batches": 17}})
+    zs = router_zenoh_settings(validate(SiteConfig, {**base, "router": {**base["router"],
+                                                                         "link_send_buffer_bytes": 1 << 20}}))
+    assert zs["transport/link/tx/queue/size/data_low"] == 16
+    assert zs["transport/link/tls/so_sndbuf"] == 1 << 20
+    assert zs["transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments"] == 50_000
     (tmp_path / "site.toml").write_text('[router]\nlisten=["tls/localhost:1"]\n[router.tls]\nca_certificate="no.pem"\n'
                                         'certificate="x.pem"\nprivate_key="x.key"\n')
     with pytest.raises(ConfigError, match="router.tls.ca_certificate.*does not exist"):
