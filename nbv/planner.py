@@ -117,6 +117,20 @@ class PlannerConfig(StrictModel):
     gap_view_rad: float = Field(math.radians(45.0), gt=0.0, le=math.pi / 2,
                                 description="gain rule: an open DPlane cell counts only for views within this "
                                             "angle of the DPlane normal")
+    gap_depth_m: float = Field(0.0, ge=0.0, le=0.05,
+                               description="gain rule: an open DPlane cell is tested for visibility this far "
+                                           "behind the plane (the hidden surface lies behind it, in the slab "
+                                           "the coverage test searches; the plane itself is air that any view "
+                                           "in front of it sees), so a view whose line of sight the rim "
+                                           "blocks is not credited with the gap (0 = on the plane, the "
+                                           "default). nbv-eval seed 0 at the seed's view counts, 0 → 0.005: "
+                                           "aligned c1/RV seymour-dehisced 69.6 → 83.1 %, seymour-stage3 83.2 → "
+                                           "86.3 %, but seymour-stage4 stopped after its first view "
+                                           "(none_reachable: every DPlane hypothesis saw 0 from its own pose; not "
+                                           "yet traced — a plane's own edge points, in the z-buffer 5 mm in "
+                                           "front of the pushed cells, more than depth_tolerance_m, are a "
+                                           "suspect) and vinnie-neuropathic after two (no_hypotheses); 0.01: "
+                                           "dehisced stopped after two. Off until that is understood")
     model_point_spacing_m: float = Field(0.001, gt=0.0, le=0.01,
                                          description="model sampling; an open DPlane cell weighs (cell/spacing)² points")
     travel_gain_tolerance: float = Field(
@@ -453,7 +467,7 @@ class NbvPlanner:
             w = (cfg.hypotheses.dplane_cell_m / cfg.model_point_spacing_m) ** 2
             for dp in self.dplanes.active:
                 c = dp.open_cells
-                P.append(c)
+                P.append(c - cfg.gap_depth_m * dp.normal)
                 N.append(np.tile(dp.normal, (len(c), 1)))
                 W.append(np.full(len(c), w))
                 O.append(np.full(len(c), dp.id))

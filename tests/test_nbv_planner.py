@@ -555,3 +555,43 @@ def test_a_low_steep_wall_under_smoothed_normals_makes_step_views_that_look_into
         # the top view skims the walls (this ray caster has no incidence limit; the PhoXi loses them),
         # two step-led views fill them
         assert covs[0] < 0.75 and covs[-1] > 0.93 and len(covs) <= 4
+
+
+# ------------------------------------------------------------------------------------ DPlane gap targets
+
+def test_open_dplane_cells_are_tested_behind_the_plane_so_a_rim_blocks_oblique_views():
+    from nbv.hypotheses import DPlane
+    from nbv.visibility import VisibilityConfig, visible_mask
+
+    # a gap in a horizontal plane at z = 0 (the hidden floor is below it); a rim wall 5 mm high at
+    # x = -0.01 .. -0.008 stands beside it, towards the oblique view
+    cells = np.array([[x, y, 0.0] for x in np.arange(-0.004, 0.0041, 0.002) for y in np.arange(-0.004, 0.0041, 0.002)])
+    dp = DPlane(0, 0, UP.copy(), np.zeros(3), np.zeros(0, np.int64), np.array([0.0, 0.0, 0.65]),
+                open_cells=cells)
+    weights = {}
+    for depth in (0.0, 0.008):
+        p = NbvPlanner(PlannerConfig(gap_depth_m=depth), FakeReach())
+        p.dplanes.planes.append(dp)
+        P, N, W, O, K = p._targets(np.zeros((0, 3)), np.zeros((0, 3)), (np.zeros((0, 3)), np.zeros((0, 3))),
+                                   np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+        assert len(P) == len(cells) and (K == 1).all() and (O == 0).all()
+        np.testing.assert_allclose(P, cells - [0.0, 0.0, depth])  # pushed along -normal, into the gap
+        np.testing.assert_allclose(N, np.tile(UP, (len(cells), 1)))
+        weights[depth] = P
+    # the skin around the gap (the rim it opens in), sampled at 0.5 mm out to 2 cm
+    gx, gy = np.meshgrid(np.arange(-0.02, 0.0201, 0.0005), np.arange(-0.02, 0.0201, 0.0005))
+    skin = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+    skin = skin[(np.abs(skin[:, 0]) > 0.007) | (np.abs(skin[:, 1]) > 0.007)]
+    # 40° off the plane normal from -x: within gap_view_rad (45°) of the normal; a ray from 8 mm below
+    # the plane rises through it 6.7 mm towards -x, so the skin (|x| > 7 mm) hides the cells at x < 0
+    a = math.radians(40.0)
+    T = look_at(np.array([-0.65 * math.sin(a), 0.0, 0.65 * math.cos(a)]), np.zeros(3))
+    vis = VisibilityConfig(projector_rule=False)
+    n = np.tile(UP, (len(cells), 1))
+    on_plane = visible_mask(T, weights[0.0], n, skin, vis)
+    behind = visible_mask(T, weights[0.008], n, skin, vis)
+    assert on_plane.all()  # the plane itself is air: nothing hides it
+    assert not behind[cells[:, 0] < -0.001].any()  # under the skin from this side
+    assert behind[cells[:, 0] > 0.001].all()  # seen through the gap
+    T_top = look_at(np.array([0.0, 0.0, 0.65]), np.zeros(3))
+    assert visible_mask(T_top, weights[0.008], n, skin, vis).all()  # from straight above it is open
