@@ -114,9 +114,20 @@ class PlannerConfig(StrictModel):
                                            "'grazing' (under-sampled: sample density falls with cos θ); they make "
                                            "hypotheses and count for views that see them within this angle "
                                            "(π/2 disables)")
-    gap_view_rad: float = Field(math.radians(45.0), gt=0.0, le=math.pi / 2,
+    gap_view_rad: float = Field(math.radians(30.0), gt=0.0, le=math.pi / 2,
                                 description="gain rule: an open DPlane cell counts only for views within this "
-                                            "angle of the DPlane normal")
+                                            "angle of the DPlane normal. The cell is on the plane, in the air "
+                                            "beside the jump, so any view in front of it sees it; the surface "
+                                            "hidden behind it only a view that looks into the gap. At 45° the "
+                                            "oblique stand-ins of unreachable DPlane hypotheses were credited "
+                                            "with many planes' cells (seymour-dehisced, seed 0: predicted 938, "
+                                            "878, 392 for views 2-4, which added 5.4, 0.0, 0.6 points of aligned "
+                                            "c1/RV) and outscored the directly reachable DPlane view that adds "
+                                            "16. 45° → 30°, nbv-eval aligned c1/RV at the seed's view count, "
+                                            "seed 0: seymour-dehisced 69.6 → 83.2 %, seymour-stage3 83.2 → 89.3, "
+                                            "seymour-stage4 92.0 → 94.0, vinnie-neuropathic 88.5 → 88.7, "
+                                            "vinnie-venous-large 99.8 → 99.9; seed 1: dehisced 70.8 → 72.4, "
+                                            "stage3 82.6 → 90.3. 20°, seed 0: dehisced 82.8, stage3 85.0")
     gap_depth_m: float = Field(0.0, ge=0.0, le=0.05,
                                description="gain rule: an open DPlane cell is tested for visibility this far "
                                            "behind the plane (the hidden surface lies behind it, in the slab "

@@ -595,3 +595,22 @@ def test_open_dplane_cells_are_tested_behind_the_plane_so_a_rim_blocks_oblique_v
     assert behind[cells[:, 0] > 0.001].all()  # seen through the gap
     T_top = look_at(np.array([0.0, 0.0, 0.65]), np.zeros(3))
     assert visible_mask(T_top, weights[0.008], n, skin, vis).all()  # from straight above it is open
+
+
+def test_open_dplane_cells_count_only_for_views_near_the_plane_normal():
+    # an open cell and a frontier point, both facing up; views from 25° and 40° off the normal
+    targets = np.zeros((2, 3))
+    normals = np.tile(UP, (2, 1))
+    kinds = np.array([1, 0], np.int8)
+
+    def view(deg):
+        a = math.radians(deg)
+        return look_at(np.array([0.65 * math.sin(a), 0.0, 0.65 * math.cos(a)]), np.zeros(3))
+
+    default = NbvPlanner(PlannerConfig(), FakeReach())._gain_filter(targets, normals, kinds, np.zeros((0, 3)))
+    # default gap_view_rad = 30°: the cell counts from 25°, not from 40° (the frontier point from both)
+    np.testing.assert_array_equal(default(view(25.0), np.arange(2)), [True, True])
+    np.testing.assert_array_equal(default(view(40.0), np.arange(2)), [False, True])
+    wide = NbvPlanner(PlannerConfig(gap_view_rad=math.radians(45.0)), FakeReach())._gain_filter(
+        targets, normals, kinds, np.zeros((0, 3)))
+    np.testing.assert_array_equal(wide(view(40.0), np.arange(2)), [True, True])
