@@ -145,13 +145,25 @@ async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool =
         sim_info = None
     bus = Bus.from_config(cfg.bus.model_copy(update={"station": cfg.station.name}))
     daemon = Daemon(cfg, deviceset, bus=bus, sim_info=sim_info)
+    truth_ready: asyncio.Future | None = None
     try:
         await daemon.start()
         if bench is not None:
-            await daemon.compute.setup_evaluator(scene)
-            daemon.evaluate = daemon.compute.evaluate
+            # the phantom's ground truth is set up in the worker while the scan captures and detects
+            # the wound (the worker takes calls in order); only the end-of-scan evaluation waits for it
+            truth_ready = asyncio.ensure_future(daemon.compute.setup_evaluator(scene))
+
+            async def evaluate(points, voi):
+                await truth_ready
+                return await daemon.compute.evaluate(points, voi)
+
+            daemon.evaluate = evaluate
         return await body(daemon, bench)
     finally:
+        if truth_ready is not None and not truth_ready.done():
+            truth_ready.cancel()
+        if truth_ready is not None:
+            await asyncio.gather(truth_ready, return_exceptions=True)
         await daemon.close()
         if bench is not None:
             await bench.close()

@@ -19,6 +19,7 @@ import asyncio
 import logging
 import multiprocessing as mp
 import os
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -233,6 +234,18 @@ def _w_ping() -> int:
     return os.getpid()
 
 
+def _w_warm() -> float:
+    """Import what a scan's first call needs (Open3D, Pinocchio/coal, scikit-learn, the detector):
+    seconds of work that otherwise sat between the wound's detection and the first move."""
+    t = time.perf_counter()
+    import acquisition.detection  # noqa: F401
+    import drivers.kinova.collision  # noqa: F401
+    import nbv.model  # noqa: F401
+    import nbv.planner  # noqa: F401
+
+    return time.perf_counter() - t
+
+
 class ComputeWorker:
     """Daemon side of the worker. Every call has a timeout and names the operation that failed."""
 
@@ -246,6 +259,18 @@ class ComputeWorker:
     async def start(self, timeout_s: float = 60.0) -> None:
         self._pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"), initializer=_worker_init)
         self.pid = await self._call("start", _w_ping, timeout_s=timeout_s)
+        # not awaited: the imports run while the daemon connects and the scan captures and detects; the
+        # one worker takes calls in order, so the scan's first call simply queues behind them
+        self._pool.submit(_w_warm).add_done_callback(self._warmed)
+
+    def _warmed(self, fut) -> None:
+        if fut.cancelled():
+            return
+        e = fut.exception()
+        if e is not None:  # the scan's first call will fail with the real error; say it early too
+            log.warning("%s: warm-up imports failed: %s: %s", self.name, type(e).__name__, e)
+        else:
+            log.debug("%s: warm-up imports took %.2f s", self.name, fut.result())
 
     async def close(self) -> None:
         if self._pool is not None:

@@ -130,8 +130,9 @@ def test_calibrate_on_the_bench_finds_the_injected_error(tmp_path, e2e_timing_co
     js = tmp_path / "handeye.json"
     cmd = [sys.executable, "-m", "acquisition.cli", "calibrate", "--sim", "--config", str(e2e_timing_config),
            "--scene", "seymour-stage3", "--seed", "1", "--poses", "10", "--save", str(out), "--json", str(js),
-           # twice real time for the ten moves; the watchdog counts sim seconds (1.0 = bench.toml's 0.5 s wall)
-           "--time-scale", "2", "--set", "sim.arm_server.watchdog_timeout_s=1.0",
+           # three times real time for the ten moves; the watchdog counts sim seconds (1.5 = bench.toml's
+           # 0.5 s wall)
+           "--time-scale", "3", "--set", "sim.arm_server.watchdog_timeout_s=1.5",
            "--out", str(tmp_path / "scans"), "--quiet"]
     env = dict(os.environ, PYTHONPATH=str(REPO))
     p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=560)

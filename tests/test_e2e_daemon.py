@@ -44,7 +44,9 @@ async def test_daemon_commands_kill_and_recover(tmp_path, e2e_timing_config):
     port = free_port()
     out = tmp_path / "scans"
     proc = await asyncio.create_subprocess_exec(
-        *WOUNDSCAN, "daemon", "--sim", "--config", str(e2e_timing_config), "--scene", "seymour-stage3", "--seed", "2", "--time-scale", "1",
+        *WOUNDSCAN, "daemon", "--sim", "--config", str(e2e_timing_config), "--scene", "seymour-stage3", "--seed", "2", "--time-scale", "2",
+        # the arm server's watchdog counts sim seconds: 1.0 at twice real time keeps 0.5 s of wall time
+        "--set", "sim.arm_server.watchdog_timeout_s=1.0",
         "--out", str(out), "--quiet", "--station", "ward3", "--zenoh-listen", f"tcp/127.0.0.1:{port}",
         env=_env(), stdout=asyncio.subprocess.PIPE, stderr=open(tmp_path / "daemon.log", "wb"),
         start_new_session=True)

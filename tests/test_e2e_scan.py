@@ -26,7 +26,7 @@ from drivers.priority import lower_priority
 
 REPO = Path(__file__).resolve().parents[1]
 WOUNDSCAN = [sys.executable, "-m", "acquisition.cli"]
-E2E_TIME_SCALE = 2.0
+E2E_TIME_SCALE = 3.0
 
 
 def _env() -> dict[str, str]:
@@ -36,8 +36,8 @@ def _env() -> dict[str, str]:
 
 
 def _scan_cmd(tmp_path: Path, config: Path, scene: str, port: int, *extra: str) -> list[str]:
-    # twice real time: the arm's moves (a third of a scan) take half the wall time. The arm server's
-    # watchdog counts sim seconds, so 1.0 s keeps bench.toml's 0.5 s of wall time.
+    # three times real time: the arm's moves (a third of a scan at real time) take a third of the wall
+    # time. The arm server's watchdog counts sim seconds, so 1.5 s keeps bench.toml's 0.5 s of wall time.
     return [*WOUNDSCAN, "scan", "--sim", "--config", str(config), "--scene", scene, "--seed", "1",
             "--time-scale", str(E2E_TIME_SCALE), "--set", f"sim.arm_server.watchdog_timeout_s={0.5 * E2E_TIME_SCALE}",
             "--out", str(tmp_path / "scans"), "--json", str(tmp_path / "summary.json"), "--quiet",
