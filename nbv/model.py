@@ -149,6 +149,19 @@ class ReconstructionModel:
         estimate was applied, and if not, why (``reason``)."""
         return self.registration.last_anchor
 
+    @property
+    def placement_verified(self) -> bool:
+        """False while the model's place in the base frame rests on uncorrected priors although the
+        in-scan hand-eye estimate was asked for (``registration.anchor = "priors"`` with
+        ``self_calibrate_hand_eye``) and has not been applied yet: the planner then keeps scanning
+        (``PlannerConfig.anchor_min_views``). A station calibrated by ``woundscan calibrate`` turns the
+        estimate off and trusts its calibration; ``anchor = "first_view"`` trusts the first prior."""
+        cfg = self.registration.cfg
+        if cfg.anchor != "priors" or not cfg.self_calibrate_hand_eye:
+            return True
+        a = self.last_anchor
+        return a is not None and a.hand_eye_estimated
+
     def add_view(self, view: ViewData) -> RegistrationResult:
         """Register ``view``; if accepted, fuse it and update edge resolution. Never raises for bad data:
         a view that cannot be registered comes back with ``accepted=False`` and the reason."""

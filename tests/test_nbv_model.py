@@ -12,6 +12,7 @@ from drivers.transforms import apply, perturb, pose_error
 from nbv.convert import UNKNOWN_LABEL, ConvertConfig, labels_from_projection, scan_to_view
 from nbv.metrics import GroundTruth, accuracy, coverage, visible_surface_mask
 from nbv.model import ModelConfig, ReconstructionModel
+from nbv.registration import RegistrationConfig
 from nbv.types import Box, PointClass
 from test_nbv_registration import PHOXI_HALF_CROP, VOI, WOUND, SynthBench
 
@@ -69,6 +70,13 @@ def test_the_anchor_report_says_why_the_priors_were_kept(fused):
     assert a.reason == "hand-eye not estimated: 3 views, the leave-one-out check needs 4"
     np.testing.assert_array_equal(a.hand_eye, np.eye(4))
     assert len(m.registration.anchor_reports) == 3
+    # so the placement is not verified yet: the planner keeps scanning (PlannerConfig.anchor_min_views)
+    assert not m.placement_verified
+    assert not ReconstructionModel(VOI).placement_verified  # no view yet
+    # a station that trusts its calibration, or the seed's first-view anchor, has nothing to verify
+    for reg in ({"self_calibrate_hand_eye": False}, {"anchor": "first_view"}):
+        cfg = ModelConfig(registration=RegistrationConfig(**reg))
+        assert ReconstructionModel(VOI, cfg).placement_verified, reg
 
 
 def test_labels_follow_the_views_majority(torso, fused):
