@@ -11,6 +11,10 @@ iteration on the current reconstruction and returns the next view or a stop deci
   are generated");
 * ``all_too_similar`` — every hypothesis (and its spherical alternatives) is near a previous view;
 * ``none_reachable`` — every remaining hypothesis and all its alternatives are unreachable;
+* not a stop: with ``anchor_min_views`` > 0, a scan whose placement is not verified yet (the in-scan
+  hand-eye estimate is wanted and not applied) takes the best reachable view that adds anything
+  instead of stopping for lack of gain, until it has that many views (reason
+  ``placement_unverified`` on the plan);
 * ``saturated`` — only with ``saturation_growth_fraction`` > 0 (off by default; not a seed rule,
   and ``acquisition.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
   model by less than that share.
@@ -203,6 +207,16 @@ class PlannerConfig(StrictModel):
                                              "turned this far towards the wall normal (a vertical wall seen "
                                              "along its own normal would be looked at across the pit, through "
                                              "the opposite rim)")
+    anchor_min_views: int = Field(
+        0, ge=0, le=50,
+        description="not a seed rule (0 = off): while the model's placement in the base frame is unverified "
+                    "(ReconstructionModel.placement_verified: the in-scan hand-eye estimate is wanted and not "
+                    "applied yet), the scan does not stop for lack of predicted gain before this many views; "
+                    "the best reachable view that adds anything is taken instead (stop reason "
+                    "'placement_unverified' on the plan). The estimate needs 4 mutually consistent views "
+                    "(nbv.registration hand_eye_min_views), and a wound the planner covers in 2 or 3 keeps "
+                    "the bench's injected 1 mm / 0.2° hand-eye error: vinnie-neuropathic stopped at 3 views "
+                    "with 1.56-1.71 mm RMS in the daemon")
     use_frontier: bool = Field(True, description="generate frontier hypotheses")
     use_dplanes: bool = Field(True, description="generate DPlane hypotheses")
 
@@ -373,7 +387,9 @@ class NbvPlanner:
         prepared = prepare_targets(targets, target_normals, cfg.scoring, cfg.hypotheses.seed, weights)
         ranked = score_hypotheses(hyps, targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
                                   seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain, prepared=prepared)
-        min_gain = max(cfg.min_visible_points, cfg.min_gain_fraction * int(in_voi.sum()))
+        stop_gain = max(cfg.min_visible_points, cfg.min_gain_fraction * int(in_voi.sum()))
+        # anchor_min_views: while the placement is unverified, any view that adds something will do
+        min_gain = 1 if self._placement_unverified(model) else stop_gain
         useful = [h for h in ranked if h.visible >= min_gain]
         timings["scoring"] = time.perf_counter() - t
         if not useful and cfg.nv_mode == "seed":
@@ -430,7 +446,17 @@ class NbvPlanner:
                 seen &= gain(chosen.T_base_scanner, np.arange(len(targets)))
             self.dplanes.looked_at(np.unique(owner[seen & (owner >= 0)]))
         timings["total"] = time.perf_counter() - t_start
+        if chosen.visible < stop_gain:
+            # the planner would have stopped here: say why it goes on
+            stop = StopDecision(False, "placement_unverified")
         return PlanResult(self._issue(chosen), stop, ranked, timings)
+
+    def _placement_unverified(self, model: PlannerModel) -> bool:
+        """``anchor_min_views``: fewer views than that, and the model's placement rests on priors the
+        in-scan hand-eye estimate has not confirmed yet (``ReconstructionModel.placement_verified``;
+        a model without that attribute counts as verified)."""
+        n = self.config.anchor_min_views
+        return n > 0 and len(model.views) < n and not getattr(model, "placement_verified", True)
 
     def _saturated(self, n_views: int, n_points: int) -> bool:
         """``saturation_growth_fraction``: the last ``saturation_views`` views each added less than that

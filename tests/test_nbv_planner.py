@@ -614,3 +614,43 @@ def test_open_dplane_cells_count_only_for_views_near_the_plane_normal():
     wide = NbvPlanner(PlannerConfig(gap_view_rad=math.radians(45.0)), FakeReach())._gain_filter(
         targets, normals, kinds, np.zeros((0, 3)))
     np.testing.assert_array_equal(wide(view(40.0), np.arange(2)), [True, True])
+
+
+class UnverifiedModel(FakeModel):
+    """A reconstruction whose placement the in-scan hand-eye estimate has not confirmed yet."""
+
+    placement_verified = False
+
+
+def test_an_unverified_placement_keeps_the_scan_going_to_anchor_min_views(pit):
+    v, t, gt = pit
+
+    def loop(model, **cfg):
+        planner = NbvPlanner(PlannerConfig(max_views=12, min_gain_fraction=0.4, **cfg), FakeReach())
+        r = planner.initial_view(WOUND, UP)
+        plans = []
+        while r.next_view is not None:
+            model.add_scan(r.next_view.T_base_scanner)
+            r = planner.plan(model, elapsed_s=0.0)
+            plans.append(r)
+        return planner, plans
+
+    # demanding 40 % of the model from every view, the planner stops after the first on its own
+    _, base = loop(FakeModel(v, t, _voi()))
+    n_base = len(base)
+    assert n_base < 4 and base[-1].stop.reason in ("no_hypotheses", "none_reachable", "all_too_similar")
+    # the same with a verified placement, or with the rule off: the same views
+    planner_v, same = loop(FakeModel(v, t, _voi()), anchor_min_views=4)
+    planner_off, off = loop(UnverifiedModel(v, t, _voi()), anchor_min_views=0)
+    assert len(same) == len(off) == n_base
+    # unverified: it goes on to 4 views, each extra one a real, new view, and says why
+    planner, plans = loop(UnverifiedModel(v, t, _voi()), anchor_min_views=4)
+    assert len(planner.issued) >= 4 and len(plans) >= 4
+    assert n_base == 1 and plans[0].stop.reason == "placement_unverified" and not plans[0].stop.stop
+    assert all(p.next_view is not None and p.next_view.visible >= 1 for p in plans[:3])
+    T = [h.T_base_scanner for h in planner.issued]
+    for i in range(1, len(T)):
+        assert not too_similar(T[i], T[:i], planner.config.reachability)
+    # from the 4th view on the planner's own stop rules apply again
+    assert "placement_unverified" not in [p.stop.reason for p in plans[3:]]
+    assert plans[-1].stop.stop and plans[-1].stop.reason != "view_budget"
