@@ -12,8 +12,9 @@ iteration on the current reconstruction and returns the next view or a stop deci
 * ``all_too_similar`` — every hypothesis (and its spherical alternatives) is near a previous view;
 * ``none_reachable`` — every remaining hypothesis and all its alternatives are unreachable;
 * not a stop: with ``anchor_min_views`` > 0, a scan whose placement is not verified yet (the in-scan
-  hand-eye estimate is wanted and not applied) takes the best reachable view that adds anything
-  instead of stopping for lack of gain, until it has that many views (reason
+  hand-eye estimate is wanted and not applied) takes the best-scoring new reachable view (the
+  first view's spherical alternatives when nothing is left to fill) instead of stopping for lack
+  of gain, until it has that many views (reason
   ``placement_unverified`` on the plan);
 * ``saturated`` — only with ``saturation_growth_fraction`` > 0 (off by default; not a seed rule,
   and ``acquisition.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
@@ -60,7 +61,7 @@ from threadpoolctl import threadpool_limits
 
 from acquisition.config import StrictModel
 from nbv.hypotheses import DPlaneSet, HypothesisConfig, cover_mask, frontier_hypotheses, view_pose
-from nbv.reachability import ReachabilityChecker, ReachabilityConfig, SelectionStats
+from nbv.reachability import ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives
 from nbv.scoring import ScoringConfig, prepare_targets, score_hypotheses
 from nbv.types import Box, EdgePoints, PlanResult, PointClass, StopDecision, ViewData, ViewHypothesis, ViewReachability
 from nbv.visibility import VisibilityConfig, row_norms, visible_mask
@@ -212,8 +213,9 @@ class PlannerConfig(StrictModel):
         description="not a seed rule (0 = off): while the model's placement in the base frame is unverified "
                     "(ReconstructionModel.placement_verified: the in-scan hand-eye estimate is wanted and not "
                     "applied yet), the scan does not stop for lack of predicted gain before this many views; "
-                    "the best reachable view that adds anything is taken instead (stop reason "
-                    "'placement_unverified' on the plan). The estimate needs 4 mutually consistent views "
+                    "the best-scoring new reachable view is taken instead, the first view's spherical "
+                    "alternatives when nothing is left to fill (stop reason 'placement_unverified' on the "
+                    "plan). The estimate needs 4 mutually consistent views "
                     "(nbv.registration hand_eye_min_views), and a wound the planner covers in 2 or 3 keeps "
                     "the bench's injected 1 mm / 0.2° hand-eye error: vinnie-neuropathic stopped at 3 views "
                     "with 1.56-1.71 mm RMS in the daemon")
@@ -366,6 +368,13 @@ class NbvPlanner:
                 edge_targets = np.asarray(edges.points)[live], np.asarray(edges.normals)[live]
         timings["dplanes"] = time.perf_counter() - t
 
+        anchoring = self._placement_unverified(model)
+        if not hyps and anchoring and self.issued:
+            # nothing left to fill, but the placement needs views from new directions: the first
+            # view's spherical alternatives (its own pose is taken)
+            first = self.issued[0]
+            hyps = spherical_alternatives(
+                ViewHypothesis(first.T_base_scanner.copy(), first.target.copy(), "anchoring"), cfg.reachability)
         if not hyps:
             timings["total"] = time.perf_counter() - t_start
             return self._stop("no_hypotheses", timings)
@@ -388,8 +397,8 @@ class NbvPlanner:
         ranked = score_hypotheses(hyps, targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
                                   seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain, prepared=prepared)
         stop_gain = max(cfg.min_visible_points, cfg.min_gain_fraction * int(in_voi.sum()))
-        # anchor_min_views: while the placement is unverified, any view that adds something will do
-        min_gain = 1 if self._placement_unverified(model) else stop_gain
+        # anchor_min_views: while the placement is unverified, any new reachable view will do
+        min_gain = 0 if anchoring else stop_gain
         useful = [h for h in ranked if h.visible >= min_gain]
         timings["scoring"] = time.perf_counter() - t
         if not useful and cfg.nv_mode == "seed":

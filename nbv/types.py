@@ -112,7 +112,7 @@ class ViewHypothesis:
 
     T_base_scanner: NDArray[np.float64]
     target: NDArray[np.float64]
-    kind: str  # "frontier" | "dplane" | "spherical" | "initial" | "baseline"
+    kind: str  # "frontier" | "grazing" | "step" | "dplane" | "spherical" | "initial" | "baseline"
     size: int = 0  # Nh: frontier points in the cluster or edge points in the DPlane
     visible: int = 0  # Nv
     score: float = 0.0

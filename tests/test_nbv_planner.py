@@ -654,3 +654,24 @@ def test_an_unverified_placement_keeps_the_scan_going_to_anchor_min_views(pit):
     # from the 4th view on the planner's own stop rules apply again
     assert "placement_unverified" not in [p.stop.reason for p in plans[3:]]
     assert plans[-1].stop.stop and plans[-1].stop.reason != "view_budget"
+
+
+def test_an_unverified_placement_with_nothing_left_to_fill_takes_a_stand_in_of_the_first_view():
+    v, t = heightfield_mesh(lambda X, Y: np.zeros_like(X), half_extent_m=0.06, step_m=0.001)
+    voi = Box(WOUND - [0.03, 0.03, 0.01], WOUND + [0.03, 0.03, 0.01])
+    for model_cls, n, expect_view in ((FakeModel, 2, False), (UnverifiedModel, 0, False), (UnverifiedModel, 2, True)):
+        model = model_cls(v, t, voi)
+        planner = NbvPlanner(PlannerConfig(anchor_min_views=n), FakeReach())
+        first = planner.initial_view(WOUND, UP).next_view
+        model.add_scan(first.T_base_scanner)
+        r = planner.plan(model)
+        if not expect_view:  # flat skin seen once: nothing to fill (test_flat_skin_seen_once_has_no_hypotheses)
+            assert r.stop.reason == "no_hypotheses" and r.next_view is None
+            continue
+        assert r.next_view is not None and r.stop.reason == "placement_unverified" and not r.stop.stop
+        h = r.next_view
+        assert h.kind == "spherical" and np.allclose(h.target, first.target)
+        assert not too_similar(h.T_base_scanner, [first.T_base_scanner], planner.config.reachability)
+        # it still looks at the wound from the best standoff
+        assert np.linalg.norm(h.T_base_scanner[:3, 3] - WOUND) == pytest.approx(planner.config.hypotheses.standoff_m,
+                                                                                 abs=0.01)
