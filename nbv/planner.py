@@ -12,9 +12,9 @@ iteration on the current reconstruction and returns the next view or a stop deci
 * ``all_too_similar`` — every hypothesis (and its spherical alternatives) is near a previous view;
 * ``none_reachable`` — every remaining hypothesis and all its alternatives are unreachable;
 * not a stop: with ``anchor_min_views`` > 0, a scan whose placement is not verified yet (the in-scan
-  hand-eye estimate is wanted and not applied) takes the best-scoring new reachable view (the
-  first view's spherical alternatives when nothing is left to fill) instead of stopping for lack
-  of gain, until it has that many views (reason
+  hand-eye estimate is wanted and not applied) takes a new reachable view that spreads the views'
+  orientations most (what the estimate needs) instead of stopping, until it has that many views
+  (reason
   ``placement_unverified`` on the plan);
 * ``saturated`` — only with ``saturation_growth_fraction`` > 0 (off by default; not a seed rule,
   and ``acquisition.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
@@ -62,6 +62,7 @@ from threadpoolctl import threadpool_limits
 from acquisition.config import StrictModel
 from nbv.hypotheses import DPlaneSet, HypothesisConfig, cover_mask, frontier_hypotheses, view_pose
 from nbv.reachability import ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives
+from nbv.registration import rotation_conditioning_deg
 from nbv.scoring import ScoringConfig, prepare_targets, score_hypotheses
 from nbv.types import Box, EdgePoints, PlanResult, PointClass, StopDecision, ViewData, ViewHypothesis, ViewReachability
 from nbv.visibility import VisibilityConfig, row_norms, visible_mask
@@ -213,9 +214,9 @@ class PlannerConfig(StrictModel):
         description="not a seed rule (0 = off): while the model's placement in the base frame is unverified "
                     "(ReconstructionModel.placement_verified: the in-scan hand-eye estimate is wanted and not "
                     "applied yet), the scan does not stop for lack of predicted gain before this many views; "
-                    "the best-scoring new reachable view is taken instead, the first view's spherical "
-                    "alternatives when nothing is left to fill (stop reason 'placement_unverified' on the "
-                    "plan). The estimate needs 4 mutually consistent views "
+                    "a new reachable view is taken instead: of the first view's spherical alternatives and "
+                    "the hypotheses, the one that spreads the views' orientations most (the estimate's "
+                    "conditioning; stop reason 'placement_unverified' on the plan). The estimate needs 4 mutually consistent views "
                     "(nbv.registration hand_eye_min_views), and a wound the planner covers in 2 or 3 keeps "
                     "the bench's injected 1 mm / 0.2° hand-eye error: vinnie-neuropathic stopped at 3 views "
                     "with 1.56-1.71 mm RMS in the daemon")
@@ -368,14 +369,9 @@ class NbvPlanner:
                 edge_targets = np.asarray(edges.points)[live], np.asarray(edges.normals)[live]
         timings["dplanes"] = time.perf_counter() - t
 
-        anchoring = self._placement_unverified(model)
-        if not hyps and anchoring and self.issued:
-            # nothing left to fill, but the placement needs views from new directions: the first
-            # view's spherical alternatives (its own pose is taken)
-            first = self.issued[0]
-            hyps = spherical_alternatives(
-                ViewHypothesis(first.T_base_scanner.copy(), first.target.copy(), "anchoring"), cfg.reachability)
         if not hyps:
+            if self._placement_unverified(model):
+                return self._anchoring_plan(model, [], q_current, timings, t_start)
             timings["total"] = time.perf_counter() - t_start
             return self._stop("no_hypotheses", timings)
 
@@ -396,12 +392,12 @@ class NbvPlanner:
         prepared = prepare_targets(targets, target_normals, cfg.scoring, cfg.hypotheses.seed, weights)
         ranked = score_hypotheses(hyps, targets, target_normals, occluders, prev, cfg.scoring, cfg.visibility,
                                   seed=cfg.hypotheses.seed, weights=weights, gain_filter=gain, prepared=prepared)
-        stop_gain = max(cfg.min_visible_points, cfg.min_gain_fraction * int(in_voi.sum()))
-        # anchor_min_views: while the placement is unverified, any new reachable view will do
-        min_gain = 0 if anchoring else stop_gain
+        min_gain = max(cfg.min_visible_points, cfg.min_gain_fraction * int(in_voi.sum()))
         useful = [h for h in ranked if h.visible >= min_gain]
         timings["scoring"] = time.perf_counter() - t
         if not useful and cfg.nv_mode == "seed":
+            if self._placement_unverified(model):
+                return self._anchoring_plan(model, ranked, q_current, timings, t_start)
             timings["total"] = time.perf_counter() - t_start
             return self._stop("no_hypotheses", timings, ranked)
 
@@ -446,6 +442,8 @@ class NbvPlanner:
                 chosen = found[0]
         timings["reachability"] = time.perf_counter() - t
         self.last_stats = stats
+        if chosen is None and self._placement_unverified(model):
+            return self._anchoring_plan(model, ranked, q_current, timings, t_start)
         if chosen is None:
             timings["total"] = time.perf_counter() - t_start
             return PlanResult(None, stop, ranked, timings)
@@ -455,10 +453,31 @@ class NbvPlanner:
                 seen &= gain(chosen.T_base_scanner, np.arange(len(targets)))
             self.dplanes.looked_at(np.unique(owner[seen & (owner >= 0)]))
         timings["total"] = time.perf_counter() - t_start
-        if chosen.visible < stop_gain:
-            # the planner would have stopped here: say why it goes on
-            stop = StopDecision(False, "placement_unverified")
         return PlanResult(self._issue(chosen), stop, ranked, timings)
+
+    def _anchoring_plan(self, model: PlannerModel, ranked: list[ViewHypothesis], q_current: NDArray | None,
+                        timings: dict[str, float], t_start: float) -> PlanResult:
+        """``anchor_min_views``: the planner would stop, but the placement is unverified. The hand-eye
+        estimate needs the views' orientations to differ about two axes (``rotation_conditioning_deg``,
+        the registration's own test), so the candidates — the first view's spherical alternatives and
+        every hypothesis — are tried best-conditioned first; the first reachable new pose is taken."""
+        t = time.perf_counter()
+        if not self.issued:
+            return self._stop("no_hypotheses", timings, ranked)
+        first = self.issued[0]
+        pool = spherical_alternatives(ViewHypothesis(first.T_base_scanner.copy(), first.target.copy(), "anchoring"),
+                                      self.config.reachability) + list(ranked)
+        rots = [view_T(v)[:3, :3] for v in model.views]
+        cond = [rotation_conditioning_deg(rots + [h.T_base_scanner[:3, :3]]) for h in pool]
+        order = sorted(range(len(pool)), key=lambda i: (-round(cond[i], 3), i))
+        previous = [view_T(v) for v in model.views] + [h.T_base_scanner for h in self.issued]
+        found, stop, stats = self.checker.candidates([pool[i] for i in order], previous, self._last_q(q_current), 1)
+        timings["anchoring"] = time.perf_counter() - t
+        timings["total"] = time.perf_counter() - t_start
+        self.last_stats = stats
+        if not found:
+            return PlanResult(None, stop, ranked, timings)
+        return PlanResult(self._issue(found[0]), StopDecision(False, "placement_unverified"), ranked, timings)
 
     def _placement_unverified(self, model: PlannerModel) -> bool:
         """``anchor_min_views``: fewer views than that, and the model's placement rests on priors the

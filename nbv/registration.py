@@ -350,6 +350,18 @@ def icp_chain(source: ViewClouds, target_fine: o3d.geometry.PointCloud, target_f
                                 _point_to_plane(cfg, cfg.final_distance_m), crit)
 
 
+def rotation_conditioning_deg(rotations: list[NDArray]) -> float:
+    """How well a set of orientations conditions AX = XB (see ``MultiViewRegistration._conditioning_deg``):
+    the smallest singular value of the stacked R_a^T R_b − I over every pair, per pair, as the angle
+    of one rotation with that |R − I|. 0 with fewer than 3 orientations or all rotation axes parallel."""
+    R = [np.asarray(r, dtype=np.float64) for r in rotations]
+    M = [R[a].T @ R[b] - np.eye(3) for a in range(len(R)) for b in range(a + 1, len(R))]
+    if len(M) < 2:
+        return 0.0
+    s = float(np.linalg.svd(np.vstack(M), compute_uv=False)[-1]) / math.sqrt(len(M))
+    return math.degrees(2.0 * math.asin(min(s / 2.0, 1.0)))
+
+
 class MultiViewRegistration:
     """Registers views one by one against the union of the accepted ones; optimises the pose graph.
 
@@ -585,12 +597,7 @@ class MultiViewRegistration:
         singular value is what a translation error is divided by — zero when all rotation axes are
         parallel (nothing fixes the hand-eye translation along them, nor its rotation about them).
         Reported per pair as the angle of a single rotation with that |R − I| (2·asin(s/2))."""
-        R = [self.priors[i][:3, :3] for i in idx]
-        M = [R[a].T @ R[b] - np.eye(3) for a in range(len(R)) for b in range(a + 1, len(R))]
-        if len(M) < 2:
-            return 0.0
-        s = float(np.linalg.svd(np.vstack(M), compute_uv=False)[-1]) / math.sqrt(len(M))
-        return math.degrees(2.0 * math.asin(min(s / 2.0, 1.0)))
+        return rotation_conditioning_deg([self.priors[i][:3, :3] for i in idx])
 
     def _solve_hand_eye(self, idx: list[int], Tc: NDArray) -> NDArray[np.float64] | None:
         """The hand-eye error (nominal scanner frame) from views ``idx``, solved in wound-centred frames."""

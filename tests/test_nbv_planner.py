@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from drivers.transforms import look_at
 from nbv.baselines import dense_view_samples, hemisphere_views, random_views, reachable_views
 from nbv.planner import NbvPlanner, PlannerConfig, step_targets
+from nbv.registration import rotation_conditioning_deg
 from nbv.reachability import (ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives,
                               too_similar)
 from nbv.types import Box, EdgePoints, PointClass, ViewData, ViewHypothesis
@@ -647,10 +648,16 @@ def test_an_unverified_placement_keeps_the_scan_going_to_anchor_min_views(pit):
     planner, plans = loop(UnverifiedModel(v, t, _voi()), anchor_min_views=4)
     assert len(planner.issued) >= 4 and len(plans) >= 4
     assert n_base == 1 and plans[0].stop.reason == "placement_unverified" and not plans[0].stop.stop
-    assert all(p.next_view is not None and p.next_view.visible >= 1 for p in plans[:3])
+    assert all(p.next_view is not None for p in plans[:3])
     T = [h.T_base_scanner for h in planner.issued]
     for i in range(1, len(T)):
         assert not too_similar(T[i], T[:i], planner.config.reachability)
+    # the views spread their orientations about two axes, as the hand-eye estimate needs (registration's
+    # anchor_min_rotation_deg 8°); the first view's three nearest alternatives would not (6° here)
+    R = [h.T_base_scanner[:3, :3] for h in planner.issued[:4]]
+    assert rotation_conditioning_deg(R) > 20.0
+    nearest = spherical_alternatives(planner.issued[0], planner.config.reachability)[:3]
+    assert rotation_conditioning_deg(R[:1] + [h.T_base_scanner[:3, :3] for h in nearest]) < 8.0
     # from the 4th view on the planner's own stop rules apply again
     assert "placement_unverified" not in [p.stop.reason for p in plans[3:]]
     assert plans[-1].stop.stop and plans[-1].stop.reason != "view_budget"
