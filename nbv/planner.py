@@ -133,7 +133,11 @@ class PlannerConfig(StrictModel):
                                             "seed 0: seymour-dehisced 69.6 → 83.2 %, seymour-stage3 83.2 → 89.3, "
                                             "seymour-stage4 92.0 → 94.0, vinnie-neuropathic 88.5 → 88.7, "
                                             "vinnie-venous-large 99.8 → 99.9; seed 1: dehisced 70.8 → 72.4, "
-                                            "stage3 82.6 → 90.3. 20°, seed 0: dehisced 82.8, stage3 85.0")
+                                            "stage3 82.6 → 90.3, stage4 93.2 → 94.1. 20°, seed 0: dehisced 82.8, "
+                                            "stage3 85.0. The cost, uncapped (seed 0): fewer oblique views are "
+                                            "predicted to add min_gain_fraction, so stage4 stops after 8 views "
+                                            "(none_reachable, 94.7 %) where 45° went on to 12 (view_budget, "
+                                            "98.0 %), dehisced after 7 (95.1 %) instead of 10 (95.7 %)")
     gap_depth_m: float = Field(0.0, ge=0.0, le=0.05,
                                description="gain rule: an open DPlane cell is tested for visibility this far "
                                            "behind the plane (the hidden surface lies behind it, in the slab "
