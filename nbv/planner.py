@@ -108,7 +108,17 @@ class PlannerConfig(StrictModel):
                             "the gap behind a discontinuity seen from the side it can be scanned from")
     min_gain_fraction: float = Field(0.01, ge=0.0, le=1.0,
                                      description="stop when no reachable view is predicted to add this share of "
-                                                 "the model's points (and at least min_visible_points)")
+                                                 "the model's points (and at least min_visible_points). 0.005 "
+                                                 "measured (nbv-eval, gap_view_rad 30°, not yet the default: it "
+                                                 "lengthens the Seymour scans and the end-to-end scans were not "
+                                                 "rerun): aligned c1/RV at the seed's view count, seed 0: "
+                                                 "seymour-stage4 94.0 → 96.4 %, seymour-dehisced 83.2 → 82.8, "
+                                                 "vinnie-neuropathic 88.7 → 88.5, stage3 and the venous wounds "
+                                                 "unchanged; seed 1: dehisced 72.4 → 92.6, stage3 90.3 and stage4 "
+                                                 "94.1 unchanged. Uncapped, seed 0: stage4 8 → 12 views (94.7 → "
+                                                 "97.5 %), dehisced 7 → 10 (95.1 → 95.5 %), stage3 11 → 12 (96.2 → "
+                                                 "95.6 %), venous-large 6, venous-small 2, neuropathic 4 as with "
+                                                 "0.01")
     rescore_top_k: int = Field(4, ge=1, le=50,
                                description="resolve this many hypotheses to reachable poses and take the best "
                                            "scoring one (1 = the seed's first reachable)")
