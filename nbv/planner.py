@@ -224,7 +224,7 @@ class PlannerConfig(StrictModel):
                                              "along its own normal would be looked at across the pit, through "
                                              "the opposite rim)")
     anchor_min_views: int = Field(
-        0, ge=0, le=50,
+        4, ge=0, le=50,
         description="not a seed rule (0 = off): while the model's placement in the base frame is unverified "
                     "(ReconstructionModel.placement_verified: the in-scan hand-eye estimate is wanted and not "
                     "applied yet), the scan does not stop for lack of predicted gain before this many views; "
@@ -233,7 +233,12 @@ class PlannerConfig(StrictModel):
                     "conditioning; stop reason 'placement_unverified' on the plan). The estimate needs 4 mutually consistent views "
                     "(nbv.registration hand_eye_min_views), and a wound the planner covers in 2 or 3 keeps "
                     "the bench's injected 1 mm / 0.2° hand-eye error: vinnie-neuropathic stopped at 3 views "
-                    "with 1.56-1.71 mm RMS in the daemon")
+                    "with 1.56-1.71 mm RMS in the daemon. 0 → 4: daemon, vinnie-neuropathic seed 1, 5-view "
+                    "budget: 3 → 5 views, RMS 1.56 → 0.20 mm, coverage@1 mm 25.5 → 95.3 % (the estimate "
+                    "applied at 4 views; taking the nearest stand-in instead left the orientations spread "
+                    "7.5° and no estimate); nbv-eval seed 0: vinnie-venous-small 2 → 4 views, c1/RV 89.4 → "
+                    "100 %, RMS 0.676 → 0.286 mm; phantoms that take 4 views or more anyway are unchanged. A "
+                    "calibrated station (woundscan calibrate turns the estimate off) takes no extra view")
     use_frontier: bool = Field(True, description="generate frontier hypotheses")
     use_dplanes: bool = Field(True, description="generate DPlane hypotheses")
 
