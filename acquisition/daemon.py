@@ -15,7 +15,6 @@ import contextlib
 import enum
 import gc
 import logging
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -102,7 +101,6 @@ class Daemon:
         d = cfg.diagnostics
         self._stall_trace = open(d.stall_trace_file, "a", encoding="utf-8") if d.stall_trace_file else None
         self.lag = LoopLagMonitor(stall_trace=self._stall_trace, stall_trace_after_s=d.stall_trace_after_s)
-        self._switch_interval_before: float | None = None
         self.run: ScanRun | None = None
         self._scan_task: asyncio.Task | None = None
         self.last_outcome: ScanOutcome | None = None
@@ -122,10 +120,6 @@ class Daemon:
         # (before any device with a heartbeat is opened: the collection itself is such a pause)
         gc.collect()
         gc.freeze()
-        if self.cfg.station.gil_switch_interval_s is not None:
-            # process-wide; put back at close (tests run daemons inside their own process)
-            self._switch_interval_before = sys.getswitchinterval()
-            sys.setswitchinterval(self.cfg.station.gil_switch_interval_s)
         self.lag.start()
         named: list[tuple[str, Any]] = [
             (self.arm.name, self.arm.connect(self.cfg.arm.connect_timeout_s)),
@@ -218,9 +212,6 @@ class Daemon:
             await self.supervisor.close()
         await self._close_devices()
         await self.lag.stop()
-        if self._switch_interval_before is not None:
-            sys.setswitchinterval(self._switch_interval_before)
-            self._switch_interval_before = None
         if self._stall_trace is not None:
             self._stall_trace.close()
         self.state = DaemonState.CLOSED

@@ -49,13 +49,6 @@ class StationSection(StrictModel):
     realtime_priority: int | None = Field(None, ge=1, le=99, description="SCHED_RR priority for the daemon (a "
                                           "dedicated station may want it; heavy compute runs in workers that "
                                           "drop back to time-sharing); none = time-shared at `nice`")
-    gil_switch_interval_s: float | None = Field(
-        0.001, ge=0.0001, le=0.1,
-        description="Python's GIL switch interval in the daemon process (sys.setswitchinterval; none = Python's "
-                    "5 ms). The event loop shares the GIL with the daemon's own threads (Zenoh frame "
-                    "serialisation and puts, MCAP writes, image encoding): a thread running Python code keeps "
-                    "the GIL for up to this long before the loop gets it back, so it bounds the loop lag those "
-                    "threads cause (issue target p99 <= 5 ms, which the 5 ms default cannot meet)")
 
 
 class ArmSection(StrictModel):

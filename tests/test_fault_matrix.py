@@ -104,7 +104,6 @@ class Station:
         self.client: BusClient | None = None
         self.view1_q: np.ndarray | None = None
         self._nice_before = os.getpriority(os.PRIO_PROCESS, 0)
-        self._switch_before = sys.getswitchinterval()
 
     async def start(self) -> None:
         # the daemon runs inside this test process: give it the priority `woundscan daemon` asks for
@@ -136,11 +135,7 @@ class Station:
         bus = Bus.from_config(cfg.bus)
         self.daemon = Daemon(cfg, DeviceSet(self.proxy.address, devs.scanner, devs.camera, devs.estop_config,
                                             devs.calibration), bus=bus)
-        switch_before = sys.getswitchinterval()
         await self.daemon.start()
-        # the daemon bounds how long its own threads keep the GIL from the loop (station.gil_switch_interval_s)
-        assert sys.getswitchinterval() == cfg.station.gil_switch_interval_s == 0.001 != switch_before
-        self._switch_before = switch_before
         self.client = BusClient("matrix", loopback_config(connect_port=port, mode="client", station="matrix"))
         await self.client.start(timeout_s=10)
 
@@ -149,7 +144,6 @@ class Station:
             await self.client.close()
         if self.daemon is not None:
             await self.daemon.close()
-            assert sys.getswitchinterval() == self._switch_before  # process-wide: put back
         if self.proxy is not None:
             self.proxy.close()
         if self.bench is not None:
