@@ -697,12 +697,14 @@ class Bus:
             raise BusError(f"topic {topic!r} carries {spec.schema}, got {got}")
         if self._frames is None or self._state is None or self._closed:
             raise BusError("bus is not started (or already closed)")
+        if topic == "status":
+            # the status queryable answers with the newest status from the moment it is published,
+            # not once the state thread got to it (a few hundred bytes)
+            self._last_status = msg.SerializeToString()
         return (self._frames if spec.kind == "frame" else self._state).put(topic, msg)
 
     def _put(self, topic: str, msg: Message) -> int:
         data = msg.SerializeToString()
-        if topic == "status":
-            self._last_status = data
         self._publishers[topic].put(data)
         return len(data)
 

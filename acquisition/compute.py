@@ -267,6 +267,8 @@ class ComputeWorker:
         if fut.cancelled():
             return
         e = fut.exception()
+        if isinstance(e, BrokenProcessPool):
+            return  # the worker is gone (the daemon closing or killed): the next call says so
         if e is not None:  # the scan's first call will fail with the real error; say it early too
             log.warning("%s: warm-up imports failed: %s: %s", self.name, type(e).__name__, e)
         else:

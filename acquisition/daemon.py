@@ -165,6 +165,9 @@ class Daemon:
         self._telemetry_task = asyncio.get_running_loop().create_task(self._telemetry(), name="daemon-telemetry")
         # a latched SAFE from the previous run (or a crash) holds until an operator acknowledges
         self.state = DaemonState.SAFE if self.supervisor.is_safe_state else DaemonState.READY
+        # a status to answer the status queryable with from the moment the daemon says it is ready
+        # (the telemetry loop's first one comes 0.5 s later)
+        self._publish_status()
         log.info("daemon ready: arm %s (%s), scanner %s, camera %s", self.arm.name, info.backend,
                  self.devices.scanner.name, self.devices.camera.name)
 

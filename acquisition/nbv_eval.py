@@ -400,7 +400,11 @@ def run_nbv(bench: SimBench, detection_box: Box, center: NDArray, normal: NDArra
         float(np.max(plan_times)) if plan_times else None, result.stop.reason, scans,
         extra={"dplanes_total": len(planner.dplanes.planes),
                "dplanes_retired": sum(p.retired for p in planner.dplanes.planes),
-               "kinds": [s.kind for s in scans]}))
+               "kinds": [s.kind for s in scans],
+               # where the final model sits: the absolute figures depend on whether the in-scan
+               # hand-eye estimate was applied (the aligned ones do not)
+               "hand_eye_applied": bool(model.last_anchor and model.last_anchor.hand_eye_estimated),
+               "anchor_reason": model.last_anchor.reason if model.last_anchor else "no view"}))
 
 
 def run_fixed(name: str, bench: SimBench, views: list[ViewHypothesis], detection_box: Box, samples: SurfaceSamples,
@@ -499,7 +503,9 @@ def format_table(reports: list[SceneReport]) -> str:
                 f"{a.coverage_of_reachable['1']:>6.1%} {a.accuracy_rms_mm:>6.3f} | {al.coverage['1']:>6.1%} "
                 f"{al.coverage_of_reachable['1']:>7.1%} {al.accuracy_rms_mm:>6.3f} | "
                 f"{_pct(m.rv_at(r.seed_view_count)):>6} {_pct(m.rv_at(r.seed_view_count, aligned=True)):>7} | "
-                f"{m.joint_travel_rad:>6.2f} {plan:>6} {m.stop_reason}")
+                f"{m.joint_travel_rad:>6.2f} {plan:>6} {m.stop_reason}"
+                + ("" if "hand_eye_applied" not in m.extra else
+                   f" (hand-eye {'applied' if m.extra['hand_eye_applied'] else 'not applied'})"))
         if r.hemisphere_reachable is not None:
             match = r.hemisphere_views_to_match_nbv
             lines.append(f"{'':<20} hemisphere21: {r.hemisphere_reachable}/21 reachable; views it needs to match "
@@ -508,7 +514,8 @@ def format_table(reports: list[SceneReport]) -> str:
                  "fused point within 0.5/1/2 mm (base frame); c1/RV = covered at 1 mm as a share of RV; rms = fused "
                  "VOI points to the true surface (mm); a.* = the same after one rigid fit of the cloud to the truth "
                  "(removes the first view's calibration offset); @seed / a.@seed = c1/RV / a.c1/RV after the seed's view "
-                 "count (after all views if the method took fewer); travel = summed |dq| between views (rad); "
+                 "count (after all views if the method took fewer); hand-eye = whether the final model uses the in-scan "
+                 "hand-eye estimate (the JSON's anchor_reason says why not); travel = summed |dq| between views (rad); "
                  "plan s = planning time per iteration; seed = views seed 000 needed for this wound")
     return "\n".join(lines)
 

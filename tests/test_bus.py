@@ -115,6 +115,12 @@ async def test_telemetry_status_query_and_liveliness():
                                  views_done=2, metrics={"coverage_ratio": 0.42})
         got = await _settle(sub_status, lambda: bus.publish("status", st))
         assert got.state == "scanning" and got.views_done == 2
+        # the queryable has the newest status the moment publish returns (a daemon publishes one
+        # before it says it is ready), not once the state thread sent it
+        st2 = schemas.make_status(station="st1", state="ready", timestamp=1001.0)
+        bus.publish("status", st2)
+        assert (await client.get_status()).state == "ready"
+        bus.publish("status", st)
         assert got.metrics["coverage_ratio"] == pytest.approx(0.42)
 
         q = np.linspace(-1, 1, 7)

@@ -47,6 +47,8 @@ def test_harness_runs_nbv_and_a_baseline_on_the_sim_bench(report):
     # poses went through the kinematic model: every scan has a 7-joint solution
     assert all(len(s.q) == 7 and np.all(np.isfinite(s.q)) for s in nbv.scans)
     assert nbv.scans[0].kind == "initial"
+    # two views: too few for the hand-eye estimate, and the reason is reported
+    assert nbv.extra["hand_eye_applied"] is False and "needs 4" in nbv.extra["anchor_reason"]
 
 
 def test_table_and_json_carry_the_figures(report):
