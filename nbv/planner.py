@@ -14,8 +14,7 @@ iteration on the current reconstruction and returns the next view or a stop deci
 * not a stop: with ``anchor_min_views`` > 0, a scan whose placement is not verified yet (the in-scan
   hand-eye estimate is wanted and not applied) takes a new reachable view that spreads the views'
   orientations most (what the estimate needs) instead of stopping, until it has that many views
-  (reason
-  ``placement_unverified`` on the plan);
+  (reason ``placement_unverified`` on the plan);
 * ``saturated`` — only with ``saturation_growth_fraction`` > 0 (off by default; not a seed rule,
   and ``acquisition.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
   model by less than that share.
