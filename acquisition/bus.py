@@ -1006,6 +1006,19 @@ class AliveWatch:
         self._sub.undeclare()
 
 
+def _zenoh_own_error(reply: zenoh.Reply) -> bool:
+    """An error reply zenoh made itself, not a woundscan queryable (whose replies are always JSON):
+    a query nobody answered in time gets one ("Timeout") — seen for a query the router's ACL denied.
+    It means no answer, as an empty reply list does."""
+    if reply.err is None:
+        return False
+    try:
+        json.loads(reply.err.payload.to_bytes())
+    except ValueError:
+        return True
+    return False
+
+
 class BusClient:
     """Monitor / test side: subscribe to telemetry, send commands, query status and liveliness."""
 
@@ -1083,9 +1096,9 @@ class BusClient:
         deadline = time.monotonic() + timeout_s
 
         def _query(t: float) -> list[zenoh.Reply]:
-            return list(session.get(key, payload=payload, timeout=t,
-                                    congestion_control=zenoh.CongestionControl.BLOCK,
-                                    priority=zenoh.Priority.REAL_TIME, express=True))
+            replies = session.get(key, payload=payload, timeout=t, congestion_control=zenoh.CongestionControl.BLOCK,
+                                  priority=zenoh.Priority.REAL_TIME, express=True)
+            return [r for r in replies if not _zenoh_own_error(r)]
 
         while True:
             replies = await asyncio.to_thread(_query, max(deadline - time.monotonic(), 0.05))

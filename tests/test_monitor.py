@@ -117,8 +117,9 @@ async def test_two_stations_side_by_side(site):
 
     def both_ready(mon):
         s = snapshot(mon)["stations"]
+        # a daemon publishes its status as it becomes ready: wait for the streams, not just the state
         return all(s.get(st, {}).get("alive") and s[st]["state"] == "ready" and s[st]["topics"]["tf"]["received"] > 0
-                   for st in ("ward1", "ward2")) and s
+                   and s[st]["topics"]["joint_states"]["received"] > 10 for st in ("ward1", "ward2")) and s
 
     for mon in (p["img"], p["mon"]):
         s = await until(lambda: both_ready(mon), 60, lambda: snapshot(mon), mon)

@@ -204,7 +204,9 @@ async def test_blocked_joint_stops_the_move(rig):
         with pytest.raises(ArmAborted):
             await asyncio.wait_for(task, 5.0)
     finally:
-        sup.end_motion()
+        # as the daemon's supervisor.motion() does: an aborted move is not a completed one (its end
+        # pose is not where the arm holds; the arm is watched until it comes to rest)
+        sup.end_motion(completed=task.done() and not task.cancelled() and task.exception() is None)
         if not task.done():
             task.cancel()
     assert await _wait(lambda: sup.state == SafetyState.SAFE, 2.0)  # the fault arrives on the state stream
