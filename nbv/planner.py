@@ -420,7 +420,7 @@ class NbvPlanner:
             return self._stop("no_hypotheses", timings, ranked)
 
         t = time.perf_counter()
-        previous = [view_T(v) for v in model.views] + [h.T_base_scanner for h in self.issued]
+        previous = self._previous_poses(model)
         def bound_ok(h: ViewHypothesis) -> bool:
             # cheap, before the IK (and after the checker's memory of IK failures): a hypothesis' own
             # pose is scored already; a stand-in gets the occlusion-free count, which bounds the real
@@ -488,7 +488,7 @@ class NbvPlanner:
         rots = [view_T(v)[:3, :3] for v in model.views]
         cond = [rotation_conditioning_deg(rots + [h.T_base_scanner[:3, :3]]) for h in pool]
         order = sorted(range(len(pool)), key=lambda i: (-round(cond[i], 3), i))
-        previous = [view_T(v) for v in model.views] + [h.T_base_scanner for h in self.issued]
+        previous = self._previous_poses(model)
         found, stop, stats = self.checker.candidates([pool[i] for i in order], previous, self._last_q(q_current), 1)
         timings["anchoring"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t_start
@@ -496,6 +496,10 @@ class NbvPlanner:
         if not found:
             return PlanResult(None, stop, ranked, timings)
         return PlanResult(self._issue(found[0]), StopDecision(False, "placement_unverified"), ranked, timings)
+
+    def _previous_poses(self, model: PlannerModel) -> list[NDArray]:
+        """Every pose a new view must differ from: the accepted views' and every one issued."""
+        return [view_T(v) for v in model.views] + [h.T_base_scanner for h in self.issued]
 
     def _placement_unverified(self, model: PlannerModel) -> bool:
         """``anchor_min_views``: fewer views than that, and the model's placement rests on priors the
