@@ -27,7 +27,7 @@ def register(subparsers) -> None:
     p.set_defaults(resolution="half")
     p.add_argument("--no-baselines", action="store_true", help="only run the NBV planner")
     p.add_argument("--max-views", type=int, default=None, help="NBV view budget (default: planner config)")
-    p.add_argument("--nv-mode", choices=("gain", "seed"), default=None,
+    p.add_argument("--nv-mode", choices=("gain", "seed", "surface"), default=None,
                    help="what Nv counts: 'gain' (default) or seed 001's literal frontier + edge points")
     p.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                    help="set a planner config field (repeatable; VALUE is JSON, e.g. step_radius_m=0 turns the "

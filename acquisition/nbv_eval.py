@@ -471,7 +471,7 @@ def run_nbv(bench: SimBench, detection_box: Box, center: NDArray, normal: NDArra
         curves.add(model)
         q_meas = q
         result = planner.plan(model, elapsed_s=time.perf_counter() - t_start, q_current=q_meas)
-        if "total" in result.timings_s and "classify" in result.timings_s:
+        if "total" in result.timings_s:
             plan_times.append(result.timings_s["total"])
     metrics = evaluate_model(model, bench, samples, rv_mask, len(scans), truth)
     return curves.into(MethodResult(

@@ -190,7 +190,7 @@ def main(argv: list[str]) -> int:
         overrides[key] = json.loads(value)
     gain_cfg = PlannerConfig(**overrides)
     seed_cfg = PlannerConfig(nv_mode="seed", rescore_top_k=1, scoring=ScoringConfig(projector_roll_samples=0))
-    stages = ("classify", "frontier", "dplanes", "scoring", "reachability", "total")
+    stages = ("classify", "frontier", "dplanes", "surface", "cap", "scoring", "reachability", "total")
     print(f"{'points':>8} {'mode':>4} {'config':>6} " + " ".join(f"{s:>12}" for s in stages)
           + f" {'planner':>8} {'cpu':>7} {'add_view':>8} {'hyps':>5} {'ik':>4} {'pre':>4}")
     rows = []
@@ -203,7 +203,7 @@ def main(argv: list[str]) -> int:
         add_view_s = full.timings_s.get("add_view", math.nan)
         floors.append(_classify_floor(full))
         for mode in modes:
-            for name, cfg in (("gain", gain_cfg), ("seed", seed_cfg)):
+            for name, cfg in ((gain_cfg.nv_mode, gain_cfg), ("seed", seed_cfg)):
                 t = _time_plans(before, full, bench, cfg, args.repeats, mode)
                 n = int(t["n"])
                 own = t.get("total", math.nan) - t.get("classify", 0.0)
@@ -216,16 +216,16 @@ def main(argv: list[str]) -> int:
               f"search alone {pairs_cpu:.3f} s (classes / pair search x{classes_cpu / pairs_cpu:.2f})")
     for mode in modes:
         sel = [r for r in rows if r[1] == mode]
-        g = [r for r in sel if r[2] == "gain"]
+        g = [r for r in sel if r[2] == gain_cfg.nv_mode]
         if len(g) >= 2:
             (n0, _, _, t_a, o_a), (n1, _, _, t_b, o_b) = g[0], g[-1]
             print(f"[{mode}] growth {n0} -> {n1} points (x{n1 / n0:.1f}): total x{t_b['total'] / t_a['total']:.2f}, "
                   f"planner without classify x{o_b / o_a:.2f}")
         for a, b in zip(g, [r for r in sel if r[2] == "seed"]):
-            print(f"[{mode}] {a[0]:>8} points: gain/seed total time ratio {a[3]['total'] / b[3]['total']:.2f} "
+            print(f"[{mode}] {a[0]:>8} points: {gain_cfg.nv_mode}/seed total time ratio {a[3]['total'] / b[3]['total']:.2f} "
                   f"(planner part {a[4] / b[4]:.2f})")
     for mode in modes:
-        big = [r for r in rows if r[1] == mode and r[2] == "gain"][-1]
+        big = [r for r in rows if r[1] == mode and r[2] == gain_cfg.nv_mode][-1]
         print(f"[{mode}] largest model {big[0]} points: {big[3]['total']:.3f} s per iteration ({big[3]['cpu']:.3f} CPU s), "
               f"{big[4]:.3f} s without classify (target <= 0.5 s: {'met' if big[3]['total'] <= 0.5 else 'NOT met'})")
     return 0

@@ -19,11 +19,20 @@ iteration on the current reconstruction and returns the next view or a stop deci
   and ``acquisition.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
   model by less than that share.
 
-Two ways to count Nv (``nv_mode``):
+Three ways to count Nv (``nv_mode``):
 
+* ``"surface"`` (default) — the predicted missing surface a view would measure (``nbv.surface_gain``):
+  the model triangulated as a height field over the wound plane, its hole-bridging triangles
+  sampled where no model point lies within 1 mm, each sample tested against the camera and the
+  projector (frustum, range, incidence, ray through the predicted surface); the candidates are the
+  ``cap_directions`` views of the wound centre (100 directions × ``cap_standoffs_m`` when 0), the
+  best-scoring reachable one is taken; the stop threshold is ``surface.min_gain_fraction``. It
+  needs no point classes, frontier clusters or DPlanes. Why it is the default: nbv-eval, seeds 0-2,
+  aligned coverage of the reachable-visible surface at the seed's view counts, 'gain' → 'surface':
+  the ``nv_mode`` field says what was measured.
 * ``"seed"`` — seed 001 literally: frontier points plus the edge points of live DPlanes visible
   from the pose; the first reachable hypothesis in score order is taken.
-* ``"gain"`` (default) — what the view is predicted to *add*: frontier points; the still-open
+* ``"gain"`` — what the view is predicted to *add*: frontier points; the still-open
   cells of live DPlanes (the hidden region behind a depth jump, each weighing the points that
   would fill it) seen from in front of the plane; and *grazing* points — model points every view
   so far met at more than ``grazing_rad`` from their normal (sample density falls with cos θ, so a
@@ -63,9 +72,11 @@ from threadpoolctl import threadpool_limits
 from acquisition.config import StrictModel
 from nbv.baselines import dense_view_samples, reachable_views
 from nbv.hypotheses import DPlaneSet, HypothesisConfig, cover_mask, frontier_hypotheses, view_pose
-from nbv.reachability import ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives
+from nbv.reachability import (ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives,
+                              too_similar)
 from nbv.registration import rotation_conditioning_deg
-from nbv.scoring import ScoringConfig, prepare_targets, score_hypotheses
+from nbv.scoring import ScoringConfig, hypothesis_score, prepare_targets, score_hypotheses
+from nbv.surface_gain import SurfaceGain, SurfaceGainConfig, predicted_gaps
 from nbv.types import Box, EdgePoints, PlanResult, PointClass, StopDecision, ViewData, ViewHypothesis, ViewReachability
 from nbv.visibility import VisibilityConfig, row_norms, visible_mask
 
@@ -89,6 +100,7 @@ class PlannerConfig(StrictModel):
 
     hypotheses: HypothesisConfig = HypothesisConfig()
     visibility: VisibilityConfig = VisibilityConfig()
+    surface: SurfaceGainConfig = SurfaceGainConfig()
     scoring: ScoringConfig = ScoringConfig()
     reachability: ReachabilityConfig = ReachabilityConfig()
     max_views: int = Field(12, ge=1, le=200, description="view budget: stop after this many issued views")
@@ -104,10 +116,12 @@ class PlannerConfig(StrictModel):
                                                  "angles a surface that far away would have to tower over the wound")
     voi_margin_m: float = Field(0.005, ge=0.0, le=0.2,
                                 description="frontier/edge points this far outside the volume of interest still count")
-    nv_mode: Literal["gain", "seed"] = Field(
-        "gain", description="what Nv counts: 'seed' = frontier points + live DPlanes' edge points visible (seed "
+    nv_mode: Literal["gain", "seed", "surface"] = Field(
+        "surface", description="what Nv counts: 'seed' = frontier points + live DPlanes' edge points visible (seed "
                             "001); 'gain' = frontier points + the still-open cells of live DPlanes visible, i.e. "
-                            "the gap behind a discontinuity seen from the side it can be scanned from")
+                            "the gap behind a discontinuity seen from the side it can be scanned from; 'surface' = the "
+                            "predicted missing surface a view would measure (nbv.surface_gain), over the "
+                            "cap_directions views")
     min_gain_fraction: float = Field(0.01, ge=0.0, le=1.0,
                                      description="stop when no reachable view is predicted to add this share of "
                                                  "the model's points (and at least min_visible_points). 0.005 "
@@ -275,6 +289,15 @@ class PlannerConfig(StrictModel):
     use_dplanes: bool = Field(True, description="generate DPlane hypotheses")
 
 
+SURFACE_CAP_DIRECTIONS = 100  # surface mode's candidate directions when cap_directions is 0
+
+
+def _mean_axis(normals: NDArray) -> NDArray[np.float64]:
+    m = np.asarray(normals, dtype=np.float64).reshape(-1, 3).sum(axis=0)
+    ln = float(np.linalg.norm(m))
+    return m / ln if ln > 1e-9 else np.array([0.0, 0.0, 1.0])
+
+
 def view_T(view: ViewData) -> NDArray[np.float64]:
     """The registered pose of an accepted view (the prior until registration sets ``T_base_scanner``)."""
     T = getattr(view, "T_base_scanner", None)
@@ -310,6 +333,7 @@ class NbvPlanner:
         self._model_sizes: dict[int, int] = {}  # model points in the VOI, by number of views in the model
         self._wound: tuple[NDArray, NDArray] | None = None  # initial_view's centre and normal
         self._cap: list[ViewHypothesis] | None = None  # the reachable cap_directions poses, once found
+        self._tried: list[NDArray] = []  # surface mode: the gap samples each issued view was predicted to see
 
     # ------------------------------------------------------------------ helpers
     def _stop(self, reason: str, timings: dict[str, float], hyps: list[ViewHypothesis] | None = None) -> PlanResult:
@@ -364,6 +388,9 @@ class NbvPlanner:
             return self._stop("view_budget", timings)
         if elapsed_s >= cfg.time_budget_s:
             return self._stop("time_budget", timings)
+
+        if cfg.nv_mode == "surface":
+            return self._plan_surface(model, q_current, timings, t_start)
 
         t = time.perf_counter()
         model.classify()
@@ -517,6 +544,70 @@ class NbvPlanner:
         timings["total"] = time.perf_counter() - t_start
         return PlanResult(self._issue(chosen), stop, ranked, timings)
 
+    def _plan_surface(self, model: PlannerModel, q_current: NDArray | None, timings: dict[str, float],
+                      t_start: float) -> PlanResult:
+        """``nv_mode = "surface"``: every cap view scored by the predicted missing surface it would
+        measure (``nbv.surface_gain``); the best reachable one that adds at least the stop threshold."""
+        cfg = self.config
+        t = time.perf_counter()
+        pts = np.asarray(model.points, dtype=np.float64).reshape(-1, 3)
+        nrm = np.asarray(model.normals, dtype=np.float64).reshape(-1, 3)
+        voi = model.voi.inflated(cfg.voi_margin_m)
+        in_voi = voi.contains(pts) if len(pts) else np.zeros(0, dtype=bool)
+        if self._saturated(len(model.views), len(pts)):
+            timings["total"] = time.perf_counter() - t_start
+            return self._stop("saturated", timings)
+        axis = self._wound[1] if self._wound is not None else _mean_axis(nrm[in_voi])
+        gaps = predicted_gaps(pts[in_voi], nrm[in_voi], axis, cfg.surface)
+        timings["surface"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        hyps = self._cap_hypotheses(q_current)
+        timings["cap"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        cams = np.array([view_T(v)[:3, 3] for v in model.views]).reshape(-1, 3)
+        eyes = np.vstack([cams, np.array([h.T_base_scanner[:3, 3] for h in self.issued]).reshape(-1, 3)])
+        scorer = SurfaceGain(gaps, cfg.visibility, cfg.surface, eyes, cfg.novelty_rad, self._tried)
+        prev = view_T(model.views[-1])[:3, 3] if model.views else (
+            self.issued[-1].T_base_scanner[:3, 3] if self.issued else None)
+        previous = self._previous_poses(model)
+        # exact gains in order of the occlusion-free bound, until the bound cannot beat the best
+        bounds = [scorer.bound(h.T_base_scanner) for h in hyps]
+        order = sorted(range(len(hyps)), key=lambda i: (-bounds[i], i))
+        best = 0.0
+        exact: list[ViewHypothesis] = []
+        for i in order:
+            h = hyps[i]
+            if bounds[i] <= best * 0.5 and len(exact) >= 8:
+                break
+            h.visible = int(round(scorer.gain(h.T_base_scanner)))
+            d = 0.0 if prev is None else float(np.linalg.norm(h.T_base_scanner[:3, 3] - prev))
+            h.score = hypothesis_score(h.visible, 0, d, cfg.scoring)
+            exact.append(h)
+            if not too_similar(h.T_base_scanner, previous, cfg.reachability):
+                best = max(best, float(h.visible))
+        ranked = sorted(exact, key=lambda h: -h.score)
+        min_gain = max(cfg.min_visible_points, cfg.surface.min_gain_fraction * int(in_voi.sum()))
+        useful = [h for h in ranked if h.visible >= min_gain]
+        timings["scoring"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        found, stop, stats = self.checker.candidates(useful, previous, self._last_q(q_current), 1,
+                                                     prefilter=lambda p: p.kind == "cap")
+        timings["reachability"] = time.perf_counter() - t
+        self.last_stats = stats
+        if not found:
+            if self._placement_unverified(model):
+                return self._anchoring_plan(model, ranked, q_current, timings, t_start)
+            timings["total"] = time.perf_counter() - t_start
+            return PlanResult(None, stop if useful else StopDecision(True, "no_hypotheses"), ranked, timings)
+        chosen = found[0]
+        idx, _ = scorer.seen(chosen.T_base_scanner)
+        self._tried.append(gaps.points[idx].copy())
+        timings["total"] = time.perf_counter() - t_start
+        return PlanResult(self._issue(chosen), stop, ranked, timings)
+
     def _anchoring_plan(self, model: PlannerModel, ranked: list[ViewHypothesis], q_current: NDArray | None,
                         timings: dict[str, float], t_start: float) -> PlanResult:
         """``anchor_min_views``: the planner would stop, but the placement is unverified. The hand-eye
@@ -549,8 +640,9 @@ class NbvPlanner:
             return []
         if self._cap is None:
             cfg = self.config
+            n_dirs = cfg.cap_directions or (SURFACE_CAP_DIRECTIONS if cfg.nv_mode == "surface" else 0)
             poses = dense_view_samples(self._wound[0], self._wound[1], tuple(cfg.cap_standoffs_m),
-                                       cfg.cap_directions, cfg.cap_max_polar_rad)
+                                       n_dirs, cfg.cap_max_polar_rad)
             for h in poses:
                 h.kind = "cap"
             self._cap = reachable_views(poses, self.reachability, self._last_q(q_current))

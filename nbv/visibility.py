@@ -140,11 +140,20 @@ def geometric_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals
     m &= (z >= config.min_range_m) & (z <= config.max_range_m)
     m &= _cos_incidence(pts, nrm, T[:3, 3]) >= cos_max
     if config.projector_rule:
-        Tp = T @ T_SCANNER_PROJECTOR
-        Kp = projector_intrinsics(intrinsics, config.projector_fov_scale)
-        uvp, zp = Kp.project(_to_frame(Tp, pts))
-        m &= _in_image(uvp, zp, Kp, 0.0)
-        m &= _cos_incidence(pts, nrm, Tp[:3, 3]) >= cos_max
+        m &= projector_geometric_mask(T, pts, nrm, config, intrinsics)
+    return m
+
+
+def projector_geometric_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals: NDArray,
+                             config: VisibilityConfig, intrinsics: CameraIntrinsics = PHOXI_M_FULL
+                             ) -> NDArray[np.bool_]:
+    """The projector's half of ``geometric_mask``: inside its pattern and at an incidence it lights."""
+    pts = np.asarray(points, dtype=np.float64)
+    Tp = np.asarray(T_base_scanner, dtype=np.float64) @ T_SCANNER_PROJECTOR
+    Kp = projector_intrinsics(intrinsics, config.projector_fov_scale)
+    uvp, zp = Kp.project(_to_frame(Tp, pts))
+    m = _in_image(uvp, zp, Kp, 0.0)
+    m &= _cos_incidence(pts, np.asarray(normals, dtype=np.float64), Tp[:3, 3]) >= math.cos(config.max_incidence_rad)
     return m
 
 
@@ -355,5 +364,6 @@ def optical_axis(T_base_scanner: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 __all__ = ["VisibilityConfig", "ZBuffer", "MeshVisibility", "visible_mask", "visible_fraction", "geometric_mask",
+           "projector_geometric_mask",
            "roll_about_axis", "row_norms",
            "T_SCANNER_PROJECTOR", "scanner_T_projector", "camera_position", "optical_axis"]

@@ -26,6 +26,13 @@ from test_nbv_hypotheses import WOUND, SynthScan, heightfield_mesh
 UP = np.array([0.0, 0.0, 1.0])
 
 
+def GainConfig(**kw) -> PlannerConfig:
+    """The planner with the proxy-target gain rule these tests are about (``nv_mode="gain"``; the
+    default, ``"surface"``, has its own tests in ``test_nbv_surface_gain``), unless ``nv_mode`` is given."""
+    kw.setdefault("nv_mode", "gain")
+    return PlannerConfig(**kw)
+
+
 def pit_z(radius=0.025, depth=0.015, wall=0.003):
     """A round cavity with steep (≈ 79°) walls: the top view cannot measure them."""
     def f(X, Y):
@@ -116,7 +123,7 @@ def _coverage(model, gt):
 def run_loop(pit, max_views=6, reach=None, config=None):
     v, t, gt = pit
     model = FakeModel(v, t, _voi())
-    planner = NbvPlanner(config or PlannerConfig(max_views=max_views), reach or FakeReach())
+    planner = NbvPlanner(config or GainConfig(max_views=max_views), reach or FakeReach())
     r = planner.initial_view(WOUND, UP)
     covs, results = [], []
     while r.next_view is not None:
@@ -131,7 +138,7 @@ def run_loop(pit, max_views=6, reach=None, config=None):
 
 def test_initial_view_is_perpendicular_at_best_standoff():
     reach = FakeReach()
-    r = NbvPlanner(PlannerConfig(), reach).initial_view(WOUND, UP)
+    r = NbvPlanner(GainConfig(), reach).initial_view(WOUND, UP)
     h = r.next_view
     assert not r.stop.stop and h.kind == "initial" and h.q is not None
     assert np.allclose(h.T_base_scanner[:3, 3], WOUND + 0.65 * UP)
@@ -143,7 +150,7 @@ def test_initial_view_falls_back_to_the_closest_reachable_spherical_pose():
     tilt = math.radians(40)
     normal = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
     reach = FakeReach(max_polar_deg=25)
-    r = NbvPlanner(PlannerConfig(), reach).initial_view(WOUND, normal)
+    r = NbvPlanner(GainConfig(), reach).initial_view(WOUND, normal)
     h = r.next_view
     assert h.kind == "spherical" and h.q is not None
     eye = h.T_base_scanner[:3, 3]
@@ -164,7 +171,7 @@ def test_initial_view_falls_back_to_the_closest_reachable_spherical_pose():
 
 
 def test_initial_view_unreachable_everywhere_stops():
-    r = NbvPlanner(PlannerConfig(), FakeReach(max_polar_deg=-1)).initial_view(WOUND, UP)
+    r = NbvPlanner(GainConfig(), FakeReach(max_polar_deg=-1)).initial_view(WOUND, UP)
     assert r.next_view is None and r.stop.stop and r.stop.reason == "none_reachable"
 
 
@@ -211,12 +218,12 @@ def test_time_and_view_budgets(pit):
     v, t, _ = pit
     model = FakeModel(v, t, _voi())
     model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
-    p = NbvPlanner(PlannerConfig(time_budget_s=10.0), FakeReach())
+    p = NbvPlanner(GainConfig(time_budget_s=10.0), FakeReach())
     r = p.plan(model, elapsed_s=10.0)
     assert r.stop.reason == "time_budget" and r.next_view is None and model.classify_calls == 0
-    p = NbvPlanner(PlannerConfig(max_views=1), FakeReach())
+    p = NbvPlanner(GainConfig(max_views=1), FakeReach())
     assert p.plan(model, elapsed_s=0.0).stop.reason == "view_budget"
-    p = NbvPlanner(PlannerConfig(max_views=2), FakeReach())
+    p = NbvPlanner(GainConfig(max_views=2), FakeReach())
     assert p.plan(model, elapsed_s=0.0).next_view is not None
 
 
@@ -224,7 +231,7 @@ def test_flat_skin_seen_once_has_no_hypotheses():
     v, t = heightfield_mesh(lambda X, Y: np.zeros_like(X), half_extent_m=0.06, step_m=0.001)
     model = FakeModel(v, t, Box(WOUND - [0.03, 0.03, 0.01], WOUND + [0.03, 0.03, 0.01]))
     model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
-    r = NbvPlanner(PlannerConfig(), FakeReach()).plan(model)
+    r = NbvPlanner(GainConfig(), FakeReach()).plan(model)
     assert r.stop.stop and r.stop.reason == "no_hypotheses" and r.next_view is None
 
 
@@ -233,7 +240,7 @@ def test_pit_with_the_robot_unable_to_reach_anything_stops_none_reachable(pit):
     model = FakeModel(v, t, _voi())
     model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
     reach = FakeReach(max_polar_deg=-1)
-    r = NbvPlanner(PlannerConfig(), reach).plan(model)
+    r = NbvPlanner(GainConfig(), reach).plan(model)
     assert r.stop.reason == "none_reachable" and r.hypotheses and reach.calls > len(r.hypotheses)
 
 
@@ -425,7 +432,7 @@ def test_saturation_stop_only_when_enabled_and_the_last_view_added_almost_nothin
     for frac, expect in ((0.0, None), (0.02, "saturated")):
         model = FakeModel(v, t, _voi())
         model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
-        p = NbvPlanner(PlannerConfig(saturation_growth_fraction=frac), FakeReach())
+        p = NbvPlanner(GainConfig(saturation_growth_fraction=frac), FakeReach())
         first = p.plan(model)
         assert first.next_view is not None
         model.add_scan(first.next_view.T_base_scanner)  # a new look: the model grows
@@ -446,11 +453,11 @@ def test_travel_tolerance_takes_the_shortest_move_among_nearly_as_good_candidate
     best, close_far, close_near, poor = cand(1000, 2.0), cand(950, 1.0), cand(820, 0.1), cand(500, 0.0)
     found = [best, close_far, close_near, poor]
     q = np.zeros(7)
-    off = NbvPlanner(PlannerConfig(travel_gain_tolerance=0.0), FakeReach())
+    off = NbvPlanner(GainConfig(travel_gain_tolerance=0.0), FakeReach())
     assert off._shortest_move(found, best, q) is best  # off: the best score, as in the seed
-    p = NbvPlanner(PlannerConfig(travel_gain_tolerance=0.1), FakeReach())
+    p = NbvPlanner(GainConfig(travel_gain_tolerance=0.1), FakeReach())
     assert p._shortest_move(found, best, q) is close_far  # 950 ≥ 900, 820 is not
-    p = NbvPlanner(PlannerConfig(travel_gain_tolerance=0.2), FakeReach())
+    p = NbvPlanner(GainConfig(travel_gain_tolerance=0.2), FakeReach())
     assert p._shortest_move(found, best, q) is close_near
     assert p._shortest_move(found, best, None) is best  # no arm pose known: nothing to compare
 
@@ -536,7 +543,7 @@ def test_a_low_steep_wall_under_smoothed_normals_makes_step_views_that_look_into
         model = SmoothedNormalsModel(v, t, voi, width_px=1032)
         model.add_scan(look_at(WOUND + 0.65 * UP, WOUND))
         top = wall_coverage(model)
-        planner = NbvPlanner(PlannerConfig(step_radius_m=radius, max_views=4), FakeReach())
+        planner = NbvPlanner(GainConfig(step_radius_m=radius, max_views=4), FakeReach())
         r = planner.plan(model)
         results[radius] = r
         if radius == 0.0:
@@ -573,7 +580,7 @@ def test_open_dplane_cells_are_tested_behind_the_plane_so_a_rim_blocks_oblique_v
                 open_cells=cells)
     weights = {}
     for depth in (0.0, 0.008):
-        p = NbvPlanner(PlannerConfig(gap_depth_m=depth), FakeReach())
+        p = NbvPlanner(GainConfig(gap_depth_m=depth), FakeReach())
         p.dplanes.planes.append(dp)
         P, N, W, O, K = p._targets(np.zeros((0, 3)), np.zeros((0, 3)), (np.zeros((0, 3)), np.zeros((0, 3))),
                                    np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
@@ -610,11 +617,11 @@ def test_open_dplane_cells_count_only_for_views_near_the_plane_normal():
         a = math.radians(deg)
         return look_at(np.array([0.65 * math.sin(a), 0.0, 0.65 * math.cos(a)]), np.zeros(3))
 
-    default = NbvPlanner(PlannerConfig(), FakeReach())._gain_filter(targets, normals, kinds, np.zeros((0, 3)))
+    default = NbvPlanner(GainConfig(), FakeReach())._gain_filter(targets, normals, kinds, np.zeros((0, 3)))
     # default gap_view_rad = 30°: the cell counts from 25°, not from 40° (the frontier point from both)
     np.testing.assert_array_equal(default(view(25.0), np.arange(2)), [True, True])
     np.testing.assert_array_equal(default(view(40.0), np.arange(2)), [False, True])
-    wide = NbvPlanner(PlannerConfig(gap_view_rad=math.radians(45.0)), FakeReach())._gain_filter(
+    wide = NbvPlanner(GainConfig(gap_view_rad=math.radians(45.0)), FakeReach())._gain_filter(
         targets, normals, kinds, np.zeros((0, 3)))
     np.testing.assert_array_equal(wide(view(40.0), np.arange(2)), [True, True])
 
@@ -629,7 +636,7 @@ def test_an_unverified_placement_keeps_the_scan_going_to_anchor_min_views(pit):
     v, t, gt = pit
 
     def loop(model, **cfg):
-        planner = NbvPlanner(PlannerConfig(max_views=12, min_gain_fraction=0.4, **cfg), FakeReach())
+        planner = NbvPlanner(GainConfig(max_views=12, min_gain_fraction=0.4, **cfg), FakeReach())
         r = planner.initial_view(WOUND, UP)
         plans = []
         while r.next_view is not None:
@@ -670,7 +677,7 @@ def test_an_unverified_placement_with_nothing_left_to_fill_takes_a_stand_in_of_t
     voi = Box(WOUND - [0.03, 0.03, 0.01], WOUND + [0.03, 0.03, 0.01])
     for model_cls, n, expect_view in ((FakeModel, 2, False), (UnverifiedModel, 0, False), (UnverifiedModel, 2, True)):
         model = model_cls(v, t, voi)
-        planner = NbvPlanner(PlannerConfig(anchor_min_views=n), FakeReach())
+        planner = NbvPlanner(GainConfig(anchor_min_views=n), FakeReach())
         first = planner.initial_view(WOUND, UP).next_view
         model.add_scan(first.T_base_scanner)
         r = planner.plan(model)
@@ -688,7 +695,7 @@ def test_an_unverified_placement_with_nothing_left_to_fill_takes_a_stand_in_of_t
 
 def test_cap_views_join_the_hypotheses_where_the_ik_reaches_them_solved_once(pit):
     v, t, _ = pit
-    cfg = PlannerConfig(max_views=4, cap_directions=30, cap_standoffs_m=(0.55, 0.65), cap_max_polar_rad=math.radians(80.0))
+    cfg = GainConfig(max_views=4, cap_directions=30, cap_standoffs_m=(0.55, 0.65), cap_max_polar_rad=math.radians(80.0))
     reach = FakeReach(max_polar_deg=70.0)
     model = FakeModel(v, t, _voi())
     planner = NbvPlanner(cfg, reach)
@@ -712,7 +719,7 @@ def test_cap_views_join_the_hypotheses_where_the_ik_reaches_them_solved_once(pit
     r2 = planner.plan(model)
     assert planner._cap is solved and sum(h.kind == "cap" for h in r2.hypotheses) == len(expect)
     # 0 turns them off, and the seed's Nv mode never gets them
-    for c in (PlannerConfig(max_views=4, cap_directions=0), PlannerConfig(max_views=4, cap_directions=30, nv_mode="seed")):
+    for c in (GainConfig(max_views=4, cap_directions=0), GainConfig(max_views=4, cap_directions=30, nv_mode="seed")):
         p = NbvPlanner(c, FakeReach(max_polar_deg=40.0))
         m = FakeModel(v, t, _voi())
         m.add_scan(p.initial_view(WOUND, UP).next_view.T_base_scanner)
