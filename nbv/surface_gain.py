@@ -54,9 +54,12 @@ THINNED_GAP_FACTOR = 2.0  # gap edge / voxel of a thinned cloud (its Delaunay ed
 class SurfaceGainConfig(StrictModel):
     """The predicted-surface gain (``PlannerConfig.nv_mode = "surface"``)."""
 
-    mesh_max_points: int = Field(120_000, ge=1000, le=5_000_000,
+    mesh_max_points: int = Field(60_000, ge=1000, le=5_000_000,
                                  description="the model is thinned (voxel grid) to about this many points before "
-                                             "it is triangulated (Delaunay of 300k points takes ~1 s)")
+                                             "it is triangulated (Qhull's Delaunay: ~0.3 s for 46k points, ~1 s "
+                                             "for 84k on 2 cores); the phantoms' scans stay below it, a 300k-point "
+                                             "model is triangulated at ~2.2 mm and then only holes wider than "
+                                             "2 voxels count")
     gap_edge_m: float = Field(0.0025, gt=0.0, le=0.05,
                               description="a triangle whose longest edge (3-D) exceeds this bridges surface the "
                                           "scanner did not sample (the model spacing is 1 mm)")
@@ -90,10 +93,6 @@ class SurfaceGainConfig(StrictModel):
     fold_cos: float = Field(-0.2, ge=-1.0, le=1.0,
                             description="a gap triangle with two corners whose normals are more than acos(this) "
                                         "apart is a fold of the triangulation, not a gap (-1 = keep all)")
-    sample_depth_m: float = Field(0.0, ge=0.0, le=0.02,
-                                  description="rays start this far behind the gap triangle (the missing surface "
-                                              "lies under the bridge), so a rim that hides it blocks them")
-    occlude_with_gaps: bool = Field(True, description="gap triangles occlude too (False: only measured surface)")
     min_gain_fraction: float = Field(0.003, ge=0.0, le=1.0,
                                      description="stop (no_hypotheses) when no reachable view is predicted to "
                                                  "add this share of the model's points (at least the planner's "
@@ -261,11 +260,12 @@ class SurfaceGain:
         self._cam_only = visibility.model_copy(update={"projector_rule": False})
         self._o3c = o3d.core
         self._scene = None
-        tris = gaps.mesh_triangles if self.cfg.occlude_with_gaps else gaps.mesh_triangles[~gaps.gap_triangle]
-        if len(tris):
+        # the bridges occlude too: the rim that cast a shadow is there, and so is the overhang of an
+        # undermining (nbv-eval: leaving them out, or starting the rays 3 mm behind them, did no better)
+        if len(gaps.mesh_triangles):
             self._scene = o3d.t.geometry.RaycastingScene()
             self._scene.add_triangles(o3d.core.Tensor(gaps.mesh_vertices.astype(np.float32)),
-                                      o3d.core.Tensor(tris.astype(np.uint32)))
+                                      o3d.core.Tensor(gaps.mesh_triangles.astype(np.uint32)))
         self.weights = np.asarray(gaps.weights, dtype=np.float64).copy()
         self.tried_views = np.zeros(len(gaps), dtype=np.int64)
         if tried and len(gaps) and self.cfg.tried_decay < 1.0 and self.cfg.tried_radius_m > 0:
@@ -274,7 +274,7 @@ class SurfaceGain:
                     d, _ = cKDTree(pts).query(gaps.points, k=1, distance_upper_bound=self.cfg.tried_radius_m)
                     self.tried_views += np.isfinite(d)
             self.weights *= self.cfg.tried_decay ** self.tried_views
-        self._origins = (gaps.points + (self.cfg.lift_m - self.cfg.sample_depth_m) * gaps.normals).astype(np.float32)
+        self._origins = (gaps.points + self.cfg.lift_m * gaps.normals).astype(np.float32)
         self._cos_nov = math.cos(novelty_rad)
         self._prev_dirs: NDArray | None = None
         eyes = np.zeros((0, 3)) if earlier_eyes is None else np.asarray(earlier_eyes, dtype=np.float64).reshape(-1, 3)
