@@ -11,13 +11,19 @@ planned over the real Gen3 view IK in two ways, several times (median of every s
 * ``cold`` — a fresh planner's first plan on the full model (nothing remembered yet; every DPlane
   is new and every stand-in pose goes to the IK), classification counted as well.
 
-Both are measured for the planner configuration (``gain``) and, as the baseline of the same run,
-the seed-literal one (``seed``: ``nv_mode="seed"``, first reachable hypothesis, projector at the
-hypothesis' own roll). Printed: the growth of the time per iteration from the smallest to the
-largest model (against the growth in points) and the gain/seed ratio per size. ``planner`` is the
-planner's own part (``total − classify``): in the daemon the classes are computed when the view is
-added (its progress figure) and ``plan`` reuses them; ``woundscan nbv-eval``'s ``plan s`` is ``total``
-(there nothing reads the classes before the planner). ``add_view`` is the step before: registering and
+Both are measured for the default planner configuration (``surface``: ``nv_mode="surface"``, the
+predicted-surface gain over the cap views; ``--planner nv_mode='"gain"'`` times the proxy-target
+rule instead) and, as the baseline of the same run, the seed-literal one (``seed``:
+``nv_mode="seed"``, first reachable hypothesis, projector at the hypothesis' own roll). Every
+planner starts with ``initial_view`` on the wound, as a scan does (the cap views are placed about
+that wound centre; in ``cold`` the IK for them, ~300 solves, falls in the timed plan). Printed:
+the growth of the time per iteration from the smallest to the largest model (against the growth in
+points) and the default/seed ratio per size. ``fuse`` is the fusion of the model the first read of
+its points triggers, ``classify`` the fusion plus the point classes (the gain and seed rules);
+``planner`` is the planner's own part (``total − classify − fuse``): in the daemon the model is fused
+and classified when the view is added (its progress figure) and ``plan`` reuses that;
+``woundscan nbv-eval``'s ``plan s`` is ``total`` (there nothing reads the model before the planner).
+``add_view`` is the step before: registering and
 storing the last view (once per size, not repeated; nothing of the planning is done there). ``cpu``: the
 process CPU time of the plan call — on a shared host wall time also counts the other processes' turns.
 Target: ≤ 0.5 s per iteration at 300k points on 2 cores. ``ik`` / ``pre``: view-IK calls of the timed
@@ -95,7 +101,7 @@ def _box_for_points(views, center, target_points: int) -> tuple[float, int]:
     return best
 
 
-def _time_plans(before, full, bench, config, repeats: int, mode: str) -> dict[str, float]:
+def _time_plans(before, full, bench, config, repeats: int, mode: str, wound) -> dict[str, float]:
     """Median stage timings of ``repeats`` plans (``mode`` "iter" or "cold", see module doc) on copies
     of the models of all views but the last (``before``) and of all views (``full``)."""
     import copy
@@ -106,6 +112,7 @@ def _time_plans(before, full, bench, config, repeats: int, mode: str) -> dict[st
     for _ in range(repeats):
         bench.kin.clear_cache()
         planner = NbvPlanner(config, bench.ik)
+        planner.initial_view(*wound)  # as every scan starts: the wound centre and normal, the first pose
         if mode == "iter":
             planner.plan(copy.deepcopy(before), elapsed_s=0.0)
             # the bench's last view stands for the one that plan issued: forget the issued pose
@@ -157,7 +164,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--phantom", default="seymour-stage4")
     ap.add_argument("--modes", default="iter,cold", help="comma list of iter, cold")
     ap.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
-                    help="set a field of the 'gain' planner config (repeatable, VALUE is JSON), e.g. "
+                    help="set a field of the default planner config (repeatable, VALUE is JSON), e.g. "
                          "step_radius_m=0 to time it without the step targets")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -190,7 +197,7 @@ def main(argv: list[str]) -> int:
         overrides[key] = json.loads(value)
     gain_cfg = PlannerConfig(**overrides)
     seed_cfg = PlannerConfig(nv_mode="seed", rescore_top_k=1, scoring=ScoringConfig(projector_roll_samples=0))
-    stages = ("classify", "frontier", "dplanes", "surface", "cap", "scoring", "reachability", "total")
+    stages = ("fuse", "classify", "frontier", "dplanes", "surface", "cap", "scoring", "reachability", "total")
     print(f"{'points':>8} {'mode':>4} {'config':>6} " + " ".join(f"{s:>12}" for s in stages)
           + f" {'planner':>8} {'cpu':>7} {'add_view':>8} {'hyps':>5} {'ik':>4} {'pre':>4}")
     rows = []
@@ -204,9 +211,9 @@ def main(argv: list[str]) -> int:
         floors.append(_classify_floor(full))
         for mode in modes:
             for name, cfg in ((gain_cfg.nv_mode, gain_cfg), ("seed", seed_cfg)):
-                t = _time_plans(before, full, bench, cfg, args.repeats, mode)
+                t = _time_plans(before, full, bench, cfg, args.repeats, mode, (center, normal))
                 n = int(t["n"])
-                own = t.get("total", math.nan) - t.get("classify", 0.0)
+                own = t.get("total", math.nan) - t.get("classify", 0.0) - t.get("fuse", 0.0)
                 rows.append((n, mode, name, t, own))
                 print(f"{n:>8} {mode:>4} {name:>6} " + " ".join(f"{t.get(s, math.nan):>12.3f}" for s in stages)
                       + f" {own:>8.3f} {t['cpu']:>7.3f} {add_view_s:>8.3f} {int(t.get('hypotheses', 0)):>5} "
@@ -220,14 +227,14 @@ def main(argv: list[str]) -> int:
         if len(g) >= 2:
             (n0, _, _, t_a, o_a), (n1, _, _, t_b, o_b) = g[0], g[-1]
             print(f"[{mode}] growth {n0} -> {n1} points (x{n1 / n0:.1f}): total x{t_b['total'] / t_a['total']:.2f}, "
-                  f"planner without classify x{o_b / o_a:.2f}")
+                  f"planner part (without fuse/classify) x{o_b / o_a:.2f}")
         for a, b in zip(g, [r for r in sel if r[2] == "seed"]):
             print(f"[{mode}] {a[0]:>8} points: {gain_cfg.nv_mode}/seed total time ratio {a[3]['total'] / b[3]['total']:.2f} "
                   f"(planner part {a[4] / b[4]:.2f})")
     for mode in modes:
         big = [r for r in rows if r[1] == mode and r[2] == gain_cfg.nv_mode][-1]
         print(f"[{mode}] largest model {big[0]} points: {big[3]['total']:.3f} s per iteration ({big[3]['cpu']:.3f} CPU s), "
-              f"{big[4]:.3f} s without classify (target <= 0.5 s: {'met' if big[3]['total'] <= 0.5 else 'NOT met'})")
+              f"{big[4]:.3f} s without fuse/classify (target <= 0.5 s: {'met' if big[3]['total'] <= 0.5 else 'NOT met'})")
     return 0
 
 

@@ -552,6 +552,9 @@ class NbvPlanner:
         t = time.perf_counter()
         pts = np.asarray(model.points, dtype=np.float64).reshape(-1, 3)
         nrm = np.asarray(model.normals, dtype=np.float64).reshape(-1, 3)
+        # ~0 when the model was fused as the view was added (the daemon does, for its progress figure)
+        timings["fuse"] = time.perf_counter() - t
+        t = time.perf_counter()
         voi = model.voi.inflated(cfg.voi_margin_m)
         in_voi = voi.contains(pts) if len(pts) else np.zeros(0, dtype=bool)
         if self._saturated(len(model.views), len(pts)):
