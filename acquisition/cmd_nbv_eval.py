@@ -28,7 +28,9 @@ def register(subparsers) -> None:
     p.add_argument("--no-baselines", action="store_true", help="only run the NBV planner")
     p.add_argument("--max-views", type=int, default=None, help="NBV view budget (default: planner config)")
     p.add_argument("--nv-mode", choices=("gain", "seed", "surface"), default=None,
-                   help="what Nv counts: 'gain' (default) or seed 001's literal frontier + edge points")
+                   help="what Nv counts: 'surface' (default: the predicted missing surface a view would measure), "
+                        "'gain' (frontier points, open DPlane cells and grazing points a view would add) or "
+                        "'seed' (seed 001's literal frontier + edge points)")
     p.add_argument("--planner", action="append", default=[], metavar="FIELD=VALUE",
                    help="set a planner config field (repeatable; VALUE is JSON, e.g. step_radius_m=0 turns the "
                         "step targets off, reachability='{\"max_ik_calls\": 200}')")

@@ -93,6 +93,12 @@ class SurfaceGainConfig(StrictModel):
     fold_cos: float = Field(-0.2, ge=-1.0, le=1.0,
                             description="a gap triangle with two corners whose normals are more than acos(this) "
                                         "apart is a fold of the triangulation, not a gap (-1 = keep all)")
+    full_incidence_rad: float = Field(math.radians(45.0), ge=0.0, lt=math.pi / 2,
+                                      description="a sample seen closer to its normal than this counts fully; "
+                                                  "beyond, its weight falls linearly in cos θ to 0 at the "
+                                                  "visibility's max_incidence_rad (the scanner samples a "
+                                                  "slanted surface more sparsely; 0 = every visible sample "
+                                                  "counts fully)")
     min_gain_fraction: float = Field(0.003, ge=0.0, le=1.0,
                                      description="stop (no_hypotheses) when no reachable view is predicted to "
                                                  "add this share of the model's points (at least the planner's "
@@ -308,27 +314,32 @@ class SurfaceGain:
         return float(self.weights[idx].sum())
 
     def seen(self, T_base_scanner: NDArray) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-        """Samples the view would measure and the share of projector rolls lighting each."""
+        """Samples the view would measure and the expected share of each it fills (projector rolls
+        that light it, times the incidence weight)."""
         T = np.asarray(T_base_scanner, dtype=np.float64)
-        idx = self._camera_candidates(T)
-        if len(idx) == 0:
-            return idx, np.zeros(0)
-        idx = idx[self._unoccluded(idx, T[:3, 3])]
-        if len(idx) == 0 or not self.vis.projector_rule:
-            return idx, np.ones(len(idx))
         g = self.gaps
-        lit = np.zeros(len(idx))
-        for k in range(self.cfg.roll_samples):
-            Tr = roll_about_axis(T, 2.0 * math.pi * k / self.cfg.roll_samples)
-            # the projector's pattern and incidence at this roll, then its ray
-            sub = np.flatnonzero(projector_geometric_mask(Tr, g.points[idx], g.normals[idx], self.vis))
-            Tp = Tr @ T_SCANNER_PROJECTOR
-            ok = np.zeros(len(idx), dtype=bool)
-            ok[sub[self._unoccluded(idx[sub], Tp[:3, 3])]] = True
-            lit += ok
-        lit /= self.cfg.roll_samples
-        keep = lit > 0
-        return idx[keep], lit[keep]
+        idx = self._camera_candidates(T)
+        if len(idx):
+            idx = idx[self._unoccluded(idx, T[:3, 3])]
+        f = np.ones(len(idx))
+        if len(idx) and self.vis.projector_rule:
+            lit = np.zeros(len(idx))
+            for k in range(self.cfg.roll_samples):
+                Tr = roll_about_axis(T, 2.0 * math.pi * k / self.cfg.roll_samples)
+                # the projector's pattern and incidence at this roll, then its ray
+                sub = np.flatnonzero(projector_geometric_mask(Tr, g.points[idx], g.normals[idx], self.vis))
+                Tp = Tr @ T_SCANNER_PROJECTOR
+                ok = np.zeros(len(idx), dtype=bool)
+                ok[sub[self._unoccluded(idx[sub], Tp[:3, 3])]] = True
+                lit += ok
+            keep = lit > 0
+            idx, f = idx[keep], lit[keep] / self.cfg.roll_samples
+        c_full, c_max = math.cos(self.cfg.full_incidence_rad), math.cos(self.vis.max_incidence_rad)
+        if self.cfg.full_incidence_rad > 0 and c_full > c_max and len(idx):
+            ray = T[:3, 3] - g.points[idx]
+            cos_i = np.einsum("ij,ij->i", ray, g.normals[idx]) / row_norms(ray)
+            f = f * np.clip((cos_i - c_max) / (c_full - c_max), 0.0, 1.0)
+        return idx, f
 
     def gain(self, T_base_scanner: NDArray) -> float:
         """Predicted missing surface the view would measure, in model points."""

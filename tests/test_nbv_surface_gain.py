@@ -76,6 +76,20 @@ def test_the_bridge_over_a_shadowed_step_faces_the_views_that_can_measure_the_wa
     assert sg.bound(from_plus) >= g_plus - 1e-9
 
 
+def test_a_gap_seen_at_a_slant_counts_less_with_the_incidence_weight():
+    p, n = _step_cloud()
+    g = predicted_gaps(p, n, UP)
+    plain = SurfaceGain(g, VisibilityConfig(), SurfaceGainConfig(full_incidence_rad=0.0))
+    slant = SurfaceGain(g, VisibilityConfig(), SurfaceGainConfig(full_incidence_rad=math.radians(45.0)))
+    # the bridge's normal is ~59° from vertical (10 mm down over 6 mm): seen head-on from 40° towards
+    # +x it counts fully; from straight above at ~59°, (cos 59° − cos 72°) / (cos 45° − cos 72°) ≈ 0.52 of it
+    side = look_at(WOUND + 0.65 * np.array([math.sin(0.7), 0.0, math.cos(0.7)]), WOUND)
+    top = look_at(WOUND + 0.65 * UP, WOUND)
+    assert slant.gain(side) == pytest.approx(plain.gain(side), rel=1e-9)
+    assert plain.gain(top) > 0
+    assert 0.4 < slant.gain(top) / plain.gain(top) < 0.75  # some bridges are less steep
+
+
 def test_a_view_that_failed_to_fill_a_gap_counts_less_next_time():
     p, n = _step_cloud()
     g = predicted_gaps(p, n, UP)
