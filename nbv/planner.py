@@ -121,7 +121,13 @@ class PlannerConfig(StrictModel):
                             "001); 'gain' = frontier points + the still-open cells of live DPlanes visible, i.e. "
                             "the gap behind a discontinuity seen from the side it can be scanned from; 'surface' = the "
                             "predicted missing surface a view would measure (nbv.surface_gain), over the "
-                            "cap_directions views")
+                            "cap_directions views. 'gain' → 'surface' (the default since then), nbv-eval "
+                            "--no-baselines, seeds 0, 1, 2, means; aligned c1/RV after the seed's view count: "
+                            "seymour-stage3 83.0 → 90.7 %, seymour-stage4 93.7 → 97.0, seymour-dehisced 88.0 → "
+                            "94.9, vinnie-neuropathic 87.8 → 88.9 (the greedy oracle over the same reachable "
+                            "views: 98.3, 98.8, 98.0, 93.7); views to the stop 12.0 → 7.0, 11.7 → 7.7, 8.3 → "
+                            "6.0, 4 → 4; aligned c1/RV at the stop 95.9 → 96.8, 97.0 → 97.2, 95.5 → 97.1, "
+                            "87.8 → 88.9 %")
     min_gain_fraction: float = Field(0.01, ge=0.0, le=1.0,
                                      description="stop when no reachable view is predicted to add this share of "
                                                  "the model's points (and at least min_visible_points). 0.005 "
@@ -290,6 +296,7 @@ class PlannerConfig(StrictModel):
 
 
 SURFACE_CAP_DIRECTIONS = 100  # surface mode's candidate directions when cap_directions is 0
+SURFACE_KEEP = 4  # surface mode scores exactly until this many new poses beat every remaining bound
 
 
 def _mean_axis(normals: NDArray) -> NDArray[np.float64]:
@@ -567,6 +574,11 @@ class NbvPlanner:
         t = time.perf_counter()
         hyps = self._cap_hypotheses(q_current)
         timings["cap"] = time.perf_counter() - t
+        if not hyps:  # not one cap view is reachable (or initial_view was never asked)
+            if self._placement_unverified(model):
+                return self._anchoring_plan(model, [], q_current, timings, t_start)
+            timings["total"] = time.perf_counter() - t_start
+            return self._stop("none_reachable", timings)
 
         t = time.perf_counter()
         cams = np.array([view_T(v)[:3, 3] for v in model.views]).reshape(-1, 3)
@@ -575,21 +587,24 @@ class NbvPlanner:
         prev = view_T(model.views[-1])[:3, 3] if model.views else (
             self.issued[-1].T_base_scanner[:3, 3] if self.issued else None)
         previous = self._previous_poses(model)
-        # exact gains in order of the occlusion-free bound, until the bound cannot beat the best
+        # exact gains in order of the occlusion-free bound (bound ≥ gain, so α·bound + β bounds the
+        # score) until no remaining pose can beat the SURFACE_KEEP-th best new one: the best may be
+        # unreachable, the next ones must have been scored
+        sc = cfg.scoring
         bounds = [scorer.bound(h.T_base_scanner) for h in hyps]
         order = sorted(range(len(hyps)), key=lambda i: (-bounds[i], i))
-        best = 0.0
+        top: list[float] = []  # scores of the best new (not too similar) poses, descending
         exact: list[ViewHypothesis] = []
         for i in order:
             h = hyps[i]
-            if bounds[i] <= best * 0.5 and len(exact) >= 8:
+            if len(top) >= SURFACE_KEEP and sc.alpha * bounds[i] + sc.beta < top[SURFACE_KEEP - 1]:
                 break
             h.visible = int(round(scorer.gain(h.T_base_scanner)))
             d = 0.0 if prev is None else float(np.linalg.norm(h.T_base_scanner[:3, 3] - prev))
-            h.score = hypothesis_score(h.visible, 0, d, cfg.scoring)
+            h.score = hypothesis_score(h.visible, 0, d, sc)
             exact.append(h)
             if not too_similar(h.T_base_scanner, previous, cfg.reachability):
-                best = max(best, float(h.visible))
+                top = sorted(top + [h.score], reverse=True)[:SURFACE_KEEP]
         ranked = sorted(exact, key=lambda h: -h.score)
         min_gain = max(cfg.min_visible_points, cfg.surface.min_gain_fraction * int(in_voi.sum()))
         useful = [h for h in ranked if h.visible >= min_gain]

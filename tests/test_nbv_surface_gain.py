@@ -187,3 +187,21 @@ def test_surface_mode_stops_when_no_view_adds_enough():
     planner.initial_view(WOUND, UP)
     r = planner.plan(Flat())
     assert r.next_view is None and r.stop.reason == "no_hypotheses"
+
+
+def test_surface_mode_with_no_reachable_cap_view_stops_none_reachable():
+    class FirstOnly(FakeReach):  # the initial pose, then nothing
+        def solve(self, T, q_seed=None):
+            self.calls += 1
+            return np.zeros(7) if self.calls == 1 else None
+
+    p, n = _step_cloud()
+
+    class Step:
+        points, normals, views = p, n, []
+        voi = Box(WOUND - [0.04, 0.04, 0.01], WOUND + [0.04, 0.04, 0.03])
+
+    planner = NbvPlanner(PlannerConfig(nv_mode="surface", anchor_min_views=0), FirstOnly())
+    assert planner.initial_view(WOUND, UP).next_view is not None
+    r = planner.plan(Step())
+    assert r.next_view is None and r.stop.reason == "none_reachable"
