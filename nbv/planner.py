@@ -263,7 +263,8 @@ class PlannerConfig(StrictModel):
                     "calibrated station (woundscan calibrate turns the estimate off) takes no extra view")
     cap_directions: int = Field(
         0, ge=0, le=2000,
-        description="not a seed rule (0 = off, the default): also propose views of the wound centre (initial_view's) from "
+        description="the surface rule's candidates (0, the default, = 100 there), and in the gain rule (not a "
+                    "seed rule; 0 = off there): also propose views of the wound centre (initial_view's) from "
                     "this many Fibonacci directions in a cap about the wound normal (cap_max_polar_rad) at each "
                     "of cap_standoffs_m, scored like every hypothesis; the poses the view IK reaches are found "
                     "once, at the first plan (~300 IK calls). Why: nbv-eval's oracle (greedy cover of the "
@@ -297,12 +298,6 @@ class PlannerConfig(StrictModel):
 
 SURFACE_CAP_DIRECTIONS = 100  # surface mode's candidate directions when cap_directions is 0
 SURFACE_KEEP = 4  # surface mode scores exactly until this many new poses beat every remaining bound
-
-
-def _mean_axis(normals: NDArray) -> NDArray[np.float64]:
-    m = np.asarray(normals, dtype=np.float64).reshape(-1, 3).sum(axis=0)
-    ln = float(np.linalg.norm(m))
-    return m / ln if ln > 1e-9 else np.array([0.0, 0.0, 1.0])
 
 
 def view_T(view: ViewData) -> NDArray[np.float64]:
@@ -567,18 +562,20 @@ class NbvPlanner:
         if self._saturated(len(model.views), len(pts)):
             timings["total"] = time.perf_counter() - t_start
             return self._stop("saturated", timings)
-        axis = self._wound[1] if self._wound is not None else _mean_axis(nrm[in_voi])
-        gaps = predicted_gaps(pts[in_voi], nrm[in_voi], axis, cfg.surface)
-        timings["surface"] = time.perf_counter() - t
+        t_surface = time.perf_counter() - t
 
         t = time.perf_counter()
-        hyps = self._cap_hypotheses(q_current)
+        hyps = self._cap_hypotheses(q_current)  # about initial_view's wound centre
         timings["cap"] = time.perf_counter() - t
         if not hyps:  # not one cap view is reachable (or initial_view was never asked)
             if self._placement_unverified(model):
                 return self._anchoring_plan(model, [], q_current, timings, t_start)
             timings["total"] = time.perf_counter() - t_start
             return self._stop("none_reachable", timings)
+        assert self._wound is not None  # the cap views exist
+        t = time.perf_counter()
+        gaps = predicted_gaps(pts[in_voi], nrm[in_voi], self._wound[1], cfg.surface)
+        timings["surface"] = t_surface + time.perf_counter() - t
 
         t = time.perf_counter()
         cams = np.array([view_T(v)[:3, 3] for v in model.views]).reshape(-1, 3)
