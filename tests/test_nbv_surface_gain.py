@@ -140,7 +140,7 @@ def _step_world():
 
 def _loop(cfg, max_views):
     v, t, wall, voi = _step_world()
-    model = FakeModel(v, t, voi, width_px=516)
+    model = FakeModel(v, t, voi, width_px=1032)  # the half-resolution PhoXi: ~0.6 mm pixels at 0.65 m
     planner = NbvPlanner(cfg, FakeReach())
     r = planner.initial_view(WOUND, UP)
     covs, results = [], []
@@ -156,7 +156,7 @@ def _loop(cfg, max_views):
 def test_surface_mode_looks_at_the_wall_the_first_view_could_not_measure():
     cfg = PlannerConfig(nv_mode="surface", anchor_min_views=0, max_views=3)
     planner, covs, results = _loop(cfg, 3)
-    assert covs[0] < 0.05  # a vertical wall seen from straight above
+    assert covs[0] < 0.15  # a vertical wall seen from straight above: only its top and foot millimetre
     first = results[0]
     assert {"surface", "cap", "scoring", "reachability", "total"} <= set(first.timings_s)
     assert "classify" not in first.timings_s  # the point classes are not needed
