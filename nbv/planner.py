@@ -123,11 +123,11 @@ class PlannerConfig(StrictModel):
                             "predicted missing surface a view would measure (nbv.surface_gain), over the "
                             "cap_directions views. 'gain' → 'surface' (the default since then), nbv-eval "
                             "--no-baselines, seeds 0, 1, 2, means; aligned c1/RV after the seed's view count: "
-                            "seymour-stage3 83.0 → 90.7 %, seymour-stage4 93.7 → 97.0, seymour-dehisced 88.0 → "
-                            "94.9, vinnie-neuropathic 87.8 → 88.9 (the greedy oracle over the same reachable "
-                            "views: 98.3, 98.8, 98.0, 93.7); views to the stop 12.0 → 7.0, 11.7 → 7.7, 8.3 → "
-                            "6.0, 4 → 4; aligned c1/RV at the stop 95.9 → 96.8, 97.0 → 97.2, 95.5 → 97.1, "
-                            "87.8 → 88.9 %")
+                            "seymour-stage3 83.0 → 90.6 %, seymour-stage4 93.7 → 97.0, seymour-dehisced 88.0 → "
+                            "95.2, vinnie-neuropathic 87.8 → 89.7 (the greedy oracle over the same reachable "
+                            "views: 98.3, 98.8, 98.0, 93.7); views to the stop 12.0 → 7.0, 11.7 → 7.0, 8.3 → "
+                            "7.0, 4 → 4; aligned c1/RV at the stop 95.9 → 96.8, 97.0 → 97.0, 95.5 → 97.8, "
+                            "87.8 → 89.7 %")
     min_gain_fraction: float = Field(0.01, ge=0.0, le=1.0,
                                      description="stop when no reachable view is predicted to add this share of "
                                                  "the model's points (and at least min_visible_points). 0.005 "
