@@ -14,7 +14,8 @@ surface to test visibility on. This module gives it one:
    the mouth of an undermining) the triangulation bridges the hole with triangles much longer than
    the model spacing. Those *gap triangles* stand in for the missing surface, at roughly the right
    place and slope: a bridge from a rim down to the floor it shadowed faces the views that can see
-   that wall.
+   that wall. Not gaps: folds (corners whose measured normals disagree, as where an undermining's
+   underside projects under its rim) and the bays between the cloud's outline and its hull.
 2. **What is missing.** Points sampled on the gap triangles every ``sample_spacing_m`` whose nearest
    model point is farther than ``cover_radius_m`` (DESIGN.md's coverage test): each stands for its
    share of uncovered area, in model points (area / spacing²).
@@ -22,7 +23,8 @@ surface to test visibility on. This module gives it one:
    at an incidence the scanner measures, with an unobstructed ray to the camera and to the projector
    through the predicted surface (Open3D ``RaycastingScene``, the same rules as
    ``nbv.visibility.MeshVisibility``) — the projector averaged over ``roll_samples`` rolls about the
-   optical axis, since the view IK chooses the roll.
+   optical axis, since the view IK chooses the roll — and weighted down beyond ``full_incidence_rad``
+   (a slanted surface is sampled sparsely), to nothing at the visibility's incidence limit.
 4. **What a view already tried.** A guess can be wrong (an undermining's mouth is not a surface the
    scanner can reach; 2-D triangulation of a surface that folds over bridges air). Each issued view
    records the samples it was predicted to see; in later iterations a sample still missing near one
@@ -56,10 +58,11 @@ class SurfaceGainConfig(StrictModel):
 
     mesh_max_points: int = Field(60_000, ge=1000, le=5_000_000,
                                  description="the model is thinned (voxel grid) to about this many points before "
-                                             "it is triangulated (Qhull's Delaunay: ~0.3 s for 46k points, ~1 s "
-                                             "for 84k on 2 cores); the phantoms' scans stay below it, a 300k-point "
-                                             "model is triangulated at ~2.2 mm and then only holes wider than "
-                                             "2 voxels count")
+                                             "it is triangulated (Qhull's Delaunay grows faster than the point "
+                                             "count: 0.20 s for the 309k-point bench model thinned to 52k, 0.10 s "
+                                             "at 27k); the phantoms' scans stay below it, a 300k-point model is "
+                                             "triangulated at ~2.6 mm and then only holes wider than 2 voxels "
+                                             "count")
     gap_edge_m: float = Field(0.0015, gt=0.0, le=0.05,
                               description="a triangle whose longest edge (3-D) exceeds this may bridge surface "
                                           "the scanner did not sample (the model spacing is 1 mm); only its "
