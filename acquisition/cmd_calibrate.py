@@ -33,7 +33,10 @@ def run_calibrate(args: argparse.Namespace) -> int:
         # the views circle the scene at 0.6 m with tilts and rolls no scan would use: never with a patient
         raise ConfigError("calibrate moves the arm round whatever is in front of the scanner; confirm with "
                           "--no-patient that nobody is on the bed (use a rigid calibration object)")
-    hc = HandEyeConfig(poses=args.poses, method=args.method)
+    try:
+        hc = HandEyeConfig(poses=args.poses, method=args.method, max_residual_mm=args.max_residual_mm)
+    except ValueError as e:
+        raise ConfigError(f"--max-residual-mm {args.max_residual_mm}: {e.errors()[0]['msg']}") from None
     raise_priority(cfg.station.nice, "woundscan calibrate", quiet=cfg.mode == "sim")
     set_realtime(cfg.station.realtime_priority, "woundscan calibrate")
     say = (lambda s: None) if args.quiet else (lambda s: print(f"  {s}", flush=True))
@@ -85,6 +88,10 @@ def register(subparsers) -> None:
     p.add_argument("--poses", type=int, default=10, help="views to visit (4–60)")
     p.add_argument("--method", default="park", choices=["park", "tsai", "horaud", "andreff", "daniilidis"],
                    help="OpenCV hand-eye solver")
+    p.add_argument("--max-residual-mm", type=float, default=0.5, metavar="MM",
+                   help="refuse the result when the median view residual exceeds this (default 0.5); an arm "
+                        "whose joint zeros are off leaves residuals a hand-eye cannot explain (the bench "
+                        "injects 0.02° per joint: median residuals of 0.4-0.51 mm)")
     p.add_argument("--save", type=Path, default=None, metavar="FILE", help="write the result as a [calibration] TOML section")
     p.add_argument("--force", action="store_true", help="replace --save FILE if it exists")
     p.add_argument("--no-patient", action="store_true",

@@ -133,6 +133,11 @@ def test_calibrate_on_the_bench_finds_the_injected_error(tmp_path, e2e_timing_co
            # three times real time for the ten moves; the watchdog counts sim seconds (1.5 = bench.toml's
            # 0.5 s wall)
            "--time-scale", "3", "--set", "sim.arm_server.watchdog_timeout_s=1.5",
+           # the bench's joint-zero errors (0.02° per joint) leave median view residuals of 0.4-0.51 mm that no
+           # hand-eye explains (0.509 mm in one CI run, refused at the default 0.5 although the solve was
+           # right: 0.18 mm / 0.018° from the truth); this test is about finding the injected error, the
+           # acceptance rule has its own test above
+           "--max-residual-mm", "0.7",
            "--out", str(tmp_path / "scans"), "--quiet"]
     env = dict(os.environ, PYTHONPATH=str(REPO))
     p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=560)
@@ -160,6 +165,7 @@ def test_calibrate_refuses_to_overwrite_bad_pose_counts_and_an_unconfirmed_hardw
     existing = tmp_path / "handeye.toml"
     existing.write_text("# keep\n")
     for args, needle in ((["--sim", "--save", str(existing)], "file exists"), (["--sim", "--poses", "2"], "--poses 2"),
+                         (["--sim", "--max-residual-mm", "0"], "--max-residual-mm 0.0: Input should be greater than 0"),
                          (["--config", str(REPO / "station.hardware.example.toml")], "--no-patient")):
         p = subprocess.run([sys.executable, "-m", "acquisition.cli", "calibrate", *args], cwd=REPO, env=env,
                            capture_output=True, text=True, timeout=120)
