@@ -46,8 +46,8 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from acquisition.config import StrictModel
 from nbv.baselines import cap_basis
-from nbv.visibility import (T_SCANNER_PROJECTOR, VisibilityConfig, geometric_mask, projector_geometric_mask,
-                            roll_about_axis, row_norms)
+from nbv.visibility import (T_SCANNER_PROJECTOR, MeshVisibility, VisibilityConfig, geometric_mask,
+                            projector_geometric_mask, roll_about_axis, row_norms)
 
 
 THINNED_GAP_FACTOR = 2.0  # gap edge / voxel of a thinned cloud (its Delaunay edges reach ~1.6 voxels)
@@ -154,6 +154,13 @@ def _thin(points: NDArray, normals: NDArray, max_points: int) -> tuple[NDArray, 
     return np.asarray(down.points, dtype=np.float64), np.asarray(down.normals, dtype=np.float64), spacing
 
 
+def _longest_edge(vertices: NDArray, tri: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Per triangle, its longest edge (vertices in 3-D, or their 2-D projections)."""
+    a, b, c = vertices[tri[:, 0]], vertices[tri[:, 1]], vertices[tri[:, 2]]
+    sq = lambda d: np.einsum("ij,ij->i", d, d)  # noqa: E731
+    return np.sqrt(np.maximum(np.maximum(sq(b - a), sq(c - b)), sq(a - c)))
+
+
 def _outside(long: NDArray[np.bool_], neighbors: NDArray) -> NDArray[np.bool_]:
     """Long triangles connected to the triangulation's convex hull through long triangles: the
     bays and slivers between the cloud's outline and its hull, not holes in the surface (a hole is
@@ -200,12 +207,11 @@ def predicted_gaps(points: NDArray, normals: NDArray, axis: NDArray, config: Sur
         return empty  # all points on a line in the wound plane: nothing to bridge
     tri = dl.simplices.astype(np.int64)
     A, B, C = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
-    lmax = np.maximum(np.maximum(row_norms(B - A), row_norms(C - B)), row_norms(A - C))
+    lmax = _longest_edge(p, tri)
     # a thinned cloud's own triangles are longer: only holes well beyond its voxel count
     gap_edge = max(cfg.gap_edge_m, THINNED_GAP_FACTOR * voxel)
-    a2, b2, c2 = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
-    lmax_uv = np.sqrt(np.maximum(np.maximum(((b2 - a2) ** 2).sum(1), ((c2 - b2) ** 2).sum(1)), ((a2 - c2) ** 2).sum(1)))
-    keep = (lmax <= cfg.max_edge_m) & ~_outside(lmax_uv > max(cfg.hull_edge_m, gap_edge), dl.neighbors)
+    keep = (lmax <= cfg.max_edge_m) & ~_outside(_longest_edge(uv, tri) > max(cfg.hull_edge_m, gap_edge),
+                                                 dl.neighbors)
     tri, A, B, C, lmax = tri[keep], A[keep], B[keep], C[keep], lmax[keep]
     cross = np.cross(B - A, C - A)
     area2 = row_norms(cross)
@@ -266,20 +272,15 @@ class SurfaceGain:
     def __init__(self, gaps: GapSurface, visibility: VisibilityConfig, config: SurfaceGainConfig | None = None,
                  earlier_eyes: NDArray | None = None, novelty_rad: float = 0.0,
                  tried: list[NDArray] | None = None) -> None:
-        import open3d as o3d
-
         self.cfg = config or SurfaceGainConfig()
         self.gaps = gaps
         self.vis = visibility
         self._cam_only = visibility.model_copy(update={"projector_rule": False})
-        self._o3c = o3d.core
-        self._scene = None
         # the bridges occlude too: the rim that cast a shadow is there, and so is the overhang of an
-        # undermining (nbv-eval: leaving them out, or starting the rays 3 mm behind them, did no better)
-        if len(gaps.mesh_triangles):
-            self._scene = o3d.t.geometry.RaycastingScene()
-            self._scene.add_triangles(o3d.core.Tensor(gaps.mesh_vertices.astype(np.float32)),
-                                      o3d.core.Tensor(gaps.mesh_triangles.astype(np.uint32)))
+        # undermining (nbv-eval: leaving them out, or starting the rays 3 mm behind them, did no better).
+        # One thread: the planner runs beside registration and the sensors on a 2-core station.
+        self._mesh = (MeshVisibility(gaps.mesh_vertices, gaps.mesh_triangles, visibility, nthreads=1)
+                      if len(gaps.mesh_triangles) else None)
         self.weights = np.asarray(gaps.weights, dtype=np.float64).copy()
         self.tried_views = np.zeros(len(gaps), dtype=np.int64)
         if tried and len(gaps) and self.cfg.tried_decay < 1.0 and self.cfg.tried_radius_m > 0:
@@ -288,7 +289,7 @@ class SurfaceGain:
                     d, _ = cKDTree(pts).query(gaps.points, k=1, distance_upper_bound=self.cfg.tried_radius_m)
                     self.tried_views += np.isfinite(d)
             self.weights *= self.cfg.tried_decay ** self.tried_views
-        self._origins = (gaps.points + self.cfg.lift_m * gaps.normals).astype(np.float32)
+        self._origins = gaps.points + self.cfg.lift_m * gaps.normals
         self._cos_nov = math.cos(novelty_rad)
         self._prev_dirs: NDArray | None = None
         eyes = np.zeros((0, 3)) if earlier_eyes is None else np.asarray(earlier_eyes, dtype=np.float64).reshape(-1, 3)
@@ -297,13 +298,9 @@ class SurfaceGain:
             self._prev_dirs = d / np.linalg.norm(d, axis=2, keepdims=True)
 
     def _unoccluded(self, idx: NDArray[np.int64], eye: NDArray) -> NDArray[np.bool_]:
-        if self._scene is None or len(idx) == 0:
+        if self._mesh is None or len(idx) == 0:
             return np.ones(len(idx), dtype=bool)
-        rays = np.empty((len(idx), 6), dtype=np.float32)
-        rays[:, :3] = self._origins[idx]
-        rays[:, 3:] = eye.astype(np.float32) - self._origins[idx]  # t = 1 reaches the eye
-        hit = self._scene.test_occlusions(self._o3c.Tensor(rays), tnear=0.0, tfar=1.0, nthreads=1)
-        return ~hit.numpy().astype(bool)
+        return ~self._mesh.occluded(self._origins[idx], eye)
 
     def _camera_candidates(self, T: NDArray) -> NDArray[np.int64]:
         g = self.gaps

@@ -329,7 +329,8 @@ class MeshVisibility:
         self._scene.add_triangles(o3d.core.Tensor(np.asarray(vertices_base, dtype=np.float32)),
                                   o3d.core.Tensor(np.asarray(triangles, dtype=np.uint32)))
 
-    def _occluded(self, origins: NDArray, eye: NDArray) -> NDArray[np.bool_]:
+    def occluded(self, origins: NDArray, eye: NDArray) -> NDArray[np.bool_]:
+        """Whether the segment from each origin (N×3 base) to ``eye`` hits the mesh."""
         rays = np.empty((len(origins), 6), dtype=np.float32)
         rays[:, :3] = origins
         rays[:, 3:] = eye - origins  # unnormalised: t = 1 reaches the eye
@@ -345,11 +346,11 @@ class MeshVisibility:
         if len(idx) == 0:
             return m
         origins = pts[idx] + self.lift_m * nrm[idx]
-        occ = self._occluded(origins, T[:3, 3])
+        occ = self.occluded(origins, T[:3, 3])
         if self.config.projector_rule:
             keep = ~occ
             sub = np.flatnonzero(keep)
-            occ_p = self._occluded(origins[sub], (T @ T_SCANNER_PROJECTOR)[:3, 3])
+            occ_p = self.occluded(origins[sub], (T @ T_SCANNER_PROJECTOR)[:3, 3])
             occ[sub[occ_p]] = True
         m[idx[occ]] = False
         return m
