@@ -1,5 +1,5 @@
 # The two commands a new user needs (README): `make sim` and `make test`. Both bootstrap first.
-.PHONY: bootstrap sim test bench proto clean
+.PHONY: bootstrap sim test bench proto lock clean
 
 VENV := .venv/bin
 
@@ -17,6 +17,10 @@ bench: bootstrap
 
 proto: bootstrap
 	$(VENV)/python -m drivers.kinova.gen_proto
+
+lock: bootstrap
+	@bash scripts/lock.sh
+	$(VENV)/python -m scripts.soup
 
 clean:
 	rm -rf .venv scans

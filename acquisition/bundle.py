@@ -27,6 +27,7 @@ worker thread (``asyncio.to_thread``), not the event loop.
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 import logging
@@ -40,6 +41,7 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from importlib import metadata as importlib_metadata
+from importlib import resources as importlib_resources
 from pathlib import Path
 from typing import Any
 
@@ -75,14 +77,26 @@ def new_scan_id(now: float | None = None) -> str:
     return f"{t:%Y%m%dT%H%M%SZ}-{secrets.token_hex(3)}"
 
 
-def software_versions() -> dict[str, str | None]:
-    out: dict[str, str | None] = {"python": platform.python_version(), "platform": platform.platform()}
+def software_versions() -> dict[str, Any]:
+    out: dict[str, Any] = {"python": platform.python_version(), "platform": platform.platform()}
     for dist in _VERSIONED_DISTRIBUTIONS:
         try:
             out[dist] = importlib_metadata.version(dist)
         except importlib_metadata.PackageNotFoundError:
             out[dist] = None
+    out["soup"] = soup_list()
     return out
+
+
+@functools.cache
+def soup_list() -> list[dict[str, str]]:
+    """The SOUP list shipped with the package (name, version, licence, purpose; from the lock)."""
+    try:
+        doc = json.loads(importlib_resources.files("woundscan").joinpath("soup.json").read_text("utf-8"))
+        return [dict(entry) for entry in doc["distributions"]]
+    except (OSError, ValueError, KeyError, TypeError) as e:  # a scan never fails for its inventory
+        log.warning("SOUP list unavailable (woundscan/soup.json: %s)", e)
+        return []
 
 
 def _iso(t: float) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import threading
 
 import numpy as np
@@ -48,8 +49,27 @@ def _random_q(rng: np.random.Generator, k: Gen3Kinematics, margin: float = 0.05)
     return rng.uniform(lo, hi)
 
 
+_NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
+
+
+def _split_numbers(text: str) -> tuple[list[str], np.ndarray]:
+    return _NUMBER.split(text), np.array([float(x) for x in _NUMBER.findall(text)])
+
+
 def test_committed_urdf_matches_generator():
-    assert gen3_urdf.URDF_PATH.read_text(encoding="utf-8") == gen3_urdf.generate()
+    # Same text around the numbers, numbers equal to 1e-12: the last of 17 digits of vectorised
+    # trigonometry differs between CPUs (a fresh machine disagreed in the 16th digit).
+    committed_text, committed = _split_numbers(gen3_urdf.URDF_PATH.read_text(encoding="utf-8"))
+    generated_text, generated = _split_numbers(gen3_urdf.generate())
+    assert committed_text == generated_text
+    np.testing.assert_allclose(committed, generated, rtol=0.0, atol=1e-12)
+
+
+def test_urdf_comparison_sees_a_changed_number():
+    text = gen3_urdf.generate()
+    _, numbers = _split_numbers(text)
+    _, moved = _split_numbers(text.replace("0.15643", "0.15653", 1))
+    assert numbers.shape == moved.shape and np.abs(numbers - moved).max() > 1e-5
 
 
 def test_fk_agrees_with_dh_table(kin):
