@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import gc
 import math
+import re
 import sys
 import threading
 from pathlib import Path
@@ -15,6 +16,7 @@ import pytest
 
 from drivers.errors import DeviceDisconnected
 from drivers.kinova._pb import arm_pb2 as pb
+from drivers.kinova.kortex_backend import MIN_WAYPOINT_DURATION_S, START_WAYPOINT_DURATION_S, resample, wrap_pi
 from drivers.kinova.server import BackendRejected, ArmServerConfig, ArmServiceHost
 from drivers.kinova.trajectory import GateBypassError, JointTrajectory
 
@@ -106,7 +108,7 @@ def test_connect_sessions_limits_and_feedback(backend, device):
     import time
     time.sleep(0.05)
     s = backend.read_state()
-    np.testing.assert_allclose(s.q, np.radians([-10, 15, -180, -130, 10, 55, 90]), atol=1e-9)
+    np.testing.assert_allclose(s.q, np.radians([-10, 15, 180, -130, 10, 55, 90]), atol=1e-9)  # (−π, π]
     assert s.arm_state == pb.ARM_STATE_READY and not s.executing
 
 
@@ -120,7 +122,9 @@ def test_execute_success_in_degrees_with_late_preprocess_end(backend, device):
     wl = device.executed[-1]
     assert device.servoing_mode == 2  # SINGLE_LEVEL_SERVOING was set
     durations = [w.angular_waypoint.duration for w in wl.waypoints]
-    assert durations[0] == 0.0 and sum(durations) == pytest.approx(1.0) and len(durations) == 21
+    # waypoint 0 (the start, reached from the measured pose) gets ros_kortex's 0.5 s, the rest 1 s evenly
+    assert durations[0] == START_WAYPOINT_DURATION_S and len(durations) == 21
+    np.testing.assert_allclose(durations[1:], 0.05)
     angles = np.array([list(w.angular_waypoint.angles) for w in wl.waypoints])
     assert angles.min() >= 0.0 and angles.max() < 360.0
     np.testing.assert_allclose(np.radians(angles[-1]), np.mod(q1, 2 * np.pi), atol=1e-9)
@@ -133,19 +137,22 @@ def test_execute_success_in_degrees_with_late_preprocess_end(backend, device):
 @pytest.mark.parametrize("script, reason", [
     ("speed", "REASON_INVALID_JOINT_SPEED"),
     ("accel", "REASON_INVALID_JOINT_ACCELERATION"),
+    ("limit", "REASON_JOINT_LIMIT"),
     ("servo", "REASON_WRONG_SERVOING_MODE"),
     ("start", "REASON_CONTROL_WRONG_STARTING_POINT"),
     ("fault", "REASON_ROBOT_IN_FAULT"),
 ])
 def test_rejections_map_kortex_codes(backend, device, kortex_double, script, reason):
-    from kortex_api.autogen.messages import Base_pb2, Common_pb2, Errors_pb2
+    from kortex_api.autogen.messages import Common_pb2, Errors_pb2
 
     q0 = measured(backend)
     tr = quintic(q0, q0 + 0.1, 1.0)
-    if script == "speed":  # 1.2 rad on J1 in 1 s: 129 °/s peak > 80 °/s, the device's own check
-        tr = quintic(q0, q0 + 1.2 * np.eye(7)[0], 1.0)
-    elif script == "accel":
-        device.validation_errors = [(Base_pb2.TRAJECTORY_ERROR_TYPE_INVALID_ACCELERATION, 3, "J2 too fast")]
+    if script == "speed":  # 60° on J5 in 1 s: 112 °/s peak > 70 °/s (its acceleration, 346 °/s² < 600, is fine)
+        tr = quintic(q0, q0 + 60 * DEG * np.eye(7)[4], 1.0)
+    elif script == "accel":  # 20° on J1 in 0.5 s: 462 °/s² peak > 290 °/s² (75 °/s < 80 °/s)
+        tr = quintic(q0, q0 + 20 * DEG * np.eye(7)[0], 0.5)
+    elif script == "limit":  # J2 from 15° to 135° in 4 s, beyond its ±128.9° (slow enough for speed and acceleration)
+        tr = quintic(q0, q0 + 120 * DEG * np.eye(7)[1], 4.0)
     elif script == "servo":
         device.execute_error = (Errors_pb2.ERROR_DEVICE, Errors_pb2.WRONG_SERVOING_MODE)
     elif script == "start":
@@ -155,8 +162,22 @@ def test_rejections_map_kortex_codes(backend, device, kortex_double, script, rea
     with pytest.raises(BackendRejected) as e:
         backend.begin_trajectory(tr, Events())
     assert pb.ReasonCode.Name(e.value.reason) == reason
+    text = e.value.text
     if script == "servo":
-        assert "ERROR_DEVICE/WRONG_SERVOING_MODE" in e.value.text and not device.subscribers
+        assert "ERROR_DEVICE/WRONG_SERVOING_MODE" in text and not device.subscribers
+    # the refusal names the waypoint (and its trajectory time), the joint, the value and the limit
+    elif script == "speed":
+        assert re.search(r"INVALID_JOINT_SPEED at waypoint \d+ \(t = 0\.\d+ s\), J5: -?\d+\.?\d* °/s, "
+                         r"permitted -70 … 70 °/s", text), text
+    elif script == "accel":
+        assert re.search(r"INVALID_JOINT_ACCELERATION at waypoint \d+ \(t = 0\.\d+ s\), J1: -?\d+\.?\d* °/s², "
+                         r"permitted -290 … 290 °/s²", text), text
+    elif script == "limit":
+        m = re.search(r"INVALID_JOINT_POSITION at waypoint (\d+) \(t = (\d\.\d+) s\), J2: (\d+\.?\d*)°, "
+                      r"permitted -128\.9 … 128\.9°", text)
+        # the first waypoint past the limit: the quintic reaches 128.9° at 81 % of its 4 s
+        assert m and float(m[3]) > 128.9 and 3.0 < float(m[2]) < 3.5, text
+        assert float(m[2]) == pytest.approx(int(m[1]) * 0.05)  # waypoint i sits at trajectory time i · 50 ms
     assert not backend.is_executing()
 
 
@@ -176,7 +197,7 @@ def test_missing_notification_times_out_and_stops(backend, device):
     device.silent = True  # START arrives, then nothing
     q0 = measured(backend)
     ev = Events()
-    backend.begin_trajectory(quintic(q0, q0 + 0.05, 0.2), ev)
+    backend.begin_trajectory(quintic(q0, q0 + 0.02, 0.3), ev)
     last = ev.last()
     assert last.reason == pb.REASON_TIMEOUT and "ACTION_END" in last.text
     assert "Stop" in device.calls and not device.subscribers
@@ -233,7 +254,7 @@ def test_wrong_credentials_name_the_kortex_error(device, monkeypatch):
 
 async def test_bridge_end_to_end_through_the_arm_server(device):
     from drivers.kinova.client import ArmClient, ArmStopped
-    from drivers.kinova.kortex_backend import KortexBackend, KortexConfig
+    from drivers.kinova.kortex_backend import KortexBackend, KortexConfig, wrap_pi
 
     host = ArmServiceHost(KortexBackend(KortexConfig(ip="10.0.0.7")),
                           ArmServerConfig(watchdog_timeout_s=0.5, lease_timeout_s=1.0))
@@ -253,7 +274,7 @@ async def test_bridge_end_to_end_through_the_arm_server(device):
         tr = quintic(s.q, s.q + 0.2, 1.0)
         issued.add(id(tr))
         res = await c.execute(tr)
-        assert np.max(np.abs(res.final_positions_rad - (s.q + 0.2))) < 0.5 * DEG
+        assert np.max(np.abs(wrap_pi(res.final_positions_rad - (s.q + 0.2)))) < 0.5 * DEG
         cal = await c.camera_calibration()
         assert cal.depth.width == 480
         from drivers.kinova.client import ArmError
@@ -276,3 +297,169 @@ async def test_bridge_end_to_end_through_the_arm_server(device):
         await c.close()
         await host.stop()
         device.wait_idle()
+
+
+# --- issue 15: the bridge as Kinova's API requires ------------------------------------------------
+
+def test_wrap_pi_is_minus_pi_exclusive_pi_inclusive():
+    a = np.array([np.pi, -np.pi, 3 * np.pi, -3 * np.pi, 0.0, 2 * np.pi, np.pi / 2, -np.pi / 2, -np.pi + 1e-9])
+    np.testing.assert_allclose(wrap_pi(a), [np.pi, np.pi, np.pi, np.pi, 0.0, 0.0, np.pi / 2, -np.pi / 2,
+                                            -np.pi + 1e-9], atol=1e-12)
+    x = np.random.default_rng(3).uniform(-20, 20, 10000)
+    w = wrap_pi(x)
+    assert np.all(w > -np.pi) and np.all(w <= np.pi)
+    np.testing.assert_allclose(np.cos(w), np.cos(x), atol=1e-9)
+    np.testing.assert_allclose(np.sin(w), np.sin(x), atol=1e-9)
+
+
+@pytest.mark.parametrize("T", [0.02, 0.05, 0.0501, 0.26, 1.0, 1.001, 2.999, 7.3])
+def test_waypoint_durations_are_positive_and_have_no_short_last_interval(backend, device, T):
+    q0 = measured(backend)
+    tr = quintic(q0, q0 + min(0.3 * T**2, 0.1), T)  # peak acceleration 1.7 rad/s², within every joint's limit
+    t, q = resample(tr, 0.05)
+    intervals = np.diff(t)
+    assert t[0] == 0.0 and t[-1] == pytest.approx(T)
+    np.testing.assert_allclose(intervals, intervals[0], rtol=1e-9)  # equal intervals, the last one too
+    assert intervals.max() <= 0.05 + 1e-12 and (T <= 0.05 or intervals.min() > 0.025)
+    np.testing.assert_allclose(q[[0, -1]], tr.q[[0, -1]])
+    wl, times = backend.waypoint_list(tr)
+    d = np.array([w.angular_waypoint.duration for w in wl.waypoints])
+    assert d[0] == START_WAYPOINT_DURATION_S and np.all(d >= MIN_WAYPOINT_DURATION_S)
+    np.testing.assert_allclose(times, t)
+    report = device.validate_waypoint_list(wl)
+    assert not report.trajectory_error_report.trajectory_error_elements
+
+
+def test_trajectory_shorter_than_the_kortex_minimum_is_refused_before_the_arm(backend, device):
+    q0 = measured(backend)
+    with pytest.raises(BackendRejected, match="5.0 ms trajectory.*under 10 ms") as e:
+        backend.begin_trajectory(quintic(q0, q0 + 1e-4, 0.005, dt=0.0005), Events())
+    assert e.value.reason == pb.REASON_INVALID_TRAJECTORY and "ValidateWaypointList" not in device.calls
+
+
+@pytest.mark.parametrize("names, reason", [
+    (("INVALID_JOINT_SPEED", "INVALID_SPEED"), "REASON_INVALID_JOINT_SPEED"),
+    (("LARGE_SPEED",), "REASON_INVALID_JOINT_SPEED"),
+    (("INVALID_JOINT_ACCELERATION", "INVALID_ACCELERATION"), "REASON_INVALID_JOINT_ACCELERATION"),
+    (("INVALID_JOINT_POSITION", "JOINT_POSITION_LIMIT"), "REASON_JOINT_LIMIT"),
+    (("TRAJECTORY_ALREADY_RUNNING", "ALREADY_RUNNING"), "REASON_BUSY"),
+    (("WRONG_MODE",), "REASON_WRONG_SERVOING_MODE"),
+    (("WRONG_STARTING_POINT",), "REASON_CONTROL_WRONG_STARTING_POINT"),
+    (("WRONG_STARTING_SPEED",), "REASON_WRONG_STARTING_SPEED"),
+    (("INVALID_DURATION",), "REASON_INVALID_TRAJECTORY"),
+    (("INVALID_TRAJECTORY_SIZE", "LARGE_SIZE"), "REASON_INVALID_TRAJECTORY"),
+    (("JOINT_NO_MOTION", "ZERO_DISTANCE"), "REASON_INVALID_TRAJECTORY"),
+    (("ACTUATOR_COUNT_MISMATCH",), "REASON_INVALID_TRAJECTORY"),
+])
+def test_trajectory_errors_map_by_number_whichever_alias_name_returns(kortex_double, monkeypatch, names, reason):
+    from types import SimpleNamespace
+
+    from kortex_api.autogen.messages import Base_pb2
+
+    from drivers.kinova.kortex_backend import trajectory_error
+
+    k = SimpleNamespace(Base_pb2=Base_pb2)
+    numbers = {Base_pb2.TrajectoryErrorType.Value("TRAJECTORY_ERROR_TYPE_" + n) for n in names}
+    assert len(numbers) == 1  # current and deprecated name share the number
+    number = numbers.pop()
+    e = Base_pb2.TrajectoryErrorElement(error_type=number, index=4, waypoint_index=3, error_value=91.25,
+                                        min_value=-70.0, max_value=70.0, message="from the arm")
+    for name in names:  # Name() returning either alias (it depends on the protobuf build) changes nothing
+        monkeypatch.setattr(Base_pb2.TrajectoryErrorType, "Name", lambda v, n=name: "TRAJECTORY_ERROR_TYPE_" + n)
+        got, text = trajectory_error(k, e, np.array([0.0, 0.05, 0.1, 0.15]))
+        assert pb.ReasonCode.Name(got) == reason
+        assert text.startswith(f"{name} at waypoint 3 (t = 0.150 s)") and "91.25" in text and "from the arm" in text
+    monkeypatch.undo()
+    got, text = trajectory_error(k, Base_pb2.TrajectoryErrorElement(error_type=99), None)
+    assert got == pb.REASON_INVALID_TRAJECTORY and text.startswith("TrajectoryErrorType 99 at waypoint 0")
+
+
+def test_preprocess_abort_fetches_and_reports_the_trajectory_error_report(backend, device):
+    from kortex_api.autogen.messages import Base_pb2
+
+    # ValidateWaypointList passes, then the arm refuses the list while preprocessing it
+    device.preprocess_errors = [(Base_pb2.TRAJECTORY_ERROR_TYPE_INVALID_JOINT_SPEED, 4, 4, "from the arm",
+                                 91.25, -70.0, 70.0)]
+    q0 = measured(backend)
+    ev = Events()
+    backend.begin_trajectory(quintic(q0, q0 + 0.1, 1.0), ev)
+    last = ev.last()
+    assert last.phase == pb.EXECUTION_PHASE_ABORTED and last.reason == pb.REASON_INVALID_JOINT_SPEED
+    assert last.text == ("Kortex ACTION_PREPROCESS_ABORT: INVALID_JOINT_SPEED at waypoint 4 (t = 0.200 s), J5: "
+                         "91.25 °/s, permitted -70 … 70 °/s (from the arm)")
+    assert device.calls.count("GetTrajectoryErrorReport") == 1 and not device.executed
+    assert ev.phases() == ["EXECUTION_PHASE_ABORTED"] and not backend.is_executing()
+    device.wait_idle()
+    import time
+    deadline = time.monotonic() + 2.0
+    while device.subscribers and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not device.subscribers
+
+
+def test_limits_include_the_arms_angular_trajectory_soft_limits(device):
+    from drivers.kinova.kortex_backend import KortexBackend, KortexConfig
+
+    device.soft_speed_limits_deg_s = [40.0] * 7
+    device.soft_accel_limits_deg_s2 = [100.0] * 4 + [900.0] * 3  # above the hard 600 on J5-J7: the hard wins
+    b = KortexBackend(KortexConfig(ip="10.0.0.7"))
+    b.start()
+    try:
+        info = b.info()
+        np.testing.assert_allclose(info.velocity_max_rad_s, np.radians([40.0] * 7))
+        np.testing.assert_allclose(info.acceleration_max_rad_s2, [np.radians(100)] * 4 + [9.99] * 3)
+    finally:
+        b.close()
+
+
+async def test_move_through_the_arm_server_cli_on_the_double(tmp_path):
+    """`arm-server --backend kortex` (server_main, as `woundscan arm-server` runs it) in its own process, with
+    the double installed there: a move completes, a too-fast one comes back REASON_INVALID_JOINT_SPEED."""
+    import os
+    import signal
+
+    from drivers.kinova.client import ArmClient, ArmRejected
+
+    cfg = tmp_path / "arm.toml"
+    cfg.write_text('[kortex]\nip = "127.0.0.1"\ncompletion_margin_s = 2.0\n')
+    child = ("import sys; sys.path.insert(0, sys.argv[1]); import kortex_api._device as d; "
+             "d.install('127.0.0.1', playback_speed=2.0); from drivers.kinova import server_main; "
+             "sys.exit(server_main.main(sys.argv[2:]))")
+    env = dict(os.environ, WOUNDSCAN_KORTEX_USERNAME="admin", WOUNDSCAN_KORTEX_PASSWORD="admin")
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", child, DOUBLES, "arm-server", "--backend", "kortex", "--listen", "127.0.0.1:0",
+        "--config", str(cfg), stdout=asyncio.subprocess.PIPE, env=env, cwd=str(Path(__file__).parents[1]))
+    c = None
+    try:
+        line = (await asyncio.wait_for(proc.stdout.readline(), 30.0)).decode()
+        m = re.match(r"ARM-SERVER READY 127\.0\.0\.1:(\d+) backend=kortex", line)
+        assert m, line
+        issued = set()
+
+        class Gate:
+            def verify(self, tr):
+                if id(tr) not in issued:
+                    raise GateBypassError("not issued")
+
+        c = ArmClient(f"127.0.0.1:{m[1]}", Gate())
+        await c.connect(10.0)
+        s = await c.wait_state()
+        tr = quintic(s.q, s.q + 0.2, 1.0)
+        issued.add(id(tr))
+        res = await c.execute(tr)
+        assert np.max(np.abs(wrap_pi(res.final_positions_rad - (s.q + 0.2)))) < 0.5 * DEG
+        s = await c.wait_state()
+        tr = quintic(s.q, s.q + 60 * DEG * np.eye(7)[4], 1.0)  # J5 at 112 °/s peak, over its 70 °/s
+        issued.add(id(tr))
+        with pytest.raises(ArmRejected) as e:
+            await c.execute(tr)
+        assert e.value.reason == "REASON_INVALID_JOINT_SPEED"
+        assert re.search(r"J5: -?\d+\.?\d* °/s, permitted -70 … 70 °/s", str(e.value)), str(e.value)
+    finally:
+        if c is not None:
+            await c.close()
+        if proc.returncode is None:
+            proc.send_signal(signal.SIGTERM)
+        out = (await asyncio.wait_for(proc.stdout.read(), 15.0)).decode()
+        rc = await asyncio.wait_for(proc.wait(), 15.0)
+    assert rc == 0 and "ARM-SERVER STOPPED" in out

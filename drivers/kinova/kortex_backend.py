@@ -11,11 +11,13 @@ RouterClient + SessionManager (CreateSessionInfo, session inactivity 60 s, conne
 2 s) for BaseClient and the configuration services; a second UDP connection on port 10001 for
 BaseCyclicClient (RefreshFeedback), unless ``cyclic_over_udp = false``.
 
-Trajectories: the samples are resampled at ``waypoint_period_s`` into AngularWaypoints (degrees,
-duration from the previous waypoint), checked with ValidateWaypointList, then sent with
-ExecuteWaypointTrajectory; START / PREPROCESS_END (which may arrive after START) / END / ABORT
-notifications drive the execution events. If neither END nor ABORT arrives in time the bridge
-sends Stop and reports REASON_TIMEOUT.
+Trajectories: the samples are resampled at equal intervals of at most ``waypoint_period_s`` into
+AngularWaypoints (degrees, duration from the previous position); waypoint 0 is the trajectory's
+start, reached from the measured pose in ``start_waypoint_duration_s``. The list is checked with
+ValidateWaypointList, then sent with ExecuteWaypointTrajectory; START / PREPROCESS_END (which may
+arrive after START) / END / ABORT notifications drive the execution events, and PREPROCESS_ABORT
+fetches GetTrajectoryErrorReport. If neither END nor ABORT arrives in time the bridge sends Stop
+and reports REASON_TIMEOUT.
 """
 
 from __future__ import annotations
@@ -76,17 +78,31 @@ _SUB_ERROR_REASON = {
     "CONTROL_OUTSIDE_WORKSPACE": pb.REASON_INVALID_TRAJECTORY,
     "METHOD_TIMEOUT": pb.REASON_TIMEOUT,
 }
-# Kortex TrajectoryErrorType (Base.proto, ValidateWaypointList) → arm.proto reason
+# Kortex TrajectoryErrorType NUMBER → (arm.proto reason, unit of error/min/max value, joint-specific).
+# Base.proto declares it with allow_alias (current and deprecated names share a number, Kinova-kortex2_Gen3_G3L
+# api_python/doc/markdown/enums/Base/TrajectoryErrorType.md) and which alias Name() returns depends on the
+# protobuf build, so never map by name. Numbers not listed: REASON_INVALID_TRAJECTORY.
 _TRAJECTORY_ERROR_REASON = {
-    "TRAJECTORY_ERROR_TYPE_INVALID_SPEED": pb.REASON_INVALID_JOINT_SPEED,
-    "TRAJECTORY_ERROR_TYPE_LARGE_SPEED": pb.REASON_INVALID_JOINT_SPEED,
-    "TRAJECTORY_ERROR_TYPE_INVALID_ACCELERATION": pb.REASON_INVALID_JOINT_ACCELERATION,
-    "TRAJECTORY_ERROR_TYPE_WRONG_STARTING_POINT": pb.REASON_CONTROL_WRONG_STARTING_POINT,
-    "TRAJECTORY_ERROR_TYPE_WRONG_STARTING_SPEED": pb.REASON_WRONG_STARTING_SPEED,
-    "TRAJECTORY_ERROR_TYPE_JOINT_POSITION_LIMIT": pb.REASON_JOINT_LIMIT,
-    "TRAJECTORY_ERROR_TYPE_WRONG_MODE": pb.REASON_WRONG_SERVOING_MODE,
-    "TRAJECTORY_ERROR_TYPE_ALREADY_RUNNING": pb.REASON_BUSY,
+    2: (pb.REASON_INVALID_TRAJECTORY, "", False),           # ACTUATOR_COUNT_MISMATCH
+    3: (pb.REASON_INVALID_TRAJECTORY, " s", False),         # INVALID_DURATION
+    5: (pb.REASON_INVALID_JOINT_SPEED, " °/s", True),       # INVALID_JOINT_SPEED, deprecated INVALID_SPEED
+    6: (pb.REASON_INVALID_JOINT_SPEED, " °/s", True),       # LARGE_SPEED (deprecated)
+    7: (pb.REASON_INVALID_JOINT_ACCELERATION, " °/s²", True),  # INVALID_JOINT_ACCELERATION, deprecated INVALID_ACCELERATION
+    9: (pb.REASON_INVALID_TRAJECTORY, "", False),           # INVALID_TRAJECTORY_SIZE, deprecated LARGE_SIZE
+    10: (pb.REASON_WRONG_SERVOING_MODE, "", False),         # WRONG_MODE (deprecated)
+    11: (pb.REASON_JOINT_LIMIT, "°", True),                 # INVALID_JOINT_POSITION, deprecated JOINT_POSITION_LIMIT
+    15: (pb.REASON_BUSY, "", False),                        # TRAJECTORY_ALREADY_RUNNING, deprecated ALREADY_RUNNING
+    16: (pb.REASON_CONTROL_WRONG_STARTING_POINT, "°", True),  # WRONG_STARTING_POINT (deprecated)
+    18: (pb.REASON_WRONG_STARTING_SPEED, " °/s", True),     # WRONG_STARTING_SPEED (deprecated)
+    24: (pb.REASON_INVALID_TRAJECTORY, " Nm", True),        # INVALID_JOINT_TORQUE
 }
+# AngularWaypoint.duration is the time "to reach this waypoint from the previous position", so waypoint 0
+# (the trajectory's start) is reached from the measured pose and needs a duration too. Kinova's ros_kortex
+# (kortex_driver/src/non-generated/driver/joint_trajectory_action_server.cpp) gives it 0.5 s because
+# "something too small gives errors" and raises every later one to >= 0.01 s because "very small durations
+# are rejected"; Kortex publishes no threshold, so these are the values known to pass a real arm.
+START_WAYPOINT_DURATION_S = 0.5
+MIN_WAYPOINT_DURATION_S = 0.01
 # VisionConfig Resolution enum name → (width, height)
 _RESOLUTIONS = {"RESOLUTION_320x240": (320, 240), "RESOLUTION_424x240": (424, 240),
                 "RESOLUTION_480x270": (480, 270), "RESOLUTION_640x480": (640, 480),
@@ -107,7 +123,10 @@ class KortexConfig(StrictModel):
     call_timeout_ms: int = Field(3000, ge=100, le=60000, description="RouterClientSendOptions.timeout_ms")
     feedback_rate_hz: float = Field(200.0, ge=10.0, le=1000.0, description="RefreshFeedback polling rate")
     waypoint_period_s: float = Field(0.05, ge=0.025, le=1.0,
-                                     description="resampling period of the angular waypoints (≥ 25 ms control cycle)")
+                                     description="longest interval between angular waypoints (≥ 25 ms control cycle)")
+    start_waypoint_duration_s: float = Field(START_WAYPOINT_DURATION_S, ge=MIN_WAYPOINT_DURATION_S, le=5.0,
+                                             description="duration of waypoint 0: from the measured pose to the "
+                                                         "trajectory's start (ros_kortex uses 0.5 s)")
     preprocess_allowance_s: float = Field(5.0, ge=0.05, le=60.0, description="wait for START after sending")
     completion_margin_s: float = Field(5.0, ge=0.05, le=60.0, description="wait for END past the trajectory's end")
     start_tolerance_rad: float = Field(1.0 * DEG, gt=0.0, le=0.2)
@@ -135,8 +154,8 @@ def _kortex() -> SimpleNamespace:
         from kortex_api.autogen.client_stubs.DeviceConfigClientRpc import DeviceConfigClient
         from kortex_api.autogen.client_stubs.DeviceManagerClientRpc import DeviceManagerClient
         from kortex_api.autogen.client_stubs.VisionConfigClientRpc import VisionConfigClient
-        from kortex_api.autogen.messages import (Base_pb2, Common_pb2, DeviceConfig_pb2, Errors_pb2, Session_pb2,
-                                                 VisionConfig_pb2)
+        from kortex_api.autogen.messages import (Base_pb2, Common_pb2, ControlConfig_pb2, DeviceConfig_pb2, Errors_pb2,
+                                                 Session_pb2, VisionConfig_pb2)
         from kortex_api.Exceptions.KException import KException
         from kortex_api.Exceptions.KServerException import KServerException
         from kortex_api.RouterClient import RouterClient, RouterClientSendOptions
@@ -164,16 +183,51 @@ def kortex_error_reason(k: SimpleNamespace, exc: Exception) -> tuple[int, str]:
     return _SUB_ERROR_REASON.get(sub_name, pb.REASON_BACKEND_ERROR), f"Kortex {code_name}/{sub_name}: {exc}"
 
 
+def trajectory_error(k: SimpleNamespace, e, times: np.ndarray | None = None) -> tuple[int, str]:
+    """(arm.proto reason, text) for one Kortex TrajectoryErrorElement: the type, the waypoint (and its time in
+    the trajectory), the joint, the value and the permitted range. Fields per TrajectoryErrorElement.md:
+    ``index`` is the actuator (0-based), ``waypoint_index`` the waypoint."""
+    number = int(e.error_type)
+    try:
+        name = k.Base_pb2.TrajectoryErrorType.Name(number).removeprefix("TRAJECTORY_ERROR_TYPE_")
+    except ValueError:
+        name = f"TrajectoryErrorType {number}"
+    reason, unit, per_joint = _TRAJECTORY_ERROR_REASON.get(number, (pb.REASON_INVALID_TRAJECTORY, "", False))
+    wp = int(e.waypoint_index)
+    where = f"waypoint {wp}"
+    if times is not None and 0 <= wp < len(times):
+        where += f" (t = {times[wp]:.3f} s)"
+    if per_joint:
+        where += f", J{int(e.index) + 1}"
+    lo, hi = float(e.min_value), float(e.max_value)
+    text = f"{name} at {where}: {float(e.error_value):.6g}{unit}"
+    if hi > lo:
+        text += f", permitted {lo:.6g} … {hi:.6g}{unit}"
+    elif lo:
+        text += f", minimum {lo:.6g}{unit}"
+    return reason, text + (f" ({e.message})" if e.message else "")
+
+
+def trajectory_report(k: SimpleNamespace, elements, times: np.ndarray | None = None) -> tuple[int, str] | None:
+    """Reason and text of a TrajectoryErrorReport's elements (the first decides the reason); None if empty."""
+    elements = list(elements)
+    if not elements:
+        return None
+    reason, text = trajectory_error(k, elements[0], times)
+    return reason, text + (f" (+{len(elements) - 1} more)" if len(elements) > 1 else "")
+
+
 def wrap_pi(a_rad: np.ndarray) -> np.ndarray:
-    return (np.asarray(a_rad) + math.pi) % (2 * math.pi) - math.pi
+    """Angles in (−π, π]: π stays π (a plain (a + π) mod 2π − π would give −π)."""
+    return math.pi - (math.pi - np.asarray(a_rad)) % (2 * math.pi)
 
 
 def resample(traj: JointTrajectory, period_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """(times, positions) at ``period_s`` (the last interval may be shorter), first and last sample kept."""
+    """(times, positions) at equal intervals of at most ``period_s``, first and last sample kept: no short
+    last interval (Kortex rejects very short waypoint durations)."""
     T = traj.duration_s
     n = max(1, int(math.ceil(T / period_s - 1e-9)))
-    t = np.minimum(np.arange(n + 1) * period_s, T)
-    t[-1] = T
+    t = np.linspace(0.0, T, n + 1)
     q = np.column_stack([np.interp(t, traj.t_s, traj.q[:, j]) for j in range(traj.dof)])
     return t, q
 
@@ -181,8 +235,10 @@ def resample(traj: JointTrajectory, period_s: float) -> tuple[np.ndarray, np.nda
 @dataclass
 class _Run:
     listener: ExecListener
-    duration_s: float
+    duration_s: float  # of the trajectory, after the start waypoint's lead_s
     sent_t: float
+    lead_s: float = 0.0
+    times: np.ndarray | None = None  # trajectory time of each waypoint
     start_t: float | None = None
     done: threading.Event = None  # type: ignore[assignment]
     stop_reason: tuple[int, str] | None = None
@@ -246,7 +302,17 @@ class KortexBackend(ArmBackend):
             self._devices = k.DeviceManagerClient(router)
             opts = self._options()
             self._dof = int(self._base.GetActuatorCount(options=opts).count)
-            hard = k.ControlConfigClient(router).GetKinematicHardLimits(options=opts)
+            control = k.ControlConfigClient(router)
+            hard = control.GetKinematicHardLimits(options=opts)
+            # the arm validates waypoint lists against its ANGULAR_TRAJECTORY soft limits (ros_kortex's
+            # action server raises them to the hard ones before ValidateWaypointList for that reason)
+            try:
+                mode = k.ControlConfig_pb2.ControlModeInformation()
+                mode.control_mode = k.ControlConfig_pb2.ANGULAR_TRAJECTORY
+                soft = control.GetKinematicSoftLimits(mode, options=opts)
+            except k.KException as e:
+                log.warning("kortex: GetKinematicSoftLimits(ANGULAR_TRAJECTORY) failed (%s); using the hard limits", e)
+                soft = None
             try:
                 v = k.DeviceConfigClient(router).GetFirmwareVersion(options=opts).firmware_version
                 firmware = f"{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}.{v & 0xFF}"
@@ -259,14 +325,14 @@ class KortexBackend(ArmBackend):
         except Exception as e:  # transport errors of the wheel are not all KExceptions
             self._disconnect()
             raise DeviceDisconnected(self.device, "connect", f"{type(e).__name__}: {e}") from e
-        self._info = self._limits_info(hard, firmware)
+        self._info = self._limits_info(hard, soft, firmware)
         self._read_feedback()
         self._halt.clear()
         self._feedback = threading.Thread(target=self._feedback_loop, name="kortex-feedback", daemon=True)
         self._feedback.start()
         log.info("kortex: connected to %s (%d actuators, firmware %s)", cfg.ip, self._dof, firmware)
 
-    def _limits_info(self, hard, firmware: str) -> BackendInfo:
+    def _limits_info(self, hard, soft, firmware: str) -> BackendInfo:
         cfg, n = self.config, self._dof
 
         def cfg_arr(v: list[float]) -> np.ndarray:
@@ -277,13 +343,16 @@ class KortexBackend(ArmBackend):
 
         vel = cfg_arr(cfg.velocity_limit_rad_s)
         acc = cfg_arr(cfg.acceleration_limit_rad_s2)
-        # the tighter of the arm's own hard limits and the configured ones
-        hv = np.asarray(list(hard.joint_speed_limits), dtype=np.float64) * DEG
-        ha = np.asarray(list(hard.joint_acceleration_limits), dtype=np.float64) * DEG
-        if hv.size == n:
-            vel = np.minimum(vel, hv)
-        if ha.size == n:
-            acc = np.minimum(acc, ha)
+        # the tightest of the arm's hard limits, its angular-trajectory soft limits and the configured ones
+        for lim in (hard, soft):
+            if lim is None:
+                continue
+            lv = np.asarray(list(lim.joint_speed_limits), dtype=np.float64) * DEG
+            la = np.asarray(list(lim.joint_acceleration_limits), dtype=np.float64) * DEG
+            if lv.size == n:
+                vel = np.minimum(vel, lv)
+            if la.size == n:
+                acc = np.minimum(acc, la)
         pos = cfg_arr(cfg.position_limit_rad)
         return BackendInfo(model=f"Kinova Gen3 {n}-DoF", dof=n, position_min_rad=-pos, position_max_rad=pos,
                            velocity_max_rad_s=vel, acceleration_max_rad_s2=acc, firmware_version=firmware,
@@ -390,7 +459,10 @@ class KortexBackend(ArmBackend):
     # --- trajectories -------------------------------------------------------------------------
 
     def waypoint_list(self, traj: JointTrajectory):
-        """The Kortex WaypointList for a trajectory: angles in degrees 0…360, durations from the previous."""
+        """The Kortex WaypointList for a trajectory (angles in degrees 0…360, each duration from the previous
+        position) and the trajectory time of each waypoint. Waypoint 0 is the trajectory's start, reached from
+        the measured pose in ``start_waypoint_duration_s``; the others are ≥ ``MIN_WAYPOINT_DURATION_S`` apart
+        (begin_trajectory refuses shorter trajectories)."""
         k = self._k
         t, q = resample(traj, self.config.waypoint_period_s)
         wl = k.Base_pb2.WaypointList()
@@ -400,13 +472,17 @@ class KortexBackend(ArmBackend):
             wp = wl.waypoints.add()
             wp.name = f"woundscan_{i}"
             wp.angular_waypoint.angles.extend([float(a) for a in np.mod(np.degrees(q[i]), 360.0)])
-            wp.angular_waypoint.duration = float(t[i] - t[i - 1]) if i else 0.0
-        return wl
+            wp.angular_waypoint.duration = float(t[i] - t[i - 1]) if i else self.config.start_waypoint_duration_s
+        return wl, t
 
     def begin_trajectory(self, trajectory: JointTrajectory, listener: ExecListener) -> None:
         k = self._k
         if trajectory.dof != self._dof:
             raise BackendRejected(pb.REASON_INVALID_TRAJECTORY, f"{trajectory.dof} joints, the arm has {self._dof}")
+        if trajectory.duration_s < MIN_WAYPOINT_DURATION_S:
+            raise BackendRejected(pb.REASON_INVALID_TRAJECTORY,
+                                  f"{trajectory.duration_s * 1000:.1f} ms trajectory: Kortex rejects waypoint durations "
+                                  f"under {MIN_WAYPOINT_DURATION_S * 1000:.0f} ms")
         with self._lock:
             if self._run is not None:
                 raise BackendRejected(pb.REASON_BUSY, "a trajectory is already executing")
@@ -426,16 +502,13 @@ class KortexBackend(ArmBackend):
             mode = k.Base_pb2.ServoingModeInformation()
             mode.servoing_mode = k.Base_pb2.SINGLE_LEVEL_SERVOING
             self._base.SetServoingMode(mode, options=opts)
-            wl = self.waypoint_list(trajectory)
+            wl, times = self.waypoint_list(trajectory)
             report = self._base.ValidateWaypointList(wl, options=opts)
-            errors = list(report.trajectory_error_report.trajectory_error_elements)
-            if errors:
-                e = errors[0]
-                name = k.Base_pb2.TrajectoryErrorType.Name(e.error_type)
-                raise BackendRejected(_TRAJECTORY_ERROR_REASON.get(name, pb.REASON_INVALID_TRAJECTORY),
-                                      f"ValidateWaypointList: {name} at waypoint {e.index}: {e.message}"
-                                      + (f" (+{len(errors) - 1} more)" if len(errors) > 1 else ""))
-            run = _Run(listener, trajectory.duration_s, time.monotonic())
+            refused = trajectory_report(k, report.trajectory_error_report.trajectory_error_elements, times)
+            if refused is not None:
+                raise BackendRejected(refused[0], f"ValidateWaypointList: {refused[1]}")
+            run = _Run(listener, trajectory.duration_s, time.monotonic(), lead_s=self.config.start_waypoint_duration_s,
+                       times=times)
             run.handle = self._base.OnNotificationActionTopic(self._on_action, k.Base_pb2.NotificationOptions(),
                                                               options=opts)
             with self._lock:
@@ -471,9 +544,13 @@ class KortexBackend(ArmBackend):
                 self._run = None
         elapsed = time.monotonic() - run.start_t if run.start_t is not None else 0.0
         s = self._sample
-        run.listener(ExecEvent(phase=phase, progress=min(elapsed / run.duration_s, 1.0) if run.duration_s else 1.0,
-                               elapsed_s=elapsed, reason=reason, text=text,
-                               q=tuple(s.q.tolist()) if s is not None else ()))
+        run.listener(ExecEvent(phase=phase, progress=self._progress(run, elapsed), elapsed_s=elapsed, reason=reason,
+                               text=text, q=tuple(s.q.tolist()) if s is not None else ()))
+
+    @staticmethod
+    def _progress(run: _Run, elapsed: float) -> float:
+        """Fraction of the trajectory done; the start waypoint's lead-in counts as none of it."""
+        return min(max((elapsed - run.lead_s) / run.duration_s, 0.0), 1.0) if run.duration_s else 1.0
 
     def _on_action(self, notification) -> None:
         """Kortex notification thread: never block here."""
@@ -496,6 +573,12 @@ class KortexBackend(ArmBackend):
         elif ev in (k.Base_pb2.ACTION_ABORT, k.Base_pb2.ACTION_PREPROCESS_ABORT):
             if run.stop_reason is not None:  # we asked for it (Stop, watchdog, e-stop): say why
                 reason, text = run.stop_reason
+            elif ev == k.Base_pb2.ACTION_PREPROCESS_ABORT:
+                # the arm refused the list while preprocessing: its reasons are in GetTrajectoryErrorReport
+                # (as ros_kortex's action server does); that is a blocking call, so not on this thread
+                threading.Thread(target=self._preprocess_aborted, args=(run,), name="kortex-error-report",
+                                 daemon=True).start()
+                return
             else:
                 try:
                     sub_name = k.Errors_pb2.SubErrorCodes.Name(notification.abort_details)
@@ -504,6 +587,16 @@ class KortexBackend(ArmBackend):
                 reason = _SUB_ERROR_REASON.get(sub_name, pb.REASON_BACKEND_ERROR)
                 text = f"Kortex ACTION_ABORT ({sub_name})"
             self._finish(run, pb.EXECUTION_PHASE_ABORTED, reason, text)
+
+    def _preprocess_aborted(self, run: _Run) -> None:
+        k = self._k
+        try:
+            report = self._base.GetTrajectoryErrorReport(options=self._options())
+            refused = trajectory_report(k, report.trajectory_error_elements, run.times)
+            reason, text = refused if refused is not None else (pb.REASON_INVALID_TRAJECTORY, "no error elements")
+        except Exception as e:  # the abort stands; say why its report is missing
+            reason, text = pb.REASON_BACKEND_ERROR, f"GetTrajectoryErrorReport failed: {e}"
+        self._finish(run, pb.EXECUTION_PHASE_ABORTED, reason, f"Kortex ACTION_PREPROCESS_ABORT: {text}")
 
     def _watch(self, run: _Run) -> None:
         """Progress while it runs; Stop + TIMEOUT if the arm never says END or ABORT."""
@@ -516,15 +609,15 @@ class KortexBackend(ArmBackend):
                     break
                 continue
             elapsed = now - run.start_t
-            if elapsed > run.duration_s + cfg.completion_margin_s:
+            if elapsed > run.lead_s + run.duration_s + cfg.completion_margin_s:
                 self._timeout(run, f"no ACTION_END / ACTION_ABORT within {cfg.completion_margin_s:g} s "
-                                   f"of the trajectory's end ({run.duration_s:.2f} s)")
+                                   f"of the trajectory's end ({run.lead_s:.2f} s + {run.duration_s:.2f} s)")
                 break
             s = self._sample
             with self._lock:  # never after the terminal event (_finish sets done under this lock)
                 if not run.done.is_set():
                     run.listener(ExecEvent(phase=pb.EXECUTION_PHASE_PROGRESS,
-                                           progress=min(elapsed / run.duration_s, 1.0), elapsed_s=elapsed,
+                                           progress=self._progress(run, elapsed), elapsed_s=elapsed,
                                            q=tuple(s.q.tolist()) if s is not None else ()))
         self._unsubscribe(run)
 
@@ -611,4 +704,5 @@ def create_backend(section: dict[str, Any], source: str, time_scale: float, seed
     return KortexBackend(validate(KortexConfig, section, f"{source} [kortex]"))
 
 
-__all__ = ["KortexBackend", "KortexConfig", "create_backend", "kortex_error_reason", "resample", "wrap_pi"]
+__all__ = ["KortexBackend", "KortexConfig", "MIN_WAYPOINT_DURATION_S", "START_WAYPOINT_DURATION_S", "create_backend",
+           "kortex_error_reason", "resample", "trajectory_error", "trajectory_report", "wrap_pi"]

@@ -23,6 +23,9 @@ class BaseClient:
     def ValidateWaypointList(self, waypointlist, deviceId=0, options=RouterClientSendOptions()):
         return self._dev(options).validate_waypoint_list(waypointlist)
 
+    def GetTrajectoryErrorReport(self, deviceId=0, options=RouterClientSendOptions()):
+        return self._dev(options).get_trajectory_error_report()
+
     def ExecuteWaypointTrajectory(self, waypointlist, deviceId=0, options=RouterClientSendOptions()):
         return self._dev(options).execute_waypoint_trajectory(waypointlist)
 

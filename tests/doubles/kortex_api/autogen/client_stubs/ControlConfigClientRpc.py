@@ -7,3 +7,7 @@ class ControlConfigClient:
 
     def GetKinematicHardLimits(self, deviceId=0, options=RouterClientSendOptions()):
         return self.router._device().call(self.router.transport, options).get_kinematic_hard_limits()
+
+    def GetKinematicSoftLimits(self, controlmodeinformation, deviceId=0, options=RouterClientSendOptions()):
+        return self.router._device().call(self.router.transport, options).get_kinematic_soft_limits(
+            controlmodeinformation)

@@ -9,7 +9,9 @@ class Enum:
     def __init__(self, name: str, values: dict[str, int]) -> None:
         self._name = name
         self._by_name = dict(values)
-        self._by_value = {v: k for k, v in values.items()}
+        self._by_value: dict[int, str] = {}
+        for k, v in values.items():  # allow_alias: Name() gives the first name declared for a number
+            self._by_value.setdefault(v, k)
 
     def Name(self, value: int) -> str:
         try:
