@@ -16,7 +16,7 @@ bench: bootstrap
 	$(VENV)/python -m bench
 
 proto: bootstrap
-	$(VENV)/python -m drivers.kinova.gen_proto
+	$(VENV)/python -m woundscan.drivers.kinova.gen_proto
 
 lock: bootstrap
 	@bash scripts/lock.sh

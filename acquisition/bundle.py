@@ -4,10 +4,10 @@
 <out_dir>/
   manifest.json        format, scan id, times, software, config, calibration, termination reason,
                        volume of interest, per-view poses and files, sim section (bench only)
-  recording.mcap       the scan's MCAP recording (written by acquisition.recorder)
+  recording.mcap       the scan's MCAP recording (written by woundscan.acquisition.recorder)
   cloud.ply            fused 1 mm cloud cropped to the VOI: base frame, metres, float32 x y z,
                        nx ny nz, uchar red green blue, int label
-  report.html          at-a-glance report (acquisition.report), images embedded
+  report.html          at-a-glance report (woundscan.acquisition.report), images embedded
   views/NNN/scan.ply   the view's scan: *scanner optical frame*, metres, x y z [nx ny nz]
                        [intensity] [red green blue]; manifest views[i].T_base_scanner maps it to base
   views/NNN/color.png  vision-module colour image (RGB, 8 bit)
@@ -48,10 +48,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from drivers.errors import ConfigError, WoundscanError
-from drivers.transforms import check_T
-from drivers.types import Calibration
-from nbv.types import Box
+from woundscan.core.errors import ConfigError, WoundscanError
+from woundscan.core.transforms import check_T
+from woundscan.core.types import Calibration
+from woundscan.nbv.types import Box
 
 log = logging.getLogger(__name__)
 
@@ -438,7 +438,7 @@ class BundleWriter:
         self._finished = True
         if report:
             try:
-                from acquisition.report import write_report
+                from woundscan.acquisition.report import write_report
 
                 self._manifest["report"] = write_report(self.dir, self._manifest).name
             except Exception as e:  # the data matter more than their summary: never lose the bundle over it

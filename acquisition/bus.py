@@ -38,10 +38,10 @@ import zenoh
 from google.protobuf.message import Message
 from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
-from acquisition import schemas
-from acquisition.config import StrictModel, format_validation_error
-from acquisition.malloc import keep_freed_memory  # noqa: F401  (re-exported: the bus applies it)
-from drivers.errors import ConfigError, WoundscanError
+from woundscan.acquisition import schemas
+from woundscan.core.config import StrictModel, format_validation_error
+from woundscan.acquisition.malloc import keep_freed_memory  # noqa: F401  (re-exported: the bus applies it)
+from woundscan.core.errors import ConfigError, WoundscanError
 
 log = logging.getLogger(__name__)
 

@@ -39,12 +39,12 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 
-from acquisition.config import StrictModel
-from drivers.errors import WoundscanError
-from acquisition.scan import gated_trajectory
-from drivers.kinova.motion import MotionError
-from drivers.transforms import inv, make_T, pose_error
-from safety.gate import GateRejection
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import WoundscanError
+from woundscan.acquisition.scan import gated_trajectory
+from woundscan.drivers.kinova.motion import MotionError
+from woundscan.core.transforms import inv, make_T, pose_error
+from woundscan.safety.gate import GateRejection
 
 log = logging.getLogger(__name__)
 
@@ -211,7 +211,7 @@ def solve_view_batch(calibration, kinematics_cfg, targets: list[NDArray], q_seed
     """Joint solutions for ``targets`` (None where unreachable), each seeded from the previous one.
 
     Runs in the worker process: pinocchio holds the GIL for the length of its calls."""
-    from drivers.kinova.kinematics import Gen3Kinematics
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 
     kin = Gen3Kinematics(calibration=calibration, config=kinematics_cfg)
     out: list[NDArray | None] = []

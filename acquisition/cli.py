@@ -10,22 +10,22 @@ import importlib
 import logging
 import sys
 
-from drivers.errors import WoundscanError
+from woundscan.core.errors import WoundscanError
 
 # module → it defines ``register(subparsers)`` adding one or more subcommands whose handler is
 # ``args.func(args) -> int`` (the exit code). Order is the order in ``--help``.
 COMMAND_MODULES = [
-    "acquisition.cmd_scan",  # scan, daemon
-    "acquisition.cmd_monitor",  # monitor
-    "acquisition.cmd_ctl",  # ctl status|start|abort|ack
-    "acquisition.cmd_router",  # router
-    "acquisition.cmd_pki",  # pki init, pki issue
-    "acquisition.cmd_recover",  # recover
-    "mocks.cli",  # sim phantoms, sim snapshot
-    "drivers.kinova.server_main",  # arm-server
-    "acquisition.cmd_nbv_eval",  # nbv-eval
-    "acquisition.cmd_devices",  # devices
-    "acquisition.cmd_calibrate",  # calibrate (PhoXi hand-eye)
+    "woundscan.acquisition.cmd_scan",  # scan, daemon
+    "woundscan.acquisition.cmd_monitor",  # monitor
+    "woundscan.acquisition.cmd_ctl",  # ctl status|start|abort|ack
+    "woundscan.acquisition.cmd_router",  # router
+    "woundscan.acquisition.cmd_pki",  # pki init, pki issue
+    "woundscan.acquisition.cmd_recover",  # recover
+    "woundscan.mocks.cli",  # sim phantoms, sim snapshot
+    "woundscan.drivers.kinova.server_main",  # arm-server
+    "woundscan.acquisition.cmd_nbv_eval",  # nbv-eval
+    "woundscan.acquisition.cmd_devices",  # devices
+    "woundscan.acquisition.cmd_calibrate",  # calibrate (PhoXi hand-eye)
 ]
 
 

@@ -1,4 +1,4 @@
-"""``woundscan calibrate``: measure the PhoXi's hand-eye calibration at the station (``acquisition.calibrate``).
+"""``woundscan calibrate``: measure the PhoXi's hand-eye calibration at the station (``woundscan.acquisition.calibrate``).
 
 On the simulated bench the scene is a phantom and the summary also says how far the nominal and the
 new calibration are from the bench's true (injected) one. ``--save FILE`` writes a ``[calibration]``
@@ -13,15 +13,15 @@ import json
 import math
 from pathlib import Path
 
-from drivers.errors import ConfigError
-from drivers.priority import raise_priority, set_realtime
+from woundscan.core.errors import ConfigError
+from woundscan.drivers.priority import raise_priority, set_realtime
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
-    from acquisition.calibrate import CalibrationError, HandEyeCalibration, HandEyeConfig, calibration_toml
-    from acquisition.cmd_scan import _check_scene_arg, _overrides, _with_station
-    from acquisition.settings import load_config
-    from drivers.transforms import pose_error
+    from woundscan.acquisition.calibrate import CalibrationError, HandEyeCalibration, HandEyeConfig, calibration_toml
+    from woundscan.acquisition.cmd_scan import _check_scene_arg, _overrides, _with_station
+    from woundscan.acquisition.settings import load_config
+    from woundscan.core.transforms import pose_error
 
     _check_scene_arg(args.scene)
     if args.save is not None and args.save.exists() and not args.force:
@@ -81,7 +81,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from acquisition.cmd_scan import _common
+    from woundscan.acquisition.cmd_scan import _common
 
     p = subparsers.add_parser("calibrate", help="measure the PhoXi hand-eye calibration (simulated bench by default)")
     _common(p)

@@ -19,12 +19,12 @@ import asyncio
 import json
 import sys
 
-from acquisition.cmd_monitor import add_tls_args, tls_from_args
+from woundscan.acquisition.cmd_monitor import add_tls_args, tls_from_args
 
 
 async def _run(args: argparse.Namespace) -> int:
-    from acquisition.bus import BusClient, BusConfig, CommandRejected
-    from acquisition.config import validate
+    from woundscan.acquisition.bus import BusClient, BusConfig, CommandRejected
+    from woundscan.core.config import validate
 
     tls = tls_from_args(args, "operator")
     cfg = validate(BusConfig, {"mode": "client", "connect": list(args.connect), "station": args.station,

@@ -44,7 +44,7 @@ async def _timed(device: str, timeout_s: float, fn: Callable[[], Awaitable[Check
 
 
 async def check_arm(address: str, timeout_s: float) -> Check:
-    from drivers.kinova.client import query_arm_server
+    from woundscan.drivers.kinova.client import query_arm_server
 
     info, vision = await query_arm_server(address, timeout_s)
     cal = "vision calibration available" if vision is not None else "NO vision-module calibration"
@@ -55,9 +55,9 @@ async def check_arm(address: str, timeout_s: float) -> Check:
 
 async def check_scanner(cfg, timeout_s: float) -> Check:
     if cfg.backend == "gige":
-        from drivers.phoxi.gige import probe
+        from woundscan.drivers.phoxi.gige import probe
     else:
-        from drivers.phoxi.phoxi_control import probe
+        from woundscan.drivers.phoxi.phoxi_control import probe
     r = await probe(cfg, timeout_s)
     intr = r.get("intrinsics", {})
     return Check("scanner", True, f"{r['device']}: answers; {intr.get('width')}×{intr.get('height')}",
@@ -66,14 +66,14 @@ async def check_scanner(cfg, timeout_s: float) -> Check:
 
 async def check_camera(cfg, timeout_s: float) -> Check:
     if cfg.backend == "rtsp":
-        from drivers.realsense import probe
+        from woundscan.drivers.realsense import probe
 
         results = await probe(cfg, timeout_s)
         bad = [r for r in results if not r.ok]
         text = "; ".join(f"{r.kind} {r.location}: " + (f"{r.width}×{r.height} {r.format}" if r.ok else r.error)
                          for r in results)
         return Check("camera", not bad, text, {"streams": [asdict(r) for r in results]})
-    from drivers.realsense import list_devices
+    from woundscan.drivers.realsense import list_devices
 
     devs = await asyncio.to_thread(list_devices)
     serials = [d.serial for d in devs]
@@ -87,7 +87,7 @@ async def check_camera(cfg, timeout_s: float) -> Check:
 
 
 async def check_estop(cfg) -> Check:
-    from safety.estop import EstopReader
+    from woundscan.safety.estop import EstopReader
 
     reader = EstopReader(cfg)
     await reader.open()  # waits for the first valid frame (first_frame_timeout_s)
@@ -104,21 +104,21 @@ def _discover() -> list[Awaitable[Check]]:
     """What can be found without configuration (each lookup in a thread: vendor discovery blocks)."""
 
     async def gentl() -> Check:
-        from drivers.phoxi.gige import list_devices
+        from woundscan.drivers.phoxi.gige import list_devices
 
         devs = await asyncio.to_thread(list_devices)
         return Check("gentl", None, "GigE Vision devices: " + (", ".join(
             f"{d.get('model')} serial {d.get('serial_number')}" for d in devs) or "none"), {"devices": devs})
 
     async def phoxi_control() -> Check:
-        from drivers.phoxi.phoxi_control import list_devices
+        from woundscan.drivers.phoxi.phoxi_control import list_devices
 
         devs = await asyncio.to_thread(list_devices)
         return Check("phoxi-ctl", None, "PhoXi Control devices: " + (", ".join(
             str(d.get("id")) for d in devs) or "none"), {"devices": devs})
 
     async def realsense() -> Check:
-        from drivers.realsense import list_devices
+        from woundscan.drivers.realsense import list_devices
 
         devs = await asyncio.to_thread(list_devices)
         return Check("realsense", None, "USB RealSense: " + (", ".join(f"{d.name} {d.serial}" for d in devs)
@@ -150,7 +150,7 @@ async def run_checks(cfg, timeout_s: float) -> list[Check]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from acquisition.settings import load_config
+    from woundscan.acquisition.settings import load_config
 
     cfg = load_config(args.config, {"mode": "hardware"} if args.config else None)
     checks = asyncio.run(run_checks(cfg, args.timeout))

@@ -8,13 +8,13 @@ import signal
 import sys
 from pathlib import Path
 
-from drivers.errors import ConfigError
+from woundscan.core.errors import ConfigError
 
 
 def tls_from_args(args: argparse.Namespace, role: str):
     """``--pki DIR --name NAME`` (site directory of ``woundscan pki``) or ``--ca/--cert/--key``."""
-    from acquisition.bus import BusTlsConfig
-    from acquisition.pki import SitePki
+    from woundscan.acquisition.bus import BusTlsConfig
+    from woundscan.acquisition.pki import SitePki
 
     explicit = [args.ca, args.cert, args.key]
     if args.pki is not None:
@@ -46,9 +46,9 @@ def add_tls_args(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from acquisition.bus import BusConfig
-    from acquisition.config import validate
-    from acquisition.monitor import Monitor, run_monitor
+    from woundscan.acquisition.bus import BusConfig
+    from woundscan.core.config import validate
+    from woundscan.acquisition.monitor import Monitor, run_monitor
 
     tls = tls_from_args(args, "monitor")
     cfg = validate(BusConfig, {"mode": "client", "connect": list(args.connect),
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     async def main() -> int:
         bridge = None
         if args.foxglove is not None:
-            from acquisition.foxglove_bridge import FoxgloveBridge
+            from woundscan.acquisition.foxglove_bridge import FoxgloveBridge
 
             bridge = FoxgloveBridge(args.foxglove, host=args.foxglove_host, images=not args.no_images)
             print(f"monitor: Foxglove live server at {bridge.url}", file=sys.stderr, flush=True)

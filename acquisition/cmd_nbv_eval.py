@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from drivers.errors import ConfigError
+from woundscan.core.errors import ConfigError
 
 
 def register(subparsers) -> None:
@@ -58,8 +58,8 @@ def _field_values(items: list[str], flag: str) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from acquisition.nbv_eval import EvalConfig, format_table, run_eval, write_json
-    from nbv.planner import PlannerConfig
+    from woundscan.acquisition.simbench.nbv_eval import EvalConfig, format_table, run_eval, write_json
+    from woundscan.nbv.planner import PlannerConfig
 
     if args.seed < 0:
         raise ConfigError(f"--seed must be >= 0, got {args.seed}")
@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     kw.update(extra)
     if args.reference_directions is not None:
         kw["reference_directions"] = args.reference_directions
-    from acquisition.config import validate
+    from woundscan.core.config import validate
 
     cfg = validate(EvalConfig, {**kw, "planner": validate(PlannerConfig, planner_kw, "nbv-eval").model_dump()},
                    "nbv-eval")

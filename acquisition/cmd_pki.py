@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from drivers.errors import ConfigError
+from woundscan.core.errors import ConfigError
 
 
 def run_init(args: argparse.Namespace) -> int:
-    from acquisition.pki import SitePki
+    from woundscan.acquisition.pki import SitePki
 
     p = SitePki.init(args.dir, site=args.site, days=args.ca_days)
     issued = [p.issue("router", args.site, hosts=args.router_host or None, days=args.days)]
@@ -22,7 +22,7 @@ def run_init(args: argparse.Namespace) -> int:
 
 
 def run_issue(args: argparse.Namespace) -> int:
-    from acquisition.pki import SitePki
+    from woundscan.acquisition.pki import SitePki
 
     if args.host and args.role != "router":
         raise ConfigError("--host is for router certificates (the names clients dial)")
@@ -32,7 +32,7 @@ def run_issue(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from acquisition.pki import ROLES
+    from woundscan.acquisition.pki import ROLES
 
     p = subparsers.add_parser("pki", help="site certificates: a CA and one certificate per endpoint")
     sub = p.add_subparsers(dest="pki_command", metavar="ACTION", required=True)

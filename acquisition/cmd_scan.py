@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers.errors import ConfigError
-from drivers.priority import raise_priority, set_realtime
+from woundscan.core.errors import ConfigError
+from woundscan.drivers.priority import raise_priority, set_realtime
 
 log = logging.getLogger(__name__)
 
@@ -119,12 +119,12 @@ def format_summary(outcome, metrics: dict[str, Any], sim: bool) -> str:
 
 async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool = False):
     """Bring up the station (sim bench or hardware), run ``body(daemon, bench)``, tear everything down."""
-    from acquisition.bus import Bus
-    from acquisition.daemon import Daemon, DeviceSet
+    from woundscan.acquisition.bus import Bus
+    from woundscan.acquisition.daemon import Daemon, DeviceSet
 
     bench = None
     if cfg.mode == "sim":
-        from acquisition.simbench import SimBench, default_workdir
+        from woundscan.acquisition.simbench.bench import SimBench, default_workdir
 
         bench = SimBench(cfg, workdir or default_workdir())
         try:
@@ -139,7 +139,7 @@ async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool =
                                      if k in scene.ground_truth},
                     "injected_errors": cfg.sim.errors.model_dump(mode="json"), "time_scale": cfg.sim.time_scale}
     else:
-        from acquisition.hardware import hardware_devices
+        from woundscan.acquisition.hardware import hardware_devices
 
         deviceset = await hardware_devices(cfg)
         sim_info = None
@@ -170,7 +170,7 @@ async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool =
 
 
 def run_scan(args: argparse.Namespace) -> int:
-    from acquisition.settings import load_config
+    from woundscan.acquisition.settings import load_config
 
     _check_scene_arg(args.scene)
     cfg = load_config(args.config, _overrides(args))
@@ -205,7 +205,7 @@ def outcome_dict(o) -> dict[str, Any]:
 
 
 def run_daemon(args: argparse.Namespace) -> int:
-    from acquisition.settings import load_config
+    from woundscan.acquisition.settings import load_config
 
     _check_scene_arg(args.scene)
     cfg = load_config(args.config, _overrides(args))

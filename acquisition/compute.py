@@ -40,20 +40,20 @@ from dataclasses import dataclass
 from multiprocessing.shared_memory import SharedMemory
 from typing import Any
 
-from drivers.priority import in_spawned_child
+from woundscan.drivers.priority import in_spawned_child
 
 if in_spawned_child():
     # A spawned worker: give up the daemon's raised priority before the heavy imports below
     # (Open3D, Pinocchio: seconds of CPU that would otherwise compete with the daemon's loop),
     # and leave Ctrl-C and a service stop to the daemon, which ends this worker itself.
-    from drivers.priority import leave_stop_signals_to_the_daemon, lower_priority
+    from woundscan.drivers.priority import leave_stop_signals_to_the_daemon, lower_priority
 
     lower_priority()
     leave_stop_signals_to_the_daemon()
 
 import numpy as np
 
-from drivers.errors import DeviceError, WoundscanError
+from woundscan.core.errors import DeviceError, WoundscanError
 
 log = logging.getLogger(__name__)
 
@@ -68,10 +68,10 @@ class ScanSetup:
 
     voi_lo: np.ndarray
     voi_hi: np.ndarray
-    calibration: Any  # drivers.types.Calibration (nominal)
+    calibration: Any  # woundscan.core.types.Calibration (nominal)
     kinematics_cfg: Any
     limits: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # arm's position min/max, velocity max
-    obstacles: list  # drivers.kinova.collision.Obstacle
+    obstacles: list  # woundscan.drivers.kinova.collision.Obstacle
     view_ik_cfg: Any
     skin_points: np.ndarray
     model_cfg: Any
@@ -86,7 +86,7 @@ class ScanSetup:
 
 @dataclass
 class ViewOutcome:
-    registration: Any  # nbv.types.RegistrationResult
+    registration: Any  # woundscan.nbv.types.RegistrationResult
     mask: np.ndarray | None  # inflated detection mask of the view's RGB image (colour grid)
     tissue: np.ndarray | None
     detected: bool
@@ -96,7 +96,7 @@ class ViewOutcome:
     coverage_estimate: float | None
     time_s: float
     # where the model sits in the base frame after this view: whether the in-scan hand-eye estimate
-    # was applied and, if not, why (nbv.registration.AnchorReport, as plain values; None = not anchored)
+    # was applied and, if not, why (woundscan.nbv.registration.AnchorReport, as plain values; None = not anchored)
     anchor: dict[str, Any] | None = None
 
 
@@ -200,7 +200,7 @@ def _worker_init() -> None:
     # Below the daemon and the arm server: on a loaded host the safety-relevant processes (state
     # stream, keep-alives, supervisor) must get the CPU first; heavy compute only gets slower.
     # Absolute, not relative: the daemon that spawned this runs at a raised priority.
-    from drivers.priority import leave_stop_signals_to_the_daemon, lower_priority
+    from woundscan.drivers.priority import leave_stop_signals_to_the_daemon, lower_priority
 
     lower_priority()
     leave_stop_signals_to_the_daemon()  # again: a worker spawned where the import-time block did not run
@@ -222,12 +222,12 @@ def _exit_with_parent(sentinel: int) -> None:
 
 
 def _w_new_scan(setup: ScanSetup) -> None:
-    from acquisition.detection import make_detector
-    from drivers.kinova.collision import CollisionConfig, CollisionModel, ViewIK
-    from drivers.kinova.kinematics import Gen3Kinematics
-    from nbv.model import ReconstructionModel
-    from nbv.planner import NbvPlanner
-    from nbv.types import Box
+    from woundscan.acquisition.detection import make_detector
+    from woundscan.drivers.kinova.collision import CollisionConfig, CollisionModel, ViewIK
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+    from woundscan.nbv.model import ReconstructionModel
+    from woundscan.nbv.planner import NbvPlanner
+    from woundscan.nbv.types import Box
 
     kin = Gen3Kinematics(calibration=setup.calibration, config=setup.kinematics_cfg)
     if setup.limits is not None:
@@ -290,10 +290,10 @@ def _thin(points: np.ndarray, voxel: float) -> np.ndarray:
 def _w_add_view(index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
     import time
 
-    from acquisition.detection import inflate_mask
-    from acquisition.projection import project_onto_points
-    from drivers.transforms import inv
-    from nbv.convert import labels_from_projection, scan_to_view
+    from woundscan.acquisition.detection import inflate_mask
+    from woundscan.acquisition.projection import project_onto_points
+    from woundscan.core.transforms import inv
+    from woundscan.nbv.convert import labels_from_projection, scan_to_view
 
     t0 = time.perf_counter()
     s: ScanSetup = _STATE["setup"]
@@ -341,7 +341,7 @@ def _w_fused(voxel_m: float):
 
 
 def _w_setup_evaluator(scene) -> None:
-    from acquisition.evaluate import Evaluator
+    from woundscan.acquisition.evaluate import Evaluator
 
     _STATE_EVAL["evaluator"] = Evaluator(scene)
 
@@ -361,11 +361,11 @@ def _w_warm() -> float:
     """Import what a scan's first call needs (Open3D, Pinocchio/coal, scikit-learn, the detector):
     seconds of work that otherwise sat between the wound's detection and the first move."""
     t = time.perf_counter()
-    import acquisition.detection  # noqa: F401
-    import drivers.kinova.collision  # noqa: F401
-    import nbv.model  # noqa: F401
-    import nbv.planner  # noqa: F401
-    import sklearn.cluster  # noqa: F401  (nbv.hypotheses imports it where it clusters, not at import)
+    import woundscan.acquisition.detection  # noqa: F401
+    import woundscan.drivers.kinova.collision  # noqa: F401
+    import woundscan.nbv.model  # noqa: F401
+    import woundscan.nbv.planner  # noqa: F401
+    import sklearn.cluster  # noqa: F401  (woundscan.nbv.hypotheses imports it where it clusters, not at import)
 
     return time.perf_counter() - t
 

@@ -23,24 +23,24 @@ from typing import Any
 
 import numpy as np
 
-from acquisition import schemas
-from acquisition.compute import ComputeWorker
-from acquisition.bus import AbortCommand, AckFaultCommand, Bus, BusLogHandler, CommandError, StartCommand
-from acquisition.detection import WoundDetector, make_detector
-from acquisition.looplag import LoopLagMonitor
-from acquisition.recorder import prepare_writer_process
-from acquisition.scan import JOINT_NAMES, Progress, ScanOutcome, ScanRequest, ScanRun, StationContext
-from acquisition.settings import WoundscanConfig
-from drivers.device import Device
-from drivers.errors import DeviceError, WoundscanError
-from drivers.kinova.client import ArmClient
-from drivers.kinova.collision import CollisionModel
-from drivers.kinova.kinematics import Gen3Kinematics
-from drivers.sensors import RgbdCamera, Scanner
-from drivers.types import Calibration
-from safety.estop import EstopConfig, EstopReader
-from safety.gate import TrajectoryGate
-from safety.supervisor import Supervisor, arm_client_states
+from woundscan.acquisition import schemas
+from woundscan.acquisition.compute import ComputeWorker
+from woundscan.acquisition.bus import AbortCommand, AckFaultCommand, Bus, BusLogHandler, CommandError, StartCommand
+from woundscan.acquisition.detection import WoundDetector, make_detector
+from woundscan.acquisition.looplag import LoopLagMonitor
+from woundscan.acquisition.recorder import prepare_writer_process
+from woundscan.acquisition.scan import JOINT_NAMES, Progress, ScanOutcome, ScanRequest, ScanRun, StationContext
+from woundscan.acquisition.settings import WoundscanConfig
+from woundscan.core.device import Device
+from woundscan.core.errors import DeviceError, WoundscanError
+from woundscan.drivers.kinova.client import ArmClient
+from woundscan.drivers.kinova.collision import CollisionModel
+from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.core.sensors import RgbdCamera, Scanner
+from woundscan.core.types import Calibration
+from woundscan.safety.estop import EstopConfig, EstopReader
+from woundscan.safety.gate import TrajectoryGate
+from woundscan.safety.supervisor import Supervisor, arm_client_states
 
 log = logging.getLogger(__name__)
 

@@ -29,8 +29,8 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, field_validator, model_validator
 
-from acquisition.config import StrictModel
-from drivers.errors import ConfigError, WoundscanError
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import ConfigError, WoundscanError
 
 log = logging.getLogger(__name__)
 

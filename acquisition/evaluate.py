@@ -1,5 +1,5 @@
 """Simulated bench only: coverage and accuracy of a fused cloud against the phantom's ground truth,
-exactly as DESIGN.md "Ground truth and metrics" defines them (nbv.metrics does the work)."""
+exactly as DESIGN.md "Ground truth and metrics" defines them (woundscan.nbv.metrics does the work)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from nbv.metrics import GroundTruth, accuracy, coverage
+from woundscan.nbv.metrics import GroundTruth, accuracy, coverage
 
 
 class Evaluator:

@@ -26,9 +26,9 @@ import foxglove
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from acquisition import schemas
-from acquisition.bus import PATIENT_DATA_TOPICS, TOPICS
-from drivers.errors import WoundscanError
+from woundscan.acquisition import schemas
+from woundscan.acquisition.bus import PATIENT_DATA_TOPICS, TOPICS
+from woundscan.core.errors import WoundscanError
 
 log = logging.getLogger(__name__)
 

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from acquisition.daemon import DeviceSet
-from acquisition.settings import WoundscanConfig
-from drivers.errors import ConfigError, DeviceError
-from drivers.types import Calibration, default_calibration
+from woundscan.acquisition.daemon import DeviceSet
+from woundscan.acquisition.settings import WoundscanConfig
+from woundscan.core.errors import ConfigError, DeviceError
+from woundscan.core.types import Calibration, default_calibration
 
 
 def missing_for_hardware(cfg: WoundscanConfig) -> list[str]:
@@ -41,7 +41,7 @@ def missing_for_hardware(cfg: WoundscanConfig) -> list[str]:
 async def station_calibration(cfg: WoundscanConfig, timeout_s: float = 5.0) -> Calibration:
     """The station's calibration: the configured mounts plus the vision module's own calibration
     as the arm service reports it."""
-    from drivers.kinova.client import query_arm_server
+    from woundscan.drivers.kinova.client import query_arm_server
 
     nominal = default_calibration()
     try:
@@ -63,8 +63,8 @@ async def hardware_devices(cfg: WoundscanConfig) -> DeviceSet:
     gaps = missing_for_hardware(cfg)
     if gaps:
         raise ConfigError("mode = \"hardware\" needs: " + "; ".join(gaps))
-    from drivers.phoxi.config import make_scanner
-    from drivers.realsense import make_camera
+    from woundscan.drivers.phoxi.config import make_scanner
+    from woundscan.drivers.realsense import make_camera
 
     calibration = await station_calibration(cfg)
     scanner = make_scanner(cfg.scanner)

@@ -11,10 +11,10 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 
-from drivers.errors import WoundscanError
-from drivers.transforms import apply
-from drivers.types import RgbdFrame
-from nbv.types import Box
+from woundscan.core.errors import WoundscanError
+from woundscan.core.transforms import apply
+from woundscan.core.types import RgbdFrame
+from woundscan.nbv.types import Box
 
 
 class LocalizationError(WoundscanError):

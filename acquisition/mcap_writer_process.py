@@ -2,12 +2,12 @@
 
 foxglove-sdk's ``Channel.log`` holds the GIL while it copies, CRCs and writes a message (measured:
 a 2 ms sleeper overshot 64–100 ms per 20 MB message), so in the daemon's process it stalls the
-event loop. This process owns the foxglove writer instead; ``acquisition.recorder`` keeps the queue,
+event loop. This process owns the foxglove writer instead; ``woundscan.acquisition.recorder`` keeps the queue,
 flush timing, fsync, writeback and error diagnosis and sends requests over a pipe.
 
-Started as ``python -m acquisition.mcap_writer_process FD NICE KEEP``: FD is its end of a
+Started as ``python -m woundscan.acquisition.mcap_writer_process FD NICE KEEP``: FD is its end of a
 ``multiprocessing`` duplex pipe, NICE the priority it lowers itself to, KEEP the freed memory
-glibc's malloc may keep for reuse (``acquisition.malloc``). It imports foxglove only
+glibc's malloc may keep for reuse (``woundscan.acquisition.malloc``). It imports foxglove only
 (~0.25 s to start), plus what a ``build`` request's function needs, on first use.
 
 Requests (tuples; ``log``/``build`` carry their payload as following byte messages, ``logshm``
@@ -118,11 +118,11 @@ if __name__ == "__main__":
 
     # Ctrl-C on the daemon's terminal, or a service manager's SIGTERM to the whole service, reaches
     # this process too; the daemon handles it and closes the recording through us
-    # (drivers.priority.leave_stop_signals_to_the_daemon says why; not imported here, to keep this
+    # (woundscan.drivers.priority.leave_stop_signals_to_the_daemon says why; not imported here, to keep this
     # process's start-up light). EOF on the pipe or SIGKILL ends it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    from acquisition.malloc import keep_freed_memory
+    from woundscan.acquisition.malloc import keep_freed_memory
 
     _conn = Connection(int(sys.argv[1]))
     _lower_priority(int(sys.argv[2]))

@@ -33,12 +33,12 @@ from typing import Any
 
 import zenoh
 
-from acquisition import schemas
-from acquisition.bus import (
+from woundscan.acquisition import schemas
+from woundscan.acquisition.bus import (
     KEY_ROOT, PATIENT_DATA_TOPICS, TOPICS, BusConfig, _init_zenoh_logging, alive_key,
     check_station, make_zenoh_config, topic_key,
 )
-from drivers.errors import WoundscanError
+from woundscan.core.errors import WoundscanError
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ Sink = Callable[[str, str, str, bytes, int], None]
 
 _LEVELS = {1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "FATAL"}
 _RATE_WINDOW_S = 5.0
-# acquisition.scan.Stage's values in scan order (not imported: the scan pulls in the planner, which a
+# woundscan.acquisition.scan.Stage's values in scan order (not imported: the scan pulls in the planner, which a
 # monitor at a desk does not need); timings are shown in this order so a redrawn line does not reshuffle
 _STAGE_ORDER = ("initial_capture", "detect", "locate", "initial_pose", "move", "acquire", "register", "plan",
                 "finalize", "done")

@@ -35,7 +35,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from drivers.errors import ConfigError, WoundscanError
+from woundscan.core.errors import ConfigError, WoundscanError
 
 ROLES = ("router", "station", "operator", "monitor")
 NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,31}$"  # same as a station name: a device, never a person's name

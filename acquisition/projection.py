@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.transforms import apply
-from drivers.types import CameraIntrinsics
+from woundscan.core.transforms import apply
+from woundscan.core.types import CameraIntrinsics
 
 
 @dataclass

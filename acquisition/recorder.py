@@ -62,9 +62,9 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 from pydantic import Field
 
-from acquisition.config import StrictModel
-from drivers.errors import DeviceError, WoundscanError
-from drivers.priority import WORKER_NICE
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import DeviceError, WoundscanError
+from woundscan.drivers.priority import WORKER_NICE
 
 log = logging.getLogger(__name__)
 
@@ -424,7 +424,7 @@ _spare: tuple[subprocess.Popen, Any] | None = None
 def _launch_writer_process() -> tuple[subprocess.Popen, Any]:
     ours, theirs = mp.Pipe(duplex=True)
     try:
-        proc = subprocess.Popen([sys.executable, "-m", "acquisition.mcap_writer_process", str(theirs.fileno()),
+        proc = subprocess.Popen([sys.executable, "-m", "woundscan.acquisition.mcap_writer_process", str(theirs.fileno()),
                                  str(WORKER_NICE), str(WRITER_MALLOC_KEEP_BYTES)],
                                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
     finally:
@@ -699,7 +699,7 @@ class Recorder:
             raise RecorderError("recorder", "write", f"attachment {name!r}: queue full")
 
     def add_calibration(self, calibration: Any, name: str = "calibration.json") -> None:
-        """Attach a ``drivers.types.Calibration`` as JSON (metres, 4×4 ``T_a_b``, pinhole intrinsics)."""
+        """Attach a ``woundscan.core.types.Calibration`` as JSON (metres, 4×4 ``T_a_b``, pinhole intrinsics)."""
         self.add_attachment(name, "application/json", json.dumps(calibration.to_dict(), indent=1).encode())
 
     # statistics ---------------------------------------------------------------------------

@@ -24,24 +24,24 @@ from typing import Any
 
 import numpy as np
 
-from acquisition import schemas
-from acquisition.bundle import BundleCloud, BundleWriter, new_scan_id
-from acquisition.compute import ComputeError, ComputeWorker, ScanSetup, ViewOutcome
-from acquisition.detection import Detection, WoundDetector
-from acquisition.localize import LocalizationError, WoundLocation, locate_wound
-from acquisition.recorder import Recorder
-from acquisition.settings import WoundscanConfig
-from drivers.errors import DeviceError, WoundscanError
-from drivers.kinova.client import ArmAborted, ArmClient
-from drivers.kinova.collision import ViewIKConfig
-from drivers.kinova.kinematics import Gen3Kinematics
-from drivers.kinova.motion import MotionError, plan_ptp
-from drivers.sensors import RgbdCamera, Scanner
-from drivers.types import Calibration, RgbdFrame, ScanFrame
-from nbv.types import RegistrationResult, ViewHypothesis
-from safety.gate import GateContext, GateRejection, TrajectoryGate
-from safety.limits import SafetyError
-from safety.supervisor import Supervisor
+from woundscan.acquisition import schemas
+from woundscan.acquisition.bundle import BundleCloud, BundleWriter, new_scan_id
+from woundscan.acquisition.compute import ComputeError, ComputeWorker, ScanSetup, ViewOutcome
+from woundscan.acquisition.detection import Detection, WoundDetector
+from woundscan.acquisition.localize import LocalizationError, WoundLocation, locate_wound
+from woundscan.acquisition.recorder import Recorder
+from woundscan.acquisition.settings import WoundscanConfig
+from woundscan.core.errors import DeviceError, WoundscanError
+from woundscan.drivers.kinova.client import ArmAborted, ArmClient
+from woundscan.drivers.kinova.collision import ViewIKConfig
+from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.drivers.kinova.motion import MotionError, plan_ptp
+from woundscan.core.sensors import RgbdCamera, Scanner
+from woundscan.core.types import Calibration, RgbdFrame, ScanFrame
+from woundscan.nbv.types import RegistrationResult, ViewHypothesis
+from woundscan.safety.gate import GateContext, GateRejection, TrajectoryGate
+from woundscan.safety.limits import SafetyError
+from woundscan.safety.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
 

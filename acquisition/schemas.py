@@ -15,7 +15,7 @@ Choices (documented in docs/keyspace.md):
   little-endian, millimetres, 0 = no data — exactly what the device sends.
 * Our own small messages (``woundscan.Status``, ``woundscan.JointState``) are protobuf, defined in
   ``woundscan_msgs.proto`` beside this module; the generated module is committed and checked by a test.
-* Commands (bus queryables) are JSON validated by pydantic, see ``acquisition.bus``.
+* Commands (bus queryables) are JSON validated by pydantic, see ``woundscan.acquisition.bus``.
 
 Messages are built from numpy arrays without Python-level loops over points, so a 3.2 Mpoint
 PhoXi frame converts in tens of milliseconds.
@@ -52,9 +52,9 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
-from acquisition.woundscan_msgs_pb2 import JointState, Status
-from drivers.transforms import check_T, make_T
-from drivers.types import CameraIntrinsics, ScanFrame
+from woundscan.acquisition.woundscan_msgs_pb2 import JointState, Status
+from woundscan.core.transforms import check_T, make_T
+from woundscan.core.types import CameraIntrinsics, ScanFrame
 
 __all__ = [
     "ArrowPrimitive", "CameraCalibration", "CompressedImage", "FrameTransform", "FrameTransforms", "JointState",
@@ -438,7 +438,7 @@ def _score_color(rank01: float, alpha: float = 0.9) -> Color:
 
 def hypotheses_to_scene_update(hypotheses: Sequence[Any], *, timestamp: float, frame_id: str = "base",
                                selected: int | None = None, target_cube_m: float = 0.01) -> SceneUpdate:
-    """NBV view hypotheses (``nbv.types.ViewHypothesis``-like: ``T_base_scanner``, ``target``, ``kind``,
+    """NBV view hypotheses (``woundscan.nbv.types.ViewHypothesis``-like: ``T_base_scanner``, ``target``, ``kind``,
     ``score``, ``size``, ``visible``, ``q``) → SceneUpdate with one entity per hypothesis: an arrow from
     the scanner position to its target along the optical axis and a cube at the target.
 
@@ -585,7 +585,7 @@ def generate_proto(out_root: str | Path) -> Path:
 
 def main(argv: list[str]) -> int:
     if argv != ["generate"]:
-        print("usage: python -m acquisition.schemas generate", file=sys.stderr)
+        print("usage: python -m woundscan.acquisition.schemas generate", file=sys.stderr)
         return 2
     out = generate_proto(PROTO_PATH.parent.parent)
     print(f"wrote {out}")

@@ -14,23 +14,21 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator
 
-from acquisition.bus import BusConfig
-from acquisition.config import StrictModel, load_toml, validate
-from acquisition.detection import DetectorConfig
-from acquisition.recorder import RecorderConfig
-from drivers.kinova.kinematics import KinematicsConfig
-from drivers.kinova.motion import MotionLimitsConfig
-from drivers.phoxi.config import PhoxiConfig
-from drivers.realsense.config import CameraConfig
-from mocks.phoxi_sim import PhoxiSimConfig
-from mocks.vision_sim import VisionSimConfig
-from mocks.world import SimErrorConfig
-from nbv.convert import ConvertConfig
-from nbv.model import ModelConfig
-from nbv.planner import PlannerConfig
-from safety.estop import EstopConfig
-from safety.limits import SafetyConfig
-from safety.supervisor import SupervisorConfig
+from woundscan.acquisition.bus import BusConfig
+from woundscan.core.config import StrictModel, load_toml, validate
+from woundscan.acquisition.detection import DetectorConfig
+from woundscan.acquisition.recorder import RecorderConfig
+from woundscan.acquisition.simbench.config import SimSection
+from woundscan.drivers.kinova.kinematics import KinematicsConfig
+from woundscan.drivers.kinova.motion import MotionLimitsConfig
+from woundscan.drivers.phoxi.config import PhoxiConfig
+from woundscan.drivers.realsense.config import CameraConfig
+from woundscan.nbv.convert import ConvertConfig
+from woundscan.nbv.model import ModelConfig
+from woundscan.nbv.planner import PlannerConfig
+from woundscan.safety.estop import EstopConfig
+from woundscan.safety.limits import SafetyConfig
+from woundscan.safety.supervisor import SupervisorConfig
 
 STATION_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,31}$"
 
@@ -73,28 +71,6 @@ class ScanSection(StrictModel):
     live_model_voxel_m: float = Field(0.003, gt=0.0, le=0.05, description="live fused model voxel")
     max_joint_step_rad: float = Field(2.0, gt=0.1, le=6.3, description="views whose joint solution is further "
                                       "than this from the current pose (any joint) count as unreachable")
-
-
-class SimSection(StrictModel):
-    """``[sim]``: the simulated bench. Its presence selects the simulated devices."""
-
-    scene: str = Field("seymour-stage3", min_length=1, description="built-in phantom name or a scene .ply path")
-    seed: int = Field(0, ge=0, le=2**32 - 1)
-    time_scale: float = Field(1.0, ge=0.05, le=50.0, description="sim seconds per wall second (arm and scans)")
-    half_resolution: bool = Field(True, description="PhoXi 1032×772 (faster) instead of 2064×1544")
-    errors: SimErrorConfig = SimErrorConfig()
-    phoxi: PhoxiSimConfig = PhoxiSimConfig()
-    vision: VisionSimConfig = VisionSimConfig()
-    arm: dict[str, Any] = Field(default_factory=dict, description="[sim] section of the arm server "
-                                                                  "(mocks.arm_sim.ArmSimConfig)")
-    arm_server: dict[str, Any] = Field(default_factory=dict, description="[server] section of the arm server "
-                                                                         "(drivers.kinova.server.ArmServerConfig)")
-    start_offset_deg: float = Field(8.0, ge=0.0, le=30.0, description="how far the clinician's rough aim is off "
-                                                                      "the wound normal at start")
-    estop_device: bool = Field(True, description="simulate the serial e-stop/enabling device on a pty")
-    device_realtime_priority: int | None = Field(10, ge=1, le=99, description="SCHED_RR priority of the processes "
-                                                 "that stand in for hardware (arm server, e-stop device), which "
-                                                 "on a real station are never late; none = time-shared")
 
 
 def _matrix4(v: Any, field: str) -> list[list[float]]:

@@ -50,7 +50,7 @@ def _stats(lat_s: np.ndarray, arrivals_s: np.ndarray, rate_hz: float, seconds: f
 
 
 def tcp_echo(size: int, rate_hz: float, seconds: float) -> dict:
-    from drivers.kinova.launcher import free_port
+    from woundscan.drivers.kinova.launcher import free_port
 
     port = free_port()
     proc = subprocess.Popen([sys.executable, __file__, "--echo-server", str(port)], stdout=subprocess.PIPE, text=True)
@@ -87,8 +87,8 @@ def tcp_echo(size: int, rate_hz: float, seconds: float) -> dict:
 async def grpc_stream(address: str, rate_hz: float, seconds: float) -> tuple[dict, int]:
     import grpc
 
-    from drivers.kinova._pb import arm_pb2 as pb
-    from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+    from woundscan.drivers.kinova._pb import arm_pb2 as pb
+    from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
 
     async with grpc.aio.insecure_channel(address) as ch:
         call = pb_grpc.ArmStub(ch).StreamState(pb.StateRequest(rate_hz=rate_hz))
@@ -129,7 +129,7 @@ def main(argv: list[str]) -> int:
     if args.echo_server is not None:
         _echo_server(args.echo_server)
         return 0
-    from drivers.kinova.launcher import ArmServerProcess
+    from woundscan.drivers.kinova.launcher import ArmServerProcess
 
     rates = [float(r) for r in args.rates.split(",")]
     print(f"arm state stream on loopback, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "

@@ -23,11 +23,11 @@ import numpy as np
 
 
 def _gate_figures(repeat: int) -> None:
-    from drivers.kinova.collision import CollisionModel, bench_obstacles
-    from drivers.kinova.kinematics import Gen3Kinematics
-    from drivers.kinova.motion import MotionLimitsConfig, plan_ptp
-    from safety.gate import GateContext, TrajectoryGate
-    from safety.limits import SafetyConfig
+    from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+    from woundscan.drivers.kinova.motion import MotionLimitsConfig, plan_ptp
+    from woundscan.safety.gate import GateContext, TrajectoryGate
+    from woundscan.safety.limits import SafetyConfig
 
     kin = Gen3Kinematics()
     gate = TrajectoryGate(SafetyConfig(), kin, CollisionModel(kin, bench_obstacles()))
@@ -91,9 +91,9 @@ def _gate_figures(repeat: int) -> None:
 
 
 async def _estop_figures(presses: int) -> None:
-    from mocks.estop_sim import EstopSim
-    from safety.estop import EstopConfig, EstopReader
-    from safety.supervisor import ArmStateSample, Supervisor, SupervisorConfig
+    from woundscan.mocks.estop_sim import EstopSim
+    from woundscan.safety.estop import EstopConfig, EstopReader
+    from woundscan.safety.supervisor import ArmStateSample, Supervisor, SupervisorConfig
 
     q0 = np.zeros(7)
     stops: list[float] = []

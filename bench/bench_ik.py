@@ -38,7 +38,7 @@ def _dh_fk(q: np.ndarray) -> np.ndarray:
 
 
 def _targets(n: int, seed: int) -> list[np.ndarray]:
-    from drivers.transforms import look_at
+    from woundscan.core.transforms import look_at
 
     rng = np.random.default_rng(seed)
     out = []
@@ -57,8 +57,8 @@ def _skin() -> np.ndarray:
 
 
 def _view_ik(cache: bool = True):
-    from drivers.kinova.collision import CollisionModel, ViewIK, bench_obstacles
-    from drivers.kinova.kinematics import Gen3Kinematics, KinematicsConfig
+    from woundscan.drivers.kinova.collision import CollisionModel, ViewIK, bench_obstacles
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics, KinematicsConfig
 
     k = Gen3Kinematics(config=KinematicsConfig() if cache else KinematicsConfig(ik_cache_size=0))
     return ViewIK(k, CollisionModel(k, bench_obstacles()), skin_points=_skin())
@@ -96,8 +96,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--workers", type=int, default=2, help="processes for the parallel measurement")
     a = ap.parse_args(argv)
 
-    from drivers.kinova.kinematics import Gen3Kinematics
-    from drivers.kinova.motion import MotionLimitsConfig, plan_ptp
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+    from woundscan.drivers.kinova.motion import MotionLimitsConfig, plan_ptp
 
     kin = Gen3Kinematics()
     rng = np.random.default_rng(0)

@@ -41,7 +41,7 @@ def export(rev: str, dest: Path, paths: list[str] | None = None) -> Path:
 
 
 def run_scan(tree: Path, out: Path, args) -> dict:
-    cmd = [sys.executable, "-m", "acquisition.cli", "scan", "--sim", "--config", str(tree / "bench.toml"),
+    cmd = [sys.executable, "-m", "woundscan.acquisition.cli", "scan", "--sim", "--config", str(tree / "bench.toml"),
            "--scene", args.scene, "--seed", str(args.seed), "--max-views", str(args.max_views),
            "--time-scale", str(args.time_scale), "--out", str(out.parent / "scans"), "--quiet", "--json", str(out)]
     if args.stall_traces:

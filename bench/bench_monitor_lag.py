@@ -1,6 +1,6 @@
 """Does a remote monitor slow the daemon? Event-loop lag during a scan, with and without one.
 
-Setup (all real processes on loopback): a site made with ``acquisition.pki``, ``woundscan router``
+Setup (all real processes on loopback): a site made with ``woundscan.acquisition.pki``, ``woundscan router``
 (mutual TLS, role ACL), and ``woundscan scan --sim`` as a client of the router (the same daemon
 code as ``woundscan daemon``; its outcome carries the loop-lag statistics of the scan:
 ``LoopLagMonitor``, a 5 ms sleeper on the daemon's loop). Each round runs the scan twice:
@@ -34,7 +34,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-WOUNDSCAN = [sys.executable, "-m", "acquisition.cli"]
+WOUNDSCAN = [sys.executable, "-m", "woundscan.acquisition.cli"]
 
 # the same relaxations as the e2e tests (tests/conftest.py): on a loaded shared host the product's
 # 50 ms / 100 ms limits trip on scheduling noise; this bench measures lag, it must not end in SAFE
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     sys.path.insert(0, str(REPO))
-    from acquisition.pki import SitePki
+    from woundscan.acquisition.pki import SitePki
 
     with tempfile.TemporaryDirectory(prefix="bench-monitor-lag-") as tmp:
         d = Path(tmp)

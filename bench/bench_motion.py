@@ -26,9 +26,9 @@ def main(argv: list[str]) -> int:
 
     import ruckig
 
-    from drivers.kinova.collision import CollisionModel, bench_obstacles
-    from drivers.kinova.kinematics import Gen3Kinematics
-    from drivers.kinova.motion import MotionLimitsConfig, check_trajectory, plan_ptp
+    from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+    from woundscan.drivers.kinova.motion import MotionLimitsConfig, check_trajectory, plan_ptp
 
     print(f"(machine load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     rng = np.random.default_rng(0)

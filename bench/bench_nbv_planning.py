@@ -1,6 +1,6 @@
 """NBV planning time per iteration against model size (≈ 50k, 150k, 300k model points).
 
-A real reconstruction (``nbv.model.ReconstructionModel``) of the Seymour stage-4 phantom is built
+A real reconstruction (``woundscan.nbv.model.ReconstructionModel``) of the Seymour stage-4 phantom is built
 from five simulated half-resolution PhoXi scans with the calibration error of the bench; the
 volume of interest is grown until the model holds the wanted number of (1 mm) points. Each size is
 planned over the real Gen3 view IK in two ways, several times (median of every stage printed):
@@ -27,7 +27,7 @@ and classified when the view is added (its progress figure) and ``plan`` reuses 
 storing the last view (once per size, not repeated; nothing of the planning is done there). ``cpu``: the
 process CPU time of the plan call — on a shared host wall time also counts the other processes' turns.
 Target: ≤ 0.5 s per iteration at 300k points on 2 cores. ``ik`` / ``pre``: view-IK calls of the timed
-plan and poses the reachability memory answered without one (``nbv.reachability``).
+plan and poses the reachability memory answered without one (``woundscan.nbv.reachability``).
 
 Baselines of the same run: the seed-literal configuration (above), and for the classification the
 library's pair search alone (``cKDTree.query_pairs`` on the fused points, CPU s): what counting
@@ -49,9 +49,9 @@ import time
 def _build_views(bench, center, normal, n_views: int):
     import numpy as np
 
-    from drivers.phoxi.convert import native_to_scanframe
-    from drivers.transforms import look_at
-    from nbv.convert import scan_to_view
+    from woundscan.drivers.phoxi.convert import native_to_scanframe
+    from woundscan.core.transforms import look_at
+    from woundscan.nbv.convert import scan_to_view
 
     views = []
     dirs = [normal]
@@ -72,13 +72,13 @@ def _build_views(bench, center, normal, n_views: int):
 
 
 def _box(center, half_m: float):
-    from nbv.types import Box
+    from woundscan.nbv.types import Box
 
     return Box(center - [half_m, half_m, 0.25], center + [half_m, half_m, 0.25])
 
 
 def _build(views, box):
-    from nbv.model import ModelConfig, ReconstructionModel
+    from woundscan.nbv.model import ModelConfig, ReconstructionModel
 
     m = ReconstructionModel(box, ModelConfig(voi_margin_m=0.0))
     for v in views:
@@ -106,7 +106,7 @@ def _time_plans(before, full, bench, config, repeats: int, mode: str, wound) -> 
     of the models of all views but the last (``before``) and of all views (``full``)."""
     import copy
 
-    from nbv.planner import NbvPlanner
+    from woundscan.nbv.planner import NbvPlanner
 
     runs: dict[str, list[float]] = {}
     for _ in range(repeats):
@@ -141,7 +141,7 @@ def _classify_floor(full) -> tuple[int, float, float, float]:
     from scipy.spatial import cKDTree
     from threadpoolctl import threadpool_limits
 
-    from nbv.classify import classify_points
+    from woundscan.nbv.classify import classify_points
 
     m = copy.deepcopy(full)
     cfg = m.config.classify
@@ -172,10 +172,10 @@ def main(argv: list[str]) -> int:
     if not sizes or any(n < 1000 for n in sizes) or args.repeats < 1 or not set(modes) <= {"iter", "cold"}:
         ap.error("--sizes must be >= 1000 each, --repeats >= 1, --modes from iter,cold")
 
-    from acquisition.nbv_eval import EvalConfig, SimBench, _wound_geometry
-    from mocks.phantoms import resolve_scene
-    from nbv.planner import PlannerConfig
-    from nbv.scoring import ScoringConfig
+    from woundscan.acquisition.simbench.nbv_eval import EvalConfig, SimBench, _wound_geometry
+    from woundscan.mocks.phantoms import resolve_scene
+    from woundscan.nbv.planner import PlannerConfig
+    from woundscan.nbv.scoring import ScoringConfig
 
     t0 = time.perf_counter()
     scene = resolve_scene(args.phantom)

@@ -23,11 +23,11 @@ def _best(fn, repeat: int) -> float:
 
 
 def main(argv: list[str]) -> int:
-    from acquisition.detection import ColorWoundDetector, rgb_to_lab
-    from drivers.types import VISION_COLOR_1280x720
-    import mocks.phantoms as phantoms
-    from mocks.phantoms import build_phantom, phantom_names
-    from mocks.phantoms.preview import PreviewCamera, view_pose
+    from woundscan.acquisition.detection import ColorWoundDetector, rgb_to_lab
+    from woundscan.core.types import VISION_COLOR_1280x720
+    import woundscan.mocks.phantoms as phantoms
+    from woundscan.mocks.phantoms import build_phantom, phantom_names
+    from woundscan.mocks.phantoms.preview import PreviewCamera, view_pose
 
     ap = argparse.ArgumentParser(prog="bench_phantoms", description=__doc__.split("\n\n")[0])
     ap.add_argument("--phantoms", nargs="*", default=phantom_names())

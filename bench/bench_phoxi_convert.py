@@ -25,15 +25,15 @@ import numpy as np
 
 
 def _render_full_frame(scene_name: str):
-    from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
-    from mocks.world import SimErrorConfig, SimWorld, make_world
+    from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+    from woundscan.mocks.world import SimErrorConfig, SimWorld, make_world
 
     try:
-        from mocks.phantoms import resolve_scene
+        from woundscan.mocks.phantoms import resolve_scene
 
         scene = resolve_scene(scene_name, 0)
     except ImportError:
-        from mocks.world import plane_part, scene_from_parts
+        from woundscan.mocks.world import plane_part, scene_from_parts
 
         scene = scene_from_parts("plane", [plane_part((0.45, 0.0, -0.15), (0, 0, 1), 1.5)], (0.45, 0.0, -0.15))
     world = make_world(scene, SimErrorConfig(), seed=0, fk=lambda q: np.eye(4))
@@ -61,8 +61,8 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     repeats = max(args.repeats, 1)
 
-    from drivers.phoxi.convert import native_to_scanframe
-    from drivers.phoxi.gige import Part, decode_parts
+    from woundscan.drivers.phoxi.convert import native_to_scanframe
+    from woundscan.drivers.phoxi.gige import Part, decode_parts
 
     name, intr, native = _render_full_frame(args.scene)
     H, W = native.point_cloud_mm.shape[:2]

@@ -40,17 +40,17 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--threads", type=int, default=2, help="PhoxiSimConfig.render_threads (default %(default)s)")
     args = ap.parse_args(argv)
 
-    from drivers.phoxi.convert import native_to_scanframe
-    from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
-    from mocks.world import SimErrorConfig, SimWorld, make_world
+    from woundscan.drivers.phoxi.convert import native_to_scanframe
+    from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+    from woundscan.mocks.world import SimErrorConfig, SimWorld, make_world
 
     t0 = time.perf_counter()
     try:
-        from mocks.phantoms import resolve_scene
+        from woundscan.mocks.phantoms import resolve_scene
 
         scene = resolve_scene(args.scene, 0)
     except ImportError:
-        from mocks.world import plane_part, scene_from_parts
+        from woundscan.mocks.world import plane_part, scene_from_parts
 
         scene = scene_from_parts("plane", [plane_part((0.45, 0.0, -0.15), (0, 0, 1), 1.5)], (0.45, 0.0, -0.15))
     t_scene = time.perf_counter() - t0

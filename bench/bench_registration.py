@@ -24,7 +24,7 @@ import numpy as np
 
 
 def _views_around(center, normal, n_views: int, tilt_deg: float = 25.0):
-    from drivers.transforms import look_at
+    from woundscan.core.transforms import look_at
 
     n = np.asarray(normal, float) / np.linalg.norm(normal)
     a = np.cross(n, [1.0, 0.0, 0.0])
@@ -38,16 +38,16 @@ def _views_around(center, normal, n_views: int, tilt_deg: float = 25.0):
 
 
 def bench_registration(phantom: str, n_views: int, seed: int) -> None:
-    from drivers.phoxi.convert import native_to_scanframe
-    from drivers.transforms import apply, inv, perturb
-    from mocks.phantoms import build_phantom, phantom_geometry
-    from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
-    from mocks.world import SimErrorConfig, make_world
-    from nbv.convert import scan_to_view
-    from nbv.metrics import GroundTruth, accuracy, coverage, visible_surface_mask
-    from nbv.model import ModelConfig, ReconstructionModel
-    from nbv.registration import RegistrationConfig
-    from nbv.types import Box
+    from woundscan.drivers.phoxi.convert import native_to_scanframe
+    from woundscan.core.transforms import apply, inv, perturb
+    from woundscan.mocks.phantoms import build_phantom, phantom_geometry
+    from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+    from woundscan.mocks.world import SimErrorConfig, make_world
+    from woundscan.nbv.convert import scan_to_view
+    from woundscan.nbv.metrics import GroundTruth, accuracy, coverage, visible_surface_mask
+    from woundscan.nbv.model import ModelConfig, ReconstructionModel
+    from woundscan.nbv.registration import RegistrationConfig
+    from woundscan.nbv.types import Box
 
     scene = build_phantom(phantom, seed)
     geo = phantom_geometry(phantom, seed)
@@ -113,7 +113,7 @@ def _surface(n_points: int, seed: int) -> np.ndarray:
 def bench_classify(sizes: list[int], seed: int) -> None:
     import open3d as o3d
 
-    from nbv.classify import ClassifyConfig, classify_points
+    from woundscan.nbv.classify import ClassifyConfig, classify_points
 
     cfg = ClassifyConfig()
     for n in sizes:

@@ -44,9 +44,9 @@ def _stats(lat: list[float]) -> str:
 
 
 async def bench_rtsp(port: int, seconds: float) -> dict:
-    from drivers.errors import DeviceTimeout
-    from drivers.realsense.config import RtspCameraConfig
-    from drivers.realsense.rtsp import RtspVisionCamera
+    from woundscan.core.errors import DeviceTimeout
+    from woundscan.drivers.realsense.config import RtspCameraConfig
+    from woundscan.drivers.realsense.rtsp import RtspVisionCamera
 
     cam = RtspVisionCamera(RtspCameraConfig(host=f"127.0.0.1:{port}"))
     lat: dict[str, list[float]] = {"color": [], "depth": []}
@@ -83,7 +83,7 @@ async def bench_rtsp(port: int, seconds: float) -> dict:
 
 def bench_baseline(colors, depths, fps: float, seconds: float) -> dict:
     """The same frames at the same rate through appsrc ! appsink (one pipeline per stream)."""
-    from drivers.realsense.gst import require_gst
+    from woundscan.drivers.realsense.gst import require_gst
 
     Gst = require_gst()[0]
     h, w, _ = colors[0].shape
@@ -134,10 +134,10 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="bench_rtsp", description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--fps", type=float, default=30.0)
-    ap.add_argument("--frames-from", default=None, help=".npz from `python -m mocks.rtsp_server --dump`")
+    ap.add_argument("--frames-from", default=None, help=".npz from `python -m woundscan.mocks.rtsp_server --dump`")
     args = ap.parse_args(argv)
     try:
-        from drivers.realsense.gst import require_gst
+        from woundscan.drivers.realsense.gst import require_gst
 
         require_gst(rtsp_server=True)
     except Exception as e:  # a bench host without GStreamer: say so, do not fail `make bench`
@@ -146,7 +146,7 @@ def main(argv: list[str]) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         dump = Path(args.frames_from) if args.frames_from else Path(tmp) / "frames.npz"
         port = _free_port()
-        cmd = [sys.executable, "-m", "mocks.rtsp_server", "--port", str(port), "--fps", str(args.fps)]
+        cmd = [sys.executable, "-m", "woundscan.mocks.rtsp_server", "--port", str(port), "--fps", str(args.fps)]
         cmd += ["--frames-from", str(dump)] if args.frames_from else ["--dump", str(dump)]
         srv = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
         try:

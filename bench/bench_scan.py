@@ -35,7 +35,7 @@ def run_one(scene: str, max_views: int, time_scale: float, tmp: Path) -> dict:
     cfg.write_text(RELAXED)
     out = tmp / scene
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--sim", "--config", str(cfg),
+    r = subprocess.run([sys.executable, "-m", "woundscan.acquisition.cli", "scan", "--sim", "--config", str(cfg),
                         "--scene", scene, "--seed", "1", "--time-scale", str(time_scale), "--max-views",
                         str(max_views), "--out", str(out), "--json", str(out / "summary.json"), "--quiet"],
                        capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, cwd=REPO)

@@ -31,13 +31,13 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, field_validator
 
-from acquisition.config import StrictModel, validate
-from drivers.errors import ConfigError
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
-from drivers.kinova.server import (ArmBackend, ArmSample, BackendInfo, BackendRejected, ExecEvent, ExecListener,
+from woundscan.core.config import StrictModel, validate
+from woundscan.core.errors import ConfigError
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova.server import (ArmBackend, ArmSample, BackendInfo, BackendRejected, ExecEvent, ExecListener,
                                    FaultInfo, VisionCalibration, software_version)
-from drivers.kinova.trajectory import JointTrajectory
+from woundscan.core.trajectory import JointTrajectory
 
 DOF = 7
 DEG = math.pi / 180.0
@@ -514,7 +514,7 @@ class SimGen3Backend(ArmBackend):
                 self._mode = _READY
 
     def camera_calibration(self) -> VisionCalibration:
-        from drivers.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270, default_calibration
+        from woundscan.core.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270, default_calibration
 
         return VisionCalibration(VISION_COLOR_1280x720, VISION_DEPTH_480x270, default_calibration().T_color_depth)
 

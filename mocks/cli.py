@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers.errors import ConfigError
-from drivers.transforms import apply, pose_error, rotate
+from woundscan.core.errors import ConfigError
+from woundscan.core.transforms import apply, pose_error, rotate
 
 DEFAULT_STANDOFF_M = 0.65
 
@@ -61,10 +61,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _phantoms_module():
     try:
-        import mocks.phantoms as phantoms
+        import woundscan.mocks.phantoms as phantoms
     except ModuleNotFoundError as e:
-        if e.name and e.name.startswith("mocks.phantoms"):
-            raise ConfigError("the built-in phantoms (mocks.phantoms) are not part of this build") from e
+        if e.name and e.name.startswith("woundscan.mocks.phantoms"):
+            raise ConfigError("the built-in phantoms (woundscan.mocks.phantoms) are not part of this build") from e
         raise
     return phantoms
 
@@ -113,9 +113,9 @@ def cmd_phantoms(args: argparse.Namespace) -> int:
 
 
 def cmd_snapshot(args: argparse.Namespace) -> int:
-    from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
-    from mocks.vision_sim import VisionModuleSim, VisionSimConfig
-    from mocks.world import SimErrorConfig, SimWorld, make_world
+    from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+    from woundscan.mocks.vision_sim import VisionModuleSim, VisionSimConfig
+    from woundscan.mocks.world import SimErrorConfig, SimWorld, make_world
 
     if args.joints is not None and (args.standoff is not None or args.view_normal is not None):
         raise ConfigError("--standoff/--view-normal describe a look-at pose; they cannot be combined with --joints")
@@ -128,9 +128,9 @@ def cmd_snapshot(args: argparse.Namespace) -> int:
     fk_nominal = None
     if args.joints is not None:
         try:
-            from drivers.kinova.kinematics import Gen3Kinematics
+            from woundscan.drivers.kinova.kinematics import Gen3Kinematics
         except ImportError as e:
-            raise ConfigError(f"--joints needs the Gen3 kinematic model (drivers.kinova.kinematics): {e}") from e
+            raise ConfigError(f"--joints needs the Gen3 kinematic model (woundscan.drivers.kinova.kinematics): {e}") from e
         fk_nominal = Gen3Kinematics().fk
     world = make_world(scene, errors, args.seed, fk=fk_nominal)
 
@@ -251,9 +251,3 @@ def _write_images(out: Path, rgbd) -> None:
         raise ConfigError(f"{out / 'color.png'}: cannot write the colour image")
     if not cv2.imwrite(str(out / "depth.png"), rgbd.depth):
         raise ConfigError(f"{out / 'depth.png'}: cannot write the depth image")
-
-
-if __name__ == "__main__":  # python -m mocks.cli … (same as woundscan …)
-    from acquisition.cli import main
-
-    sys.exit(main(["sim", *sys.argv[1:]]))

@@ -13,7 +13,7 @@ bytes, e.g. line noise), ``freeze_sequence`` (a stuck device repeating one seque
 
 Run standalone for end-to-end tests with separate processes::
 
-    python -m mocks.estop_sim [--link PATH] [--period-s 0.02] [--enable middle]
+    python -m woundscan.mocks.estop_sim [--link PATH] [--period-s 0.02] [--enable middle]
 
 prints ``PORT <path>`` on stdout, then accepts one command per stdin line: ``press``, ``release``,
 ``enable released|middle|panic``, ``silence``, ``resume``, ``corrupt N``, ``garbage``, ``freeze``,
@@ -31,7 +31,7 @@ import time
 import tty
 from pathlib import Path
 
-from safety.estop import SEQ_MODULO, EnablePosition, EstopFrame, encode_frame
+from woundscan.safety.estop import SEQ_MODULO, EnablePosition, EstopFrame, encode_frame
 
 
 class EstopSim:
@@ -216,7 +216,7 @@ class EstopSim:
 
 
 def main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mocks.estop_sim", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m woundscan.mocks.estop_sim", description=__doc__.split("\n\n")[0])
     ap.add_argument("--link", help="create this symlink to the pty slave (stable device name)")
     ap.add_argument("--period-s", type=float, default=0.02)
     ap.add_argument("--enable", choices=["released", "middle", "panic"], default="middle")
@@ -230,11 +230,11 @@ def main(argv: list[str]) -> int:
         # A stand-in for an external device: a stop signal to the group of the daemon that started
         # it (Ctrl-C, a service manager's SIGTERM) must not unplug it, or the daemon goes SAFE on a
         # lost e-stop link instead of stopping in order. "quit" on stdin, EOF or SIGKILL end it.
-        from drivers.priority import leave_stop_signals_to_the_daemon
+        from woundscan.drivers.priority import leave_stop_signals_to_the_daemon
 
         leave_stop_signals_to_the_daemon()
     if args.realtime_priority is not None:
-        from drivers.priority import set_realtime
+        from woundscan.drivers.priority import set_realtime
 
         set_realtime(args.realtime_priority, "estop-sim", quiet=True)  # before the device thread starts: it inherits
     sim = EstopSim(args.period_s, pressed=args.pressed, enable=EnablePosition[args.enable.upper()], link=args.link)

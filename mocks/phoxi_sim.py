@@ -37,9 +37,9 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, model_validator
 
-from acquisition.config import StrictModel
-from drivers.errors import DeviceBusy
-from drivers.phoxi.convert import (
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import DeviceBusy
+from woundscan.drivers.phoxi.convert import (
     PHOXI_M_BASELINE_M,
     PHOXI_M_BEST_STANDOFF_M,
     PHOXI_M_FULL,
@@ -49,10 +49,10 @@ from drivers.phoxi.convert import (
     PhoxiNativeFrame,
     native_to_scanframe,
 )
-from drivers.sensors import Scanner
-from drivers.transforms import look_at
-from drivers.types import CameraIntrinsics, ScanFrame
-from mocks.world import FailureInjector, FailureKind, RayHits, SimWorld, Workspace, WorldPose, srgb_to_linear
+from woundscan.core.sensors import Scanner
+from woundscan.core.transforms import look_at
+from woundscan.core.types import CameraIntrinsics, ScanFrame
+from woundscan.mocks.world import FailureInjector, FailureKind, RayHits, SimWorld, Workspace, WorldPose, srgb_to_linear
 
 
 class PhoxiSimConfig(StrictModel):

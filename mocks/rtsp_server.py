@@ -15,8 +15,8 @@ time (RFC 3550 §6.4.1), which ``rtpbin add-reference-timestamp-meta`` hands to 
 
 Run it as a tool::
 
-    python -m mocks.rtsp_server --port 8554 --fps 30 --dump frames.npz
-    python -m mocks.rtsp_server --port 8554 --frames-from frames.npz   # no rendering: starts in ~1 s
+    python -m woundscan.mocks.rtsp_server --port 8554 --fps 30 --dump frames.npz
+    python -m woundscan.mocks.rtsp_server --port 8554 --frames-from frames.npz   # no rendering: starts in ~1 s
 
 It prints ``READY rtsp://127.0.0.1:8554`` once it accepts connections, and serves until killed.
 ``--dump`` writes the served frames (``color`` K×H×W×3 uint8, ``depth`` K×h×w uint16) for tests.
@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.realsense.gst import require_elements, require_gst
+from woundscan.drivers.realsense.gst import require_elements, require_gst
 
 
 @dataclass
@@ -47,9 +47,9 @@ class _Sink:
 
 def render_sim_frames(n: int = 4, scene: str | None = None, seed: int = 3) -> tuple[list, list]:
     """``n`` colour/depth pairs of the vision-module simulator from slightly different poses."""
-    from drivers.transforms import inv, look_at
-    from mocks.vision_sim import VisionModuleSim, VisionSimConfig
-    from mocks.world import SimErrorConfig, box_part, make_world, plane_part, scene_from_parts
+    from woundscan.core.transforms import inv, look_at
+    from woundscan.mocks.vision_sim import VisionModuleSim, VisionSimConfig
+    from woundscan.mocks.world import SimErrorConfig, box_part, make_world, plane_part, scene_from_parts
 
     if scene is None:
         # A floor with two coloured blocks: strong colour edges (so frames are told apart after H.264)
@@ -60,7 +60,7 @@ def render_sim_frames(n: int = 4, scene: str | None = None, seed: int = 3) -> tu
         sc = scene_from_parts("rtsp-bench", parts)
         target = np.array([0.45, 0.0, -0.30])
     else:
-        from mocks.phantoms import resolve_scene
+        from woundscan.mocks.phantoms import resolve_scene
 
         sc = resolve_scene(scene, seed)
         target = np.asarray(sc.start_look_at, dtype=np.float64)
@@ -232,7 +232,7 @@ class SimRtspServer:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mocks.rtsp_server", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m woundscan.mocks.rtsp_server", description=__doc__.split("\n\n")[0])
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=8554)
     ap.add_argument("--fps", type=float, default=30.0)

@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.errors import ConfigError
-from drivers.transforms import apply, check_T, rotate
+from woundscan.core.errors import ConfigError
+from woundscan.core.transforms import apply, check_T, rotate
 
 LABEL_SKIN, LABEL_GRANULATION, LABEL_FIBRIN, LABEL_NECROSIS = 0, 1, 2, 3
 LABEL_NAMES = {LABEL_SKIN: "skin", LABEL_GRANULATION: "granulation", LABEL_FIBRIN: "fibrin",

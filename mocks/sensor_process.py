@@ -15,27 +15,27 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
-from drivers.priority import in_spawned_child
+from woundscan.drivers.priority import in_spawned_child
 
 if in_spawned_child():
     # A spawned worker: give up the daemon's raised priority before the heavy imports below
     # (Open3D, Pinocchio: seconds of CPU that would otherwise compete with the daemon's loop).
-    from drivers.priority import lower_priority
+    from woundscan.drivers.priority import lower_priority
 
     lower_priority()
 
-from drivers.phoxi.convert import PhoxiNativeFrame
-from drivers.types import RgbdFrame
-from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
-from mocks.scene import Scene
-from mocks.vision_sim import VisionModuleSim, VisionSimConfig
-from mocks.world import SimErrorConfig, SimWorld, WorldPose, make_world
+from woundscan.drivers.phoxi.convert import PhoxiNativeFrame
+from woundscan.core.types import RgbdFrame
+from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+from woundscan.mocks.scene import Scene
+from woundscan.mocks.vision_sim import VisionModuleSim, VisionSimConfig
+from woundscan.mocks.world import SimErrorConfig, SimWorld, WorldPose, make_world
 
 _W: dict[str, Any] = {}
 
 
 def _init(*args) -> None:
-    from drivers.priority import leave_stop_signals_to_the_daemon
+    from woundscan.drivers.priority import leave_stop_signals_to_the_daemon
 
     leave_stop_signals_to_the_daemon()  # the daemon that owns this renderer handles them and closes it
     # A failure here (a bad scene, say) is kept and raised by the first call, so the parent gets the
@@ -57,11 +57,11 @@ def _build(scene_ref: "str | Scene", seed: int, errors: SimErrorConfig, phoxi: P
     # Below the daemon and the arm server: on a loaded host the safety-relevant processes (state
     # stream, keep-alives, supervisor) must get the CPU first; heavy compute only gets slower.
     # Absolute, not relative: the daemon that spawned this runs at a raised priority.
-    from drivers.priority import lower_priority
+    from woundscan.drivers.priority import lower_priority
 
     lower_priority()
-    from drivers.kinova.kinematics import Gen3Kinematics
-    from mocks.phantoms import resolve_scene
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+    from woundscan.mocks.phantoms import resolve_scene
 
     # the bench passes the scene it built (3.7 MB, pickled in milliseconds; building it takes seconds)
     scene = scene_ref if isinstance(scene_ref, Scene) else resolve_scene(scene_ref, seed)

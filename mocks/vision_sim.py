@@ -30,10 +30,10 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, model_validator
 
-from acquisition.config import StrictModel
-from drivers.sensors import RgbdCamera
-from drivers.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270, CameraIntrinsics, RgbdFrame
-from mocks.world import FailureInjector, FailureKind, SimWorld, WorldPose, srgb_to_linear
+from woundscan.core.config import StrictModel
+from woundscan.core.sensors import RgbdCamera
+from woundscan.core.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270, CameraIntrinsics, RgbdFrame
+from woundscan.mocks.world import FailureInjector, FailureKind, SimWorld, WorldPose, srgb_to_linear
 
 
 class VisionSimConfig(StrictModel):

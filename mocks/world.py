@@ -30,11 +30,11 @@ import open3d as o3d
 from numpy.typing import ArrayLike, NDArray
 from pydantic import Field
 
-from acquisition.config import StrictModel
-from drivers.errors import BadFrame, ConfigError, DeviceDisconnected, DeviceError, DeviceTimeout
-from drivers.transforms import check_T, inv, look_at, make_T, perturb
-from drivers.types import Calibration, default_calibration
-from mocks.scene import Scene
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import BadFrame, ConfigError, DeviceDisconnected, DeviceError, DeviceTimeout
+from woundscan.core.transforms import check_T, inv, look_at, make_T, perturb
+from woundscan.core.types import Calibration, default_calibration
+from woundscan.mocks.scene import Scene
 
 FkCallable = Callable[[NDArray[np.float64]], NDArray[np.float64]]
 TruthSource = Callable[[], Awaitable[Any]]
@@ -44,7 +44,7 @@ class SimErrorConfig(StrictModel):
     """Calibration errors injected into the simulated bench (true = nominal ∘ error).
 
     Defaults are what a freshly hand-eye-calibrated station typically still has (≈ 1 mm / 0.2°).
-    Every magnitude is exact (``drivers.transforms.perturb``); the direction is drawn from the
+    Every magnitude is exact (``woundscan.core.transforms.perturb``); the direction is drawn from the
     world's seeded RNG, so one seed always gives the same bench.
     """
 
@@ -507,10 +507,10 @@ class _LazyGen3Fk:
     def __call__(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
         if self._fk is None:
             try:
-                from drivers.kinova.kinematics import Gen3Kinematics
+                from woundscan.drivers.kinova.kinematics import Gen3Kinematics
             except ImportError as e:
                 raise ConfigError(f"sim world: joint positions need the Gen3 kinematic model "
-                                  f"(drivers.kinova.kinematics), which is not available: {e}") from e
+                                  f"(woundscan.drivers.kinova.kinematics), which is not available: {e}") from e
             self._fk = Gen3Kinematics().fk
         q = np.asarray(q, dtype=np.float64)
         if q.shape != self.joint_offsets_rad.shape:
@@ -522,7 +522,7 @@ def make_world(scene: Scene, errors: SimErrorConfig | None = None, seed: int = 0
                calib_nominal: Calibration | None = None, fk: FkCallable | None = None, dof: int = 7) -> SimWorld:
     """A bench with seeded calibration errors.
 
-    ``calib_nominal`` defaults to ``drivers.types.default_calibration()``. ``fk`` is the nominal
+    ``calib_nominal`` defaults to ``woundscan.core.types.default_calibration()``. ``fk`` is the nominal
     kinematic model (``q -> T_base_flange``); the true kinematics is ``fk(q + offsets)`` with
     per-joint offsets ~ N(0, joint_offset_sigma). Without ``fk`` the Gen3 model is loaded lazily on
     the first ``set_joint_positions``.

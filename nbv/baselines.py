@@ -16,9 +16,9 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.phoxi.convert import PHOXI_M_BEST_STANDOFF_M
-from drivers.transforms import look_at
-from nbv.types import ViewHypothesis, ViewReachability
+from woundscan.core.types import PHOXI_M_BEST_STANDOFF_M
+from woundscan.core.transforms import look_at
+from woundscan.nbv.types import ViewHypothesis, ViewReachability
 
 HEMISPHERE_RINGS = ((0.0, 1), (math.radians(30.0), 8), (math.radians(60.0), 12))
 

@@ -17,7 +17,7 @@ Two kinds of evidence, computed in two places:
   ``cKDTree.query_pairs`` for every neighbour pair, then bincounts per class), which is what the
   seed means by "simplified to be easily parallelisable".
 
-The model (``nbv.model``) samples the fused surface on a ``point_voxel_m`` grid (one point per
+The model (``woundscan.nbv.model``) samples the fused surface on a ``point_voxel_m`` grid (one point per
 occupied voxel), so densities do not grow with the number of overlapping views and the default
 threshold is a fraction of what a fully sampled surface gives: ``π r² / v²`` voxels.
 """
@@ -32,9 +32,9 @@ from numpy.typing import NDArray
 from pydantic import Field
 from scipy.spatial import cKDTree
 
-from acquisition.config import StrictModel
-from drivers.phoxi.convert import PHOXI_M_RANGE_M
-from nbv.types import PointClass
+from woundscan.core.config import StrictModel
+from woundscan.core.types import PHOXI_M_RANGE_M
+from woundscan.nbv.types import PointClass
 
 
 class ClassifyConfig(StrictModel):

@@ -46,10 +46,10 @@ from pydantic import Field
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
-from acquisition.config import StrictModel
-from drivers.phoxi.convert import PHOXI_M_BEST_STANDOFF_M
-from drivers.transforms import look_at
-from nbv.types import EdgePoints, PointClass, ViewHypothesis
+from woundscan.core.config import StrictModel
+from woundscan.core.types import PHOXI_M_BEST_STANDOFF_M
+from woundscan.core.transforms import look_at
+from woundscan.nbv.types import EdgePoints, PointClass, ViewHypothesis
 
 
 class HypothesisConfig(StrictModel):
@@ -139,7 +139,7 @@ def frontier_hypotheses(points: NDArray, normals: NDArray, config: HypothesisCon
     """Cluster the per-point poses (each point viewed along its normal); one hypothesis per cluster.
 
     Used for the seed's frontier points and, with ``kind="grazing"``, for points that were only
-    ever seen at a grazing angle (the planner's extension, see ``nbv.planner``)."""
+    ever seen at a grazing angle (the planner's extension, see ``woundscan.nbv.planner``)."""
     cfg = config or HypothesisConfig()
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n, ok = _unit_rows(np.asarray(normals).reshape(-1, 3))

@@ -13,7 +13,7 @@
   cover of ``visible_surface_mask``'s per-view matrix, the yardstick for a planner's view count.
 
 Nothing here imports the simulator: a scene is anything with ``vertices_base()``, ``triangles``
-and ``triangle_labels()`` (``mocks.scene.Scene`` has them), or plain arrays.
+and ``triangle_labels()`` (``woundscan.mocks.scene.Scene`` has them), or plain arrays.
 """
 
 from __future__ import annotations
@@ -27,10 +27,10 @@ import open3d as o3d
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from drivers.phoxi.convert import PHOXI_M_HALF, PHOXI_M_PROJECTOR_IN_SCANNER_M, PHOXI_M_RANGE_M
-from drivers.transforms import apply, inv
-from drivers.types import CameraIntrinsics
-from nbv.types import Box
+from woundscan.core.types import PHOXI_M_HALF, PHOXI_M_PROJECTOR_IN_SCANNER_M, PHOXI_M_RANGE_M
+from woundscan.core.transforms import apply, inv
+from woundscan.core.types import CameraIntrinsics
+from woundscan.nbv.types import Box
 
 COVERAGE_THRESHOLDS_M = (0.0005, 0.001, 0.002)
 
@@ -102,7 +102,7 @@ class GroundTruth:
 
     @classmethod
     def from_scene(cls, scene) -> "GroundTruth":
-        """From a ``mocks.scene.Scene`` (or anything with the same three members)."""
+        """From a ``woundscan.mocks.scene.Scene`` (or anything with the same three members)."""
         return cls(scene.vertices_base(), scene.triangles, scene.triangle_labels())
 
     @property

@@ -3,7 +3,7 @@
 ``ReconstructionModel(detection_box)`` takes the 3D box of the detected wound (base frame); its
 ``voi`` is that box inflated by ``voi_margin_m`` so the model can grow beyond the first view's
 idea of the wound (seed 001). Every view goes through ``add_view``: it is registered against the
-views accepted so far (``nbv.registration``), and only if accepted does it join the model.
+views accepted so far (``woundscan.nbv.registration``), and only if accepted does it join the model.
 
 Representation — the model keeps each accepted view's own points (scanner frame, cropped to the
 VOI and a context band around it) and its registered pose, so a pose-graph update simply re-fuses. The *model
@@ -14,7 +14,7 @@ rather than by the number of scans. Per-voxel labels are the majority over every
 the voxel, colours the mean. ``fused_cloud`` is the deliverable: *all* points inside the VOI
 voxel-averaged by Open3D (``voxel_down_sample``), labels by majority.
 
-Edges — each view marks depth-discontinuity pixels (``ViewData.edge``, from ``nbv.convert``).
+Edges — each view marks depth-discontinuity pixels (``ViewData.edge``, from ``woundscan.nbv.convert``).
 Those marks persist, but an edge is *resolved* once another view has measured the same spot as
 continuous surface: the nearest point of that view within ``edge_resolve_radius_m`` exists and
 lies at least ``edge_resolve_clearance_px`` pixels away from any discontinuity in its own image.
@@ -37,12 +37,12 @@ from numpy.typing import NDArray
 from pydantic import Field
 from scipy.spatial import cKDTree
 
-from acquisition.config import StrictModel
-from drivers.transforms import apply, check_T, inv, rotate
-from nbv.classify import ClassifyConfig, classify_points, depth_edges, dilate_grid_flags
-from nbv.convert import UNKNOWN_LABEL
-from nbv.registration import AnchorReport, MultiViewRegistration, PoseGraphReport, RegistrationConfig
-from nbv.types import Box, EdgePoints, PointClass, RegistrationResult, ViewData
+from woundscan.core.config import StrictModel
+from woundscan.core.transforms import apply, check_T, inv, rotate
+from woundscan.nbv.classify import ClassifyConfig, classify_points, depth_edges, dilate_grid_flags
+from woundscan.nbv.convert import UNKNOWN_LABEL
+from woundscan.nbv.registration import AnchorReport, MultiViewRegistration, PoseGraphReport, RegistrationConfig
+from woundscan.nbv.types import Box, EdgePoints, PointClass, RegistrationResult, ViewData
 
 
 class ModelConfig(StrictModel):

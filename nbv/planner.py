@@ -16,12 +16,12 @@ iteration on the current reconstruction and returns the next view or a stop deci
   orientations most (what the estimate needs) instead of stopping, until it has that many views
   (reason ``placement_unverified`` on the plan);
 * ``saturated`` — only with ``saturation_growth_fraction`` > 0 (off by default; not a seed rule,
-  and ``acquisition.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
+  and ``woundscan.acquisition.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
   model by less than that share.
 
 Three ways to count Nv (``nv_mode``):
 
-* ``"surface"`` (default) — the predicted missing surface a view would measure (``nbv.surface_gain``):
+* ``"surface"`` (default) — the predicted missing surface a view would measure (``woundscan.nbv.surface_gain``):
   the model triangulated as a height field over the wound plane, its hole-bridging triangles
   sampled where no model point lies within 1 mm, each sample tested against the camera and the
   projector (frustum, range, incidence, ray through the predicted surface); the candidates are the
@@ -69,20 +69,20 @@ from pydantic import Field
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
-from acquisition.config import StrictModel
-from nbv.baselines import dense_view_samples, reachable_views
-from nbv.hypotheses import DPlaneSet, HypothesisConfig, cover_mask, frontier_hypotheses, view_pose
-from nbv.reachability import (ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives,
+from woundscan.core.config import StrictModel
+from woundscan.nbv.baselines import dense_view_samples, reachable_views
+from woundscan.nbv.hypotheses import DPlaneSet, HypothesisConfig, cover_mask, frontier_hypotheses, view_pose
+from woundscan.nbv.reachability import (ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives,
                               too_similar)
-from nbv.registration import rotation_conditioning_deg
-from nbv.scoring import ScoringConfig, hypothesis_score, prepare_targets, score_hypotheses
-from nbv.surface_gain import SurfaceGain, SurfaceGainConfig, predicted_gaps
-from nbv.types import Box, EdgePoints, PlanResult, PointClass, StopDecision, ViewData, ViewHypothesis, ViewReachability
-from nbv.visibility import VisibilityConfig, row_norms, visible_mask
+from woundscan.nbv.registration import rotation_conditioning_deg
+from woundscan.nbv.scoring import ScoringConfig, hypothesis_score, prepare_targets, score_hypotheses
+from woundscan.nbv.surface_gain import SurfaceGain, SurfaceGainConfig, predicted_gaps
+from woundscan.nbv.types import Box, EdgePoints, PlanResult, PointClass, StopDecision, ViewData, ViewHypothesis, ViewReachability
+from woundscan.nbv.visibility import VisibilityConfig, row_norms, visible_mask
 
 
 class PlannerModel(Protocol):
-    """What the planner reads from the reconstruction (``nbv.model.ReconstructionModel``)."""
+    """What the planner reads from the reconstruction (``woundscan.nbv.model.ReconstructionModel``)."""
 
     points: NDArray
     normals: NDArray
@@ -120,7 +120,7 @@ class PlannerConfig(StrictModel):
         "surface", description="what Nv counts: 'seed' = frontier points + live DPlanes' edge points visible (seed "
                             "001); 'gain' = frontier points + the still-open cells of live DPlanes visible, i.e. "
                             "the gap behind a discontinuity seen from the side it can be scanned from; 'surface' = the "
-                            "predicted missing surface a view would measure (nbv.surface_gain), over the "
+                            "predicted missing surface a view would measure (woundscan.nbv.surface_gain), over the "
                             "cap_directions views. 'gain' → 'surface' (the default since then), nbv-eval "
                             "--no-baselines, seeds 0, 1, 2, means; aligned c1/RV after the seed's view count: "
                             "seymour-stage3 83.0 → 90.6 %, seymour-stage4 93.7 → 97.0, seymour-dehisced 88.0 → "
@@ -231,7 +231,7 @@ class PlannerConfig(StrictModel):
                                              "too steep to sample, so steeper than the chord)")
     step_voxel_m: float = Field(0.0, ge=0.0, le=0.01,
                                 description="step targets: pairs are formed between one model point per voxel "
-                                            "this size (0 = every point; see nbv.planner.step_targets). 2 mm, "
+                                            "this size (0 = every point; see woundscan.nbv.planner.step_targets). 2 mm, "
                                             "one vinnie-neuropathic run: c1/RV after 4 views 96.5 → 90.1 % (a "
                                             "2.4 mm wall's rim and floor points thin out of the pairs), so off")
     step_points_per_cluster: int = Field(
@@ -253,7 +253,7 @@ class PlannerConfig(StrictModel):
                     "a new reachable view is taken instead: of the first view's spherical alternatives and "
                     "the hypotheses, the one that spreads the views' orientations most (the estimate's "
                     "conditioning; stop reason 'placement_unverified' on the plan). The estimate needs 4 mutually consistent views "
-                    "(nbv.registration hand_eye_min_views), and a wound the planner covers in 2 or 3 keeps "
+                    "(woundscan.nbv.registration hand_eye_min_views), and a wound the planner covers in 2 or 3 keeps "
                     "the bench's injected 1 mm / 0.2° hand-eye error: vinnie-neuropathic stopped at 3 views "
                     "with 1.56-1.71 mm RMS in the daemon. 0 → 4: daemon, vinnie-neuropathic seed 1, 5-view "
                     "budget: 3 → 5 views, RMS 1.56 → 0.20 mm, coverage@1 mm 25.5 → 95.3 % (the estimate "
@@ -549,7 +549,7 @@ class NbvPlanner:
     def _plan_surface(self, model: PlannerModel, q_current: NDArray | None, timings: dict[str, float],
                       t_start: float) -> PlanResult:
         """``nv_mode = "surface"``: every cap view scored by the predicted missing surface it would
-        measure (``nbv.surface_gain``); the best reachable one that adds at least the stop threshold."""
+        measure (``woundscan.nbv.surface_gain``); the best reachable one that adds at least the stop threshold."""
         cfg = self.config
         t = time.perf_counter()
         pts = np.asarray(model.points, dtype=np.float64).reshape(-1, 3)
@@ -649,7 +649,7 @@ class NbvPlanner:
 
     def _cap_hypotheses(self, q_current: NDArray | None) -> list[ViewHypothesis]:
         """``cap_directions``: fresh copies (scoring and selection write into them) of the cap views
-        the IK reached when first asked, chained from the arm's pose as ``nbv.baselines.reachable_views``
+        the IK reached when first asked, chained from the arm's pose as ``woundscan.nbv.baselines.reachable_views``
         does. Only known wound geometry is used (initial_view's centre and normal), no model."""
         if self._wound is None:
             return []

@@ -2,7 +2,7 @@
 
 Hypotheses are tried best score first. A hypothesis near a previous recording pose (position
 *and* optical axis both within thresholds) is omitted. Otherwise its pose goes to the IK
-(``nbv.types.ViewReachability``: joint solution with collision checks, roll about the optical axis
+(``woundscan.nbv.types.ViewReachability``: joint solution with collision checks, roll about the optical axis
 free). If that fails, *spherical alternatives* are tried: rings of poses on the sphere of radius =
 the hypothesis' standoff around its target, at increasing angular offsets from its viewing
 direction, all looking at the target; the first reachable one on the smallest ring is the closest
@@ -27,9 +27,9 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 
-from acquisition.config import StrictModel
-from drivers.transforms import look_at
-from nbv.types import StopDecision, ViewHypothesis, ViewReachability
+from woundscan.core.config import StrictModel
+from woundscan.core.transforms import look_at
+from woundscan.nbv.types import StopDecision, ViewHypothesis, ViewReachability
 
 
 Accept = Callable[[ViewHypothesis], bool]
@@ -114,7 +114,7 @@ def spherical_alternatives(hyp: ViewHypothesis, config: ReachabilityConfig | Non
     D = np.vstack(dirs)
     eyes = target[None, :] + np.concatenate(rads)[:, None] * D
     out: list[ViewHypothesis] = []
-    # drivers.transforms.look_at for all poses at once (hundreds per hypothesis, every iteration)
+    # woundscan.core.transforms.look_at for all poses at once (hundreds per hypothesis, every iteration)
     for T in _look_at_many(eyes, target):
         out.append(ViewHypothesis(T, target.copy(), "spherical", size=hyp.size, visible=hyp.visible,
                                   score=hyp.score, source_id=hyp.source_id))

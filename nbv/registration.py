@@ -97,9 +97,9 @@ from numpy.typing import NDArray
 import cv2
 from pydantic import Field, field_validator
 
-from acquisition.config import StrictModel
-from drivers.transforms import apply, inv, make_T, pose_error
-from nbv.types import Box, RegistrationResult
+from woundscan.core.config import StrictModel
+from woundscan.core.transforms import apply, inv, make_T, pose_error
+from woundscan.nbv.types import Box, RegistrationResult
 
 reg = o3d.pipelines.registration
 

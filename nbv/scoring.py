@@ -1,7 +1,7 @@
 """Hypothesis score (seed 001, section 5): ``h = α·Nv + β·f(d) + γ·Nh``.
 
 * ``Nv`` — frontier points plus edge points of live DPlanes that the scanner would measure from
-  the hypothesis (``nbv.visibility.visible_mask``: frustum, range, incidence, projector shadow and
+  the hypothesis (``woundscan.nbv.visibility.visible_mask``: frustum, range, incidence, projector shadow and
   occlusion by the current reconstruction).
 * ``Nh`` — the hypothesis size (frontier points in its cluster, edge points of its DPlane).
 * ``d`` — distance (m) from the previous recording position to the hypothesis position.
@@ -34,9 +34,9 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 
-from acquisition.config import StrictModel
-from nbv.types import ViewHypothesis
-from nbv.visibility import VisibilityConfig, visible_fraction, visible_mask
+from woundscan.core.config import StrictModel
+from woundscan.nbv.types import ViewHypothesis
+from woundscan.nbv.visibility import VisibilityConfig, visible_fraction, visible_mask
 
 
 class ScoringConfig(StrictModel):

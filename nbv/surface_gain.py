@@ -1,6 +1,6 @@
 """Predicted-surface gain: what a view would add, judged on a guess of the surface not measured yet.
 
-The ``gain`` rule of ``nbv.planner`` counts proxies of missing surface (frontier points, open DPlane
+The ``gain`` rule of ``woundscan.nbv.planner`` counts proxies of missing surface (frontier points, open DPlane
 cells, grazing points) and scores them with a point z-buffer. nbv-eval showed the proxies rank
 views badly: at the seed's view counts the planner covered 83–93 % of the reachable-visible surface
 on the Seymour phantoms where a greedy cover of the same reachable views reaches 98 %, and 4 random
@@ -22,7 +22,7 @@ surface to test visibility on. This module gives it one:
 3. **What a view would add.** For each candidate pose the samples inside the camera frustum and range,
    at an incidence the scanner measures, with an unobstructed ray to the camera and to the projector
    through the predicted surface (Open3D ``RaycastingScene``, the same rules as
-   ``nbv.visibility.MeshVisibility``) — the projector averaged over ``roll_samples`` rolls about the
+   ``woundscan.nbv.visibility.MeshVisibility``) — the projector averaged over ``roll_samples`` rolls about the
    optical axis, since the view IK chooses the roll — and weighted down beyond ``full_incidence_rad``
    (a slanted surface is sampled sparsely), to nothing at the visibility's incidence limit.
 4. **What a view already tried.** A guess can be wrong (an undermining's mouth is not a surface the
@@ -44,9 +44,9 @@ from numpy.typing import NDArray
 from pydantic import Field
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from acquisition.config import StrictModel
-from nbv.baselines import cap_basis
-from nbv.visibility import (T_SCANNER_PROJECTOR, MeshVisibility, VisibilityConfig, geometric_mask,
+from woundscan.core.config import StrictModel
+from woundscan.nbv.baselines import cap_basis
+from woundscan.nbv.visibility import (T_SCANNER_PROJECTOR, MeshVisibility, VisibilityConfig, geometric_mask,
                             projector_geometric_mask, roll_about_axis, row_norms)
 
 

@@ -54,7 +54,7 @@ class ViewData:
 
     ``points``/``normals`` are N×3 in the *scanner* frame (valid pixels only, row-major);
     ``pixels`` N×2 int (row, col) of each point in the scan grid of shape ``grid_shape``;
-    ``edge`` N bool, depth discontinuity in the 3×3 neighbourhood (computed by nbv.classify);
+    ``edge`` N bool, depth discontinuity in the 3×3 neighbourhood (computed by woundscan.nbv.classify);
     ``T_base_scanner_prior`` the pose from measured joints + nominal calibration.
     """
 

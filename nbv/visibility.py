@@ -23,11 +23,11 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 
-from acquisition.config import StrictModel
-from drivers.phoxi.convert import (PHOXI_M_BEST_STANDOFF_M, PHOXI_M_FULL, PHOXI_M_PROJECTOR_IN_SCANNER_M,
-                                   PHOXI_M_RANGE_M)
-from drivers.transforms import make_T
-from drivers.types import CameraIntrinsics
+from woundscan.core.config import StrictModel
+from woundscan.core.types import (PHOXI_M_BEST_STANDOFF_M, PHOXI_M_FULL, PHOXI_M_PROJECTOR_IN_SCANNER_M,
+                                  PHOXI_M_RANGE_M)
+from woundscan.core.transforms import make_T
+from woundscan.core.types import CameraIntrinsics
 
 
 class VisibilityConfig(StrictModel):

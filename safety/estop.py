@@ -46,8 +46,8 @@ from typing import Callable, Literal
 import serial
 from pydantic import Field
 
-from acquisition.config import StrictModel
-from drivers.errors import DeviceDisconnected, DeviceError, DeviceTimeout
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import DeviceDisconnected, DeviceError, DeviceTimeout
 
 log = logging.getLogger(__name__)
 

@@ -2,7 +2,7 @@
 
 ``TrajectoryGate.check(trajectory, measured_q, context)`` either *issues* the trajectory (records
 its fingerprint and returns it) or raises ``GateRejection`` naming the rule, the sample time and
-the values. ``verify(trajectory)`` is the ``drivers.kinova.trajectory.TrajectoryVerifier`` the arm
+the values. ``verify(trajectory)`` is the ``woundscan.core.trajectory.TrajectoryVerifier`` the arm
 client is built with: it refuses (``GateBypassError``) anything the gate did not issue, anything
 changed since, anything revoked (every supervisor stop revokes), anything older than
 ``gate.issue_ttl_s`` — and everything a second time: a trajectory is executed at most once.
@@ -34,7 +34,7 @@ Rules (names as reported in ``GateRejection.rule``), in the order they are evalu
 
 Every rule but ``collision`` is evaluated on every sample, vectorised: forward kinematics for all
 samples at once from the Pinocchio model's joint placements (``BatchKinematics``), the robot as
-covering spheres (``safety.zones``), distances in closed form, the skin distance with one KD-tree
+covering spheres (``woundscan.safety.zones``), distances in closed form, the skin distance with one KD-tree
 query for all samples.
 
 Collision checks are subsampled. With R_k the largest distance from joint k's axis to any point
@@ -62,13 +62,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from drivers.kinova import gen3_urdf
-from drivers.kinova.collision import CollisionConfig, CollisionModel, Obstacle
-from drivers.kinova.kinematics import Gen3Kinematics
-from drivers.kinova.trajectory import GateBypassError, JointTrajectory
-from drivers.transforms import make_T
-from safety.limits import SafetyConfig, SafetyError
-from safety.zones import BoxZone, CylinderZone, min_signed_distance, min_signed_distance_xyz
+from woundscan.drivers.kinova import gen3_urdf
+from woundscan.drivers.kinova.collision import CollisionConfig, CollisionModel, Obstacle
+from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.core.trajectory import GateBypassError, JointTrajectory
+from woundscan.core.transforms import make_T
+from woundscan.safety.limits import SafetyConfig, SafetyError
+from woundscan.safety.zones import BoxZone, CylinderZone, min_signed_distance, min_signed_distance_xyz
 
 log = logging.getLogger(__name__)
 
@@ -208,7 +208,7 @@ def _urdf_covering_spheres(urdf_text: str):
     of a primitive is inside one of its spheres (tested)."""
     import xml.etree.ElementTree as ET
 
-    from drivers.transforms import from_xyz_rpy
+    from woundscan.core.transforms import from_xyz_rpy
 
     root = ET.fromstring(urdf_text)
     frame_of = {name: i - 1 for i, name in enumerate(gen3_urdf.LINKS) if i >= 1}

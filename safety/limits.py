@@ -21,9 +21,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from pydantic import Field, model_validator
 
-from acquisition.config import StrictModel
-from drivers.errors import WoundscanError
-from safety.zones import ZonesConfig
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import WoundscanError
+from woundscan.safety.zones import ZonesConfig
 
 DOF = 7
 _TWO_PI = 2.0 * math.pi

@@ -14,7 +14,7 @@ It watches, on its own loop-clock timers (``loop.time()``):
   timer in the daemon was late too;
 * free disk space in the output directory (data already acquired must not be lost);
 * sensors — hooks the daemon calls (``sensor_lost`` / ``sensor_restored``);
-* the e-stop / enabling device — events from ``safety.estop.EstopReader``.
+* the e-stop / enabling device — events from ``woundscan.safety.estop.EstopReader``.
 
 Any stop condition → ``stop_arm(reason)`` (an injected async callable, retried until it succeeds
 or the retries run out), every stop listener is called (the gate revokes what it issued), and the
@@ -48,10 +48,10 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 
-from acquisition.config import StrictModel
-from drivers.kinova.trajectory import JointTrajectory
-from safety.estop import EnablePosition, EstopEvent, EstopEventKind, EstopState
-from safety.limits import SafetyError
+from woundscan.core.config import StrictModel
+from woundscan.core.trajectory import JointTrajectory
+from woundscan.safety.estop import EnablePosition, EstopEvent, EstopEventKind, EstopState
+from woundscan.safety.limits import SafetyError
 
 log = logging.getLogger(__name__)
 
@@ -128,12 +128,12 @@ def reference_at(trajectory: JointTrajectory, t_s: float) -> NDArray[np.float64]
 
 
 async def arm_client_states(client: Any, timeout_s: float = 1.0):
-    """The supervisor's arm input from an ``drivers.kinova.client.ArmClient`` (duck-typed: anything
+    """The supervisor's arm input from an ``woundscan.drivers.kinova.client.ArmClient`` (duck-typed: anything
     with ``wait_state(predicate, timeout_s)`` returning samples with ``sequence``, ``q``, ``faults``
     and ``capture_time_s``). It never ends on its own: while the client has no new state it keeps
     waiting (the supervisor's staleness rule is what reacts), so the supervisor gets the arm back
     when the link recovers."""
-    from drivers.errors import DeviceError
+    from woundscan.core.errors import DeviceError
 
     last = None
     while True:

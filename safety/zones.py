@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, model_validator
 
-from acquisition.config import StrictModel
+from woundscan.core.config import StrictModel
 
 Vec3 = tuple[float, float, float]
 

@@ -10,8 +10,8 @@ from collections.abc import Awaitable, Callable
 import grpc
 import numpy as np
 
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
 
 REST_SPEED = 1e-3  # rad/s: every joint slower than this counts as at rest
 

@@ -10,12 +10,12 @@ import sys
 import time
 from pathlib import Path
 
-from acquisition.bus import BusTlsConfig
-from acquisition.pki import SitePki
-from drivers.kinova.launcher import free_port
+from woundscan.acquisition.bus import BusTlsConfig
+from woundscan.acquisition.pki import SitePki
+from woundscan.drivers.kinova.launcher import free_port
 
 REPO = Path(__file__).resolve().parents[1]
-WOUNDSCAN = [sys.executable, "-m", "acquisition.cli"]
+WOUNDSCAN = [sys.executable, "-m", "woundscan.acquisition.cli"]
 
 
 def env() -> dict[str, str]:

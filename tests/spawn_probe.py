@@ -1,6 +1,6 @@
 """Imported by a spawned worker while it unpickles its task (tests/test_priority.py)."""
 
-from drivers.priority import in_spawned_child
+from woundscan.drivers.priority import in_spawned_child
 
 AT_IMPORT = in_spawned_child()
 

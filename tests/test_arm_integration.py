@@ -26,11 +26,11 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # when run as the child script
     sys.path.insert(0, str(REPO))
 
-from drivers.errors import DeviceBusy  # noqa: E402
-from drivers.kinova._pb import arm_pb2 as pb  # noqa: E402
-from drivers.kinova.client import (ArmClient, ArmEstopped, ArmFault, ArmStopped)  # noqa: E402
-from drivers.kinova.launcher import ArmServerProcess, free_port  # noqa: E402
-from drivers.kinova.trajectory import GateBypassError, JointTrajectory  # noqa: E402
+from woundscan.core.errors import DeviceBusy  # noqa: E402
+from woundscan.drivers.kinova._pb import arm_pb2 as pb  # noqa: E402
+from woundscan.drivers.kinova.client import (ArmClient, ArmEstopped, ArmFault, ArmStopped)  # noqa: E402
+from woundscan.drivers.kinova.launcher import ArmServerProcess, free_port  # noqa: E402
+from woundscan.core.trajectory import GateBypassError, JointTrajectory  # noqa: E402
 
 DEG = math.pi / 180
 HOME = np.array([0.0, 15 * DEG, math.pi, -130 * DEG, 0.0, 55 * DEG, math.pi / 2])
@@ -39,7 +39,7 @@ TIME_SCALE = 4.0
 
 
 class _TestGate:
-    """Stands in for safety.gate in these tests: issues trajectories and verifies the seal."""
+    """Stands in for woundscan.safety.gate in these tests: issues trajectories and verifies the seal."""
 
     def __init__(self) -> None:
         self._issued: dict[int, bytes] = {}
@@ -213,7 +213,7 @@ async def test_move_completes_within_half_degree(arm, truth):
 
 
 async def test_ruckig_move_from_the_motion_planner_is_accepted_and_completes(arm, truth):
-    from drivers.kinova.motion import MotionLimitsConfig, plan_ptp
+    from woundscan.drivers.kinova.motion import MotionLimitsConfig, plan_ptp
 
     q0 = (await arm.wait_state()).q
     q1 = next_target(q0)
@@ -336,7 +336,7 @@ def _rest_after_last_keepalive(truth: Truth, threshold_rad_s: float = 0.01) -> t
 
 def _default_cruise_speed_rad_s() -> float:
     """The fastest joint speed a move planned with the product's default limits reaches (its cruise)."""
-    from drivers.kinova.motion import MotionLimitsConfig
+    from woundscan.drivers.kinova.motion import MotionLimitsConfig
 
     return float(np.max(MotionLimitsConfig().profile(near_patient=False).velocity_rad_s))
 
@@ -442,7 +442,7 @@ async def _child(address: str, move: str) -> None:
         await c.clear_faults()
     q0 = (await c.wait_state()).q
     if move == "default_limits":
-        from drivers.kinova.motion import MotionLimitsConfig, plan_ptp
+        from woundscan.drivers.kinova.motion import MotionLimitsConfig, plan_ptp
 
         # J1 (continuous) 2 rad back toward 0, the others home: long enough to cruise at the limit;
         # planned as the daemon plans (10 ms samples), but with the default, not near-patient, profile
@@ -474,7 +474,7 @@ def test_a_bench_launched_server_exits_when_its_parent_is_killed(tmp_path):
 
     code = textwrap.dedent("""
         import sys, time
-        from drivers.kinova.launcher import ArmServerProcess
+        from woundscan.drivers.kinova.launcher import ArmServerProcess
         s = ArmServerProcess(backend="sim", exit_with_parent=True)
         s.start(60.0)
         print(s.pid, flush=True)

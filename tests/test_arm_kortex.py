@@ -14,11 +14,11 @@ import grpc
 import numpy as np
 import pytest
 
-from drivers.errors import DeviceDisconnected
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova.kortex_backend import MIN_WAYPOINT_DURATION_S, START_WAYPOINT_DURATION_S, resample, wrap_pi
-from drivers.kinova.server import BackendRejected, ArmServerConfig, ArmServiceHost
-from drivers.kinova.trajectory import GateBypassError, JointTrajectory
+from woundscan.core.errors import DeviceDisconnected
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.kortex_backend import MIN_WAYPOINT_DURATION_S, START_WAYPOINT_DURATION_S, resample, wrap_pi
+from woundscan.drivers.kinova.server import BackendRejected, ArmServerConfig, ArmServiceHost
+from woundscan.core.trajectory import GateBypassError, JointTrajectory
 
 DOUBLES = str(Path(__file__).parent / "doubles")
 DEG = math.pi / 180
@@ -77,7 +77,7 @@ def device(kortex_double, monkeypatch):
 
 @pytest.fixture
 def backend(device):
-    from drivers.kinova.kortex_backend import KortexBackend, KortexConfig
+    from woundscan.drivers.kinova.kortex_backend import KortexBackend, KortexConfig
 
     b = KortexBackend(KortexConfig(ip="10.0.0.7", completion_margin_s=0.3, preprocess_allowance_s=1.0,
                                    password="not-this-one"))
@@ -241,7 +241,7 @@ def test_camera_calibration_from_vision_config(backend, device):
 
 
 def test_wrong_credentials_name_the_kortex_error(device, monkeypatch):
-    from drivers.kinova.kortex_backend import KortexBackend, KortexConfig
+    from woundscan.drivers.kinova.kortex_backend import KortexBackend, KortexConfig
 
     monkeypatch.setenv("WOUNDSCAN_KORTEX_PASSWORD", "wrong")
     b = KortexBackend(KortexConfig(ip="10.0.0.7"))
@@ -253,8 +253,8 @@ def test_wrong_credentials_name_the_kortex_error(device, monkeypatch):
 
 
 async def test_bridge_end_to_end_through_the_arm_server(device):
-    from drivers.kinova.client import ArmClient, ArmStopped
-    from drivers.kinova.kortex_backend import KortexBackend, KortexConfig, wrap_pi
+    from woundscan.drivers.kinova.client import ArmClient, ArmStopped
+    from woundscan.drivers.kinova.kortex_backend import KortexBackend, KortexConfig, wrap_pi
 
     host = ArmServiceHost(KortexBackend(KortexConfig(ip="10.0.0.7")),
                           ArmServerConfig(watchdog_timeout_s=0.5, lease_timeout_s=1.0))
@@ -277,7 +277,7 @@ async def test_bridge_end_to_end_through_the_arm_server(device):
         assert np.max(np.abs(wrap_pi(res.final_positions_rad - (s.q + 0.2)))) < 0.5 * DEG
         cal = await c.camera_calibration()
         assert cal.depth.width == 480
-        from drivers.kinova.client import ArmError
+        from woundscan.drivers.kinova.client import ArmError
 
         device.vision_present = False
         with pytest.raises(ArmError, match="0 vision modules") as e:
@@ -356,7 +356,7 @@ def test_trajectory_errors_map_by_number_whichever_alias_name_returns(kortex_dou
 
     from kortex_api.autogen.messages import Base_pb2
 
-    from drivers.kinova.kortex_backend import trajectory_error
+    from woundscan.drivers.kinova.kortex_backend import trajectory_error
 
     k = SimpleNamespace(Base_pb2=Base_pb2)
     numbers = {Base_pb2.TrajectoryErrorType.Value("TRAJECTORY_ERROR_TYPE_" + n) for n in names}
@@ -398,7 +398,7 @@ def test_preprocess_abort_fetches_and_reports_the_trajectory_error_report(backen
 
 
 def test_limits_include_the_arms_angular_trajectory_soft_limits(device):
-    from drivers.kinova.kortex_backend import KortexBackend, KortexConfig
+    from woundscan.drivers.kinova.kortex_backend import KortexBackend, KortexConfig
 
     device.soft_speed_limits_deg_s = [40.0] * 7
     device.soft_accel_limits_deg_s2 = [100.0] * 4 + [900.0] * 3  # above the hard 600 on J5-J7: the hard wins
@@ -418,12 +418,12 @@ async def test_move_through_the_arm_server_cli_on_the_double(tmp_path):
     import os
     import signal
 
-    from drivers.kinova.client import ArmClient, ArmRejected
+    from woundscan.drivers.kinova.client import ArmClient, ArmRejected
 
     cfg = tmp_path / "arm.toml"
     cfg.write_text('[kortex]\nip = "127.0.0.1"\ncompletion_margin_s = 2.0\n')
     child = ("import sys; sys.path.insert(0, sys.argv[1]); import kortex_api._device as d; "
-             "d.install('127.0.0.1', playback_speed=2.0); from drivers.kinova import server_main; "
+             "d.install('127.0.0.1', playback_speed=2.0); from woundscan.drivers.kinova import server_main; "
              "sys.exit(server_main.main(sys.argv[2:]))")
     env = dict(os.environ, WOUNDSCAN_KORTEX_USERNAME="admin", WOUNDSCAN_KORTEX_PASSWORD="admin")
     proc = await asyncio.create_subprocess_exec(

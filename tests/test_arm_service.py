@@ -11,14 +11,14 @@ import grpc
 import numpy as np
 import pytest
 
-from drivers.errors import DeviceBusy
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
-from drivers.kinova.client import ArmClient, ArmProtocolMismatch, ArmRejected, ArmStateStale, error_for_reason
-from drivers.kinova.server import ArmServerConfig, ArmServiceHost
-from drivers.kinova.trajectory import GateBypassError, JointTrajectory
-from drivers.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270
-from mocks.arm_sim import ArmSimConfig, SimGen3Backend
+from woundscan.core.errors import DeviceBusy
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova.client import ArmClient, ArmProtocolMismatch, ArmRejected, ArmStateStale, error_for_reason
+from woundscan.drivers.kinova.server import ArmServerConfig, ArmServiceHost
+from woundscan.core.trajectory import GateBypassError, JointTrajectory
+from woundscan.core.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270
+from woundscan.mocks.arm_sim import ArmSimConfig, SimGen3Backend
 
 DEG = math.pi / 180
 
@@ -212,7 +212,7 @@ async def test_camera_calibration_as_vision_config_reports_it(client):
 
 
 def test_reason_codes_map_to_error_types():
-    from drivers.kinova import client as cl
+    from woundscan.drivers.kinova import client as cl
 
     cases = {pb.REASON_EMERGENCY_STOP: cl.ArmEstopped, pb.REASON_WATCHDOG: cl.ArmWatchdog,
              pb.REASON_STOPPED: cl.ArmStopped, pb.REASON_FOLLOWING_ERROR: cl.ArmFault,
@@ -227,7 +227,7 @@ def test_reason_codes_map_to_error_types():
 
 
 def test_arm_server_cli_rejects_bad_options(tmp_path, capsys):
-    from drivers.kinova import server_main
+    from woundscan.drivers.kinova import server_main
 
     assert server_main.main(["arm-server", "--backend", "kortex", "--time-scale", "4"]) == 1
     assert "--time-scale applies to the sim backend only" in capsys.readouterr().err
@@ -244,8 +244,8 @@ def test_arm_server_cli_rejects_bad_options(tmp_path, capsys):
 
 
 async def test_connect_to_nothing_names_device_and_operation():
-    from drivers.errors import DeviceError
-    from drivers.kinova.launcher import free_port
+    from woundscan.core.errors import DeviceError
+    from woundscan.drivers.kinova.launcher import free_port
 
     c = ArmClient(f"127.0.0.1:{free_port()}", Gate(), call_timeout_s=0.3)
     with pytest.raises(DeviceError) as e:
@@ -257,7 +257,7 @@ async def test_connect_to_nothing_names_device_and_operation():
 async def test_connect_times_out_cleanly_when_no_state_arrives(host):
     host.backend.inject(pb.INJECTED_FAULT_STALL_STATE, 0, 4.0)  # 1 s of wall time without state
     c = ArmClient(host.address, Gate())
-    from drivers.errors import DeviceTimeout
+    from woundscan.core.errors import DeviceTimeout
 
     with pytest.raises(DeviceTimeout, match="connect"):
         await c.connect(timeout_s=0.3)

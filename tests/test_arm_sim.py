@@ -8,10 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova.server import BackendRejected
-from drivers.kinova.trajectory import JointTrajectory
-from mocks.arm_sim import GEN3_HOME_RAD, ArmSimConfig, SimGen3Backend
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.server import BackendRejected
+from woundscan.core.trajectory import JointTrajectory
+from woundscan.mocks.arm_sim import GEN3_HOME_RAD, ArmSimConfig, SimGen3Backend
 
 DEG = math.pi / 180
 
@@ -215,7 +215,7 @@ def test_joint_limit_fault_during_motion_brakes_and_latches_until_clear_faults(s
     """A trajectory whose samples stay inside J6's limit but whose motion between them does not: the
     sim follows the interpolated motion (cubic Hermite through positions and velocities, as an arm
     controller interpolates), so validation accepts it and the supervision during motion must fault."""
-    from mocks.arm_sim import GEN3_POSITION_LIMIT_RAD
+    from woundscan.mocks.arm_sim import GEN3_POSITION_LIMIT_RAD
 
     j = 5
     limit = GEN3_POSITION_LIMIT_RAD[j]

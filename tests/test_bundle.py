@@ -15,13 +15,13 @@ import pytest
 import trimesh
 from plyfile import PlyData
 
-from acquisition import schemas
-from acquisition.bundle import BundleCloud, BundleWriter, load_manifest, new_scan_id
-from acquisition.recorder import Recorder
-from drivers import transforms as tf
-from drivers.errors import ConfigError
-from drivers.types import default_calibration
-from nbv.types import Box
+from woundscan.acquisition import schemas
+from woundscan.acquisition.bundle import BundleCloud, BundleWriter, load_manifest, new_scan_id
+from woundscan.acquisition.recorder import Recorder
+from woundscan.core import transforms as tf
+from woundscan.core.errors import ConfigError
+from woundscan.core.types import default_calibration
+from woundscan.nbv.types import Box
 
 VOI = Box(np.array([0.35, -0.10, -0.25]), np.array([0.55, 0.10, -0.05]))
 

@@ -12,12 +12,12 @@ import time
 import numpy as np
 import pytest
 
-from acquisition import schemas
-from acquisition.bus import (
+from woundscan.acquisition import schemas
+from woundscan.acquisition.bus import (
     Bus, BusClient, BusLogHandler, BusConfig, BusError, BusTimeout, CommandError, CommandRejected, StartCommand,
     alive_key, command_key, loopback_config, make_zenoh_config, parse_command, topic_key,
 )
-from drivers.errors import ConfigError
+from woundscan.core.errors import ConfigError
 
 
 def free_port() -> int:
@@ -58,7 +58,7 @@ def test_keys_have_no_free_text_and_station_is_validated():
     with pytest.raises(BusError, match="unknown topic"):
         topic_key("st", "patient/name")
     with pytest.raises(ConfigError):
-        from acquisition.config import validate
+        from woundscan.core.config import validate
         validate(BusConfig, {"listen": ["127.0.0.1:7447"]})
     cfg = make_zenoh_config(BusConfig(listen=["tcp/127.0.0.1:7447"]))
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
@@ -338,7 +338,7 @@ def pki(tmp_path_factory):
 
 
 def _tls(pki, name):
-    from acquisition.bus import BusTlsConfig
+    from woundscan.acquisition.bus import BusTlsConfig
 
     return BusTlsConfig(ca_certificate=str(pki / "ca.pem"), certificate=str(pki / f"{name}.pem"),
                         private_key=str(pki / f"{name}.key"))
@@ -397,8 +397,8 @@ async def test_commands_need_an_operator_certificate(pki):
 
 
 def test_security_settings_are_validated(pki, tmp_path):
-    from acquisition.bus import BusTlsConfig, command_acl
-    from acquisition.config import validate
+    from woundscan.acquisition.bus import BusTlsConfig, command_acl
+    from woundscan.core.config import validate
 
     with pytest.raises(ConfigError, match="operator_common_names needs tls"):
         validate(BusConfig, {"operator_common_names": ["operator-1"]})

@@ -1,4 +1,4 @@
-"""PhoXi hand-eye calibration (``acquisition.calibrate``, ``woundscan calibrate``).
+"""PhoXi hand-eye calibration (``woundscan.acquisition.calibrate``, ``woundscan calibrate``).
 
 The solver and the registration on synthetic data with known answers, then the whole routine on
 the simulated bench through real processes: the bench injects a 1 mm / 0.2° hand-eye error, the
@@ -18,9 +18,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from acquisition.calibrate import (HandEyeCalibration, HandEyeConfig, ViewMeasurement, motion_residuals,
+from woundscan.acquisition.calibrate import (HandEyeCalibration, HandEyeConfig, ViewMeasurement, motion_residuals,
                                    register_to_first, solve_hand_eye, view_targets)
-from drivers.transforms import inv, make_T, pose_error
+from woundscan.core.transforms import inv, make_T, pose_error
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -128,7 +128,7 @@ def test_candidate_views_look_at_the_centre_from_the_standoff():
 def test_calibrate_on_the_bench_finds_the_injected_error(tmp_path, e2e_timing_config):
     out = tmp_path / "handeye.toml"
     js = tmp_path / "handeye.json"
-    cmd = [sys.executable, "-m", "acquisition.cli", "calibrate", "--sim", "--config", str(e2e_timing_config),
+    cmd = [sys.executable, "-m", "woundscan.acquisition.cli", "calibrate", "--sim", "--config", str(e2e_timing_config),
            "--scene", "seymour-stage3", "--seed", "1", "--poses", "10", "--save", str(out), "--json", str(js),
            # three times real time for the ten moves; the watchdog counts sim seconds (1.5 = bench.toml's
            # 0.5 s wall)
@@ -152,7 +152,7 @@ def test_calibrate_on_the_bench_finds_the_injected_error(tmp_path, e2e_timing_co
     assert t["error_after_mm"] < 0.35 and t["error_after_deg"] < 0.1, t
     assert sum(v["used"] for v in r["views"]) >= 7
     # the written section is a valid station config and holds the answer
-    from acquisition.settings import load_config
+    from woundscan.acquisition.settings import load_config
 
     cfg = load_config(out, {})
     assert np.allclose(cfg.calibration.T_flange_scanner, r["T_flange_scanner"], atol=1e-9)
@@ -167,7 +167,7 @@ def test_calibrate_refuses_to_overwrite_bad_pose_counts_and_an_unconfirmed_hardw
     for args, needle in ((["--sim", "--save", str(existing)], "file exists"), (["--sim", "--poses", "2"], "--poses 2"),
                          (["--sim", "--max-residual-mm", "0"], "--max-residual-mm 0.0: Input should be greater than 0"),
                          (["--config", str(REPO / "station.hardware.example.toml")], "--no-patient")):
-        p = subprocess.run([sys.executable, "-m", "acquisition.cli", "calibrate", *args], cwd=REPO, env=env,
+        p = subprocess.run([sys.executable, "-m", "woundscan.acquisition.cli", "calibrate", *args], cwd=REPO, env=env,
                            capture_output=True, text=True, timeout=120)
         assert p.returncode != 0 and needle in p.stderr, (p.stdout, p.stderr)
         assert len(p.stderr.strip().splitlines()) == 1, p.stderr

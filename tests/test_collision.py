@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from drivers.kinova.collision import (SCANNER_BAR_CENTRE_IN_SCANNER_M, CollisionConfig, CollisionModel, Obstacle,
+from woundscan.drivers.kinova.collision import (SCANNER_BAR_CENTRE_IN_SCANNER_M, CollisionConfig, CollisionModel, Obstacle,
                                       ViewIK, ViewIKConfig, bench_obstacles)
-from drivers.kinova.kinematics import Gen3Kinematics
-from drivers.transforms import apply, look_at, make_T
+from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.core.transforms import apply, look_at, make_T
 
 HOME = np.radians([0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0])  # Kinova's factory "Home"
 RETRACT = np.radians([0.0, -20.0, 180.0, -146.0, 0.0, -50.0, 90.0])
@@ -232,7 +232,7 @@ def test_solve_many_matches_single_queries(view_ik):
 
 
 def test_view_ik_satisfies_the_planner_protocol(view_ik):
-    from nbv.types import ViewReachability
+    from woundscan.nbv.types import ViewReachability
 
     def use(r: ViewReachability, T):
         return r.solve(T, None)

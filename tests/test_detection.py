@@ -9,15 +9,15 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
-from acquisition.config import validate
-from acquisition.detection import (ColorDetectorConfig, ColorWoundDetector, DetectionError, DetectorConfig,
+from woundscan.core.config import validate
+from woundscan.acquisition.detection import (ColorDetectorConfig, ColorWoundDetector, DetectionError, DetectorConfig,
                                    OnnxDetectorConfig, OnnxWoundDetector, inflate_mask, learn_prototypes,
                                    make_detector)
-from drivers.errors import ConfigError
-from drivers.transforms import inv
-from drivers.types import VISION_COLOR_1280x720, default_calibration
-from mocks.phantoms import build_phantom
-from mocks.phantoms.preview import Lighting, PreviewCamera, view_pose
+from woundscan.core.errors import ConfigError
+from woundscan.core.transforms import inv
+from woundscan.core.types import VISION_COLOR_1280x720, default_calibration
+from woundscan.mocks.phantoms import build_phantom
+from woundscan.mocks.phantoms.preview import Lighting, PreviewCamera, view_pose
 
 NAMES = ["seymour-stage3", "seymour-stage4", "seymour-dehisced", "vinnie-venous-large", "vinnie-venous-small",
          "vinnie-neuropathic"]
@@ -133,8 +133,8 @@ def test_learned_prototypes_detect_an_unseen_phantom():
 
 
 def test_color_detector_on_the_vision_module_simulator(detector):
-    from mocks.vision_sim import VisionModuleSim, VisionSimConfig
-    from mocks.world import SimWorld
+    from woundscan.mocks.vision_sim import VisionModuleSim, VisionSimConfig
+    from woundscan.mocks.world import SimWorld
 
     calib = default_calibration()
     # the 14 mm neuropathic ulcer is viewed from closer: farther away its glazed, blurred bed mixes

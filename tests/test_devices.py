@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pytest
 
-from drivers.kinova.launcher import ArmServerProcess, free_port
-from mocks.estop_sim import EstopSim
+from woundscan.drivers.kinova.launcher import ArmServerProcess, free_port
+from woundscan.mocks.estop_sim import EstopSim
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _devices(config: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "acquisition.cli", "devices", "--config", str(config),
+    return subprocess.run([sys.executable, "-m", "woundscan.acquisition.cli", "devices", "--config", str(config),
                            "--timeout", "5"], capture_output=True, text=True, timeout=120, cwd=REPO,
                           env={**os.environ, "PYTHONPATH": str(REPO)})
 
@@ -74,7 +74,7 @@ def test_an_unreachable_arm_server_is_named(tmp_path):
 def test_a_hardware_scan_fails_fast_naming_every_gap(tmp_path):
     cfg = tmp_path / "s.toml"
     cfg.write_text('mode = "hardware"\n')
-    r = subprocess.run([sys.executable, "-m", "acquisition.cli", "scan", "--config", str(cfg)],
+    r = subprocess.run([sys.executable, "-m", "woundscan.acquisition.cli", "scan", "--config", str(cfg)],
                        capture_output=True, text=True, timeout=120, cwd=REPO,
                        env={**os.environ, "PYTHONPATH": str(REPO)})
     assert r.returncode != 0

@@ -15,11 +15,11 @@ from pathlib import Path
 
 import pytest
 
-from acquisition.bus import BusClient, CommandRejected, loopback_config
-from drivers.kinova.launcher import free_port
+from woundscan.acquisition.bus import BusClient, CommandRejected, loopback_config
+from woundscan.drivers.kinova.launcher import free_port
 
 REPO = Path(__file__).resolve().parents[1]
-WOUNDSCAN = [sys.executable, "-m", "acquisition.cli"]
+WOUNDSCAN = [sys.executable, "-m", "woundscan.acquisition.cli"]
 
 
 def _env() -> dict[str, str]:

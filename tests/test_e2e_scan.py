@@ -20,12 +20,12 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from acquisition.bus import BusClient, loopback_config
-from drivers.kinova.launcher import free_port
-from drivers.priority import lower_priority
+from woundscan.acquisition.bus import BusClient, loopback_config
+from woundscan.drivers.kinova.launcher import free_port
+from woundscan.drivers.priority import lower_priority
 
 REPO = Path(__file__).resolve().parents[1]
-WOUNDSCAN = [sys.executable, "-m", "acquisition.cli"]
+WOUNDSCAN = [sys.executable, "-m", "woundscan.acquisition.cli"]
 E2E_TIME_SCALE = 3.0
 
 
@@ -72,8 +72,8 @@ async def _watch(port: int, stop: asyncio.Event) -> Counter:
 def _reachable_visible(scene_name: str, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """The wound samples and which of them some reachable PhoXi pose can measure (nbv-eval's dense
     reachable-view reference, independent of the scan)."""
-    from acquisition.nbv_eval import EvalConfig, SimBench, _wound_geometry, reachable_visible, wound_samples
-    from mocks.phantoms import resolve_scene
+    from woundscan.acquisition.simbench.nbv_eval import EvalConfig, SimBench, _wound_geometry, reachable_visible, wound_samples
+    from woundscan.mocks.phantoms import resolve_scene
 
     cfg = EvalConfig(seed=seed)
     scene = resolve_scene(scene_name, seed)
@@ -86,7 +86,7 @@ def _reachable_visible(scene_name: str, seed: int) -> tuple[np.ndarray, np.ndarr
 
 def _coverage_of_reachable_visible(reference: tuple[np.ndarray, np.ndarray], points: np.ndarray) -> dict[str, float]:
     """Coverage at 0.5 / 1 / 2 mm of the wound samples that some reachable PhoXi pose can measure."""
-    from nbv.metrics import coverage
+    from woundscan.nbv.metrics import coverage
 
     samples, rv = reference
     cov = coverage(samples, points, (0.5e-3, 1e-3, 2e-3), mask=rv)

@@ -9,12 +9,12 @@ import time
 import numpy as np
 import pytest
 
-from drivers.errors import DeviceDisconnected, DeviceTimeout
-from drivers.kinova.trajectory import JointTrajectory
-from mocks.estop_sim import EstopSim
-from safety.estop import (EnablePosition, EstopConfig, EstopEventKind, EstopFrame, EstopReader, FrameError,
+from woundscan.core.errors import DeviceDisconnected, DeviceTimeout
+from woundscan.core.trajectory import JointTrajectory
+from woundscan.mocks.estop_sim import EstopSim
+from woundscan.safety.estop import (EnablePosition, EstopConfig, EstopEventKind, EstopFrame, EstopReader, FrameError,
                           FrameParser, crc16, decode_frame, encode_frame)
-from safety.supervisor import (AcknowledgeRefused, ArmStateSample, MotionRefused, SafetyState, Supervisor,
+from woundscan.safety.supervisor import (AcknowledgeRefused, ArmStateSample, MotionRefused, SafetyState, Supervisor,
                                SupervisorConfig)
 
 Q0 = np.array([0.0, 0.26, 3.14, -2.27, 0.0, 0.96, 1.57])
@@ -372,7 +372,7 @@ def test_estop_sim_runs_standalone_for_process_level_tests(tmp_path):
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-m", "mocks.estop_sim", "--link", str(tmp_path / "tty")],
+    proc = subprocess.Popen([sys.executable, "-m", "woundscan.mocks.estop_sim", "--link", str(tmp_path / "tty")],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                             cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     try:

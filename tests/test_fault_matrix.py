@@ -36,16 +36,16 @@ import numpy as np
 import pytest
 import pytest_asyncio
 
-from acquisition.bus import Bus, BusClient, CommandRejected, loopback_config
-from acquisition.daemon import CommandError, Daemon, DaemonState, DeviceSet
-from acquisition.scan import ScanRequest
-from acquisition.settings import load_config
-from acquisition.simbench import SimBench
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova.launcher import free_port
-from drivers.kinova.motion import plan_ptp
-from drivers.priority import raise_priority
-from safety.gate import GateContext
+from woundscan.acquisition.bus import Bus, BusClient, CommandRejected, loopback_config
+from woundscan.acquisition.daemon import CommandError, Daemon, DaemonState, DeviceSet
+from woundscan.acquisition.scan import ScanRequest
+from woundscan.acquisition.settings import load_config
+from woundscan.acquisition.simbench.bench import SimBench
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.launcher import free_port
+from woundscan.drivers.kinova.motion import plan_ptp
+from woundscan.drivers.priority import raise_priority
+from woundscan.safety.gate import GateContext
 from sim_truth import assert_still, moving, rest_time
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300), pytest.mark.asyncio(loop_scope="module")]

@@ -30,11 +30,11 @@ import grpc
 import numpy as np
 import pytest
 
-from acquisition.bus import BusClient, CommandRejected, loopback_config
+from woundscan.acquisition.bus import BusClient, CommandRejected, loopback_config
 from arm_fixtures import grpc_aio_engine  # noqa: F401  (autouse: grpc.aio's poller thread is the process's, not a test's leak)
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
-from drivers.kinova.launcher import ArmServerProcess, free_port
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova.launcher import ArmServerProcess, free_port
 from sim_truth import assert_still, moving, rest_time
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(400)]
@@ -58,13 +58,13 @@ max_views = 4
 
 
 def _start_pose():
-    from acquisition.settings import load_config
-    from acquisition.simbench import clinician_start_pose
-    from drivers.kinova.collision import CollisionModel
-    from drivers.kinova.kinematics import Gen3Kinematics
-    from drivers.types import default_calibration
-    from mocks.phantoms import resolve_scene
-    from safety.gate import TrajectoryGate
+    from woundscan.acquisition.settings import load_config
+    from woundscan.acquisition.simbench.bench import clinician_start_pose
+    from woundscan.drivers.kinova.collision import CollisionModel
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+    from woundscan.core.types import default_calibration
+    from woundscan.mocks.phantoms import resolve_scene
+    from woundscan.safety.gate import TrajectoryGate
 
     cfg = load_config(None)
     kin = Gen3Kinematics(calibration=default_calibration(), config=cfg.kinematics)
@@ -105,7 +105,7 @@ class DaemonProc:
         cfg = self.tmp / "station.toml"
         cfg.write_text(STATION_TOML + f'\n[station]\nsafety_latch_file = "{self.tmp / "latch.json"}"\n')
         self.proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "acquisition.cli", "daemon", "--sim", "--config", str(cfg), "--scene", SCENE,
+            sys.executable, "-m", "woundscan.acquisition.cli", "daemon", "--sim", "--config", str(cfg), "--scene", SCENE,
             "--seed", str(SEED), "--out", str(self.tmp / "scans"), "--quiet", "--station", "matrix",
             "--zenoh-listen", f"tcp/127.0.0.1:{self.port}", "--set", f'arm.address="{self.arm.address}"',
             env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=asyncio.subprocess.PIPE,
@@ -232,7 +232,7 @@ async def test_daemon_frozen_mid_move(truth, daemon):
     assert len(manifest["views"]) >= 1  # view 1, acquired before the freeze
     # the operator's CLI: status shows the fault, ack leaves SAFE
     def ctl(action: str, *extra: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "acquisition.cli", "ctl", action, "--station", "matrix",
+        return subprocess.run([sys.executable, "-m", "woundscan.acquisition.cli", "ctl", action, "--station", "matrix",
                                "--connect", f"tcp/127.0.0.1:{d.port}", *extra], capture_output=True,
                               text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(REPO)})
 
@@ -306,7 +306,7 @@ async def _stop_by_signal_mid_move(d: DaemonProc, truth: Truth, arm: ArmServerPr
     # To the whole process group: Ctrl-C on the daemon's terminal (SIGINT), a service manager's stop
     # of every process of the service (SIGTERM, systemd's default KillMode). The group holds the
     # bench's e-stop device, the NBV worker, the renderer and the MCAP writer too; they leave the
-    # signal to the daemon (drivers.priority.leave_stop_signals_to_the_daemon). Before they did, the
+    # signal to the daemon (woundscan.drivers.priority.leave_stop_signals_to_the_daemon). Before they did, the
     # station went SAFE on the e-stop link lost and the bundle had no termination reason. (The
     # daemon alone, `kill <pid>`, is the easier case: nothing else is signalled.)
     os.killpg(d.proc.pid, sig)  # started with start_new_session: its group is its own

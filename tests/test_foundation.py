@@ -3,11 +3,11 @@ import asyncio
 import numpy as np
 import pytest
 
-from acquisition.config import StrictModel, load_toml
-from drivers.errors import ConfigError, DeviceTimeout, DeviceDisconnected
-from drivers.phoxi.convert import PHOXI_M_HALF, native_to_scanframe, scanframe_to_native, PhoxiNativeFrame
-from drivers.sensors import Scanner
-from drivers import transforms as tf
+from woundscan.core.config import StrictModel, load_toml
+from woundscan.core.errors import ConfigError, DeviceTimeout, DeviceDisconnected
+from woundscan.drivers.phoxi.convert import PHOXI_M_HALF, native_to_scanframe, scanframe_to_native, PhoxiNativeFrame
+from woundscan.core.sensors import Scanner
+from woundscan.core import transforms as tf
 from pydantic import Field
 
 

@@ -18,16 +18,16 @@ from pathlib import Path
 
 import pytest
 
-from acquisition.settings import load_config
-from drivers.device import Device
-from drivers.errors import DeviceTimeout
-from drivers.kinova.launcher import ArmServerProcess, free_port
-from drivers.phoxi.config import PhoxiControlConfig, PhoxiGigeConfig, make_scanner
-from drivers.phoxi.gige import PhoxiGige
-from drivers.phoxi.phoxi_control import PhoxiControlScanner
-from drivers.realsense import make_camera
-from drivers.realsense.config import RtspCameraConfig
-from drivers.realsense.rtsp import RtspVisionCamera
+from woundscan.acquisition.settings import load_config
+from woundscan.core.device import Device
+from woundscan.core.errors import DeviceTimeout
+from woundscan.drivers.kinova.launcher import ArmServerProcess, free_port
+from woundscan.drivers.phoxi.config import PhoxiControlConfig, PhoxiGigeConfig, make_scanner
+from woundscan.drivers.phoxi.gige import PhoxiGige
+from woundscan.drivers.phoxi.phoxi_control import PhoxiControlScanner
+from woundscan.drivers.realsense import make_camera
+from woundscan.drivers.realsense.config import RtspCameraConfig
+from woundscan.drivers.realsense.rtsp import RtspVisionCamera
 
 REPO = Path(__file__).resolve().parents[1]
 WOUNDSCAN = str(REPO / ".venv" / "bin" / "woundscan")
@@ -170,7 +170,7 @@ def _per_device(line: str, names: list[str]) -> dict[str, str]:
 def test_station_config_is_complete_and_builds_the_real_backends(tmp_path):
     """Python level: the config passes hardware validation and the factories give the real backends,
     with the configured connect timeouts."""
-    from acquisition.hardware import missing_for_hardware
+    from woundscan.acquisition.hardware import missing_for_hardware
 
     st = station_toml(tmp_path, "127.0.0.1:1", connect_timeout_s=6.5)
     cfg = load_config(st["path"])

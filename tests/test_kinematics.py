@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from drivers.errors import ConfigError
-from drivers.kinova import gen3_urdf
-from drivers.kinova.kinematics import (CONTINUOUS_JOINTS, DOF, Gen3Kinematics, JointLimits, KinematicsConfig)
-from drivers.transforms import look_at, make_T
-from drivers.types import default_calibration
+from woundscan.core.errors import ConfigError
+from woundscan.drivers.kinova import gen3_urdf
+from woundscan.drivers.kinova.kinematics import (CONTINUOUS_JOINTS, DOF, Gen3Kinematics, JointLimits, KinematicsConfig)
+from woundscan.core.transforms import look_at, make_T
+from woundscan.core.types import default_calibration
 
 
 def _dh(alpha: float, d: float, theta: float) -> np.ndarray:
@@ -150,7 +150,7 @@ def test_limits_tighter_wins():
 
 
 def test_config_rejects_wrong_lengths():
-    from acquisition.config import validate
+    from woundscan.core.config import validate
 
     with pytest.raises(ConfigError, match="lower_limits_rad"):
         validate(KinematicsConfig, {"lower_limits_rad": [0.0, 1.0]}, "arm")

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 import websockets
 
-from acquisition import schemas
-from acquisition.bus import BusClient, BusTimeout, site_client_config
-from drivers.kinova.launcher import free_port
+from woundscan.acquisition import schemas
+from woundscan.acquisition.bus import BusClient, BusTimeout, site_client_config
+from woundscan.drivers.kinova.launcher import free_port
 from conftest import E2E_TIMING
 from site_fixtures import Proc, make_site, start_router, tls
 

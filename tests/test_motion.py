@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from acquisition.config import validate
-from drivers.errors import ConfigError
-from drivers.kinova.collision import CollisionModel, Obstacle
-from drivers.kinova.kinematics import Gen3Kinematics, JointLimits
-from drivers.kinova.motion import (HARDWARE_VELOCITY_RAD_S, JointLimitError, MotionLimitsConfig, MotionProfile,
+from woundscan.core.config import validate
+from woundscan.core.errors import ConfigError
+from woundscan.drivers.kinova.collision import CollisionModel, Obstacle
+from woundscan.drivers.kinova.kinematics import Gen3Kinematics, JointLimits
+from woundscan.drivers.kinova.motion import (HARDWARE_VELOCITY_RAD_S, JointLimitError, MotionLimitsConfig, MotionProfile,
                                    check_trajectory, max_tcp_speed, plan_ptp, scale_to)
-from drivers.kinova.trajectory import JointTrajectory
-from drivers.transforms import make_T
+from woundscan.core.trajectory import JointTrajectory
+from woundscan.core.transforms import make_T
 
 HOME = np.radians([0.0, 15.0, 180.0, -130.0, 0.0, 55.0, 90.0])
 MID = np.array([0.0, 0.3, math.pi, -1.4, 0.0, 0.9, math.pi / 2])  # ±0.6 rad around it stays inside the limits

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from acquisition.config import validate
-from drivers.errors import ConfigError
-from nbv.classify import ClassifyConfig, classify_points, depth_edges, dilate_grid_flags, estimate_focal_px
-from nbv.types import PointClass
+from woundscan.core.config import validate
+from woundscan.core.errors import ConfigError
+from woundscan.nbv.classify import ClassifyConfig, classify_points, depth_edges, dilate_grid_flags, estimate_focal_px
+from woundscan.nbv.types import PointClass
 
 F_PX = 186.0  # a coarse pinhole (3.5 mm footprint at 0.65 m) keeps the grids small
 

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from acquisition.cli import main as cli_main
-from acquisition.nbv_eval import EvalConfig, format_table, reports_to_json, run_eval
-from nbv.planner import PlannerConfig
+from woundscan.acquisition.cli import main as cli_main
+from woundscan.acquisition.simbench.nbv_eval import EvalConfig, format_table, reports_to_json, run_eval
+from woundscan.nbv.planner import PlannerConfig
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_cli_validates_its_numbers(capsys):
 
 
 def test_cli_planner_overrides_are_validated_fields(capsys, monkeypatch):
-    import acquisition.nbv_eval as ev
+    import woundscan.acquisition.simbench.nbv_eval as ev
 
     seen = {}
 
@@ -132,7 +132,7 @@ def test_cli_planner_overrides_are_validated_fields(capsys, monkeypatch):
 
 
 def test_cli_eval_overrides_set_the_bench_errors_and_are_validated(capsys, monkeypatch):
-    import acquisition.nbv_eval as ev
+    import woundscan.acquisition.simbench.nbv_eval as ev
 
     seen = {}
     monkeypatch.setattr(ev, "run_eval", lambda scenes, cfg, log: seen.setdefault("cfg", cfg) and [])

@@ -12,11 +12,11 @@ import math
 import numpy as np
 import pytest
 
-from drivers.phoxi.convert import PHOXI_M_FULL
-from drivers.transforms import look_at
-from nbv.scoring import prepare_targets, score_hypotheses
-from nbv.types import Box, ViewHypothesis
-from nbv.visibility import (T_SCANNER_PROJECTOR, VisibilityConfig, ZBuffer, _cos_incidence, _in_image, _lowres,
+from woundscan.drivers.phoxi.convert import PHOXI_M_FULL
+from woundscan.core.transforms import look_at
+from woundscan.nbv.scoring import prepare_targets, score_hypotheses
+from woundscan.nbv.types import Box, ViewHypothesis
+from woundscan.nbv.visibility import (T_SCANNER_PROJECTOR, VisibilityConfig, ZBuffer, _cos_incidence, _in_image, _lowres,
                             _stage, _to_frame, projector_intrinsics, row_norms, visible_fraction)
 
 
@@ -55,7 +55,7 @@ def test_box_contains_matches_the_generic_test(rng, dtype):
 
 
 def _stage_reference(T, K, pts, nrm, occ, cfg, camera):
-    """``nbv.visibility._stage`` as it was composed before it was inlined."""
+    """``woundscan.nbv.visibility._stage`` as it was composed before it was inlined."""
     uv, z = K.project(_to_frame(T, pts))
     m = _in_image(uv, z, K, cfg.image_margin_px if camera else 0.0)
     if camera:
@@ -152,7 +152,7 @@ def test_visible_fraction_with_a_float32_occluder_cloud_matches_float64(rng):
 
 
 class _ReferenceMemory:
-    """``nbv.reachability._OutcomeMemory`` as first written: one vstack per outcome, one Python loop
+    """``woundscan.nbv.reachability._OutcomeMemory`` as first written: one vstack per outcome, one Python loop
     over the seed groups per query."""
 
     def __init__(self):
@@ -190,7 +190,7 @@ class _ReferenceMemory:
 
 
 def test_reachability_memory_answers_like_its_reference(rng):
-    from nbv.reachability import ReachabilityConfig, _OutcomeMemory
+    from woundscan.nbv.reachability import ReachabilityConfig, _OutcomeMemory
 
     cfg = ReachabilityConfig()
     centre = np.array([0.4, 0.0, 0.3])

@@ -11,11 +11,11 @@ import math
 import numpy as np
 import pytest
 
-from drivers.phoxi.convert import PHOXI_M_FULL
-from drivers.transforms import look_at
-from nbv.hypotheses import (DPlaneSet, HypothesisConfig, cluster_count, dplane_coverage, fit_dplane,
+from woundscan.drivers.phoxi.convert import PHOXI_M_FULL
+from woundscan.core.transforms import look_at
+from woundscan.nbv.hypotheses import (DPlaneSet, HypothesisConfig, cluster_count, dplane_coverage, fit_dplane,
                             frontier_hypotheses)
-from nbv.types import EdgePoints
+from woundscan.nbv.types import EdgePoints
 
 WOUND = np.array([0.45, 0.0, -0.15])  # bench geometry: wound ~0.45 m out, skin 0.15 m above the mattress
 

@@ -8,10 +8,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from drivers.phoxi.convert import PHOXI_M_HALF, PHOXI_M_PROJECTOR_IN_SCANNER_M
-from drivers.transforms import apply, look_at
-from nbv.metrics import GroundTruth, ViewCover, coverage, accuracy, greedy_view_cover, visible_surface_mask
-from nbv.types import Box
+from woundscan.drivers.phoxi.convert import PHOXI_M_HALF, PHOXI_M_PROJECTOR_IN_SCANNER_M
+from woundscan.core.transforms import apply, look_at
+from woundscan.nbv.metrics import GroundTruth, ViewCover, coverage, accuracy, greedy_view_cover, visible_surface_mask
+from woundscan.nbv.types import Box
 
 
 def grid_mesh(x0, x1, y0, y1, n, z=0.0):

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from drivers.transforms import apply, perturb, pose_error
-from nbv.convert import UNKNOWN_LABEL, ConvertConfig, labels_from_projection, scan_to_view
-from nbv.metrics import GroundTruth, accuracy, coverage, visible_surface_mask
-from nbv.model import ModelConfig, ReconstructionModel
-from nbv.registration import RegistrationConfig
-from nbv.types import Box, PointClass
+from woundscan.core.transforms import apply, perturb, pose_error
+from woundscan.nbv.convert import UNKNOWN_LABEL, ConvertConfig, labels_from_projection, scan_to_view
+from woundscan.nbv.metrics import GroundTruth, accuracy, coverage, visible_surface_mask
+from woundscan.nbv.model import ModelConfig, ReconstructionModel
+from woundscan.nbv.registration import RegistrationConfig
+from woundscan.nbv.types import Box, PointClass
 from test_nbv_registration import PHOXI_HALF_CROP, VOI, WOUND, SynthBench
 
 
@@ -209,7 +209,7 @@ def test_edges_persist_until_a_view_sees_the_hidden_surface(step):
 
 
 def test_classes_are_computed_once_per_revision(step, monkeypatch):
-    import nbv.model as model_mod
+    import woundscan.nbv.model as model_mod
 
     m = _step_model(step, ["above"])
     calls = []
@@ -235,7 +235,7 @@ def test_classes_are_computed_once_per_revision(step, monkeypatch):
 
 @pytest.mark.parametrize("big", [False, True])
 def test_voxel_order_is_the_lexsort_order(big):
-    from nbv.model import _voxel_order
+    from woundscan.nbv.model import _voxel_order
 
     rng = np.random.default_rng(3)
     n = 20000
@@ -258,7 +258,7 @@ def test_scan_to_view_keeps_pixels_normals_colours_and_labels(torso):
     assert np.all(np.einsum("ij,ij->i", v.normals, v.points) < 0)  # facing the scanner
     np.testing.assert_allclose(v.colors, 0.5)  # the scan's intensity as grey
     np.testing.assert_array_equal(v.labels, labels[frame.valid])
-    # per-valid-pixel arrays (what acquisition.projection returns) are accepted too, NaN colour → grey
+    # per-valid-pixel arrays (what woundscan.acquisition.projection returns) are accepted too, NaN colour → grey
     col = np.tile([1.0, 0.0, 0.0], (n, 1)).astype(np.float32)
     col[:10] = np.nan
     v2 = scan_to_view(frame, 3, poses[0], colors=col, labels=labels[frame.valid])

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from drivers.transforms import look_at
-from nbv.baselines import dense_view_samples, hemisphere_views, random_views, reachable_views
-from nbv.planner import NbvPlanner, PlannerConfig, step_targets
-from nbv.registration import rotation_conditioning_deg
-from nbv.reachability import (ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives,
+from woundscan.core.transforms import look_at
+from woundscan.nbv.baselines import dense_view_samples, hemisphere_views, random_views, reachable_views
+from woundscan.nbv.planner import NbvPlanner, PlannerConfig, step_targets
+from woundscan.nbv.registration import rotation_conditioning_deg
+from woundscan.nbv.reachability import (ReachabilityChecker, ReachabilityConfig, SelectionStats, spherical_alternatives,
                               too_similar)
-from nbv.types import Box, EdgePoints, PointClass, ViewData, ViewHypothesis
+from woundscan.nbv.types import Box, EdgePoints, PointClass, ViewData, ViewHypothesis
 from test_nbv_hypotheses import WOUND, SynthScan, heightfield_mesh
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -570,8 +570,8 @@ def test_a_low_steep_wall_under_smoothed_normals_makes_step_views_that_look_into
 # ------------------------------------------------------------------------------------ DPlane gap targets
 
 def test_open_dplane_cells_are_tested_behind_the_plane_so_a_rim_blocks_oblique_views():
-    from nbv.hypotheses import DPlane
-    from nbv.visibility import VisibilityConfig, visible_mask
+    from woundscan.nbv.hypotheses import DPlane
+    from woundscan.nbv.visibility import VisibilityConfig, visible_mask
 
     # a gap in a horizontal plane at z = 0 (the hidden floor is below it); a rim wall 5 mm high at
     # x = -0.01 .. -0.008 stands beside it, towards the oblique view

@@ -14,14 +14,14 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from acquisition.config import validate
-from drivers.errors import ConfigError
-from drivers.phoxi.convert import PHOXI_M_HALF, PHOXI_M_PROJECTOR_IN_SCANNER_M, PHOXI_M_RANGE_M
-from drivers.transforms import apply, inv, look_at, perturb, pose_error
-from drivers.types import CameraIntrinsics, ScanFrame
-from nbv.convert import scan_to_view
-from nbv.registration import MultiViewRegistration, RegistrationConfig
-from nbv.types import Box
+from woundscan.core.config import validate
+from woundscan.core.errors import ConfigError
+from woundscan.drivers.phoxi.convert import PHOXI_M_HALF, PHOXI_M_PROJECTOR_IN_SCANNER_M, PHOXI_M_RANGE_M
+from woundscan.core.transforms import apply, inv, look_at, perturb, pose_error
+from woundscan.core.types import CameraIntrinsics, ScanFrame
+from woundscan.nbv.convert import scan_to_view
+from woundscan.nbv.registration import MultiViewRegistration, RegistrationConfig
+from woundscan.nbv.types import Box
 
 WOUND = np.array([0.45, 0.0, -0.16])
 # The central 640×480 of the PhoXi M at half resolution: the same 0.7 mm footprint at 0.65 m and
@@ -149,10 +149,10 @@ def test_recovers_5mm_3deg_perturbation_to_sub_0_2mm(bench):
 @pytest.fixture(scope="module")
 def phantom_pair():
     """Two overlapping PhoXi-simulator scans (half resolution) of a built-in phantom, 25° apart."""
-    from drivers.phoxi.convert import native_to_scanframe
-    from mocks.phantoms import build_phantom, phantom_geometry
-    from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
-    from mocks.world import SimErrorConfig, make_world
+    from woundscan.drivers.phoxi.convert import native_to_scanframe
+    from woundscan.mocks.phantoms import build_phantom, phantom_geometry
+    from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+    from woundscan.mocks.world import SimErrorConfig, make_world
 
     name = "vinnie-neuropathic"
     g = phantom_geometry(name, 0)

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from drivers.transforms import look_at
-from nbv.scoring import ScoringConfig, distance_term, hypothesis_score, score_hypotheses
-from nbv.types import ViewHypothesis
-from nbv.visibility import (T_SCANNER_PROJECTOR, MeshVisibility, VisibilityConfig, geometric_mask, roll_about_axis,
+from woundscan.core.transforms import look_at
+from woundscan.nbv.scoring import ScoringConfig, distance_term, hypothesis_score, score_hypotheses
+from woundscan.nbv.types import ViewHypothesis
+from woundscan.nbv.visibility import (T_SCANNER_PROJECTOR, MeshVisibility, VisibilityConfig, geometric_mask, roll_about_axis,
                             visible_fraction, visible_mask)
 from test_nbv_hypotheses import WOUND, heightfield_mesh, step_z
 
@@ -179,7 +179,7 @@ def test_target_subsampling_scales_nv_back():
 
 
 def test_gain_filter_is_asked_about_visible_targets_only_and_the_subsample_is_fixed():
-    from nbv.scoring import target_subsample
+    from woundscan.nbv.scoring import target_subsample
 
     p, n = grid(half=0.6, step=0.004)  # most of it outside the frustum of a view of the centre
     h = _hyp(WOUND + [0, 0, 0.65], WOUND)

@@ -1,4 +1,4 @@
-"""The predicted-surface gain (``nbv.surface_gain``, planner ``nv_mode="surface"``) on synthetic clouds
+"""The predicted-surface gain (``woundscan.nbv.surface_gain``, planner ``nv_mode="surface"``) on synthetic clouds
 with known answers: where the missing surface is, how much of it there is, which side a view must
 look from to measure it, and the memory of views that failed to fill it."""
 
@@ -9,13 +9,13 @@ import math
 import numpy as np
 import pytest
 
-from drivers.transforms import look_at
-from nbv.planner import NbvPlanner, PlannerConfig
-from nbv.surface_gain import SurfaceGain, SurfaceGainConfig, predicted_gaps
-from nbv.visibility import VisibilityConfig
+from woundscan.core.transforms import look_at
+from woundscan.nbv.planner import NbvPlanner, PlannerConfig
+from woundscan.nbv.surface_gain import SurfaceGain, SurfaceGainConfig, predicted_gaps
+from woundscan.nbv.visibility import VisibilityConfig
 from scipy.spatial import cKDTree
 
-from nbv.types import Box
+from woundscan.nbv.types import Box
 from test_nbv_hypotheses import WOUND, heightfield_mesh, step_z
 from test_nbv_planner import FakeModel, FakeReach
 

@@ -10,9 +10,9 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from drivers.transforms import check_T
-from mocks.phantoms import build_phantom, list_phantoms, phantom_geometry, phantom_names
-from mocks.scene import TARGET_WOUND_ID
+from woundscan.core.transforms import check_T
+from woundscan.mocks.phantoms import build_phantom, list_phantoms, phantom_geometry, phantom_names
+from woundscan.mocks.scene import TARGET_WOUND_ID
 
 NAMES = ["seymour-stage3", "seymour-stage4", "seymour-dehisced", "vinnie-venous-large", "vinnie-venous-small",
          "vinnie-neuropathic"]

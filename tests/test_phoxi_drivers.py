@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.errors import BadFrame, DeviceBusy, DeviceDisconnected, DeviceNotFound, DeviceTimeout
-from drivers.phoxi.config import PhoxiControlConfig, PhoxiGigeConfig, ReconnectConfig, make_scanner
-from drivers.phoxi.convert import PHOXI_M_HALF, native_to_scanframe
-from drivers.transforms import look_at
-from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
-from mocks.world import SimErrorConfig, box_part, make_world, plane_part, scene_from_parts
+from woundscan.core.errors import BadFrame, DeviceBusy, DeviceDisconnected, DeviceNotFound, DeviceTimeout
+from woundscan.drivers.phoxi.config import PhoxiControlConfig, PhoxiGigeConfig, ReconnectConfig, make_scanner
+from woundscan.drivers.phoxi.convert import PHOXI_M_HALF, native_to_scanframe
+from woundscan.core.transforms import look_at
+from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+from woundscan.mocks.world import SimErrorConfig, box_part, make_world, plane_part, scene_from_parts
 
 DOUBLES = str(Path(__file__).parent / "doubles")
 VENDOR_MODULES = ("harvesters", "genicam", "phoxi_api")
@@ -458,8 +458,8 @@ def test_config_validation():
 
 
 async def test_list_devices_and_probe(gige, pxc):
-    from drivers.phoxi import gige as g
-    from drivers.phoxi import phoxi_control as p
+    from woundscan.drivers.phoxi import gige as g
+    from woundscan.drivers.phoxi import phoxi_control as p
 
     found = await asyncio.to_thread(g.list_devices)
     assert [d["serial_number"] for d in found] == [SERIAL] and found[0]["vendor"] == "Photoneo"
@@ -475,7 +475,7 @@ async def test_list_devices_and_probe(gige, pxc):
 
 
 def test_backends_import_without_vendor_packages():
-    code = ("import sys; import drivers.phoxi.gige, drivers.phoxi.phoxi_control, drivers.phoxi.config; "
+    code = ("import sys; import woundscan.drivers.phoxi.gige, woundscan.drivers.phoxi.phoxi_control, woundscan.drivers.phoxi.config; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('harvesters', 'genicam', 'phoxi_api')]; "
             "assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,

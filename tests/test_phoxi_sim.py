@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.errors import DeviceBusy, DeviceDisconnected, DeviceTimeout
-from drivers.phoxi.convert import PHOXI_M_HALF, PHOXI_M_RANGE_M, native_to_scanframe
-from drivers.transforms import apply, inv, look_at, rotate
-from drivers.types import default_calibration
-from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig, grid_normals
-from mocks.world import SimErrorConfig, SimWorld, box_part, make_world, plane_part, scene_from_parts
+from woundscan.core.errors import DeviceBusy, DeviceDisconnected, DeviceTimeout
+from woundscan.drivers.phoxi.convert import PHOXI_M_HALF, PHOXI_M_RANGE_M, native_to_scanframe
+from woundscan.core.transforms import apply, inv, look_at, rotate
+from woundscan.core.types import default_calibration
+from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig, grid_normals
+from woundscan.mocks.world import SimErrorConfig, SimWorld, box_part, make_world, plane_part, scene_from_parts
 
 FLOOR_Z = -0.30
 # Scanner straight above the floor point (0.45, 0, -0.30), 0.65 m up; its x axis is base −y.

@@ -12,8 +12,8 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from acquisition.pki import PkiError, SitePki, certificate_common_name
-from drivers.errors import ConfigError
+from woundscan.acquisition.pki import PkiError, SitePki, certificate_common_name
+from woundscan.core.errors import ConfigError
 from site_fixtures import WOUNDSCAN, env
 
 

@@ -24,7 +24,7 @@ def _run(code: str) -> str:
 def test_raise_priority_sets_every_existing_thread_and_children_inherit():
     out = _run("""
         import os, threading, time
-        from drivers.priority import raise_priority
+        from woundscan.drivers.priority import raise_priority
         ev = threading.Event()
         t = threading.Thread(target=ev.wait); t.start()          # exists before the call
         assert raise_priority(-7, "test")
@@ -41,7 +41,7 @@ def test_raise_priority_sets_every_existing_thread_and_children_inherit():
 def test_worker_drops_to_time_sharing_and_nice_10_whatever_it_inherited():
     out = _run("""
         import os
-        from drivers.priority import raise_priority, set_realtime, lower_priority
+        from woundscan.drivers.priority import raise_priority, set_realtime, lower_priority
         assert raise_priority(-10, "test") and set_realtime(3, "test")
         before = (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
         lower_priority()
@@ -59,7 +59,7 @@ def test_not_permitted_is_a_warning_not_a_crash():
         logging.basicConfig(level=logging.WARNING)
         if os.geteuid() == 0:
             os.setgid(65534); os.setuid(65534)
-        from drivers.priority import raise_priority, set_realtime
+        from woundscan.drivers.priority import raise_priority, set_realtime
         print(raise_priority(-20, 'test'), set_realtime(10, 'test'))
     """
     r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=60,
@@ -76,7 +76,7 @@ def test_a_spawned_worker_knows_it_is_one_while_it_imports_its_task():
     from concurrent.futures import ProcessPoolExecutor
 
     import spawn_probe
-    from drivers.priority import in_spawned_child
+    from woundscan.drivers.priority import in_spawned_child
 
     assert not in_spawned_child() and not spawn_probe.AT_IMPORT
     with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
@@ -91,8 +91,8 @@ def test_the_daemons_workers_leave_stop_signals_to_the_daemon():
     import signal
     from concurrent.futures import ProcessPoolExecutor
 
-    from acquisition import compute
-    from mocks import sensor_process
+    from woundscan.acquisition import compute
+    from woundscan.mocks import sensor_process
 
     inits = {"nbv worker": (compute._worker_init, ()),
              "renderer": (sensor_process._init, ("no-such-scene", 0, None, None, None, None))}
@@ -113,14 +113,14 @@ def test_the_mcap_writer_and_the_benchs_estop_device_leave_stop_signals_to_the_d
     import signal
     import time
 
-    from acquisition import recorder as recorder_mod
+    from woundscan.acquisition import recorder as recorder_mod
 
     recorder_mod.prepare_writer_process(wait=True)
     proc = recorder_mod._spare[0]
     assert {signal.SIGINT, signal.SIGTERM} <= _ignored_signals(proc.pid)
     # a person running the simulated device by hand keeps Ctrl-C; the bench's (--managed) does not
     for managed, ignored in ((False, set()), (True, {signal.SIGINT, signal.SIGTERM})):
-        p = subprocess.Popen([sys.executable, "-m", "mocks.estop_sim", *(["--managed"] if managed else [])],
+        p = subprocess.Popen([sys.executable, "-m", "woundscan.mocks.estop_sim", *(["--managed"] if managed else [])],
                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
                              cwd=os.path.dirname(os.path.dirname(__file__)))
         try:

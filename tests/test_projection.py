@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from acquisition.projection import project_onto_points
-from drivers.transforms import make_T
-from drivers.types import CameraIntrinsics
+from woundscan.acquisition.projection import project_onto_points
+from woundscan.core.transforms import make_T
+from woundscan.core.types import CameraIntrinsics
 
 
 def test_projects_colour_and_mask_and_rejects_occluded_points():
@@ -50,13 +50,13 @@ def test_a_known_colour_camera_misregistration_moves_the_projected_wound_mask_by
     """On the simulated bench (seed 000 §4.2.2, seed 001 §5): the true wound mask of the vision
     module's image, projected onto a PhoXi scan with the *nominal* extrinsics, lands on the wound
     when the calibration is right, and is displaced by the injected error when it is not."""
-    from mocks.phantoms import resolve_scene
-    from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
-    from mocks.vision_sim import VISION_COLOR_1280x720
-    from mocks.world import SimErrorConfig, make_world
-    from drivers.phoxi.convert import native_to_scanframe
-    from drivers.transforms import inv
-    from drivers.types import default_calibration
+    from woundscan.mocks.phantoms import resolve_scene
+    from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+    from woundscan.mocks.vision_sim import VISION_COLOR_1280x720
+    from woundscan.mocks.world import SimErrorConfig, make_world
+    from woundscan.drivers.phoxi.convert import native_to_scanframe
+    from woundscan.core.transforms import inv
+    from woundscan.core.types import default_calibration
 
     scene = resolve_scene("seymour-stage3", 0)
     nominal = default_calibration()

@@ -18,11 +18,11 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from acquisition import schemas
-from acquisition.cli import main as cli_main
-from acquisition.recorder import (DiskFullError, Recorder, RecorderConfig, RecorderError, RecoverError,
+from woundscan.acquisition import schemas
+from woundscan.acquisition.cli import main as cli_main
+from woundscan.acquisition.recorder import (DiskFullError, Recorder, RecorderConfig, RecorderError, RecoverError,
                                   prepare_writer_process, recover)
-from drivers.types import default_calibration
+from woundscan.core.types import default_calibration
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -178,9 +178,9 @@ async def test_disk_full_is_a_typed_error_and_the_file_is_salvageable(tmp_path):
 _CHILD = r"""
 import sys, time
 import numpy as np
-from acquisition import schemas
-from acquisition.recorder import Recorder
-from drivers.types import default_calibration
+from woundscan.acquisition import schemas
+from woundscan.acquisition.recorder import Recorder
+from woundscan.core.types import default_calibration
 rec = Recorder(sys.argv[1]).start()
 rec.add_metadata("woundscan", {"scan_id": "kill-test"})
 rec.add_calibration(default_calibration())
@@ -301,8 +301,8 @@ async def test_the_writer_process_keeps_big_writes_off_the_daemons_gil(tmp_path)
     """foxglove's Channel.log holds the GIL while it copies, CRCs and writes a message: in the
     daemon's process a 20 MB frame kept its event loop from running for ~0.1 s. With the writer in
     its own process the loop keeps ticking; the recording is the same."""
-    from acquisition import recorder as recorder_mod
-    from drivers.priority import WORKER_NICE
+    from woundscan.acquisition import recorder as recorder_mod
+    from woundscan.drivers.priority import WORKER_NICE
 
     recorder_mod.prepare_writer_process(wait=True)
     # the writer is throughput work: it drops to the workers' priority whatever the daemon runs at
@@ -345,7 +345,7 @@ async def test_the_writer_process_keeps_big_writes_off_the_daemons_gil(tmp_path)
 
 
 def _our_blocks() -> list[str]:
-    from acquisition.recorder import SHM_PREFIX
+    from woundscan.acquisition.recorder import SHM_PREFIX
 
     return glob.glob(f"/dev/shm/{SHM_PREFIX}_{os.getpid()}_*")
 
@@ -353,7 +353,7 @@ def _our_blocks() -> list[str]:
 def test_the_writer_process_reuses_its_blocks_and_they_go_when_the_child_dies(tmp_path):
     from mcap_protobuf.schema import build_file_descriptor_set
 
-    from acquisition.recorder import SHM_MIN_BYTES, _ProcessWriter
+    from woundscan.acquisition.recorder import SHM_MIN_BYTES, _ProcessWriter
 
     options = dict(compression="none", chunk_size=8 * 2**20, profile=None, calculate_chunk_crcs=True,
                    compression_threads=0)
@@ -385,7 +385,7 @@ def _raw_messages(path: Path):
 
 
 def _scanframe(h: int, w: int, seed: int):
-    from drivers.types import CameraIntrinsics, ScanFrame
+    from woundscan.core.types import CameraIntrinsics, ScanFrame
 
     rng = np.random.default_rng(seed)
     pts = rng.random((h, w, 3), dtype=np.float32)

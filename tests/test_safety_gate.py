@@ -8,15 +8,15 @@ import math
 import numpy as np
 import pytest
 
-from acquisition.config import validate
-from drivers.errors import ConfigError, DeviceDisconnected
-from drivers.kinova.client import ArmClient
-from drivers.kinova.collision import CollisionModel, bench_obstacles
-from drivers.kinova.kinematics import Gen3Kinematics
-from drivers.kinova.motion import MotionLimitsConfig, MotionProfile, plan_ptp, scale_to
-from drivers.kinova.trajectory import GateBypassError, JointTrajectory
-from safety.gate import GateContext, GateRejection, TrajectoryGate
-from safety.limits import SafetyConfig
+from woundscan.core.config import validate
+from woundscan.core.errors import ConfigError, DeviceDisconnected
+from woundscan.drivers.kinova.client import ArmClient
+from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
+from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.drivers.kinova.motion import MotionLimitsConfig, MotionProfile, plan_ptp, scale_to
+from woundscan.core.trajectory import GateBypassError, JointTrajectory
+from woundscan.safety.gate import GateContext, GateRejection, TrajectoryGate
+from woundscan.safety.limits import SafetyConfig
 
 DEG = math.pi / 180
 HOME = np.array([0.0, 15 * DEG, math.pi, -130 * DEG, 0.0, 55 * DEG, math.pi / 2])
@@ -93,8 +93,8 @@ def test_covering_spheres_contain_the_collision_shapes(kin, gate):
     # every URDF collision primitive of the moving links (cylinders, the vision-module box)
     import xml.etree.ElementTree as ET
 
-    from drivers.kinova import gen3_urdf
-    from drivers.transforms import from_xyz_rpy
+    from woundscan.drivers.kinova import gen3_urdf
+    from woundscan.core.transforms import from_xyz_rpy
 
     checked = 0
     for link in ET.fromstring(kin.urdf_text).findall("link"):

@@ -31,14 +31,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers.kinova import gen3_urdf
-from drivers.kinova.collision import CollisionConfig, CollisionModel, bench_obstacles
-from drivers.kinova.kinematics import Gen3Kinematics, JointLimits
-from drivers.kinova.motion import MotionError, MotionProfile, plan_ptp
-from drivers.kinova.trajectory import JointTrajectory
-from drivers.transforms import from_xyz_rpy
-from safety.gate import GateContext, GateRejection, TrajectoryGate
-from safety.limits import SafetyConfig
+from woundscan.drivers.kinova import gen3_urdf
+from woundscan.drivers.kinova.collision import CollisionConfig, CollisionModel, bench_obstacles
+from woundscan.drivers.kinova.kinematics import Gen3Kinematics, JointLimits
+from woundscan.drivers.kinova.motion import MotionError, MotionProfile, plan_ptp
+from woundscan.core.trajectory import JointTrajectory
+from woundscan.core.transforms import from_xyz_rpy
+from woundscan.safety.gate import GateContext, GateRejection, TrajectoryGate
+from woundscan.safety.limits import SafetyConfig
 
 DEG = math.pi / 180
 HOME = np.array([0.0, 15 * DEG, math.pi, -130 * DEG, 0.0, 55 * DEG, math.pi / 2])

@@ -15,18 +15,18 @@ import time
 import numpy as np
 import pytest
 
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova.client import ArmAborted, ArmClient
-from drivers.kinova.collision import CollisionModel, bench_obstacles
-from drivers.kinova.kinematics import Gen3Kinematics
-from drivers.kinova.launcher import ArmServerProcess
-from drivers.kinova.motion import MotionLimitsConfig, plan_ptp
-from drivers.kinova.trajectory import GateBypassError
-from mocks.estop_sim import EstopSim
-from safety.estop import EstopConfig, EstopReader
-from safety.gate import TrajectoryGate
-from safety.limits import SafetyConfig
-from safety.supervisor import AcknowledgeRefused, SafetyState, Supervisor, SupervisorConfig, arm_client_states
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.client import ArmAborted, ArmClient
+from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
+from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.drivers.kinova.launcher import ArmServerProcess
+from woundscan.drivers.kinova.motion import MotionLimitsConfig, plan_ptp
+from woundscan.core.trajectory import GateBypassError
+from woundscan.mocks.estop_sim import EstopSim
+from woundscan.safety.estop import EstopConfig, EstopReader
+from woundscan.safety.gate import TrajectoryGate
+from woundscan.safety.limits import SafetyConfig
+from woundscan.safety.supervisor import AcknowledgeRefused, SafetyState, Supervisor, SupervisorConfig, arm_client_states
 
 from arm_fixtures import grpc_aio_engine  # noqa: F401  (autouse: hold grpc.aio's engine, as the arm tests do)
 from sim_truth import Truth

@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from drivers.kinova.trajectory import JointTrajectory
-from safety.supervisor import (AcknowledgeRefused, ArmStateSample, MotionRefused, SafetyState, StaleState,
+from woundscan.core.trajectory import JointTrajectory
+from woundscan.safety.supervisor import (AcknowledgeRefused, ArmStateSample, MotionRefused, SafetyState, StaleState,
                                Supervisor, SupervisorConfig)
 
 Q0 = np.array([0.0, 0.26, 3.14, -2.27, 0.0, 0.96, 1.57])
@@ -383,8 +383,8 @@ async def test_no_arm_stream_or_estop_refuses_moves():
 
 
 def test_supervisor_config_validates_ranges():
-    from acquisition.config import validate
-    from drivers.errors import ConfigError
+    from woundscan.core.config import validate
+    from woundscan.core.errors import ConfigError
 
     with pytest.raises(ConfigError, match=r"loop_lag_limit_s = 5.0: Input should be less than or equal to 1"):
         validate(SupervisorConfig, {"loop_lag_limit_s": 5.0}, "safety.toml")
@@ -393,7 +393,7 @@ def test_supervisor_config_validates_ranges():
 
 
 async def test_commanded_reference_from_execution_progress():
-    from safety.supervisor import reference_at
+    from woundscan.safety.supervisor import reference_at
 
     traj = _line(Q0, Q0 + 0.2, duration_s=1.0)
     np.testing.assert_allclose(reference_at(traj, 0.5), Q0 + 0.1, atol=1e-12)
@@ -512,7 +512,7 @@ async def test_arm_client_states_maps_speed_and_capture_time():
     """The adapter from ArmClient's samples: measured speed to dq_measured, capture time to timestamp."""
     from types import SimpleNamespace
 
-    from safety.supervisor import arm_client_states
+    from woundscan.safety.supervisor import arm_client_states
 
     class Client:
         def __init__(self):

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from plyfile import PlyData, PlyElement
 
-from drivers.errors import ConfigError
-from mocks.phantoms import build_phantom, resolve_scene
-from mocks.scene import Scene, SceneError, load_scene, save_scene, sidecar_path
+from woundscan.core.errors import ConfigError
+from woundscan.mocks.phantoms import build_phantom, resolve_scene
+from woundscan.mocks.scene import Scene, SceneError, load_scene, save_scene, sidecar_path
 
 
 def _grid_scene(n: int = 4) -> Scene:

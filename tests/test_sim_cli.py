@@ -11,11 +11,11 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from acquisition.cli import main
-from drivers.transforms import make_T
-from drivers.types import default_calibration
-from mocks.scene import save_scene
-from mocks.world import SimWorld, box_part, plane_part, scene_from_parts
+from woundscan.acquisition.cli import main
+from woundscan.core.transforms import make_T
+from woundscan.core.types import default_calibration
+from woundscan.mocks.scene import save_scene
+from woundscan.mocks.world import SimWorld, box_part, plane_part, scene_from_parts
 
 REPO = Path(__file__).resolve().parents[1]
 FLOOR_Z = -0.30
@@ -38,7 +38,7 @@ def test_snapshot_of_a_scene_file_in_a_real_process(tmp_path):
     ply, scene, n = write_scene(tmp_path)
     out = tmp_path / "snap"
     env = dict(os.environ, OMP_NUM_THREADS="2")
-    r = subprocess.run([sys.executable, "-m", "acquisition.cli", "sim", "snapshot", "--scene", str(ply),
+    r = subprocess.run([sys.executable, "-m", "woundscan.acquisition.cli", "sim", "snapshot", "--scene", str(ply),
                         "--out", str(out), "--half", "--seed", "4", "--perfect-calibration"],
                        cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -79,7 +79,7 @@ def test_snapshot_of_a_scene_file_in_a_real_process(tmp_path):
 
 def test_snapshot_with_joints_uses_the_kinematic_model(tmp_path):
     pytest.importorskip("pinocchio")
-    from drivers.kinova.kinematics import Gen3Kinematics
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 
     ply, _, _ = write_scene(tmp_path)
     q = [0.0, 0.3, 0.0, 1.5, 0.0, 1.3, 1.5707963]  # scanner ≈ 0.65 m above the floor, looking down
@@ -113,7 +113,7 @@ def test_user_errors_are_one_line_and_exit_1(tmp_path, capsys):
 
 
 def test_phantom_listing_shows_measured_ground_truth(monkeypatch, capsys):
-    import mocks.phantoms as phantoms
+    import woundscan.mocks.phantoms as phantoms
 
     infos = [phantoms.PhantomInfo("alpha", "first test wound", "torso", {"perimeter_mm": 175.7}, "seed 000", 4),
              phantoms.PhantomInfo("beta", "second test wound", "leg", {"perimeter_mm": None}, "seed 000", 1)]
@@ -137,7 +137,7 @@ def test_phantom_listing_shows_measured_ground_truth(monkeypatch, capsys):
 
 
 def test_builtin_phantom_names_are_listed():
-    import mocks.phantoms as phantoms
+    import woundscan.mocks.phantoms as phantoms
 
     names = [p.name for p in phantoms.list_phantoms()]
     assert {"seymour-stage3", "seymour-stage4", "seymour-dehisced", "vinnie-venous-large", "vinnie-venous-small",
@@ -147,8 +147,8 @@ def test_builtin_phantom_names_are_listed():
 def test_snapshot_look_at_and_standoff_on_a_builtin_phantom(tmp_path):
     """``--look-at X Y Z --standoff M`` on a built-in phantom: the nominal scanner pose looks at the
     point from M away, and the scan measured the surface there."""
-    import mocks.phantoms as phantoms
-    from drivers.transforms import look_at
+    import woundscan.mocks.phantoms as phantoms
+    from woundscan.core.transforms import look_at
 
     seed, standoff = 3, 0.55
     scene = phantoms.build_phantom("seymour-stage4", seed)
@@ -163,7 +163,7 @@ def test_snapshot_look_at_and_standoff_on_a_builtin_phantom(tmp_path):
 
     out = tmp_path / "snap"
     env = dict(os.environ, OMP_NUM_THREADS="2")
-    r = subprocess.run([sys.executable, "-m", "acquisition.cli", "sim", "snapshot", "--scene", "seymour-stage4",
+    r = subprocess.run([sys.executable, "-m", "woundscan.acquisition.cli", "sim", "snapshot", "--scene", "seymour-stage4",
                         "--out", str(out), "--half", "--seed", str(seed), "--look-at", *map(repr, target.tolist()),
                         "--standoff", str(standoff)], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

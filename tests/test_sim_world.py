@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.errors import BadFrame, ConfigError, DeviceDisconnected, DeviceError, DeviceTimeout
-from drivers.transforms import from_xyz_rpy, inv, look_at, pose_error
-from drivers.types import default_calibration
-from mocks.scene import Scene
-from mocks.world import (FailureInjector, SimErrorConfig, SimWorld, box_part, make_world, plane_part,
+from woundscan.core.errors import BadFrame, ConfigError, DeviceDisconnected, DeviceError, DeviceTimeout
+from woundscan.core.transforms import from_xyz_rpy, inv, look_at, pose_error
+from woundscan.core.types import default_calibration
+from woundscan.mocks.scene import Scene
+from woundscan.mocks.world import (FailureInjector, SimErrorConfig, SimWorld, box_part, make_world, plane_part,
                          scene_from_parts)
 
 
@@ -203,7 +203,7 @@ def test_ray_casting_lets_other_threads_run(call):
     """
     import threading
 
-    from mocks.world import _RAY_CHUNK
+    from woundscan.mocks.world import _RAY_CHUNK
 
     w = SimWorld(floor_scene(), default_calibration(), default_calibration())
     real = w._rc
@@ -262,10 +262,10 @@ def test_ray_casting_lets_other_threads_run(call):
 def test_a_render_process_that_cannot_build_its_scene_raises_that_error_in_the_parent(tmp_path):
     """The bench starts its render process beside the others; a scene the worker cannot load reaches
     the caller as the scene's own error (not a broken pool and a worker traceback)."""
-    from mocks.phoxi_sim import PhoxiSimConfig
-    from mocks.scene import SceneError
-    from mocks.sensor_process import SensorProcess
-    from mocks.vision_sim import VisionSimConfig
+    from woundscan.mocks.phoxi_sim import PhoxiSimConfig
+    from woundscan.mocks.scene import SceneError
+    from woundscan.mocks.sensor_process import SensorProcess
+    from woundscan.mocks.vision_sim import VisionSimConfig
 
     bad = tmp_path / "bad.ply"
     bad.write_text("ply\nformat ascii 1.0\nend_header\n")

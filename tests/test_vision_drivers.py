@@ -22,12 +22,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.errors import ConfigError, DeviceDisconnected, DeviceError
-from drivers.realsense import RtspCameraConfig, UsbCameraConfig, make_camera, probe
-from drivers.realsense.calibration import load_calibration_file, resolve_calibration
-from drivers.realsense.gst import GstUnavailable
-from drivers.realsense.rtsp import RtspStream, RtspVisionCamera
-from drivers.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270, CameraIntrinsics
+from woundscan.core.errors import ConfigError, DeviceDisconnected, DeviceError
+from woundscan.drivers.realsense import RtspCameraConfig, UsbCameraConfig, make_camera, probe
+from woundscan.drivers.realsense.calibration import load_calibration_file, resolve_calibration
+from woundscan.drivers.realsense.gst import GstUnavailable
+from woundscan.drivers.realsense.rtsp import RtspStream, RtspVisionCamera
+from woundscan.core.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270, CameraIntrinsics
 
 ROOT = Path(__file__).resolve().parents[1]
 FPS = 15  # the served rate: enough frames to pair, little CPU on the shared host
@@ -42,7 +42,7 @@ def free_port() -> int:
 def start_server(port: int, dump: Path | None = None, frames_from: Path | None = None,
                  timeout_s: float = 60.0, extra: list[str] = ()) -> subprocess.Popen:
     """The sim RTSP server in its own process: renders 4 frames (and dumps them), or serves a dump."""
-    cmd = [sys.executable, "-m", "mocks.rtsp_server", "--port", str(port), "--fps", str(FPS), "--frames", "4"]
+    cmd = [sys.executable, "-m", "woundscan.mocks.rtsp_server", "--port", str(port), "--fps", str(FPS), "--frames", "4"]
     if dump is not None:
         cmd += ["--dump", str(dump)]
     if frames_from is not None:
@@ -302,7 +302,7 @@ def test_rtsp_config_is_validated_and_names_the_field():
 
 
 def test_calibration_sources(tmp_path):
-    from drivers.kinova.server import VisionCalibration
+    from woundscan.drivers.kinova.server import VisionCalibration
 
     intr = CameraIntrinsics(424, 240, 300.0, 301.0, 211.0, 119.0)
     T = np.eye(4)
@@ -472,7 +472,7 @@ async def test_usb_loss_is_reported_and_bad_modes_and_serials_are_named():
                       device=sw2.dev)
     with pytest.raises(DeviceError, match=r"1920x1080@30 rgb8 is not offered.*1280x720@30 rgb8"):
         await bad.connect()
-    from drivers.realsense import list_devices
+    from woundscan.drivers.realsense import list_devices
 
     serials = [d.serial for d in list_devices()]  # the SDK's view of USB on this host
     missing = make_camera(UsbCameraConfig(serial="no-such-serial"))

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from drivers.errors import DeviceDisconnected, DeviceTimeout
-from drivers.transforms import apply, inv, look_at, rotate
-from drivers.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270
-from mocks.vision_sim import VisionModuleSim, VisionSimConfig, light_color
-from mocks.world import SimErrorConfig, box_part, make_world, plane_part, scene_from_parts
+from woundscan.core.errors import DeviceDisconnected, DeviceTimeout
+from woundscan.core.transforms import apply, inv, look_at, rotate
+from woundscan.core.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270
+from woundscan.mocks.vision_sim import VisionModuleSim, VisionSimConfig, light_color
+from woundscan.mocks.world import SimErrorConfig, box_part, make_world, plane_part, scene_from_parts
 
 FLOOR_Z = -0.30
 FAST = VisionSimConfig(time_scale=0.0)

@@ -24,13 +24,13 @@ import grpc
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.device import Device
-from drivers.errors import DeviceBusy, DeviceDisconnected, DeviceError, DeviceTimeout
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
-from drivers.kinova.server import VisionCalibration, trajectory_to_msg
-from drivers.kinova.trajectory import JointTrajectory, TrajectoryVerifier
-from drivers.types import CameraIntrinsics
+from woundscan.core.device import Device
+from woundscan.core.errors import DeviceBusy, DeviceDisconnected, DeviceError, DeviceTimeout
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova.server import VisionCalibration, trajectory_to_msg
+from woundscan.core.trajectory import JointTrajectory, TrajectoryVerifier
+from woundscan.core.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
 

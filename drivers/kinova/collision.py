@@ -13,7 +13,7 @@ from points sampled on the scanner body, then the exact box distance for the few
 near; octree distance queries take tens of ms, DESIGN.md "Library facts").
 
 ``ViewIK`` combines view IK, limits, collisions and the standoff rule into the planner's
-``nbv.types.ViewReachability``.
+``woundscan.nbv.types.ViewReachability``.
 """
 
 from __future__ import annotations
@@ -30,9 +30,9 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import Field
 from scipy.spatial import cKDTree
 
-from acquisition.config import StrictModel
-from drivers.kinova.kinematics import DOF, Gen3Kinematics, IKResult
-from drivers.transforms import apply, check_T, inv, make_T
+from woundscan.core.config import StrictModel
+from woundscan.drivers.kinova.kinematics import DOF, Gen3Kinematics, IKResult
+from woundscan.core.transforms import apply, check_T, inv, make_T
 
 ShapeKind = Literal["box", "cylinder", "sphere"]
 
@@ -397,7 +397,7 @@ class ViewSolution:
 
 
 class ViewIK:
-    """``nbv.types.ViewReachability`` over the Gen3 model: IK + limits + collisions + skin standoff."""
+    """``woundscan.nbv.types.ViewReachability`` over the Gen3 model: IK + limits + collisions + skin standoff."""
 
     def __init__(self, kinematics: Gen3Kinematics, collision: CollisionModel | None = None,
                  config: ViewIKConfig | None = None, skin_points: ArrayLike | None = None) -> None:

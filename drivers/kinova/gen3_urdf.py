@@ -2,12 +2,12 @@
 
 The URDF is generated rather than hand-edited so that every number in it traces back to one table
 here (joint origins from the ros2_kortex URDF, limits from the user guide) and the collision
-shapes follow the links automatically. ``python -m drivers.kinova.gen3_urdf`` rewrites the file;
+shapes follow the links automatically. ``python -m woundscan.drivers.kinova.gen3_urdf`` rewrites the file;
 ``tests/test_kinematics.py`` fails if the committed file and this generator disagree.
 
 Only the arm and its integral vision module are in the URDF. The scanner and its mount depend on
 the station's calibration (``T_flange_scanner``) and are added at load time by
-``drivers.kinova.kinematics`` / ``drivers.kinova.collision``.
+``woundscan.drivers.kinova.kinematics`` / ``woundscan.drivers.kinova.collision``.
 """
 
 from __future__ import annotations

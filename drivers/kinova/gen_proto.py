@@ -1,4 +1,4 @@
-"""Reproducible code generation for ``arm.proto`` (``python -m drivers.kinova.gen_proto``).
+"""Reproducible code generation for ``arm.proto`` (``python -m woundscan.drivers.kinova.gen_proto``).
 
 The generated modules are committed in ``drivers/kinova/_pb/`` so that installing woundscan never
 needs protoc. They are only reproducible byte for byte with the same protoc, so the default target
@@ -60,7 +60,7 @@ def generate(out_dir: Path, package: str, with_pyi: bool = True) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m drivers.kinova.gen_proto", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m woundscan.drivers.kinova.gen_proto", description=__doc__.split("\n\n")[0])
     ap.add_argument("--legacy", action="store_true",
                     help="generate drivers/kinova/_pb_legacy for an old protobuf runtime (Kortex bridge env)")
     ap.add_argument("--out", type=Path, default=None, help="output directory (default: the package's own)")
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if args.legacy:
         out = args.out or PACKAGE_DIR / "_pb_legacy"
-        files = generate(out, "drivers.kinova._pb_legacy", with_pyi=False)
+        files = generate(out, "woundscan.drivers.kinova._pb_legacy", with_pyi=False)
         (out / "__init__.py").write_text('"""arm.proto for an old protobuf runtime (generated, not committed)."""\n')
         (out / ".gitignore").write_text("*\n")
     else:
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{PINNED_GRPCIO_TOOLS}) or pass --out to write elsewhere", file=sys.stderr)
             return 1
         out = args.out or PACKAGE_DIR / "_pb"
-        files = generate(out, "drivers.kinova._pb")
+        files = generate(out, "woundscan.drivers.kinova._pb")
     for f in files:
         print(f"wrote {f}")
     return 0

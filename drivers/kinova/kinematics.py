@@ -30,11 +30,11 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import Field, model_validator
 from scipy.linalg.lapack import dposv as _dposv
 
-from acquisition.config import StrictModel
-from drivers.errors import ConfigError
-from drivers.kinova import gen3_urdf
-from drivers.transforms import check_T
-from drivers.types import Calibration, default_calibration
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import ConfigError
+from woundscan.drivers.kinova import gen3_urdf
+from woundscan.core.transforms import check_T
+from woundscan.core.types import Calibration, default_calibration
 
 DOF = 7
 URDF_PATH = gen3_urdf.URDF_PATH

@@ -34,13 +34,13 @@ from typing import Any
 import numpy as np
 from pydantic import Field, field_validator
 
-from acquisition.config import StrictModel, validate
-from drivers.errors import ConfigError, DeviceDisconnected
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova.server import (ArmBackend, ArmSample, BackendInfo, BackendRejected, ExecEvent, ExecListener,
+from woundscan.core.config import StrictModel, validate
+from woundscan.core.errors import ConfigError, DeviceDisconnected
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.server import (ArmBackend, ArmSample, BackendInfo, BackendRejected, ExecEvent, ExecListener,
                                    FaultInfo, VisionCalibration)
-from drivers.kinova.trajectory import JointTrajectory
-from drivers.types import CameraIntrinsics
+from woundscan.core.trajectory import JointTrajectory
+from woundscan.core.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import grpc
 
-from drivers.errors import DeviceBusy, DeviceError, DeviceTimeout
+from woundscan.core.errors import DeviceBusy, DeviceError, DeviceTimeout
 
 REPO_ROOT = Path(__file__).resolve().parent.parent.parent
 
@@ -76,7 +76,7 @@ class ArmServerProcess:
         return self.proc.pid if self.proc else None
 
     def command(self) -> list[str]:
-        entry = ["-m", "acquisition.cli"] if self.via_cli else ["-m", "drivers.kinova.server_main"]
+        entry = ["-m", "woundscan.acquisition.cli"] if self.via_cli else ["-m", "woundscan.drivers.kinova.server_main"]
         cmd = [self.python, *entry]
         if self.verbose:
             cmd.append("-v")
@@ -132,8 +132,8 @@ class ArmServerProcess:
         return self.address
 
     def _wait_ready(self, timeout_s: float) -> None:
-        from drivers.kinova._pb import arm_pb2 as pb
-        from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+        from woundscan.drivers.kinova._pb import arm_pb2 as pb
+        from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
 
         deadline = time.monotonic() + timeout_s
         while True:

@@ -20,12 +20,12 @@ import ruckig
 from numpy.typing import ArrayLike, NDArray
 from pydantic import Field, model_validator
 
-from acquisition.config import StrictModel
-from drivers.errors import WoundscanError
-from drivers.kinova import gen3_urdf
-from drivers.kinova.collision import CollisionModel
-from drivers.kinova.kinematics import DOF, Gen3Kinematics, JointLimits
-from drivers.kinova.trajectory import JointTrajectory
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import WoundscanError
+from woundscan.drivers.kinova import gen3_urdf
+from woundscan.drivers.kinova.collision import CollisionModel
+from woundscan.drivers.kinova.kinematics import DOF, Gen3Kinematics, JointLimits
+from woundscan.core.trajectory import JointTrajectory
 
 # Gen3 user guide: joint acceleration limits 297.94 °/s² (large actuators J1–J4) and 572.95 °/s²
 # (small actuators J5–J7). There is no published jerk limit; the defaults below are chosen for

@@ -32,11 +32,11 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, model_validator
 
-from acquisition.config import StrictModel
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
-from drivers.kinova.trajectory import JointTrajectory
-from drivers.types import CameraIntrinsics
+from woundscan.core.config import StrictModel
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.core.trajectory import JointTrajectory
+from woundscan.core.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
 
@@ -262,7 +262,7 @@ class _ToolPose:
         if not self._tried:
             self._tried = True
             try:
-                from drivers.kinova.kinematics import Gen3Kinematics
+                from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 
                 self._fk = Gen3Kinematics().fk
             except Exception as e:  # pinocchio missing in a bridge env, model not built

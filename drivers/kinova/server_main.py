@@ -4,7 +4,7 @@
     woundscan arm-server --backend kortex --listen 127.0.0.1:50151 --config arm.toml
 
 The config file is TOML with optional sections ``[server]`` (``ArmServerConfig``), ``[sim]``
-(``mocks.arm_sim.ArmSimConfig``) and ``[kortex]`` (``drivers.kinova.kortex_backend.KortexConfig``).
+(``woundscan.mocks.arm_sim.ArmSimConfig``) and ``[kortex]`` (``woundscan.drivers.kinova.kortex_backend.KortexConfig``).
 Once it listens the server prints one line ``ARM-SERVER READY <host>:<port> backend=<name>`` on
 stdout; a launcher may wait for it or poll GetInfo. SIGTERM / SIGINT stop the arm, then the server.
 """
@@ -24,15 +24,15 @@ from typing import Any
 
 from pydantic import Field
 
-from acquisition.config import StrictModel, validate
-from drivers.errors import ConfigError
+from woundscan.core.config import StrictModel, validate
+from woundscan.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
 # Backends are plugins resolved by name at run time (python-can style registry): the simulator lives
 # in ``mocks`` and ``drivers`` never imports it statically. Each module has
 # ``create_backend(section: dict, source: str, time_scale: float, seed: int | None) -> ArmBackend``.
-BACKENDS = {"sim": "mocks.arm_sim", "kortex": "drivers.kinova.kortex_backend"}
+BACKENDS = {"sim": "woundscan.mocks.arm_sim", "kortex": "woundscan.drivers.kinova.kortex_backend"}
 
 
 class ArmServerFile(StrictModel):
@@ -70,7 +70,7 @@ def make_backend(name: str, file: ArmServerFile, source: str, time_scale: float,
 
 
 async def serve(args: argparse.Namespace) -> int:
-    from drivers.kinova.server import ArmServerConfig, ArmServiceHost
+    from woundscan.drivers.kinova.server import ArmServerConfig, ArmServiceHost
 
     listen = parse_listen(args.listen)
     file, source = load_file(args.config)
@@ -137,9 +137,9 @@ def register(subparsers) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from drivers.errors import WoundscanError
+    from woundscan.core.errors import WoundscanError
 
-    ap = argparse.ArgumentParser(prog="python -m drivers.kinova.server_main")
+    ap = argparse.ArgumentParser(prog="python -m woundscan.drivers.kinova.server_main")
     ap.add_argument("-v", "--verbose", action="count", default=0)
     sub = ap.add_subparsers(dest="command", required=True)
     register(sub)

@@ -23,11 +23,11 @@ import time
 from abc import abstractmethod
 from typing import Any, Callable, TypeVar
 
-from drivers.errors import BadFrame, DeviceBusy, DeviceDisconnected, DeviceError
-from drivers.phoxi.config import PhoxiControlConfig, PhoxiGigeConfig
-from drivers.phoxi.convert import PhoxiNativeFrame, native_to_scanframe
-from drivers.sensors import Scanner
-from drivers.types import CameraIntrinsics, ScanFrame
+from woundscan.core.errors import BadFrame, DeviceBusy, DeviceDisconnected, DeviceError
+from woundscan.drivers.phoxi.config import PhoxiControlConfig, PhoxiGigeConfig
+from woundscan.drivers.phoxi.convert import PhoxiNativeFrame, native_to_scanframe
+from woundscan.core.sensors import Scanner
+from woundscan.core.types import CameraIntrinsics, ScanFrame
 
 log = logging.getLogger(__name__)
 R = TypeVar("R")

@@ -19,12 +19,12 @@ from typing import TYPE_CHECKING, Annotated, Literal, Union
 
 from pydantic import Field, model_validator
 
-from acquisition.config import StrictModel
-from drivers.phoxi.convert import PHOXI_M_FULL, PHOXI_M_HALF
-from drivers.types import CameraIntrinsics
+from woundscan.core.config import StrictModel
+from woundscan.drivers.phoxi.convert import PHOXI_M_FULL, PHOXI_M_HALF
+from woundscan.core.types import CameraIntrinsics
 
 if TYPE_CHECKING:
-    from drivers.sensors import Scanner
+    from woundscan.core.sensors import Scanner
 
 
 class ReconnectConfig(StrictModel):
@@ -112,11 +112,11 @@ PhoxiConfig = Annotated[Union[PhoxiGigeConfig, PhoxiControlConfig], Field(discri
 def make_scanner(cfg: PhoxiGigeConfig | PhoxiControlConfig) -> "Scanner":
     """The real PhoXi ``Scanner`` for ``cfg`` (not yet connected). Vendor packages load on connect."""
     if isinstance(cfg, PhoxiGigeConfig):
-        from drivers.phoxi.gige import PhoxiGige
+        from woundscan.drivers.phoxi.gige import PhoxiGige
 
         return PhoxiGige(cfg)
     if isinstance(cfg, PhoxiControlConfig):
-        from drivers.phoxi.phoxi_control import PhoxiControlScanner
+        from woundscan.drivers.phoxi.phoxi_control import PhoxiControlScanner
 
         return PhoxiControlScanner(cfg)
     raise TypeError(f"make_scanner: expected PhoxiGigeConfig or PhoxiControlConfig, got {type(cfg).__name__}")

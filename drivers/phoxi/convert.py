@@ -15,17 +15,16 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.errors import BadFrame
-from drivers.types import CameraIntrinsics, ScanFrame
+from woundscan.core.errors import BadFrame
+from woundscan.core.types import (PHOXI_M_BASELINE_M, PHOXI_M_BEST_STANDOFF_M, PHOXI_M_FULL, PHOXI_M_HALF,
+                                  PHOXI_M_PROJECTOR_IN_SCANNER_M, PHOXI_M_RANGE_M, CameraIntrinsics, ScanFrame)
 
-# PhoXi M calibration at full resolution. Photoneo publishes the sensor (2064x1544) and field of
-# view; this camera matrix matches the M's ~ 0.72 x 0.55 m view at 650 mm. Real units report their
-# own matrix (GenICam "CameraMatrix" / phoxi-api CalibrationSettings) and override this.
-PHOXI_M_FULL = CameraIntrinsics(2064, 1544, 1860.0, 1860.0, 1031.5, 771.5)
-PHOXI_M_HALF = PHOXI_M_FULL.scaled(1032, 772)
-PHOXI_M_RANGE_M = (0.458, 1.118)
-PHOXI_M_BEST_STANDOFF_M = 0.650
-PHOXI_M_BASELINE_M = 0.350
+# The PhoXi M's published facts live in the base layer (woundscan.core.types), where the planner and
+# the nominal calibration read them too; re-exported here for the PhoXi backends.
+__all__ = ["PHOXI_M_BASELINE_M", "PHOXI_M_BEST_STANDOFF_M", "PHOXI_M_FULL", "PHOXI_M_HALF",
+           "PHOXI_M_PROJECTOR_IN_SCANNER_M", "PHOXI_M_RANGE_M", "TEXTURE_FULL_SCALE", "PhoxiNativeFrame",
+           "native_to_scanframe", "scanframe_to_native"]
+
 TEXTURE_FULL_SCALE = 4095.0
 
 
@@ -96,7 +95,3 @@ def scanframe_to_native(frame: ScanFrame) -> PhoxiNativeFrame:
                             confidence_map=np.where(valid, frame.confidence, 0.0).astype(np.float32),
                             texture=(frame.intensity * TEXTURE_FULL_SCALE).astype(np.float32),
                             depth_map_mm=depth, frame_index=frame.frame_id, timestamp=frame.timestamp)
-
-# Projector optical centre in the scanner (camera) optical frame. The projector is toed in so its
-# axis crosses the camera axis at the best standoff.
-PHOXI_M_PROJECTOR_IN_SCANNER_M = (PHOXI_M_BASELINE_M, 0.0, 0.0)

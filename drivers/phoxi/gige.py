@@ -31,11 +31,11 @@ from typing import Any
 
 import numpy as np
 
-from drivers.errors import BadFrame, DeviceBusy, DeviceDisconnected, DeviceError, DeviceNotFound, DeviceTimeout
-from drivers.phoxi._backend import PhoxiBackend
-from drivers.phoxi.config import PhoxiGigeConfig
-from drivers.phoxi.convert import TEXTURE_FULL_SCALE, PhoxiNativeFrame
-from drivers.types import CameraIntrinsics, ScanFrame
+from woundscan.core.errors import BadFrame, DeviceBusy, DeviceDisconnected, DeviceError, DeviceNotFound, DeviceTimeout
+from woundscan.drivers.phoxi._backend import PhoxiBackend
+from woundscan.drivers.phoxi.config import PhoxiGigeConfig
+from woundscan.drivers.phoxi.convert import TEXTURE_FULL_SCALE, PhoxiNativeFrame
+from woundscan.core.types import CameraIntrinsics, ScanFrame
 
 COMPONENTS = ("Range", "Intensity", "Normal", "Confidence")
 # Accepted pixel formats per component and how to turn each into the PhoXi native float units.

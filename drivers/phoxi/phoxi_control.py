@@ -22,11 +22,11 @@ from typing import Any
 
 import numpy as np
 
-from drivers.errors import BadFrame, DeviceBusy, DeviceDisconnected, DeviceError, DeviceNotFound, DeviceTimeout
-from drivers.phoxi._backend import PhoxiBackend
-from drivers.phoxi.config import PhoxiControlConfig
-from drivers.phoxi.convert import PhoxiNativeFrame
-from drivers.types import CameraIntrinsics, ScanFrame
+from woundscan.core.errors import BadFrame, DeviceBusy, DeviceDisconnected, DeviceError, DeviceNotFound, DeviceTimeout
+from woundscan.drivers.phoxi._backend import PhoxiBackend
+from woundscan.drivers.phoxi.config import PhoxiControlConfig
+from woundscan.drivers.phoxi.convert import PhoxiNativeFrame
+from woundscan.core.types import CameraIntrinsics, ScanFrame
 
 FRAME_COMPONENTS = ("PointCloud", "NormalMap", "DepthMap", "ConfidenceMap", "Texture")
 

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from drivers.realsense.config import CameraConfig, RtspCameraConfig, UsbCameraConfig
+from woundscan.drivers.realsense.config import CameraConfig, RtspCameraConfig, UsbCameraConfig
 
 if TYPE_CHECKING:
-    from drivers.realsense.rtsp import ProbeResult
-    from drivers.realsense.usb import RealSenseInfo
-    from drivers.sensors import RgbdCamera
+    from woundscan.drivers.realsense.rtsp import ProbeResult
+    from woundscan.drivers.realsense.usb import RealSenseInfo
+    from woundscan.core.sensors import RgbdCamera
 
 __all__ = ["CameraConfig", "RtspCameraConfig", "UsbCameraConfig", "make_camera", "list_devices", "probe"]
 
@@ -25,11 +25,11 @@ def make_camera(cfg: RtspCameraConfig | UsbCameraConfig, calibration: Any = None
     """The ``RgbdCamera`` for ``cfg``. ``calibration``: a ``Calibration``, the arm service's
     ``VisionCalibration`` (``ArmClient.camera_calibration()``), or None (config file, else defaults)."""
     if isinstance(cfg, RtspCameraConfig):
-        from drivers.realsense.rtsp import RtspVisionCamera
+        from woundscan.drivers.realsense.rtsp import RtspVisionCamera
 
         return RtspVisionCamera(cfg, calibration, name=name, **backend_kw)
     if isinstance(cfg, UsbCameraConfig):
-        from drivers.realsense.usb import RealSenseUsbCamera
+        from woundscan.drivers.realsense.usb import RealSenseUsbCamera
 
         return RealSenseUsbCamera(cfg, calibration, name=name, **backend_kw)
     raise TypeError(f"make_camera: expected RtspCameraConfig or UsbCameraConfig, got {type(cfg).__name__}")
@@ -37,13 +37,13 @@ def make_camera(cfg: RtspCameraConfig | UsbCameraConfig, calibration: Any = None
 
 def list_devices(context=None) -> "list[RealSenseInfo]":
     """RealSense cameras on USB (serial, name, firmware, USB type) via a pyrealsense2 context."""
-    from drivers.realsense.usb import list_devices as _list
+    from woundscan.drivers.realsense.usb import list_devices as _list
 
     return _list(context)
 
 
 async def probe(cfg: RtspCameraConfig, timeout_s: float = 5.0) -> "list[ProbeResult]":
     """Whether the vision module's RTSP URLs answer with decodable RGB / GRAY16_LE frames in ``timeout_s``."""
-    from drivers.realsense.rtsp import probe as _probe
+    from woundscan.drivers.realsense.rtsp import probe as _probe
 
     return await _probe(cfg, timeout_s)

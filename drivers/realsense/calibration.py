@@ -2,7 +2,7 @@
 
 In order of preference: a ``Calibration`` (or the arm service's ``VisionCalibration``, i.e. Kortex
 VisionConfig via ``ArmClient.camera_calibration()``) handed to ``make_camera``; a calibration file
-named in the config; the published defaults (``drivers.types.default_calibration``).
+named in the config; the published defaults (``woundscan.core.types.default_calibration``).
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from drivers.errors import ConfigError
-from drivers.types import Calibration, CameraIntrinsics, default_calibration
+from woundscan.core.errors import ConfigError
+from woundscan.core.types import Calibration, CameraIntrinsics, default_calibration
 
 
 def load_calibration_file(path: str | Path) -> Calibration:

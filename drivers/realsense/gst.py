@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 from typing import Iterable
 
-from drivers.errors import DeviceError
+from woundscan.core.errors import DeviceError
 
 # Debian bookworm package that ships each element we use (what to tell the user to install).
 ELEMENT_PACKAGES = {

@@ -32,12 +32,12 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.errors import DeviceDisconnected, DeviceError, DeviceTimeout
-from drivers.realsense.calibration import resolve_calibration
-from drivers.realsense.config import RtspCameraConfig
-from drivers.realsense.gst import first_available, require_elements, require_gst
-from drivers.sensors import RgbdCamera
-from drivers.types import Calibration, CameraIntrinsics, RgbdFrame
+from woundscan.core.errors import DeviceDisconnected, DeviceError, DeviceTimeout
+from woundscan.drivers.realsense.calibration import resolve_calibration
+from woundscan.drivers.realsense.config import RtspCameraConfig
+from woundscan.drivers.realsense.gst import first_available, require_elements, require_gst
+from woundscan.core.sensors import RgbdCamera
+from woundscan.core.types import Calibration, CameraIntrinsics, RgbdFrame
 
 log = logging.getLogger(__name__)
 

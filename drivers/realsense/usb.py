@@ -24,11 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.errors import BadFrame, DeviceDisconnected, DeviceError
-from drivers.realsense.calibration import resolve_calibration
-from drivers.realsense.config import UsbCameraConfig
-from drivers.sensors import RgbdCamera
-from drivers.types import Calibration, CameraIntrinsics, RgbdFrame
+from woundscan.core.errors import BadFrame, DeviceDisconnected, DeviceError
+from woundscan.drivers.realsense.calibration import resolve_calibration
+from woundscan.drivers.realsense.config import UsbCameraConfig
+from woundscan.core.sensors import RgbdCamera
+from woundscan.core.types import Calibration, CameraIntrinsics, RgbdFrame
 
 log = logging.getLogger(__name__)
 

@@ -23,12 +23,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from drivers.transforms import apply, make_T, rotate
-from mocks.phantoms import texture
-from mocks.phantoms.catalog import CATALOG, PhantomSpec
-from mocks.phantoms.geometry import (WoundMesh, build_skin, build_wound, closed_length, resample_closed,
+from woundscan.core.transforms import apply, make_T, rotate
+from woundscan.mocks.phantoms import texture
+from woundscan.mocks.phantoms.catalog import CATALOG, PhantomSpec
+from woundscan.mocks.phantoms.geometry import (WoundMesh, build_skin, build_wound, closed_length, resample_closed,
                                      signed_volume, triangle_areas)
-from mocks.scene import Scene, SceneError, load_scene, validate_mesh
+from woundscan.mocks.scene import Scene, SceneError, load_scene, validate_mesh
 
 MATTRESS_TOP_Z_M = -0.30  # bench geometry: the mattress top in the base frame
 MATTRESS_X_M = (0.15, 1.15)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from mocks.phantoms.geometry import radius_profile, smax, smoothstep
+from woundscan.mocks.phantoms.geometry import radius_profile, smax, smoothstep
 
 
 def _softplus(x: NDArray, w: float) -> NDArray:

@@ -13,10 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from mocks.phantoms import texture
-from mocks.phantoms.bodies import Bump, Leg, RingBump, Torso
-from mocks.phantoms.geometry import RimSpec, SkinSpacing, WoundSpec
-from mocks.scene import LABEL_FIBRIN, LABEL_GRANULATION
+from woundscan.mocks.phantoms import texture
+from woundscan.mocks.phantoms.bodies import Bump, Leg, RingBump, Torso
+from woundscan.mocks.phantoms.geometry import RimSpec, SkinSpacing, WoundSpec
+from woundscan.mocks.scene import LABEL_FIBRIN, LABEL_GRANULATION
 
 SEYMOUR_SOURCE = "seed 000 Table 1 (Seymour II ground truth, industrial scan)"
 VINNIE_SOURCE = "seed 000 section 5.1.4-5.1.6 (measured on the robot reconstruction; no published ground truth)"

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.transforms import look_at
-from drivers.types import CameraIntrinsics
-from mocks.scene import Scene
+from woundscan.core.transforms import look_at
+from woundscan.core.types import CameraIntrinsics
+from woundscan.mocks.scene import Scene
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from mocks.phantoms.geometry import smooth_noise, smoothstep
-from mocks.scene import LABEL_FIBRIN, LABEL_GRANULATION, LABEL_NECROSIS
+from woundscan.mocks.phantoms.geometry import smooth_noise, smoothstep
+from woundscan.mocks.scene import LABEL_FIBRIN, LABEL_GRANULATION, LABEL_NECROSIS
 
 TISSUE_RGB = {
     LABEL_GRANULATION: (178, 40, 50),

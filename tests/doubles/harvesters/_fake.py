@@ -1,7 +1,7 @@
 """The simulated PhoXi M units behind the double's GenTL producer (not part of the real harvesters).
 
 A ``FakePhoxiGige`` replays frames in PhoXi native form (``PhoxiNativeFrame``, as
-``mocks.phoxi_sim.PhoxiSim.render`` produces them) encoded the way the device streams them over
+``woundscan.mocks.phoxi_sim.PhoxiSim.render`` produces them) encoded the way the device streams them over
 GigE Vision: a multi-part buffer with one part per enabled component, in increasing
 ``ComponentIDValue`` order — Range ``Coord3D_ABC32f`` (mm), Intensity ``Mono12``, Normal
 ``Coord3D_ABC32f``, Confidence ``Confidence8``. Feature semantics follow Photoneo's GigE Vision

@@ -25,23 +25,23 @@ from pathlib import Path
 import grpc
 import numpy as np
 
-from acquisition.settings import WoundscanConfig
-from drivers.errors import ConfigError, WoundscanError
-from drivers.kinova._pb import arm_pb2 as pb
-from drivers.kinova._pb import arm_pb2_grpc as pb_grpc
-from drivers.kinova.collision import CollisionModel
-from drivers.kinova.kinematics import Gen3Kinematics
-from drivers.kinova.launcher import ArmServerProcess
-from drivers.transforms import look_at
-from drivers.types import Calibration, default_calibration
-from mocks.phantoms import resolve_scene
-from mocks.phoxi_sim import PhoxiSim
-from mocks.scene import Scene
-from mocks.sensor_process import ProcessPhoxiSim, ProcessVisionSim, SensorProcess
-from mocks.vision_sim import VisionModuleSim
-from mocks.world import SimWorld, make_world
-from safety.estop import EstopConfig
-from safety.gate import TrajectoryGate
+from woundscan.acquisition.settings import WoundscanConfig
+from woundscan.core.errors import ConfigError, WoundscanError
+from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova.collision import CollisionModel
+from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.drivers.kinova.launcher import ArmServerProcess
+from woundscan.core.transforms import look_at
+from woundscan.core.types import Calibration, default_calibration
+from woundscan.mocks.phantoms import resolve_scene
+from woundscan.mocks.phoxi_sim import PhoxiSim
+from woundscan.mocks.scene import Scene
+from woundscan.mocks.sensor_process import ProcessPhoxiSim, ProcessVisionSim, SensorProcess
+from woundscan.mocks.vision_sim import VisionModuleSim
+from woundscan.mocks.world import SimWorld, make_world
+from woundscan.safety.estop import EstopConfig
+from woundscan.safety.gate import TrajectoryGate
 
 log = logging.getLogger(__name__)
 
@@ -212,7 +212,7 @@ class SimBench:
         # server at the same priority made the heartbeat ~95 ms late here
         rt = [] if self.sim.device_realtime_priority is None else [
             "--realtime-priority", str(min(99, self.sim.device_realtime_priority + 1))]
-        self.estop = subprocess.Popen([sys.executable, "-m", "mocks.estop_sim", "--managed", "--link", str(link), *rt],
+        self.estop = subprocess.Popen([sys.executable, "-m", "woundscan.mocks.estop_sim", "--managed", "--link", str(link), *rt],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, bufsize=1)
         line = self.estop.stdout.readline().strip()
         if not line.startswith("PORT "):

@@ -3,17 +3,17 @@
 For each scene it builds the bench the way a scan sees it (DESIGN.md "The sim must be honest"):
 
 * poses go through the kinematic model — the planner's hypothesis is solved by the view IK
-  (``drivers.kinova.collision.ViewIK``: limits, collisions with bed/pedestal/patient, skin
+  (``woundscan.drivers.kinova.collision.ViewIK``: limits, collisions with bed/pedestal/patient, skin
   standoff); the arm "moves" to that joint solution; the *world* renders from the true
   kinematics (seeded joint-zero offsets) and the true hand-eye calibration (nominal ∘ 1 mm / 0.2°
   error by default); the *model* only gets the measured joints (solution + noise) turned into a
   prior pose by the nominal FK and nominal calibration — registration has real work to do;
-* scans come from ``mocks.phoxi_sim.PhoxiSim.render`` (synchronous, half resolution by default)
-  through the same ``native_to_scanframe`` → ``nbv.convert.scan_to_view`` path as the daemon;
-* the reconstruction is ``nbv.model.ReconstructionModel`` seeded with the wound's bounding box
+* scans come from ``woundscan.mocks.phoxi_sim.PhoxiSim.render`` (synchronous, half resolution by default)
+  through the same ``native_to_scanframe`` → ``woundscan.nbv.convert.scan_to_view`` path as the daemon;
+* the reconstruction is ``woundscan.nbv.model.ReconstructionModel`` seeded with the wound's bounding box
   (what the detector would give: the labelled wound surface, inflated).
 
-Methods compared: ``nbv`` (``nbv.planner.NbvPlanner``), ``hemisphere21`` (the fixed 21-view
+Methods compared: ``nbv`` (``woundscan.nbv.planner.NbvPlanner``), ``hemisphere21`` (the fixed 21-view
 program, reachable poses only, in program order) and ``random`` (as many random reachable views
 as NBV used). Reported per method: views, coverage@0.5/1/2 mm of the true wound surface, the
 same coverage as a share of what reachable views can see at all, accuracy (distance of fused
@@ -24,10 +24,10 @@ and the stop reason; for the hemisphere also how many of its views it needs to m
 directions in a cap about the wound normal × several standoffs across the PhoXi range) that the
 view IK accepts, of the wound samples the scanner could measure from the pose the IK actually
 reaches, roll included (true mesh, ray casting, camera + projector shadow + incidence rules:
-``nbv.metrics.visible_surface_mask``). It is what *any* strategy with this arm could scan.
+``woundscan.nbv.metrics.visible_surface_mask``). It is what *any* strategy with this arm could scan.
 
 *Oracle*: how much of that surface few views can see at best — the greedy set cover of the dense
-reachable views' visibility matrix (``nbv.metrics.greedy_view_cover``), free and starting from the
+reachable views' visibility matrix (``woundscan.nbv.metrics.greedy_view_cover``), free and starting from the
 planner's own first view (the fair yardstick: the planner cannot choose its first view). Reported
 as the share of RV after k views (k = 1..20, and at the seed's view count) and the views it needs for
 98 % of RV, with where each pick looks from (standoff, polar angle, azimuth about the wound normal);
@@ -35,7 +35,7 @@ the planner's views get the same geometry and their own visible-share curve. Gre
 (1 - 1/e) of the best k views and usually close to them, not the optimum; and visibility is not
 coverage at 1 mm (noise, registration), so it is an upper-ish yardstick for c1/RV, not a bound.
 
-Ground truth and metrics are ``nbv.metrics`` (area-uniform wound samples, coverage within
+Ground truth and metrics are ``woundscan.nbv.metrics`` (area-uniform wound samples, coverage within
 0.5/1/2 mm, distance of fused points to the true surface).
 """
 
@@ -52,14 +52,14 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 
-from acquisition.config import StrictModel
-from drivers.errors import ConfigError
-from drivers.phoxi.convert import native_to_scanframe
-from drivers.transforms import pose_error
-from nbv.baselines import cap_basis, dense_view_samples, hemisphere_views, random_views, reachable_views
-from nbv.metrics import GroundTruth, SurfaceSamples, accuracy, coverage, greedy_view_cover, visible_surface_mask
-from nbv.planner import NbvPlanner, PlannerConfig
-from nbv.types import Box, ViewHypothesis
+from woundscan.core.config import StrictModel
+from woundscan.core.errors import ConfigError
+from woundscan.drivers.phoxi.convert import native_to_scanframe
+from woundscan.core.transforms import pose_error
+from woundscan.nbv.baselines import cap_basis, dense_view_samples, hemisphere_views, random_views, reachable_views
+from woundscan.nbv.metrics import GroundTruth, SurfaceSamples, accuracy, coverage, greedy_view_cover, visible_surface_mask
+from woundscan.nbv.planner import NbvPlanner, PlannerConfig
+from woundscan.nbv.types import Box, ViewHypothesis
 
 COVERAGE_THRESHOLDS_MM = (0.5, 1.0, 2.0)
 
@@ -98,7 +98,7 @@ class EvalConfig(StrictModel):
 def _wound_geometry(scene, seed: int) -> tuple[NDArray, NDArray]:
     """Wound centre and outward normal (base frame): the phantom's own for built-ins, else from labels."""
     if scene.source.startswith("builtin:"):
-        from mocks.phantoms import phantom_geometry
+        from woundscan.mocks.phantoms import phantom_geometry
 
         g = phantom_geometry(scene.source.split(":", 1)[1], seed)
         return np.asarray(g.wound_center_base, float), np.asarray(g.wound_normal_base, float)
@@ -125,7 +125,7 @@ def _wound_box(scene, margin_m: float) -> Box:
 
 
 def wound_samples(truth: GroundTruth, cfg: EvalConfig) -> SurfaceSamples:
-    """Area-uniform samples of the true wound surface (``nbv.metrics``), capped at ``gt_max_samples``."""
+    """Area-uniform samples of the true wound surface (``woundscan.nbv.metrics``), capped at ``gt_max_samples``."""
     spacing = 1e-3 / math.sqrt(cfg.gt_samples_per_mm2)
     n = truth.wound_area_m2 / spacing ** 2
     if n > cfg.gt_max_samples:
@@ -153,10 +153,10 @@ class SimBench:
     """One scene on the simulated bench: true world + PhoXi sim + nominal kinematics and view IK."""
 
     def __init__(self, scene, cfg: EvalConfig) -> None:
-        from drivers.kinova.collision import CollisionModel, ViewIK, bench_obstacles
-        from drivers.kinova.kinematics import Gen3Kinematics
-        from mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
-        from mocks.world import SimErrorConfig, make_world
+        from woundscan.drivers.kinova.collision import CollisionModel, ViewIK, bench_obstacles
+        from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+        from woundscan.mocks.phoxi_sim import PhoxiSim, PhoxiSimConfig
+        from woundscan.mocks.world import SimErrorConfig, make_world
 
         self.scene = scene
         self.cfg = cfg
@@ -181,7 +181,7 @@ class SimBench:
         self.kin.clear_cache()
 
     def scan(self, q: NDArray, kind: str, model) -> ScanRecord:
-        from nbv.convert import scan_to_view
+        from woundscan.nbv.convert import scan_to_view
 
         q = np.asarray(q, dtype=np.float64)
         self.world.set_joint_positions(q)
@@ -284,7 +284,7 @@ def truth_cloud(bench: "SimBench", box: Box, seed: int, per_mm2: float = 4.0):
 
 def evaluate_model(model, bench: SimBench, samples: SurfaceSamples, rv_mask: NDArray[np.bool_], n_views: int,
                    truth=None) -> Metrics:
-    from drivers.transforms import apply
+    from woundscan.core.transforms import apply
 
     fused = model.fused_cloud(voxel_m=0.001)
     absolute = _cloud_metrics(fused.points, bench.gt, samples, rv_mask)
@@ -338,7 +338,7 @@ def reachable_visible(bench: SimBench, samples: SurfaceSamples, center: NDArray,
 
 def view_geometry(T: NDArray, center: NDArray, normal: NDArray) -> dict[str, float]:
     """Where a scanner pose looks from, about the wound: standoff of the eye from the wound centre,
-    polar angle of the eye from the wound normal and its azimuth in ``nbv.baselines``' cap basis
+    polar angle of the eye from the wound normal and its azimuth in ``woundscan.nbv.baselines``' cap basis
     (the same basis the dense directions are laid out in), in m and degrees."""
     n, e1, e2 = cap_basis(normal)
     d = np.asarray(T, dtype=np.float64)[:3, 3] - np.asarray(center, dtype=np.float64)
@@ -355,7 +355,7 @@ ORACLE_TARGET_SHARE = 0.98
 def oracle_report(dense: DenseViews, first_view: NDArray[np.bool_] | None, first_pose: NDArray | None,
                   center: NDArray, normal: NDArray) -> dict[str, Any]:
     """The greedy view cover of the reachable-visible surface from the dense reachable views
-    (``nbv.metrics.greedy_view_cover``): ``free`` picks every view, ``fair`` starts from the planner's
+    (``woundscan.nbv.metrics.greedy_view_cover``): ``free`` picks every view, ``fair`` starts from the planner's
     own first view (``first_view``: its visibility row; the planner cannot choose it). Per variant: the
     share of RV seen after k = 1..20 views, the views it needs for 98 % of RV and for all of it, and
     where each pick looks from. Greedy, so near the best k views but not the optimum; visibility, so
@@ -425,7 +425,7 @@ class _Curves:
         self.rv_aligned: list[float] = []
 
     def add(self, model) -> None:
-        from drivers.transforms import apply
+        from woundscan.core.transforms import apply
 
         fused = model.fused_cloud(voxel_m=0.001)
         if not len(fused):
@@ -448,7 +448,7 @@ class _Curves:
 
 def run_nbv(bench: SimBench, detection_box: Box, center: NDArray, normal: NDArray, samples: SurfaceSamples,
             rv_mask: NDArray, cfg: EvalConfig, truth=None) -> MethodResult:
-    from nbv.model import ReconstructionModel
+    from woundscan.nbv.model import ReconstructionModel
 
     bench.new_ik_cache()
     model = ReconstructionModel(detection_box)
@@ -488,7 +488,7 @@ def run_nbv(bench: SimBench, detection_box: Box, center: NDArray, normal: NDArra
 
 def run_fixed(name: str, bench: SimBench, views: list[ViewHypothesis], detection_box: Box, samples: SurfaceSamples,
               rv_mask: NDArray, stop_reason: str, truth=None) -> MethodResult:
-    from nbv.model import ReconstructionModel
+    from woundscan.nbv.model import ReconstructionModel
 
     model = ReconstructionModel(detection_box)
     scans, qs = [], []
@@ -525,7 +525,7 @@ class SceneReport:
 
 
 def evaluate_scene(scene_name_or_path: str, cfg: EvalConfig, log=print) -> SceneReport:
-    from mocks.phantoms import list_phantoms, resolve_scene
+    from woundscan.mocks.phantoms import list_phantoms, resolve_scene
 
     t0 = time.perf_counter()
     scene = resolve_scene(scene_name_or_path, cfg.seed)
@@ -579,7 +579,7 @@ def evaluate_scene(scene_name_or_path: str, cfg: EvalConfig, log=print) -> Scene
 
 
 def default_scenes() -> list[str]:
-    from mocks.phantoms import phantom_names
+    from woundscan.mocks.phantoms import phantom_names
 
     return phantom_names()
 

@@ -13,7 +13,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.errors import WoundscanError
+from woundscan.core.errors import WoundscanError
 
 
 class GateBypassError(WoundscanError):

@@ -11,7 +11,7 @@ import asyncio
 from abc import ABC, abstractmethod
 from typing import Awaitable, TypeVar
 
-from drivers.errors import DeviceDisconnected, DeviceError, DeviceTimeout
+from woundscan.core.errors import DeviceDisconnected, DeviceError, DeviceTimeout
 
 R = TypeVar("R")
 

@@ -13,7 +13,7 @@ from typing import Any, TypeVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from drivers.errors import ConfigError
+from woundscan.core.errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from abc import abstractmethod
 
-from drivers.device import Device
-from drivers.types import CameraIntrinsics, RgbdFrame, ScanFrame
+from woundscan.core.device import Device
+from woundscan.core.types import CameraIntrinsics, RgbdFrame, ScanFrame
 
 
 class Scanner(Device):

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.transforms import check_T
+from woundscan.core.transforms import check_T
 
 
 @dataclass(frozen=True)
@@ -173,7 +173,7 @@ class Calibration:
 
     @property
     def T_scanner_color(self) -> NDArray[np.float64]:
-        from drivers.transforms import inv
+        from woundscan.core.transforms import inv
 
         return inv(self.T_flange_scanner) @ self.T_flange_color
 
@@ -202,6 +202,18 @@ class Calibration:
 VISION_COLOR_1280x720 = CameraIntrinsics(1280, 720, 1297.67, 1298.63, 620.91, 238.28)
 VISION_DEPTH_480x270 = CameraIntrinsics(480, 270, 360.01, 360.01, 243.87, 137.92)
 
+# PhoXi M calibration at full resolution. Photoneo publishes the sensor (2064x1544) and field of
+# view; this camera matrix matches the M's ~ 0.72 x 0.55 m view at 650 mm. Real units report their
+# own matrix (GenICam "CameraMatrix" / phoxi-api CalibrationSettings) and override this.
+PHOXI_M_FULL = CameraIntrinsics(2064, 1544, 1860.0, 1860.0, 1031.5, 771.5)
+PHOXI_M_HALF = PHOXI_M_FULL.scaled(1032, 772)
+PHOXI_M_RANGE_M = (0.458, 1.118)
+PHOXI_M_BEST_STANDOFF_M = 0.650
+PHOXI_M_BASELINE_M = 0.350
+# Projector optical centre in the scanner (camera) optical frame. The projector is toed in so its
+# axis crosses the camera axis at the best standoff.
+PHOXI_M_PROJECTOR_IN_SCANNER_M = (PHOXI_M_BASELINE_M, 0.0, 0.0)
+
 
 def default_calibration() -> Calibration:
     """Nominal calibration of the bench station (what a real station has before hand-eye calibration).
@@ -211,8 +223,7 @@ def default_calibration() -> Calibration:
     on the flange (the projector sits at +0.35 m along the scanner's x). Vision module colour frame
     from the ros2_kortex URDF (DESIGN.md); depth ≈ 27.5 mm beside colour.
     """
-    from drivers.phoxi.convert import PHOXI_M_FULL
-    from drivers.transforms import from_xyz_rpy, make_T
+    from woundscan.core.transforms import from_xyz_rpy, make_T
 
     return Calibration(
         T_flange_scanner=make_T(None, (-0.175, 0.0, 0.10)),
