@@ -36,7 +36,7 @@ from typing import Any, Awaitable, Callable, Literal
 
 import zenoh
 from google.protobuf.message import Message
-from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from woundscan.acquisition import schemas
 from woundscan.core.config import StrictModel, format_validation_error
@@ -114,19 +114,33 @@ TOPICS: dict[str, TopicSpec] = {t.suffix: t for t in (
 PATIENT_DATA_TOPICS = frozenset({"camera/color", "scanner/cloud", "model"})
 
 
-class StartCommand(StrictModel):
-    """``cmd/start``: begin one scan from the current (operator-set) arm pose."""
+class CommandModel(StrictModel):
+    """Base of the command payloads: unknown fields are errors, and types are strict (pydantic
+    strict mode): ``"3"`` or ``true`` is not an integer, so ``{"max_views": true}`` cannot start a
+    1-view scan. A JSON integer is accepted for a float field."""
+
+    model_config = ConfigDict(**StrictModel.model_config, strict=True)
+
+
+class StartCommand(CommandModel):
+    """``cmd/start``: begin one scan from the current (operator-set) arm pose.
+
+    The simulated bench's phantom and seed are not command fields: the bench's processes are built
+    for one scene at start (``woundscan daemon --sim --scene/--seed``), so a command asking for
+    another would have to be refused anyway (``SIM_ONLY_START_FIELDS``).
+    """
 
     request_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.:-]{1,64}$",
                                    description="caller's id, echoed in the reply (no patient data)")
     max_views: int | None = Field(None, ge=1, le=50, description="view budget for this scan")
     time_budget_s: float | None = Field(None, gt=0.0, le=3600.0, description="wall-time budget for this scan")
-    seed: int | None = Field(None, ge=0, le=2**32 - 1, description="simulated bench only: RNG seed")
-    scene: str | None = Field(None, min_length=1, max_length=512,
-                              description="simulated bench only: built-in phantom name or scene file path")
 
 
-class AbortCommand(StrictModel):
+# fields an operator might expect from `woundscan scan`: refused with the reason, not "unknown setting"
+SIM_ONLY_START_FIELDS = ("scene", "seed")
+
+
+class AbortCommand(CommandModel):
     """``cmd/abort``: stop the arm, end the scan, keep the data acquired so far."""
 
     request_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.:-]{1,64}$")
@@ -134,14 +148,14 @@ class AbortCommand(StrictModel):
     reason: Literal["operator", "patient_moved", "clinical", "equipment", "other"] = "operator"
 
 
-class AckFaultCommand(StrictModel):
+class AckFaultCommand(CommandModel):
     """``cmd/ack_fault``: acknowledge the latched fault shown in ``status.fault`` (must match)."""
 
     request_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.:-]{1,64}$")
     fault: str = Field(min_length=1, max_length=200, description="the fault text being acknowledged")
 
 
-COMMANDS: dict[str, type[StrictModel]] = {"start": StartCommand, "abort": AbortCommand, "ack_fault": AckFaultCommand}
+COMMANDS: dict[str, type[CommandModel]] = {"start": StartCommand, "abort": AbortCommand, "ack_fault": AckFaultCommand}
 
 CommandHandler = Callable[[str, BaseModel], Awaitable["dict[str, Any] | BaseModel | None"]]
 
@@ -169,11 +183,23 @@ def alive_key(station: str) -> str:
     return f"{KEY_ROOT}/{check_station(station)}/alive"
 
 
-def parse_command(name: str, payload: bytes) -> BaseModel:
-    """Validate a command payload (UTF-8 JSON object; empty = ``{}``). Raises ``CommandPayloadError``."""
+DEFAULT_MAX_COMMAND_BYTES = 64 * 2**10
+
+
+def check_command_size(name: str, size: int, limit: int) -> None:
+    """Refuse a payload over ``limit`` bytes before anything reads it (raises ``CommandPayloadError``)."""
+    if size > limit:
+        raise CommandPayloadError(f"cmd/{name}: payload is {size} bytes, more than the limit of {limit} bytes "
+                                  f"(bus.max_command_bytes); a command is a small JSON object", None)
+
+
+def parse_command(name: str, payload: bytes, *, max_bytes: int = DEFAULT_MAX_COMMAND_BYTES) -> BaseModel:
+    """Validate a command payload (UTF-8 JSON object; empty = ``{}``; at most ``max_bytes``).
+    Raises ``CommandPayloadError``."""
     model = COMMANDS.get(name)
     if model is None:
         raise CommandPayloadError(f"unknown command {name!r}", None)
+    check_command_size(name, len(payload), max_bytes)
     if payload.strip():
         try:
             data = json.loads(payload.decode("utf-8"))
@@ -183,6 +209,13 @@ def parse_command(name: str, payload: bytes) -> BaseModel:
         data = {}
     if not isinstance(data, dict):
         raise CommandPayloadError(f"cmd/{name}: payload must be a JSON object, got {type(data).__name__}", None)
+    if model is StartCommand:
+        for f in SIM_ONLY_START_FIELDS:
+            if f in data:
+                raise CommandPayloadError(
+                    f"cmd/start: {f}: not a command field: the simulated bench's scene and seed are chosen when "
+                    f"the bench starts (woundscan daemon --sim --scene NAME --seed N), and a hardware station "
+                    f"has neither", f)
     try:
         return model.model_validate(data)
     except ValidationError as e:
@@ -265,6 +298,11 @@ class BusConfig(StrictModel):
     state_queue_depth: int = Field(1024, ge=16, le=100_000,
                                    description="state messages kept per topic while the link is stalled")
     command_timeout_s: float = Field(10.0, gt=0.0, le=600.0, description="longest a command handler may take")
+    max_command_bytes: int = Field(
+        DEFAULT_MAX_COMMAND_BYTES, ge=256, le=16 * 2**20,
+        description="largest command payload accepted, in bytes; a bigger one is refused from its length "
+                    "alone, before it is decoded or parsed (a 50 MB invalid cmd/start parsed in the zenoh "
+                    "callback held the GIL long enough for 360-390 ms gaps in joint_states)")
     tls: BusTlsConfig | None = Field(None, description="mutual TLS (required on a hospital network)")
     operator_common_names: list[str] = Field(
         default_factory=list,
@@ -545,7 +583,8 @@ class Bus:
     """
 
     def __init__(self, station: str, zenoh_config: zenoh.Config | BusConfig, *, frame_queue_depth: int | None = None,
-                 state_queue_depth: int | None = None, command_timeout_s: float | None = None) -> None:
+                 state_queue_depth: int | None = None, command_timeout_s: float | None = None,
+                 max_command_bytes: int | None = None) -> None:
         self.station = check_station(station)
         bc = zenoh_config if isinstance(zenoh_config, BusConfig) else None
         if bc is not None and bc.station != station:
@@ -557,6 +596,7 @@ class Bus:
         self.frame_queue_depth = frame_queue_depth or (bc.frame_queue_depth if bc else 2)
         self.state_queue_depth = state_queue_depth or (bc.state_queue_depth if bc else 1024)
         self.command_timeout_s = command_timeout_s or (bc.command_timeout_s if bc else 10.0)
+        self.max_command_bytes = max_command_bytes or (bc.max_command_bytes if bc else DEFAULT_MAX_COMMAND_BYTES)
         self._session: zenoh.Session | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -738,9 +778,11 @@ class Bus:
     def _on_command(self, name: str, query: zenoh.Query) -> None:
         # zenoh thread: validate here so a malformed command is answered without touching the loop
         self.commands_received[name] += 1
-        payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            cmd = parse_command(name, payload)
+            # the length first, from zenoh's buffer: an oversized payload is never copied or parsed
+            check_command_size(name, len(query.payload) if query.payload is not None else 0, self.max_command_bytes)
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            cmd = parse_command(name, payload, max_bytes=self.max_command_bytes)
         except CommandPayloadError as e:
             self.commands_rejected[name] += 1
             self._queue_reply(query, name, None, _error("invalid_request", str(e), e.field))

@@ -357,8 +357,6 @@ class Daemon:
     # ------------------------------------------------------------------ bus
     async def _on_command(self, name: str, cmd) -> dict[str, Any]:
         if isinstance(cmd, StartCommand):
-            if cmd.scene is not None or cmd.seed is not None:
-                raise CommandError("scene/seed can only be chosen when the bench starts (woundscan scan --scene)")
             run = self.start_scan(ScanRequest(cmd.max_views, cmd.time_budget_s, cmd.request_id))
             return {"scan_id": run.scan_id, "state": self.state.value}
         if isinstance(cmd, AbortCommand):

@@ -89,6 +89,46 @@ def test_parse_command_names_the_bad_field():
         parse_command("ack_fault", b"{}")
 
 
+def test_command_types_are_strict():
+    # "3" and true were coerced before: true started a 1-view scan
+    for raw, field in ((b'{"max_views": "3"}', "max_views"), (b'{"max_views": true}', "max_views"),
+                       (b'{"max_views": 3.0}', "max_views"), (b'{"time_budget_s": "60"}', "time_budget_s"),
+                       (b'{"time_budget_s": false}', "time_budget_s"), (b'{"request_id": 7}', "request_id"),
+                       (b'{"reason": 1}', "reason")):
+        name = "abort" if b"reason" in raw else "start"
+        with pytest.raises(Exception, match=f"{field} = ") as e:
+            parse_command(name, raw)
+        assert e.value.field == field, raw
+    # a JSON integer is still a number
+    assert parse_command("start", b'{"time_budget_s": 60}').time_budget_s == 60.0
+    assert parse_command("start", b'{"time_budget_s": 1.5, "max_views": 3}').max_views == 3
+
+
+def test_scene_and_seed_are_refused_with_where_to_set_them():
+    for f, v in (("scene", '"seymour-stage4"'), ("seed", "3")):
+        with pytest.raises(Exception, match=f"cmd/start: {f}: not a command field.*--scene NAME --seed N") as e:
+            parse_command("start", f'{{"{f}": {v}}}'.encode())
+        assert e.value.field == f
+    assert "scene" not in StartCommand.model_fields and "seed" not in StartCommand.model_fields
+
+
+def test_oversized_command_is_refused_before_parsing(monkeypatch):
+    import woundscan.acquisition.bus as busmod
+
+    def no_json(_text):
+        raise AssertionError("an oversized payload was parsed")
+
+    monkeypatch.setattr(busmod.json, "loads", no_json)
+    with pytest.raises(Exception, match="payload is 65537 bytes, more than the limit of 65536 bytes"):
+        parse_command("start", b" " * 65537)
+    with pytest.raises(Exception, match="limit of 1000 bytes"):
+        parse_command("start", b"{}" + b" " * 1000, max_bytes=1000)
+    assert BusConfig().max_command_bytes == 64 * 1024
+    with pytest.raises(ConfigError, match="max_command_bytes"):
+        from woundscan.core.config import validate
+        validate(BusConfig, {"max_command_bytes": 100})
+
+
 async def test_telemetry_status_query_and_liveliness():
     bus, client = await _pair()
     try:
@@ -212,6 +252,116 @@ async def test_commands_are_validated_answered_and_time_out():
         assert e.value.kind == "internal"
         assert bus.commands_rejected["start"] == 2 and bus.commands_received["ack_fault"] == 2
     finally:
+        await client.close()
+        await bus.close()
+
+
+_QUERY_SENDER = r"""
+import json, sys, time, zenoh
+zenoh.init_log_from_env_or("error")
+c = zenoh.Config()
+for k, v in (("mode", "client"), ("scouting/multicast/enabled", False), ("scouting/gossip/enabled", False),
+             ("connect/endpoints", ["tcp/127.0.0.1:" + sys.argv[1]]), ("transport/shared_memory/enabled", False)):
+    c.insert_json5(k, json.dumps(v))
+s = zenoh.open(c)
+print("ready", flush=True)
+for line in sys.stdin:
+    size = int(line)
+    # an invalid cmd/start of `size` bytes: one huge string where an integer belongs
+    payload = zenoh.ZBytes(b'{"max_views": "' + b"x" * max(size - 17, 0) + b'"}')
+    t0 = time.perf_counter()
+    replies = list(s.get(sys.argv[2], payload=payload, timeout=20.0))
+    dt = time.perf_counter() - t0
+    body = [(r.ok or r.err).payload.to_string() for r in replies]
+    print(json.dumps({"elapsed_s": dt, "replies": body}), flush=True)
+s.close()
+"""
+
+
+async def test_oversized_command_does_not_stall_the_daemon():
+    """An independent client sends a 50 MB invalid cmd/start: the loop lag and the joint_states
+    gaps a monitor sees stay as with a small invalid command (without the limit, the parse in the
+    zenoh callback gave 357-387 ms gaps against a 60 ms baseline)."""
+    bus, client = await _pair()
+    sender = None
+
+    async def handler(name, cmd):
+        raise AssertionError("an invalid command reached the handler")
+
+    arrivals: list[float] = []
+    lags: list[float] = []
+    js = schemas.make_joint_state([f"joint_{i}" for i in range(1, 8)], np.zeros(7), timestamp=0.0)
+
+    async def telemetry():  # the daemon's joint_states period: 50 ms from the event loop
+        while True:
+            await asyncio.sleep(0.05)
+            bus.publish("joint_states", js)
+
+    async def lag_probe():  # what LoopLagMonitor measures: how late a 5 ms sleep wakes
+        while True:
+            t0 = time.perf_counter()
+            await asyncio.sleep(0.005)
+            lags.append(time.perf_counter() - t0 - 0.005)
+
+    tasks = []
+    try:
+        bus.serve_commands(handler)
+        sub = client.subscribe("joint_states", capacity=1024, callback=lambda _m: arrivals.append(time.monotonic()))
+        tasks = [asyncio.create_task(telemetry()), asyncio.create_task(lag_probe())]
+        sender = await asyncio.create_subprocess_exec(
+            sys.executable, "-c", _QUERY_SENDER, str(bus.test_port), command_key("st1", "start"),
+            stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
+        assert (await asyncio.wait_for(sender.stdout.readline(), 20)).strip() == b"ready"
+        deadline = time.monotonic() + 5
+        while not arrivals:
+            assert time.monotonic() < deadline, "joint_states never arrived"
+            await asyncio.sleep(0.05)
+
+        async def phase(size: int) -> tuple[float, float, dict]:
+            await asyncio.sleep(0.3)
+            t0 = time.monotonic()
+            lag0 = len(lags)
+            sender.stdin.write(f"{size}\n".encode())
+            await sender.stdin.drain()
+            answer = json.loads(await asyncio.wait_for(sender.stdout.readline(), 30))
+            await asyncio.sleep(0.3)  # a stall after the reply would show here
+            t = [x for x in arrivals if x >= t0]
+            gap = max(b - a for a, b in zip(t, t[1:]))
+            return gap, max(lags[lag0:]), answer
+
+        rounds = []
+        for _ in range(3):  # best of 3: the shared 2-core host adds its own stalls
+            small = await phase(200)
+            big = await phase(50 * 2**20)
+            rounds.append((small, big))
+            (gap_s, lag_s, _), (gap_b, lag_b, ans_b) = small, big
+            if gap_b <= gap_s + 0.03 and lag_b <= lag_s + 0.025:
+                break
+        figures = [(round(s_[0] * 1e3), round(b[0] * 1e3), round(s_[1] * 1e3), round(b[1] * 1e3),
+                    round(b[2]["elapsed_s"], 2)) for s_, b in rounds]
+        print("oversized-command figures", figures)
+        assert gap_b <= gap_s + 0.03 and lag_b <= lag_s + 0.025, \
+            f"(gap small, gap big, lag small, lag big ms, big answer s) per round: {figures}"
+        assert ans_b["elapsed_s"] < 5.0, figures
+        reply = json.loads(ans_b["replies"][0])
+        assert reply["ok"] is False and reply["error"]["kind"] == "invalid_request"
+        assert f"payload is {50 * 2**20} bytes, more than the limit of 65536 bytes" in reply["error"]["message"]
+        small_reply = json.loads(small[2]["replies"][0])
+        assert small_reply["error"]["field"] == "max_views"  # parsed: the small one is within the limit
+        assert bus.commands_rejected["start"] == 2 * len(rounds)
+        sub.close()
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        if sender is not None:
+            if sender.returncode is None:
+                sender.stdin.close()
+                try:
+                    await asyncio.wait_for(sender.wait(), 10)
+                except asyncio.TimeoutError:
+                    sender.kill()
+                    await sender.wait()
         await client.close()
         await bus.close()
 
