@@ -66,7 +66,7 @@ def _env() -> dict[str, str]:
 def _wait_line(path: Path, prefix: str, timeout_s: float, proc: subprocess.Popen) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if path.exists() and any(l.startswith(prefix) for l in path.read_text(errors="replace").splitlines()):
+        if path.exists() and any(line.startswith(prefix) for line in path.read_text(errors="replace").splitlines()):
             return
         if proc.poll() is not None:
             raise SystemExit(f"{path.stem} exited ({proc.returncode}) before {prefix!r}")

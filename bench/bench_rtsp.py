@@ -101,7 +101,7 @@ def bench_baseline(colors, depths, fps: float, seconds: float) -> dict:
             s = sink.emit("pull-sample")
             b = s.get_buffer()
             ok, mi = b.map(Gst.MapFlags.READ)
-            arr = np.frombuffer(mi.data, dtype=np.uint8).copy()  # the same copy the driver makes
+            np.frombuffer(mi.data, dtype=np.uint8).copy()  # the same copy the driver makes (timed, not kept)
             b.unmap(mi)
             t = pushed_at[kind].pop(b.offset, None)
             if t is not None:

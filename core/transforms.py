@@ -79,9 +79,9 @@ def pose_error(T_a: ArrayLike, T_b: ArrayLike) -> tuple[float, float]:
 def perturb(T: ArrayLike, translation_m: float, rotation_rad: float, rng: np.random.Generator) -> NDArray[np.float64]:
     """T composed with a random rigid error of exactly the given magnitudes (for calibration-error injection)."""
     d = rng.normal(size=3)
-    d *= translation_m / max(np.linalg.norm(d), 1e-12)
+    d *= translation_m / max(float(np.linalg.norm(d)), 1e-12)
     a = rng.normal(size=3)
-    a *= rotation_rad / max(np.linalg.norm(a), 1e-12)
+    a *= rotation_rad / max(float(np.linalg.norm(a)), 1e-12)
     E = make_T(Rotation.from_rotvec(a).as_matrix(), d)
     return np.asarray(T, dtype=np.float64) @ E
 

@@ -7,6 +7,7 @@ taken at capture — for the simulators the moment the render used the world sta
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -190,8 +191,8 @@ class Calibration:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Calibration":
-        kw = {k: np.asarray(d[k], dtype=np.float64) for k in ("T_flange_scanner", "T_flange_color", "T_color_depth")
-              if k in d}
+        kw: dict[str, Any] = {k: np.asarray(d[k], dtype=np.float64)
+                              for k in ("T_flange_scanner", "T_flange_color", "T_color_depth") if k in d}
         for k in ("color_intrinsics", "depth_intrinsics", "scanner_intrinsics"):
             if d.get(k):
                 kw[k] = CameraIntrinsics.from_dict(d[k])

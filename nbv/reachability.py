@@ -28,7 +28,6 @@ from numpy.typing import NDArray
 from pydantic import Field
 
 from woundscan.core.config import StrictModel
-from woundscan.core.transforms import look_at
 from woundscan.nbv.types import StopDecision, ViewHypothesis, ViewReachability
 
 

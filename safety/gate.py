@@ -223,12 +223,14 @@ def _urdf_covering_spheres(urdf_text: str):
             rpy = [float(v) for v in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()]
             T = from_xyz_rpy(xyz, rpy)
             g = col.find("geometry")
+            if g is None:
+                raise ValueError(f"URDF link {name!r}: a collision element has no geometry")
             cyl, box = g.find("cylinder"), g.find("box")
             if cyl is not None:
-                r, length = float(cyl.get("radius")), float(cyl.get("length"))
+                r, length = float(cyl.get("radius", "nan")), float(cyl.get("length", "nan"))
                 c, rr = _covering_row(np.array([2 * r, 2 * r, length]), 2, r)
             elif box is not None:
-                size = np.array([float(v) for v in box.get("size").split()])
+                size = np.array([float(v) for v in box.get("size", "nan nan nan").split()])
                 ax = int(np.argmax(size))
                 c, rr = _covering_row(size, ax, 0.5 * float(np.linalg.norm(np.delete(size, ax))))
             else:
@@ -498,7 +500,7 @@ class TrajectoryGate:
         if want("joint_position"):
             bad = (q < lo - _EPS) | (q > hi + _EPS)
             if bad.any():
-                i, j = np.unravel_index(int(np.argmax(bad)), bad.shape)
+                i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad)), bad.shape))
                 if add("joint_position", i, {"joint": int(j) + 1, "q_rad": float(q[i, j]),
                                              "lower_rad": float(lo[j]), "upper_rad": float(hi[j])},
                        f"joint_{j + 1} at {q[i, j]:.4f} rad outside [{lo[j]:.4f}, {hi[j]:.4f}] "
@@ -519,11 +521,12 @@ class TrajectoryGate:
             if bad_fd.any() or bad_s.any():
                 cand = []
                 if bad_s.any():
-                    i, j = np.unravel_index(int(np.argmax(bad_s)), bad_s.shape)
-                    cand.append((int(i), int(j), float(sampled[i, j])))
+                    i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad_s)), bad_s.shape))
+                    assert sampled is not None  # bad_s is all False without samples
+                    cand.append((i, j, float(sampled[i, j])))
                 if bad_fd.any():
-                    i, j = np.unravel_index(int(np.argmax(bad_fd)), bad_fd.shape)
-                    cand.append((int(i), int(j), float(fd[i, j])))
+                    i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad_fd)), bad_fd.shape))
+                    cand.append((i, j, float(fd[i, j])))
                 i, j, val = min(cand)
                 name = rule.split("_")[1]
                 if add(rule, i, {"joint": j + 1, "value": val, "limit": float(lim[j])},
@@ -537,8 +540,8 @@ class TrajectoryGate:
             ea = np.abs(fd_a - 0.5 * (qdd[1:] + qdd[:-1])) - (jmax * dtc / 4 + 1e-6 + 1e-9 * amax)
             for what, e in (("velocity", ev), ("acceleration", ea)):
                 if (e > 0).any():
-                    i, j = np.unravel_index(int(np.argmax(e > 0)), e.shape)
-                    if add("consistency", int(i), {"joint": int(j) + 1, "field": what, "excess": float(e[i, j])},
+                    i, j = (int(k) for k in np.unravel_index(int(np.argmax(e > 0)), e.shape))
+                    if add("consistency", i, {"joint": int(j) + 1, "field": what, "excess": float(e[i, j])},
                            f"joint_{j + 1}: sampled {what} disagrees with the positions by "
                            f"{float(e[i, j]):.3g} beyond the allowed error"):
                         return rep

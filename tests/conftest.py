@@ -55,6 +55,27 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "allow_thread_leak: the test deliberately leaves a thread running")
 
 
+# Tiers (pyproject markers): `pytest -m unit` is the fast in-process tier, `-m process` adds real
+# child processes and sockets on loopback, `-m e2e` runs whole scans, daemons and CLIs. A test module
+# not named here is unit; a test may also carry its own tier marker.
+_E2E_MODULES = {"test_e2e_scan", "test_e2e_daemon", "test_fault_matrix", "test_fault_matrix_process", "test_calibrate",
+                "test_nbv_eval", "test_sim_cli", "test_devices", "test_hardware_station"}
+_PROCESS_MODULES = {"test_arm_kortex", "test_arm_service", "test_arm_integration", "test_bus", "test_bus_frames",
+                    "test_router_acl", "test_vision_drivers", "test_compute_shm", "test_priority", "test_estop",
+                    "test_recorder", "test_safety_integration", "test_pki", "test_foxglove_bridge", "test_monitor",
+                    "test_packaging", "test_static_checks", "test_test_guards", "test_kortex_double"}
+_TIERS = ("unit", "process", "e2e")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if any(item.get_closest_marker(t) for t in _TIERS):
+            continue
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        tier = "e2e" if module in _E2E_MODULES else "process" if module in _PROCESS_MODULES else "unit"
+        item.add_marker(getattr(pytest.mark, tier))
+
+
 # The shared 2-core CI host runs many processes at once; under that load the product's timing limits
 # (50 ms loop lag, 100 ms state age, e-stop heartbeat and arm watchdog) trip on scheduling noise
 # alone (stalls of 100–250 ms were seen with the whole suite running). End-to-end scans check the

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import asyncio
-import gc
 import math
 import re
 import sys
 import threading
 from pathlib import Path
 
-import grpc
 import numpy as np
 import pytest
 

@@ -8,7 +8,6 @@ import asyncio
 import json
 import multiprocessing as mp
 import os
-import signal
 import subprocess
 import sys
 import time

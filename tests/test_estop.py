@@ -383,7 +383,7 @@ def test_estop_sim_runs_standalone_for_process_level_tests(tmp_path):
             proc.stdin.write("press\n")
             proc.stdin.flush()
             assert proc.stdout.readline().strip() == "OK press"
-            buf, deadline = b"", time.monotonic() + 2.0
+            deadline = time.monotonic() + 2.0
             p, frames = FrameParser(), []
             while time.monotonic() < deadline and not any(isinstance(f, EstopFrame) and f.pressed for f in frames):
                 frames += p.feed(os.read(fd, 256))

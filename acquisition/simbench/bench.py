@@ -2,7 +2,8 @@
 
 The bench is assembled from the same parts a real station has, with simulators behind the
 device interfaces: the arm server runs as its own process (``woundscan arm-server --backend sim``)
-and is reached over gRPC exactly like the Kortex bridge; the PhoXi and vision-module simulators
+and is reached over gRPC on an owner-only unix socket exactly like the Kortex bridge, with the
+gate's workspace box as its own ``[server.workspace]`` check; the PhoXi and vision-module simulators
 render from a ``SimWorld`` that pulls the arm's *true* joint state from the server's sim-only
 ``SimTruth`` service before each render; the e-stop device simulator speaks the serial protocol
 on a pseudo-terminal. The daemon itself only sees measured joints and the nominal calibration.
@@ -15,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import os
 import subprocess
 import sys
 import tempfile
@@ -32,6 +32,7 @@ from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
 from woundscan.drivers.kinova.collision import CollisionModel
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 from woundscan.drivers.kinova.launcher import ArmServerProcess
+from woundscan.drivers.kinova.link import open_channel
 from woundscan.core.transforms import look_at
 from woundscan.core.types import Calibration, default_calibration
 from woundscan.mocks.phantoms import resolve_scene
@@ -167,7 +168,7 @@ class SimBench:
             if isinstance(r, BaseException):
                 raise r
         _, port = results
-        self._truth_channel = grpc.aio.insecure_channel(address)
+        self._truth_channel = open_channel(address, self.cfg.arm.tls)
         self.truth = pb_grpc.SimTruthStub(self._truth_channel)
         world = make_world(scene, sim.errors, seed=sim.seed, calib_nominal=nominal, fk=kin.fk)
         world.set_truth_source(self._true_q)
@@ -191,8 +192,10 @@ class SimBench:
         arm_cfg = self.workdir / "arm-server.toml"
         arm_section = {"initial_positions_rad": [float(x) for x in q_start], **sim.arm}
         text = "[sim]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in arm_section.items())
-        if sim.arm_server:
-            text += "[server]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in sim.arm_server.items())
+        server = dict(sim.arm_server)
+        workspace = server.pop("workspace", None) or self._server_workspace()
+        text += "[server]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in server.items())
+        text += "[server.workspace]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in workspace.items())
         arm_cfg.write_text(text)
         self.server = ArmServerProcess(backend="sim", time_scale=sim.time_scale, seed=sim.seed, config=arm_cfg,
                                        log_path=self.workdir / "arm-server.log",
@@ -205,6 +208,16 @@ class SimBench:
             raise BenchError(f"arm server did not start: {e}\n{self.server.log_text()[-2000:]}") from e
 
         return address
+
+    def _server_workspace(self) -> dict[str, list[float]]:
+        """The gate's workspace box (axis-aligned around its yaw) for the arm server's own check: the
+        station's config, passed on, so a trajectory that bypasses the daemon still stays above the bed."""
+        ws = self.cfg.safety.zones.workspace
+        lo, hi = np.asarray(ws.lo, dtype=np.float64), np.asarray(ws.hi, dtype=np.float64)
+        c, h = (lo + hi) / 2, (hi - lo) / 2
+        ca, sa = abs(math.cos(ws.yaw_rad)), abs(math.sin(ws.yaw_rad))
+        ext = np.array([ca * h[0] + sa * h[1], sa * h[0] + ca * h[1], h[2]])
+        return {"min_m": (c - ext).tolist(), "max_m": (c + ext).tolist()}
 
     def _start_estop_device(self) -> str:
         link = self.workdir / "estop-tty"
