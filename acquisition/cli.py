@@ -26,6 +26,7 @@ COMMAND_MODULES = [
     "woundscan.acquisition.cmd_nbv_eval",  # nbv-eval
     "woundscan.acquisition.cmd_devices",  # devices
     "woundscan.acquisition.cmd_calibrate",  # calibrate (PhoXi hand-eye)
+    "woundscan.analysis.cmd_analyze",  # analyze (offline wound measurement of a bundle)
 ]
 
 

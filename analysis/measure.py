@@ -1,0 +1,510 @@
+"""Wound measurement from the fused cloud (seed 000 §5, seed 001 §6, adapted).
+
+Pipeline, all in millimetres in a *wound frame* (origin and normal fitted to the periwound skin,
+``e1`` along the wound's major axis; ``h`` is the height along the skin normal):
+
+1. **frame** — PCA plane of the periwound skin ring (skin points 2–12 mm from the wound points);
+2. **lid** — the virtual skin over the wound, fitted to that ring: thin-plate spline
+   (``scipy.interpolate.RBFInterpolator``, follows a leg's curvature; default), a quadric
+   (least squares) or the seed's Delaunay cover through the rim (baselines);
+3. **boundary** — the tight wound label as a field over the plane (linear on the Delaunay
+   triangulation of the points), its 0.5 iso-line (``contourpy``, sub-pixel), low-passed along its
+   length (harmonics shorter than ``boundary_cutoff_mm`` removed: the voxel staircase, not the
+   shape) and lifted onto the lid;
+4. **surfaces** — the lid mesh and the wound bed mesh (Delaunay over the plane of every point
+   inside the boundary plus the rim; holes are bridged linearly, and reported as unmeasured);
+5. **values** — perimeter (3-D rim length), lid area, bed surface area, projected area, volume
+   between lid and bed twice (signed tetrahedra of the closed lid + bed surface, and grid
+   integration of lid − bed), max/mean depth, length/width (Feret, in the plane), tissue shares by
+   bed area, share of the bed actually measured;
+6. **uncertainty** — re-measured with the boundary moved out and in by its estimated error,
+   the lid's fit residual over the projected area, the two volume methods' disagreement;
+7. **flags** — bed coverage below threshold, lid fit residual too high, undermining suspected
+   (wound normals facing away from the skin normal), boundary open / several wound regions.
+
+The bed is treated as a height field over the wound plane: an undermined pocket is not measured
+(it is flagged).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from woundscan.analysis.bundle_io import UNSEEN, BundleData
+from woundscan.analysis.errors import AnalysisError
+
+LID_METHODS = ("tps", "quadric", "delaunay")
+TISSUE_NAMES = {0: "skin", 1: "granulation", 2: "fibrin", 3: "necrosis"}
+
+
+@dataclass(frozen=True)
+class MeasureParams:
+    lid: str = "tps"
+    ring_inner_mm: float = 2.0  # skin closer than this to a wound point is left out of the lid fit (rim rounding)
+    ring_width_mm: float = 10.0
+    ring_max_points: int = 1200  # the spline's dense solve is O(n^3): thin the ring to this
+    tps_smoothing: float = 1.0  # RBFInterpolator smoothing (mm^2 scale): scanner noise is not skin shape
+    raster_mm: float = 0.25  # label-field raster for the iso-line
+    label_blur_mm: float = 0.5
+    boundary_cutoff_mm: float = 5.0  # boundary wiggles shorter than this are staircase, not wound
+    boundary_spacing_mm: float = 0.5
+    boundary_error_mm: float | None = None  # default: voxel / sqrt(12)
+    lid_mesh_mm: float = 1.0
+    grid_mm: float = 0.25  # volume grid integration / coverage samples
+    coverage_radius_mm: float = 1.5  # a bed sample is measured if a point lies this close (in the plane)
+    min_bed_coverage: float = 0.90
+    max_lid_residual_mm: float = 0.5
+    overhang_cos: float = -0.1  # a wound normal this far below the skin plane faces an undercut
+    max_overhang_share: float = 0.02
+    volume_methods_tolerance: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.lid not in LID_METHODS:
+            raise AnalysisError(f"lid method {self.lid!r}: one of {', '.join(LID_METHODS)}")
+
+
+@dataclass
+class Frame:
+    origin: NDArray[np.float64]  # mm, base frame
+    e1: NDArray[np.float64]
+    e2: NDArray[np.float64]
+    n: NDArray[np.float64]
+
+    def to_local(self, p: NDArray) -> NDArray:
+        d = p - self.origin
+        return np.column_stack([d @ self.e1, d @ self.e2, d @ self.n])
+
+    def to_base(self, q: NDArray) -> NDArray:
+        q = np.asarray(q, dtype=np.float64)
+        return self.origin + q[:, :1] * self.e1 + q[:, 1:2] * self.e2 + q[:, 2:3] * self.n
+
+
+@dataclass
+class Mesh:
+    vertices: NDArray[np.float64]  # local (u, v, h), mm
+    triangles: NDArray[np.int64]
+
+    def areas(self) -> NDArray:
+        v = self.vertices[self.triangles]
+        return 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+
+
+@dataclass
+class Result:
+    values: dict[str, float | None]
+    uncertainty: dict[str, float | None]
+    tissue_area_fraction: dict[str, float]
+    flags: dict[str, bool]
+    notes: list[str]
+    params: dict[str, Any]
+    frame: Frame
+    rim: NDArray[np.float64]  # local, closed polyline (no repeated point)
+    lid: Mesh
+    bed: Mesh
+    bed_depth: NDArray[np.float64]  # per bed vertex, mm
+    bed_tissue: NDArray[np.int32]  # per bed triangle, -1 unknown
+    deepest_local: NDArray[np.float64]
+    depth_grid: dict[str, NDArray] = field(default_factory=dict)  # u, v axes and depth raster (NaN outside)
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# geometry helpers (thin wrappers over scipy / matplotlib / contourpy)
+
+
+def _closed_length(poly: NDArray) -> float:
+    return float(np.linalg.norm(np.diff(np.vstack([poly, poly[:1]]), axis=0), axis=1).sum())
+
+
+def _shoelace(uv: NDArray) -> float:
+    u, v = uv[:, 0], uv[:, 1]
+    return 0.5 * float(np.dot(u, np.roll(v, -1)) - np.dot(v, np.roll(u, -1)))
+
+
+def _resample_closed(poly: NDArray, spacing: float) -> NDArray:
+    closed = np.vstack([poly, poly[:1]])
+    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    m = max(16, int(np.ceil(s[-1] / spacing)))
+    t = np.linspace(0.0, s[-1], m, endpoint=False)
+    return np.column_stack([np.interp(t, s, closed[:, k]) for k in range(closed.shape[1])])
+
+
+def _lowpass_closed(uv: NDArray, cutoff_mm: float) -> NDArray:
+    """Keep the harmonics of the closed curve whose wavelength is at least ``cutoff_mm``."""
+    z = uv[:, 0] + 1j * uv[:, 1]
+    length = _closed_length(uv)
+    Z = np.fft.fft(z)
+    k = np.fft.fftfreq(len(z), d=1.0 / len(z))  # harmonic number
+    keep = np.abs(k) <= max(2.0, length / cutoff_mm)
+    z = np.fft.ifft(np.where(keep, Z, 0.0))
+    return np.column_stack([z.real, z.imag])
+
+
+def _outward_normals(uv: NDArray) -> NDArray:
+    """Unit outward normals of a counter-clockwise closed polygon."""
+    t = np.roll(uv, -1, axis=0) - np.roll(uv, 1, axis=0)
+    nrm = np.column_stack([t[:, 1], -t[:, 0]])
+    return nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+
+
+def _inside(poly_uv: NDArray, q: NDArray) -> NDArray[np.bool_]:
+    from matplotlib.path import Path as MplPath
+
+    return MplPath(poly_uv, closed=True).contains_points(q)
+
+
+def _triangulate_region(poly_uv: NDArray, inner_uv: NDArray, poly_h: NDArray, inner_h: NDArray,
+                        clearance: float) -> Mesh:
+    """Delaunay over the rim plus the inner points farther than ``clearance`` from it, triangles
+    outside the rim dropped; heights carried along."""
+    from scipy.spatial import Delaunay, cKDTree
+
+    if len(inner_uv):
+        d, _ = cKDTree(_resample_closed(poly_uv, clearance / 2)).query(inner_uv)
+        ok = d > clearance
+        inner_uv, inner_h = inner_uv[ok], inner_h[ok]
+    uv = np.vstack([poly_uv, inner_uv])
+    h = np.concatenate([poly_h, inner_h])
+    tri = Delaunay(uv).simplices.astype(np.int64)
+    cen = uv[tri].mean(axis=1)
+    tri = tri[_inside(poly_uv, cen)]
+    # counter-clockwise seen from +h: the lid's outward side
+    a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
+    cw = ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])) < 0
+    tri[cw] = tri[cw][:, [0, 2, 1]]
+    return Mesh(np.column_stack([uv, h]), tri)
+
+
+def _signed_volume(m: Mesh) -> float:
+    v = m.vertices[m.triangles]
+    return float(np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# stages
+
+
+def _fit_frame(p: NDArray, label: NDArray, normals: NDArray | None, prm: MeasureParams) -> tuple[Frame, NDArray]:
+    from scipy.spatial import cKDTree
+
+    wound = p[label >= 1]
+    skin_idx = np.flatnonzero(label == 0)
+    d, _ = cKDTree(wound).query(p[skin_idx], distance_upper_bound=prm.ring_inner_mm + prm.ring_width_mm + 1)
+    ring = skin_idx[(d >= prm.ring_inner_mm) & (d <= prm.ring_inner_mm + prm.ring_width_mm)]
+    if len(ring) < 30:
+        raise AnalysisError(f"cloud.ply: only {len(ring)} skin points within {prm.ring_inner_mm:g}-"
+                            f"{prm.ring_inner_mm + prm.ring_width_mm:g} mm of the wound: no periwound skin ring "
+                            "to fit the virtual skin to (is the cloud cropped to the wound?)")
+    rp = p[ring]
+    c = rp.mean(axis=0)
+    _, _, vt = np.linalg.svd(rp - c, full_matrices=False)
+    n = vt[2]
+    if normals is not None:
+        s = float(np.sum(normals[ring] @ n))
+    else:  # no normals: the wound lies below the skin
+        s = -float(np.mean((wound - c) @ n))
+    if s < 0:
+        n = -n
+    wq = wound - c
+    wq = wq - np.outer(wq @ n, n)
+    _, _, wt = np.linalg.svd(wq - wq.mean(axis=0), full_matrices=False)
+    e1 = wt[0] - (wt[0] @ n) * n
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    return Frame(c, e1, e2, n), ring
+
+
+def _fit_lid(ring_q: NDArray, prm: MeasureParams) -> Callable[[NDArray], NDArray]:
+    from scipy.interpolate import RBFInterpolator
+
+    q = ring_q
+    if len(q) > prm.ring_max_points:
+        q = q[np.random.default_rng(0).choice(len(q), prm.ring_max_points, replace=False)]
+    if prm.lid == "quadric":
+        def basis(uv: NDArray) -> NDArray:
+            u, v = uv[:, 0], uv[:, 1]
+            return np.column_stack([np.ones_like(u), u, v, u * u, u * v, v * v])
+
+        coef, *_ = np.linalg.lstsq(basis(q[:, :2]), q[:, 2], rcond=None)
+        return lambda uv: basis(np.asarray(uv)) @ coef
+    # the thin-plate spline (the Delaunay lid uses it only for the ring residual; its cover goes through the rim)
+    rbf = RBFInterpolator(q[:, :2], q[:, 2], kernel="thin_plate_spline", smoothing=prm.tps_smoothing, degree=1)
+    return lambda uv: rbf(np.asarray(uv, dtype=np.float64))
+
+
+def _boundary(q: NDArray, label: NDArray, prm: MeasureParams) -> tuple[NDArray, dict[str, Any]]:
+    import contourpy
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.ndimage import gaussian_filter
+    from scipy.spatial import Delaunay
+
+    seen = label != UNSEEN
+    uv = q[seen, :2]
+    ind = (label[seen] >= 1).astype(np.float64)
+    w_uv = uv[ind > 0]
+    lo, hi = w_uv.min(axis=0) - 5.0, w_uv.max(axis=0) + 5.0
+    r = prm.raster_mm
+    gu = np.arange(lo[0], hi[0] + r, r)
+    gv = np.arange(lo[1], hi[1] + r, r)
+    GU, GV = np.meshgrid(gu, gv)
+    field_ = LinearNDInterpolator(Delaunay(uv), ind, fill_value=0.0)(GU, GV)
+    if prm.label_blur_mm > 0:
+        field_ = gaussian_filter(field_, prm.label_blur_mm / r, mode="constant")
+    lines = contourpy.contour_generator(gu, gv, field_, line_type=contourpy.LineType.Separate).lines(0.5)
+    loops = []
+    for ln in lines:
+        ln = np.asarray(ln, dtype=np.float64)
+        closed = len(ln) > 3 and np.linalg.norm(ln[0] - ln[-1]) < 1e-9
+        pts = ln[:-1] if closed else ln
+        if len(pts) >= 8:
+            loops.append((abs(_shoelace(pts)), closed, pts))
+    if not loops:
+        raise AnalysisError("cloud.ply: the wound label has no boundary line (too few wound points?)")
+    loops.sort(key=lambda t: -t[0])
+    area0, closed, rim = loops[0]
+    regions = sum(1 for a, _, _ in loops if a >= 5.0 and a > 0.02 * area0)
+    if _shoelace(rim) < 0:
+        rim = rim[::-1]
+    rim = _resample_closed(rim, r)
+    rim = _lowpass_closed(rim, prm.boundary_cutoff_mm)
+    rim = _resample_closed(rim, prm.boundary_spacing_mm)
+    return rim, {"closed": bool(closed), "regions": int(regions), "raw_area_mm2": float(area0)}
+
+
+@dataclass
+class _Surface:
+    q: NDArray  # every local point (u, v, h)
+    label: NDArray
+    tissue: NDArray
+    lid: Callable[[NDArray], NDArray]
+    prm: MeasureParams
+    surface_h: Callable[[NDArray], NDArray]  # linear interpolation of the measured surface
+
+
+def _measure_rim(s: _Surface, rim_uv: NDArray, *, full: bool) -> dict[str, Any]:
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import ConvexHull, cKDTree
+    from scipy.spatial.distance import pdist
+
+    prm = s.prm
+    if prm.lid == "delaunay":
+        rim_h = s.surface_h(rim_uv)
+        rim_h = np.where(np.isfinite(rim_h), rim_h, np.nanmedian(rim_h))
+        cover = LinearNDInterpolator(rim_uv, rim_h)
+
+        def lid(uv: NDArray) -> NDArray:
+            out = cover(uv)
+            return np.where(np.isfinite(out), out, np.nanmedian(rim_h))
+    else:
+        lid = s.lid
+        rim_h = lid(rim_uv)
+    rim3 = np.column_stack([rim_uv, rim_h])
+    out: dict[str, Any] = {"perimeter_mm": _closed_length(rim3), "projected_area_mm2": _shoelace(rim_uv)}
+    # lid mesh: rim + a lattice inside
+    lo, hi = rim_uv.min(axis=0), rim_uv.max(axis=0)
+    g = prm.lid_mesh_mm
+    LU, LV = np.meshgrid(np.arange(lo[0], hi[0] + g, g), np.arange(lo[1], hi[1] + g, g))
+    lat = np.column_stack([LU.ravel(), LV.ravel()])
+    lat = lat[_inside(rim_uv, lat)]
+    lid_mesh = _triangulate_region(rim_uv, lat, rim_h, lid(lat) if len(lat) else np.zeros(0), 0.5 * g)
+    out["area_mm2"] = float(lid_mesh.areas().sum())
+    # bed mesh: rim + every measured point inside it
+    inner = _inside(rim_uv, s.q[:, :2])
+    bed = _triangulate_region(rim_uv, s.q[inner, :2], rim_h, s.q[inner, 2], 0.3)
+    out["wound_surface_area_mm2"] = float(bed.areas().sum())
+    # volume 1: the closed surface lid + reversed bed (shared rim), divergence theorem
+    nr = len(rim_uv)
+    verts = np.vstack([lid_mesh.vertices, bed.vertices[nr:]])
+    bt = bed.triangles.copy()
+    bt = np.where(bt < nr, bt, bt - nr + len(lid_mesh.vertices))
+    closed = Mesh(verts - np.array([rim_uv[:, 0].mean(), rim_uv[:, 1].mean(), rim_h.mean()]),
+                  np.vstack([lid_mesh.triangles, bt[:, [0, 2, 1]]]))
+    out["volume_mm3"] = _signed_volume(closed)
+    # volume 2: grid integration of lid − bed
+    gg = prm.grid_mm
+    GU, GV = np.meshgrid(np.arange(lo[0] + gg / 2, hi[0], gg), np.arange(lo[1] + gg / 2, hi[1], gg))
+    cells = np.column_stack([GU.ravel(), GV.ravel()])
+    in_cells = _inside(rim_uv, cells)
+    c_in = cells[in_cells]
+    bed_at = LinearNDInterpolator(bed.vertices[:, :2], bed.vertices[:, 2])(c_in)
+    lid_at = lid(c_in)
+    depth_c = lid_at - bed_at
+    ok = np.isfinite(depth_c)
+    out["volume_grid_mm3"] = float(np.nansum(depth_c[ok]) * gg * gg)
+    # length and width: Feret diameter and the extent across it, in the wound plane
+    hull = rim_uv[ConvexHull(rim_uv).vertices]
+    dmat = pdist(hull)
+    out["length_mm"] = float(dmat.max())
+    if not full:
+        i, j = np.triu_indices(len(hull), 1)
+        k = int(np.argmax(dmat))
+        d = hull[j[k]] - hull[i[k]]
+        d /= np.linalg.norm(d)
+        perp = np.array([-d[1], d[0]])
+        out["width_mm"] = float(np.ptp(rim_uv @ perp))
+        return out
+    i, j = np.triu_indices(len(hull), 1)
+    k = int(np.argmax(dmat))
+    d = hull[j[k]] - hull[i[k]]
+    d /= np.linalg.norm(d)
+    perp = np.array([-d[1], d[0]])
+    out["width_mm"] = float(np.ptp(rim_uv @ perp))
+    out["length_axis_local"] = d
+    # depth
+    bed_depth = lid(bed.vertices[:, :2]) - bed.vertices[:, 2]
+    bed_depth[:nr] = 0.0
+    kmax = int(np.argmax(bed_depth))
+    out["max_depth_mm"] = float(bed_depth[kmax])
+    out["mean_depth_mm"] = out["volume_mm3"] / max(out["projected_area_mm2"], 1e-9)
+    out["deepest_local"] = bed.vertices[kmax].copy()
+    # measured share: bed samples with a point close by in the plane
+    tree = cKDTree(s.q[:, :2])
+    dist, nn = tree.query(c_in, distance_upper_bound=prm.coverage_radius_mm)
+    near = np.isfinite(dist)
+    out["bed_measured_fraction"] = float(near.mean()) if len(near) else 0.0
+    seen_col = np.zeros(len(c_in), bool)
+    seen_col[near] = s.label[nn[near]] != UNSEEN
+    out["bed_colour_fraction"] = float(seen_col.mean()) if len(seen_col) else 0.0
+    # tissue by bed area: the class of the nearest colour-seen point to each triangle's centre
+    known = np.flatnonzero(s.tissue >= 0)
+    tri_t = np.full(len(bed.triangles), -1, np.int32)
+    if len(known):
+        cen = bed.vertices[bed.triangles].mean(axis=1)
+        dd, ii = cKDTree(s.q[known, :2]).query(cen[:, :2], distance_upper_bound=prm.coverage_radius_mm)
+        hit = np.isfinite(dd)
+        tri_t[hit] = s.tissue[known[ii[hit]]]
+    areas = bed.areas()
+    total = float(areas.sum()) or 1.0
+    shares = {name: float(areas[tri_t == k].sum() / total) for k, name in TISSUE_NAMES.items()}
+    shares["unknown"] = float(areas[tri_t < 0].sum() / total)
+    out["tissue"] = shares
+    out["lid_mesh"], out["bed_mesh"], out["bed_depth"], out["bed_tissue"] = lid_mesh, bed, bed_depth, tri_t
+    raster = np.full(GU.shape, np.nan)
+    flat = raster.ravel()
+    idx = np.flatnonzero(in_cells)
+    flat[idx[ok]] = depth_c[ok]
+    out["depth_grid"] = {"u": GU[0], "v": GV[:, 0], "depth": flat.reshape(GU.shape)}
+    return out
+
+
+def _cached(f: Callable[[NDArray], NDArray], rim_uv: NDArray, *, margin: float, step: float
+            ) -> Callable[[NDArray], NDArray]:
+    """``f`` tabulated on a raster over the rim's box (bilinear in between, ``f`` itself outside):
+    a thin-plate spline over a thousand centres costs ~0.3 s per 10⁴ evaluations."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    lo, hi = rim_uv.min(axis=0) - margin, rim_uv.max(axis=0) + margin
+    gu, gv = np.arange(lo[0], hi[0] + step, step), np.arange(lo[1], hi[1] + step, step)
+    GU, GV = np.meshgrid(gu, gv, indexing="ij")
+    table = f(np.column_stack([GU.ravel(), GV.ravel()])).reshape(GU.shape)
+    rgi = RegularGridInterpolator((gu, gv), table, method="linear", bounds_error=False, fill_value=np.nan)
+
+    def g(uv: NDArray) -> NDArray:
+        uv = np.asarray(uv, dtype=np.float64)
+        out = rgi(uv)
+        bad = ~np.isfinite(out)
+        if bad.any():
+            out[bad] = f(uv[bad])
+        return out
+
+    return g
+
+
+MAIN_KEYS = ("perimeter_mm", "area_mm2", "wound_surface_area_mm2", "projected_area_mm2", "volume_mm3",
+             "length_mm", "width_mm")
+
+
+def measure(data: BundleData, prm: MeasureParams | None = None,
+            progress: Callable[[str], None] | None = None) -> Result:
+    """Measure the wound of one bundle. Raises ``AnalysisError`` when it cannot."""
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import cKDTree
+
+    prm = prm or MeasureParams()
+    say = progress or (lambda _s: None)
+    p = data.points * 1e3
+    label = data.wound_label
+    # the region around the wound: the wound points and the skin ring around them
+    wound = p[label >= 1]
+    d, _ = cKDTree(wound).query(p, distance_upper_bound=prm.ring_inner_mm + prm.ring_width_mm + 8.0)
+    region = np.isfinite(d)
+    p, label = p[region], label[region]
+    tissue = data.tissue[region]
+    normals = data.normals[region] if data.normals is not None else None
+    say("frame: periwound skin plane")
+    frame, ring = _fit_frame(p, label, normals, prm)
+    q = frame.to_local(p)
+    say(f"lid: {prm.lid} fit to {len(ring)} ring points")
+    lid_fit = _fit_lid(q[ring], prm) if prm.lid != "delaunay" else _fit_lid(q[ring], MeasureParams(lid="tps"))
+    ring_res = q[ring, 2] - lid_fit(q[ring, :2])
+    lid_rms = float(np.sqrt(np.mean(ring_res ** 2)))
+    say("boundary: tight label iso-line")
+    rim, binfo = _boundary(q, label, prm)
+    surf_interp = LinearNDInterpolator(q[:, :2], q[:, 2])
+    lid_fast = _cached(lid_fit, rim, margin=3.0, step=0.5)
+    s = _Surface(q, label, tissue, lid_fast, prm, lambda uv: surf_interp(uv))
+    say("surfaces and values")
+    main = _measure_rim(s, rim, full=True)
+    # the label changes between neighbouring fused points, a voxel apart: uniform placement error
+    sigma_b = prm.boundary_error_mm if prm.boundary_error_mm is not None else data.voxel_size_m * 1e3 / np.sqrt(12)
+    say(f"uncertainty: boundary moved by ±{sigma_b:.2f} mm")
+    nrm = _outward_normals(rim)
+    outer = _measure_rim(s, rim + sigma_b * nrm, full=False)
+    inner = _measure_rim(s, rim - sigma_b * nrm, full=False)
+
+    values: dict[str, float | None] = {k: float(main[k]) for k in MAIN_KEYS}
+    values.update(volume_grid_mm3=float(main["volume_grid_mm3"]), max_depth_mm=main["max_depth_mm"],
+                  mean_depth_mm=float(main["mean_depth_mm"]), bed_measured_fraction=main["bed_measured_fraction"],
+                  bed_colour_fraction=main["bed_colour_fraction"], lid_fit_rms_mm=lid_rms)
+    unc: dict[str, float | None] = {}
+    for k in MAIN_KEYS:
+        unc[k] = abs(float(outer[k]) - float(inner[k])) / 2.0
+    vol_methods = abs(main["volume_mm3"] - main["volume_grid_mm3"])
+    unc["volume_mm3"] = float(np.sqrt(unc["volume_mm3"] ** 2 + (lid_rms * main["projected_area_mm2"]) ** 2
+                                      + (vol_methods / 2) ** 2))
+    point_err = data.voxel_size_m * 1e3 / np.sqrt(12.0)
+    unc["max_depth_mm"] = float(np.hypot(lid_rms, point_err))
+    unc["mean_depth_mm"] = unc["volume_mm3"] / max(main["projected_area_mm2"], 1e-9)
+
+    notes = list(data.warnings)
+    flags: dict[str, bool] = {}
+    flags["bed_coverage_low"] = main["bed_measured_fraction"] < prm.min_bed_coverage
+    flags["lid_residual_high"] = lid_rms > prm.max_lid_residual_mm
+    overhang = None
+    if normals is not None:
+        wn = normals[label >= 1]
+        wn = wn / np.maximum(np.linalg.norm(wn, axis=1, keepdims=True), 1e-12)
+        overhang = float(np.mean(wn @ frame.n < prm.overhang_cos)) if len(wn) else 0.0
+        flags["undermining_suspected"] = overhang > prm.max_overhang_share
+    else:
+        flags["undermining_suspected"] = False
+        notes.append("no normals: undermining not checked")
+    flags["boundary_open"] = not binfo["closed"]
+    flags["several_wound_regions"] = binfo["regions"] > 1
+    flags["volume_methods_disagree"] = vol_methods > prm.volume_methods_tolerance * max(abs(main["volume_mm3"]), 1.0)
+    flags["legacy_bundle"] = data.format_version < 2
+    if flags["bed_coverage_low"]:
+        notes.append(f"only {main['bed_measured_fraction']:.0%} of the wound bed has a measured point within "
+                     f"{prm.coverage_radius_mm:g} mm; the rest is bridged linearly")
+    if flags["lid_residual_high"]:
+        notes.append(f"the virtual skin fits the periwound ring to {lid_rms:.2f} mm RMS "
+                     f"(> {prm.max_lid_residual_mm:g} mm): uneven skin or a poor ring")
+    if flags["undermining_suspected"]:
+        notes.append(f"{overhang:.1%} of the wound points face away from the skin (undercut walls): an undermined "
+                     "pocket is not measured by the height-field bed")
+    if flags["several_wound_regions"]:
+        notes.append(f"{binfo['regions']} separate wound regions in the label; the largest is measured")
+    params = {**asdict(prm), "boundary_error_mm": float(sigma_b), "voxel_size_m": data.voxel_size_m,
+              "ring_points": int(len(ring)), "region_points": int(len(p)),
+              "wound_points": int((label >= 1).sum()), "overhang_share": overhang}
+    return Result(values=values, uncertainty=unc, tissue_area_fraction=main["tissue"], flags=flags, notes=notes,
+                  params=params, frame=frame, rim=np.column_stack([rim, lid_fast(rim) if prm.lid != "delaunay"
+                                                                   else main["lid_mesh"].vertices[:len(rim), 2]]),
+                  lid=main["lid_mesh"], bed=main["bed_mesh"], bed_depth=main["bed_depth"],
+                  bed_tissue=main["bed_tissue"], deepest_local=main["deepest_local"], depth_grid=main["depth_grid"],
+                  diagnostics={"boundary": binfo, "length_axis_local": main["length_axis_local"].tolist()})
