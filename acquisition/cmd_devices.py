@@ -43,10 +43,10 @@ async def _timed(device: str, timeout_s: float, fn: Callable[[], Awaitable[Check
         return Check(device, False, f"{type(e).__name__}: {e}")
 
 
-async def check_arm(address: str, timeout_s: float) -> Check:
+async def check_arm(address: str, timeout_s: float, tls=None, server_uid: int | None = None) -> Check:
     from woundscan.drivers.kinova.client import query_arm_server
 
-    info, vision = await query_arm_server(address, timeout_s)
+    info, vision = await query_arm_server(address, timeout_s, tls=tls, server_uid=server_uid)
     cal = "vision calibration available" if vision is not None else "NO vision-module calibration"
     return Check("arm", True, f"{address}: {info.model} ({info.backend} backend, firmware {info.firmware_version}, "
                               f"{info.dof} joints, watchdog {info.watchdog_timeout_s * 1000:.0f} ms); {cal}",
@@ -136,7 +136,7 @@ def _discover() -> list[Awaitable[Check]]:
 async def run_checks(cfg, timeout_s: float) -> list[Check]:
     jobs: list[Awaitable[Check]] = []
     if cfg.arm.address:
-        jobs.append(_timed("arm", timeout_s + 2, lambda: check_arm(cfg.arm.address, timeout_s)))
+        jobs.append(_timed("arm", timeout_s + 2, lambda: check_arm(cfg.arm.address, timeout_s, cfg.arm.tls, cfg.arm.server_uid)))
     else:
         jobs.append(asyncio.sleep(0, Check("arm", None, "not configured ([arm] address)")))
     if cfg.scanner is not None:

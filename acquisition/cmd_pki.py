@@ -12,7 +12,8 @@ def run_init(args: argparse.Namespace) -> int:
 
     p = SitePki.init(args.dir, site=args.site, days=args.ca_days)
     issued = [p.issue("router", args.site, hosts=args.router_host or None, days=args.days)]
-    for role, names in (("station", args.station), ("operator", args.operator), ("monitor", args.monitor)):
+    for role, names in (("station", args.station), ("operator", args.operator), ("monitor", args.monitor),
+                        ("arm", args.arm)):
         for n in names or []:
             issued.append(p.issue(role, n, days=args.days))
     print(f"site CA: {p.ca_certificate} (key {p.ca_key}: keep it off the stations)")
@@ -22,10 +23,10 @@ def run_init(args: argparse.Namespace) -> int:
 
 
 def run_issue(args: argparse.Namespace) -> int:
-    from woundscan.acquisition.pki import SitePki
+    from woundscan.acquisition.pki import HOST_ROLES, SitePki
 
-    if args.host and args.role != "router":
-        raise ConfigError("--host is for router certificates (the names clients dial)")
+    if args.host and args.role not in HOST_ROLES:
+        raise ConfigError("--host is for router and arm certificates (the names clients dial)")
     i = SitePki(args.dir).issue(args.role, args.name, hosts=args.host or None, days=args.days)
     print(f"{i.role:<8} {i.common_name:<28} {i.certificate}  {i.private_key}")
     return 0
@@ -44,6 +45,7 @@ def register(subparsers) -> None:
     i.add_argument("--station", action="append", help="also issue station-<NAME> (repeatable)")
     i.add_argument("--operator", action="append", help="also issue operator-<NAME> (repeatable)")
     i.add_argument("--monitor", action="append", help="also issue monitor-<NAME> (repeatable)")
+    i.add_argument("--arm", action="append", help="also issue arm-<NAME>, an arm server's TLS certificate (repeatable)")
     i.add_argument("--days", type=int, default=825, help="validity of the endpoint certificates")
     i.add_argument("--ca-days", type=int, default=3650, help="validity of the CA")
     i.set_defaults(func=run_init)
@@ -51,6 +53,6 @@ def register(subparsers) -> None:
     s.add_argument("role", choices=ROLES)
     s.add_argument("name", help="device or console name (e.g. ward3); the common name is <role>-<name>")
     s.add_argument("--dir", default="pki", help="site directory (default ./pki)")
-    s.add_argument("--host", action="append", default=None, help="router only: host name or IP (repeatable)")
+    s.add_argument("--host", action="append", default=None, help="router / arm only: host name or IP clients dial (repeatable)")
     s.add_argument("--days", type=int, default=825)
     s.set_defaults(func=run_issue)

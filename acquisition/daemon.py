@@ -102,7 +102,8 @@ class Daemon:
         # registration and planning run in a worker process (Open3D holds the GIL); the planner's
         # reachability there uses the same keep-out volumes the gate enforces
         self.compute = ComputeWorker()
-        self.arm = ArmClient(devices.arm_address, verifier=self.gate, state_rate_hz=cfg.arm.state_rate_hz)
+        self.arm = ArmClient(devices.arm_address, verifier=self.gate, state_rate_hz=cfg.arm.state_rate_hz,
+                             tls=cfg.arm.tls, server_uid=cfg.arm.server_uid)  # the link checks the server
         self.estop: EstopReader | None = EstopReader(devices.estop) if devices.estop is not None else None
         self.supervisor: Supervisor | None = None
         d = cfg.diagnostics

@@ -45,7 +45,8 @@ async def station_calibration(cfg: WoundscanConfig, timeout_s: float = 5.0) -> C
 
     nominal = default_calibration()
     try:
-        _, vision = await query_arm_server(cfg.arm.address, timeout_s)
+        _, vision = await query_arm_server(cfg.arm.address, timeout_s, tls=cfg.arm.tls,
+                                          server_uid=cfg.arm.server_uid)
     except DeviceError as e:
         raise ConfigError(f"[arm] address {cfg.arm.address}: cannot read the vision module's calibration: "
                           f"{e}") from None

@@ -13,6 +13,12 @@ role                  common name                 who holds it
                                                   keys are ``woundscan/<name>/…``)
 ``operator``          ``operator-<name>``         a console that may send commands
 ``monitor``           ``monitor-<name>``          a remote monitor (telemetry only)
+``arm``               ``arm-<name>``              the arm server of station ``<name>`` when it
+                                                  listens on TCP (``woundscan arm-server
+                                                  --tls-dir``); its subjectAltName carries the
+                                                  common name (what the daemon checks) and any
+                                                  ``--host``. The arm server lets only
+                                                  ``station-*`` certificates take control
 ====================  ==========================  ============================================
 
 Files in the site directory: ``ca.pem`` / ``ca.key`` and ``<cn>.pem`` / ``<cn>.key``. Private
@@ -37,7 +43,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from woundscan.core.errors import ConfigError, WoundscanError
 
-ROLES = ("router", "station", "operator", "monitor")
+ROLES = ("router", "station", "operator", "monitor", "arm")
+HOST_ROLES = ("router", "arm")  # certificates that carry the names clients dial
 NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,31}$"  # same as a station name: a device, never a person's name
 _NAME_RE = re.compile(NAME_PATTERN)
 DEFAULT_ROUTER_HOSTS = ("localhost", "127.0.0.1", "::1")
@@ -162,6 +169,9 @@ class SitePki:
         check_days(days)
         if hosts is None:
             hosts = list(DEFAULT_ROUTER_HOSTS) if role == "router" else []
+        if role == "arm" and cn not in hosts:
+            # the daemon checks the arm's certificate by this name, whatever address it dials
+            hosts = [cn, *hosts]
         ca_cert, ca_key = self._load_ca()
         cert_path, key_path = self.certificate(role, name), self.private_key(role, name)
         for f in (cert_path, key_path):

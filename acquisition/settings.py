@@ -12,14 +12,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from woundscan.acquisition.bus import BusConfig
 from woundscan.core.config import StrictModel, load_toml, validate
+from woundscan.core.errors import ConfigError
 from woundscan.acquisition.detection import DetectorConfig
 from woundscan.acquisition.recorder import RecorderConfig
 from woundscan.acquisition.simbench.config import SimSection
 from woundscan.drivers.kinova.kinematics import KinematicsConfig
+from woundscan.drivers.kinova.link import ArmTlsConfig, parse_address
 from woundscan.drivers.kinova.motion import MotionLimitsConfig
 from woundscan.drivers.phoxi.config import PhoxiConfig
 from woundscan.drivers.realsense.config import CameraConfig
@@ -50,13 +52,32 @@ class StationSection(StrictModel):
 
 
 class ArmSection(StrictModel):
-    address: str | None = Field(None, description="HOST:PORT of a running arm server; empty on the simulated "
-                                                  "bench, which launches its own")
+    address: str | None = Field(None, description="the arm server: unix:/run/woundscan/arm.sock on the station PC, "
+                                                  "or HOST:PORT with [arm.tls]; empty on the simulated bench, "
+                                                  "which launches its own (on a unix socket)")
+    tls: ArmTlsConfig | None = Field(None, description="[arm.tls]: mutual TLS from the site PKI for a TCP address "
+                                                       "(plain TCP is refused)")
+    server_uid: int | None = Field(None, ge=0, le=2**31 - 1,
+                                   description="unix socket: uid the arm server must run as (default: the daemon's "
+                                               "own, the station user)")
     connect_timeout_s: float = Field(15.0, gt=0.0, le=300.0)
     state_rate_hz: float = Field(250.0, ge=10.0, le=1000.0, description="state stream rate asked of the server")
     state_max_age_s: float = Field(0.1, gt=0.0, le=2.0, description="a measured pose older than this is not used")
     settle_speed_rad_s: float = Field(0.005, gt=0.0, le=0.1, description="arm counts as at rest below this |dq|")
     settle_timeout_s: float = Field(2.0, gt=0.0, le=30.0)
+
+    @model_validator(mode="after")
+    def _closed_link(self) -> "ArmSection":
+        if self.address:
+            try:
+                a = parse_address(self.address, "address")
+            except ConfigError as e:
+                raise ValueError(str(e)) from None
+            if not a.is_unix and self.tls is None:
+                raise ValueError(f"address {self.address}: plain TCP is refused (anyone who reaches it could move "
+                                 "the arm); use unix:/run/woundscan/arm.sock on the station PC, or add [arm.tls] "
+                                 "for mutual TLS")
+        return self
 
 
 class ScanSection(StrictModel):

@@ -31,3 +31,4 @@ def grpc_aio_engine():
         asyncio.set_event_loop(None)
         loop.close()
     yield
+

@@ -90,3 +90,15 @@ def e2e_timing_config(tmp_path):
     p = tmp_path / "e2e.toml"
     p.write_text(E2E_TIMING)
     return p
+
+
+@pytest.fixture
+def arm_socket():
+    """``unix:<dir>/arm.sock`` in a fresh owner-only directory (short: a socket path has 107 bytes)."""
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    d = Path(tempfile.mkdtemp(prefix="ws-arm-"))
+    yield f"unix:{d / 'arm.sock'}"
+    shutil.rmtree(d, ignore_errors=True)

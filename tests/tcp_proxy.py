@@ -1,6 +1,7 @@
-"""A loopback TCP proxy in its own process, for pulling the cable between two real processes.
+"""A loopback stream proxy in its own process, for pulling the cable between two real processes.
 
-``python tests/tcp_proxy.py LISTEN_PORT TARGET_HOST:PORT`` prints ``READY``, then obeys lines on
+``python tests/tcp_proxy.py LISTEN TARGET`` (each a port / ``HOST:PORT`` or a ``unix:/path``
+socket; a unix listener is made 0600) prints ``READY``, then obeys lines on
 stdin: ``cut`` drops every connection and stops listening (the peer sees the link die),
 ``restore`` listens again on the same port. Each command is answered with ``OK <command>``.
 """
@@ -8,19 +9,28 @@ stdin: ``cut`` drops every connection and stops listening (the peer sees the lin
 from __future__ import annotations
 
 import asyncio
+import os
 import sys
 
 
 class Proxy:
-    def __init__(self, port: int, target: tuple[str, int]) -> None:
-        self.port = port
+    def __init__(self, listen: str, target: str) -> None:
+        self.listen = listen
         self.target = target
         self.server: asyncio.base_events.Server | None = None
         self.writers: set[asyncio.StreamWriter] = set()
 
     async def restore(self) -> None:
         if self.server is None:
-            self.server = await asyncio.start_server(self.accept, "127.0.0.1", self.port, reuse_address=True)
+            if self.listen.startswith("unix:"):
+                path = self.listen[5:]
+                if os.path.exists(path):
+                    os.unlink(path)
+                self.server = await asyncio.start_unix_server(self.accept, path)
+                os.chmod(path, 0o600)
+            else:
+                port = int(self.listen.rpartition(":")[2])
+                self.server = await asyncio.start_server(self.accept, "127.0.0.1", port, reuse_address=True)
 
     async def cut(self) -> None:
         if self.server is not None:
@@ -32,7 +42,11 @@ class Proxy:
 
     async def accept(self, r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
         try:
-            ur, uw = await asyncio.open_connection(*self.target)
+            if self.target.startswith("unix:"):
+                ur, uw = await asyncio.open_unix_connection(self.target[5:])
+            else:
+                host, port = self.target.rsplit(":", 1)
+                ur, uw = await asyncio.open_connection(host, int(port))
         except OSError:
             w.transport.abort()
             return
@@ -52,9 +66,7 @@ class Proxy:
 
 
 async def main() -> None:
-    port = int(sys.argv[1])
-    host, tport = sys.argv[2].rsplit(":", 1)
-    p = Proxy(port, (host, int(tport)))
+    p = Proxy(sys.argv[1], sys.argv[2])
     await p.restore()
     print("READY", flush=True)
     loop = asyncio.get_running_loop()

@@ -1,4 +1,4 @@
-"""The arm server as a real process on loopback (``woundscan arm-server --backend sim --time-scale 4``
+"""The arm server as a real process on its unix socket (``woundscan arm-server --backend sim --time-scale 4``
 via the launcher), driven by ``ArmClient`` — and by a separate client process that the tests kill
 (SIGKILL) or freeze (SIGSTOP) mid-move to check that the server, with its default 100 ms watchdog,
 brings the arm to rest within 300 ms (sim) of the last keep-alive — for a slow move, and at the peak
@@ -29,7 +29,7 @@ if str(REPO) not in sys.path:  # when run as the child script
 from woundscan.core.errors import DeviceBusy  # noqa: E402
 from woundscan.drivers.kinova._pb import arm_pb2 as pb  # noqa: E402
 from woundscan.drivers.kinova.client import (ArmClient, ArmEstopped, ArmFault, ArmStopped)  # noqa: E402
-from woundscan.drivers.kinova.launcher import ArmServerProcess, free_port  # noqa: E402
+from woundscan.drivers.kinova.launcher import ArmServerProcess  # noqa: E402
 from woundscan.core.trajectory import GateBypassError, JointTrajectory  # noqa: E402
 
 DEG = math.pi / 180
@@ -382,11 +382,10 @@ def test_dead_or_frozen_client_leaves_the_arm_at_rest(strict_server, strict_trut
         child.stdout.close()
 
 
-async def test_sigterm_stops_the_arm_then_the_client_reconnects_to_a_new_server(tmp_path):
-    port = free_port()
+async def test_sigterm_stops_the_arm_then_the_client_reconnects_to_a_new_server(tmp_path, arm_socket):
     cfg = tmp_path / "arm.toml"
     cfg.write_text("[server]\nwatchdog_timeout_s = 0.3\n")  # see the server fixture
-    first = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=1, via_cli=False,
+    first = ArmServerProcess(backend="sim", listen=arm_socket, time_scale=TIME_SCALE, seed=1, via_cli=False,
                              realtime_priority=RT_PRIORITY, config=cfg)
     first.start(timeout_s=60.0)
     gate = _TestGate()
@@ -407,7 +406,7 @@ async def test_sigterm_stops_the_arm_then_the_client_reconnects_to_a_new_server(
         assert not c.link_up
         with pytest.raises(Exception, match="old|no state"):
             c.state(max_age_s=0.1)
-        second = ArmServerProcess(backend="sim", port=port, time_scale=TIME_SCALE, seed=2, via_cli=False,
+        second = ArmServerProcess(backend="sim", listen=arm_socket, time_scale=TIME_SCALE, seed=2, via_cli=False,
                                   realtime_priority=RT_PRIORITY, config=cfg)
         await asyncio.to_thread(second.start, 60.0)
         await c.wait_link(timeout_s=10.0)
@@ -424,8 +423,8 @@ async def test_sigterm_stops_the_arm_then_the_client_reconnects_to_a_new_server(
             second.close()
 
 
-def test_launcher_refuses_a_port_in_use(server):
-    other = ArmServerProcess(backend="sim", port=server.port)
+def test_launcher_refuses_a_socket_in_use(server):
+    other = ArmServerProcess(backend="sim", listen=server.address)
     with pytest.raises(DeviceBusy, match="already in use"):
         other.start()
     other.close()

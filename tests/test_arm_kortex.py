@@ -250,13 +250,13 @@ def test_wrong_credentials_name_the_kortex_error(device, monkeypatch):
         KortexBackend(KortexConfig(ip="10.9.9.9")).start()
 
 
-async def test_bridge_end_to_end_through_the_arm_server(device):
+async def test_bridge_end_to_end_through_the_arm_server(device, arm_socket):
     from woundscan.drivers.kinova.client import ArmClient, ArmStopped
     from woundscan.drivers.kinova.kortex_backend import KortexBackend, KortexConfig, wrap_pi
 
     host = ArmServiceHost(KortexBackend(KortexConfig(ip="10.0.0.7")),
                           ArmServerConfig(watchdog_timeout_s=0.5, lease_timeout_s=1.0))
-    port = await host.start("127.0.0.1:0")
+    await host.start(arm_socket)
     issued = set()
 
     class Gate:
@@ -264,7 +264,7 @@ async def test_bridge_end_to_end_through_the_arm_server(device):
             if id(tr) not in issued:
                 raise GateBypassError("not issued")
 
-    c = ArmClient(f"127.0.0.1:{port}", Gate())
+    c = ArmClient(arm_socket, Gate())
     try:
         await c.connect(5.0)
         assert c.info.backend == "kortex" and c.info.device == "kinova-gen3@10.0.0.7"
@@ -410,9 +410,10 @@ def test_limits_include_the_arms_angular_trajectory_soft_limits(device):
         b.close()
 
 
-async def test_move_through_the_arm_server_cli_on_the_double(tmp_path):
+async def test_move_through_the_arm_server_cli_on_the_double(tmp_path, arm_socket):
     """`arm-server --backend kortex` (server_main, as `woundscan arm-server` runs it) in its own process, with
-    the double installed there: a move completes, a too-fast one comes back REASON_INVALID_JOINT_SPEED."""
+    the double installed there: a move completes, a too-fast one comes back REASON_INVALID_JOINT_SPEED
+    (from the server's own check, which stands in front of the bridge too)."""
     import os
     import signal
 
@@ -425,13 +426,12 @@ async def test_move_through_the_arm_server_cli_on_the_double(tmp_path):
              "sys.exit(server_main.main(sys.argv[2:]))")
     env = dict(os.environ, WOUNDSCAN_KORTEX_USERNAME="admin", WOUNDSCAN_KORTEX_PASSWORD="admin")
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-c", child, DOUBLES, "arm-server", "--backend", "kortex", "--listen", "127.0.0.1:0",
+        sys.executable, "-c", child, DOUBLES, "arm-server", "--backend", "kortex", "--listen", arm_socket,
         "--config", str(cfg), stdout=asyncio.subprocess.PIPE, env=env, cwd=str(Path(__file__).parents[1]))
     c = None
     try:
         line = (await asyncio.wait_for(proc.stdout.readline(), 30.0)).decode()
-        m = re.match(r"ARM-SERVER READY 127\.0\.0\.1:(\d+) backend=kortex", line)
-        assert m, line
+        assert line.startswith(f"ARM-SERVER READY {arm_socket} backend=kortex"), line
         issued = set()
 
         class Gate:
@@ -439,7 +439,7 @@ async def test_move_through_the_arm_server_cli_on_the_double(tmp_path):
                 if id(tr) not in issued:
                     raise GateBypassError("not issued")
 
-        c = ArmClient(f"127.0.0.1:{m[1]}", Gate())
+        c = ArmClient(arm_socket, Gate())
         await c.connect(10.0)
         s = await c.wait_state()
         tr = quintic(s.q, s.q + 0.2, 1.0)
@@ -451,8 +451,11 @@ async def test_move_through_the_arm_server_cli_on_the_double(tmp_path):
         issued.add(id(tr))
         with pytest.raises(ArmRejected) as e:
             await c.execute(tr)
+        # the arm server's own check (in front of every backend) refuses it before the bridge sees it;
+        # the bridge's mapping of the arm's refusal is tested in process above
         assert e.value.reason == "REASON_INVALID_JOINT_SPEED"
-        assert re.search(r"J5: -?\d+\.?\d* °/s, permitted -70 … 70 °/s", str(e.value)), str(e.value)
+        assert re.search(r"arm server check joint_speed: .*J5 velocity -?\d+\.\d°/s, permitted ±70\.0°/s",
+                         str(e.value)), str(e.value)
     finally:
         if c is not None:
             await c.close()

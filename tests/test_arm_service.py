@@ -1,10 +1,9 @@
-"""Server host + ArmClient in one process over real loopback gRPC: handshake, leases, state stream,
+"""Server host + ArmClient in one process over real gRPC (an owner-only unix socket): handshake, leases, state stream,
 typed rejections, staleness, camera calibration."""
 
 from __future__ import annotations
 
 import asyncio
-import gc
 import math
 
 import grpc
@@ -50,13 +49,13 @@ def quintic(q0, q1, T, dt=0.001):
 
 
 @pytest.fixture
-async def host():
+async def host(arm_socket):
     sim = SimGen3Backend(ArmSimConfig(preprocess_delay_s=0.1), time_scale=4.0, seed=3)
     # the watchdog itself is tested against a separate server process (test_arm_integration); here
     # client and server share one process and a loaded machine must not trip it
     h = ArmServiceHost(sim, ArmServerConfig(watchdog_timeout_s=0.4, lease_timeout_s=0.5))
-    port = await h.start("127.0.0.1:0")
-    h.address = f"127.0.0.1:{port}"
+    assert await h.start(arm_socket) == 0
+    h.address = arm_socket
     yield h
     await h.stop()
 
@@ -103,17 +102,17 @@ async def test_state_stream_rate_sequence_and_tool_pose(host):
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "5000" in e.value.details()
 
 
-async def test_protocol_mismatch_is_refused_with_a_clear_error():
+async def test_protocol_mismatch_is_refused_with_a_clear_error(arm_socket):
     class OldServer(pb_grpc.ArmServicer):
         async def GetInfo(self, request, context):
             return pb.ArmInfo(protocol_version=99, model="future arm", dof=7)
 
     server = grpc.aio.server()
     pb_grpc.add_ArmServicer_to_server(OldServer(), server)
-    port = server.add_insecure_port("127.0.0.1:0")
+    server.add_insecure_port(arm_socket)
     await server.start()
     try:
-        c = ArmClient(f"127.0.0.1:{port}", Gate())
+        c = ArmClient(arm_socket, Gate())
         with pytest.raises(ArmProtocolMismatch, match="v99.*v1"):
             await c.connect(3.0)
         assert not c.connected
@@ -182,7 +181,7 @@ async def test_gate_bypass_and_wrong_dof(client):
     with pytest.raises(ArmRejected, match="6 joints"):
         await client.execute(tr)
     with pytest.raises(TypeError):
-        ArmClient("127.0.0.1:1", None)
+        ArmClient("unix:/nonexistent/arm.sock", None)
 
 
 async def test_stalled_state_stream_makes_state_stale_then_recovers(host, client):
@@ -232,7 +231,7 @@ def test_arm_server_cli_rejects_bad_options(tmp_path, capsys):
     assert server_main.main(["arm-server", "--backend", "kortex", "--time-scale", "4"]) == 1
     assert "--time-scale applies to the sim backend only" in capsys.readouterr().err
     assert server_main.main(["arm-server", "--listen", "localhost"]) == 1
-    assert "expected HOST:PORT" in capsys.readouterr().err
+    assert "expected unix:/path/arm.sock or HOST:PORT" in capsys.readouterr().err
     cfg = tmp_path / "arm.toml"
     cfg.write_text("[sim]\ntracking_lag_s = 0.5\n[server]\nwatchdog_timeout_s = 0.1\n")
     assert server_main.main(["arm-server", "--config", str(cfg)]) == 1
@@ -243,14 +242,13 @@ def test_arm_server_cli_rejects_bad_options(tmp_path, capsys):
     assert "watchdog_timout_s: unknown setting" in capsys.readouterr().err
 
 
-async def test_connect_to_nothing_names_device_and_operation():
+async def test_connect_to_nothing_names_device_and_operation(arm_socket):
     from woundscan.core.errors import DeviceError
-    from woundscan.drivers.kinova.launcher import free_port
 
-    c = ArmClient(f"127.0.0.1:{free_port()}", Gate(), call_timeout_s=0.3)
+    c = ArmClient(arm_socket, Gate(), call_timeout_s=0.3)
     with pytest.raises(DeviceError) as e:
         await c.connect(timeout_s=2.0)
-    assert e.value.operation == "connect" and e.value.device.startswith("kinova-arm@127.0.0.1:")
+    assert e.value.operation == "connect" and e.value.device.startswith("kinova-arm@unix:")
     assert not c.connected
 
 

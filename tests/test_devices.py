@@ -64,7 +64,7 @@ def test_every_configured_device_answers_exit_0_else_1_naming_the_one(tmp_path, 
 
 def test_an_unreachable_arm_server_is_named(tmp_path):
     cfg = tmp_path / "s.toml"
-    cfg.write_text(f'mode = "hardware"\n[arm]\naddress = "127.0.0.1:{free_port()}"\n')
+    cfg.write_text(f'mode = "hardware"\n[arm]\naddress = "unix:{tmp_path}/no-server/arm.sock"\n')
     r = _devices(cfg)
     assert r.returncode == 1
     arm = next(ln for ln in r.stdout.splitlines() if ln.split()[1] == "arm")

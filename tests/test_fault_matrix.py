@@ -28,6 +28,7 @@ import os
 import re
 import subprocess
 import sys
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -68,15 +69,16 @@ class TcpProxy:
 
     def __init__(self, target: str) -> None:
         self.target = target
-        self.port = free_port()
+        # the arm link is a unix socket: so is the proxy's end, in a directory only we can enter
+        self.dir = Path(tempfile.mkdtemp(prefix="ws-proxy-"))
         self.proc: subprocess.Popen | None = None
 
     @property
     def address(self) -> str:
-        return f"127.0.0.1:{self.port}"
+        return f"unix:{self.dir / 'arm.sock'}"
 
     def start(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("tcp_proxy.py")), str(self.port),
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("tcp_proxy.py")), self.address,
                                       self.target], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert self.proc.stdout.readline().strip() == "READY"
 
@@ -91,6 +93,7 @@ class TcpProxy:
             self.proc.wait()
             self.proc.stdin.close()
             self.proc.stdout.close()
+        shutil.rmtree(self.dir, ignore_errors=True)
 
 
 class Station:

@@ -1,6 +1,8 @@
 """``ArmClient``: the daemon's asyncio view of the arm server (``arm.proto`` over ``grpc.aio``).
 
-* ``connect()`` handshakes with GetInfo and refuses another protocol version, takes control (one
+* ``connect()`` checks it reaches the arm server it expects (``open_arm_link``: the unix socket's
+  listener runs as the station user, or the TLS certificate names the expected arm), handshakes
+  with GetInfo and refuses another protocol version, takes control (one
   lease per server) and starts a supervisor task that keeps the link: the state stream feeds a
   latest-state cache, a keep-alive stream runs while we hold control, and if the server goes away
   the client reconnects with doubling back-off (and takes control again).
@@ -28,6 +30,8 @@ from woundscan.core.device import Device
 from woundscan.core.errors import DeviceBusy, DeviceDisconnected, DeviceError, DeviceTimeout
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
 from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova import link
+from woundscan.drivers.kinova.link import ArmTlsConfig
 from woundscan.drivers.kinova.server import VisionCalibration, trajectory_to_msg
 from woundscan.core.trajectory import JointTrajectory, TrajectoryVerifier
 from woundscan.core.types import CameraIntrinsics
@@ -43,6 +47,10 @@ class ArmError(DeviceError):
 
 class ArmProtocolMismatch(ArmError):
     """The server speaks another arm.proto version."""
+
+
+class ArmIdentityMismatch(ArmError):
+    """The server on the link is not the one this client expects (another user's socket, another arm)."""
 
 
 class ArmStateStale(ArmError):
@@ -91,7 +99,7 @@ _FAULT_REASONS = {pb.REASON_ROBOT_IN_FAULT, pb.REASON_FOLLOWING_ERROR, pb.REASON
                   pb.REASON_SAFETY_THRESHOLD}
 _REJECT_REASONS = {pb.REASON_INVALID_JOINT_SPEED, pb.REASON_INVALID_JOINT_ACCELERATION,
                    pb.REASON_CONTROL_WRONG_STARTING_POINT, pb.REASON_WRONG_SERVOING_MODE,
-                   pb.REASON_WRONG_STARTING_SPEED, pb.REASON_INVALID_TRAJECTORY}
+                   pb.REASON_WRONG_STARTING_SPEED, pb.REASON_INVALID_TRAJECTORY, pb.REASON_WORKSPACE}
 
 
 def error_for_reason(device: str, operation: str, reason: int, text: str, started: bool = False) -> ArmAborted:
@@ -161,6 +169,7 @@ class ArmInfo:
     watchdog_timeout_s: float
     lease_timeout_s: float
     start_tolerance_rad: float
+    server_identity: str = ""
 
 
 @dataclass(frozen=True)
@@ -176,7 +185,7 @@ def _info_from_msg(m: pb.ArmInfo) -> ArmInfo:
     return ArmInfo(m.model, m.dof, np.array(lim.position_min_rad), np.array(lim.position_max_rad),
                    np.array(lim.velocity_max_rad_s), np.array(lim.acceleration_max_rad_s2), m.firmware_version,
                    m.bridge_version, m.protocol_version, m.time_scale or 1.0, m.backend, m.device,
-                   m.watchdog_timeout_s, m.lease_timeout_s, m.start_tolerance_rad)
+                   m.watchdog_timeout_s, m.lease_timeout_s, m.start_tolerance_rad, m.server_identity)
 
 
 def _faults(fs) -> tuple[ArmFaultInfo, ...]:
@@ -187,17 +196,71 @@ def _intrinsics(m: pb.CameraIntrinsics) -> CameraIntrinsics:
     return CameraIntrinsics(m.width, m.height, m.fx, m.fy, m.cx, m.cy, (m.k1, m.k2, m.p1, m.p2, m.k3))
 
 
+async def _check_socket_peer(address: link.ArmAddress, server_uid: int | None, name: str, operation: str,
+                             timeout_s: float) -> None:
+    """Unix socket: the listener must run as the expected user. Waits up to ``timeout_s`` for a
+    server that is not listening yet (as gRPC's wait_for_ready would)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            why = await asyncio.to_thread(link.verify_transport_peer, address, server_uid, max(0.1, timeout_s))
+            break
+        except PermissionError:
+            raise ArmError(name, operation, f"permission denied on {address.socket_path}: this user may not open "
+                                            "the arm link (it belongs to the station user)") from None
+        except OSError as e:
+            if time.monotonic() >= deadline:
+                raise DeviceDisconnected(name, operation, f"no arm server listening on {address.socket_path} "
+                                                          f"({e.strerror or e}): is `woundscan arm-server` "
+                                                          "running?") from None
+            await asyncio.sleep(0.05)
+    if why is not None:
+        raise ArmIdentityMismatch(name, operation, why)
+
+
+async def open_arm_link(address: str, *, tls: ArmTlsConfig | None = None, server_uid: int | None = None,
+                        name: str | None = None, operation: str = "connect",
+                        timeout_s: float = 3.0) -> tuple[grpc.aio.Channel, pb_grpc.ArmStub, ArmInfo]:
+    """The one handshake with an arm server: closed transport (unix socket of the expected user, or
+    mutual TLS naming the expected arm), GetInfo, protocol version, server identity. The caller
+    owns the returned channel. Raises a DeviceError naming ``operation`` (grpc errors pass through
+    for the caller to translate)."""
+    a = link.parse_address(address)
+    name = name or f"kinova-arm@{address}"
+    await _check_socket_peer(a, server_uid, name, operation, timeout_s)
+    channel = link.open_channel(a, tls)
+    stub = pb_grpc.ArmStub(channel)
+    try:
+        m = await stub.GetInfo(pb.InfoRequest(), timeout=timeout_s, wait_for_ready=True)
+        if m.protocol_version != PROTOCOL_VERSION:
+            raise ArmProtocolMismatch(
+                name, operation, f"server speaks arm protocol v{m.protocol_version}, this client "
+                                 f"v{PROTOCOL_VERSION}: update the arm server or woundscan so both match")
+        want = link.expected_identity(a, tls, server_uid)
+        if m.server_identity != want:
+            raise ArmIdentityMismatch(name, operation, f"the server says it is {m.server_identity or 'nobody'!r}, "
+                                                       f"expected {want!r}")
+    except BaseException:
+        await channel.close(None)
+        raise
+    return channel, stub, _info_from_msg(m)
+
+
 class ArmClient(Device):
     """Asyncio client of one arm server. ``verifier`` is required: it is the safety gate's seal."""
 
     def __init__(self, address: str, verifier: TrajectoryVerifier, *, name: str | None = None,
                  client_name: str = "woundscan", state_rate_hz: float = 250.0, take_control: bool = True,
                  call_timeout_s: float = 3.0, backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
-                 keepalive_fraction: float = 0.2) -> None:
+                 keepalive_fraction: float = 0.2, tls: ArmTlsConfig | None = None,
+                 server_uid: int | None = None) -> None:
         if verifier is None or not callable(getattr(verifier, "verify", None)):
             raise TypeError("ArmClient needs the safety gate's TrajectoryVerifier")
+        link.require_closed(link.parse_address(address), tls)  # plain TCP: refused before anything runs
         super().__init__(name or f"kinova-arm@{address}")
         self.address = address
+        self._tls = tls
+        self._server_uid = server_uid
         self._verifier = verifier
         self._client_name = client_name
         self._state_rate_hz = float(state_rate_hz)
@@ -256,15 +319,9 @@ class ArmClient(Device):
 
     async def _open_link(self) -> None:
         """Channel + GetInfo handshake + control. Raises on failure (the caller decides to retry)."""
-        channel = grpc.aio.insecure_channel(self.address, options=[("grpc.enable_retries", 0)])
-        stub = pb_grpc.ArmStub(channel)
+        channel, stub, info = await open_arm_link(self.address, tls=self._tls, server_uid=self._server_uid,
+                                                  name=self.name, timeout_s=self._call_timeout_s)
         try:
-            m = await stub.GetInfo(pb.InfoRequest(), timeout=self._call_timeout_s, wait_for_ready=True)
-            if m.protocol_version != PROTOCOL_VERSION:
-                raise ArmProtocolMismatch(
-                    self.name, "connect", f"server speaks arm protocol v{m.protocol_version}, this client "
-                                          f"v{PROTOCOL_VERSION}: update the arm server or woundscan so both match")
-            info = _info_from_msg(m)
             lease = None
             if self._take_control:
                 lease = await stub.AcquireControl(pb.AcquireControlRequest(client_name=self._client_name),
@@ -293,7 +350,7 @@ class ArmClient(Device):
                     await self._open_link()
                     self.reconnects += 1
                     backoff = self._backoff_initial_s
-                except ArmProtocolMismatch as e:
+                except (ArmProtocolMismatch, ArmIdentityMismatch) as e:
                     log.error("%s", e)
                     await asyncio.sleep(self._backoff_max_s)
                     continue
@@ -558,26 +615,22 @@ class ArmClient(Device):
         return VisionCalibration(_intrinsics(m.color), _intrinsics(m.depth), T)
 
 
-async def query_arm_server(address: str, timeout_s: float = 5.0,
-                           name: str | None = None) -> tuple[ArmInfo, VisionCalibration | None]:
+async def query_arm_server(address: str, timeout_s: float = 5.0, name: str | None = None, *,
+                           tls: ArmTlsConfig | None = None,
+                           server_uid: int | None = None) -> tuple[ArmInfo, VisionCalibration | None]:
     """Read-only look at an arm server (no control lease, no motion): its ``GetInfo`` and the
     vision module's calibration (None if the backend has none). For ``woundscan devices`` and for
     building a hardware station's calibration before the daemon connects."""
     name = name or f"kinova-arm@{address}"
-    channel = grpc.aio.insecure_channel(address, options=[("grpc.enable_retries", 0)])
-    stub = pb_grpc.ArmStub(channel)
     try:
-        try:
-            m = await stub.GetInfo(pb.InfoRequest(), timeout=timeout_s, wait_for_ready=True)
-        except grpc.aio.AioRpcError as e:
-            if e.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
-                raise DeviceTimeout(name, "get_info", f"no answer within {timeout_s:g} s (is `woundscan "
-                                                      "arm-server` running there?)") from None
-            raise DeviceDisconnected(name, "get_info", f"arm server unreachable ({e.details()})") from None
-        if m.protocol_version != PROTOCOL_VERSION:
-            raise ArmProtocolMismatch(name, "get_info", f"server speaks arm protocol v{m.protocol_version}, "
-                                                        f"this client v{PROTOCOL_VERSION}")
-        info = _info_from_msg(m)
+        channel, stub, info = await open_arm_link(address, tls=tls, server_uid=server_uid, name=name,
+                                                  operation="get_info", timeout_s=timeout_s)
+    except grpc.aio.AioRpcError as e:
+        if e.code() == grpc.StatusCode.DEADLINE_EXCEEDED:
+            raise DeviceTimeout(name, "get_info", f"no answer within {timeout_s:g} s (is `woundscan "
+                                                  "arm-server` running there?)") from None
+        raise DeviceDisconnected(name, "get_info", f"arm server unreachable ({e.details()})") from None
+    try:
         try:
             c = await stub.GetCameraCalibration(pb.CameraCalibrationRequest(), timeout=timeout_s)
         except grpc.aio.AioRpcError:

@@ -1,15 +1,20 @@
 """Start the arm server as a subprocess, wait until it answers, and stop it (Polymetis-style launcher).
 
-The launcher checks that the port is free *before* starting (a stale server on the port would
+The launcher checks that the address is free *before* starting (a stale server there would
 otherwise answer the readiness poll and the daemon would talk to the wrong arm), runs the server in
 its own process group (so a shell, a wrapper or a child of the server cannot outlive it), polls
 readiness with a real GetInfo call, and on ``stop()`` sends SIGTERM (the server stops the arm
 first) and SIGKILL to the group if it does not exit in time.
+
+By default the server listens on a unix socket in a fresh directory only this user can enter
+(``unix:<tmp>/woundscan-arm-XXXX/arm.sock``); a TCP address needs the site PKI (``tls_dir``).
 """
 
 from __future__ import annotations
 
+import errno
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -20,7 +25,8 @@ from pathlib import Path
 
 import grpc
 
-from woundscan.core.errors import DeviceBusy, DeviceError, DeviceTimeout
+from woundscan.core.errors import ConfigError, DeviceBusy, DeviceError, DeviceTimeout
+from woundscan.drivers.kinova import link
 
 REPO_ROOT = Path(__file__).resolve().parent.parent.parent
 
@@ -36,6 +42,15 @@ def port_is_free(host: str, port: int) -> bool:
     return True
 
 
+def socket_is_free(path: Path) -> bool:
+    """Nothing answers on the unix socket (missing, or a stale file a killed server left)."""
+    try:
+        link.unix_peer_uid(path, 0.5)
+    except OSError as e:
+        return e.errno in (errno.ENOENT, errno.ECONNREFUSED)
+    return False
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
@@ -45,14 +60,31 @@ def free_port(host: str = "127.0.0.1") -> int:
 class ArmServerProcess:
     """One arm server subprocess. ``start()`` returns the address once GetInfo answers."""
 
-    def __init__(self, backend: str = "sim", host: str = "127.0.0.1", port: int | None = None,
+    def __init__(self, backend: str = "sim", listen: str | None = None,
                  time_scale: float = 1.0, seed: int | None = None, config: str | Path | None = None,
                  via_cli: bool = True, log_path: str | Path | None = None, verbose: bool = False,
                  python: str = sys.executable, nice: int | None = None,
-                 realtime_priority: int | None = None, exit_with_parent: bool = False) -> None:
+                 realtime_priority: int | None = None, exit_with_parent: bool = False,
+                 tls_dir: str | Path | None = None, tls_name: str | None = None,
+                 client_tls: link.ArmTlsConfig | None = None) -> None:
+        """``listen``: ``unix:/path`` or ``HOST:PORT`` (port 0: a free one; needs ``tls_dir``);
+        default a socket in a new owner-only directory. ``client_tls`` lets the readiness poll make
+        a GetInfo call over TLS (without it the READY line is trusted)."""
         self.backend = backend
-        self.host = host
-        self.port = port if port is not None else free_port(host)
+        self._own_dir: Path | None = None
+        if listen is None:
+            self._own_dir = Path(tempfile.mkdtemp(prefix="woundscan-arm-"))  # 0700
+            listen = f"unix:{self._own_dir / 'arm.sock'}"
+        a = link.parse_address(listen, "arm server listen address")
+        if not a.is_unix:
+            if tls_dir is None:
+                raise ConfigError(f"{listen}: an arm server on TCP needs the site PKI (tls_dir) for mutual TLS")
+            if a.port == 0:
+                a = link.parse_address(f"{listen.rpartition(':')[0]}:{free_port(a.host)}")
+        self.link_address = a
+        self.tls_dir = tls_dir
+        self.tls_name = tls_name
+        self.client_tls = client_tls
         self.time_scale = time_scale
         self.seed = seed
         self.config = config
@@ -69,7 +101,15 @@ class ArmServerProcess:
 
     @property
     def address(self) -> str:
-        return f"{self.host}:{self.port}"
+        return self.link_address.text
+
+    @property
+    def socket_path(self) -> Path | None:
+        return self.link_address.socket_path
+
+    @property
+    def port(self) -> int | None:
+        return self.link_address.port
 
     @property
     def pid(self) -> int | None:
@@ -88,6 +128,10 @@ class ArmServerProcess:
             cmd += ["--config", str(self.config)]
         if self.exit_with_parent:
             cmd += ["--parent-pid", str(os.getpid())]
+        if self.tls_dir is not None:
+            cmd += ["--tls-dir", str(self.tls_dir)]
+        if self.tls_name is not None:
+            cmd += ["--tls-name", self.tls_name]
         return cmd
 
     def log_text(self) -> str:
@@ -99,8 +143,11 @@ class ArmServerProcess:
     def start(self, timeout_s: float = 30.0) -> str:
         if self.proc is not None and self.proc.poll() is None:
             return self.address
-        if not port_is_free(self.host, self.port):
-            raise DeviceBusy(self.name, "start", f"port {self.port} on {self.host} is already in use "
+        a = self.link_address
+        if a.is_unix and not socket_is_free(a.socket_path):
+            raise DeviceBusy(self.name, "start", f"{a.socket_path} is already in use (another arm server running?)")
+        if not a.is_unix and not port_is_free(a.host, a.port):
+            raise DeviceBusy(self.name, "start", f"port {a.port} on {a.host} is already in use "
                                                  "(another arm server running?)")
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO_ROOT), env.get("PYTHONPATH")]))
@@ -142,7 +189,9 @@ class ArmServerProcess:
                 tail = "\n".join(self.log_text().strip().splitlines()[-8:])
                 raise DeviceError(self.name, "start", f"server exited with code {rc} before it was ready:\n{tail}")
             if "ARM-SERVER READY" in self.log_text():
-                with grpc.insecure_channel(self.address) as ch:
+                if not self.link_address.is_unix and self.client_tls is None:
+                    return  # TLS without a client certificate here: the server's word must do
+                with link.open_channel(self.link_address, self.client_tls, aio=False) as ch:
                     try:
                         pb_grpc.ArmStub(ch).GetInfo(pb.InfoRequest(), timeout=max(0.2, deadline - time.monotonic()))
                         return
@@ -182,6 +231,8 @@ class ArmServerProcess:
 
     def close(self) -> None:
         self.stop()
+        if self._own_dir is not None:
+            shutil.rmtree(self._own_dir, ignore_errors=True)
         if self._own_log:
             try:
                 self.log_path.unlink()

@@ -8,6 +8,9 @@ this one host, and the watchdog lives here, next to the hardware. The host
   ``watchdog_timeout_s`` (backend time) → controlled stop, execution aborted ``REASON_WATCHDOG``
   and the lease revoked; without keep-alives for ``lease_timeout_s`` the lease lapses;
 * stops the motion when the client that started it cancels its execute call or disappears;
+* checks every trajectory itself (joint positions, joint speeds, workspace box: ``guard``), whoever
+  sends it, before the backend sees it;
+* listens only on a closed link: an owner-only unix socket, or TCP with mutual TLS (``link``);
 * streams the measured state at the rate each subscriber asks for;
 * stops the arm before it shuts down (SIGTERM).
 
@@ -20,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import logging
+import os
 import secrets
 import threading
 import time
@@ -35,6 +39,8 @@ from pydantic import Field, model_validator
 from woundscan.core.config import StrictModel
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
 from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova import link
+from woundscan.drivers.kinova.guard import ServerGuard, WorkspaceBox
 from woundscan.core.trajectory import JointTrajectory
 from woundscan.core.types import CameraIntrinsics
 
@@ -203,6 +209,13 @@ class ArmServerConfig(StrictModel):
                                      description="backend time between execution progress updates")
     shutdown_stop_timeout_s: float = Field(3.0, ge=0.1, le=30.0,
                                            description="wall time to wait for the arm to stop on shutdown")
+    workspace: WorkspaceBox | None = Field(
+        None, description="[server.workspace]: the box the flange must stay in (base frame, m); every "
+                          "trajectory leaving it is refused REASON_WORKSPACE. A station sets it (the bench "
+                          "passes the gate's workspace); without it only the joint rules are checked")
+    joint_speed_max_rad_s: list[float] | None = Field(
+        None, min_length=1, description="per-joint speed limit of the server's check, tighter than the "
+                                        "arm's own (rad/s); default: the backend's limits")
 
     @model_validator(mode="after")
     def _lease_covers_watchdog(self) -> "ArmServerConfig":
@@ -294,28 +307,69 @@ class ArmServiceHost(pb_grpc.ArmServicer):
         self._halt = threading.Event()
         self._tool_pose = _ToolPose()
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._guard: ServerGuard | None = None
+        self._socket_path = None
+        self._tls: link.ServerTls | None = None
+        self.identity = ""
         self.port: int | None = None
 
     # --- lifecycle ---------------------------------------------------------------------------
 
-    async def start(self, listen: str) -> int:
+    async def start(self, listen: str, tls: link.ServerTls | None = None) -> int:
+        """Listen on ``unix:/path`` (owner-only) or ``HOST:PORT`` with mutual TLS; plain TCP is refused
+        (anyone on the PC could take the lease). Returns the TCP port (0 for a unix socket)."""
+        address = link.parse_address(listen, "listen address")
+        if not address.is_unix and tls is None:
+            raise link.ListenRefused(f"{listen}: plain TCP is refused (anyone who reaches it could move the arm); "
+                                     "listen on unix:/path/arm.sock or give the site PKI (--tls-dir) for mutual TLS")
+        if address.is_unix:
+            link.prepare_unix_socket(address.socket_path)
+            self.identity = f"uid:{os.geteuid()}"
+        else:
+            self.identity = tls.common_name()
         self._loop = asyncio.get_running_loop()
         await asyncio.to_thread(self.backend.start)
         await asyncio.to_thread(self._tool_pose.load)
-        self._info = self.backend.info()
+        self._info = i = self.backend.info()
+        vmax = i.velocity_max_rad_s
+        if self.config.joint_speed_max_rad_s is not None:
+            if len(self.config.joint_speed_max_rad_s) != i.dof:
+                await asyncio.to_thread(self.backend.close)
+                raise link.ListenRefused(f"[server] joint_speed_max_rad_s has {len(self.config.joint_speed_max_rad_s)} "
+                                         f"values, the arm {i.dof} joints")
+            vmax = np.minimum(vmax, self.config.joint_speed_max_rad_s)
+        self._guard = ServerGuard(i.position_min_rad, i.position_max_rad, vmax, self.config.workspace)
+        if self.config.workspace is None:
+            log.warning("arm server: no [server.workspace] box configured: the server's own check covers the "
+                        "joint limits only")
         server = grpc.aio.server(options=[("grpc.so_reuseport", 0)])
         pb_grpc.add_ArmServicer_to_server(self, server)
         self.backend.register_services(server, self)
-        port = server.add_insecure_port(listen)
+        try:
+            port = (server.add_insecure_port(address.text) if tls is None
+                    else server.add_secure_port(address.text, tls.credentials()))
+        except RuntimeError:
+            port = 0
         if port == 0:
             await asyncio.to_thread(self.backend.close)
             raise OSError(f"arm server: cannot listen on {listen}")
         await server.start()
+        if address.is_unix:
+            try:
+                link.secure_unix_socket(address.socket_path)
+            except BaseException:
+                await server.stop(None)
+                await asyncio.to_thread(self.backend.close)
+                raise
+            self._socket_path = address.socket_path
+            port = 0
+        self._tls = tls
         self._server = server
         self.port = port
         self._watchdog = threading.Thread(target=self._watchdog_loop, name="arm-watchdog", daemon=True)
         self._watchdog.start()
-        log.info("arm server: %s backend on port %d", self._info.backend, port)
+        log.info("arm server: %s backend on %s (identity %s)", self._info.backend,
+                 address.text if address.is_unix else f"port {port}", self.identity)
         return port
 
     async def stop(self, grace_s: float = 0.5) -> None:
@@ -331,6 +385,11 @@ class ArmServiceHost(pb_grpc.ArmServicer):
                 await asyncio.to_thread(self._watchdog.join, 2.0)
             await asyncio.to_thread(self.backend.close)
             self._server = None
+            if self._socket_path is not None:
+                try:
+                    self._socket_path.unlink()
+                except OSError:
+                    pass
 
     def _stop_arm_for_shutdown(self) -> None:
         try:
@@ -400,7 +459,7 @@ class ArmServiceHost(pb_grpc.ArmServicer):
             backend=i.backend, device=i.device, watchdog_timeout_s=self.config.watchdog_timeout_s,
             lease_timeout_s=self.config.lease_timeout_s, start_tolerance_rad=i.start_tolerance_rad,
             min_state_rate_hz=MIN_STATE_RATE_HZ, max_state_rate_hz=MAX_STATE_RATE_HZ,
-            default_state_rate_hz=self.config.default_state_rate_hz)
+            default_state_rate_hz=self.config.default_state_rate_hz, server_identity=self.identity)
 
     def _state_msg(self, s: ArmSample, seq: int) -> pb.JointState:
         T = s.T_base_flange if s.T_base_flange is not None else self._tool_pose(s.q)
@@ -443,6 +502,15 @@ class ArmServiceHost(pb_grpc.ArmServicer):
     async def AcquireControl(self, request, context):
         now = self.backend.clock()
         name = request.client_name or context.peer()
+        if self._tls is not None:
+            # any site certificate may watch and stop the arm; only a station's may move it
+            cn = link.client_common_name(context) or ""
+            if cn.split("-", 1)[0] not in link.CONTROL_ROLES:
+                log.warning("arm server: control refused to certificate %r (not a %s)", cn,
+                            " / ".join(link.CONTROL_ROLES))
+                return pb.Lease(granted=False, reason=pb.REASON_NOT_CONTROLLER,
+                                text=f"certificate {cn!r} may not take control (needs a station certificate)")
+            name = f"{name} ({cn})"
         with self._lock:
             lease = self._lease
             if lease is not None and now - lease.last_keepalive_s > self.config.lease_timeout_s:
@@ -516,13 +584,22 @@ class ArmServiceHost(pb_grpc.ArmServicer):
         if err:
             yield refused(*err)
             return
+        def decode_and_check():
+            tr = trajectory_from_msg(request.trajectory)
+            if tr.dof != self._info.dof:
+                raise ValueError(f"trajectory has {tr.dof} joints, the arm {self._info.dof}")
+            # the server's own check, whoever sent it (the daemon's gate is not the only way in); the
+            # measured pose lets an arm braked beyond a joint limit move back inside
+            now = self.backend.read_state()
+            return tr, self._guard.check(tr, None if now is None else now.q, self._info.start_tolerance_rad)
+
         try:  # decoding a long trajectory must not delay the keep-alive handlers on this loop
-            traj = await asyncio.to_thread(trajectory_from_msg, request.trajectory)
+            traj, refusal = await asyncio.to_thread(decode_and_check)
         except ValueError as e:
             yield refused(pb.REASON_INVALID_TRAJECTORY, str(e))
             return
-        if traj.dof != self._info.dof:
-            yield refused(pb.REASON_INVALID_TRAJECTORY, f"trajectory has {traj.dof} joints, the arm {self._info.dof}")
+        if refusal is not None:
+            yield refused(refusal.reason, refusal.text)
             return
         exec_id = next(self._exec_id)
         with self._lock:

@@ -1,11 +1,15 @@
 """``woundscan arm-server``: run the arm server host with one backend, in its own process.
 
-    woundscan arm-server --backend sim --listen 127.0.0.1:50151 [--time-scale 4] [--seed 1]
-    woundscan arm-server --backend kortex --listen 127.0.0.1:50151 --config arm.toml
+    woundscan arm-server --backend sim --listen unix:/run/woundscan/arm.sock [--time-scale 4] [--seed 1]
+    woundscan arm-server --backend kortex --config arm.toml            # unix:/run/woundscan/arm.sock
+    woundscan arm-server --backend kortex --listen 0.0.0.0:50151 --tls-dir pki [--tls-name ward3]
+
+The link is closed (``woundscan.drivers.kinova.link``): a unix socket (0600, in a 0700 directory)
+by default, TCP only with mutual TLS from the site PKI; plain TCP is refused at start.
 
 The config file is TOML with optional sections ``[server]`` (``ArmServerConfig``), ``[sim]``
 (``woundscan.mocks.arm_sim.ArmSimConfig``) and ``[kortex]`` (``woundscan.drivers.kinova.kortex_backend.KortexConfig``).
-Once it listens the server prints one line ``ARM-SERVER READY <host>:<port> backend=<name>`` on
+Once it listens the server prints one line ``ARM-SERVER READY <address> backend=<name>`` on
 stdout; a launcher may wait for it or poll GetInfo. SIGTERM / SIGINT stop the arm, then the server.
 """
 
@@ -32,6 +36,9 @@ log = logging.getLogger(__name__)
 # Backends are plugins resolved by name at run time (python-can style registry): the simulator lives
 # in ``mocks`` and ``drivers`` never imports it statically. Each module has
 # ``create_backend(section: dict, source: str, time_scale: float, seed: int | None) -> ArmBackend``.
+# the link's default (kept here as text: importing link pulls grpc into the CLI's start-up)
+DEFAULT_LISTEN = "unix:/run/woundscan/arm.sock"
+
 BACKENDS = {"sim": "woundscan.mocks.arm_sim", "kortex": "woundscan.drivers.kinova.kortex_backend"}
 
 
@@ -55,11 +62,16 @@ def load_file(path: Path | None) -> tuple[ArmServerFile, str]:
     return validate(ArmServerFile, data, str(path)), str(path)
 
 
-def parse_listen(listen: str) -> str:
-    host, sep, port = listen.rpartition(":")
-    if not sep or not host or not port.isdigit() or not (0 <= int(port) <= 65535):
-        raise ConfigError(f"--listen {listen!r}: expected HOST:PORT, e.g. 127.0.0.1:50151")
-    return listen
+def parse_listen(listen: str, tls_dir: Path | None = None):
+    from woundscan.drivers.kinova.link import parse_address
+
+    a = parse_address(listen, "--listen")
+    if a.is_unix and tls_dir is not None:
+        raise ConfigError("--tls-dir is for a TCP --listen HOST:PORT (a unix socket is closed by its file mode)")
+    if not a.is_unix and tls_dir is None:
+        raise ConfigError(f"--listen {listen}: plain TCP is refused (anyone who reaches the port could move the "
+                          "arm); use unix:/path/arm.sock, or --tls-dir SITE_DIR for mutual TLS")
+    return a
 
 
 def make_backend(name: str, file: ArmServerFile, source: str, time_scale: float, seed: int | None):
@@ -72,13 +84,17 @@ def make_backend(name: str, file: ArmServerFile, source: str, time_scale: float,
 async def serve(args: argparse.Namespace) -> int:
     from woundscan.drivers.kinova.server import ArmServerConfig, ArmServiceHost
 
-    listen = parse_listen(args.listen)
+    from woundscan.drivers.kinova.link import ServerTls
+
+    address = parse_listen(args.listen, args.tls_dir)
+    listen = address.text
+    tls = ServerTls.from_dir(args.tls_dir, args.tls_name) if args.tls_dir is not None else None
     file, source = load_file(args.config)
     config = validate(ArmServerConfig, file.server, f"{source} [server]")
     backend = make_backend(args.backend, file, source, args.time_scale, args.seed)
     host = ArmServiceHost(backend, config)
     try:
-        port = await host.start(listen)
+        port = await host.start(listen, tls)
     except OSError as e:
         raise ConfigError(f"--listen {listen}: {e}") from None
     stop = asyncio.Event()
@@ -88,8 +104,9 @@ async def serve(args: argparse.Namespace) -> int:
     watcher = None
     if getattr(args, "parent_pid", None):
         watcher = loop.create_task(_exit_with_parent(args.parent_pid, stop), name="parent-watch")
-    bind_host = listen.rpartition(":")[0]
-    print(f"ARM-SERVER READY {bind_host}:{port} backend={args.backend}", flush=True)
+    shown = listen if address.is_unix else f"{listen.rpartition(':')[0]}:{port}"
+    print(f"ARM-SERVER READY {shown} backend={args.backend}"
+          + (f" tls={host.identity}" if tls is not None else ""), flush=True)
     try:
         await stop.wait()
     finally:
@@ -124,10 +141,18 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers) -> None:
     p = subparsers.add_parser("arm-server", help="run the Kinova Gen3 arm server (sim or Kortex bridge)",
                               description="Run the Kinova Gen3 arm server (gRPC arm.proto) with one backend. "
-                                          "Prints 'ARM-SERVER READY HOST:PORT backend=NAME' once it listens; "
-                                          "SIGTERM stops the arm, then the server.")
+                                          "Prints 'ARM-SERVER READY ADDRESS backend=NAME' once it listens; "
+                                          "SIGTERM stops the arm, then the server. Listens on an owner-only "
+                                          "unix socket, or on TCP with mutual TLS (--tls-dir); never plain TCP.")
     p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="what moves: sim or kortex")
-    p.add_argument("--listen", default="127.0.0.1:50151", help="HOST:PORT to serve on (port 0 = any free)")
+    p.add_argument("--listen", default=DEFAULT_LISTEN,
+                   help=f"unix:/path/arm.sock (default {DEFAULT_LISTEN}; its directory is made 0700) or "
+                        "HOST:PORT with --tls-dir (port 0 = any free)")
+    p.add_argument("--tls-dir", type=Path, default=None, metavar="SITE_DIR",
+                   help="site PKI directory (woundscan pki): ca.pem and arm-<name>.pem/.key; clients need a "
+                        "certificate from the same CA, and only station-* certificates may take control")
+    p.add_argument("--tls-name", default=None, metavar="NAME",
+                   help="which arm-<NAME> certificate of --tls-dir to serve (default: the only one)")
     p.add_argument("--config", type=Path, default=None, help="TOML file with [server] / [sim] / [kortex]")
     p.add_argument("--time-scale", type=float, default=1.0, help="sim seconds per wall second (sim only)")
     p.add_argument("--seed", type=int, default=None, help="seed of the simulator's noise")

@@ -45,6 +45,7 @@ class ReasonCode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     REASON_SHUTDOWN: _ClassVar[ReasonCode]
     REASON_SAFETY_THRESHOLD: _ClassVar[ReasonCode]
     REASON_BACKEND_ERROR: _ClassVar[ReasonCode]
+    REASON_WORKSPACE: _ClassVar[ReasonCode]
 
 class ExecutionPhase(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -92,6 +93,7 @@ REASON_TIMEOUT: ReasonCode
 REASON_SHUTDOWN: ReasonCode
 REASON_SAFETY_THRESHOLD: ReasonCode
 REASON_BACKEND_ERROR: ReasonCode
+REASON_WORKSPACE: ReasonCode
 EXECUTION_PHASE_UNSPECIFIED: ExecutionPhase
 EXECUTION_PHASE_ACCEPTED: ExecutionPhase
 EXECUTION_PHASE_PREPROCESS_END: ExecutionPhase
@@ -275,7 +277,7 @@ class JointLimits(_message.Message):
     def __init__(self, position_min_rad: _Optional[_Iterable[float]] = ..., position_max_rad: _Optional[_Iterable[float]] = ..., velocity_max_rad_s: _Optional[_Iterable[float]] = ..., acceleration_max_rad_s2: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class ArmInfo(_message.Message):
-    __slots__ = ("protocol_version", "model", "dof", "limits", "firmware_version", "bridge_version", "time_scale", "backend", "device", "watchdog_timeout_s", "lease_timeout_s", "start_tolerance_rad", "min_state_rate_hz", "max_state_rate_hz", "default_state_rate_hz")
+    __slots__ = ("protocol_version", "model", "dof", "limits", "firmware_version", "bridge_version", "time_scale", "backend", "device", "watchdog_timeout_s", "lease_timeout_s", "start_tolerance_rad", "min_state_rate_hz", "max_state_rate_hz", "default_state_rate_hz", "server_identity")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     DOF_FIELD_NUMBER: _ClassVar[int]
@@ -291,6 +293,7 @@ class ArmInfo(_message.Message):
     MIN_STATE_RATE_HZ_FIELD_NUMBER: _ClassVar[int]
     MAX_STATE_RATE_HZ_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_STATE_RATE_HZ_FIELD_NUMBER: _ClassVar[int]
+    SERVER_IDENTITY_FIELD_NUMBER: _ClassVar[int]
     protocol_version: int
     model: str
     dof: int
@@ -306,7 +309,8 @@ class ArmInfo(_message.Message):
     min_state_rate_hz: float
     max_state_rate_hz: float
     default_state_rate_hz: float
-    def __init__(self, protocol_version: _Optional[int] = ..., model: _Optional[str] = ..., dof: _Optional[int] = ..., limits: _Optional[_Union[JointLimits, _Mapping]] = ..., firmware_version: _Optional[str] = ..., bridge_version: _Optional[str] = ..., time_scale: _Optional[float] = ..., backend: _Optional[str] = ..., device: _Optional[str] = ..., watchdog_timeout_s: _Optional[float] = ..., lease_timeout_s: _Optional[float] = ..., start_tolerance_rad: _Optional[float] = ..., min_state_rate_hz: _Optional[float] = ..., max_state_rate_hz: _Optional[float] = ..., default_state_rate_hz: _Optional[float] = ...) -> None: ...
+    server_identity: str
+    def __init__(self, protocol_version: _Optional[int] = ..., model: _Optional[str] = ..., dof: _Optional[int] = ..., limits: _Optional[_Union[JointLimits, _Mapping]] = ..., firmware_version: _Optional[str] = ..., bridge_version: _Optional[str] = ..., time_scale: _Optional[float] = ..., backend: _Optional[str] = ..., device: _Optional[str] = ..., watchdog_timeout_s: _Optional[float] = ..., lease_timeout_s: _Optional[float] = ..., start_tolerance_rad: _Optional[float] = ..., min_state_rate_hz: _Optional[float] = ..., max_state_rate_hz: _Optional[float] = ..., default_state_rate_hz: _Optional[float] = ..., server_identity: _Optional[str] = ...) -> None: ...
 
 class CameraIntrinsics(_message.Message):
     __slots__ = ("width", "height", "fx", "fy", "cx", "cy", "k1", "k2", "k3", "p1", "p2")
