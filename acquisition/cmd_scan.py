@@ -184,7 +184,10 @@ def run_scan(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, lambda s=sig: daemon.abort(f"signal {signal.Signals(s).name}"))
         try:
-            return await daemon.scan()
+            from woundscan.acquisition.scan import ScanRequest
+
+            # --max-views also sets planner.max_views (the config snapshot); this names who set it
+            return await daemon.scan(ScanRequest(max_views=args.max_views, source="woundscan scan --max-views"))
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)

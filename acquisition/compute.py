@@ -336,6 +336,12 @@ def _w_plan(elapsed_s: float, q_current):
     return _STATE["planner"].plan(_STATE["model"], elapsed_s, q_current)
 
 
+def _w_view_refused() -> int:
+    planner = _STATE["planner"]
+    planner.view_refused()
+    return planner.views_taken
+
+
 def _w_fused(voxel_m: float):
     return _STATE["model"].fused_cloud(voxel_m)
 
@@ -466,6 +472,11 @@ class ComputeWorker:
 
     async def plan(self, elapsed_s: float, q_current):
         return await self._call("plan", _w_plan, elapsed_s, q_current)
+
+    async def view_refused(self) -> int:
+        """The planner's last view was not taken (its move was refused): it leaves the view budget.
+        Returns the views taken so far by the planner's count."""
+        return await self._call("view_refused", _w_view_refused)
 
     async def setup_evaluator(self, scene) -> None:
         """Simulated bench only: the phantom's ground truth (the bench's ``Scene``, pickled in

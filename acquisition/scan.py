@@ -83,6 +83,8 @@ class ScanRequest:
     max_views: int | None = None
     time_budget_s: float | None = None
     request_id: str | None = None
+    # who asked for this scan's budgets, recorded in the manifest (e.g. "cmd/start", "woundscan scan --max-views")
+    source: str = "request"
 
 
 @dataclass
@@ -169,6 +171,7 @@ class ScanRun:
         self.stage = Stage.INITIAL_CAPTURE
         self.views: list[ViewRecord] = []
         self.rejected = 0
+        self.refused_moves = 0  # views the gate refused to move to: not taken, not in the view budget
         self.coverage_estimate: float | None = None
         self._t0 = time.monotonic()
         self._bundle: BundleWriter | None = None
@@ -219,6 +222,23 @@ class ScanRun:
         finally:
             waiter.cancel()
 
+    def budget(self) -> dict[str, Any]:
+        """The scan's budgets and who set each: the request's, else the station config's planner section.
+        ``views_taken`` counts views scanned (accepted or rejected by registration); a view whose move
+        the gate refused was not taken (``views_refused_by_gate``) and is not in the budget."""
+        def who(value, name: str) -> str:
+            if value is None:
+                return f"config planner.{name}"
+            return f"{self.request.source} (request_id {self.request.request_id})" if self.request.request_id \
+                else self.request.source
+        p = self.cfg.planner
+        return {"max_views": self.request.max_views if self.request.max_views is not None else p.max_views,
+                "max_views_set_by": who(self.request.max_views, "max_views"),
+                "time_budget_s": self.request.time_budget_s if self.request.time_budget_s is not None
+                else p.time_budget_s,
+                "time_budget_s_set_by": who(self.request.time_budget_s, "time_budget_s"),
+                "views_taken": len(self.views) + self.rejected, "views_refused_by_gate": self.refused_moves}
+
     def _timed(self, key: str, dt: float) -> None:
         self.timings[key] = self.timings.get(key, 0.0) + dt
 
@@ -237,6 +257,8 @@ class ScanRun:
 
         bundle, recorder = await asyncio.to_thread(open_outputs)
         self._bundle, self._recorder = bundle, recorder
+        # written with the manifest's next update (the volume of interest, a view, the end)
+        bundle.manifest["budget"] = self.budget()
         reason, fault, completed = "completed", "", False
         outcome_metrics: dict[str, Any] = {}
         fused_n = 0
@@ -348,9 +370,12 @@ class ScanRun:
                 # the planner already counts it as issued, so replanning from the measured pose
                 # yields a different view. The scan ends only if that keeps happening.
                 refused += 1
+                self.refused_moves += 1
                 if not self.views or refused > MAX_REFUSED_MOVES:
                     raise ScanEnded("move_refused", str(e)) from e
                 log.warning("move refused, replanning (%d/%d): %s", refused, MAX_REFUSED_MOVES, e)
+                # nothing was scanned: the view leaves the budget (it gave 2 views for max_views 3)
+                await self._interruptible(ctx.compute.view_refused())
                 plan = await self._interruptible(ctx.compute.plan(self.elapsed_s, self._measured_q()))
                 if plan.stop.stop:
                     return plan.stop.reason
@@ -428,9 +453,16 @@ class ScanRun:
         self._check_abort()
 
         self._progress(Stage.REGISTER, f"view {index + 1}: colour, masks and registration")
+        # the live view gets the frames now, not after registration and the bundle write (2-3 s
+        # later); built in a thread while the worker process registers (the recording keeps its order)
+        live = asyncio.ensure_future(asyncio.to_thread(self._publish_live, scan, rgbd))
         t = time.perf_counter()
         T_base_scanner_prior = T_base_flange @ ctx.calibration.T_flange_scanner
-        out: ViewOutcome = await self._interruptible(ctx.compute.add_view(index, scan, rgbd, T_base_scanner_prior))
+        try:
+            out: ViewOutcome = await self._interruptible(ctx.compute.add_view(index, scan, rgbd,
+                                                                              T_base_scanner_prior))
+        finally:
+            await asyncio.gather(live, return_exceptions=True)
         self._timed("register", time.perf_counter() - t)
         result = out.registration
         T_base_scanner = result.T_base_scanner if result.accepted else T_base_scanner_prior
@@ -473,6 +505,7 @@ class ScanRun:
     async def _finalize(self, reason: str, detail: str = "") -> tuple[int, dict[str, Any]]:
         """Fuse at 1 mm, write cloud.ply and the report; if nothing was fused, close the bundle incomplete."""
         bundle = self._bundle
+        bundle.manifest["budget"] = self.budget()  # with the final counts
         for k, v in self.timings.items():
             await asyncio.to_thread(bundle.add_timing, k, v)
         if not self.views:
@@ -502,13 +535,23 @@ class ScanRun:
         if publish:
             self.ctx.publish(topic, msg)
 
-    def _record_rgbd(self, rgbd: RgbdFrame, q: np.ndarray) -> None:
+    def _record_rgbd(self, rgbd: RgbdFrame, q: np.ndarray, publish: bool = True) -> None:
         self._emit("camera/color_raw", schemas.rgb_to_raw_image(rgbd.color, timestamp=rgbd.color_timestamp),
                    publish=False)
         self._emit("camera/depth", schemas.depth_to_raw_image(rgbd.depth, timestamp=rgbd.depth_timestamp),
                    publish=False)
+        if publish:
+            self._publish_color(rgbd)
+
+    def _publish_color(self, rgbd: RgbdFrame) -> None:
         self._emit("camera/color", schemas.rgb_to_compressed_image(rgbd.color, timestamp=rgbd.color_timestamp,
                                                                    fmt="jpeg"), record=False)
+
+    def _publish_live(self, scan: ScanFrame, rgbd: RgbdFrame) -> None:
+        """A view's live frames (downsampled cloud, JPEG), published only (the recording gets full ones)."""
+        self._emit("scanner/cloud", schemas.scanframe_to_pointcloud(
+            scan, stride=self.cfg.scan.live_cloud_stride, timestamp=scan.timestamp), record=False)
+        self._publish_color(rgbd)
 
     def _record_view(self, scan: ScanFrame, rgbd: RgbdFrame, q, T_base_flange, T_base_scanner) -> None:
         ctx = self.ctx
@@ -518,9 +561,7 @@ class ScanRun:
             # protobuf field, serialising) held the GIL for tens of ms per view (stall traces)
             self._recorder.write_built("scanner/cloud_full", schemas.PointCloud, schemas.scanframe_to_pointcloud, scan,
                                        stride=1, timestamp=ts)
-        self._emit("scanner/cloud", schemas.scanframe_to_pointcloud(
-            scan, stride=self.cfg.scan.live_cloud_stride, timestamp=ts), record=False)
-        self._record_rgbd(rgbd, q)
+        self._record_rgbd(rgbd, q, publish=False)  # published at capture (_publish_live)
         self._emit("tf", schemas.transforms_to_frame_transforms([
             ("base", "flange", T_base_flange),
             ("flange", "scanner", ctx.calibration.T_flange_scanner),

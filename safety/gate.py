@@ -7,7 +7,9 @@ client is built with: it refuses (``GateBypassError``) anything the gate did not
 changed since, anything revoked (every supervisor stop revokes), anything older than
 ``gate.issue_ttl_s`` — and everything a second time: a trajectory is executed at most once.
 
-Rules (names as reported in ``GateRejection.rule``), in the order they are evaluated:
+Rules (names as reported in ``GateRejection.rule``), in the order they are evaluated; each is one
+small function in the table ``RULES`` at the end of this module, tested alone in
+``tests/test_safety_gate_rules.py``:
 
 =====================  =====================================================================
 ``structure``          7 joints, finite values, sample period ≤ ``max_sample_period_s``,
@@ -56,7 +58,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -435,234 +437,20 @@ class TrajectoryGate:
 
     def _evaluate(self, trajectory: JointTrajectory, measured_q: ArrayLike, context: GateContext | None,
                   stop_at_first: bool, rules: set[str] | None) -> GateReport:
-        ctx = context or GateContext()
-        rep = GateReport([])
         t_start = time.perf_counter()
-        want = (lambda r: True) if rules is None else (lambda r: r in rules)
-
-        def add(rule: str, idx: int, values: dict[str, Any], msg: str) -> bool:
-            i = int(np.clip(idx, 0, len(t) - 1))
-            rep.violations.append(Violation(rule, i, float(t[i]), values, msg))
-            return stop_at_first
-
-        # --- structure ---------------------------------------------------------------------
-        t, q, qd, qdd = trajectory.t_s, trajectory.q, trajectory.qd, trajectory.qdd
-        mq = np.asarray(measured_q, dtype=np.float64).reshape(-1)
-        n = len(t)
-        finite = all(np.all(np.isfinite(a)) for a in (t, q, qd, qdd)) and bool(np.all(np.isfinite(mq)))
-        if q.ndim != 2 or q.shape[1] != DOF or mq.shape != (DOF,) or not finite:
-            add("structure", 0, {"dof": int(q.shape[1]) if q.ndim == 2 else -1, "measured_dof": int(mq.size),
-                                 "finite": finite},
-                f"need {DOF} joints and finite values (trajectory {q.shape}, measured {mq.shape}, finite={finite})")
-            return rep
-        dt = np.diff(t)
-        g = self.config.gate
-        if np.any(dt <= 0) or abs(t[0]) > 1e-12:
-            if add("structure", int(np.argmax(dt <= 0)) if np.any(dt <= 0) else 0, {},
-                   "sample times must start at 0 and increase strictly"):
-                return rep
-        elif float(dt.max()) > g.max_sample_period_s + 1e-12:
-            i = int(np.argmax(dt))
-            if add("structure", i, {"sample_period_s": float(dt[i]), "max_s": g.max_sample_period_s},
-                   f"samples {dt[i] * 1000:.1f} ms apart (max {g.max_sample_period_s * 1000:.1f} ms): "
-                   f"motion between samples would go unchecked"):
-                return rep
-        if t[-1] > g.max_duration_s:
-            if add("structure", n - 1, {"duration_s": float(t[-1]), "max_s": g.max_duration_s},
-                   f"duration {t[-1]:.1f} s exceeds {g.max_duration_s:g} s"):
-                return rep
-        if rep.violations:
-            return rep
-
-        lo, hi, vmax, amax, jmax = self._limits()
-        # --- start / end -------------------------------------------------------------------
-        if want("start_pose"):
-            dev = np.abs(q[0] - mq)
-            if float(dev.max()) > g.start_tolerance_rad:
-                j = int(np.argmax(dev))
-                if add("start_pose", 0, {"joint": j + 1, "trajectory_rad": float(q[0, j]),
-                                         "measured_rad": float(mq[j]), "tolerance_rad": g.start_tolerance_rad},
-                       f"starts {math.degrees(dev[j]):.3f}° from the measured pose at joint_{j + 1} "
-                       f"(tolerance {math.degrees(g.start_tolerance_rad):.3f}°)"):
-                    return rep
-        for rule, i in (("start_at_rest", 0), ("end_at_rest", n - 1)):
-            if not want(rule):
+        ev = _Evaluation(self, trajectory, measured_q, context or GateContext())
+        for rule in RULES:
+            if not rule.always and rules is not None and rule.name not in rules:
                 continue
-            v_, a_ = np.abs(qd[i]), np.abs(qdd[i])
-            if float(v_.max()) > g.rest_velocity_rad_s or float(a_.max()) > g.rest_acceleration_rad_s2:
-                j = int(np.argmax(np.maximum(v_ / g.rest_velocity_rad_s, a_ / g.rest_acceleration_rad_s2)))
-                if add(rule, i, {"joint": j + 1, "velocity_rad_s": float(qd[i, j]),
-                                 "acceleration_rad_s2": float(qdd[i, j])},
-                       f"joint_{j + 1} not at rest (qd {qd[i, j]:.4f} rad/s, qdd {qdd[i, j]:.4f} rad/s²)"):
-                    return rep
-
-        # --- joint limits ------------------------------------------------------------------
-        if want("joint_position"):
-            bad = (q < lo - _EPS) | (q > hi + _EPS)
-            if bad.any():
-                i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad)), bad.shape))
-                if add("joint_position", i, {"joint": int(j) + 1, "q_rad": float(q[i, j]),
-                                             "lower_rad": float(lo[j]), "upper_rad": float(hi[j])},
-                       f"joint_{j + 1} at {q[i, j]:.4f} rad outside [{lo[j]:.4f}, {hi[j]:.4f}] "
-                       f"(limits minus {math.degrees(self.config.joints.position_margin_rad):.1f}° margin)"):
-                    return rep
-        fd_v = np.diff(q, axis=0) / dt[:, None]
-        fd_a = np.diff(qd, axis=0) / dt[:, None]
-        fd_j = np.diff(qdd, axis=0) / dt[:, None]
-        for rule, sampled, fd, lim, unit in (("joint_velocity", qd, fd_v, vmax, "rad/s"),
-                                             ("joint_acceleration", qdd, fd_a, amax, "rad/s²"),
-                                             ("joint_jerk", None, fd_j, jmax, "rad/s³")):
-            if not want(rule):
-                continue
-            tol = lim * (1.0 + 1e-9) + 1e-9
-            worst_fd = np.abs(fd) - tol
-            bad_fd = worst_fd > 0
-            bad_s = (np.abs(sampled) - tol > 0) if sampled is not None else np.zeros_like(q, dtype=bool)
-            if bad_fd.any() or bad_s.any():
-                cand = []
-                if bad_s.any():
-                    i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad_s)), bad_s.shape))
-                    assert sampled is not None  # bad_s is all False without samples
-                    cand.append((i, j, float(sampled[i, j])))
-                if bad_fd.any():
-                    i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad_fd)), bad_fd.shape))
-                    cand.append((i, j, float(fd[i, j])))
-                i, j, val = min(cand)
-                name = rule.split("_")[1]
-                if add(rule, i, {"joint": j + 1, "value": val, "limit": float(lim[j])},
-                       f"joint_{j + 1} {name} {abs(val):.4f} {unit} exceeds {lim[j]:.4f} {unit}"):
-                    return rep
-        if want("consistency"):
-            # trapezoid rule errors of an exact jerk-limited profile: |Δq/Δt − mean qd| ≤ j dt²/12,
-            # |Δqd/Δt − mean qdd| ≤ j dt/4; anything beyond means a field disagrees with the others
-            dtc = dt[:, None]
-            ev = np.abs(fd_v - 0.5 * (qd[1:] + qd[:-1])) - (jmax * dtc ** 2 / 12 + 1e-6 + 1e-9 * vmax)
-            ea = np.abs(fd_a - 0.5 * (qdd[1:] + qdd[:-1])) - (jmax * dtc / 4 + 1e-6 + 1e-9 * amax)
-            for what, e in (("velocity", ev), ("acceleration", ea)):
-                if (e > 0).any():
-                    i, j = (int(k) for k in np.unravel_index(int(np.argmax(e > 0)), e.shape))
-                    if add("consistency", i, {"joint": int(j) + 1, "field": what, "excess": float(e[i, j])},
-                           f"joint_{j + 1}: sampled {what} disagrees with the positions by "
-                           f"{float(e[i, j]):.3g} beyond the allowed error"):
-                        return rep
-
-        # --- geometry on every sample ------------------------------------------------------
-        if self._tool_version != self.kin.tool_version:
-            self._build_bodies()
-        t_geo = time.perf_counter()
-        R, p = self._batch.frames(q)
-        X, Y, Z = self._body_xyz(R, p)  # sphere centres, each N×S
-        radii = self._sph_radius
-        tcp = p[:, 7]
-        zones = self.config.zones
-        if want("workspace"):
-            ws = zones.workspace
-            out = -ws.signed_distance_xyz(X, Y, Z) < radii - 1e-12
-            out_tcp = ws.signed_distance(tcp) > 0
-            if out.any() or out_tcp.any():
-                i1 = int(np.argmax(out.any(axis=1))) if out.any() else n
-                i2 = int(np.argmax(out_tcp)) if out_tcp.any() else n
-                i = min(i1, i2)
-                if i == i1:
-                    k = int(np.argmax(out[i]))
-                    body, where = self._sph_name[k], np.array([X[i, k], Y[i, k], Z[i, k]])
-                else:
-                    body, where = "tcp", tcp[i]
-                if add("workspace", i, {"body": body, "point_m": [float(x) for x in where]},
-                       f"{body} leaves the workspace box at {np.round(where, 3).tolist()} m"):
-                    return rep
-        if want("keep_out"):
-            keep = zones.keep_out
-            if keep:
-                d, which = min_signed_distance_xyz(keep, X, Y, Z)
-                clearance = d - radii
-                rep.min_keep_out_clearance_m = float(clearance.min())
-                bad = clearance < zones.keep_out_margin_m
-                if bad.any():
-                    i = int(np.argmax(bad.any(axis=1)))
-                    k = int(np.argmin(clearance[i]))
-                    zn = keep[int(which[i, k])].name
-                    if add("keep_out", i, {"body": self._sph_name[k], "zone": zn,
-                                           "clearance_m": float(clearance[i, k]),
-                                           "required_m": zones.keep_out_margin_m},
-                           f"{self._sph_name[k]} {clearance[i, k]:.3f} m from keep-out {zn!r} "
-                           f"(required {zones.keep_out_margin_m:.3f} m)"):
-                        return rep
-        need_skin = want("standoff") or want("patient_speed") or want("collision")
-        tree, skin_corr = self._skin(ctx.skin_points) if need_skin else (None, 0.0)
-        scols = self._sph_scanner
-        sX, sY, sZ = X[:, scols], Y[:, scols], Z[:, scols]  # N×K scanner spheres
-        sr = radii[scols]
-        skin_d = None
-        if tree is not None and want("standoff"):
-            # only distances below the standoff matter exactly: a small search radius keeps the
-            # KD-tree query cheap (farther points come back as inf)
-            bound = zones.min_standoff_m + float(sr.max()) + skin_corr + 1e-6
-            pts = np.stack([sX.ravel(), sY.ravel(), sZ.ravel()], axis=1)
-            dist, _ = tree.query(pts, k=1, distance_upper_bound=bound)
-            skin_d = dist.reshape(sX.shape) - sr - skin_corr
-        if want("standoff") and skin_d is not None:
-            rep.min_standoff_m = float(skin_d.min())
-            bad = skin_d < zones.min_standoff_m
-            if bad.any():
-                i = int(np.argmax(bad.any(axis=1)))
-                if add("standoff", i, {"distance_m": float(skin_d[i].min()), "min_m": zones.min_standoff_m},
-                       f"scanner body {skin_d[i].min():.3f} m from the skin (minimum {zones.min_standoff_m:.3f} m)"):
-                    return rep
-        if want("patient_speed"):
-            in_zone = np.zeros(n, dtype=bool)
-            if zones.patient:
-                dz, _ = min_signed_distance_xyz(list(zones.patient), sX, sY, sZ)
-                in_zone |= ((dz - sr) <= zones.patient_zone_distance_m).any(axis=1)
-                dz_tcp, _ = min_signed_distance(list(zones.patient), tcp)
-                in_zone |= dz_tcp <= zones.patient_zone_distance_m
-            if tree is not None:
-                # measured from the skin points' bounding box: never farther than from the points,
-                # so the zone can only come out larger (stricter), never smaller
-                skin_box = BoxZone(name="skin", lo=tuple(tree.mins - 1e-6), hi=tuple(tree.maxes + 1e-6))
-                dz = skin_box.signed_distance_xyz(sX, sY, sZ) - sr
-                in_zone |= (dz <= zones.patient_zone_distance_m).any(axis=1)
-                in_zone |= skin_box.signed_distance(tcp) <= zones.patient_zone_distance_m
-            if in_zone.any():
-                # the fastest point of a rigid box is one of its corners
-                corners = R[:, 7] @ self._scanner_corners_f.T + tcp[:, :, None]  # N×3×8
-                dc = np.diff(corners, axis=0)
-                v_body = np.sqrt((dc * dc).sum(axis=1)).max(axis=1) / dt
-                v_tcp = np.linalg.norm(np.diff(tcp, axis=0), axis=1) / dt
-                iz = in_zone[:-1] | in_zone[1:]
-                ps = self.config.patient_speed
-                r_body = np.where(iz, v_body / ps.max_body_speed_m_s, 0.0)
-                r_tcp = np.where(iz, v_tcp / ps.max_tcp_speed_m_s, 0.0)
-                ratio = np.maximum(r_body, r_tcp)
-                rep.max_patient_speed_ratio = float(ratio.max()) if len(ratio) else 0.0
-                bad = ratio > 1.0 + 1e-9
-                if bad.any():
-                    i = int(np.argmax(bad))
-                    tcp_worse = r_tcp[i] >= r_body[i]
-                    what, v, lim = (("tcp", v_tcp[i], ps.max_tcp_speed_m_s) if tcp_worse
-                                    else ("scanner_body", v_body[i], ps.max_body_speed_m_s))
-                    if add("patient_speed", i, {"point": what, "speed_m_s": float(v), "limit_m_s": lim},
-                           f"{what} at {v * 1000:.0f} mm/s in the patient zone (limit {lim * 1000:.0f} mm/s)"):
-                        return rep
-        rep.times_s["geometry"] = time.perf_counter() - t_geo
-
-        # --- collision, subsampled by the motion bound ----------------------------------------
-        if want("collision"):
-            t_col = time.perf_counter()
-            qs, ts = self.collision_samples(trajectory)
-            rep.collision_checks = len(qs)
-            for qc, tc in zip(qs, ts):
-                if self.collision.in_collision(qc):
-                    pairs = self.collision.check(qc).pairs
-                    i = int(np.searchsorted(t, tc, side="right") - 1)
-                    rep.violations.append(Violation(
-                        "collision", i, float(tc), {"pairs": pairs, "q_rad": [float(x) for x in qc]},
-                        f"collision within {self._collision_margin_m * 1000:.0f} mm margin: "
-                        + ", ".join(f"{a}–{b}" for a, b in pairs[:4])))
+            t_rule = time.perf_counter()
+            found = rule.check(ev)
+            ev.report.times_s[rule.kind] = ev.report.times_s.get(rule.kind, 0.0) + time.perf_counter() - t_rule
+            if found:
+                ev.report.violations.extend(found[:1] if stop_at_first else found)
+                if stop_at_first or rule.always:
                     break
-            rep.times_s["collision"] = time.perf_counter() - t_col
-        rep.times_s["total"] = time.perf_counter() - t_start
-        return rep
+        ev.report.times_s["total"] = time.perf_counter() - t_start
+        return ev.report
 
     def collision_samples(self, trajectory: JointTrajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(configurations, times) where collisions are checked: consecutive ones at most
@@ -682,3 +470,335 @@ class TrajectoryGate:
         qc = q[idx] + f[:, None] * (q[idx + 1] - q[idx])
         tc = t[idx] + f * (t[idx + 1] - t[idx])
         return qc, tc
+
+
+# ---------------------------------------------------------------------------------------------------
+# The rules, one small function each, in evaluation order (the module docstring's table). A rule gets
+# the evaluation (the trajectory, the measured pose, limits, and geometry computed once for all rules
+# that need it) and returns what it found, first offence first.
+
+
+class _Evaluation:
+    """Shared inputs of one evaluation; derived arrays are computed on first use and kept."""
+
+    def __init__(self, gate: TrajectoryGate, trajectory: JointTrajectory, measured_q: ArrayLike,
+                 context: GateContext) -> None:
+        self.gate, self.ctx = gate, context
+        self.t, self.q, self.qd, self.qdd = trajectory.t_s, trajectory.q, trajectory.qd, trajectory.qdd
+        self.trajectory = trajectory
+        self.mq = np.asarray(measured_q, dtype=np.float64).reshape(-1)
+        self.n = len(self.t)
+        self.report = GateReport([])
+        self._cache: dict[str, Any] = {}
+
+    def violation(self, rule: str, idx: int, values: dict[str, Any], msg: str) -> Violation:
+        i = int(np.clip(idx, 0, self.n - 1))
+        return Violation(rule, i, float(self.t[i]), values, msg)
+
+    def _memo(self, key: str, make):
+        if key not in self._cache:
+            self._cache[key] = make()
+        return self._cache[key]
+
+    @property
+    def dt(self) -> NDArray[np.float64]:
+        return self._memo("dt", lambda: np.diff(self.t))
+
+    @property
+    def limits(self):
+        return self._memo("limits", self.gate._limits)
+
+    def finite_differences(self):
+        """(Δq/Δt, Δqd/Δt, Δqdd/Δt) per interval."""
+        dt = self.dt[:, None]
+        return self._memo("fd", lambda: (np.diff(self.q, axis=0) / dt, np.diff(self.qd, axis=0) / dt,
+                                         np.diff(self.qdd, axis=0) / dt))
+
+    def geometry(self):
+        """(R, p, X, Y, Z): frame rotations/origins and body-sphere centres for every sample."""
+        def make():
+            gate = self.gate
+            if gate._tool_version != gate.kin.tool_version:
+                gate._build_bodies()
+            R, p = gate._batch.frames(self.q)
+            return (R, p, *gate._body_xyz(R, p))
+        return self._memo("geometry", make)
+
+    def skin(self):
+        """(KD-tree of the skin points, distance correction); also gives the collision copy the cloud."""
+        return self._memo("skin", lambda: self.gate._skin(self.ctx.skin_points))
+
+    def scanner_spheres(self):
+        """(X, Y, Z, radii) of the scanner body's spheres, each N×K."""
+        def make():
+            _, _, X, Y, Z = self.geometry()
+            cols = self.gate._sph_scanner
+            return X[:, cols], Y[:, cols], Z[:, cols], self.gate._sph_radius[cols]
+        return self._memo("scanner", make)
+
+
+def _rule_structure(ev: _Evaluation) -> list[Violation]:
+    t, q, qd, qdd, mq = ev.t, ev.q, ev.qd, ev.qdd, ev.mq
+    finite = all(np.all(np.isfinite(a)) for a in (t, q, qd, qdd)) and bool(np.all(np.isfinite(mq)))
+    if q.ndim != 2 or q.shape[1] != DOF or mq.shape != (DOF,) or not finite:
+        return [ev.violation("structure", 0, {"dof": int(q.shape[1]) if q.ndim == 2 else -1,
+                                              "measured_dof": int(mq.size), "finite": finite},
+                             f"need {DOF} joints and finite values (trajectory {q.shape}, measured {mq.shape}, "
+                             f"finite={finite})")]
+    found = []
+    dt, g = ev.dt, ev.gate.config.gate
+    if np.any(dt <= 0) or abs(t[0]) > 1e-12:
+        found.append(ev.violation("structure", int(np.argmax(dt <= 0)) if np.any(dt <= 0) else 0, {},
+                                  "sample times must start at 0 and increase strictly"))
+    elif float(dt.max()) > g.max_sample_period_s + 1e-12:
+        i = int(np.argmax(dt))
+        found.append(ev.violation("structure", i, {"sample_period_s": float(dt[i]), "max_s": g.max_sample_period_s},
+                                  f"samples {dt[i] * 1000:.1f} ms apart (max {g.max_sample_period_s * 1000:.1f} ms): "
+                                  f"motion between samples would go unchecked"))
+    if t[-1] > g.max_duration_s:
+        found.append(ev.violation("structure", ev.n - 1, {"duration_s": float(t[-1]), "max_s": g.max_duration_s},
+                                  f"duration {t[-1]:.1f} s exceeds {g.max_duration_s:g} s"))
+    return found
+
+
+def _rule_start_pose(ev: _Evaluation) -> list[Violation]:
+    tol = ev.gate.config.gate.start_tolerance_rad
+    dev = np.abs(ev.q[0] - ev.mq)
+    if float(dev.max()) <= tol:
+        return []
+    j = int(np.argmax(dev))
+    return [ev.violation("start_pose", 0, {"joint": j + 1, "trajectory_rad": float(ev.q[0, j]),
+                                           "measured_rad": float(ev.mq[j]), "tolerance_rad": tol},
+                         f"starts {math.degrees(dev[j]):.3f}° from the measured pose at joint_{j + 1} "
+                         f"(tolerance {math.degrees(tol):.3f}°)")]
+
+
+def _at_rest(rule: str, i: int, ev: _Evaluation) -> list[Violation]:
+    g = ev.gate.config.gate
+    v_, a_ = np.abs(ev.qd[i]), np.abs(ev.qdd[i])
+    if float(v_.max()) <= g.rest_velocity_rad_s and float(a_.max()) <= g.rest_acceleration_rad_s2:
+        return []
+    j = int(np.argmax(np.maximum(v_ / g.rest_velocity_rad_s, a_ / g.rest_acceleration_rad_s2)))
+    return [ev.violation(rule, i, {"joint": j + 1, "velocity_rad_s": float(ev.qd[i, j]),
+                                   "acceleration_rad_s2": float(ev.qdd[i, j])},
+                         f"joint_{j + 1} not at rest (qd {ev.qd[i, j]:.4f} rad/s, qdd {ev.qdd[i, j]:.4f} rad/s²)")]
+
+
+def _rule_start_at_rest(ev: _Evaluation) -> list[Violation]:
+    return _at_rest("start_at_rest", 0, ev)
+
+
+def _rule_end_at_rest(ev: _Evaluation) -> list[Violation]:
+    return _at_rest("end_at_rest", ev.n - 1, ev)
+
+
+def _rule_joint_position(ev: _Evaluation) -> list[Violation]:
+    lo, hi = ev.limits[:2]
+    q = ev.q
+    bad = (q < lo - _EPS) | (q > hi + _EPS)
+    if not bad.any():
+        return []
+    i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad)), bad.shape))
+    margin = math.degrees(ev.gate.config.joints.position_margin_rad)
+    return [ev.violation("joint_position", i, {"joint": j + 1, "q_rad": float(q[i, j]),
+                                               "lower_rad": float(lo[j]), "upper_rad": float(hi[j])},
+                         f"joint_{j + 1} at {q[i, j]:.4f} rad outside [{lo[j]:.4f}, {hi[j]:.4f}] "
+                         f"(limits minus {margin:.1f}° margin)")]
+
+
+def _derivative_limit(rule: str, sampled, fd, lim, unit: str, ev: _Evaluation) -> list[Violation]:
+    """max(|sampled|, |finite difference|) ≤ limit; the earliest offending sample or interval is named."""
+    tol = lim * (1.0 + 1e-9) + 1e-9
+    bad_fd = np.abs(fd) - tol > 0
+    bad_s = (np.abs(sampled) - tol > 0) if sampled is not None else np.zeros_like(ev.q, dtype=bool)
+    if not (bad_fd.any() or bad_s.any()):
+        return []
+    cand = []
+    if bad_s.any():
+        i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad_s)), bad_s.shape))
+        cand.append((i, j, float(sampled[i, j])))
+    if bad_fd.any():
+        i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad_fd)), bad_fd.shape))
+        cand.append((i, j, float(fd[i, j])))
+    i, j, val = min(cand)
+    name = rule.split("_")[1]
+    return [ev.violation(rule, i, {"joint": j + 1, "value": val, "limit": float(lim[j])},
+                         f"joint_{j + 1} {name} {abs(val):.4f} {unit} exceeds {lim[j]:.4f} {unit}")]
+
+
+def _rule_joint_velocity(ev: _Evaluation) -> list[Violation]:
+    return _derivative_limit("joint_velocity", ev.qd, ev.finite_differences()[0], ev.limits[2], "rad/s", ev)
+
+
+def _rule_joint_acceleration(ev: _Evaluation) -> list[Violation]:
+    return _derivative_limit("joint_acceleration", ev.qdd, ev.finite_differences()[1], ev.limits[3], "rad/s²", ev)
+
+
+def _rule_joint_jerk(ev: _Evaluation) -> list[Violation]:
+    return _derivative_limit("joint_jerk", None, ev.finite_differences()[2], ev.limits[4], "rad/s³", ev)
+
+
+def _rule_consistency(ev: _Evaluation) -> list[Violation]:
+    # trapezoid rule errors of an exact jerk-limited profile: |Δq/Δt − mean qd| ≤ j dt²/12,
+    # |Δqd/Δt − mean qdd| ≤ j dt/4; anything beyond means a field disagrees with the others
+    fd_v, fd_a, _ = ev.finite_differences()
+    _, _, vmax, amax, jmax = ev.limits
+    qd, qdd, dtc = ev.qd, ev.qdd, ev.dt[:, None]
+    ev_ = np.abs(fd_v - 0.5 * (qd[1:] + qd[:-1])) - (jmax * dtc ** 2 / 12 + 1e-6 + 1e-9 * vmax)
+    ea = np.abs(fd_a - 0.5 * (qdd[1:] + qdd[:-1])) - (jmax * dtc / 4 + 1e-6 + 1e-9 * amax)
+    found = []
+    for what, e in (("velocity", ev_), ("acceleration", ea)):
+        if (e > 0).any():
+            i, j = (int(k) for k in np.unravel_index(int(np.argmax(e > 0)), e.shape))
+            found.append(ev.violation("consistency", i, {"joint": j + 1, "field": what, "excess": float(e[i, j])},
+                                      f"joint_{j + 1}: sampled {what} disagrees with the positions by "
+                                      f"{float(e[i, j]):.3g} beyond the allowed error"))
+    return found
+
+
+def _rule_workspace(ev: _Evaluation) -> list[Violation]:
+    _, p, X, Y, Z = ev.geometry()
+    gate, ws, tcp = ev.gate, ev.gate.config.zones.workspace, p[:, 7]
+    out = -ws.signed_distance_xyz(X, Y, Z) < gate._sph_radius - 1e-12
+    out_tcp = ws.signed_distance(tcp) > 0
+    if not (out.any() or out_tcp.any()):
+        return []
+    i1 = int(np.argmax(out.any(axis=1))) if out.any() else ev.n
+    i2 = int(np.argmax(out_tcp)) if out_tcp.any() else ev.n
+    i = min(i1, i2)
+    if i == i1:
+        k = int(np.argmax(out[i]))
+        body, where = gate._sph_name[k], np.array([X[i, k], Y[i, k], Z[i, k]])
+    else:
+        body, where = "tcp", tcp[i]
+    return [ev.violation("workspace", i, {"body": body, "point_m": [float(x) for x in where]},
+                         f"{body} leaves the workspace box at {np.round(where, 3).tolist()} m")]
+
+
+def _rule_keep_out(ev: _Evaluation) -> list[Violation]:
+    zones = ev.gate.config.zones
+    if not zones.keep_out:
+        return []
+    _, _, X, Y, Z = ev.geometry()
+    d, which = min_signed_distance_xyz(zones.keep_out, X, Y, Z)
+    clearance = d - ev.gate._sph_radius
+    ev.report.min_keep_out_clearance_m = float(clearance.min())
+    bad = clearance < zones.keep_out_margin_m
+    if not bad.any():
+        return []
+    i = int(np.argmax(bad.any(axis=1)))
+    k = int(np.argmin(clearance[i]))
+    body, zn = ev.gate._sph_name[k], zones.keep_out[int(which[i, k])].name
+    return [ev.violation("keep_out", i, {"body": body, "zone": zn, "clearance_m": float(clearance[i, k]),
+                                         "required_m": zones.keep_out_margin_m},
+                         f"{body} {clearance[i, k]:.3f} m from keep-out {zn!r} "
+                         f"(required {zones.keep_out_margin_m:.3f} m)")]
+
+
+def _rule_standoff(ev: _Evaluation) -> list[Violation]:
+    tree, skin_corr = ev.skin()
+    if tree is None:
+        return []
+    zones = ev.gate.config.zones
+    sX, sY, sZ, sr = ev.scanner_spheres()
+    # only distances below the standoff matter exactly: a small search radius keeps the KD-tree
+    # query cheap (farther points come back as inf)
+    bound = zones.min_standoff_m + float(sr.max()) + skin_corr + 1e-6
+    pts = np.stack([sX.ravel(), sY.ravel(), sZ.ravel()], axis=1)
+    dist, _ = tree.query(pts, k=1, distance_upper_bound=bound)
+    skin_d = dist.reshape(sX.shape) - sr - skin_corr
+    ev.report.min_standoff_m = float(skin_d.min())
+    bad = skin_d < zones.min_standoff_m
+    if not bad.any():
+        return []
+    i = int(np.argmax(bad.any(axis=1)))
+    return [ev.violation("standoff", i, {"distance_m": float(skin_d[i].min()), "min_m": zones.min_standoff_m},
+                         f"scanner body {skin_d[i].min():.3f} m from the skin (minimum {zones.min_standoff_m:.3f} m)")]
+
+
+def _rule_patient_speed(ev: _Evaluation) -> list[Violation]:
+    gate, zones = ev.gate, ev.gate.config.zones
+    R, p, _, _, _ = ev.geometry()
+    tcp = p[:, 7]
+    sX, sY, sZ, sr = ev.scanner_spheres()
+    tree, _ = ev.skin()
+    in_zone = np.zeros(ev.n, dtype=bool)
+    if zones.patient:
+        dz, _ = min_signed_distance_xyz(list(zones.patient), sX, sY, sZ)
+        in_zone |= ((dz - sr) <= zones.patient_zone_distance_m).any(axis=1)
+        dz_tcp, _ = min_signed_distance(list(zones.patient), tcp)
+        in_zone |= dz_tcp <= zones.patient_zone_distance_m
+    if tree is not None:
+        # measured from the skin points' bounding box: never farther than from the points, so the
+        # zone can only come out larger (stricter), never smaller
+        skin_box = BoxZone(name="skin", lo=tuple(tree.mins - 1e-6), hi=tuple(tree.maxes + 1e-6))
+        dz = skin_box.signed_distance_xyz(sX, sY, sZ) - sr
+        in_zone |= (dz <= zones.patient_zone_distance_m).any(axis=1)
+        in_zone |= skin_box.signed_distance(tcp) <= zones.patient_zone_distance_m
+    if not in_zone.any():
+        return []
+    # the fastest point of a rigid box is one of its corners
+    dt = ev.dt
+    corners = R[:, 7] @ gate._scanner_corners_f.T + tcp[:, :, None]  # N×3×8
+    dc = np.diff(corners, axis=0)
+    v_body = np.sqrt((dc * dc).sum(axis=1)).max(axis=1) / dt
+    v_tcp = np.linalg.norm(np.diff(tcp, axis=0), axis=1) / dt
+    iz = in_zone[:-1] | in_zone[1:]
+    ps = gate.config.patient_speed
+    r_body = np.where(iz, v_body / ps.max_body_speed_m_s, 0.0)
+    r_tcp = np.where(iz, v_tcp / ps.max_tcp_speed_m_s, 0.0)
+    ratio = np.maximum(r_body, r_tcp)
+    ev.report.max_patient_speed_ratio = float(ratio.max()) if len(ratio) else 0.0
+    bad = ratio > 1.0 + 1e-9
+    if not bad.any():
+        return []
+    i = int(np.argmax(bad))
+    what, v, lim = (("tcp", v_tcp[i], ps.max_tcp_speed_m_s) if r_tcp[i] >= r_body[i]
+                    else ("scanner_body", v_body[i], ps.max_body_speed_m_s))
+    return [ev.violation("patient_speed", i, {"point": what, "speed_m_s": float(v), "limit_m_s": lim},
+                         f"{what} at {v * 1000:.0f} mm/s in the patient zone (limit {lim * 1000:.0f} mm/s)")]
+
+
+def _rule_collision(ev: _Evaluation) -> list[Violation]:
+    gate = ev.gate
+    ev.skin()  # the private collision copy holds the scanned cloud from here on
+    qs, ts = gate.collision_samples(ev.trajectory)
+    ev.report.collision_checks = len(qs)
+    for qc, tc in zip(qs, ts):
+        if gate.collision.in_collision(qc):
+            pairs = gate.collision.check(qc).pairs
+            i = int(np.searchsorted(ev.t, tc, side="right") - 1)
+            return [Violation("collision", i, float(tc), {"pairs": pairs, "q_rad": [float(x) for x in qc]},
+                              f"collision within {gate._collision_margin_m * 1000:.0f} mm margin: "
+                              + ", ".join(f"{a}–{b}" for a, b in pairs[:4]))]
+    return []
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One gate rule: ``name`` as reported in ``GateRejection.rule``; ``kind`` groups its time in
+    ``GateReport.times_s``; an ``always`` rule runs whatever subset is asked for, and its violations
+    end the evaluation (nothing else can be judged on a malformed trajectory)."""
+
+    name: str
+    check: Callable[[_Evaluation], list[Violation]]
+    kind: str = "joint"
+    always: bool = False
+
+
+RULES: tuple[Rule, ...] = (
+    Rule("structure", _rule_structure, always=True),
+    Rule("start_pose", _rule_start_pose),
+    Rule("start_at_rest", _rule_start_at_rest),
+    Rule("end_at_rest", _rule_end_at_rest),
+    Rule("joint_position", _rule_joint_position),
+    Rule("joint_velocity", _rule_joint_velocity),
+    Rule("joint_acceleration", _rule_joint_acceleration),
+    Rule("joint_jerk", _rule_joint_jerk),
+    Rule("consistency", _rule_consistency),
+    Rule("workspace", _rule_workspace, kind="geometry"),
+    Rule("keep_out", _rule_keep_out, kind="geometry"),
+    Rule("standoff", _rule_standoff, kind="geometry"),
+    Rule("patient_speed", _rule_patient_speed, kind="geometry"),
+    Rule("collision", _rule_collision, kind="collision"),
+)
