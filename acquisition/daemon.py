@@ -358,7 +358,7 @@ class Daemon:
     # ------------------------------------------------------------------ bus
     async def _on_command(self, name: str, cmd) -> dict[str, Any]:
         if isinstance(cmd, StartCommand):
-            run = self.start_scan(ScanRequest(cmd.max_views, cmd.time_budget_s, cmd.request_id))
+            run = self.start_scan(ScanRequest(cmd.max_views, cmd.time_budget_s, cmd.request_id, source="cmd/start"))
             return {"scan_id": run.scan_id, "state": self.state.value}
         if isinstance(cmd, AbortCommand):
             if not self.abort(cmd.reason):

@@ -4,7 +4,7 @@
 standoff, with the spherical fallback when that pose is unreachable). ``NbvPlanner.plan`` runs one
 iteration on the current reconstruction and returns the next view or a stop decision:
 
-* ``view_budget`` — the configured number of views has been issued;
+* ``view_budget`` — the configured number of views has been taken (issued and not refused);
 * ``time_budget`` — the scan has run longer than the configured time;
 * ``no_hypotheses`` — no hypothesis (or reachable stand-in) is predicted to see enough: at least
   ``min_visible_points`` and ``min_gain_fraction`` of the model (seed: "no recording hypotheses
@@ -53,7 +53,9 @@ Three ways to count Nv (``nv_mode``):
   evaluation harness (``woundscan nbv-eval --nv-mode seed|gain``) measures both.
 
 The planner remembers every view it issued (also ones that were not accepted into the model), so
-a view whose scan failed to register is not proposed again.
+a view whose scan failed to register is not proposed again. A view the station could not move to
+(the safety gate refused the trajectory: nothing was scanned) is reported with ``view_refused``:
+it stays remembered, so it is not proposed again, but it does not count against ``max_views``.
 """
 
 from __future__ import annotations
@@ -103,7 +105,7 @@ class PlannerConfig(StrictModel):
     surface: SurfaceGainConfig = SurfaceGainConfig()
     scoring: ScoringConfig = ScoringConfig()
     reachability: ReachabilityConfig = ReachabilityConfig()
-    max_views: int = Field(12, ge=1, le=200, description="view budget: stop after this many issued views")
+    max_views: int = Field(12, ge=1, le=200, description="view budget: stop after this many views taken (issued, not refused)")
     time_budget_s: float = Field(900.0, gt=0.0, le=86400.0, description="stop planning once the scan ran this long")
     min_visible_points: int = Field(15, ge=0, le=1_000_000,
                                     description="a hypothesis must see at least this many target points to be useful")
@@ -330,6 +332,7 @@ class NbvPlanner:
         self._step_hcfg = self.config.hypotheses.model_copy(
             update={"frontier_points_per_cluster": self.config.step_points_per_cluster})
         self.issued: list[ViewHypothesis] = []
+        self.refused = 0  # issued views the station never took (view_refused): not in the view budget
         self.iterations = 0
         self.last_stats = SelectionStats()  # reachability bookkeeping of the latest iteration
         self._model_sizes: dict[int, int] = {}  # model points in the VOI, by number of views in the model
@@ -344,6 +347,17 @@ class NbvPlanner:
     def _issue(self, hyp: ViewHypothesis) -> ViewHypothesis:
         self.issued.append(hyp)
         return hyp
+
+    def view_refused(self) -> None:
+        """The last issued view was not taken (its move was refused, the arm did not move)."""
+        if len(self.issued) - self.refused <= 0:
+            raise ValueError("view_refused: no issued view left to refuse")
+        self.refused += 1
+
+    @property
+    def views_taken(self) -> int:
+        """Issued views that were not refused: what ``max_views`` counts."""
+        return len(self.issued) - self.refused
 
     def _last_q(self, q_current: NDArray | None) -> NDArray | None:
         if q_current is not None:
@@ -386,7 +400,7 @@ class NbvPlanner:
         timings: dict[str, float] = {}
         t_start = time.perf_counter()
         self.iterations += 1
-        if len(self.issued) >= cfg.max_views or len(model.views) >= cfg.max_views:
+        if self.views_taken >= cfg.max_views or len(model.views) >= cfg.max_views:
             return self._stop("view_budget", timings)
         if elapsed_s >= cfg.time_budget_s:
             return self._stop("time_budget", timings)

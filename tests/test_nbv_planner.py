@@ -227,6 +227,30 @@ def test_time_and_view_budgets(pit):
     assert p.plan(model, elapsed_s=0.0).next_view is not None
 
 
+def test_a_refused_view_is_not_counted_against_the_view_budget(pit):
+    """max_views 3 gave 2 views when the gate refused one move: the refused view counted as taken."""
+    v, t, _ = pit
+    model = FakeModel(v, t, _voi())
+    p = NbvPlanner(GainConfig(max_views=3), FakeReach())
+    r = p.initial_view(WOUND, UP)
+    model.add_scan(r.next_view.T_base_scanner)
+    refused = p.plan(model).next_view  # the station could not move there: nothing scanned
+    p.view_refused()
+    assert p.views_taken == 1 and len(p.issued) == 2
+    taken = []
+    while True:
+        r = p.plan(model)
+        if r.stop.stop:
+            break
+        assert not too_similar(r.next_view.T_base_scanner, [refused.T_base_scanner], p.config.reachability)
+        model.add_scan(r.next_view.T_base_scanner)
+        taken.append(r.next_view)
+    assert r.stop.reason == "view_budget"
+    assert len(model.views) == 3 and len(taken) == 2 and p.views_taken == 3 and len(p.issued) == 4
+    with pytest.raises(ValueError, match="no issued view"):
+        NbvPlanner(GainConfig(), FakeReach()).view_refused()
+
+
 def test_flat_skin_seen_once_has_no_hypotheses():
     v, t = heightfield_mesh(lambda X, Y: np.zeros_like(X), half_extent_m=0.06, step_m=0.001)
     model = FakeModel(v, t, Box(WOUND - [0.03, 0.03, 0.01], WOUND + [0.03, 0.03, 0.01]))
