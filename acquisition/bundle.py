@@ -6,19 +6,23 @@
                        volume of interest, per-view poses and files, sim section (bench only)
   recording.mcap       the scan's MCAP recording (written by woundscan.acquisition.recorder)
   cloud.ply            fused 1 mm cloud cropped to the VOI: base frame, metres, float32 x y z,
-                       nx ny nz, uchar red green blue, int label
+                       nx ny nz, uchar red green blue, int label (inflated mask), and since format
+                       2 int label_tight (the detector's mask before inflation), int tissue, int
+                       n_views (views whose scans made the point)
   report.html          at-a-glance report (woundscan.acquisition.report), images embedded
   views/NNN/scan.ply   the view's scan: *scanner optical frame*, metres, x y z [nx ny nz]
                        [intensity] [red green blue]; manifest views[i].T_base_scanner maps it to base
   views/NNN/color.png  vision-module colour image (RGB, 8 bit)
   views/NNN/depth.png  vision-module depth, uint16 millimetres, 0 = no data
   views/NNN/mask.png   wound detection mask (inflated), 0 / 255
+  views/NNN/mask_tight.png  the detector's mask before inflation, 0 / 255 (format 2)
   views/NNN/tissue.png tissue labels per pixel (0 skin/background, 1 granulation, 2 fibrin,
                        3 necrosis), if the detector produced them
 ```
 
 Labels everywhere follow the scene-file convention: 0 skin/background, 1 granulation, 2 fibrin,
-3 necrosis (≥ 1 is wound). Everything is written incrementally and atomically (temp file +
+3 necrosis (≥ 1 is wound); −1 in the cloud's label fields: no colour camera saw the point.
+Format 2 only adds (fields, files, ``sim.ground_truth`` keys): a format-1 reader reads it. Everything is written incrementally and atomically (temp file +
 rename), so a crash mid-scan leaves the views acquired so far and a manifest with
 ``"complete": false``. Files are 0600 and directories 0700 (patient data); names contain the
 generated scan id and view numbers only. The methods do blocking file I/O: call them from a
@@ -56,12 +60,13 @@ from woundscan.nbv.types import Box
 log = logging.getLogger(__name__)
 
 FORMAT = "woundscan-bundle"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: cloud.ply label_tight / tissue / n_views, views/NNN/mask_tight.png
 SCAN_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 _SCAN_ID_RE = re.compile(SCAN_ID_PATTERN)
 _DIR_MODE = 0o700
 _FILE_MODE = 0o600
 LABELS = {0: "skin/background", 1: "granulation", 2: "fibrin", 3: "necrosis"}
+UNSEEN_LABEL = -1
 _VERSIONED_DISTRIBUTIONS = ("woundscan", "numpy", "scipy", "open3d", "opencv-python-headless", "pin", "coal",
                             "ruckig", "eclipse-zenoh", "mcap", "mcap-protobuf-support", "protobuf", "plyfile",
                             "pydantic", "onnxruntime", "scikit-learn")
@@ -150,7 +155,7 @@ def _png(img: NDArray, name: str, *, rgb: bool) -> bytes:
 
 
 def _ply_bytes(points: ArrayLike, *, normals=None, colors=None, labels=None, intensity=None,
-               comments: list[str]) -> bytes:
+               int_fields: dict[str, ArrayLike] | None = None, comments: list[str]) -> bytes:
     """Binary little-endian PLY vertex element via plyfile (Open3D's writer would drop ``label``)."""
     from plyfile import PlyData, PlyElement
 
@@ -188,6 +193,12 @@ def _ply_bytes(points: ArrayLike, *, normals=None, colors=None, labels=None, int
             raise BundleError(f"labels: expected {n} values, got {lb.shape[0]}")
         fields.append(("label", "<i4"))
         cols["label"] = lb.astype(np.int32)
+    for name, values in (int_fields or {}).items():
+        iv = np.asarray(values).reshape(-1)
+        if iv.shape[0] != n:
+            raise BundleError(f"{name}: expected {n} values, got {iv.shape[0]}")
+        fields.append((name, "<i4"))
+        cols[name] = iv.astype(np.int32)
     arr = np.empty(n, dtype=fields)
     for name, _ in fields:
         arr[name] = cols[name]
@@ -199,12 +210,17 @@ def _ply_bytes(points: ArrayLike, *, normals=None, colors=None, labels=None, int
 @dataclass
 class BundleCloud:
     """The fused model: N×3 points (base frame, m), optional N×3 colours (uint8 or 0..1), N×3
-    normals and N labels (0 skin/background, 1 granulation, 2 fibrin, 3 necrosis)."""
+    normals and N labels (0 skin/background, 1 granulation, 2 fibrin, 3 necrosis; from the inflated
+    mask), and for format 2 ``labels_tight`` (the same from the mask before inflation), ``tissue``
+    (class seen, whether wound or not) and ``n_views``; −1 = no colour camera saw the point."""
 
     points: NDArray[np.float64]
     colors: NDArray | None = None
     normals: NDArray | None = None
     labels: NDArray | None = None
+    labels_tight: NDArray | None = None
+    tissue: NDArray | None = None
+    n_views: NDArray | None = None
 
     @classmethod
     def from_open3d(cls, pcd: Any, labels: ArrayLike | None = None) -> "BundleCloud":
@@ -271,6 +287,14 @@ class BundleWriter:
                 "optical_frames": "z forward, x right, y down",
                 "cloud_frame": "base", "view_scan_frame": "scanner",
                 "labels": {str(k): v for k, v in LABELS.items()},
+                "label_unseen": UNSEEN_LABEL,
+                "label_unseen_meaning": "cloud.ply label, label_tight, tissue: no colour camera saw the point",
+                "cloud_fields": {
+                    "label": "wound label from the inflated detection mask (tissue class >= 1 inside, 0 outside)",
+                    "label_tight": "the same from the detector's mask before inflation (the wound's own edge)",
+                    "tissue": "tissue class the colour views saw (0..3), wound or not",
+                    "n_views": "number of views whose scans contributed to the point",
+                },
             },
             "recording": "recording.mcap",
             "cloud": None,
@@ -319,7 +343,7 @@ class BundleWriter:
                  T_base_scanner: ArrayLike, scan_points: ArrayLike, scan_normals: ArrayLike | None = None,
                  scan_intensity: ArrayLike | None = None, scan_colors: ArrayLike | None = None,
                  color: NDArray[np.uint8] | None = None, depth: NDArray[np.uint16] | None = None,
-                 mask: NDArray | None = None, tissue: NDArray | None = None,
+                 mask: NDArray | None = None, tissue: NDArray | None = None, mask_tight: NDArray | None = None,
                  T_base_scanner_prior: ArrayLike | None = None, registration: dict[str, Any] | None = None,
                  coverage: float | None = None, timings_s: dict[str, float] | None = None,
                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -360,6 +384,10 @@ class BundleWriter:
             m = (np.asarray(mask) != 0).astype(np.uint8) * 255
             _write_private(vdir / "mask.png", _png(m, f"view {index}: mask", rgb=False))
             files["mask"] = str(rel / "mask.png")
+        if mask_tight is not None:
+            m = (np.asarray(mask_tight) != 0).astype(np.uint8) * 255
+            _write_private(vdir / "mask_tight.png", _png(m, f"view {index}: mask_tight", rgb=False))
+            files["mask_tight"] = str(rel / "mask_tight.png")
         if tissue is not None:
             t = np.asarray(tissue)
             if t.dtype != np.uint8:
@@ -419,8 +447,11 @@ class BundleWriter:
         def crop(a):
             return None if a is None else np.asarray(a)[keep]
 
+        extra = {name: crop(a) for name, a in (("label_tight", cloud.labels_tight), ("tissue", cloud.tissue),
+                                               ("n_views", cloud.n_views)) if a is not None}
         _write_private(self.dir / "cloud.ply", _ply_bytes(
             pts[keep], normals=crop(cloud.normals), colors=crop(cloud.colors), labels=crop(cloud.labels),
+            int_fields=extra,
             comments=[f"woundscan fused cloud of scan {self.scan_id}", "frame base, unit m",
                       f"voxel {voxel_size_m} m, cropped to the volume of interest"]))
         self._manifest["cloud"] = {
@@ -429,7 +460,7 @@ class BundleWriter:
             "cropped_to_volume_of_interest": voi is not None,
             "properties": ["x", "y", "z"] + (["nx", "ny", "nz"] if cloud.normals is not None else [])
             + (["red", "green", "blue"] if cloud.colors is not None else [])
-            + (["label"] if cloud.labels is not None else []),
+            + (["label"] if cloud.labels is not None else []) + list(extra),
         }
         if metrics:
             self._manifest["metrics"].update(_jsonable(metrics))

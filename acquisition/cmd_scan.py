@@ -135,8 +135,8 @@ async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool =
         deviceset = DeviceSet(devs.arm_address, devs.scanner, devs.camera, devs.estop_config, devs.calibration)
         scene = devs.scene
         sim_info = {"scene": scene.name, "source": scene.source, "seed": cfg.sim.seed,
-                    "ground_truth": {k: scene.ground_truth[k] for k in ("perimeter_mm", "area_mm2", "volume_mm3")
-                                     if k in scene.ground_truth},
+                    # the phantom's complete truth (bundle format 2), for reporting the analysis' errors
+                    "ground_truth": {k: v for k, v in scene.ground_truth.items() if k != "rim_base"},
                     "injected_errors": cfg.sim.errors.model_dump(mode="json"), "time_scale": cfg.sim.time_scale}
     else:
         from woundscan.acquisition.hardware import hardware_devices

@@ -98,6 +98,7 @@ class ViewOutcome:
     # where the model sits in the base frame after this view: whether the in-scan hand-eye estimate
     # was applied and, if not, why (woundscan.nbv.registration.AnchorReport, as plain values; None = not anchored)
     anchor: dict[str, Any] | None = None
+    mask_tight: np.ndarray | None = None  # the detector's mask before inflation (bundle format 2)
 
 
 # --- array transport through shared memory ---------------------------------------------------
@@ -300,6 +301,12 @@ def _w_add_view(index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
     model = _STATE["model"]
     det = _STATE["detector"].detect(rgbd.color)
     mask = inflate_mask(det.mask, s.mask_inflate_px) if det.found else None
+    from woundscan.acquisition.colour_labels import ColourView
+
+    T_cs = inv(s.calibration.T_flange_color) @ s.calibration.T_flange_scanner
+    # the tight mask goes onto the fused cloud at the end, from the view's registered pose then
+    _STATE.setdefault("colour_views", {})[index] = ColourView(
+        np.eye(4), T_cs, rgbd.color_intrinsics, det.mask if det.found else None, det.tissue)
     pts, _, _ = scan.valid_points()
     cal = s.calibration
     T_color_scanner = inv(cal.T_flange_color) @ cal.T_flange_scanner
@@ -329,7 +336,7 @@ def _w_add_view(index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
                   "correction_m": value(a.correction_m), "conditioning_deg": value(a.conditioning_deg),
                   "residual_m": value(a.residual_m), "loo_spread_m": value(a.loo_spread_m)}
     return ViewOutcome(result, mask, det.tissue, det.found, len(view.points), len(model_pts), preview, cov,
-                       time.perf_counter() - t0, anchor)
+                       time.perf_counter() - t0, anchor, det.mask if det.found else None)
 
 
 def _w_plan(elapsed_s: float, q_current):
@@ -344,6 +351,18 @@ def _w_view_refused() -> int:
 
 def _w_fused(voxel_m: float):
     return _STATE["model"].fused_cloud(voxel_m)
+
+
+def _w_colour_labels(points):
+    """Tight wound label and tissue class of each fused point, voted by the accepted views."""
+    from dataclasses import replace
+
+    from woundscan.acquisition.colour_labels import fuse_colour_labels
+
+    known = _STATE.get("colour_views", {})
+    views = [replace(known[v.index], T_base_scanner=v.T_base_scanner) for v in _STATE["model"].views
+             if v.index in known and v.T_base_scanner is not None]
+    return fuse_colour_labels(points, views)
 
 
 def _w_setup_evaluator(scene) -> None:
@@ -488,3 +507,7 @@ class ComputeWorker:
 
     async def fused_cloud(self, voxel_m: float = 0.001):
         return await self._call("fused_cloud", _w_fused, voxel_m)
+
+    async def colour_labels(self, points) -> tuple[np.ndarray, np.ndarray]:
+        """(label_tight, tissue) per fused point (base frame): see woundscan.acquisition.colour_labels."""
+        return await self._call("colour_labels", _w_colour_labels, points)

@@ -474,6 +474,7 @@ class ScanRun:
                 time_s=scan.timestamp, q_measured=q, T_base_flange=T_base_flange,
                 T_base_scanner=T_base_scanner, T_base_scanner_prior=T_base_scanner_prior, scan_points=pts,
                 scan_normals=nrm, scan_intensity=inten, color=rgbd.color, depth=rgbd.depth, mask=out.mask,
+                mask_tight=getattr(out, "mask_tight", None),
                 tissue=out.tissue, registration={**_registration_dict(result), "anchor": out.anchor},
                 coverage=out.coverage_estimate,
                 extra={"hypothesis": hyp.kind, "score": float(hyp.score), "wound_detected": out.detected})
@@ -516,7 +517,11 @@ class ScanRun:
         metrics: dict[str, Any] = {}
         if self.ctx.evaluate is not None:
             metrics = await self.ctx.evaluate(fused.points, self._bundle_voi)
-        cloud = BundleCloud(points=fused.points, normals=fused.normals, colors=fused.colors, labels=fused.labels)
+        tight = tissue = None
+        if hasattr(self.ctx.compute, "colour_labels"):  # bundle format 2: the wound's own edge, for the analysis
+            tight, tissue = await self.ctx.compute.colour_labels(fused.points)
+        cloud = BundleCloud(points=fused.points, normals=fused.normals, colors=fused.colors, labels=fused.labels,
+                            labels_tight=tight, tissue=tissue, n_views=fused.views)
         await asyncio.to_thread(bundle.finish, cloud, reason, metrics=metrics or None)
         self._timed("finalize", time.perf_counter() - t)
         await asyncio.to_thread(self._publish_model, fused.points)

@@ -86,7 +86,7 @@ async def test_bundle_has_every_field_and_reads_with_standard_tools(tmp_path):
                 "calibration", "termination_reason", "volume_of_interest", "views", "recording", "cloud", "sim",
                 "timings_s", "report", "conventions"):
         assert key in m, key
-    assert m["format"] == "woundscan-bundle" and m["format_version"] == 1 and m["complete"] is True
+    assert m["format"] == "woundscan-bundle" and m["format_version"] == 2 and m["complete"] is True
     assert m["scan_id"] == scan_id and m["termination_reason"] == "no_hypotheses"
     assert m["end_time"] - m["start_time"] == pytest.approx(60.0) and m["start_time_utc"].endswith("Z")
     assert m["software"]["woundscan"] and m["software"]["open3d"] == o3d.__version__

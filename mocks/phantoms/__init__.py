@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, cKDTree
 
 from woundscan.core.transforms import apply, make_T, rotate
 from woundscan.mocks.phantoms import texture
@@ -165,12 +165,24 @@ def _build(spec: PhantomSpec, seed: int) -> tuple[Scene, PhantomGeometry]:
     tissue = {texture_name: float(areas[tgt & (tl == lab)].sum() / wound_area)
               for lab, texture_name in ((1, "granulation"), (2, "fibrin"), (3, "necrosis"))}
     depth_max = float(target.cavity_depth.max())
+    # in the wound's tangent plane: projected area, Feret length and the width across it
+    rq = target.rim_q
+    projected = 0.5 * abs(float(np.dot(rq[:, 0], np.roll(rq[:, 1], -1)) - np.dot(rq[:, 1], np.roll(rq[:, 0], -1))))
+    hull = rq[ConvexHull(rq).vertices]
+    dd = np.linalg.norm(hull[:, None, :] - hull[None, :, :], axis=2)
+    i, j = np.unravel_index(int(np.argmax(dd)), dd.shape)
+    axis = (hull[j] - hull[i]) / dd[i, j]
+    width = float(np.ptp(rq @ np.array([-axis[1], axis[0]])))
     gt: dict[str, Any] = {
         "perimeter_mm": closed_length(target.rim_xyz) * 1e3,
         "area_mm2": cap_area * 1e6,
         "volume_mm3": volume * 1e9,
         "wound_surface_area_mm2": wound_area * 1e6,
         "max_depth_mm": depth_max * 1e3,
+        "mean_depth_mm": volume / projected * 1e3,
+        "projected_area_mm2": projected * 1e6,
+        "length_mm": float(dd[i, j]) * 1e3,
+        "width_mm": width * 1e3,
         "tissue_area_fraction": tissue,
         "wound_center_base": to_base(c[None, :])[0].tolist(),
         "wound_normal_base": rotate(T_base_scene, target.normal).tolist(),
