@@ -14,13 +14,18 @@ def run(args: argparse.Namespace) -> int:
     if args.print_acl:
         print(json.dumps(site_acl(site), indent=2))
         return 0
-    init_router_logging(site.router.log_denials or args.log_denials)
+    log_filter = init_router_logging(site.router.log_denials or args.log_denials,
+                                     site.router.denial_summary_interval_s)
 
     def ready(r) -> None:
         print(f"ROUTER READY zid={r.zid} listen={','.join(site.router.listen)} stations="
               f"{','.join(s.name for s in site.stations)}", flush=True)
 
-    asyncio.run(serve(site, ready))
+    try:
+        asyncio.run(serve(site, ready))
+    finally:
+        if log_filter is not None:
+            log_filter.close()  # the repeats counted since the last summary
     return 0
 
 

@@ -25,7 +25,12 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
+import re
 import signal
+import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any, Literal
 
@@ -54,8 +59,13 @@ class RouterSection(StrictModel):
     listen: list[str] = Field(default_factory=lambda: ["tls/localhost:7447"],
                               description="endpoints to listen on; tls/ or quic/ only (mutual TLS)")
     tls: BusTlsConfig = Field(description="site CA, the router's certificate and key")
-    log_denials: bool = Field(False, description="log the ACL's decision per key and message kind (zenoh's trace "
-                                                 "log of the ACL: verbose, for audits and debugging a site file)")
+    log_denials: bool = Field(False, description="log the ACL's decisions (zenoh's trace log of the ACL, one per "
+                                                 "routed message): the first per subject, message kind and key "
+                                                 "in full, then a count of the repeats every "
+                                                 "denial_summary_interval_s")
+    denial_summary_interval_s: float = Field(60.0, ge=1.0, le=86400.0,
+                                             description="with log_denials: how often repeated decisions are counted "
+                                                         "in one line each")
     # The router relays every frame from a station to its monitors over its own links: the same
     # transport settings as the daemons' sessions (same defaults, limits and reasons as BusConfig's),
     # or a frame that left the station quickly queues behind zenoh's defaults at the router.
@@ -287,13 +297,138 @@ class Router:
         await self.close()
 
 
-def init_router_logging(log_denials: bool) -> None:
-    """zenoh's tracing log to stderr. Always: a line ``… did not match any configured ACL subject``
+# ACL decision lines of zenoh's trace log (1.x). The first for a session and key names the certificate:
+#   "… access_control: <zid> on Interface(lo)+CertCommonName(monitor-desk)+Transport(Tls)+<zid> is
+#    unauthorized to Put (ingress) on woundscan/ward3/cmd/start"
+# and every later message of that kind repeats it as "… access_control: Using cached result: <zid> is
+# unauthorized to Put (ingress) on woundscan/ward3/cmd/start".
+_DECISION_RE = re.compile(r"access_control: (?:Using cached result: )?(?P<subject>[0-9a-f]+)\b.*?"
+                          r"\bis (?P<verdict>unauthorized|authorized) to (?P<action>.+?) \((?P<flow>\w+)\) on "
+                          r"(?P<key>\S+)")
+_CN_RE = re.compile(r"CertCommonName\(([^)]*)\)")
+_ANSI_RE = re.compile(r"\x1b\[[0-9;]*m")
+
+
+class DecisionLogFilter:
+    """zenoh's ACL trace log has one line per routed message (41k lines in 6 minutes from one
+    misconfigured monitor). This passes the first line of each decision (subject, verdict, message
+    kind, flow, key) as zenoh wrote it, counts the repeats, and says how many there were at most
+    once per ``summary_interval_s`` per decision. Every other line passes unchanged."""
+
+    def __init__(self, summary_interval_s: float = 60.0, clock=time.monotonic) -> None:
+        self.summary_interval_s = summary_interval_s
+        self._clock = clock
+        self._seen: set[tuple[str, ...]] = set()
+        self._repeats: dict[tuple[str, ...], int] = {}
+        self._names: dict[str, str] = {}  # session id -> certificate common name, from its first line
+        self._window_start: float | None = None
+
+    def feed(self, line: str) -> list[str]:
+        """The lines to write for one line of zenoh's log (with any summaries now due)."""
+        plain = _ANSI_RE.sub("", line)
+        m = _DECISION_RE.search(plain)
+        out: list[str] = []
+        if m is None:
+            out.append(line)
+        else:
+            cn = _CN_RE.search(plain)
+            if cn is not None:
+                self._names.setdefault(m["subject"], cn.group(1))
+            key = (m["subject"], m["verdict"], m["action"], m["flow"], m["key"])
+            if key not in self._seen:
+                self._seen.add(key)
+                out.append(line)
+            else:
+                self._repeats[key] = self._repeats.get(key, 0) + 1
+        return out + self.due()
+
+    def due(self) -> list[str]:
+        """Summaries of the repeats, once ``summary_interval_s`` has passed since the last ones."""
+        now = self._clock()
+        if self._window_start is None:
+            self._window_start = now
+        if now - self._window_start < self.summary_interval_s:
+            return []
+        return self.flush()
+
+    def flush(self) -> list[str]:
+        """Summaries of every repeat counted so far (at exit, or when due)."""
+        now = self._clock()
+        elapsed = 0.0 if self._window_start is None else now - self._window_start
+        self._window_start = now
+        def who(zid: str) -> str:
+            return f"CertCommonName({self._names[zid]}) (session {zid})" if zid in self._names else f"session {zid}"
+
+        lines = [f"woundscan router: {who(subject)} {verdict} to {action} ({flow}) on {key}: {n} more time(s) "
+                 f"in the last {elapsed:.0f} s (only the first is logged)\n"
+                 for (subject, verdict, action, flow, key), n in sorted(self._repeats.items()) if n]
+        self._repeats.clear()
+        return lines
+
+
+class _StdoutFilter:
+    """Routes fd 1 (where zenoh's Rust logger writes) through a pipe and a ``DecisionLogFilter``
+    on a reader thread; this process's own prints keep the real stdout."""
+
+    def __init__(self, summary_interval_s: float) -> None:
+        self.filter = DecisionLogFilter(summary_interval_s)
+        self._real = os.dup(1)
+        r, w = os.pipe()
+        os.dup2(w, 1)
+        os.close(w)
+        sys.stdout.flush()
+        sys.stdout = open(os.dup(self._real), "w", buffering=1, encoding="utf-8", errors="replace")
+        self._out = open(self._real, "w", buffering=1, encoding="utf-8", errors="replace")
+        self._lock = threading.Lock()
+        self._reader = threading.Thread(target=self._run, args=(r,), name="router-log-filter", daemon=True)
+        self._reader.start()
+        self._stop = threading.Event()
+        self._ticker = threading.Thread(target=self._tick, name="router-log-summary", daemon=True)
+        self._ticker.start()
+
+    def _write(self, lines: list[str]) -> None:
+        if lines:
+            self._out.write("".join(lines))
+            self._out.flush()
+
+    def _run(self, fd: int) -> None:
+        # never stops reading before EOF: zenoh's threads would block on a full pipe
+        with open(fd, "r", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                try:
+                    with self._lock:
+                        self._write(self.filter.feed(line))
+                except Exception:  # a bad line must not stop the reader
+                    pass
+
+    def _tick(self) -> None:
+        # summaries also when zenoh has gone quiet
+        while not self._stop.wait(min(5.0, self.filter.summary_interval_s)):
+            with self._lock:
+                self._write(self.filter.due())
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._lock:
+            self._write(self.filter.flush())
+
+
+_stdout_filter: _StdoutFilter | None = None
+
+
+def init_router_logging(log_denials: bool, summary_interval_s: float = 60.0) -> _StdoutFilter | None:
+    """zenoh's tracing log to stdout. Always: a line ``… did not match any configured ACL subject``
     for every connection whose certificate has no role in the site file. With ``log_denials``
-    also the decision per key and message kind, e.g. ``… CertCommonName(monitor-desk) … is
-    unauthorized to Put (ingress) on woundscan/ward3/cmd/start`` (zenoh logs these when a key
-    is first routed, not per message). ``RUST_LOG`` overrides both."""
+    also the ACL's decisions, e.g. ``… CertCommonName(monitor-desk) … is unauthorized to Put
+    (ingress) on woundscan/ward3/cmd/start``. zenoh logs one per routed message, so they go
+    through ``DecisionLogFilter``: the first of each (subject, verdict, kind, flow, key) in full,
+    then a count of the repeats at most every ``summary_interval_s``. ``RUST_LOG`` overrides the
+    levels. Returns the filter (``close()`` writes the last counts) when one was installed."""
+    global _stdout_filter
+    if log_denials and _stdout_filter is None:
+        _stdout_filter = _StdoutFilter(summary_interval_s)
     zenoh.init_log_from_env_or(f"warn,{ACL_LOG_TARGET}=trace" if log_denials else f"warn,{ACL_LOG_TARGET}=info")
+    return _stdout_filter if log_denials else None
 
 
 async def serve(site: SiteConfig, ready=None) -> None:

@@ -88,6 +88,33 @@ def test_site_file_is_validated(tmp_path):
         load_site(tmp_path / "site.toml")
 
 
+def test_decision_log_filter_logs_each_decision_once_then_counts():
+    from woundscan.acquisition.router import DecisionLogFilter
+
+    now = [0.0]
+    f = DecisionLogFilter(summary_interval_s=60.0, clock=lambda: now[0])
+    # zenoh 1.10's lines: the first names the certificate, the repeats say "Using cached result"
+    pre = "2026-12-25T00:54:56.101288Z TRACE  rx-0 ThreadId(09) zenoh::net::routing::interceptor::access_control: "
+    first = (pre + "1453b927 on Interface(lo)+CertCommonName(monitor-mon)+Transport(Tls)+1453b927 is unauthorized to "
+             "Put (ingress) on woundscan/ward1/{key}\n")
+    cached = pre + "Using cached result: 1453b927 is unauthorized to Put (ingress) on woundscan/ward1/{key}\n"
+    assert f.feed(first.format(key="cmd/start")) == [first.format(key="cmd/start")]
+    for _ in range(999):
+        now[0] += 0.01
+        assert f.feed(cached.format(key="cmd/start")) == []
+    # another key or message kind is a decision of its own; other lines pass unchanged
+    assert f.feed(cached.format(key="status")) == [cached.format(key="status")]
+    other = "2026-12-25T00:54:57Z WARN zenoh: something else\n"
+    assert f.feed(other) == [other] and f.feed(other) == [other]
+    now[0] = 60.5
+    out = f.feed(cached.format(key="cmd/start"))
+    assert len(out) == 1 and ("CertCommonName(monitor-mon) (session 1453b927) unauthorized to Put (ingress) on "
+                              "woundscan/ward1/cmd/start: 1000 more time(s) in the last 60 s") in out[0], out
+    assert f.flush() == []  # counted once
+    f.feed(cached.format(key="status"))
+    assert ["1 more time(s)" in x for x in f.flush()] == [True]
+
+
 def test_acl_grants_exactly_the_roles(site):
     _, site_file, *_ = site
     acl = site_acl(load_site(site_file))
@@ -179,7 +206,9 @@ async def test_roles_through_the_router(site):
         with pytest.raises(BusTimeout):
             await monitor.command("start", {}, timeout_s=1.5)
         n_status = got["img"].count("woundscan/ward1/status")
-        sessions["mon"].put("woundscan/ward1/cmd/start", b"{}")
+        # many denied puts of one kind: zenoh decides (and logs at trace) per message
+        for _ in range(200):
+            sessions["mon"].put("woundscan/ward1/cmd/start", b"{}")
         sessions["mon"].put("woundscan/ward1/status", b"spoofed")
         sessions["stranger"].put("woundscan/ward1/status", b"spoofed")
         await asyncio.sleep(0.8)
@@ -270,6 +299,10 @@ async def test_roles_through_the_router(site):
                          r"woundscan/ward1/cmd/start", log), log[-3000:]
         assert re.search(r"CertCommonName\(monitor-mon\).* is unauthorized to Put \(ingress\) on "
                          r"woundscan/ward1/cmd/start", log)
+        # zenoh logs a decision per message ("Using cached result: …", ~200 lines for the 200 puts
+        # here, 41k in 6 minutes at a site): the first per session passes, the repeats are counted
+        put_denials = re.findall(r"is unauthorized to Put \(ingress\) on woundscan/ward1/cmd/start", log)
+        assert 1 <= len(put_denials) <= 8, len(put_denials)
         assert "did not match any configured ACL subject" in log
         assert re.search(r"CertCommonName\(station-ward1\).* is unauthorized to Put \(ingress\) on "
                          r"woundscan/ward2/status", log)
