@@ -60,6 +60,9 @@ class MeasureParams:
     max_lid_residual_mm: float = 0.5
     overhang_cos: float = -0.1  # a wound normal this far below the skin plane faces an undercut
     max_overhang_share: float = 0.02
+    hidden_radius_mm: float = 0.75  # a wound point with skin this close in the plane ...
+    hidden_drop_mm: float = 1.5  # ... and this much higher lies under the skin: an undermined pocket
+    max_hidden_share: float = 0.01
     volume_methods_tolerance: float = 0.02
 
     def __post_init__(self) -> None:
@@ -217,6 +220,21 @@ def _fit_frame(p: NDArray, label: NDArray, normals: NDArray | None, prm: Measure
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     return Frame(c, e1, e2, n), ring
+
+
+def _under_skin(q: NDArray, label: NDArray, prm: MeasureParams) -> NDArray[np.bool_]:
+    from scipy.spatial import cKDTree
+
+    hidden = np.zeros(len(q), bool)
+    skin = np.flatnonzero(label == 0)
+    wound = np.flatnonzero(label >= 1)
+    if len(skin) == 0 or len(wound) == 0:
+        return hidden
+    d, nn = cKDTree(q[skin, :2]).query(q[wound, :2], k=8, distance_upper_bound=prm.hidden_radius_mm)
+    ok = np.isfinite(d)
+    h_above = np.where(ok, q[skin[np.minimum(nn, len(skin) - 1)], 2], -np.inf).max(axis=1)
+    hidden[wound] = h_above - q[wound, 2] > prm.hidden_drop_mm
+    return hidden
 
 
 def _fit_lid(ring_q: NDArray, prm: MeasureParams) -> Callable[[NDArray], NDArray]:
@@ -439,6 +457,15 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     say("frame: periwound skin plane")
     frame, ring = _fit_frame(p, label, normals, prm)
     q = frame.to_local(p)
+    # points under the skin (an undermined pocket seen through the opening) are not the surface
+    # the boundary and the height-field bed are made of
+    hidden = _under_skin(q, label, prm)
+    label_all = label
+    keep = ~hidden
+    ring = ring[keep[ring]]
+    remap = np.cumsum(keep) - 1
+    q, label, tissue = q[keep], label[keep], tissue[keep]
+    ring = remap[ring]
     say(f"lid: {prm.lid} fit to {len(ring)} ring points")
     lid_fit = _fit_lid(q[ring], prm) if prm.lid != "delaunay" else _fit_lid(q[ring], MeasureParams(lid="tps"))
     ring_res = q[ring, 2] - lid_fit(q[ring, :2])
@@ -475,15 +502,18 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     flags: dict[str, bool] = {}
     flags["bed_coverage_low"] = main["bed_measured_fraction"] < prm.min_bed_coverage
     flags["lid_residual_high"] = lid_rms > prm.max_lid_residual_mm
+    hidden_share = float(hidden[label_all >= 1].mean()) if (label_all >= 1).any() else 0.0
     overhang = None
     if normals is not None:
-        wn = normals[label >= 1]
+        wn = normals[label_all >= 1]
         wn = wn / np.maximum(np.linalg.norm(wn, axis=1, keepdims=True), 1e-12)
         overhang = float(np.mean(wn @ frame.n < prm.overhang_cos)) if len(wn) else 0.0
         flags["undermining_suspected"] = overhang > prm.max_overhang_share
     else:
         flags["undermining_suspected"] = False
-        notes.append("no normals: undermining not checked")
+        notes.append("no normals: undercut walls not checked")
+    if hidden_share > prm.max_hidden_share:
+        flags["undermining_suspected"] = True
     flags["boundary_open"] = not binfo["closed"]
     flags["several_wound_regions"] = binfo["regions"] > 1
     flags["volume_methods_disagree"] = vol_methods > prm.volume_methods_tolerance * max(abs(main["volume_mm3"]), 1.0)
@@ -495,13 +525,14 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
         notes.append(f"the virtual skin fits the periwound ring to {lid_rms:.2f} mm RMS "
                      f"(> {prm.max_lid_residual_mm:g} mm): uneven skin or a poor ring")
     if flags["undermining_suspected"]:
-        notes.append(f"{overhang:.1%} of the wound points face away from the skin (undercut walls): an undermined "
-                     "pocket is not measured by the height-field bed")
+        notes.append(f"{hidden_share:.1%} of the wound points lie under the skin and {overhang or 0:.1%} face away "
+                     "from it (undercut walls): an undermined pocket is not measured by the height-field bed")
     if flags["several_wound_regions"]:
         notes.append(f"{binfo['regions']} separate wound regions in the label; the largest is measured")
     params = {**asdict(prm), "boundary_error_mm": float(sigma_b), "voxel_size_m": data.voxel_size_m,
               "ring_points": int(len(ring)), "region_points": int(len(p)),
-              "wound_points": int((label >= 1).sum()), "overhang_share": overhang}
+              "wound_points": int((label_all >= 1).sum()), "overhang_share": overhang,
+              "under_skin_share": hidden_share}
     return Result(values=values, uncertainty=unc, tissue_area_fraction=main["tissue"], flags=flags, notes=notes,
                   params=params, frame=frame, rim=np.column_stack([rim, lid_fast(rim) if prm.lid != "delaunay"
                                                                    else main["lid_mesh"].vertices[:len(rim), 2]]),

@@ -100,6 +100,20 @@ def fused_cloud(shape: Shape, *, voxel_mm: float = 1.0, spacing_mm: float = 0.2,
     wound = shape.inside(x, y)
     tissue = (shape.tissue(x, y) if shape.tissue is not None else np.ones_like(x)).astype(np.int64)
     tissue = np.where(wound, tissue, 0)
+    P, N, T, W = voxel_fuse(p, nrm, wound, tissue, voxel_mm, rng)
+    R = np.eye(3)
+    t0 = np.array([0.45, -0.05, -0.12])  # somewhere in front of the robot base, m
+    if rotate:  # a patient is not lying along the base axes
+        from scipy.spatial.transform import Rotation
+
+        R = Rotation.from_euler("xyz", [25, -15, 40], degrees=True).as_matrix()
+    P_base = (P * 1e-3) @ R.T + t0
+    return P_base, N @ R.T, T.astype(np.int32), W
+
+
+def voxel_fuse(p, nrm, wound, tissue, voxel_mm, rng):
+    """Points averaged per voxel (as the model's fusion does), normals renormalised, wound label
+    and tissue class by majority."""
     off = rng.uniform(0, voxel_mm, 3)
     keys = np.floor((p + off) / voxel_mm).astype(np.int64)
     _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
@@ -118,20 +132,17 @@ def fused_cloud(shape: Shape, *, voxel_mm: float = 1.0, spacing_mm: float = 0.2,
         share = np.bincount(inv, (tissue == t).astype(float), n) / cnt
         T = np.where(share > 0.5, t, T)
     T = np.where(W, np.maximum(T, 1), 0)
-    R = np.eye(3)
-    t0 = np.array([0.45, -0.05, -0.12])  # somewhere in front of the robot base, m
-    if rotate:  # a patient is not lying along the base axes
-        from scipy.spatial.transform import Rotation
-
-        R = Rotation.from_euler("xyz", [25, -15, 40], degrees=True).as_matrix()
-    P_base = (P * 1e-3) @ R.T + t0
-    return P_base, N @ R.T, T.astype(np.int32), W
+    return P, N, T.astype(np.int32), W
 
 
-def write_bundle(out: Path, shape: Shape, *, version: int = 2, inflate_label: bool = False, **kw) -> Path:
+def write_bundle(out: Path, shape: Shape, *, version: int = 2, **kw) -> Path:
+    P, N, T, W = fused_cloud(shape, **kw)
+    return write_cloud_bundle(out, shape.name, P, N, T, W, shape.truth, version=version)
+
+
+def write_cloud_bundle(out: Path, name: str, P, N, T, W, truth: dict, *, version: int = 2) -> Path:
     from plyfile import PlyData, PlyElement
 
-    P, N, T, W = fused_cloud(shape, **kw)
     out.mkdir(parents=True, exist_ok=True)
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
               ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("label", "<i4")]
@@ -149,12 +160,62 @@ def write_bundle(out: Path, shape: Shape, *, version: int = 2, inflate_label: bo
         arr["tissue"] = T
         arr["n_views"] = 3
     PlyData([PlyElement.describe(arr, "vertex")], text=False, byte_order="<").write(str(out / "cloud.ply"))
-    manifest = {"format": "woundscan-bundle", "format_version": version, "scan_id": f"synthetic-{shape.name}",
+    manifest = {"format": "woundscan-bundle", "format_version": version, "scan_id": f"synthetic-{name}",
                 "complete": True, "end_time_utc": "2026-12-25T00:00:00.000Z",
                 "cloud": {"file": "cloud.ply", "frame": "base", "voxel_size_m": 0.001, "n_points": len(P)},
-                "views": [], "sim": {"scene": shape.name, "ground_truth": {k: float(v) for k, v in shape.truth.items()}}}
+                "views": [], "sim": {"scene": name, "ground_truth": truth}}
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     return out
+
+
+def phantom_cloud(name: str, *, spacing_mm: float = 0.25, tilt_deg: float = 30.0, seed: int = 0):
+    """A built-in phantom as the scanner would fuse it, without the robot: orthographic ray casts
+    (Open3D) along the wound normal and four directions tilted by ``tilt_deg`` (what those views
+    see, occlusion included: an undermined pocket stays mostly hidden), then 1 mm voxel fusion.
+    Returns points (m, base frame), normals, labels, wound mask and the phantom's ground truth."""
+    import open3d as o3d
+
+    from woundscan.mocks import phantoms
+
+    scene = phantoms.build_phantom(name)
+    gt = scene.ground_truth
+    V = scene.vertices_base() * 1e3
+    F = scene.triangles
+    tl = scene.labels[F].max(axis=1)
+    tw = scene.wound_ids[F].max(axis=1) if scene.wound_ids is not None else np.ones(len(F), int)
+    c = np.asarray(gt["wound_center_base"]) * 1e3
+    n = np.asarray(gt["wound_normal_base"], dtype=float)
+    n /= np.linalg.norm(n)
+    radius = np.linalg.norm(np.asarray(gt["rim_base"]) * 1e3 - c, axis=1).max() + 30.0
+    rs = o3d.t.geometry.RaycastingScene()
+    rs.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+    e1 = np.cross(n, [1.0, 0, 0]) if abs(n[0]) < 0.9 else np.cross(n, [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    g = np.arange(-radius, radius, spacing_mm)
+    GU, GV = np.meshgrid(g, g)
+    grid = c + GU.reshape(-1, 1) * e1 + GV.reshape(-1, 1) * e2
+    t = np.radians(tilt_deg)
+    dirs = [n] + [np.cos(t) * n + np.sin(t) * a for a in (e1, -e1, e2, -e2)]
+    pts, nrm, lab = [], [], []
+    for d in dirs:
+        origin = grid + 200.0 * d
+        rays = np.hstack([origin, np.tile(-d, (len(origin), 1))]).astype(np.float32)
+        hit = rs.cast_rays(o3d.core.Tensor(rays))
+        th = hit["t_hit"].numpy()
+        ok = np.isfinite(th)
+        ids = hit["primitive_ids"].numpy()[ok].astype(np.int64)
+        p = origin[ok] - th[ok, None] * d
+        inside = np.linalg.norm(p - c, axis=1) < radius
+        pts.append(p[inside])
+        nn = hit["primitive_normals"].numpy()[ok][inside]
+        nn = np.where((nn @ d)[:, None] > 0, nn, -nn)
+        nrm.append(nn)
+        lab.append(np.where(tw[ids[inside]] == 1, tl[ids[inside]], 0))
+    p, nm, lb = np.vstack(pts), np.vstack(nrm), np.concatenate(lab)
+    P, N, T, W = voxel_fuse(p, nm, lb >= 1, lb, 1.0, np.random.default_rng(seed))
+    truth = {k: v for k, v in gt.items() if k != "rim_base"}
+    return P * 1e-3, N, T, W, truth
 
 
 SHAPES = {"spherical_cap": spherical_cap_dent, "ellipsoidal_bowl_cylinder": ellipsoidal_bowl_on_cylinder,
