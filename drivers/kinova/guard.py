@@ -89,14 +89,17 @@ def flange_poses(q: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[n
     n = q.shape[0]
     R = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     p = np.zeros((n, 3))
+    # flattened products (one BLAS call each) and the z rotation column-wise: stacks of 3×3
+    # matmuls cost ~40 ms for 10 000 samples, on the GIL the server's state stream needs
     for j, (xyz, R0) in enumerate(_ORIGINS):
-        p = p + R @ xyz
-        c, s = np.cos(q[:, j]), np.sin(q[:, j])
-        Rz = np.zeros((n, 3, 3))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
-        R = R @ R0 @ Rz
-    p = p + R @ _FLANGE[0]
-    return R @ _FLANGE[1], p
+        p += (R.reshape(-1, 3) @ xyz).reshape(n, 3)
+        R = (R.reshape(-1, 3) @ R0).reshape(n, 3, 3)
+        c, s = np.cos(q[:, j])[:, None], np.sin(q[:, j])[:, None]
+        x, y = R[:, :, 0].copy(), R[:, :, 1].copy()
+        R[:, :, 0] = c * x + s * y
+        R[:, :, 1] = c * y - s * x
+    p += (R.reshape(-1, 3) @ _FLANGE[0]).reshape(n, 3)
+    return (R.reshape(-1, 3) @ _FLANGE[1]).reshape(n, 3, 3), p
 
 
 @dataclass(frozen=True)
@@ -180,10 +183,12 @@ class ServerGuard:
             if steps.sum() > _MAX_POINTS:
                 return self._refuse(pb.REASON_INVALID_TRAJECTORY, "workspace",
                                     f"path too coarse to check ({int(steps.sum())} points at {_MAX_STEP_RAD} rad)")
-            seg = np.repeat(np.arange(len(steps)), steps)
-            frac = np.concatenate([np.arange(k) / k for k in steps])
-            q = np.vstack([q[seg] + frac[:, None] * (q[seg + 1] - q[seg]), q[-1:]])
-            t = np.concatenate([t[seg] + frac * (t[seg + 1] - t[seg]), t[-1:]])
+            if steps.max() > 1:  # vectorised: this runs on the server's GIL, beside its state stream
+                seg = np.repeat(np.arange(len(steps)), steps)
+                starts = np.cumsum(steps) - steps
+                frac = (np.arange(int(steps.sum())) - np.repeat(starts, steps)) / np.repeat(steps, steps)
+                q = np.vstack([q[seg] + frac[:, None] * (q[seg + 1] - q[seg]), q[-1:]])
+                t = np.concatenate([t[seg] + frac * (t[seg + 1] - t[seg]), t[-1:]])
         R, p = flange_poses(q)
         tool = np.asarray(ws.tool_points_m, dtype=np.float64)  # K×3 in the flange frame
         pts = p[:, None, :] + np.einsum("nij,kj->nki", R, tool)  # N×K×3 in the base frame
