@@ -124,6 +124,10 @@ async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool =
 
     bench = None
     if cfg.mode == "sim":
+        if not cfg.arm.address:
+            from woundscan.acquisition.simbench.timing import check_time_scale
+
+            check_time_scale(cfg)  # before anything starts: one line naming the numbers
         from woundscan.acquisition.simbench.bench import SimBench, default_workdir
 
         bench = SimBench(cfg, workdir or default_workdir())

@@ -43,7 +43,9 @@ def export(rev: str, dest: Path, paths: list[str] | None = None) -> Path:
 def run_scan(tree: Path, out: Path, args) -> dict:
     cmd = [sys.executable, "-m", "woundscan.acquisition.cli", "scan", "--sim", "--config", str(tree / "bench.toml"),
            "--scene", args.scene, "--seed", str(args.seed), "--max-views", str(args.max_views),
-           "--time-scale", str(args.time_scale), "--out", str(out.parent / "scans"), "--quiet", "--json", str(out)]
+           "--time-scale", str(args.time_scale), "--out", str(out.parent / "scans"), "--quiet", "--json", str(out),
+           # the watchdog counts sim seconds: bench.toml's 0.5 s of wall time at any scale (else refused above 1)
+           "--set", f"sim.arm_server.watchdog_timeout_s={min(2.0, 0.5 * args.time_scale)}"]
     if args.stall_traces:
         cmd += ["--set", f"diagnostics.stall_trace_file={out.with_suffix('.stalls.txt')}"]
     # the tree's own code first: the venv's editable install points at the working tree

@@ -30,9 +30,12 @@ def station_config(d: Path, pki, station: str, endpoint: str) -> Path:
     fixture is per test, these daemons live for the module) with its 0.5 s limits doubled (the e-stop heartbeat already is at its 1 s maximum), plus
     the bus as a client of the site router. Two daemons, a router and two monitors start at once
     on the 2 shared cores, and 0.5 s state-age limits tripped SAFE on scheduling noise alone.
-    The arm server's watchdog counts sim seconds: 1.5 at --time-scale 3 is 0.5 s of wall time."""
-    timing = E2E_TIMING.replace("= 0.5\n", "= 1.0\n").replace("watchdog_timeout_s = 1.0", "watchdog_timeout_s = 1.5")
-    assert timing.count("= 1.0\n") == 4 and "watchdog_timeout_s = 1.5" in timing  # (the heartbeat is at its max)
+    The arm server's watchdog counts sim seconds: 2.0 (its maximum) at --time-scale 2 is 1.0 s of wall time,
+    the doubled loop-lag limit (woundscan refuses a watchdog shorter on the wall than that lag)."""
+    timing = (E2E_TIMING.replace("= 0.5\n", "= 1.0\n").replace("watchdog_timeout_s = 1.0", "watchdog_timeout_s = 2.0")
+              .replace("lease_timeout_s = 2.0", "lease_timeout_s = 6.0"))
+    assert timing.count("= 1.0\n") == 4 and "watchdog_timeout_s = 2.0" in timing  # (the heartbeat is at its max)
+    assert "lease_timeout_s = 6.0" in timing
     t = tls(pki, "station", station)
     p = d / f"{station}.toml"
     # (bench.toml's capture timeout already allows for the shared sensor render process)
@@ -51,7 +54,7 @@ private_key = "{t.private_key}"
 def daemon(d: Path, cfg: Path, station: str, name: str | None = None) -> Proc:
     # no -v: the bus log tail carries INFO ([diagnostics] bus_log_level) whatever the console shows
     return Proc(name or f"daemon-{station}", ["daemon", "--sim", "--config", str(cfg), "--station", station, "--scene",
-                                       "seymour-stage3", "--seed", "3", "--time-scale", "3", "--out",
+                                       "seymour-stage3", "--seed", "3", "--time-scale", "2", "--out",
                                        str(d / "scans"), "--quiet"], d)
 
 

@@ -246,13 +246,17 @@ async def open_arm_link(address: str, *, tls: ArmTlsConfig | None = None, server
     return channel, stub, _info_from_msg(m)
 
 
+# share of the server's watchdog (backend time, at the server's time scale) between two keep-alives
+KEEPALIVE_FRACTION = 0.2
+
+
 class ArmClient(Device):
     """Asyncio client of one arm server. ``verifier`` is required: it is the safety gate's seal."""
 
     def __init__(self, address: str, verifier: TrajectoryVerifier, *, name: str | None = None,
                  client_name: str = "woundscan", state_rate_hz: float = 250.0, take_control: bool = True,
                  call_timeout_s: float = 3.0, backoff_initial_s: float = 0.05, backoff_max_s: float = 2.0,
-                 keepalive_fraction: float = 0.2, tls: ArmTlsConfig | None = None,
+                 keepalive_fraction: float = KEEPALIVE_FRACTION, tls: ArmTlsConfig | None = None,
                  server_uid: int | None = None) -> None:
         if verifier is None or not callable(getattr(verifier, "verify", None)):
             raise TypeError("ArmClient needs the safety gate's TrajectoryVerifier")
