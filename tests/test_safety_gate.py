@@ -129,7 +129,7 @@ async def test_a_valid_move_is_issued_and_arm_client_refuses_everything_else(gat
     traj = plan_ptp(HOME, view_q, LIMITS)
     issued = gate.check(traj, HOME, GateContext(skin_patch(), label="initial view"))
     assert issued is traj
-    client = ArmClient("127.0.0.1:9", gate)  # never connected: verify runs before any I/O
+    client = ArmClient("unix:/nonexistent/woundscan-arm.sock", gate)  # never connected: verify runs before any I/O
     forged = plan_ptp(HOME, view_q + 0.01, LIMITS)
     with pytest.raises(GateBypassError, match="not issued"):
         await client.execute(forged)
