@@ -62,6 +62,7 @@ class MeasureParams:
     max_overhang_share: float = 0.02
     hidden_radius_mm: float = 0.75  # a wound point with skin this close in the plane ...
     hidden_drop_mm: float = 1.5  # ... and this much higher lies under the skin: an undermined pocket
+    hidden_clear_mm: float = 2.0  # ... if it is this far from the wound seen from above (not a steep wall)
     max_hidden_share: float = 0.01
     volume_methods_tolerance: float = 0.02
 
@@ -233,8 +234,25 @@ def _under_skin(q: NDArray, label: NDArray, prm: MeasureParams) -> NDArray[np.bo
     d, nn = cKDTree(q[skin, :2]).query(q[wound, :2], k=8, distance_upper_bound=prm.hidden_radius_mm)
     ok = np.isfinite(d)
     h_above = np.where(ok, q[skin[np.minimum(nn, len(skin) - 1)], 2], -np.inf).max(axis=1)
-    hidden[wound] = h_above - q[wound, 2] > prm.hidden_drop_mm
-    return hidden
+    below = np.zeros(len(q), bool)
+    below[wound] = h_above - q[wound, 2] > prm.hidden_drop_mm
+    if not below.any():
+        return hidden
+    # a steep wall's points lie under the rim's skin too, but right beside where the wound is seen
+    # from above: only points farther than ``hidden_clear_mm`` from the top-seen wound are a pocket
+    from scipy.ndimage import distance_transform_edt
+
+    cell = 1.0
+    ij = np.floor((q[:, :2] - q[:, :2].min(axis=0)) / cell).astype(np.int64)
+    shape = tuple(ij.max(axis=0) + 1)
+    flat = ij[:, 0] * shape[1] + ij[:, 1]
+    order = np.lexsort((q[:, 2], flat))
+    last = np.r_[flat[order][1:] != flat[order][:-1], True]
+    top = order[last]  # the highest point of each occupied cell
+    top_wound = np.zeros(shape[0] * shape[1], bool)
+    top_wound[flat[top]] = label[top] >= 1
+    dist = distance_transform_edt(~top_wound.reshape(shape)).ravel() * cell
+    return below & (dist[flat] >= prm.hidden_clear_mm)
 
 
 def _fit_lid(ring_q: NDArray, prm: MeasureParams) -> Callable[[NDArray], NDArray]:

@@ -188,3 +188,24 @@ def test_analysis_imports_only_core():
     hits = [f"{p.name}: {m.group(0).strip()}" for p in (REPO / "analysis").rglob("*.py")
             for m in bad.finditer(p.read_text(encoding="utf-8"))]
     assert not hits, hits
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, tol_pa, tol_v, undermined", [
+    ("vinnie-neuropathic", 0.05, 0.05, False),  # small, deep, near-vertical walls
+    ("vinnie-venous-large", 0.01, 0.10, False),  # flat, on the curved leg
+    ("seymour-stage3", 0.03, 0.08, True),  # undermined on two sides: the pocket is not measured
+])
+def test_a_phantom_seen_by_ray_cast_views_is_measured(tmp_path, name, tol_pa, tol_v, undermined):
+    from analysis_shapes import phantom_cloud, write_cloud_bundle
+
+    P, N, T, W, truth = phantom_cloud(name)
+    truth = json.loads(json.dumps(truth, default=float))
+    doc = analyze(write_cloud_bundle(tmp_path / name, name, P, N, T, W, truth)).document
+    m = doc["measurements"]
+    assert _rel(m["perimeter_mm"]["value"], truth["perimeter_mm"]) <= tol_pa, m["perimeter_mm"]
+    assert _rel(m["area_mm2"]["value"], truth["area_mm2"]) <= tol_pa, m["area_mm2"]
+    assert _rel(m["volume_mm3"]["value"], truth["volume_mm3"]) <= tol_v, m["volume_mm3"]
+    assert doc["flags"]["undermining_suspected"] is undermined, doc["notes"]
+    if undermined:
+        assert m["volume_mm3"]["value"] < truth["volume_mm3"]
