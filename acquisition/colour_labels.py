@@ -36,8 +36,8 @@ class ColourView:
 def fuse_colour_labels(points_base: NDArray[np.floating], views: list[ColourView]
                        ) -> tuple[NDArray[np.int32], NDArray[np.int32]]:
     """Per point: ``label_tight`` (tissue class ≥ 1 inside the tight mask by majority of the views
-    that saw it — 1 where the class is unknown —, 0 outside, −1 seen by no colour camera) and
-    ``tissue`` (majority class of the views that saw it, −1 none)."""
+    that saw it — 1 where the class is unknown —, 0 outside, −1 seen by no colour camera whose
+    detector found the wound) and ``tissue`` (majority class of the views that saw it, −1 none)."""
     p = np.asarray(points_base, dtype=np.float64)
     n = len(p)
     seen = np.zeros(n, np.int32)
@@ -48,13 +48,16 @@ def fuse_colour_labels(points_base: NDArray[np.floating], views: list[ColourView
     for v in views:
         if n == 0:
             break
+        if v.mask_tight is None and v.tissue is None:
+            continue
         h, w = v.intrinsics.height, v.intrinsics.width
         mask = v.mask_tight if v.mask_tight is not None else np.zeros((h, w), bool)
         proj = project_onto_points(apply(inv(v.T_base_scanner), p), v.T_color_scanner, v.intrinsics, dummy,
                                    mask, v.tissue)
         vis = proj.visible
-        seen += vis
-        wound += proj.mask & vis
+        if v.mask_tight is not None:  # a view whose detector found nothing is no evidence of skin
+            seen += vis
+            wound += proj.mask & vis
         if proj.tissue is not None:
             t = np.clip(proj.tissue.astype(np.int64), 0, N_CLASSES - 1)
             idx = np.flatnonzero(vis)

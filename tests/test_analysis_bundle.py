@@ -70,6 +70,11 @@ def test_tight_labels_are_voted_by_the_views_that_see_each_point():
     assert (label[far] <= 0).all()
     outside_both = (np.abs(pts[:, 0]) > 0.075) | (np.abs(pts[:, 1]) > 0.06)
     assert (label[outside_both] <= 0).all()
+    # a view whose detector found nothing does not outvote one that found the wound
+    blind = ColourView(views[0].T_base_scanner, views[0].T_color_scanner, intr, None, None)
+    lab2, _ = fuse_colour_labels(pts, [views[0], blind, blind])
+    lab1, _ = fuse_colour_labels(pts, [views[0]])
+    np.testing.assert_array_equal(lab2, lab1)
     # no views at all: everything unseen
     lab0, tis0 = fuse_colour_labels(pts, [])
     assert (lab0 == -1).all() and (tis0 == -1).all()
