@@ -115,9 +115,11 @@ async def test_rtsp_depth_is_bit_exact_colour_close_and_pairs_match(served):
             k = idx[0]
             seen.add(k)
             scores = [psnr(f.color, c) for c in colors]
-            # lossy but close, and the colour frame is the one served with this depth frame
-            assert scores[k] > 28.0, scores
-            assert int(np.argmax(scores)) == k, f"colour of served frame {np.argmax(scores)} paired with depth {k}"
+            # lossy but close, and the colour frame is the one served with this depth frame; a mis-pair
+            # says how both streams were stamped (source, clock jumps, missing sender times, the stamps)
+            assert scores[k] > 28.0, (scores, cam.pairing_state(f))
+            assert int(np.argmax(scores)) == k, (f"colour of served frame {np.argmax(scores)} paired with depth {k}: "
+                                                 f"{cam.pairing_state(f)}")
             assert abs(f.color_timestamp - f.depth_timestamp) <= cam.config.pair_tolerance_s
             assert f.color_intrinsics == VISION_COLOR_1280x720 and f.depth_intrinsics == VISION_DEPTH_480x270
             await asyncio.sleep(1.3 / FPS)
@@ -177,6 +179,59 @@ def test_rtsp_frame_grid_flags_a_jumped_stamp_whose_predecessor_was_lost():
     assert s._off_the_frame_grid(t0 + 13 * P + 0.02 - 0.9 * P) and not s._off_the_frame_grid(t0 + 14 * P + 0.02)
     # the first stamp after a second's gap is trusted (a nominal frame rate's phase drifts across it)
     assert not s._off_the_frame_grid(t0 + 40 * P + 0.031)
+
+
+class _Ring:
+    """A stream's ring as _newest_pair sees it (no pipeline)."""
+
+    def __init__(self, frames):
+        self.frames = frames
+        self.status = type("S", (), {"timestamp_source": "sender", "clock_jumps": 0, "no_sender_time": 0,
+                                     "implausible_sender_time": 0, "frames": len(frames)})()
+
+    def newest(self):
+        return list(self.frames)
+
+
+def _frame(t, seq, source="sender", suspect=False, kind="color"):
+    from woundscan.drivers.realsense.rtsp import DecodedFrame
+
+    data = np.zeros((2, 2, 3) if kind == "color" else (2, 2), np.uint8 if kind == "color" else np.uint16)
+    return DecodedFrame(data, t, t + 0.02, t if source == "sender" else None, seq, source, suspect)
+
+
+def test_rtsp_pairing_straddling_the_tolerance():
+    """The pairing rule alone, on stamps either side of pair_tolerance_s (12 ms; a period is 66.7 ms at
+    15 fps): a depth frame pairs with the closest colour frame of the same timestamp source only
+    within the tolerance, newest depth first; otherwise the older depth frame's pair, or none."""
+    cam = RtspVisionCamera(cfg_for(1))
+    tol, P, t0 = cam.config.pair_tolerance_s, 1 / 15, 1000.0
+
+    def pair(colors, depths):
+        cam.streams = {"color": _Ring(colors), "depth": _Ring(depths)}
+        got = cam._newest_pair(0.0)
+        return None if got is None else (got[0].seq, got[1].seq)
+
+    d_old, d_new = _frame(t0, 1, kind="depth"), _frame(t0 + P, 2, kind="depth")
+    # newest depth: colour 11.9 ms off pairs, the next frame's colour (one period minus that) does not
+    assert pair([_frame(t0 + P - (tol - 1e-4), 11), _frame(t0 + 2 * P - (tol - 1e-4), 12)], [d_old, d_new]) == (11, 2)
+    # colour 12.1 ms off the newest depth: refused there; the older depth has no colour within 12 ms either
+    assert pair([_frame(t0 + P + tol + 1e-4, 12)], [d_old, d_new]) is None
+    # ... and with a colour frame matching the older depth, that older pair is taken (never a 12.1 ms one)
+    assert pair([_frame(t0 + 0.003, 10), _frame(t0 + P + tol + 1e-4, 12)], [d_old, d_new]) == (10, 1)
+    # half a period off (33 ms at 15 fps) is far outside: no pair at all
+    assert pair([_frame(t0 + P / 2, 13)], [d_old]) is None
+    # a sender stamp never pairs with an arrival stamp, however close; a clock-suspect stamp never pairs
+    assert pair([_frame(t0 + P, 14, source="arrival")], [d_new]) is None
+    assert pair([_frame(t0 + P, 15, suspect=True)], [d_new]) is None
+    assert pair([_frame(t0 + P, 16)], [_frame(t0 + P, 3, suspect=True, kind="depth")]) is None
+    # a mis-pair explains itself: both streams' counters and stamps, and the pair's two capture times
+    cam.streams = {"color": _Ring([_frame(t0 + P, 16)]), "depth": _Ring([d_new])}
+    from types import SimpleNamespace
+
+    line = cam.pairing_state(SimpleNamespace(color_timestamp=t0 + P + 0.005, depth_timestamp=t0 + P))
+    assert "Δ +5.0 ms" in line and "color: timestamp_source=sender clock_jumps=0 no_sender_time=0" in line
+    assert "depth: timestamp_source=sender" in line and "#16" in line and "#2" in line
 
 
 async def test_rtsp_probe_reports_expected_caps_and_dead_urls(served):

@@ -434,7 +434,26 @@ class RtspVisionCamera(RgbdCamera):
             return await super().capture(timeout_s, max_age_s)
         except DeviceTimeout as e:
             # "no answer" alone hides the usual cause: frames flow but never pair within the tolerance
-            raise DeviceTimeout(self.name, "capture", f"{e.detail}; {self._pair_diagnosis(max_age_s)}") from e
+            raise DeviceTimeout(self.name, "capture", f"{e.detail}; {self._pair_diagnosis(max_age_s)}; "
+                                                      f"{self.pairing_state()}") from e
+
+    def pairing_state(self, frame: RgbdFrame | None = None) -> str:
+        """One line: each stream's timestamp source and counters, its newest stamps, and ``frame``'s two
+        capture times. What a mis-pair or a failed capture needs to explain itself (logged by callers)."""
+        now = time.time()
+        parts = []
+        if frame is not None:
+            parts.append(f"pair colour t={frame.color_timestamp:.4f} depth t={frame.depth_timestamp:.4f} "
+                         f"(Δ {(frame.color_timestamp - frame.depth_timestamp) * 1e3:+.1f} ms)")
+        for k, s in self.streams.items():
+            st = s.status
+            newest = s.newest()[-4:]
+            stamps = ", ".join(f"#{f.seq} {(f.t - now) * 1e3:+.0f} ms {f.source[0]}{'!' if f.clock_suspect else ''}"
+                               for f in newest)
+            parts.append(f"{k}: timestamp_source={st.timestamp_source or '-'} clock_jumps={st.clock_jumps} "
+                         f"no_sender_time={st.no_sender_time} implausible_sender_time={st.implausible_sender_time} "
+                         f"frames={st.frames} newest [{stamps}]")
+        return "; ".join(parts)
 
     def _pair_diagnosis(self, max_age_s: float) -> str:
         now = time.time()
