@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import re
 import threading
 import time
 from pathlib import Path
@@ -14,8 +15,19 @@ import pytest
 # scheduling. Tests that need parallelism opt in explicitly.
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 
-# Threads that libraries start once per process and keep on purpose (not leaks of the test).
+# Daemon threads that libraries start once per process and keep on purpose (not leaks of the test).
 _PERSISTENT_THREAD_PREFIXES = ("asyncio_", "ThreadPoolExecutor-0_", "grpc", "pydevd", "Dummy-", "zenoh")
+# The one non-daemon thread a test may leave: a worker of the event loop's default executor
+# (asyncio_N), which pytest-asyncio shuts down when it closes the loop, after this guard has run.
+# Probed over the process tier: nothing else non-daemon with a library name outlived a test.
+_LOOP_EXECUTOR_WORKER = re.compile(r"asyncio_\d+")
+
+
+def _exempt(t: threading.Thread) -> bool:
+    if t.daemon:
+        return t.name.startswith(_PERSISTENT_THREAD_PREFIXES)
+    target = getattr(t, "_target", None)
+    return (bool(_LOOP_EXECUTOR_WORKER.fullmatch(t.name)) and getattr(target, "__module__", "") == "concurrent.futures.thread")
 
 
 def _live_threads() -> set[threading.Thread]:
@@ -30,9 +42,7 @@ def fail_on_leaked_threads(request):
         return
     deadline = time.monotonic() + 2.0
     while True:
-        leaked = [t for t in _live_threads() - before
-                  if not t.daemon or not t.name.startswith(_PERSISTENT_THREAD_PREFIXES)]
-        leaked = [t for t in leaked if not t.name.startswith(_PERSISTENT_THREAD_PREFIXES)]
+        leaked = [t for t in _live_threads() - before if not _exempt(t)]
         if not leaked or time.monotonic() > deadline:
             break
         time.sleep(0.02)

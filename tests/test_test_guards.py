@@ -109,27 +109,17 @@ def test_thread_that_ends_soon_after_the_test():
 
 
 async def test_default_executor_thread_is_persistent():
-    # asyncio's default executor keeps its daemon workers ("asyncio_0") for the loop's life
+    # asyncio's default executor keeps its workers ("asyncio_0") for the loop's life
     assert await asyncio.get_running_loop().run_in_executor(None, lambda: 5) == 5
 ''')
     r.assert_outcomes(passed=4)
 
 
-class LeakEscaped(AssertionError):
-    """A leaked thread the guard did not report."""
-
-
 EXEMPT_LOOKALIKES = ("Dummy-7", "ThreadPoolExecutor-0_3", "asyncio_4", "grpc-worker", "zenoh-rx")
 
 
-# The guard exempts threads whose names start like a library's persistent ones, daemon or not (its
-# second filter drops the daemon condition), so a test that leaves a NON-daemon thread of such a name
-# running passes. strict, and only for LeakEscaped: the inner run itself must still work (a plain
-# assertion error fails this test); when the guard exempts only daemon threads of these names, this
-# XPASSes and fails, and the mark goes.
-@pytest.mark.xfail(strict=True, raises=LeakEscaped,
-                   reason="conftest exempts non-daemon threads named like library threads "
-                          "(Dummy-, ThreadPoolExecutor-0_, asyncio_, grpc, pydevd, zenoh)")
+# Only daemon threads of library names, and the event loop's own executor workers, are exempt: a
+# NON-daemon thread merely named like a library's is a leak like any other.
 def test_leaked_non_daemon_thread_with_a_library_name_is_caught(inner):
     src = ["import threading", "", "release = threading.Event()", "", "", "def teardown_module():",
            "    release.set()", ""]
@@ -142,5 +132,4 @@ def test_leaked_non_daemon_thread_with_a_library_name_is_caught(inner):
     assert outcomes.get("passed") == len(EXEMPT_LOOKALIKES), out  # every body ran
     escaped = [name for i, name in enumerate(EXEMPT_LOOKALIKES)
                if f"ERROR tests/test_named_leak.py::test_leak_{i}" not in out]
-    if escaped:
-        raise LeakEscaped(f"leaked non-daemon threads not reported: {escaped}")
+    assert not escaped, f"leaked non-daemon threads not reported: {escaped}"
