@@ -52,6 +52,7 @@ private copy also means no planner can loosen the gate by tuning its own collisi
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import math
@@ -372,7 +373,11 @@ class TrajectoryGate:
     def check(self, trajectory: JointTrajectory, measured_q: ArrayLike,
               context: GateContext | None = None) -> JointTrajectory:
         """Issue ``trajectory`` if it passes every rule, else raise ``GateRejection`` (the first rule broken)."""
-        report = self.evaluate(trajectory, measured_q, context, stop_at_first=True)
+        return self._issue(trajectory, measured_q, context, RULES)
+
+    def _issue(self, trajectory: JointTrajectory, measured_q: ArrayLike, context: GateContext | None,
+               table: "tuple[Rule, ...]") -> JointTrajectory:
+        report = self.evaluate(trajectory, measured_q, context, stop_at_first=True, table=table)
         if report.violations:
             v = report.violations[0]
             label = (context.label + ": ") if context is not None and context.label else ""
@@ -427,19 +432,47 @@ class TrajectoryGate:
         return self._skin_tree, (v * math.sqrt(3.0) if v > 0 else 0.0)
 
     def evaluate(self, trajectory: JointTrajectory, measured_q: ArrayLike, context: GateContext | None = None,
-                 *, stop_at_first: bool = False, rules: set[str] | None = None) -> GateReport:
-        """Run the rules without issuing. ``stop_at_first`` returns at the first broken rule.
+                 *, stop_at_first: bool = False, rules: set[str] | None = None,
+                 table: "tuple[Rule, ...] | None" = None) -> GateReport:
+        """Run the rules (``table``, default ``RULES``) without issuing. ``stop_at_first`` returns at the
+        first broken rule.
 
         Evaluations are serialised: a new skin cloud rebuilds the private collision model, which
         must not happen under another thread's collision checks."""
         with self._eval_lock:
-            return self._evaluate(trajectory, measured_q, context, stop_at_first, rules)
+            return self._evaluate(trajectory, measured_q, context, stop_at_first, rules, table or RULES)
+
+    def check_recovery(self, trajectory: JointTrajectory, measured_q: ArrayLike, *, enabling_held: bool,
+                       context: GateContext | None = None) -> JointTrajectory:
+        """Issue a *recovery* move: an arm with joints beyond the position margin back inside.
+
+        ``check`` refuses any move that starts beyond the margin, so an arm left there (a joint-limit
+        fault, a manual move) has no other way back. Here ``RECOVERY_RULES`` apply: every rule of
+        ``RULES`` except ``joint_position``, which becomes ``recovery_joint_position`` (only a joint
+        the *measured* pose has beyond the margin may be outside it, and then each sample must be no
+        further out than the one before and the last one inside; every other joint keeps the normal
+        rule), plus ``recovery_speed`` (every joint at most ``gate.recovery_speed_rad_s``). The
+        operator must hold the enabling device: ``enabling_held`` is the supervisor's reading."""
+        label = (context.label + ": ") if context is not None and context.label else ""
+        if not enabling_held:
+            e = GateRejection("recovery_enabling", 0.0, {}, "a recovery move needs the enabling device held "
+                                                            "(middle position)")
+            log.info("safety gate refused %s%s", label, e)
+            raise e
+        mq = np.asarray(measured_q, dtype=np.float64).reshape(-1)
+        lo, hi = self._limits()[:2]
+        if mq.shape == (DOF,) and not np.any((mq < lo - _EPS) | (mq > hi + _EPS)):
+            e = GateRejection("recovery_not_needed", 0.0, {}, "every joint is inside the position margin: "
+                                                              "use an ordinary move")
+            log.info("safety gate refused %s%s", label, e)
+            raise e
+        return self._issue(trajectory, measured_q, context, RECOVERY_RULES)
 
     def _evaluate(self, trajectory: JointTrajectory, measured_q: ArrayLike, context: GateContext | None,
-                  stop_at_first: bool, rules: set[str] | None) -> GateReport:
+                  stop_at_first: bool, rules: set[str] | None, table: "tuple[Rule, ...]" = ()) -> GateReport:
         t_start = time.perf_counter()
         ev = _Evaluation(self, trajectory, measured_q, context or GateContext())
-        for rule in RULES:
+        for rule in table or RULES:
             if not rule.always and rules is not None and rule.name not in rules:
                 continue
             t_rule = time.perf_counter()
@@ -604,6 +637,48 @@ def _rule_joint_position(ev: _Evaluation) -> list[Violation]:
                                                "lower_rad": float(lo[j]), "upper_rad": float(hi[j])},
                          f"joint_{j + 1} at {q[i, j]:.4f} rad outside [{lo[j]:.4f}, {hi[j]:.4f}] "
                          f"(limits minus {margin:.1f}° margin)")]
+
+
+def _rule_recovery_joint_position(ev: _Evaluation) -> list[Violation]:
+    """``joint_position`` of a recovery move: a joint the measured pose has beyond the margin moves
+    monotonically inward (no sample further out than the one before, also once inside; the first no
+    further out than the measured pose plus the start tolerance) and ends inside; the other joints stay
+    inside throughout."""
+    lo, hi = ev.limits[:2]
+    q, mq = ev.q, ev.mq
+    out_hi, out_lo = mq > hi + _EPS, mq < lo - _EPS
+    tol = ev.gate.config.gate.start_tolerance_rad
+    for j in range(DOF):
+        if not (out_hi[j] or out_lo[j]):
+            continue
+        s = 1.0 if out_hi[j] else -1.0  # the outward direction
+        excess = s * (q[:, j] - (hi[j] if out_hi[j] else lo[j]))  # > 0: beyond the margin
+        before = np.concatenate([[s * (mq[j] - (hi[j] if out_hi[j] else lo[j])) + tol], excess[:-1]])
+        worse = np.flatnonzero(excess > before + 1e-9)  # strictly no sample outward, inside the margin too
+        if worse.size:
+            i = int(worse[0])
+            return [ev.violation("recovery_joint_position", i, {"joint": j + 1, "q_rad": float(q[i, j]),
+                                                                "previous_rad": float(q[max(i - 1, 0), j])},
+                                 f"joint_{j + 1} moves outward at {q[i, j]:.4f} rad: a recovery move may only "
+                                 f"bring it back inside [{lo[j]:.4f}, {hi[j]:.4f}]")]
+        if excess[-1] > _EPS or q[-1, j] < lo[j] - _EPS or q[-1, j] > hi[j] + _EPS:
+            return [ev.violation("recovery_joint_position", ev.n - 1, {"joint": j + 1, "q_rad": float(q[-1, j])},
+                                 f"joint_{j + 1} ends at {q[-1, j]:.4f} rad, not back inside "
+                                 f"[{lo[j]:.4f}, {hi[j]:.4f}]")]
+    inside = ~(out_hi | out_lo)
+    bad = ((q < lo - _EPS) | (q > hi + _EPS)) & inside
+    if bad.any():
+        i, j = (int(k) for k in np.unravel_index(int(np.argmax(bad)), bad.shape))
+        return [ev.violation("recovery_joint_position", i, {"joint": j + 1, "q_rad": float(q[i, j])},
+                             f"joint_{j + 1} at {q[i, j]:.4f} rad outside [{lo[j]:.4f}, {hi[j]:.4f}] (only a "
+                             f"joint already beyond the margin may be outside it)")]
+    return []
+
+
+def _rule_recovery_speed(ev: _Evaluation) -> list[Violation]:
+    lim = np.full(DOF, ev.gate.config.gate.recovery_speed_rad_s)
+    found = _derivative_limit("recovery_velocity", ev.qd, ev.finite_differences()[0], lim, "rad/s", ev)
+    return [dataclasses.replace(v, rule="recovery_speed", message=v.message + " (recovery speed)") for v in found]
 
 
 def _derivative_limit(rule: str, sampled, fd, lim, unit: str, ev: _Evaluation) -> list[Violation]:
@@ -802,3 +877,10 @@ RULES: tuple[Rule, ...] = (
     Rule("patient_speed", _rule_patient_speed, kind="geometry"),
     Rule("collision", _rule_collision, kind="collision"),
 )
+
+# check_recovery: the same table with joint_position relaxed for the joints beyond the margin and the
+# recovery speed added (tests/test_gate_recovery.py)
+RECOVERY_RULES: tuple[Rule, ...] = tuple(
+    r for rule in RULES for r in ((Rule("recovery_joint_position", _rule_recovery_joint_position),
+                                   Rule("recovery_speed", _rule_recovery_speed))
+                                  if rule.name == "joint_position" else (rule,)))

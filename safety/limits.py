@@ -161,6 +161,9 @@ class GateConfig(StrictModel):
                     "are reduced by the voxel diagonal so the thinning never makes the scanner look farther.")
     issue_ttl_s: float = Field(
         30.0, gt=0.0, le=600.0, description="An issued trajectory must be executed within this time or re-checked.")
+    recovery_speed_rad_s: float = Field(
+        0.1, gt=0.0, le=0.5, description="Joint speed limit of a recovery move (check_recovery: bringing a joint "
+                                         "beyond the position margin back inside).")
 
 
 class SafetyConfig(StrictModel):
