@@ -15,17 +15,17 @@ from woundscan.core.errors import WoundscanError
 # module → it defines ``register(subparsers)`` adding one or more subcommands whose handler is
 # ``args.func(args) -> int`` (the exit code). Order is the order in ``--help``.
 COMMAND_MODULES = [
-    "woundscan.acquisition.cmd_scan",  # scan, daemon
-    "woundscan.acquisition.cmd_monitor",  # monitor
-    "woundscan.acquisition.cmd_ctl",  # ctl status|start|abort|ack
-    "woundscan.acquisition.cmd_router",  # router
-    "woundscan.acquisition.cmd_pki",  # pki init, pki issue
-    "woundscan.acquisition.cmd_recover",  # recover
+    "woundscan.acquisition.commands.scan",  # scan, daemon
+    "woundscan.acquisition.commands.monitor",  # monitor
+    "woundscan.acquisition.commands.ctl",  # ctl status|start|abort|ack
+    "woundscan.acquisition.commands.router",  # router
+    "woundscan.acquisition.commands.pki",  # pki init, pki issue
+    "woundscan.acquisition.commands.recover",  # recover
     "woundscan.mocks.cli",  # sim phantoms, sim snapshot
     "woundscan.drivers.kinova.server_main",  # arm-server
-    "woundscan.acquisition.cmd_nbv_eval",  # nbv-eval
-    "woundscan.acquisition.cmd_devices",  # devices
-    "woundscan.acquisition.cmd_calibrate",  # calibrate (PhoXi hand-eye)
+    "woundscan.acquisition.commands.nbv_eval",  # nbv-eval
+    "woundscan.acquisition.commands.devices",  # devices
+    "woundscan.acquisition.commands.calibrate",  # calibrate (PhoXi hand-eye)
     "woundscan.analysis.cmd_analyze",  # analyze (offline wound measurement of a bundle)
 ]
 

@@ -14,11 +14,11 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from woundscan.acquisition.bus import BusConfig
+from woundscan.acquisition.transport.bus import BusConfig
 from woundscan.core.config import StrictModel, load_toml, validate
 from woundscan.core.errors import ConfigError
-from woundscan.acquisition.detection import DetectorConfig
-from woundscan.acquisition.recorder import RecorderConfig
+from woundscan.acquisition.station.detection import DetectorConfig
+from woundscan.acquisition.recording.recorder import RecorderConfig
 from woundscan.acquisition.simbench.config import SimSection
 from woundscan.drivers.kinova.kinematics import KinematicsConfig
 from woundscan.drivers.kinova.link import ArmTlsConfig, parse_address

@@ -65,6 +65,7 @@ class MeasureParams:
     hidden_clear_mm: float = 2.0  # ... if it is this far from the wound seen from above (not a steep wall)
     max_hidden_share: float = 0.01
     volume_methods_tolerance: float = 0.02
+    min_ring_sectors: float = 0.9  # share of 10° sectors around the wound that hold periwound skin
 
     def __post_init__(self) -> None:
         if self.lid not in LID_METHODS:
@@ -488,6 +489,12 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     lid_fit = _fit_lid(q[ring], prm) if prm.lid != "delaunay" else _fit_lid(q[ring], MeasureParams(lid="tps"))
     ring_res = q[ring, 2] - lid_fit(q[ring, :2])
     lid_rms = float(np.sqrt(np.mean(ring_res ** 2)))
+    # the spline follows whatever the ring does; a quadric shows whether the ring is smooth skin
+    quad = _fit_lid(q[ring], MeasureParams(lid="quadric"))
+    ring_rms_quadric = float(np.sqrt(np.mean((q[ring, 2] - quad(q[ring, :2])) ** 2)))
+    wc = q[label >= 1, :2].mean(axis=0)
+    ang = np.arctan2(q[ring, 1] - wc[1], q[ring, 0] - wc[0])
+    sectors = float(len(np.unique(np.floor((ang + np.pi) / (2 * np.pi) * 36).astype(int) % 36)) / 36)
     say("boundary: tight label iso-line")
     rim, binfo = _boundary(q, label, prm)
     surf_interp = LinearNDInterpolator(q[:, :2], q[:, 2])
@@ -519,7 +526,8 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     notes = list(data.warnings)
     flags: dict[str, bool] = {}
     flags["bed_coverage_low"] = main["bed_measured_fraction"] < prm.min_bed_coverage
-    flags["lid_residual_high"] = lid_rms > prm.max_lid_residual_mm
+    flags["lid_residual_high"] = max(lid_rms, ring_rms_quadric) > prm.max_lid_residual_mm
+    flags["skin_ring_incomplete"] = sectors < prm.min_ring_sectors
     hidden_share = float(hidden[label_all >= 1].mean()) if (label_all >= 1).any() else 0.0
     overhang = None
     if normals is not None:
@@ -540,8 +548,12 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
         notes.append(f"only {main['bed_measured_fraction']:.0%} of the wound bed has a measured point within "
                      f"{prm.coverage_radius_mm:g} mm; the rest is bridged linearly")
     if flags["lid_residual_high"]:
-        notes.append(f"the virtual skin fits the periwound ring to {lid_rms:.2f} mm RMS "
-                     f"(> {prm.max_lid_residual_mm:g} mm): uneven skin or a poor ring")
+        notes.append(f"the periwound ring is not smooth skin: {lid_rms:.2f} mm RMS from the virtual skin, "
+                     f"{ring_rms_quadric:.2f} mm from a quadric (> {prm.max_lid_residual_mm:g} mm): uneven skin, or "
+                     "wound labelled as skin (a tight mask smaller than the wound)")
+    if flags["skin_ring_incomplete"]:
+        notes.append(f"periwound skin was measured on {sectors:.0%} of the way round the wound: the virtual skin is "
+                     "extrapolated over the rest (more views of the wound's surroundings are needed)")
     if flags["undermining_suspected"]:
         notes.append(f"{hidden_share:.1%} of the wound points lie under the skin and {overhang or 0:.1%} face away "
                      "from it (undercut walls): an undermined pocket is not measured by the height-field bed")
@@ -550,7 +562,8 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     params = {**asdict(prm), "boundary_error_mm": float(sigma_b), "voxel_size_m": data.voxel_size_m,
               "ring_points": int(len(ring)), "region_points": int(len(p)),
               "wound_points": int((label_all >= 1).sum()), "overhang_share": overhang,
-              "under_skin_share": hidden_share}
+              "under_skin_share": hidden_share, "ring_rms_quadric_mm": ring_rms_quadric,
+              "ring_sector_share": sectors}
     return Result(values=values, uncertainty=unc, tissue_area_fraction=main["tissue"], flags=flags, notes=notes,
                   params=params, frame=frame, rim=np.column_stack([rim, lid_fast(rim) if prm.lid != "delaunay"
                                                                    else main["lid_mesh"].vertices[:len(rim), 2]]),

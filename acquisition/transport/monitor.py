@@ -9,7 +9,7 @@ Never slowing the daemon: every subscription is a ``zenoh.handlers.RingChannel``
 threads only push into the ring (newest kept, oldest dropped); nothing of ours runs on them, so a
 stalled monitor cannot back-pressure the link. The rings are drained by one asyncio task here.
 Together with the daemon's side (frames put with ``CongestionControl.DROP`` from worker threads,
-``acquisition/bus.py``) a monitor costs the daemon a serialisation it does anyway and a put.
+``acquisition/transport/bus.py``) a monitor costs the daemon a serialisation it does anyway and a put.
 
 Restarts: subscriptions are on exact keys and stay declared when a station goes away, so a
 restarted daemon's telemetry flows into the same view (its liveliness token comes back too).
@@ -33,8 +33,8 @@ from typing import Any
 
 import zenoh
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.bus import (
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.transport.bus import (
     KEY_ROOT, PATIENT_DATA_TOPICS, TOPICS, BusConfig, _init_zenoh_logging, alive_key,
     check_station, make_zenoh_config, topic_key,
 )
@@ -48,7 +48,7 @@ Sink = Callable[[str, str, str, bytes, int], None]
 
 _LEVELS = {1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "FATAL"}
 _RATE_WINDOW_S = 5.0
-# woundscan.acquisition.scan.Stage's values in scan order (not imported: the scan pulls in the planner, which a
+# woundscan.acquisition.station.scan.Stage's values in scan order (not imported: the scan pulls in the planner, which a
 # monitor at a desk does not need); timings are shown in this order so a redrawn line does not reshuffle
 _STAGE_ORDER = ("initial_capture", "detect", "locate", "initial_pose", "move", "acquire", "register", "plan",
                 "finalize", "done")

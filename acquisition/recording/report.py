@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from woundscan.acquisition.bundle import LABELS, _write_private, load_manifest
+from woundscan.acquisition.recording.bundle import LABELS, _write_private, load_manifest
 
 log = logging.getLogger(__name__)
 

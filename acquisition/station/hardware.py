@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from woundscan.acquisition.daemon import DeviceSet
+from woundscan.acquisition.station.daemon import DeviceSet
 from woundscan.acquisition.settings import WoundscanConfig
 from woundscan.core.errors import ConfigError, DeviceError
 from woundscan.core.types import Calibration, default_calibration

@@ -119,8 +119,8 @@ def format_summary(outcome, metrics: dict[str, Any], sim: bool) -> str:
 
 async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool = False):
     """Bring up the station (sim bench or hardware), run ``body(daemon, bench)``, tear everything down."""
-    from woundscan.acquisition.bus import Bus
-    from woundscan.acquisition.daemon import Daemon, DeviceSet
+    from woundscan.acquisition.transport.bus import Bus
+    from woundscan.acquisition.station.daemon import Daemon, DeviceSet
 
     bench = None
     if cfg.mode == "sim":
@@ -143,7 +143,7 @@ async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool =
                     "ground_truth": {k: v for k, v in scene.ground_truth.items() if k != "rim_base"},
                     "injected_errors": cfg.sim.errors.model_dump(mode="json"), "time_scale": cfg.sim.time_scale}
     else:
-        from woundscan.acquisition.hardware import hardware_devices
+        from woundscan.acquisition.station.hardware import hardware_devices
 
         deviceset = await hardware_devices(cfg)
         sim_info = None
@@ -188,7 +188,7 @@ def run_scan(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, lambda s=sig: daemon.abort(f"signal {signal.Signals(s).name}"))
         try:
-            from woundscan.acquisition.scan import ScanRequest
+            from woundscan.acquisition.station.scan import ScanRequest
 
             # --max-views also sets planner.max_views (the config snapshot); this names who set it
             return await daemon.scan(ScanRequest(max_views=args.max_views, source="woundscan scan --max-views"))

@@ -24,12 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.bundle import BundleCloud, BundleWriter, new_scan_id
-from woundscan.acquisition.compute import ComputeError, ComputeWorker, ScanSetup, ViewOutcome
-from woundscan.acquisition.detection import Detection, WoundDetector
-from woundscan.acquisition.localize import LocalizationError, WoundLocation, locate_wound
-from woundscan.acquisition.recorder import Recorder
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.recording.bundle import BundleCloud, BundleWriter, new_scan_id
+from woundscan.acquisition.station.compute import ComputeError, ComputeWorker, ScanSetup, ViewOutcome
+from woundscan.acquisition.station.detection import Detection, WoundDetector
+from woundscan.acquisition.station.localize import LocalizationError, WoundLocation, locate_wound
+from woundscan.acquisition.recording.recorder import Recorder
 from woundscan.acquisition.settings import WoundscanConfig
 from woundscan.core.errors import DeviceError, WoundscanError
 from woundscan.drivers.kinova.client import ArmAborted, ArmClient

@@ -3,7 +3,7 @@ every daemon, operator console and monitor connects to as a *client*.
 
 Why a router: zenoh enforces access control on the links of the instance that has it configured.
 Clients in client mode route everything through their router, so one router with mutual TLS and
-a default-deny ACL decides who may do what, by certificate common name (``woundscan.acquisition.pki``).
+a default-deny ACL decides who may do what, by certificate common name (``woundscan.acquisition.transport.pki``).
 Scouting is off (multicast and gossip): peers that scout could find each other and bypass it.
 
 Roles (see ``docs/keyspace.md`` for the full table):
@@ -37,12 +37,12 @@ from typing import Any, Literal
 import zenoh
 from pydantic import Field, field_validator, model_validator
 
-from woundscan.acquisition.bus import (
+from woundscan.acquisition.transport.bus import (
     COMMANDS, KEY_ROOT, PATIENT_DATA_TOPICS, STATION_PATTERN, TOPICS, BusConfig, BusTlsConfig, _ENDPOINT_RE,
     frame_link_settings,
 )
 from woundscan.core.config import StrictModel, load_toml
-from woundscan.acquisition.pki import NAME_PATTERN, common_name
+from woundscan.acquisition.transport.pki import NAME_PATTERN, common_name
 from woundscan.core.errors import ConfigError, WoundscanError
 
 log = logging.getLogger(__name__)

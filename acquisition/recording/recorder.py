@@ -410,7 +410,7 @@ def _unlink_blocks(blocks: list[SharedMemory]) -> None:
             pass
 
 
-# The child is a plain interpreter running acquisition/mcap_writer_process.py (``python -m``), not
+# The child is a plain interpreter running acquisition/recording/mcap_writer_process.py (``python -m``), not
 # a multiprocessing child: that one would import this module (pydantic, mcap, protobuf: ~0.9 s to
 # start here), the writer needs foxglove only (~0.25 s). One is kept started ahead
 # (``prepare_writer_process``) so a recording's writer is ready the moment the recording starts:
@@ -424,7 +424,7 @@ _spare: tuple[subprocess.Popen, Any] | None = None
 def _launch_writer_process() -> tuple[subprocess.Popen, Any]:
     ours, theirs = mp.Pipe(duplex=True)
     try:
-        proc = subprocess.Popen([sys.executable, "-m", "woundscan.acquisition.mcap_writer_process", str(theirs.fileno()),
+        proc = subprocess.Popen([sys.executable, "-m", "woundscan.acquisition.recording.mcap_writer_process", str(theirs.fileno()),
                                  str(WORKER_NICE), str(WRITER_MALLOC_KEEP_BYTES)],
                                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL)
     finally:

@@ -41,7 +41,7 @@ from pydantic import Field
 
 from woundscan.core.config import StrictModel
 from woundscan.core.errors import WoundscanError
-from woundscan.acquisition.scan import gated_trajectory
+from woundscan.acquisition.station.scan import gated_trajectory
 from woundscan.drivers.kinova.motion import MotionError
 from woundscan.core.transforms import inv, make_T, pose_error
 from woundscan.safety.gate import GateRejection

@@ -23,13 +23,13 @@ from typing import Any
 
 import numpy as np
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.compute import ComputeWorker
-from woundscan.acquisition.bus import AbortCommand, AckFaultCommand, Bus, BusLogHandler, CommandError, StartCommand
-from woundscan.acquisition.detection import WoundDetector, make_detector
-from woundscan.acquisition.looplag import LoopLagMonitor
-from woundscan.acquisition.recorder import prepare_writer_process
-from woundscan.acquisition.scan import JOINT_NAMES, Progress, ScanOutcome, ScanRequest, ScanRun, StationContext
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.station.compute import ComputeWorker
+from woundscan.acquisition.transport.bus import AbortCommand, AckFaultCommand, Bus, BusLogHandler, CommandError, StartCommand
+from woundscan.acquisition.station.detection import WoundDetector, make_detector
+from woundscan.acquisition.station.looplag import LoopLagMonitor
+from woundscan.acquisition.recording.recorder import prepare_writer_process
+from woundscan.acquisition.station.scan import JOINT_NAMES, Progress, ScanOutcome, ScanRequest, ScanRun, StationContext
 from woundscan.acquisition.settings import WoundscanConfig
 from woundscan.core.device import Device
 from woundscan.core.errors import DeviceError, WoundscanError

@@ -15,7 +15,7 @@ Choices (documented in docs/keyspace.md):
   little-endian, millimetres, 0 = no data — exactly what the device sends.
 * Our own small messages (``woundscan.Status``, ``woundscan.JointState``) are protobuf, defined in
   ``woundscan_msgs.proto`` beside this module; the generated module is committed and checked by a test.
-* Commands (bus queryables) are JSON validated by pydantic, see ``woundscan.acquisition.bus``.
+* Commands (bus queryables) are JSON validated by pydantic, see ``woundscan.acquisition.transport.bus``.
 
 Messages are built from numpy arrays without Python-level loops over points, so a 3.2 Mpoint
 PhoXi frame converts in tens of milliseconds.
@@ -52,7 +52,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
-from woundscan.acquisition.woundscan_msgs_pb2 import JointState, Status
+from woundscan.acquisition.transport.woundscan_msgs_pb2 import JointState, Status
 from woundscan.core.transforms import check_T, make_T
 from woundscan.core.types import CameraIntrinsics, ScanFrame
 
@@ -566,7 +566,7 @@ def generate_proto(out_root: str | Path) -> Path:
     """Run protoc (grpcio-tools) on ``woundscan_msgs.proto``; returns the generated ``_pb2.py``.
 
     ``out_root`` plays the role of the repository root: the module lands in
-    ``out_root/acquisition/``, and its descriptor is named ``acquisition/woundscan_msgs.proto``
+    ``out_root/acquisition/``, and its descriptor is named ``acquisition/transport/woundscan_msgs.proto``
     so it cannot clash with another file in protobuf's global pool.
     """
     import grpc_tools
@@ -585,7 +585,7 @@ def generate_proto(out_root: str | Path) -> Path:
 
 def main(argv: list[str]) -> int:
     if argv != ["generate"]:
-        print("usage: python -m woundscan.acquisition.schemas generate", file=sys.stderr)
+        print("usage: python -m woundscan.acquisition.transport.schemas generate", file=sys.stderr)
         return 2
     out = generate_proto(PROTO_PATH.parent.parent)
     print(f"wrote {out}")

@@ -223,7 +223,7 @@ def _exit_with_parent(sentinel: int) -> None:
 
 
 def _w_new_scan(setup: ScanSetup) -> None:
-    from woundscan.acquisition.detection import make_detector
+    from woundscan.acquisition.station.detection import make_detector
     from woundscan.drivers.kinova.collision import CollisionConfig, CollisionModel, ViewIK
     from woundscan.drivers.kinova.kinematics import Gen3Kinematics
     from woundscan.nbv.model import ReconstructionModel
@@ -291,8 +291,8 @@ def _thin(points: np.ndarray, voxel: float) -> np.ndarray:
 def _w_add_view(index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
     import time
 
-    from woundscan.acquisition.detection import inflate_mask
-    from woundscan.acquisition.projection import project_onto_points
+    from woundscan.acquisition.station.detection import inflate_mask
+    from woundscan.acquisition.station.projection import project_onto_points
     from woundscan.core.transforms import inv
     from woundscan.nbv.convert import labels_from_projection, scan_to_view
 
@@ -301,7 +301,7 @@ def _w_add_view(index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
     model = _STATE["model"]
     det = _STATE["detector"].detect(rgbd.color)
     mask = inflate_mask(det.mask, s.mask_inflate_px) if det.found else None
-    from woundscan.acquisition.colour_labels import ColourView
+    from woundscan.acquisition.station.colour_labels import ColourView
 
     T_cs = inv(s.calibration.T_flange_color) @ s.calibration.T_flange_scanner
     # the tight mask goes onto the fused cloud at the end, from the view's registered pose then
@@ -357,7 +357,7 @@ def _w_colour_labels(points):
     """Tight wound label and tissue class of each fused point, voted by the accepted views."""
     from dataclasses import replace
 
-    from woundscan.acquisition.colour_labels import fuse_colour_labels
+    from woundscan.acquisition.station.colour_labels import fuse_colour_labels
 
     known = _STATE.get("colour_views", {})
     views = [replace(known[v.index], T_base_scanner=v.T_base_scanner) for v in _STATE["model"].views
@@ -366,7 +366,7 @@ def _w_colour_labels(points):
 
 
 def _w_setup_evaluator(scene) -> None:
-    from woundscan.acquisition.evaluate import Evaluator
+    from woundscan.acquisition.simbench.evaluate import Evaluator
 
     _STATE_EVAL["evaluator"] = Evaluator(scene)
 
@@ -386,7 +386,7 @@ def _w_warm() -> float:
     """Import what a scan's first call needs (Open3D, Pinocchio/coal, scikit-learn, the detector):
     seconds of work that otherwise sat between the wound's detection and the first move."""
     t = time.perf_counter()
-    import woundscan.acquisition.detection  # noqa: F401
+    import woundscan.acquisition.station.detection  # noqa: F401
     import woundscan.drivers.kinova.collision  # noqa: F401
     import woundscan.nbv.model  # noqa: F401
     import woundscan.nbv.planner  # noqa: F401
@@ -509,5 +509,5 @@ class ComputeWorker:
         return await self._call("fused_cloud", _w_fused, voxel_m)
 
     async def colour_labels(self, points) -> tuple[np.ndarray, np.ndarray]:
-        """(label_tight, tissue) per fused point (base frame): see woundscan.acquisition.colour_labels."""
+        """(label_tight, tissue) per fused point (base frame): see woundscan.acquisition.station.colour_labels."""
         return await self._call("colour_labels", _w_colour_labels, points)

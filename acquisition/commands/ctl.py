@@ -19,11 +19,11 @@ import asyncio
 import json
 import sys
 
-from woundscan.acquisition.cmd_monitor import add_tls_args, tls_from_args
+from woundscan.acquisition.commands.monitor import add_tls_args, tls_from_args
 
 
 async def _run(args: argparse.Namespace) -> int:
-    from woundscan.acquisition.bus import BusClient, BusConfig, CommandRejected
+    from woundscan.acquisition.transport.bus import BusClient, BusConfig, CommandRejected
     from woundscan.core.config import validate
 
     tls = tls_from_args(args, "operator")

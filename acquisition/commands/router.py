@@ -8,7 +8,7 @@ import json
 
 
 def run(args: argparse.Namespace) -> int:
-    from woundscan.acquisition.router import init_router_logging, load_site, serve, site_acl
+    from woundscan.acquisition.transport.router import init_router_logging, load_site, serve, site_acl
 
     site = load_site(args.config)
     if args.print_acl:

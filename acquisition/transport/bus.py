@@ -38,9 +38,9 @@ import zenoh
 from google.protobuf.message import Message
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from woundscan.acquisition import schemas
+from woundscan.acquisition.transport import schemas
 from woundscan.core.config import StrictModel, format_validation_error
-from woundscan.acquisition.malloc import keep_freed_memory  # noqa: F401  (re-exported: the bus applies it)
+from woundscan.acquisition.station.malloc import keep_freed_memory  # noqa: F401  (re-exported: the bus applies it)
 from woundscan.core.errors import ConfigError, WoundscanError
 
 log = logging.getLogger(__name__)
@@ -110,7 +110,7 @@ TOPICS: dict[str, TopicSpec] = {t.suffix: t for t in (
 )}
 
 # Topics that carry images or surface scans of the patient (personal health data): a site's
-# router sends them only to monitors granted ``images`` (acquisition/router.py).
+# router sends them only to monitors granted ``images`` (acquisition/transport/router.py).
 PATIENT_DATA_TOPICS = frozenset({"camera/color", "scanner/cloud", "model"})
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from woundscan.acquisition.recorder import RecoverError, recover
+from woundscan.acquisition.recording.recorder import RecoverError, recover
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

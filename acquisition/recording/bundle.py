@@ -4,12 +4,12 @@
 <out_dir>/
   manifest.json        format, scan id, times, software, config, calibration, termination reason,
                        volume of interest, per-view poses and files, sim section (bench only)
-  recording.mcap       the scan's MCAP recording (written by woundscan.acquisition.recorder)
+  recording.mcap       the scan's MCAP recording (written by woundscan.acquisition.recording.recorder)
   cloud.ply            fused 1 mm cloud cropped to the VOI: base frame, metres, float32 x y z,
                        nx ny nz, uchar red green blue, int label (inflated mask), and since format
                        2 int label_tight (the detector's mask before inflation), int tissue, int
                        n_views (views whose scans made the point)
-  report.html          at-a-glance report (woundscan.acquisition.report), images embedded
+  report.html          at-a-glance report (woundscan.acquisition.recording.report), images embedded
   views/NNN/scan.ply   the view's scan: *scanner optical frame*, metres, x y z [nx ny nz]
                        [intensity] [red green blue]; manifest views[i].T_base_scanner maps it to base
   views/NNN/color.png  vision-module colour image (RGB, 8 bit)
@@ -469,7 +469,7 @@ class BundleWriter:
         self._finished = True
         if report:
             try:
-                from woundscan.acquisition.report import write_report
+                from woundscan.acquisition.recording.report import write_report
 
                 self._manifest["report"] = write_report(self.dir, self._manifest).name
             except Exception as e:  # the data matter more than their summary: never lose the bundle over it

@@ -4,7 +4,7 @@ foxglove-sdk's server (Rust, its own threads) speaks the ``foxglove.websocket.v1
 Foxglove (app or web) connects to ``ws://HOST:PORT``, sees one advertised channel per
 station topic, and subscribes. The bus payloads already are protobuf messages under the schema
 names Foxglove renders (``foxglove.PointCloud``, ``foxglove.FrameTransforms`` …,
-``acquisition/schemas.py``), so the bridge forwards the received bytes unchanged: no decode,
+``acquisition/transport/schemas.py``), so the bridge forwards the received bytes unchanged: no decode,
 no re-encode. Each channel carries its schema's FileDescriptorSet, as in the MCAP recording.
 
 Channels: ``/<station>/<suffix>`` for every bus topic (``/ward3/tf``, ``/ward3/scanner/cloud``,
@@ -26,8 +26,8 @@ import foxglove
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.bus import PATIENT_DATA_TOPICS, TOPICS
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.transport.bus import PATIENT_DATA_TOPICS, TOPICS
 from woundscan.core.errors import WoundscanError
 
 log = logging.getLogger(__name__)

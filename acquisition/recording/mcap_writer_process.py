@@ -2,12 +2,12 @@
 
 foxglove-sdk's ``Channel.log`` holds the GIL while it copies, CRCs and writes a message (measured:
 a 2 ms sleeper overshot 64–100 ms per 20 MB message), so in the daemon's process it stalls the
-event loop. This process owns the foxglove writer instead; ``woundscan.acquisition.recorder`` keeps the queue,
+event loop. This process owns the foxglove writer instead; ``woundscan.acquisition.recording.recorder`` keeps the queue,
 flush timing, fsync, writeback and error diagnosis and sends requests over a pipe.
 
-Started as ``python -m woundscan.acquisition.mcap_writer_process FD NICE KEEP``: FD is its end of a
+Started as ``python -m woundscan.acquisition.recording.mcap_writer_process FD NICE KEEP``: FD is its end of a
 ``multiprocessing`` duplex pipe, NICE the priority it lowers itself to, KEEP the freed memory
-glibc's malloc may keep for reuse (``woundscan.acquisition.malloc``). It imports foxglove only
+glibc's malloc may keep for reuse (``woundscan.acquisition.station.malloc``). It imports foxglove only
 (~0.25 s to start), plus what a ``build`` request's function needs, on first use.
 
 Requests (tuples; ``log``/``build`` carry their payload as following byte messages, ``logshm``
@@ -122,7 +122,7 @@ if __name__ == "__main__":
     # process's start-up light). EOF on the pipe or SIGKILL ends it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    from woundscan.acquisition.malloc import keep_freed_memory
+    from woundscan.acquisition.station.malloc import keep_freed_memory
 
     _conn = Connection(int(sys.argv[1]))
     _lower_priority(int(sys.argv[2]))

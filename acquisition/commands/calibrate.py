@@ -1,4 +1,4 @@
-"""``woundscan calibrate``: measure the PhoXi's hand-eye calibration at the station (``woundscan.acquisition.calibrate``).
+"""``woundscan calibrate``: measure the PhoXi's hand-eye calibration at the station (``woundscan.acquisition.station.calibrate``).
 
 On the simulated bench the scene is a phantom and the summary also says how far the nominal and the
 new calibration are from the bench's true (injected) one. ``--save FILE`` writes a ``[calibration]``
@@ -18,8 +18,8 @@ from woundscan.drivers.priority import raise_priority, set_realtime
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
-    from woundscan.acquisition.calibrate import CalibrationError, HandEyeCalibration, HandEyeConfig, calibration_toml
-    from woundscan.acquisition.cmd_scan import _check_scene_arg, _overrides, _with_station
+    from woundscan.acquisition.station.calibrate import CalibrationError, HandEyeCalibration, HandEyeConfig, calibration_toml
+    from woundscan.acquisition.commands.scan import _check_scene_arg, _overrides, _with_station
     from woundscan.acquisition.settings import load_config
     from woundscan.core.transforms import pose_error
 
@@ -81,7 +81,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from woundscan.acquisition.cmd_scan import _common
+    from woundscan.acquisition.commands.scan import _common
 
     p = subparsers.add_parser("calibrate", help="measure the PhoXi hand-eye calibration (simulated bench by default)")
     _common(p)

@@ -8,7 +8,7 @@ from woundscan.core.errors import ConfigError
 
 
 def run_init(args: argparse.Namespace) -> int:
-    from woundscan.acquisition.pki import SitePki
+    from woundscan.acquisition.transport.pki import SitePki
 
     p = SitePki.init(args.dir, site=args.site, days=args.ca_days)
     issued = [p.issue("router", args.site, hosts=args.router_host or None, days=args.days)]
@@ -23,7 +23,7 @@ def run_init(args: argparse.Namespace) -> int:
 
 
 def run_issue(args: argparse.Namespace) -> int:
-    from woundscan.acquisition.pki import HOST_ROLES, SitePki
+    from woundscan.acquisition.transport.pki import HOST_ROLES, SitePki
 
     if args.host and args.role not in HOST_ROLES:
         raise ConfigError("--host is for router and arm certificates (the names clients dial)")
@@ -33,7 +33,7 @@ def run_issue(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from woundscan.acquisition.pki import ROLES
+    from woundscan.acquisition.transport.pki import ROLES
 
     p = subparsers.add_parser("pki", help="site certificates: a CA and one certificate per endpoint")
     sub = p.add_subparsers(dest="pki_command", metavar="ACTION", required=True)

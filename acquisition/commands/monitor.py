@@ -13,8 +13,8 @@ from woundscan.core.errors import ConfigError
 
 def tls_from_args(args: argparse.Namespace, role: str):
     """``--pki DIR --name NAME`` (site directory of ``woundscan pki``) or ``--ca/--cert/--key``."""
-    from woundscan.acquisition.bus import BusTlsConfig
-    from woundscan.acquisition.pki import SitePki
+    from woundscan.acquisition.transport.bus import BusTlsConfig
+    from woundscan.acquisition.transport.pki import SitePki
 
     explicit = [args.ca, args.cert, args.key]
     if args.pki is not None:
@@ -46,9 +46,9 @@ def add_tls_args(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from woundscan.acquisition.bus import BusConfig
+    from woundscan.acquisition.transport.bus import BusConfig
     from woundscan.core.config import validate
-    from woundscan.acquisition.monitor import Monitor, run_monitor
+    from woundscan.acquisition.transport.monitor import Monitor, run_monitor
 
     tls = tls_from_args(args, "monitor")
     cfg = validate(BusConfig, {"mode": "client", "connect": list(args.connect),
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     async def main() -> int:
         bridge = None
         if args.foxglove is not None:
-            from woundscan.acquisition.foxglove_bridge import FoxgloveBridge
+            from woundscan.acquisition.transport.foxglove_bridge import FoxgloveBridge
 
             bridge = FoxgloveBridge(args.foxglove, host=args.foxglove_host, images=not args.no_images)
             print(f"monitor: Foxglove live server at {bridge.url}", file=sys.stderr, flush=True)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from woundscan.acquisition.projection import project_onto_points
+from woundscan.acquisition.station.projection import project_onto_points
 from woundscan.core.transforms import apply, inv
 from woundscan.core.types import CameraIntrinsics
 

@@ -1,0 +1,2 @@
+"""The ``woundscan`` subcommands, one module each (``register(subparsers)``); ``acquisition.cli``
+collects them."""
