@@ -9,7 +9,7 @@ bytes), timed from ``start`` until ``close`` returned (summary written, fsynced)
 ``mcap`` writer on the same bytes, and, for reference, the raw write with the same early
 writeback the recorder starts (``sync_file_range`` after every message): the recorder's ratio to
 that one is its cost with the disk's idle time taken out of the baseline. Last, ``Recorder.write``
-once more after ``woundscan.acquisition.bus.keep_freed_memory`` (process-wide; the daemon's ``Bus`` applies it
+once more after ``woundscan.acquisition.transport.bus.keep_freed_memory`` (process-wide; the daemon's ``Bus`` applies it
 before the recorder's thread starts), i.e. the daemon's own recording path. Target ≥ 0.8.
 
     .venv/bin/python -m bench.bench_mcap [--frames 6] [--dir /tmp] [--rounds 2] [--compression none]
@@ -28,8 +28,7 @@ import numpy as np
 
 
 def _payloads(n_frames: int):
-    from woundscan.acquisition import schemas
-
+    from woundscan.acquisition.transport import schemas
     rng = np.random.default_rng(0)
     h, w = 1544, 2064
     msgs = []
@@ -47,7 +46,7 @@ def _payloads(n_frames: int):
 def _raw(dirpath: Path, blobs: list[bytes], writeback: bool = False) -> float:
     """Sequential os.write of ``blobs`` and one fsync; ``writeback``: start writeback after each blob
     as the recorder does (``sync_file_range``), so the disk's idle time is out of the baseline."""
-    from woundscan.acquisition.recorder import _writeback_starter
+    from woundscan.acquisition.recording.recorder import _writeback_starter
 
     start = _writeback_starter() if writeback else None
     path = dirpath / "raw.bin"
@@ -70,7 +69,7 @@ def _raw(dirpath: Path, blobs: list[bytes], writeback: bool = False) -> float:
 
 def _mcap(dirpath: Path, msgs, blobs, compression: str, fsync: bool, serialized: bool, crcs: bool = True,
           writer_process: bool = True) -> tuple[float, int]:
-    from woundscan.acquisition.recorder import Recorder, RecorderConfig
+    from woundscan.acquisition.recording.recorder import Recorder, RecorderConfig
 
     path = dirpath / "rec.mcap"
     rec = Recorder(path, RecorderConfig(compression=compression, fsync=fsync, queue_max_bytes=8 * 2**30,
@@ -94,7 +93,7 @@ def _python_mcap(dirpath: Path, topics_blobs) -> float:
     from mcap.writer import CompressionType, Writer
     from mcap_protobuf.schema import build_file_descriptor_set
 
-    from woundscan.acquisition.recorder import _FdStream
+    from woundscan.acquisition.recording.recorder import _FdStream
 
     path = dirpath / "py.mcap"
     t0 = time.perf_counter()
@@ -151,7 +150,7 @@ def main(argv: list[str]) -> int:
             best["raw_wb"] = min(best["raw_wb"], _raw(dirpath, blobs, writeback=True))
         # last: process-wide and irreversible. The daemon's Bus does this before the recorder's
         # writer thread exists, so this is the daemon's write() path
-        from woundscan.acquisition.bus import BusConfig, keep_freed_memory
+        from woundscan.acquisition.transport.bus import BusConfig, keep_freed_memory
 
         keep_freed_memory(BusConfig().malloc_keep_bytes)
         best["mcap_objects_tuned"] = float("inf")

@@ -1,6 +1,6 @@
 """Does a remote monitor slow the daemon? Event-loop lag during a scan, with and without one.
 
-Setup (all real processes on loopback): a site made with ``woundscan.acquisition.pki``, ``woundscan router``
+Setup (all real processes on loopback): a site made with ``woundscan.acquisition.transport.pki``, ``woundscan router``
 (mutual TLS, role ACL), and ``woundscan scan --sim`` as a client of the router (the same daemon
 code as ``woundscan daemon``; its outcome carries the loop-lag statistics of the scan:
 ``LoopLagMonitor``, a 5 ms sleeper on the daemon's loop). Each round runs the scan twice:
@@ -183,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     sys.path.insert(0, str(REPO))
-    from woundscan.acquisition.pki import SitePki
+    from woundscan.acquisition.transport.pki import SitePki
 
     with tempfile.TemporaryDirectory(prefix="bench-monitor-lag-") as tmp:
         d = Path(tmp)

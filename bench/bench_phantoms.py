@@ -23,7 +23,7 @@ def _best(fn, repeat: int) -> float:
 
 
 def main(argv: list[str]) -> int:
-    from woundscan.acquisition.detection import ColorWoundDetector, rgb_to_lab
+    from woundscan.acquisition.station.detection import ColorWoundDetector, rgb_to_lab
     from woundscan.core.types import VISION_COLOR_1280x720
     import woundscan.mocks.phantoms as phantoms
     from woundscan.mocks.phantoms import build_phantom, phantom_names

@@ -105,8 +105,7 @@ def _free_port() -> int:
 
 
 def _payload() -> bytes:
-    from woundscan.acquisition import schemas
-
+    from woundscan.acquisition.transport import schemas
     h, w = 1544, 2064
     pts = np.random.default_rng(0).normal(0.0, 0.1, (h * w, 3)).astype(np.float32)
     return schemas.points_to_pointcloud(pts, timestamp=1.0, frame_id="scanner").SerializeToString()
@@ -138,7 +137,7 @@ def bench_tcp(data: bytes, n: int) -> float:
 def _zenoh_session(port: int, shm: bool):
     import zenoh
 
-    from woundscan.acquisition.bus import loopback_config, make_zenoh_config
+    from woundscan.acquisition.transport.bus import loopback_config, make_zenoh_config
 
     cfg = loopback_config(listen_port=port, shm_pool_size_bytes=(256 << 20) if shm else 0)
     return zenoh.open(make_zenoh_config(cfg))
@@ -176,7 +175,7 @@ def bench_zenoh_put(data: bytes, n: int, shm: bool) -> float:
 
 async def _bench_bus(msg, n: int, timeout_s: float = 60.0) -> tuple[float, int, dict]:
     """``Bus.publish`` of ``msg`` until the receiver has ``n`` frames: (seconds, offered, bus stats)."""
-    from woundscan.acquisition.bus import Bus, BusConfig, loopback_config, topic_key
+    from woundscan.acquisition.transport.bus import Bus, BusConfig, loopback_config, topic_key
 
     port = _free_port()
     # full-resolution frames need the longer fragment deadline (BusConfig.frame_send_timeout_s says why);
@@ -220,8 +219,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args(argv)
-    from woundscan.acquisition import schemas
-    from woundscan.acquisition.bus import BusConfig, keep_freed_memory
+    from woundscan.acquisition.transport import schemas
+    from woundscan.acquisition.transport.bus import BusConfig, keep_freed_memory
 
     # what Bus() does in the daemon, before any of the measured threads exist, so every variant
     # runs with the same allocator settings

@@ -54,7 +54,7 @@ def scan_to_view(frame: ScanFrame, index: int, T_base_scanner_prior: NDArray[np.
     ``T_base_scanner_prior``: the scanner pose from the measured joints and the nominal calibration.
     ``colors`` (0..1 RGB, NaN where the colour camera did not see the point) and ``labels`` (int,
     ``UNKNOWN_LABEL`` where unknown; 0 skin, ≥ 1 wound) are either H×W grids or one entry per valid
-    pixel of ``frame`` in row-major order (what ``woundscan.acquisition.projection`` returns). Without colours
+    pixel of ``frame`` in row-major order (what ``woundscan.acquisition.station.projection`` returns). Without colours
     the scan's own intensity is used as grey.
     """
     cfg = cfg or ConvertConfig()

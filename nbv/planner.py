@@ -16,7 +16,7 @@ iteration on the current reconstruction and returns the next view or a stop deci
   orientations most (what the estimate needs) instead of stopping, until it has that many views
   (reason ``placement_unverified`` on the plan);
 * ``saturated`` — only with ``saturation_growth_fraction`` > 0 (off by default; not a seed rule,
-  and ``woundscan.acquisition.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
+  and ``woundscan.acquisition.station.scan.COMPLETE_REASONS`` does not list it yet): the last views each grew the
   model by less than that share.
 
 Three ways to count Nv (``nv_mode``):

@@ -10,8 +10,8 @@ import sys
 import time
 from pathlib import Path
 
-from woundscan.acquisition.bus import BusTlsConfig
-from woundscan.acquisition.pki import SitePki
+from woundscan.acquisition.transport.bus import BusTlsConfig
+from woundscan.acquisition.transport.pki import SitePki
 from woundscan.drivers.kinova.launcher import free_port
 
 REPO = Path(__file__).resolve().parents[1]

@@ -8,8 +8,8 @@ import json
 import cv2
 import numpy as np
 
-from woundscan.acquisition.bundle import FORMAT_VERSION, BundleCloud, BundleWriter
-from woundscan.acquisition.colour_labels import ColourView, fuse_colour_labels
+from woundscan.acquisition.recording.bundle import FORMAT_VERSION, BundleCloud, BundleWriter
+from woundscan.acquisition.station.colour_labels import ColourView, fuse_colour_labels
 from woundscan.analysis.bundle_io import load_bundle
 from woundscan.core import transforms as tf
 from woundscan.core.types import CameraIntrinsics, default_calibration

@@ -306,7 +306,7 @@ def test_guard_kinematics_match_pinocchio_and_a_braked_arm_may_move_back():
 
 @pytest.fixture(scope="module")
 def site(tmp_path_factory):
-    from woundscan.acquisition.pki import SitePki
+    from woundscan.acquisition.transport.pki import SitePki
 
     d = tmp_path_factory.mktemp("pki")
     p = SitePki.init(d / "site", site="test")

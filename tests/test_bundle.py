@@ -15,9 +15,9 @@ import pytest
 import trimesh
 from plyfile import PlyData
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.bundle import BundleCloud, BundleWriter, load_manifest, new_scan_id
-from woundscan.acquisition.recorder import Recorder
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.recording.bundle import BundleCloud, BundleWriter, load_manifest, new_scan_id
+from woundscan.acquisition.recording.recorder import Recorder
 from woundscan.core import transforms as tf
 from woundscan.core.errors import ConfigError
 from woundscan.core.types import default_calibration

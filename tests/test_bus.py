@@ -12,8 +12,8 @@ import time
 import numpy as np
 import pytest
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.bus import (
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.transport.bus import (
     Bus, BusClient, BusLogHandler, BusConfig, BusError, BusTimeout, CommandError, CommandRejected, StartCommand,
     alive_key, command_key, loopback_config, make_zenoh_config, parse_command, topic_key,
 )
@@ -113,7 +113,7 @@ def test_scene_and_seed_are_refused_with_where_to_set_them():
 
 
 def test_oversized_command_is_refused_before_parsing(monkeypatch):
-    import woundscan.acquisition.bus as busmod
+    import woundscan.acquisition.transport.bus as busmod
 
     def no_json(_text):
         raise AssertionError("an oversized payload was parsed")
@@ -488,7 +488,7 @@ def pki(tmp_path_factory):
 
 
 def _tls(pki, name):
-    from woundscan.acquisition.bus import BusTlsConfig
+    from woundscan.acquisition.transport.bus import BusTlsConfig
 
     return BusTlsConfig(ca_certificate=str(pki / "ca.pem"), certificate=str(pki / f"{name}.pem"),
                         private_key=str(pki / f"{name}.key"))
@@ -547,7 +547,7 @@ async def test_commands_need_an_operator_certificate(pki):
 
 
 def test_security_settings_are_validated(pki, tmp_path):
-    from woundscan.acquisition.bus import BusTlsConfig, command_acl
+    from woundscan.acquisition.transport.bus import BusTlsConfig, command_acl
     from woundscan.core.config import validate
 
     with pytest.raises(ConfigError, match="operator_common_names needs tls"):

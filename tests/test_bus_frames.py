@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.bus import (
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.transport.bus import (
     Bus, BusClient, BusConfig, _Outbox, keep_freed_memory, loopback_config, make_zenoh_config,
 )
 from tests.test_bus import free_port

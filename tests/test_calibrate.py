@@ -1,4 +1,4 @@
-"""PhoXi hand-eye calibration (``woundscan.acquisition.calibrate``, ``woundscan calibrate``).
+"""PhoXi hand-eye calibration (``woundscan.acquisition.station.calibrate``, ``woundscan calibrate``).
 
 The solver and the registration on synthetic data with known answers, then the whole routine on
 the simulated bench through real processes: the bench injects a 1 mm / 0.2° hand-eye error, the
@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from woundscan.acquisition.calibrate import (HandEyeCalibration, HandEyeConfig, ViewMeasurement, motion_residuals,
+from woundscan.acquisition.station.calibrate import (HandEyeCalibration, HandEyeConfig, ViewMeasurement, motion_residuals,
                                    register_to_first, solve_hand_eye, view_targets)
 from woundscan.core.transforms import inv, make_T, pose_error
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from woundscan.acquisition.compute import SHM_PREFIX, ComputeError, ComputeWorker, pack, unpack
+from woundscan.acquisition.station.compute import SHM_PREFIX, ComputeError, ComputeWorker, pack, unpack
 
 REPO = Path(__file__).resolve().parents[1]
 SHM = Path("/dev/shm")
@@ -167,7 +167,7 @@ def test_no_block_left_when_the_daemon_is_killed(tmp_path):
     script = textwrap.dedent(f"""
         import asyncio, sys
         sys.path.insert(0, {str(REPO)!r}); sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from woundscan.acquisition.compute import ComputeWorker
+        from woundscan.acquisition.station.compute import ComputeWorker
         import test_compute_shm as t
 
         async def main():

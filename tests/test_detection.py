@@ -10,7 +10,7 @@ import pytest
 from onnx import TensorProto, helper
 
 from woundscan.core.config import validate
-from woundscan.acquisition.detection import (ColorDetectorConfig, ColorWoundDetector, DetectionError, DetectorConfig,
+from woundscan.acquisition.station.detection import (ColorDetectorConfig, ColorWoundDetector, DetectionError, DetectorConfig,
                                    OnnxDetectorConfig, OnnxWoundDetector, inflate_mask, learn_prototypes,
                                    make_detector)
 from woundscan.core.errors import ConfigError

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from woundscan.acquisition.bus import BusClient, CommandRejected, loopback_config
+from woundscan.acquisition.transport.bus import BusClient, CommandRejected, loopback_config
 from woundscan.drivers.kinova.launcher import free_port
 
 REPO = Path(__file__).resolve().parents[1]

@@ -19,7 +19,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from woundscan.acquisition.bus import BusClient, loopback_config
+from woundscan.acquisition.transport.bus import BusClient, loopback_config
 from woundscan.drivers.kinova.launcher import free_port
 from woundscan.drivers.priority import lower_priority
 

@@ -37,9 +37,9 @@ import numpy as np
 import pytest
 import pytest_asyncio
 
-from woundscan.acquisition.bus import Bus, BusClient, CommandRejected, loopback_config
-from woundscan.acquisition.daemon import CommandError, Daemon, DaemonState, DeviceSet
-from woundscan.acquisition.scan import ScanRequest
+from woundscan.acquisition.transport.bus import Bus, BusClient, CommandRejected, loopback_config
+from woundscan.acquisition.station.daemon import CommandError, Daemon, DaemonState, DeviceSet
+from woundscan.acquisition.station.scan import ScanRequest
 from woundscan.acquisition.settings import load_config
 from woundscan.acquisition.simbench.bench import SimBench
 from woundscan.drivers.kinova._pb import arm_pb2 as pb

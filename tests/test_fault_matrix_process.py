@@ -30,7 +30,7 @@ import grpc
 import numpy as np
 import pytest
 
-from woundscan.acquisition.bus import BusClient, CommandRejected, loopback_config
+from woundscan.acquisition.transport.bus import BusClient, CommandRejected, loopback_config
 from arm_fixtures import grpc_aio_engine  # noqa: F401  (autouse: grpc.aio's poller thread is the process's, not a test's leak)
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
 from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc

@@ -8,8 +8,8 @@ import json
 import pytest
 import websockets
 
-from woundscan.acquisition.bus import PATIENT_DATA_TOPICS, TOPICS
-from woundscan.acquisition.foxglove_bridge import FoxgloveBridge, FoxgloveBridgeError
+from woundscan.acquisition.transport.bus import PATIENT_DATA_TOPICS, TOPICS
+from woundscan.acquisition.transport.foxglove_bridge import FoxgloveBridge, FoxgloveBridgeError
 
 
 async def _advertised(url: str, settle_s: float = 1.0) -> set[str]:

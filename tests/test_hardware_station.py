@@ -170,7 +170,7 @@ def _per_device(line: str, names: list[str]) -> dict[str, str]:
 def test_station_config_is_complete_and_builds_the_real_backends(tmp_path):
     """Python level: the config passes hardware validation and the factories give the real backends,
     with the configured connect timeouts."""
-    from woundscan.acquisition.hardware import missing_for_hardware
+    from woundscan.acquisition.station.hardware import missing_for_hardware
 
     st = station_toml(tmp_path, "127.0.0.1:1", connect_timeout_s=6.5)
     cfg = load_config(st["path"])

@@ -86,7 +86,7 @@ def test_soup_list_names_every_locked_distribution(lock):
 
 
 def test_bundle_software_section_ships_the_soup_list():
-    from woundscan.acquisition.bundle import software_versions
+    from woundscan.acquisition.recording.bundle import software_versions
 
     sw = software_versions()
     names = {_norm(e["name"]): e for e in sw["soup"]}

@@ -1,7 +1,7 @@
 import asyncio
 import time
 
-from woundscan.acquisition.looplag import LoopLagMonitor
+from woundscan.acquisition.station.looplag import LoopLagMonitor
 
 
 async def test_lag_is_measured_and_a_stall_trace_names_the_blocking_function(tmp_path):

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import websockets
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.bus import BusClient, BusTimeout, site_client_config
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.transport.bus import BusClient, BusTimeout, site_client_config
 from woundscan.drivers.kinova.launcher import free_port
 from conftest import E2E_TIMING
 from site_fixtures import Proc, make_site, start_router, tls

@@ -1,4 +1,4 @@
-"""The monitor's terminal view (``woundscan.acquisition.monitor.render``), which the process tests never
+"""The monitor's terminal view (``woundscan.acquisition.transport.monitor.render``), which the process tests never
 run (they all read ``--json``), on state built from synthetic telemetry fed through the functions
 the monitor's zenoh subscribers hand their samples to (``Monitor._set_alive``, ``Monitor._handle``),
 with a real monitor session on loopback; and the daemon's status carrying the per-stage times its
@@ -15,9 +15,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.bus import loopback_config
-from woundscan.acquisition.monitor import _STAGE_ORDER, Monitor, StationView, render
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.transport.bus import loopback_config
+from woundscan.acquisition.transport.monitor import _STAGE_ORDER, Monitor, StationView, render
 from woundscan.drivers.kinova.launcher import free_port
 
 LONG_FAULT = ("supervisor: arm moved 2.02° at joint_7 with no move running; the arm was stopped and the "
@@ -81,10 +81,10 @@ def feed_two_stations(m: Monitor, now: float, wall: float) -> dict[str, int]:
     put("ward1", "nbv/hypotheses", schemas.hypotheses_to_scene_update(hyps, timestamp=wall).SerializeToString(),
         now - 0.1)
     for k in range(7):
-        put("ward1", "log", schemas.make_log(logging.INFO, f"log line {k}: view {k} registered", name="woundscan.acquisition.scan",
+        put("ward1", "log", schemas.make_log(logging.INFO, f"log line {k}: view {k} registered", name="woundscan.acquisition.station.scan",
                                              timestamp=wall - 0.5 + 0.05 * k).SerializeToString(), now - 0.5 + 0.05 * k)
     put("ward1", "log", schemas.make_log(logging.WARNING, "view 3 rejected: registration fitness 0.21 < 0.3",
-                                         name="woundscan.acquisition.scan", timestamp=wall - 0.1).SerializeToString(), now - 0.1)
+                                         name="woundscan.acquisition.station.scan", timestamp=wall - 0.1).SerializeToString(), now - 0.1)
 
     # ward2: no stage metrics (an older daemon), so the view falls back to what it observed
     put("ward2", "status", status("ward2", "scanning", wall - 3.0, message="detect: wound detection"), now - 3.0)
@@ -166,7 +166,7 @@ async def test_long_lines_fit_the_width_and_faults_keep_their_reason(monitor):
 
 
 def test_stage_order_is_the_scans():
-    from woundscan.acquisition.scan import Stage
+    from woundscan.acquisition.station.scan import Stage
 
     assert _STAGE_ORDER == tuple(s.value for s in Stage)
 
@@ -175,8 +175,8 @@ async def test_daemon_status_carries_the_scans_measured_stage_times():
     """The status the daemon publishes (Daemon._publish_status, run on a stand-in with the fields it
     reads) has one ``stage_<name>_s`` metric per stage the scan timed, with the scan's own
     figures, and the monitor's view shows those, not times inferred from status changes."""
-    from woundscan.acquisition.daemon import Daemon, DaemonState
-    from woundscan.acquisition.scan import Progress, ScanRun, Stage
+    from woundscan.acquisition.station.daemon import Daemon, DaemonState
+    from woundscan.acquisition.station.scan import Progress, ScanRun, Stage
 
     run = ScanRun(SimpleNamespace(cfg=None))
     for key, dt in [("detect", 0.25), ("move", 3.5), ("acquire", 1.75), ("move", 2.0), ("register", 0.5)]:

@@ -258,7 +258,7 @@ def test_scan_to_view_keeps_pixels_normals_colours_and_labels(torso):
     assert np.all(np.einsum("ij,ij->i", v.normals, v.points) < 0)  # facing the scanner
     np.testing.assert_allclose(v.colors, 0.5)  # the scan's intensity as grey
     np.testing.assert_array_equal(v.labels, labels[frame.valid])
-    # per-valid-pixel arrays (what woundscan.acquisition.projection returns) are accepted too, NaN colour → grey
+    # per-valid-pixel arrays (what woundscan.acquisition.station.projection returns) are accepted too, NaN colour → grey
     col = np.tile([1.0, 0.0, 0.0], (n, 1)).astype(np.float32)
     col[:10] = np.nan
     v2 = scan_to_view(frame, 3, poses[0], colors=col, labels=labels[frame.valid])

@@ -49,9 +49,9 @@ def test_import_contracts_are_kept():
 
 @pytest.mark.parametrize("module, line, contract", [
     ("core/errors.py", "import woundscan.drivers.kinova.kinematics  # noqa\n", "layers"),
-    ("acquisition/daemon.py", "import woundscan.mocks.arm_sim  # noqa\n", "simulated bench"),
+    ("acquisition/station/daemon.py", "import woundscan.mocks.arm_sim  # noqa\n", "simulated bench"),
     ("analysis/errors.py", "import woundscan.nbv.types  # noqa\n", "analysis imports woundscan.core only"),
-    ("analysis/errors.py", "import woundscan.acquisition.bundle  # noqa\n", "layers"),
+    ("analysis/errors.py", "import woundscan.acquisition.recording.bundle  # noqa\n", "layers"),
 ])
 def test_import_contracts_refuse_a_deliberate_violation(tmp_path, module, line, contract):
     # A copy of the tree (links resolved) with one forbidden import; the copy comes first on the path.

@@ -12,7 +12,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.hazmat.primitives import serialization
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from woundscan.acquisition.pki import PkiError, SitePki, certificate_common_name
+from woundscan.acquisition.transport.pki import PkiError, SitePki, certificate_common_name
 from woundscan.core.errors import ConfigError
 from site_fixtures import WOUNDSCAN, env
 

@@ -91,7 +91,7 @@ def test_the_daemons_workers_leave_stop_signals_to_the_daemon():
     import signal
     from concurrent.futures import ProcessPoolExecutor
 
-    from woundscan.acquisition import compute
+    from woundscan.acquisition.station import compute
     from woundscan.mocks import sensor_process
 
     inits = {"nbv worker": (compute._worker_init, ()),
@@ -113,8 +113,7 @@ def test_the_mcap_writer_and_the_benchs_estop_device_leave_stop_signals_to_the_d
     import signal
     import time
 
-    from woundscan.acquisition import recorder as recorder_mod
-
+    from woundscan.acquisition.recording import recorder as recorder_mod
     recorder_mod.prepare_writer_process(wait=True)
     proc = recorder_mod._spare[0]
     assert {signal.SIGINT, signal.SIGTERM} <= _ignored_signals(proc.pid)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from woundscan.acquisition.projection import project_onto_points
+from woundscan.acquisition.station.projection import project_onto_points
 from woundscan.core.transforms import make_T
 from woundscan.core.types import CameraIntrinsics
 

@@ -18,9 +18,9 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from woundscan.acquisition import schemas
+from woundscan.acquisition.transport import schemas
 from woundscan.acquisition.cli import main as cli_main
-from woundscan.acquisition.recorder import (DiskFullError, Recorder, RecorderConfig, RecorderError, RecoverError,
+from woundscan.acquisition.recording.recorder import (DiskFullError, Recorder, RecorderConfig, RecorderError, RecoverError,
                                   prepare_writer_process, recover)
 from woundscan.core.types import default_calibration
 
@@ -178,8 +178,8 @@ async def test_disk_full_is_a_typed_error_and_the_file_is_salvageable(tmp_path):
 _CHILD = r"""
 import sys, time
 import numpy as np
-from woundscan.acquisition import schemas
-from woundscan.acquisition.recorder import Recorder
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.recording.recorder import Recorder
 from woundscan.core.types import default_calibration
 rec = Recorder(sys.argv[1]).start()
 rec.add_metadata("woundscan", {"scan_id": "kill-test"})
@@ -301,7 +301,7 @@ async def test_the_writer_process_keeps_big_writes_off_the_daemons_gil(tmp_path)
     """foxglove's Channel.log holds the GIL while it copies, CRCs and writes a message: in the
     daemon's process a 20 MB frame kept its event loop from running for ~0.1 s. With the writer in
     its own process the loop keeps ticking; the recording is the same."""
-    from woundscan.acquisition import recorder as recorder_mod
+    from woundscan.acquisition.recording import recorder as recorder_mod
     from woundscan.drivers.priority import WORKER_NICE
 
     recorder_mod.prepare_writer_process(wait=True)
@@ -345,7 +345,7 @@ async def test_the_writer_process_keeps_big_writes_off_the_daemons_gil(tmp_path)
 
 
 def _our_blocks() -> list[str]:
-    from woundscan.acquisition.recorder import SHM_PREFIX
+    from woundscan.acquisition.recording.recorder import SHM_PREFIX
 
     return glob.glob(f"/dev/shm/{SHM_PREFIX}_{os.getpid()}_*")
 
@@ -353,7 +353,7 @@ def _our_blocks() -> list[str]:
 def test_the_writer_process_reuses_its_blocks_and_they_go_when_the_child_dies(tmp_path):
     from mcap_protobuf.schema import build_file_descriptor_set
 
-    from woundscan.acquisition.recorder import SHM_MIN_BYTES, _ProcessWriter
+    from woundscan.acquisition.recording.recorder import SHM_MIN_BYTES, _ProcessWriter
 
     options = dict(compression="none", chunk_size=8 * 2**20, profile=None, calculate_chunk_crcs=True,
                    compression_threads=0)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from woundscan.acquisition import recorder as recorder_mod
-from woundscan.acquisition import schemas
-from woundscan.acquisition.recorder import Recorder, RecorderConfig
+from woundscan.acquisition.recording import recorder as recorder_mod
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.recording.recorder import Recorder, RecorderConfig
 
 
 def test_writeback_starter_on_a_file_and_on_a_pipe(tmp_path):

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from woundscan.acquisition import schemas
-from woundscan.acquisition.bus import (
+from woundscan.acquisition.transport import schemas
+from woundscan.acquisition.transport.bus import (
     Bus, BusClient, BusConfig, BusError, BusTimeout, BusTlsConfig, make_zenoh_config, site_client_config,
 )
 from woundscan.core.config import validate
-from woundscan.acquisition.pki import SitePki
-from woundscan.acquisition.router import SiteConfig, load_site, make_router_config, router_zenoh_settings, site_acl
+from woundscan.acquisition.transport.pki import SitePki
+from woundscan.acquisition.transport.router import SiteConfig, load_site, make_router_config, router_zenoh_settings, site_acl
 from woundscan.core.errors import ConfigError
 from site_fixtures import WOUNDSCAN, env, make_site, start_router, tls
 
@@ -89,7 +89,7 @@ def test_site_file_is_validated(tmp_path):
 
 
 def test_decision_log_filter_logs_each_decision_once_then_counts():
-    from woundscan.acquisition.router import DecisionLogFilter
+    from woundscan.acquisition.transport.router import DecisionLogFilter
 
     now = [0.0]
     f = DecisionLogFilter(summary_interval_s=60.0, clock=lambda: now[0])
@@ -177,7 +177,7 @@ async def test_roles_through_the_router(site):
             bus.publish("camera/color", schemas.rgb_to_compressed_image(img, timestamp=1.0, frame_id="color",
                                                                         fmt="jpeg"))
             bus.publish("model", schemas.points_to_pointcloud(pts, timestamp=1.0, frame_id="base"))
-            bus.publish("log", schemas.make_log(logging.INFO, "view 1 registered", name="woundscan.acquisition.scan", timestamp=1.0))
+            bus.publish("log", schemas.make_log(logging.INFO, "view 1 registered", name="woundscan.acquisition.station.scan", timestamp=1.0))
 
         await _until(lambda: {"woundscan/ward1/status", "woundscan/ward1/camera/color", "woundscan/ward1/model"}
                      <= set(got["img"]) and "woundscan/ward1/status" in got["mon"]

@@ -14,10 +14,10 @@ import time
 import pytest
 import pytest_asyncio
 
-from woundscan.acquisition import scan as scanmod
-from woundscan.acquisition.bundle import load_manifest
-from woundscan.acquisition.bus import Bus, BusClient, BusTimeout, loopback_config
-from woundscan.acquisition.daemon import Daemon, DeviceSet
+from woundscan.acquisition.station import scan as scanmod
+from woundscan.acquisition.recording.bundle import load_manifest
+from woundscan.acquisition.transport.bus import Bus, BusClient, BusTimeout, loopback_config
+from woundscan.acquisition.station.daemon import Daemon, DeviceSet
 from woundscan.acquisition.settings import load_config
 from woundscan.acquisition.simbench.bench import SimBench
 from woundscan.drivers.kinova.launcher import free_port

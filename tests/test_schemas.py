@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from woundscan.acquisition import schemas as s
+from woundscan.acquisition.transport import schemas as s
 from woundscan.core import transforms as tf
 from woundscan.drivers.phoxi.convert import PHOXI_M_HALF
 from woundscan.core.types import VISION_COLOR_1280x720, CameraIntrinsics, ScanFrame
@@ -212,6 +212,6 @@ def test_committed_gencode_matches_the_proto(tmp_path):
 
     fresh = serialized(s.generate_proto(tmp_path).read_text())
     committed = serialized((s.PROTO_PATH.parent / "woundscan_msgs_pb2.py").read_text())
-    assert fresh == committed, "woundscan_msgs_pb2.py is stale: run `python -m woundscan.acquisition.schemas generate`"
+    assert fresh == committed, "woundscan_msgs_pb2.py is stale: run `python -m woundscan.acquisition.transport.schemas generate`"
     assert s.Status.DESCRIPTOR.file.serialized_pb == committed
-    assert s.Status.DESCRIPTOR.file.name == "acquisition/woundscan_msgs.proto"
+    assert s.Status.DESCRIPTOR.file.name == "woundscan/acquisition/transport/woundscan_msgs.proto"

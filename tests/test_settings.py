@@ -38,7 +38,7 @@ def test_invalid_config_names_the_field(tmp_path, text, needle):
 def test_set_overrides_parse_json_values_and_reject_malformed_items():
     import argparse
 
-    from woundscan.acquisition.cmd_scan import _overrides
+    from woundscan.acquisition.commands.scan import _overrides
 
     def ns(*items):
         return argparse.Namespace(sim=True, scene=None, seed=None, time_scale=None, out=None, set=list(items))

@@ -565,29 +565,35 @@ PROTO_PATH = Path(__file__).with_name("woundscan_msgs.proto")
 def generate_proto(out_root: str | Path) -> Path:
     """Run protoc (grpcio-tools) on ``woundscan_msgs.proto``; returns the generated ``_pb2.py``.
 
-    ``out_root`` plays the role of the repository root: the module lands in
-    ``out_root/acquisition/``, and its descriptor is named ``acquisition/transport/woundscan_msgs.proto``
-    so it cannot clash with another file in protobuf's global pool.
+    ``out_root`` plays the role of the repository root: the proto is compiled by its import path
+    ``woundscan/acquisition/transport/woundscan_msgs.proto`` (through the package's link), so the
+    module knows itself as ``woundscan.acquisition.transport.woundscan_msgs_pb2`` and its descriptor
+    cannot clash with another file in protobuf's global pool.
     """
     import grpc_tools
     from grpc_tools import protoc
 
-    root = PROTO_PATH.parent.parent
+    import woundscan
+
+    root = Path(woundscan.__file__).parent.parent  # where the package is: the repository or site-packages
+    rel = Path("woundscan", "acquisition", "transport", PROTO_PATH.name)
     out_root = Path(out_root)
-    (out_root / "acquisition").mkdir(parents=True, exist_ok=True)
+    (out_root / rel.parent).mkdir(parents=True, exist_ok=True)
     include = Path(grpc_tools.__file__).parent / "_proto"
     rc = protoc.main(["grpc_tools.protoc", f"-I{root}", f"-I{include}", f"--python_out={out_root}",
-                      f"--pyi_out={out_root}", str(PROTO_PATH.relative_to(root))])
+                      f"--pyi_out={out_root}", str(rel)])
     if rc != 0:
         raise RuntimeError(f"protoc failed with exit code {rc} on {PROTO_PATH}")
-    return out_root / "acquisition" / "woundscan_msgs_pb2.py"
+    return out_root / rel.with_name("woundscan_msgs_pb2.py")
 
 
 def main(argv: list[str]) -> int:
     if argv != ["generate"]:
         print("usage: python -m woundscan.acquisition.transport.schemas generate", file=sys.stderr)
         return 2
-    out = generate_proto(PROTO_PATH.parent.parent)
+    import woundscan
+
+    out = generate_proto(Path(woundscan.__file__).parent.parent)
     print(f"wrote {out}")
     return 0
 
