@@ -223,6 +223,7 @@ class EstopEvent:
 class EstopConfig(StrictModel):
     """The serial e-stop / enabling device. See safety/README.md for the wire protocol."""
 
+    backend: Literal["serial"] = Field("serial", description="the reader (woundscan.core.registry kind estop)")
     port: str = Field("/dev/ttyUSB0", min_length=1,
                       description="Serial device path (prefer a stable /dev/serial/by-id/... link) or pyserial URL.")
     baud_rate: Literal[9600, 19200, 38400, 57600, 115200, 230400] = Field(

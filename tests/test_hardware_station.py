@@ -120,7 +120,7 @@ def station_toml(tmp_path: Path, arm_address: str, **extra_scanner) -> dict:
     camera_host = f"127.0.0.1:{free_port()}"
     estop = tmp_path / "no-estop-tty"
     t = EXAMPLE.read_text()
-    t = _replace(t, 'address = "127.0.0.1:50151"', f'address = "{arm_address}"')
+    t = _replace(t, 'address = "unix:/run/woundscan/arm.sock"', f'address = "{arm_address}"')
     t = _replace(t, '"/opt/Photoneo/PhoXiControl/API/lib/photoneo.cti"', f'"{producer}"')
     t = _replace(t, 'host = "192.168.1.10"', f'host = "{camera_host}"')
     t = _replace(t, '"/dev/serial/by-id/usb-woundscan_estop-if00"', f'"{estop}"')
@@ -172,7 +172,7 @@ def test_station_config_is_complete_and_builds_the_real_backends(tmp_path):
     with the configured connect timeouts."""
     from woundscan.acquisition.station.hardware import missing_for_hardware
 
-    st = station_toml(tmp_path, "127.0.0.1:1", connect_timeout_s=6.5)
+    st = station_toml(tmp_path, f"unix:{tmp_path}/arm/arm.sock", connect_timeout_s=6.5)
     cfg = load_config(st["path"])
     assert cfg.mode == "hardware" and missing_for_hardware(cfg) == []
     scanner = make_scanner(cfg.scanner)
@@ -185,13 +185,15 @@ def test_station_config_is_complete_and_builds_the_real_backends(tmp_path):
 
 
 def test_scan_with_unreachable_arm_server_names_the_arm_address(tmp_path):
-    arm = f"127.0.0.1:{free_port()}"
+    arm = f"unix:{tmp_path}/arm/arm.sock"  # nobody listens there
     st = station_toml(tmp_path, arm)
     r, dt = _run_scan(st["path"], doubles=False)
     line = _error_line(r)
-    assert line.startswith(f"woundscan scan: error: [arm] address {arm}: cannot read the vision module's "
-                           f"calibration: kinova-arm@{arm}: get_info: no answer within 5 s"), line
-    assert dt < 30.0, dt  # the arm query's 5 s plus start-up
+    sock = arm.removeprefix("unix:")
+    assert line == (f"woundscan scan: error: [arm] address {arm}: cannot read the vision module's calibration: "
+                    f"kinova-arm@{arm}: get_info: no arm server listening on {sock} (No such file or directory): "
+                    "is `woundscan arm-server` running?"), line
+    assert dt < 30.0, dt  # no wait: a missing socket answers at once
 
 
 @pytest.fixture(scope="module")

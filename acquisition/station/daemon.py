@@ -31,6 +31,7 @@ from woundscan.acquisition.station.looplag import LoopLagMonitor
 from woundscan.acquisition.recording.recorder import prepare_writer_process
 from woundscan.acquisition.station.scan import JOINT_NAMES, Progress, ScanOutcome, ScanRequest, ScanRun, StationContext
 from woundscan.acquisition.settings import WoundscanConfig
+from woundscan.core import registry
 from woundscan.core.device import Device
 from woundscan.core.errors import DeviceError, WoundscanError
 from woundscan.drivers.kinova.client import ArmClient
@@ -104,7 +105,8 @@ class Daemon:
         self.compute = ComputeWorker()
         self.arm = ArmClient(devices.arm_address, verifier=self.gate, state_rate_hz=cfg.arm.state_rate_hz,
                              tls=cfg.arm.tls, server_uid=cfg.arm.server_uid)  # the link checks the server
-        self.estop: EstopReader | None = EstopReader(devices.estop) if devices.estop is not None else None
+        self.estop: EstopReader | None = (registry.load("estop", devices.estop.backend)(devices.estop)
+                                          if devices.estop is not None else None)
         self.supervisor: Supervisor | None = None
         d = cfg.diagnostics
         self._stall_trace = open(d.stall_trace_file, "a", encoding="utf-8") if d.stall_trace_file else None

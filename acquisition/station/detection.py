@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, field_validator, model_validator
 
+from woundscan.core import registry
 from woundscan.core.config import StrictModel
 from woundscan.core.errors import ConfigError, WoundscanError
 
@@ -638,10 +639,8 @@ def make_detector(config: DetectorConfig | ColorDetectorConfig | OnnxDetectorCon
     if isinstance(config, OnnxDetectorConfig):
         return OnnxWoundDetector(config)
     if isinstance(config, DetectorConfig):
-        if config.backend == "onnx":
-            assert config.onnx is not None  # the model validator guarantees it
-            return OnnxWoundDetector(config.onnx)
-        return ColorWoundDetector(config.color)
+        section = config.onnx if config.backend == "onnx" else config.color  # the validator ensures onnx is set
+        return registry.load("detector", config.backend)(section)
     raise TypeError(f"make_detector: unsupported config type {type(config).__name__}")
 
 

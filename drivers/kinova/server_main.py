@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import importlib
 import logging
 import os
 import signal
@@ -28,19 +27,17 @@ from typing import Any
 
 from pydantic import Field
 
+from woundscan.core import registry
 from woundscan.core.config import StrictModel, validate
 from woundscan.core.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
-# Backends are plugins resolved by name at run time (python-can style registry): the simulator lives
-# in ``mocks`` and ``drivers`` never imports it statically. Each module has
+# Backends are resolved by name at run time (woundscan.core.registry, kind "arm"): the simulator
+# lives in ``mocks`` and ``drivers`` never imports it statically. Each factory is
 # ``create_backend(section: dict, source: str, time_scale: float, seed: int | None) -> ArmBackend``.
 # the link's default (kept here as text: importing link pulls grpc into the CLI's start-up)
 DEFAULT_LISTEN = "unix:/run/woundscan/arm.sock"
-
-BACKENDS = {"sim": "woundscan.mocks.arm_sim", "kortex": "woundscan.drivers.kinova.kortex_backend"}
-
 
 class ArmServerFile(StrictModel):
     """The whole config file; backend sections are validated by the backend's own model."""
@@ -75,10 +72,10 @@ def parse_listen(listen: str, tls_dir: Path | None = None):
 
 
 def make_backend(name: str, file: ArmServerFile, source: str, time_scale: float, seed: int | None):
-    if name not in BACKENDS:
-        raise ConfigError(f"--backend {name!r}: choose one of {', '.join(BACKENDS)}")
-    mod = importlib.import_module(BACKENDS[name])
-    return mod.create_backend(getattr(file, name), source, time_scale, seed)
+    section = getattr(file, name, None)
+    if section is None:  # a site's own backend (entry point) brings no section of this file
+        section = {}
+    return registry.load("arm", name)(section, source, time_scale, seed)
 
 
 async def serve(args: argparse.Namespace) -> int:
@@ -144,7 +141,7 @@ def register(subparsers) -> None:
                                           "Prints 'ARM-SERVER READY ADDRESS backend=NAME' once it listens; "
                                           "SIGTERM stops the arm, then the server. Listens on an owner-only "
                                           "unix socket, or on TCP with mutual TLS (--tls-dir); never plain TCP.")
-    p.add_argument("--backend", choices=sorted(BACKENDS), default="sim", help="what moves: sim or kortex")
+    p.add_argument("--backend", choices=registry.available("arm"), default="sim", help="what moves: sim or kortex")
     p.add_argument("--listen", default=DEFAULT_LISTEN,
                    help=f"unix:/path/arm.sock (default {DEFAULT_LISTEN}; its directory is made 0700) or "
                         "HOST:PORT with --tls-dir (port 0 = any free)")

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Annotated, Literal, Union
 
 from pydantic import Field, model_validator
 
+from woundscan.core import registry
 from woundscan.core.config import StrictModel
 from woundscan.drivers.phoxi.convert import PHOXI_M_FULL, PHOXI_M_HALF
 from woundscan.core.types import CameraIntrinsics
@@ -110,16 +111,9 @@ PhoxiConfig = Annotated[Union[PhoxiGigeConfig, PhoxiControlConfig], Field(discri
 
 
 def make_scanner(cfg: PhoxiGigeConfig | PhoxiControlConfig) -> "Scanner":
-    """The real PhoXi ``Scanner`` for ``cfg`` (not yet connected). Vendor packages load on connect."""
-    if isinstance(cfg, PhoxiGigeConfig):
-        from woundscan.drivers.phoxi.gige import PhoxiGige
-
-        return PhoxiGige(cfg)
-    if isinstance(cfg, PhoxiControlConfig):
-        from woundscan.drivers.phoxi.phoxi_control import PhoxiControlScanner
-
-        return PhoxiControlScanner(cfg)
-    raise TypeError(f"make_scanner: expected PhoxiGigeConfig or PhoxiControlConfig, got {type(cfg).__name__}")
+    """The ``Scanner`` the config's ``backend`` names in the registry (not yet connected). Vendor
+    packages load on connect."""
+    return registry.load("scanner", cfg.backend)(cfg)
 
 
 __all__ = ["PhoxiConfig", "PhoxiControlConfig", "PhoxiGigeConfig", "ReconnectConfig", "make_scanner"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from woundscan.core import registry
 from woundscan.drivers.realsense.config import CameraConfig, RtspCameraConfig, UsbCameraConfig
 
 if TYPE_CHECKING:
@@ -24,15 +25,7 @@ def make_camera(cfg: RtspCameraConfig | UsbCameraConfig, calibration: Any = None
                 **backend_kw) -> "RgbdCamera":
     """The ``RgbdCamera`` for ``cfg``. ``calibration``: a ``Calibration``, the arm service's
     ``VisionCalibration`` (``ArmClient.camera_calibration()``), or None (config file, else defaults)."""
-    if isinstance(cfg, RtspCameraConfig):
-        from woundscan.drivers.realsense.rtsp import RtspVisionCamera
-
-        return RtspVisionCamera(cfg, calibration, name=name, **backend_kw)
-    if isinstance(cfg, UsbCameraConfig):
-        from woundscan.drivers.realsense.usb import RealSenseUsbCamera
-
-        return RealSenseUsbCamera(cfg, calibration, name=name, **backend_kw)
-    raise TypeError(f"make_camera: expected RtspCameraConfig or UsbCameraConfig, got {type(cfg).__name__}")
+    return registry.load("camera", cfg.backend)(cfg, calibration, name=name, **backend_kw)
 
 
 def list_devices(context=None) -> "list[RealSenseInfo]":
