@@ -214,6 +214,10 @@ PHOXI_M_BASELINE_M = 0.350
 # Projector optical centre in the scanner (camera) optical frame. The projector is toed in so its
 # axis crosses the camera axis at the best standoff.
 PHOXI_M_PROJECTOR_IN_SCANNER_M = (PHOXI_M_BASELINE_M, 0.0, 0.0)
+# Projection angle (full angle, horizontal x vertical, degrees) Photoneo documents for the PhoXi
+# family: 47.5 ± 1° x 36.0 ± 2°. The pattern is narrower than the camera's 58° x 45° view, so only the
+# middle of the camera image is lit (measured) at all.
+PHOXI_M_PROJECTOR_FOV_DEG = (47.5, 36.0)
 
 
 def default_calibration() -> Calibration:

@@ -28,6 +28,7 @@ Frames are reproducible: the noise of frame k comes from generators seeded by (s
 from __future__ import annotations
 
 import asyncio
+import math
 import threading
 import time
 from typing import Literal
@@ -51,7 +52,7 @@ from woundscan.drivers.phoxi.convert import (
 )
 from woundscan.core.sensors import Scanner
 from woundscan.core.transforms import look_at
-from woundscan.core.types import CameraIntrinsics, ScanFrame
+from woundscan.core.types import PHOXI_M_PROJECTOR_FOV_DEG, CameraIntrinsics, ScanFrame
 from woundscan.mocks.world import FailureInjector, FailureKind, RayHits, SimWorld, Workspace, WorldPose, srgb_to_linear
 
 
@@ -69,8 +70,10 @@ class PhoxiSimConfig(StrictModel):
                               description="projector centre along the scanner x axis")
     projector_crossing_m: float = Field(PHOXI_M_BEST_STANDOFF_M, ge=0.1, le=5.0,
                                         description="depth where the toed-in projector axis crosses the camera axis")
-    projector_fov_scale: float = Field(1.1, ge=0.3, le=3.0,
-                                       description="projector field of view relative to the camera's")
+    projector_fov_deg: tuple[float, float] = Field(PHOXI_M_PROJECTOR_FOV_DEG,
+                                                   description="projector's full projection angle, horizontal and "
+                                                               "vertical, degrees (Photoneo: 47.5 ± 1° x 36.0 ± 2°, "
+                                                               "narrower than the camera's 58° x 45°)")
     noise_sigma_ref_m: float = Field(1.0e-4, ge=0.0, le=0.01,
                                      description="depth noise σ along the ray at the reference distance, "
                                                  "diffuse surface, normal incidence to the camera")
@@ -139,8 +142,9 @@ class PhoxiSim(Scanner):
         # Projector optical frame in the scanner frame: toed in so its axis meets the camera axis.
         self.T_scanner_projector = look_at((c.baseline_m, 0.0, 0.0), (0.0, 0.0, c.projector_crossing_m),
                                            up_hint=(0.0, -1.0, 0.0))
-        self._proj_tan = (np.float32(intr.width / 2 / intr.fx * c.projector_fov_scale),
-                          np.float32(intr.height / 2 / intr.fy * c.projector_fov_scale))
+        # the pattern's frustum: half-angle tangents of the documented projection angle
+        self._proj_tan = (np.float32(math.tan(math.radians(c.projector_fov_deg[0]) / 2.0)),
+                          np.float32(math.tan(math.radians(c.projector_fov_deg[1]) / 2.0)))
         # Per quantised cos(incidence): probability that the pattern decodes, and the noise factor
         # σ_ref/d_ref² · (1/cos θ)^exponent (so σ = table · d²).
         cos_bins = (np.arange(_TABLE_BINS, dtype=np.float64) + 0.5) / (_TABLE_BINS - 1)

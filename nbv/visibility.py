@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from pydantic import Field
 
 from woundscan.core.config import StrictModel
-from woundscan.core.types import (PHOXI_M_BEST_STANDOFF_M, PHOXI_M_FULL, PHOXI_M_PROJECTOR_IN_SCANNER_M,
+from woundscan.core.types import (PHOXI_M_BEST_STANDOFF_M, PHOXI_M_FULL, PHOXI_M_PROJECTOR_FOV_DEG, PHOXI_M_PROJECTOR_IN_SCANNER_M,
                                   PHOXI_M_RANGE_M)
 from woundscan.core.transforms import make_T
 from woundscan.core.types import CameraIntrinsics
@@ -41,9 +41,10 @@ class VisibilityConfig(StrictModel):
                                      description="largest angle between surface normal and the ray to camera/projector "
                                          "that still returns structured-light data")
     projector_rule: bool = Field(True, description="also require the projector to light the point (shadow rule)")
-    projector_fov_scale: float = Field(1.1, ge=0.3, le=3.0,
-                                       description="projector field of view relative to the camera's (the "
-                                                   "pattern overfills the camera image slightly)")
+    projector_fov_deg: tuple[float, float] = Field(PHOXI_M_PROJECTOR_FOV_DEG,
+                                                   description="projector's full projection angle, horizontal and "
+                                                               "vertical, degrees (Photoneo: 47.5 ± 1° x 36.0 ± 2°; "
+                                                               "narrower than the camera's 58° x 45°)")
     zbuffer_width_px: int = Field(344, ge=16, le=2064,
                                   description="width of the occlusion z-buffer; 344 px ≈ 2 mm cells at 0.65 m, "
                                               "matched to the planner's 2 mm occluder spacing (coarser cells hide "
@@ -73,10 +74,13 @@ def scanner_T_projector() -> NDArray[np.float64]:
 T_SCANNER_PROJECTOR = scanner_T_projector()
 
 
-def projector_intrinsics(camera: CameraIntrinsics, fov_scale: float) -> CameraIntrinsics:
-    """The projector modelled as the camera's pinhole with a field of view ``fov_scale`` times wider."""
-    return CameraIntrinsics(camera.width, camera.height, camera.fx / fov_scale, camera.fy / fov_scale,
-                            camera.cx, camera.cy)
+def projector_intrinsics(camera: CameraIntrinsics,
+                         fov_deg: tuple[float, float] = PHOXI_M_PROJECTOR_FOV_DEG) -> CameraIntrinsics:
+    """The projector as a pinhole on the camera's pixel grid whose image spans the full projection
+    angles ``fov_deg`` (horizontal, vertical) — the pattern's frustum, independent of the camera's."""
+    h, v = (math.radians(a) / 2.0 for a in fov_deg)
+    return CameraIntrinsics(camera.width, camera.height, camera.width / 2.0 / math.tan(h),
+                            camera.height / 2.0 / math.tan(v), (camera.width - 1) / 2.0, (camera.height - 1) / 2.0)
 
 
 def _to_frame(T_base_cam: NDArray[np.float64], points_base: NDArray) -> NDArray[np.float64]:
@@ -150,7 +154,7 @@ def projector_geometric_mask(T_base_scanner: NDArray[np.float64], points: NDArra
     """The projector's half of ``geometric_mask``: inside its pattern and at an incidence it lights."""
     pts = np.asarray(points, dtype=np.float64)
     Tp = np.asarray(T_base_scanner, dtype=np.float64) @ T_SCANNER_PROJECTOR
-    Kp = projector_intrinsics(intrinsics, config.projector_fov_scale)
+    Kp = projector_intrinsics(intrinsics, config.projector_fov_deg)
     uvp, zp = Kp.project(_to_frame(Tp, pts))
     m = _in_image(uvp, zp, Kp, 0.0)
     m &= _cos_incidence(pts, np.asarray(normals, dtype=np.float64), Tp[:3, 3]) >= math.cos(config.max_incidence_rad)
@@ -269,7 +273,7 @@ def visible_mask(T_base_scanner: NDArray[np.float64], points: NDArray, normals: 
     m = _stage(T, intrinsics, pts, nrm, occ, cfg, camera=True)
     if cfg.projector_rule and m.any():
         idx = np.flatnonzero(m)
-        Kp = projector_intrinsics(intrinsics, cfg.projector_fov_scale)
+        Kp = projector_intrinsics(intrinsics, cfg.projector_fov_deg)
         lit = _stage(T @ T_SCANNER_PROJECTOR, Kp, pts[idx], nrm[idx], occ, cfg, camera=False)
         m[idx[~lit]] = False
     return m
@@ -298,7 +302,7 @@ def visible_fraction(T_base_scanner: NDArray[np.float64], points: NDArray, norma
     if not cfg.projector_rule or not cam.any() or roll_samples < 1:
         return out
     idx = np.flatnonzero(cam)
-    Kp = projector_intrinsics(intrinsics, cfg.projector_fov_scale)
+    Kp = projector_intrinsics(intrinsics, cfg.projector_fov_deg)
     lit = np.zeros(len(idx))
     p_cam, n_cam = pts[idx], nrm[idx]
     for k in range(roll_samples):

@@ -87,7 +87,7 @@ def test_inlined_stage_and_incidence_match_their_reference(rng):
         assert np.array_equal(_cos_incidence(pts, nrm, T[:3, 3]),
                               np.nan_to_num(_cos_reference(pts, nrm, T[:3, 3]), nan=-1.0))
         for K, camera, Te in ((PHOXI_M_FULL, True, T),
-                              (projector_intrinsics(PHOXI_M_FULL, 1.1), False, T @ T_SCANNER_PROJECTOR)):
+                              (projector_intrinsics(PHOXI_M_FULL), False, T @ T_SCANNER_PROJECTOR)):
             for o in (occ, None):
                 got = _stage(Te, K, pts, nrm, o, cfg, camera)
                 assert np.array_equal(got, _stage_reference(Te, K, pts, nrm, o, cfg, camera))

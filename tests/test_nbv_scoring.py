@@ -44,11 +44,12 @@ def test_frustum_range_and_incidence():
     T = top_view(0.65)
     p, n = grid(half=0.6, step=0.01)
     m = geometric_mask(T, p, n, cfg)
-    # PhoXi M view ≈ 0.72 × 0.55 m at 0.65 m, the projector's frustum overlapping it
-    inside = p[m] - WOUND
-    half_w, half_h = sorted(np.abs(inside[:, :2]).max(axis=0), reverse=True)
-    assert 0.33 < half_w < 0.38 and 0.25 < half_h < 0.29
-    assert np.abs(inside[:, :2].mean(axis=0)).max() < 0.01  # camera and projector frusta overlap centrally
+    # PhoXi M camera view ≈ 0.72 × 0.55 m at 0.65 m; the projector (0.35 m along camera x, toed in,
+    # 47.5° wide) lights it from x = −0.36 (the camera's edge) to 0.35 − 0.65·tan(28.3° − 23.75°) ≈ 0.30
+    inside = (p[m] - T[:3, 3]) @ T[:3, :3]
+    assert -0.38 < inside[:, 0].min() < -0.33 and 0.28 < inside[:, 0].max() < 0.31
+    assert 0.25 < np.abs(inside[:, 1]).max() < 0.29
+    assert abs(inside[:, 1].mean()) < 0.01
     # range: too near and too far are not measured
     assert geometric_mask(top_view(0.40), WOUND[None], UP[None], cfg)[0] == np.False_
     assert geometric_mask(top_view(1.20), WOUND[None], UP[None], cfg)[0] == np.False_
@@ -201,16 +202,27 @@ def test_gain_filter_is_asked_about_visible_targets_only_and_the_subsample_is_fi
     expect = (seen & (sel % 2 == 0)).sum() * len(p) / len(sel)
     assert h.visible == round(expect)
 
-def test_projector_field_of_view_overfills_the_camera_and_its_zbuffer_too():
+def test_projector_field_of_view_is_the_documented_projection_angle_and_its_zbuffer_too():
+    # Photoneo: 47.5° x 36.0° projection angle, narrower than the camera's 58° x 45°; the lit patch
+    # (not the camera image) bounds what a view measures
     T = top_view(0.65)
     p, n = grid(half=0.45, step=0.005)
-    narrow = geometric_mask(T, p, n, VisibilityConfig(projector_fov_scale=1.0))
-    wide = geometric_mask(T, p, n, VisibilityConfig(projector_fov_scale=1.1))
-    extra = wide & ~narrow
-    assert not (narrow & ~wide).any() and extra.sum() > 100
-    # the occlusion test must not reject what only the wider projector frustum lights (flat skin: no occluder)
-    vis = visible_mask(T, p, n, p, VisibilityConfig(projector_fov_scale=1.1))
-    assert (vis == wide).mean() > 0.995 and vis[extra].mean() > 0.99
+    cam_only = geometric_mask(T, p, n, VisibilityConfig(projector_rule=False))
+    lit = geometric_mask(T, p, n, VisibilityConfig())
+    wider = geometric_mask(T, p, n, VisibilityConfig(projector_fov_deg=(58.0, 45.0)))
+    assert not (lit & ~cam_only).any() and not (lit & ~wider).any()
+    assert (cam_only & ~lit).sum() > 100
+    # the lit patch on flat skin at 0.65 m: the projector sits 0.35 m along x, toed in; its extent in y
+    # at the crossing distance is 2·d·tan(18°) with d the projector-to-crossing distance
+    # along the camera's vertical through the image centre
+    d = math.hypot(0.35, 0.65)
+    pc = (p - T[:3, 3]) @ T[:3, :3]  # points in the camera frame
+    col = lit & (np.abs(pc[:, 0]) < 0.003)
+    ys = pc[col, 1]
+    assert abs((ys.max() - ys.min()) - 2 * d * math.tan(math.radians(18.0))) < 0.012
+    # the occlusion test must not reject what the projector lights (flat skin: no occluder)
+    vis = visible_mask(T, p, n, p, VisibilityConfig())
+    assert (vis == lit).mean() > 0.995
 
 
 def test_expected_visibility_averages_the_projector_over_the_unknown_roll():

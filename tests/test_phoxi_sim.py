@@ -51,6 +51,18 @@ def ray_plane_depth(intr, c_s, n_s):
     return rays * t[..., None]
 
 
+def lit_by_projector(sim, pts_s):
+    """Which scanner-frame points ``pts_s`` (…×3) lie inside the projector's frustum (47.5° × 36°)."""
+    q = apply(inv(sim.T_scanner_projector), pts_s.reshape(-1, 3))
+    th, tv = (math.tan(math.radians(a) / 2) for a in sim.config.projector_fov_deg)
+    return ((q[:, 2] > 0) & (np.abs(q[:, 0]) < th * q[:, 2]) & (np.abs(q[:, 1]) < tv * q[:, 2])).reshape(pts_s.shape[:-1])
+
+
+def facing_plane_lit(sim, distance_m=0.65):
+    """Pixels of the plane facing the scanner at ``distance_m`` that the projector lights."""
+    return lit_by_projector(sim, ray_plane_depth(sim.intrinsics, np.array([0, 0, distance_m]), np.array([0, 0, -1.0])))
+
+
 def fit_plane_residual_std(p):
     A = np.c_[p[:, :2], np.ones(len(p))]
     coef, *_ = np.linalg.lstsq(A, p[:, 2], rcond=None)
@@ -128,7 +140,9 @@ def test_points_hidden_from_the_projector_behind_a_step_are_absent():
         flags.append(_segment_hits_box(q, np.broadcast_to(proj, q.shape), lo, hi))
     flags = np.array(flags)
     shadowed = flags.all(axis=0) & camera_sees_floor
-    lit = (~flags).all(axis=0) & camera_sees_floor
+    in_pattern = lit_by_projector(sim, apply(inv(T_BS), floor_pts))
+    lit = (~flags).all(axis=0) & camera_sees_floor & in_pattern
+    shadowed &= in_pattern
     valid = f.valid.reshape(-1)
     assert shadowed.sum() > 2000  # the test geometry really has a visible projector shadow
     assert valid[shadowed].sum() == 0
@@ -140,15 +154,32 @@ def test_points_hidden_from_the_projector_behind_a_step_are_absent():
     assert np.median(tex[shadowed]) > 0 and np.median(tex[shadowed]) < 0.2 * np.median(tex[lit])
 
 
+def test_projector_lights_its_documented_angle_not_the_whole_camera_image():
+    # Photoneo: projection angle 47.5° × 36.0°, narrower than the camera's 58° × 45°: on a plane at
+    # 0.65 m only the pixels inside the pattern's frustum measure, and they nearly all do
+    part, _, _ = plane_facing_scanner(0.65, size=2.5)
+    f, sim = render(world_at(scene_from_parts("p", [part])))
+    lit = facing_plane_lit(sim)
+    assert 0.6 < lit.mean() < 0.85  # the pattern misses a good part of the camera image
+    assert f.valid[lit].mean() > 0.95 and f.valid[~lit].mean() < 0.002
+    # the lit patch's vertical extent through the image centre column: 2·d·tan(18°), d the
+    # projector-to-plane distance along its axis
+    col = f.points[:, sim.intrinsics.width // 2]
+    ys = col[np.isfinite(col[:, 1]), 1]
+    d = math.hypot(sim.config.baseline_m, 0.65)
+    assert ys.max() - ys.min() == pytest.approx(2 * d * math.tan(math.radians(18.0)), abs=0.01)
+
+
 def test_valid_share_falls_with_incidence_angle():
     shares = {}
     intr = PHOXI_M_HALF
     cols = np.abs(np.arange(intr.width) - intr.cx) < intr.width / 4
     for tilt in (0.0, 40.0, 70.0):
         part, c_s, n_s = plane_facing_scanner(0.65, tilt_deg=tilt, size=4.0)
-        f, _ = render(world_at(scene_from_parts("p", [part])))
-        z = ray_plane_depth(intr, c_s, n_s)[..., 2]
-        region = (z > 0.55) & (z < 0.9) & cols[None, :]
+        f, sim = render(world_at(scene_from_parts("p", [part])))
+        pts = ray_plane_depth(intr, c_s, n_s)
+        z = pts[..., 2]
+        region = (z > 0.55) & (z < 0.9) & cols[None, :] & lit_by_projector(sim, pts)
         assert region.sum() > 20000
         shares[tilt] = f.valid[region].mean()
     assert shares[0.0] > 0.97
@@ -160,8 +191,9 @@ def test_glossy_labels_lose_more_data_and_a_specular_hole_appears_where_physics_
     part, _, _ = plane_facing_scanner(0.65, label=1)
     diffuse, _ = render(world_at(scene_from_parts("d", [part])))
     glossy, sim = render(world_at(scene_from_parts("g", [part], glossy_labels=(1,))))
-    assert diffuse.valid.mean() > 0.95
-    assert glossy.valid.mean() < diffuse.valid.mean() - 0.2
+    lit = facing_plane_lit(sim)
+    assert diffuse.valid[lit].mean() > 0.95
+    assert glossy.valid[lit].mean() < diffuse.valid[lit].mean() - 0.2
     # mirror point on a plane normal to the camera axis: halfway between camera and projector
     intr = sim.intrinsics
     x_spec = sim.config.baseline_m / 2
@@ -275,7 +307,8 @@ def test_full_resolution_render():
     cfg = PhoxiSimConfig(resolution="full", time_scale=0.0)
     f, sim = render(world_at(scene_from_parts("p", [part])), cfg)
     assert f.points.shape == (1544, 2064, 3)
-    assert f.valid.mean() > 0.95
+    lit = facing_plane_lit(sim)
+    assert f.valid[lit].mean() > 0.95 and f.valid[~lit].mean() < 0.002
     assert fit_plane_residual_std(central(f, 60)) == pytest.approx(cfg.noise_sigma_ref_m, rel=0.2)
     assert sim.last_timing["rays"] == 2064 * 1544
 
@@ -336,7 +369,7 @@ async def test_scan_takes_the_configured_duration_and_stamps_capture_time():
         assert f1.device == "phoxi-sim" and f1.intrinsics == PHOXI_M_HALF
         f2 = await sim.scan(timeout_s=10)
         assert f2.frame_id == f1.frame_id + 1 and f2.timestamp > f1.timestamp
-        assert f1.valid.mean() > 0.95
+        assert f1.valid[facing_plane_lit(sim)].mean() > 0.95
     finally:
         await sim.close()
 
