@@ -34,7 +34,8 @@ from pydantic import Field, field_validator
 from woundscan.core.config import StrictModel, validate
 from woundscan.core.errors import ConfigError
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks._pb import sim_truth_pb2_grpc as sim_pb_grpc
 from woundscan.drivers.kinova.server import (ArmBackend, ArmSample, BackendInfo, BackendRejected, ExecEvent, ExecListener,
                                    FaultInfo, VisionCalibration, software_version)
 from woundscan.core.trajectory import JointTrajectory
@@ -521,32 +522,32 @@ class SimGen3Backend(ArmBackend):
     def inject(self, fault: int, joint: int, duration_s: float) -> None:
         with self._lock:
             until = self._t + duration_s if duration_s > 0 else np.inf
-            if fault == pb.INJECTED_FAULT_NONE:
+            if fault == sim_pb.INJECTED_FAULT_NONE:
                 self._blocked[:] = False
                 self._stall_until = -1.0
-            elif not (0 <= joint < DOF) and fault in (pb.INJECTED_FAULT_BLOCK_JOINT, pb.INJECTED_FAULT_ACTUATOR):
+            elif not (0 <= joint < DOF) and fault in (sim_pb.INJECTED_FAULT_BLOCK_JOINT, sim_pb.INJECTED_FAULT_ACTUATOR):
                 raise BackendRejected(pb.REASON_INVALID_TRAJECTORY, f"joint index {joint} outside 0 … {DOF - 1}")
-            elif fault == pb.INJECTED_FAULT_BLOCK_JOINT:
+            elif fault == sim_pb.INJECTED_FAULT_BLOCK_JOINT:
                 self._blocked[joint] = True
                 self._blocked_until[joint] = until
-            elif fault == pb.INJECTED_FAULT_ACTUATOR:
+            elif fault == sim_pb.INJECTED_FAULT_ACTUATOR:
                 self._fault(pb.REASON_ACTUATOR_FAULT, joint, f"J{joint + 1} actuator fault (injected)")
-            elif fault == pb.INJECTED_FAULT_STALL_STATE:
+            elif fault == sim_pb.INJECTED_FAULT_STALL_STATE:
                 self._stall_until = until
         self._flush()
 
     def register_services(self, server, host) -> None:
-        pb_grpc.add_SimTruthServicer_to_server(_SimTruthServicer(self, host), server)
+        sim_pb_grpc.add_SimTruthServicer_to_server(_SimTruthServicer(self, host), server)
 
 
-class _SimTruthServicer(pb_grpc.SimTruthServicer):
+class _SimTruthServicer(sim_pb_grpc.SimTruthServicer):
     def __init__(self, sim: SimGen3Backend, host) -> None:
         self.sim = sim
         self.host = host
 
     async def GetTrueState(self, request, context):
         t, q, dq, state, r = self.sim.true_state()
-        return pb.TrueState(backend_time_s=t, positions_rad=q.tolist(), velocities_rad_s=dq.tolist(),
+        return sim_pb.TrueState(backend_time_s=t, positions_rad=q.tolist(), velocities_rad_s=dq.tolist(),
                             last_keepalive_backend_s=self.host.last_keepalive_backend_s(), arm_state=state,
                             commanded_positions_rad=r.tolist())
 

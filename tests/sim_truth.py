@@ -10,8 +10,8 @@ from collections.abc import Awaitable, Callable
 import grpc
 import numpy as np
 
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks._pb import sim_truth_pb2_grpc as sim_pb_grpc
 
 REST_SPEED = 1e-3  # rad/s: every joint slower than this counts as at rest
 
@@ -49,16 +49,16 @@ class Truth:
 
     def __init__(self, address: str) -> None:
         self.channel = grpc.insecure_channel(address)
-        self.stub = pb_grpc.SimTruthStub(self.channel)
+        self.stub = sim_pb_grpc.SimTruthStub(self.channel)
 
-    def get(self) -> pb.TrueState:
-        return self.stub.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
+    def get(self) -> sim_pb.TrueState:
+        return self.stub.GetTrueState(sim_pb.TrueStateRequest(), timeout=2.0)
 
     def inject(self, fault: int, joint: int = 0, duration_s: float = 0.0) -> None:
-        assert self.stub.InjectFault(pb.InjectFaultRequest(fault=fault, joint=joint, duration_s=duration_s),
+        assert self.stub.InjectFault(sim_pb.InjectFaultRequest(fault=fault, joint=joint, duration_s=duration_s),
                                      timeout=2.0).ok
 
-    async def aget(self) -> pb.TrueState:
+    async def aget(self) -> sim_pb.TrueState:
         return await asyncio.to_thread(self.get)  # never block the loop that sends the keep-alives
 
     async def ainject(self, fault: int, joint: int = 0, duration_s: float = 0.0) -> None:

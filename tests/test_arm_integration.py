@@ -28,6 +28,7 @@ if str(REPO) not in sys.path:  # when run as the child script
 
 from woundscan.core.errors import DeviceBusy  # noqa: E402
 from woundscan.drivers.kinova._pb import arm_pb2 as pb  # noqa: E402
+from woundscan.mocks._pb import sim_truth_pb2 as sim_pb  # noqa: E402
 from woundscan.drivers.kinova.client import (ArmClient, ArmEstopped, ArmFault, ArmStopped)  # noqa: E402
 from woundscan.drivers.kinova.launcher import ArmServerProcess  # noqa: E402
 from woundscan.core.trajectory import GateBypassError, JointTrajectory  # noqa: E402
@@ -266,8 +267,8 @@ async def test_emergency_stop_latches_until_clear_faults(arm, truth):
 
 
 @pytest.mark.parametrize("fault, joint, reason", [
-    (pb.INJECTED_FAULT_BLOCK_JOINT, 3, "REASON_FOLLOWING_ERROR"),
-    (pb.INJECTED_FAULT_ACTUATOR, 5, "REASON_ACTUATOR_FAULT"),
+    (sim_pb.INJECTED_FAULT_BLOCK_JOINT, 3, "REASON_FOLLOWING_ERROR"),
+    (sim_pb.INJECTED_FAULT_ACTUATOR, 5, "REASON_ACTUATOR_FAULT"),
 ])
 async def test_injected_faults_surface_as_typed_errors(arm, truth, fault, joint, reason):
     q1, tr = await _move(arm, T=2.0)
@@ -335,18 +336,21 @@ def _rest_after_last_keepalive(truth: Truth, threshold_rad_s: float = 0.01) -> t
 
 
 def _default_cruise_speed_rad_s() -> float:
-    """The fastest joint speed a move planned with the product's default limits reaches (its cruise)."""
+    """J1's speed limit in the product's default motion limits: the fastest joint speed any station move
+    reaches (issue 18.2: the planner runs every move at most at these limits, then slows it for the
+    patient-zone speed; ``MotionLimitsConfig`` refuses limits whose watchdog stop breaks the bound)."""
     from woundscan.drivers.kinova.motion import MotionLimitsConfig
 
-    return float(np.max(MotionLimitsConfig().profile(near_patient=False).velocity_rad_s))
+    return float(MotionLimitsConfig().profile(near_patient=True).velocity_rad_s[0])
 
 
-# "slow": a 3 s quintic, peak ~0.26 rad/s. "default_limits": J1 swings 2 rad with the planner's
-# default limits (speed_scale 0.5: 0.698 rad/s on J1; the plan cruises at 0.692 rad/s for ~0.9 s),
-# and the child is killed or frozen while J1 cruises. The sim's controlled stop ramps the command
-# down at the joint's acceleration limit (5.19 rad/s² on J1), so from 0.69 rad/s the stop itself
-# takes ~0.16 s (ramp + servo lag) after the 100 ms watchdog: ~0.26 s of the 0.3 s budget. At
-# speed_scale 1 (1.39 rad/s) it would be ~0.39 s, beyond the bound; the default is what is asserted.
+# "slow": a 3 s quintic, peak ~0.26 rad/s. "default_limits": J1 swings 2 rad at the product's default
+# limits, the fastest a station move can be (J1 at 0.728 rad/s, the watchdog stop bound's cap on the
+# large actuators; J5-J7 cruise at 1.22 rad/s but decelerate at 10 rad/s²: shorter stops), and the
+# child is killed or frozen while J1 cruises. The sim's controlled stop ramps the command down at the
+# joint's acceleration limit (5.19 rad/s² on J1): ~0.14 s ramp + servo lag after the 100 ms watchdog,
+# ~0.27 s of the 0.3 s budget. At 1.39 rad/s (the hardware limit) it was 0.39 s: MotionLimitsConfig
+# now refuses such limits (tests/test_motion.py).
 @pytest.mark.parametrize("move", ["slow", "default_limits"])
 @pytest.mark.parametrize("how", ["SIGKILL", "SIGSTOP"])
 def test_dead_or_frozen_client_leaves_the_arm_at_rest(strict_server, strict_truth, how, move):

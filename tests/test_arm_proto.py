@@ -27,6 +27,13 @@ def test_committed_code_matches_a_fresh_generation(tmp_path):
     again = gen_proto.generate(tmp_path / "again", "woundscan.drivers.kinova._pb")
     assert [p.read_bytes() for p in again] == [p.read_bytes() for p in written]
     assert b"/work/" not in (PB_DIR / "arm_pb2.py").read_bytes()
+    # the simulator's SimTruth has its own proto (mocks/sim_truth.proto); arm.proto knows nothing of it
+    sim = gen_proto.generate_sim_truth(tmp_path / "sim")
+    assert sorted(p.name for p in sim) == sorted(gen_proto.SIM_GENERATED)
+    for p in sim:
+        assert p.read_bytes() == (gen_proto.SIM_PB_DIR / p.name).read_bytes(), f"{p.name} is stale: run make proto"
+    assert b"SimTruth" not in (PB_DIR / "arm_pb2.py").read_bytes()
+    assert not hasattr(pb, "INJECTED_FAULT_BLOCK_JOINT")
 
 
 def test_gen_proto_refuses_unpinned_tools(monkeypatch, capsys):

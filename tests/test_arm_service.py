@@ -13,6 +13,7 @@ import pytest
 from woundscan.core.errors import DeviceBusy
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
 from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
 from woundscan.drivers.kinova.client import ArmClient, ArmProtocolMismatch, ArmRejected, ArmStateStale, error_for_reason
 from woundscan.drivers.kinova.server import ArmServerConfig, ArmServiceHost
 from woundscan.core.trajectory import GateBypassError, JointTrajectory
@@ -186,7 +187,7 @@ async def test_gate_bypass_and_wrong_dof(client):
 
 async def test_stalled_state_stream_makes_state_stale_then_recovers(host, client):
     assert client.state(max_age_s=0.2).sequence > 0
-    host.backend.inject(pb.INJECTED_FAULT_STALL_STATE, 0, 1.2)  # 1.2 s sim = 0.3 s wall
+    host.backend.inject(sim_pb.INJECTED_FAULT_STALL_STATE, 0, 1.2)  # 1.2 s sim = 0.3 s wall
     await asyncio.sleep(0.15)
     with pytest.raises(ArmStateStale, match="ms old"):
         client.state(max_age_s=0.1)
@@ -253,7 +254,7 @@ async def test_connect_to_nothing_names_device_and_operation(arm_socket):
 
 
 async def test_connect_times_out_cleanly_when_no_state_arrives(host):
-    host.backend.inject(pb.INJECTED_FAULT_STALL_STATE, 0, 4.0)  # 1 s of wall time without state
+    host.backend.inject(sim_pb.INJECTED_FAULT_STALL_STATE, 0, 4.0)  # 1 s of wall time without state
     c = ArmClient(host.address, Gate())
     from woundscan.core.errors import DeviceTimeout
 
@@ -261,7 +262,7 @@ async def test_connect_times_out_cleanly_when_no_state_arrives(host):
         await c.connect(timeout_s=0.3)
     # nothing left running (the leak fixture checks tasks); control was handed back
     c2 = ArmClient(host.address, Gate())
-    host.backend.inject(pb.INJECTED_FAULT_NONE, 0, 0.0)
+    host.backend.inject(sim_pb.INJECTED_FAULT_NONE, 0, 0.0)
     await c2.connect(timeout_s=3.0)
     assert c2.has_control
     await c2.close()

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
 from woundscan.drivers.kinova.server import BackendRejected
 from woundscan.core.trajectory import JointTrajectory
 from woundscan.mocks.arm_sim import GEN3_HOME_RAD, ArmSimConfig, SimGen3Backend
@@ -128,7 +129,7 @@ def test_blocked_joint_faults_on_following_error_and_latches(sim):
     q0 = sim.true_state()[1]
     ev = []
     sim.begin_trajectory(quintic(q0, q0 + DELTA, 1.5), ev.append)
-    sim.inject(pb.INJECTED_FAULT_BLOCK_JOINT, 2, 0.0)
+    sim.inject(sim_pb.INJECTED_FAULT_BLOCK_JOINT, 2, 0.0)
     sim.advance(0.5)
     while not sim.read_state().warnings:  # 3° warning first, arm still moving
         sim.advance(0.002)
@@ -169,17 +170,17 @@ def test_emergency_stop_brakes_and_latches_until_clear_faults(sim):
 
 
 def test_actuator_fault_and_state_stall_injection(sim):
-    sim.inject(pb.INJECTED_FAULT_STALL_STATE, 0, 0.2)
+    sim.inject(sim_pb.INJECTED_FAULT_STALL_STATE, 0, 0.2)
     assert sim.read_state() is None
     sim.advance(0.21)
     assert sim.read_state() is not None
-    sim.inject(pb.INJECTED_FAULT_ACTUATOR, 5, 0.0)
+    sim.inject(sim_pb.INJECTED_FAULT_ACTUATOR, 5, 0.0)
     sim.advance(0.01)
     s = sim.read_state()
     assert s.arm_state == pb.ARM_STATE_IN_FAULT
     assert s.faults[0].code == pb.REASON_ACTUATOR_FAULT and s.faults[0].joint == 5
     with pytest.raises(BackendRejected):
-        sim.inject(pb.INJECTED_FAULT_BLOCK_JOINT, 9, 0.0)
+        sim.inject(sim_pb.INJECTED_FAULT_BLOCK_JOINT, 9, 0.0)
 
 
 def test_stop_during_preprocessing_aborts_at_once(sim):
@@ -198,7 +199,7 @@ def test_a_stopped_arm_holds_where_it_is_when_an_obstructed_joint_is_freed(sim):
     q0 = sim.true_state()[1]
     ev = []
     sim.begin_trajectory(quintic(q0, q0 + DELTA, 1.5), ev.append)
-    sim.inject(pb.INJECTED_FAULT_BLOCK_JOINT, 2, 3.0)  # blocked for 3 s of sim time
+    sim.inject(sim_pb.INJECTED_FAULT_BLOCK_JOINT, 2, 3.0)  # blocked for 3 s of sim time
     while not sim.read_state().warnings:  # lagging by 3°, not yet at the 5° fault
         sim.advance(0.002)
         assert sim.clock() < 2.0

@@ -42,7 +42,7 @@ from woundscan.acquisition.station.daemon import CommandError, Daemon, DaemonSta
 from woundscan.acquisition.station.scan import ScanRequest
 from woundscan.acquisition.settings import load_config
 from woundscan.acquisition.simbench.bench import SimBench
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
 from woundscan.drivers.kinova.launcher import free_port
 from woundscan.drivers.kinova.motion import plan_ptp
 from woundscan.drivers.priority import raise_priority
@@ -158,11 +158,11 @@ class Station:
                 os.setpriority(os.PRIO_PROCESS, int(tid), self._nice_before)
 
     # ---- the truth the test judges by ------------------------------------------------------------
-    async def truth(self) -> pb.TrueState:
-        return await self.bench.truth.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
+    async def truth(self) -> sim_pb.TrueState:
+        return await self.bench.truth.GetTrueState(sim_pb.TrueStateRequest(), timeout=2.0)
 
     async def inject_arm(self, fault: int, joint: int, duration_s: float = 0.0) -> None:
-        await self.bench.truth.InjectFault(pb.InjectFaultRequest(fault=fault, joint=joint, duration_s=duration_s),
+        await self.bench.truth.InjectFault(sim_pb.InjectFaultRequest(fault=fault, joint=joint, duration_s=duration_s),
                                            timeout=2.0)
 
     async def wait_moving_to_second_view(self, timeout_s: float = 180.0):
@@ -364,7 +364,7 @@ async def test_corrupted_serial_bytes(station):
 
 async def test_arm_fault_mid_move(station):
     async def fault():
-        await station.inject_arm(pb.INJECTED_FAULT_ACTUATOR, joint=3)
+        await station.inject_arm(sim_pb.INJECTED_FAULT_ACTUATOR, joint=3)
 
     await _row(station, fault, bound_s=SUPERVISOR_STOP_BOUND_S, reason_has="arm reports faults", source="arm")
 
@@ -378,7 +378,7 @@ async def test_following_error_mid_move(station):
         v = np.abs((await station.truth()).velocities_rad_s)
         j = int(np.argmax(v))
         speed["v"] = float(v[j])
-        await station.inject_arm(pb.INJECTED_FAULT_BLOCK_JOINT, joint=j, duration_s=2.0)
+        await station.inject_arm(sim_pb.INJECTED_FAULT_BLOCK_JOINT, joint=j, duration_s=2.0)
 
     await station.wait_moving_to_second_view()
     t_inject = (await station.truth()).backend_time_s

@@ -32,8 +32,8 @@ import pytest
 
 from woundscan.acquisition.transport.bus import BusClient, CommandRejected, loopback_config
 from arm_fixtures import grpc_aio_engine  # noqa: F401  (autouse: grpc.aio's poller thread is the process's, not a test's leak)
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks._pb import sim_truth_pb2_grpc as sim_pb_grpc
 from woundscan.drivers.kinova.launcher import ArmServerProcess, free_port
 from sim_truth import assert_still, moving, rest_time
 
@@ -150,10 +150,10 @@ class DaemonProc:
 class Truth:
     def __init__(self, address: str) -> None:
         self.channel = grpc.aio.insecure_channel(address)
-        self.stub = pb_grpc.SimTruthStub(self.channel)
+        self.stub = sim_pb_grpc.SimTruthStub(self.channel)
 
-    async def get(self) -> pb.TrueState:
-        return await self.stub.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
+    async def get(self) -> sim_pb.TrueState:
+        return await self.stub.GetTrueState(sim_pb.TrueStateRequest(), timeout=2.0)
 
     async def wait_moving(self, daemon: DaemonProc, timeout_s: float = 240.0) -> float:
         deadline = time.monotonic() + timeout_s

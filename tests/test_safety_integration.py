@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
 from woundscan.drivers.kinova.client import ArmAborted, ArmClient
 from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics
@@ -177,7 +177,7 @@ async def test_stalled_state_stream_stops_the_move(rig):
     task = asyncio.create_task(client.execute(traj))
     try:
         assert await _wait(lambda: float(np.abs(np.asarray(truth.get().velocities_rad_s)).max()) > 0.02, 5.0)
-        truth.inject(pb.INJECTED_FAULT_STALL_STATE, duration_s=4.0)  # backend time: 1 s wall
+        truth.inject(sim_pb.INJECTED_FAULT_STALL_STATE, duration_s=4.0)  # backend time: 1 s wall
         with pytest.raises(ArmAborted):
             await asyncio.wait_for(task, 5.0)
     finally:
@@ -200,7 +200,7 @@ async def test_blocked_joint_stops_the_move(rig):
     task = asyncio.create_task(client.execute(traj))
     try:
         assert await _wait(lambda: float(np.abs(np.asarray(truth.get().velocities_rad_s)).max()) > 0.05, 5.0)
-        truth.inject(pb.INJECTED_FAULT_BLOCK_JOINT, joint=3)
+        truth.inject(sim_pb.INJECTED_FAULT_BLOCK_JOINT, joint=3)
         with pytest.raises(ArmAborted):
             await asyncio.wait_for(task, 5.0)
     finally:

@@ -27,8 +27,8 @@ import numpy as np
 
 from woundscan.acquisition.settings import WoundscanConfig
 from woundscan.core.errors import ConfigError, WoundscanError
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks._pb import sim_truth_pb2_grpc as sim_pb_grpc
 from woundscan.drivers.kinova.collision import CollisionModel
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 from woundscan.drivers.kinova.launcher import ArmServerProcess
@@ -115,7 +115,7 @@ class SimBench:
         self.server: ArmServerProcess | None = None
         self.estop: subprocess.Popen | None = None
         self._truth_channel: grpc.aio.Channel | None = None
-        self.truth: pb_grpc.SimTruthStub | None = None
+        self.truth: sim_pb_grpc.SimTruthStub | None = None
         self.devices: BenchDevices | None = None
         self.renderer: SensorProcess | None = None
 
@@ -169,7 +169,7 @@ class SimBench:
                 raise r
         _, port = results
         self._truth_channel = open_channel(address, self.cfg.arm.tls)
-        self.truth = pb_grpc.SimTruthStub(self._truth_channel)
+        self.truth = sim_pb_grpc.SimTruthStub(self._truth_channel)
         world = make_world(scene, sim.errors, seed=sim.seed, calib_nominal=nominal, fk=kin.fk)
         world.set_truth_source(self._true_q)
         scanner = ProcessPhoxiSim(world, self.renderer, phoxi_cfg, seed=sim.seed)
@@ -243,7 +243,7 @@ class SimBench:
 
     async def _true_q(self) -> np.ndarray:
         assert self.truth is not None
-        st = await self.truth.GetTrueState(pb.TrueStateRequest(), timeout=2.0)
+        st = await self.truth.GetTrueState(sim_pb.TrueStateRequest(), timeout=2.0)
         return np.asarray(st.positions_rad, dtype=np.float64)
 
     async def close(self) -> None:

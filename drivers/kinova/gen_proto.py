@@ -1,7 +1,8 @@
-"""Reproducible code generation for ``arm.proto`` (``python -m woundscan.drivers.kinova.gen_proto``).
+"""Reproducible code generation for ``arm.proto`` (``python -m woundscan.drivers.kinova.gen_proto``)
+and the simulator's ``mocks/sim_truth.proto``.
 
-The generated modules are committed in ``drivers/kinova/_pb/`` so that installing woundscan never
-needs protoc. They are only reproducible byte for byte with the same protoc, so the default target
+The generated modules are committed in ``drivers/kinova/_pb/`` and ``mocks/_pb/`` so that installing
+woundscan never needs protoc. They are only reproducible byte for byte with the same protoc, so the default target
 refuses any grpcio-tools other than ``PINNED_GRPCIO_TOOLS`` (a test regenerates into a temporary
 directory and compares).
 
@@ -24,6 +25,10 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 REPO_ROOT = PACKAGE_DIR.parent.parent
 PROTO_REL = Path("drivers/kinova/arm.proto")
 GENERATED = ("arm_pb2.py", "arm_pb2_grpc.py", "arm_pb2.pyi")
+SIM_PROTO_REL = Path("mocks/sim_truth.proto")
+SIM_GENERATED = ("sim_truth_pb2.py", "sim_truth_pb2_grpc.py", "sim_truth_pb2.pyi")
+SIM_PACKAGE = "woundscan.mocks._pb"
+SIM_PB_DIR = REPO_ROOT / "mocks" / "_pb"
 
 
 def _protoc(args: list[str]) -> None:
@@ -34,29 +39,40 @@ def _protoc(args: list[str]) -> None:
         raise SystemExit(f"gen_proto: protoc failed with exit code {rc}")
 
 
-def generate(out_dir: Path, package: str, with_pyi: bool = True) -> list[Path]:
-    """Generate the modules into ``out_dir`` with imports rewritten to ``package``; return the files."""
+def generate(out_dir: Path, package: str, with_pyi: bool = True, *, proto: Path = PROTO_REL,
+             names: tuple[str, ...] = GENERATED, arm_package: str | None = None) -> list[Path]:
+    """Generate ``proto``'s modules into ``out_dir`` with imports rewritten to ``package`` (and the
+    arm messages it imports to ``arm_package``); return the files."""
     out_dir.mkdir(parents=True, exist_ok=True)
+    arm_package = arm_package or package
     with tempfile.TemporaryDirectory() as tmp:
         # protoc names the descriptor after the path relative to -I; keep it unique in the global pool
         args = [f"-I{REPO_ROOT}", f"--python_out={tmp}", f"--grpc_python_out={tmp}"]
         if with_pyi:
             args.append(f"--pyi_out={tmp}")
-        _protoc([*args, str(REPO_ROOT / PROTO_REL)])
-        src = Path(tmp) / PROTO_REL.parent
+        _protoc([*args, str(REPO_ROOT / proto)])
+        src = Path(tmp) / proto.parent
+        own = ".".join(proto.parent.parts)
         written = []
-        for name in GENERATED:
+        for name in names:
             f = src / name
             if not f.exists():
                 continue
             text = f.read_text(encoding="utf-8")
-            # the grpc module imports its messages by the proto's path; point it at the real package
-            text = re.sub(r"^from drivers\.kinova import arm_pb2 as", f"from {package} import arm_pb2 as", text,
+            # generated code imports messages by the proto's path; point it at the real packages
+            text = re.sub(r"^from drivers\.kinova import arm_pb2 as", f"from {arm_package} import arm_pb2 as", text,
+                          flags=re.M)
+            text = re.sub(rf"^from {re.escape(own)} import (\w+_pb2) as", rf"from {package} import \1 as", text,
                           flags=re.M)
             target = out_dir / name
             target.write_text(text, encoding="utf-8")
             written.append(target)
     return written
+
+
+def generate_sim_truth(out_dir: Path = SIM_PB_DIR) -> list[Path]:
+    return generate(out_dir, SIM_PACKAGE, proto=SIM_PROTO_REL, names=SIM_GENERATED,
+                    arm_package="woundscan.drivers.kinova._pb")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         out = args.out or PACKAGE_DIR / "_pb"
         files = generate(out, "woundscan.drivers.kinova._pb")
+        files += generate_sim_truth(args.out / "sim" if args.out else SIM_PB_DIR)
     for f in files:
         print(f"wrote {f}")
     return 0

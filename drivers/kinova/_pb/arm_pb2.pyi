@@ -56,13 +56,6 @@ class ExecutionPhase(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     EXECUTION_PHASE_PROGRESS: _ClassVar[ExecutionPhase]
     EXECUTION_PHASE_COMPLETED: _ClassVar[ExecutionPhase]
     EXECUTION_PHASE_ABORTED: _ClassVar[ExecutionPhase]
-
-class InjectedFault(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
-    __slots__ = ()
-    INJECTED_FAULT_NONE: _ClassVar[InjectedFault]
-    INJECTED_FAULT_BLOCK_JOINT: _ClassVar[InjectedFault]
-    INJECTED_FAULT_ACTUATOR: _ClassVar[InjectedFault]
-    INJECTED_FAULT_STALL_STATE: _ClassVar[InjectedFault]
 PROTOCOL_VERSION_UNSPECIFIED: ProtocolVersion
 PROTOCOL_VERSION_CURRENT: ProtocolVersion
 ARM_STATE_UNSPECIFIED: ArmState
@@ -101,10 +94,6 @@ EXECUTION_PHASE_STARTED: ExecutionPhase
 EXECUTION_PHASE_PROGRESS: ExecutionPhase
 EXECUTION_PHASE_COMPLETED: ExecutionPhase
 EXECUTION_PHASE_ABORTED: ExecutionPhase
-INJECTED_FAULT_NONE: InjectedFault
-INJECTED_FAULT_BLOCK_JOINT: InjectedFault
-INJECTED_FAULT_ACTUATOR: InjectedFault
-INJECTED_FAULT_STALL_STATE: InjectedFault
 
 class Fault(_message.Message):
     __slots__ = ("code", "joint", "text")
@@ -357,33 +346,3 @@ class EmergencyStopRequest(_message.Message):
     CLIENT_NAME_FIELD_NUMBER: _ClassVar[int]
     client_name: str
     def __init__(self, client_name: _Optional[str] = ...) -> None: ...
-
-class InjectFaultRequest(_message.Message):
-    __slots__ = ("fault", "joint", "duration_s")
-    FAULT_FIELD_NUMBER: _ClassVar[int]
-    JOINT_FIELD_NUMBER: _ClassVar[int]
-    DURATION_S_FIELD_NUMBER: _ClassVar[int]
-    fault: InjectedFault
-    joint: int
-    duration_s: float
-    def __init__(self, fault: _Optional[_Union[InjectedFault, str]] = ..., joint: _Optional[int] = ..., duration_s: _Optional[float] = ...) -> None: ...
-
-class TrueStateRequest(_message.Message):
-    __slots__ = ()
-    def __init__(self) -> None: ...
-
-class TrueState(_message.Message):
-    __slots__ = ("backend_time_s", "positions_rad", "velocities_rad_s", "last_keepalive_backend_s", "arm_state", "commanded_positions_rad")
-    BACKEND_TIME_S_FIELD_NUMBER: _ClassVar[int]
-    POSITIONS_RAD_FIELD_NUMBER: _ClassVar[int]
-    VELOCITIES_RAD_S_FIELD_NUMBER: _ClassVar[int]
-    LAST_KEEPALIVE_BACKEND_S_FIELD_NUMBER: _ClassVar[int]
-    ARM_STATE_FIELD_NUMBER: _ClassVar[int]
-    COMMANDED_POSITIONS_RAD_FIELD_NUMBER: _ClassVar[int]
-    backend_time_s: float
-    positions_rad: _containers.RepeatedScalarFieldContainer[float]
-    velocities_rad_s: _containers.RepeatedScalarFieldContainer[float]
-    last_keepalive_backend_s: float
-    arm_state: ArmState
-    commanded_positions_rad: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, backend_time_s: _Optional[float] = ..., positions_rad: _Optional[_Iterable[float]] = ..., velocities_rad_s: _Optional[_Iterable[float]] = ..., last_keepalive_backend_s: _Optional[float] = ..., arm_state: _Optional[_Union[ArmState, str]] = ..., commanded_positions_rad: _Optional[_Iterable[float]] = ...) -> None: ...
