@@ -334,9 +334,10 @@ def _measure_rim(s: _Surface, rim_uv: NDArray, *, full: bool) -> dict[str, Any]:
         rim_h = np.where(np.isfinite(rim_h), rim_h, np.nanmedian(rim_h))
         cover = LinearNDInterpolator(rim_uv, rim_h)
 
-        def lid(uv: NDArray) -> NDArray:
+        def _cover_lid(uv: NDArray) -> NDArray:
             out = cover(uv)
             return np.where(np.isfinite(out), out, np.nanmedian(rim_h))
+        lid: Callable[[NDArray], NDArray] = _cover_lid
     else:
         lid = s.lid
         rim_h = lid(rim_uv)
@@ -517,11 +518,12 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     for k in MAIN_KEYS:
         unc[k] = abs(float(outer[k]) - float(inner[k])) / 2.0
     vol_methods = abs(main["volume_mm3"] - main["volume_grid_mm3"])
-    unc["volume_mm3"] = float(np.sqrt(unc["volume_mm3"] ** 2 + (lid_rms * main["projected_area_mm2"]) ** 2
-                                      + (vol_methods / 2) ** 2))
+    vol_boundary = abs(float(outer["volume_mm3"]) - float(inner["volume_mm3"])) / 2.0
+    vol_unc = float(np.sqrt(vol_boundary ** 2 + (lid_rms * main["projected_area_mm2"]) ** 2 + (vol_methods / 2) ** 2))
+    unc["volume_mm3"] = vol_unc
     point_err = data.voxel_size_m * 1e3 / np.sqrt(12.0)
     unc["max_depth_mm"] = float(np.hypot(lid_rms, point_err))
-    unc["mean_depth_mm"] = unc["volume_mm3"] / max(main["projected_area_mm2"], 1e-9)
+    unc["mean_depth_mm"] = vol_unc / max(main["projected_area_mm2"], 1e-9)
 
     notes = list(data.warnings)
     flags: dict[str, bool] = {}

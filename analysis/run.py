@@ -69,8 +69,11 @@ def _ply(vertices_m: np.ndarray, triangles: np.ndarray | None, extra: dict[str, 
 
 def _document(data, r: Result, prm: MeasureParams) -> dict[str, Any]:
     values, unc = r.values, r.uncertainty
-    meas = {k: {"value": None if values.get(k) is None else float(values[k]),
-                "uncertainty": None if unc.get(k) is None else float(unc[k])} for k in _UNIT_KEYS if k in values}
+    def _num(x: float | None) -> float | None:
+        return None if x is None else float(x)
+
+    meas: dict[str, dict[str, float | None]] = {
+        k: {"value": _num(values.get(k)), "uncertainty": _num(unc.get(k))} for k in _UNIT_KEYS if k in values}
     f = r.frame
     m = data.manifest
     summary = (f"Boundary from the {'tight' if data.format_version >= 2 else 'inflated (format 1)'} wound label, "
@@ -98,8 +101,8 @@ def _document(data, r: Result, prm: MeasureParams) -> dict[str, Any]:
     if truth:  # after the measurement and apart from it: the bench's errors, for reporting
         cmp = {}
         for k, t in truth.items():
-            if k in meas and isinstance(t, (int, float)) and meas[k]["value"] is not None:
-                v = meas[k]["value"]
+            v = meas[k]["value"] if k in meas else None
+            if isinstance(t, (int, float)) and v is not None:
                 cmp[k] = {"truth": float(t), "measured": v,
                           "error_pct": None if t == 0 else 100.0 * (v - float(t)) / float(t)}
         doc["sim_comparison"] = cmp
