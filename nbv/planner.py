@@ -300,6 +300,29 @@ class PlannerConfig(StrictModel):
 
 SURFACE_CAP_DIRECTIONS = 100  # surface mode's candidate directions when cap_directions is 0
 SURFACE_KEEP = 4  # surface mode scores exactly until this many new poses beat every remaining bound
+# issue 18.3, less travel: among reachable views whose predicted gain is within this fraction of the best
+# one's, the one with the shortest joint move (the slowest joint's |dq| / speed limit) wins
+TRAVEL_TIE_FRACTION = 0.05
+TRAVEL_CANDIDATES = 3  # reachable views resolved (IK seeded from the current joints) to compare
+
+
+def move_time_estimate_s(q_from: NDArray | None, q_to: NDArray | None,
+                         velocity_rad_s: NDArray = np.array([0.728] * 4 + [1.2218] * 3)) -> float:
+    """A move's time at the joint speed limits (the slowest joint's |dq| / v): for ranking, not planning."""
+    if q_from is None or q_to is None:
+        return 0.0
+    return float(np.max(np.abs(np.asarray(q_to) - np.asarray(q_from)) / velocity_rad_s))
+
+
+def least_travel(found: list[ViewHypothesis], q_from: NDArray | None,
+                 tie_fraction: float = TRAVEL_TIE_FRACTION) -> ViewHypothesis:
+    """``found`` in preference order: the first one, unless another of (nearly) equal predicted gain is
+    reachable with a shorter move from ``q_from``."""
+    best = found[0]
+    if q_from is None or len(found) == 1:
+        return best
+    ties = [(i, h) for i, h in enumerate(found) if h.visible >= (1.0 - tie_fraction) * best.visible]
+    return min(ties, key=lambda ih: (move_time_estimate_s(q_from, ih[1].q), ih[0]))[1]
 
 
 def view_T(view: ViewData) -> NDArray[np.float64]:
@@ -622,7 +645,10 @@ class NbvPlanner:
         timings["scoring"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        found, stop, stats = self.checker.candidates(useful, previous, self._last_q(q_current), 1,
+        # the near-ties of the best are resolved too, so the shortest move among them can win
+        n_ties = sum(1 for h in useful if useful and h.visible >= (1.0 - TRAVEL_TIE_FRACTION) * useful[0].visible)
+        found, stop, stats = self.checker.candidates(useful, previous, self._last_q(q_current),
+                                                     max(1, min(TRAVEL_CANDIDATES, n_ties)),
                                                      prefilter=lambda p: p.kind == "cap")
         timings["reachability"] = time.perf_counter() - t
         self.last_stats = stats
@@ -631,7 +657,7 @@ class NbvPlanner:
                 return self._anchoring_plan(model, ranked, q_current, timings, t_start)
             timings["total"] = time.perf_counter() - t_start
             return PlanResult(None, stop if useful else StopDecision(True, "no_hypotheses"), ranked, timings)
-        chosen = found[0]
+        chosen = least_travel(found, self._last_q(q_current))
         idx, _ = scorer.seen(chosen.T_base_scanner)
         self._tried.append(gaps.points[idx].copy())
         timings["total"] = time.perf_counter() - t_start

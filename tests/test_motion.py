@@ -124,7 +124,50 @@ def test_config_validation_names_the_field():
     with pytest.raises(ConfigError, match="speed_scale"):
         validate(MotionLimitsConfig, {"speed_scale": 1.5}, "motion")
     assert validate(MotionLimitsConfig, {"speed_scale": 0.2}, "motion").profile().velocity_rad_s[0] == \
-        pytest.approx(HARDWARE_VELOCITY_RAD_S[0] * 0.2)
+        pytest.approx(MotionLimitsConfig().velocity_rad_s[0] * 0.2)
+
+
+def test_speed_scale_may_not_break_the_watchdog_stop_bound():
+    """Issue 18.2: a joint speed whose watchdog stop (100 ms watchdog + latency + v / deceleration) ends
+    beyond the 300 ms bound is refused at validation, naming why; the defaults sit at the bound."""
+    from woundscan.drivers.kinova.motion import predicted_stop_s, stop_speed_cap_rad_s
+
+    default = MotionLimitsConfig()
+    assert predicted_stop_s(default.velocity_rad_s) <= default.stop_bound_s + 1e-9
+    np.testing.assert_allclose(default.velocity_rad_s, stop_speed_cap_rad_s())
+    assert default.velocity_rad_s[0] < HARDWARE_VELOCITY_RAD_S[0]  # the bound, not the actuator, binds J1-J4
+    with pytest.raises(ConfigError, match=r"speed_scale.*stop bound.*speed_scale <= 0\.52"):
+        validate(MotionLimitsConfig, {"velocity_rad_s": list(HARDWARE_VELOCITY_RAD_S), "speed_scale": 1.0},
+                 "motion")
+    # today's former defaults (0.5 of the hardware speeds) still fit
+    validate(MotionLimitsConfig, {"velocity_rad_s": list(HARDWARE_VELOCITY_RAD_S), "speed_scale": 0.5}, "motion")
+    # a slower watchdog leaves less time to decelerate: the same speeds are refused
+    with pytest.raises(ConfigError, match="stop bound"):
+        validate(MotionLimitsConfig, {"watchdog_timeout_s": 0.15}, "motion")
+
+
+def test_plan_within_slows_a_move_just_enough_for_a_speed_rule():
+    """Issue 18.1: planned at the joint limits, then slowed until the rule's ratio is <= 1 - margin."""
+    from woundscan.drivers.kinova.motion import plan_within
+
+    kin = Gen3Kinematics()
+    cfg = MotionLimitsConfig()
+    q1 = HOME + np.array([0.9, 0.3, 0.0, 0.4, 0.0, 0.3, 0.0])
+    limit = 0.25
+
+    def ratio(tr):
+        return max_tcp_speed(tr, kin) / limit
+
+    fast = plan_ptp(HOME, q1, cfg, 0.01)
+    assert ratio(fast) > 1.2  # at the joint limits the TCP is too fast
+    r = plan_within(HOME, q1, cfg, ratio, dt=0.01, margin=0.1)
+    assert 0.8 < r.ratio <= 0.9 and r.ratio_at_limits == pytest.approx(ratio(fast))
+    assert r.trajectory.duration_s > fast.duration_s
+    np.testing.assert_allclose(r.trajectory.q[-1], q1, atol=1e-9)
+    # a move slow enough already is left at the joint limits
+    short = HOME + np.array([0.05, 0, 0, 0, 0, 0, 0.0])
+    r2 = plan_within(HOME, short, cfg, ratio, dt=0.01)
+    assert r2.velocity_scale == 1.0 and r2.time_scale == 1.0 and r2.plans == 1
 
 
 def test_check_trajectory_finds_each_kind_of_violation():

@@ -748,3 +748,23 @@ def test_cap_views_join_the_hypotheses_where_the_ik_reaches_them_solved_once(pit
         m = FakeModel(v, t, _voi())
         m.add_scan(p.initial_view(WOUND, UP).next_view.T_base_scanner)
         assert not any(h.kind == "cap" for h in p.plan(m).hypotheses)
+
+
+def test_least_travel_prefers_the_shorter_move_among_near_ties():
+    """Issue 18.3: of reachable views with (nearly) equal predicted gain, the shortest joint move wins;
+    a clearly better view still wins over a shorter move."""
+    from woundscan.nbv.planner import least_travel
+    from woundscan.nbv.types import ViewHypothesis
+
+    q0 = np.zeros(7)
+
+    def hyp(visible, dq):
+        h = ViewHypothesis(np.eye(4), np.zeros(3), "cap", visible=visible)
+        h.q = q0 + dq
+        return h
+
+    far, near = hyp(1000, np.full(7, 1.0)), hyp(980, np.full(7, 0.1))
+    assert least_travel([far, near], q0) is near
+    much_better = hyp(1000, np.full(7, 1.0))
+    assert least_travel([much_better, hyp(800, np.full(7, 0.1))], q0) is much_better
+    assert least_travel([far, near], None) is far

@@ -13,6 +13,7 @@ from woundscan.core.errors import ConfigError, DeviceDisconnected
 from woundscan.drivers.kinova.client import ArmClient
 from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.drivers.kinova import gen3_urdf
 from woundscan.drivers.kinova.motion import MotionLimitsConfig, MotionProfile, plan_ptp, scale_to
 from woundscan.core.trajectory import GateBypassError, JointTrajectory
 from woundscan.safety.gate import GateContext, GateRejection, TrajectoryGate
@@ -20,7 +21,8 @@ from woundscan.safety.limits import SafetyConfig
 
 DEG = math.pi / 180
 HOME = np.array([0.0, 15 * DEG, math.pi, -130 * DEG, 0.0, 55 * DEG, math.pi / 2])
-LIMITS = MotionLimitsConfig()
+# the former default profile (half the hardware joint speeds): slow enough for the patient zone here
+LIMITS = MotionLimitsConfig(velocity_rad_s=list(gen3_urdf.VELOCITY_LIMITS_RAD_S), speed_scale=0.5)
 # the scanner 0.60 m above the bench wound (0.45, 0, -0.15) looking straight down
 VIEW = np.array([-0.197, 0.098, 2.953, -1.432, 0.018, -1.614, 1.951])
 # folded wrist: the scanner bar against the upper arm (found with the collision model)
@@ -278,6 +280,14 @@ def test_patient_zone_speed_and_retiming_with_the_gate_ratio(gate, view_q):
     slower = scale_to(fast, fast.duration_s * ratio * 1.1, MotionLimitsConfig(speed_scale=1.0))
     assert gate.speed_ratio(slower, GateContext(skin_patch())) <= 1.0
     gate.check(slower, HOME, GateContext(skin_patch()))
+    gate.revoke_all()
+    # the station's way (issue 18.1): at the joint limits, slowed just enough by the gate's own ratio
+    from woundscan.drivers.kinova.motion import plan_within
+
+    timed = plan_within(HOME, view_q, MotionLimitsConfig(), lambda tr: gate.speed_ratio(tr, GateContext(skin_patch())),
+                        dt=0.01, margin=0.1)
+    assert timed.ratio_at_limits > 1.0 and 0.8 < timed.ratio <= 0.9
+    gate.check(timed.trajectory, HOME, GateContext(skin_patch()))
     gate.revoke_all()
 
 

@@ -79,11 +79,11 @@ async def test_refused_view_leaves_the_budget_and_live_frames_precede_registrati
     moves = [0]
     real_gated = scanmod.gated_trajectory
 
-    def gated(ctx, q_from, q_to, skin_points, label):
+    def gated(ctx, q_from, q_to, skin_points, label, **kw):
         moves[0] += 1
         if moves[0] == 2:
             raise GateRejection("standoff", 0.0, {"standoff_m": 0.4}, "scanner 0.400 m from the skin (test)")
-        return real_gated(ctx, q_from, q_to, skin_points, label)
+        return real_gated(ctx, q_from, q_to, skin_points, label, **kw)
 
     monkeypatch.setattr(scanmod, "gated_trajectory", gated)
     # when the worker process registers each view: live frames must arrive inside that window

@@ -80,7 +80,8 @@ class ProgressDisplay:
     def __call__(self, p) -> None:
         if self.quiet:
             return
-        cov = f"  coverage≈{p.coverage_estimate:.0%}" if p.coverage_estimate is not None else ""
+        # truth-free: 1 - predicted missing wound area / predicted wound area (woundscan.nbv.progress)
+        cov = f"  wound filled≈{p.coverage_estimate:.0%}" if p.coverage_estimate is not None else ""
         line = f"[{p.elapsed_s:6.1f} s] view {p.view:2d}  {p.stage.value:<15s} {p.message}{cov}"
         key = (p.stage, p.view, p.message)
         if key == self._last:
@@ -106,11 +107,19 @@ def format_summary(outcome, metrics: dict[str, Any], sim: bool) -> str:
         f"  event-loop lag: p99 {outcome.loop_lag.get('p99_ms', math.nan):.1f} ms, "
         f"max {outcome.loop_lag.get('max_ms', math.nan):.1f} ms",
     ]
+    hold = getattr(outcome, "patient_hold", None) or {}
+    if hold.get("patient_hold_s") is not None:
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in hold["stages_s"].items())
+        lines.append(f"  patient hold (first to last capture): {hold['patient_hold_s']:.1f} s ({stages} s)")
     if outcome.fault:
         lines.append(f"  fault: {outcome.fault}")
+    est = outcome.views[-1].progress if outcome.views and getattr(outcome.views[-1], "progress", None) else None
+    if est is not None:
+        lines.append(f"  wound filled (estimate, truth-free): {est:.1%}")
     if sim and metrics:
         lines.append(f"  coverage of the wound surface: {metrics['coverage@0.5mm']:.1%} @0.5 mm, "
-                     f"{metrics['coverage@1mm']:.1%} @1 mm, {metrics['coverage@2mm']:.1%} @2 mm")
+                     f"{metrics['coverage@1mm']:.1%} @1 mm, {metrics['coverage@2mm']:.1%} @2 mm"
+                     + (f" (estimate {est:.1%})" if est is not None else ""))
         lines.append(f"  accuracy: mean {metrics['accuracy_mean_mm']:.3f} mm, RMS {metrics['accuracy_rms_mm']:.3f} mm, "
                      f"p95 {metrics['accuracy_p95_mm']:.3f} mm")
     lines.append(f"  bundle: {outcome.bundle_dir}")

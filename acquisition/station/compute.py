@@ -99,6 +99,9 @@ class ViewOutcome:
     # was applied and, if not, why (woundscan.nbv.registration.AnchorReport, as plain values; None = not anchored)
     anchor: dict[str, Any] | None = None
     mask_tight: np.ndarray | None = None  # the detector's mask before inflation (bundle format 2)
+    # coverage_estimate's parts (woundscan.nbv.progress): predicted wound area and what of it is missing;
+    # density_share: the old figure (share of model points with a dense neighbourhood), for comparison
+    progress: dict[str, float] | None = None
 
 
 # --- array transport through shared memory ---------------------------------------------------
@@ -277,6 +280,7 @@ class NearbyViewIK:
 
 
 def _w_initial_view(center, normal, q_seed):
+    _STATE["wound_axis"] = np.asarray(normal, dtype=np.float64)  # the progress figure's height direction
     return _STATE["planner"].initial_view(center, normal, q_seed)
 
 
@@ -320,11 +324,23 @@ def _w_add_view(index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
     preview = _thin(model_pts, s.preview_voxel_m)
     if len(model_pts):
         _STATE["ik"].set_skin_points(np.vstack([s.skin_points, preview]))
-    cov = None
+    cov, progress = None, None
     if model.views:
         cls = np.asarray(model.classes)
-        # share of model points with a dense neighbourhood: a live, truth-free progress figure
-        cov = float(np.mean(cls == 0)) if len(cls) else None
+        density = float(np.mean(cls == 0)) if len(cls) else None
+        # the truth-free progress figure: 1 - predicted missing wound area / predicted wound area
+        # (woundscan.nbv.progress); the density share above falls as views add sparse wall points
+        axis = _STATE.get("wound_axis")
+        if axis is not None and len(model_pts):
+            from woundscan.nbv.progress import wound_progress
+
+            inside = np.all((model_pts >= s.voi_lo) & (model_pts <= s.voi_hi), axis=1)
+            surface = getattr(s.planner_cfg, "surface", None)
+            wp = wound_progress(model_pts[inside], np.asarray(model.normals)[inside],
+                                np.asarray(model.labels)[inside], axis, surface)
+            if wp is not None:
+                cov = wp.fraction
+                progress = {**wp.as_dict(), "density_share": density}
     a = model.last_anchor if result.accepted else None
     anchor = None
     if a is not None:
@@ -336,7 +352,7 @@ def _w_add_view(index: int, scan, rgbd, T_base_scanner_prior) -> ViewOutcome:
                   "correction_m": value(a.correction_m), "conditioning_deg": value(a.conditioning_deg),
                   "residual_m": value(a.residual_m), "loo_spread_m": value(a.loo_spread_m)}
     return ViewOutcome(result, mask, det.tissue, det.found, len(view.points), len(model_pts), preview, cov,
-                       time.perf_counter() - t0, anchor, det.mask if det.found else None)
+                       time.perf_counter() - t0, anchor, det.mask if det.found else None, progress)
 
 
 def _w_plan(elapsed_s: float, q_current):

@@ -35,7 +35,7 @@ from woundscan.core.errors import DeviceError, WoundscanError
 from woundscan.drivers.kinova.client import ArmAborted, ArmClient
 from woundscan.drivers.kinova.collision import ViewIKConfig
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics
-from woundscan.drivers.kinova.motion import MotionError, plan_ptp
+from woundscan.drivers.kinova.motion import MotionError, plan_within
 from woundscan.core.sensors import RgbdCamera, Scanner
 from woundscan.core.types import Calibration, RgbdFrame, ScanFrame
 from woundscan.nbv.types import RegistrationResult, ViewHypothesis
@@ -105,6 +105,7 @@ class ViewRecord:
     hypothesis: ViewHypothesis
     points: int
     timings_s: dict[str, float]
+    progress: float | None = None  # the truth-free progress figure after this view (woundscan.nbv.progress)
 
 
 @dataclass
@@ -125,6 +126,7 @@ class ScanOutcome:
     metrics: dict[str, Any] = field(default_factory=dict)  # simulated bench: against ground truth
     published: dict[str, int] = field(default_factory=dict)
     recorded: dict[str, int] = field(default_factory=dict)
+    patient_hold: dict[str, Any] = field(default_factory=dict)  # ScanRun.patient_hold()
 
 
 # Planner stop reasons that mean "the scan is complete" (seed 001's rules and our budgets).
@@ -151,11 +153,18 @@ class StationContext:
 
 
 def gated_trajectory(ctx: StationContext, q_from: np.ndarray, q_to: np.ndarray, skin_points: np.ndarray | None,
-                     label: str):
-    """The one way a station move is made: a jerk-limited near-patient move, checked by the gate
-    (raises MotionError or GateRejection). Blocking: call it with ``asyncio.to_thread``."""
-    traj = plan_ptp(q_from, q_to, ctx.cfg.motion, dt=0.01, near_patient=True)
-    return ctx.gate.check(traj, q_from, GateContext(skin_points=skin_points, label=label))
+                     label: str, info: dict[str, Any] | None = None):
+    """The one way a station move is made: planned with Ruckig at the joint limits of ``[motion]`` (whose
+    speeds keep the watchdog stop within its bound), slowed just enough that the gate's patient-zone
+    speed is at most 1 − ``motion.patient_speed_margin`` of its limit, then checked by the gate, which
+    stays the judge (raises MotionError or GateRejection). ``info``, if given, receives the retiming
+    (duration, ratios, scales, joint travel). Blocking: call it with ``asyncio.to_thread``."""
+    gctx = GateContext(skin_points=skin_points, label=label)
+    timed = plan_within(q_from, q_to, ctx.cfg.motion, lambda tr: ctx.gate.speed_ratio(tr, gctx), dt=0.01,
+                        near_patient=True)
+    if info is not None:
+        info.update(timed.summary())
+    return ctx.gate.check(timed.trajectory, q_from, gctx)
 
 
 class ScanRun:
@@ -181,6 +190,12 @@ class ScanRun:
         self._skin_points: np.ndarray | None = None
         self.timings: dict[str, float] = {}
         self._bundle_voi = None
+        # the patient's time (issue 18.6): first capture (the initial RGB-D frame the wound is located
+        # in) to the end of the last PhoXi scan, and what the stages took inside that window
+        self._t_first_capture: float | None = None
+        self._t_last_capture: float | None = None
+        self._events: list[tuple[str, float, float]] = []  # (stage, start, end) perf_counter
+        self._last_motion: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ control
     def abort(self, reason: str) -> None:
@@ -241,6 +256,26 @@ class ScanRun:
 
     def _timed(self, key: str, dt: float) -> None:
         self.timings[key] = self.timings.get(key, 0.0) + dt
+        self._events.append((key, time.perf_counter() - dt, time.perf_counter()))
+
+    def patient_hold(self) -> dict[str, Any]:
+        """``patient_hold_s`` (first to last capture) and its stage breakdown: the part of each timed
+        stage inside that window (the last plan, the bundle and the final fusion come after it)."""
+        if self._t_first_capture is None or self._t_last_capture is None:
+            return {"patient_hold_s": None, "stages_s": {}}
+        a, b = self._t_first_capture, self._t_last_capture
+        stages: dict[str, float] = {}
+        for key, t0, t1 in self._events:
+            inside = min(t1, b) - max(t0, a)
+            if inside > 0:
+                stages[key] = stages.get(key, 0.0) + inside
+        hold = b - a
+        out = {k: round(v, 3) for k, v in sorted(stages.items(), key=lambda kv: -kv[1])}
+        out["other"] = round(max(0.0, hold - sum(stages.values())), 3)
+        return {"patient_hold_s": round(hold, 3), "stages_s": out,
+                "from": "initial RGB-D capture", "to": "end of the last PhoXi scan",
+                # stages run while the arm moves (issue 18.4, pipelining): none yet, every stage is serial
+                "overlapped": []}
 
     # ------------------------------------------------------------------ the scan
     async def run(self) -> ScanOutcome:
@@ -291,7 +326,7 @@ class ScanRun:
             scan_id=self.scan_id, bundle_dir=bundle.dir, reason=reason, completed=completed, fault=fault,
             views=self.views, rejected_views=self.rejected, timings_s=dict(self.timings), planning_s=planning_s,
             joint_travel_rad=self._joint_travel(), fused_points=fused_n, wall_time_s=self.elapsed_s,
-            metrics=outcome_metrics, recorded=recorder.counts())
+            metrics=outcome_metrics, recorded=recorder.counts(), patient_hold=self.patient_hold())
 
     async def _safe_stop(self) -> None:
         try:
@@ -309,6 +344,7 @@ class ScanRun:
         # --- initial capture and detection (seed 001 §3) ---
         self._progress(Stage.INITIAL_CAPTURE, "RGB-D capture from the clinician's start pose")
         q0 = self._measured_q()
+        self._t_first_capture = time.perf_counter()
         rgbd = await self._interruptible(ctx.camera.capture(cfg.scan.capture_timeout_s, cfg.scan.capture_max_age_s))
         await asyncio.to_thread(self._record_rgbd, rgbd, q0)
         self._progress(Stage.DETECT, "wound detection")
@@ -355,6 +391,7 @@ class ScanRun:
         t = time.perf_counter()
         plan = await self._interruptible(ctx.compute.initial_view(loc.center_base, loc.normal_base, q0))
         self._planning_s.append(time.perf_counter() - t)
+        self._timed("plan", time.perf_counter() - t)
         if plan.next_view is None:
             raise ScanEnded("initial_pose_unreachable", "no reachable, collision-free pose looks at the wound "
                                                         "perpendicular to the skin (or any spherical alternative)")
@@ -410,8 +447,10 @@ class ScanRun:
             raise ScanEnded("planner_error", "planner returned a view without a joint solution", fault=True)
         label = f"view {len(self.views) + 1} ({hyp.kind})"
 
+        info: dict[str, Any] = {}
         try:
-            traj = await asyncio.to_thread(gated_trajectory, ctx, q_from, hyp.q, self._skin_points, label)
+            traj = await asyncio.to_thread(gated_trajectory, ctx, q_from, hyp.q, self._skin_points, label,
+                                           info=info)
         except (GateRejection, MotionError) as e:
             # a refused move is not a fault of the arm: nothing moved; the loop picks another view
             raise ViewRefused(f"{label}: {e}") from e
@@ -421,10 +460,18 @@ class ScanRun:
         except ArmAborted as e:
             self._check_abort()
             raise ScanEnded("arm_aborted", str(e), fault=True) from e
-        self._timed("move", time.perf_counter() - t)
+        move_s = time.perf_counter() - t
+        self._timed("move", move_s)
+        t = time.perf_counter()
         await self._settle()
+        settle_s = time.perf_counter() - t
+        self._timed("settle", settle_s)
+        # per view in the manifest: the move's plan (duration, retiming) and what it took on the clock
+        self._last_motion = {**info, "move_s": round(move_s, 3), "settle_s": round(settle_s, 3),
+                             "joint_travel_measured_rad": float(np.abs(self._measured_q() - q_from).sum())}
 
     async def _settle(self) -> None:
+        """Wait until every joint is below the settle speed; the time is measured (never assumed)."""
         cfg = self.cfg.arm
         try:
             await self.ctx.arm.wait_state(lambda s: float(np.abs(s.dq).max()) < cfg.settle_speed_rad_s,
@@ -450,6 +497,7 @@ class ScanRun:
             ctx.supervisor.sensor_lost("scanner", str(e))
             raise
         self._timed("acquire", time.perf_counter() - t)
+        self._t_last_capture = time.perf_counter()
         self._check_abort()
 
         self._progress(Stage.REGISTER, f"view {index + 1}: colour, masks and registration")
@@ -477,7 +525,10 @@ class ScanRun:
                 mask_tight=getattr(out, "mask_tight", None),
                 tissue=out.tissue, registration={**_registration_dict(result), "anchor": out.anchor},
                 coverage=out.coverage_estimate,
-                extra={"hypothesis": hyp.kind, "score": float(hyp.score), "wound_detected": out.detected})
+                extra={"hypothesis": hyp.kind, "score": float(hyp.score), "wound_detected": out.detected,
+                       "motion": dict(self._last_motion), "progress": getattr(out, "progress", None),
+                       "patient_hold_s": None if self._t_first_capture is None
+                       else round(time.perf_counter() - self._t_first_capture, 3)})
 
         await asyncio.to_thread(add_to_bundle)
         # building a full-resolution PointCloud takes 0.2–0.4 s: never on the event loop
@@ -493,7 +544,8 @@ class ScanRun:
                 log.info("view %d: model placed by the priors of views %s; %s", index, a["inlier_views"], a["reason"])
         if result.accepted:
             self.views.append(ViewRecord(index, q, T_base_flange, result, hyp, out.view_points,
-                                         {"register": result.time_s, "process": out.time_s}))
+                                         {"register": result.time_s, "process": out.time_s},
+                                         out.coverage_estimate))
             self._preview = out.preview
             # the gate keeps the scanner clear of everything scanned so far, not only the first estimate
             self._skin_points = np.vstack([self._skin_initial, out.preview])
@@ -509,6 +561,7 @@ class ScanRun:
         bundle.manifest["budget"] = self.budget()  # with the final counts
         for k, v in self.timings.items():
             await asyncio.to_thread(bundle.add_timing, k, v)
+        bundle.manifest["patient_hold"] = self.patient_hold()
         if not self.views:
             await asyncio.to_thread(bundle.close_incomplete, reason if not detail else f"{reason}: {detail}")
             return 0, {}

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 import ruckig
@@ -59,27 +59,92 @@ def _check_seven(v: list[float], name: str, hw: tuple[float, ...] | None) -> Non
             raise ValueError(f"{name}[{j}] = {x}: above the Gen3 hardware limit {hw[j]}")
 
 
+# The watchdog stop (issue 18): after the last keep-alive the arm server waits ``watchdog_timeout_s``,
+# then ramps every joint's command to zero at the arm's deceleration; the servo lags the ramp and the
+# server polls its watchdog every few ms. Measured on the simulated Gen3 (tests/test_arm_integration.py,
+# SIGSTOP / SIGKILL of a cruising client): 0.26 s from 0.69 rad/s on J1 and 0.39 s from 1.39 rad/s,
+# i.e. 0.1 s + v / 5.19 rad/s² + ~0.03 s. ``stop_latency_s`` covers the ~0.03 s plus a margin for a
+# busy host, so the joint speed a plan may reach is a_stop × (bound − watchdog − latency).
+STOP_BOUND_S = 0.300
+WATCHDOG_TIMEOUT_S = 0.100
+STOP_LATENCY_S = 0.060
+
+
+def stop_speed_cap_rad_s(deceleration_rad_s2: ArrayLike = HARDWARE_ACCELERATION_RAD_S2,
+                         stop_bound_s: float = STOP_BOUND_S, watchdog_timeout_s: float = WATCHDOG_TIMEOUT_S,
+                         stop_latency_s: float = STOP_LATENCY_S) -> NDArray[np.float64]:
+    """Per-joint speed from which the watchdog stop still ends within ``stop_bound_s`` after the last
+    keep-alive (never above the hardware limit)."""
+    room = stop_bound_s - watchdog_timeout_s - stop_latency_s
+    if room <= 0:
+        raise ValueError(f"stop bound {stop_bound_s:g} s leaves no time to decelerate after the "
+                         f"{watchdog_timeout_s:g} s watchdog and {stop_latency_s:g} s latency")
+    return np.minimum(np.asarray(deceleration_rad_s2, dtype=np.float64) * room, HARDWARE_VELOCITY_RAD_S)
+
+
+def predicted_stop_s(speed_rad_s: ArrayLike, deceleration_rad_s2: ArrayLike = HARDWARE_ACCELERATION_RAD_S2,
+                     watchdog_timeout_s: float = WATCHDOG_TIMEOUT_S, stop_latency_s: float = STOP_LATENCY_S
+                     ) -> float:
+    """Time from the last keep-alive to rest for joints moving at ``speed_rad_s`` (the model above)."""
+    v = np.abs(np.asarray(speed_rad_s, dtype=np.float64))
+    return float(watchdog_timeout_s + stop_latency_s + np.max(v / np.asarray(deceleration_rad_s2, dtype=np.float64)))
+
+
 class MotionLimitsConfig(StrictModel):
     """Joint motion limits. ``speed_scale`` s stretches time: velocity × s, acceleration × s², jerk × s³
-    (the same path, just slower); near the patient ``near_patient_scale`` multiplies it further."""
+    (the same path, just slower); near the patient ``near_patient_scale`` multiplies it further.
+
+    Near a patient the binding rule is Cartesian (250 mm/s TCP and scanner body, the gate's
+    ``patient_speed``): the station plans each move at these joint limits and then slows it just
+    enough for that rule (``acquisition/station/scan.py`` ``gated_trajectory``), so the blanket
+    scales default to 1. What no move may exceed is the joint speed whose watchdog stop still ends
+    within ``stop_bound_s``: ``velocity_rad_s × speed_scale`` is validated against it."""
 
     velocity_rad_s: list[float] = Field(
-        default_factory=lambda: list(HARDWARE_VELOCITY_RAD_S),
-        description="Per-joint velocity limit (rad/s), at most the Gen3 hardware limit.")
+        default_factory=lambda: stop_speed_cap_rad_s().tolist(),
+        description="Per-joint velocity limit (rad/s), at most the Gen3 hardware limit; the default is the "
+                    "fastest the watchdog stop bound allows (0.728 rad/s on J1-J4, the hardware 1.2218 on J5-J7).")
     acceleration_rad_s2: list[float] = Field(
         default_factory=lambda: [1.5] * 4 + [2.5] * 3,
         description="Per-joint acceleration limit (rad/s²), at most the Gen3 hardware limit.")
     jerk_rad_s3: list[float] = Field(
         default_factory=lambda: [8.0] * 4 + [12.0] * 3, description="Per-joint jerk limit (rad/s³).")
-    speed_scale: float = Field(0.5, gt=0.0, le=1.0, description="Global time scaling of all motions.")
+    speed_scale: float = Field(1.0, gt=0.0, le=1.0, description="Global time scaling of all motions.")
     near_patient_scale: float = Field(
-        0.4, gt=0.0, le=1.0, description="Extra scaling for motions close to the patient.")
+        1.0, gt=0.0, le=1.0, description="Extra scaling for motions close to the patient (the Cartesian "
+                                         "retiming already keeps them within the patient speed).")
+    patient_speed_margin: float = Field(
+        0.1, ge=0.0, lt=0.5, description="A move is slowed until its patient-zone speed is at most "
+                                         "(1 - margin) × the gate's limit.")
+    stop_bound_s: float = Field(STOP_BOUND_S, gt=0.0, le=1.0,
+                                description="The arm must be at rest this long after the last keep-alive.")
+    watchdog_timeout_s: float = Field(WATCHDOG_TIMEOUT_S, gt=0.0, le=1.0,
+                                      description="The arm server's watchdog ([server] watchdog_timeout_s).")
+    stop_latency_s: float = Field(STOP_LATENCY_S, ge=0.0, le=1.0,
+                                  description="Watchdog poll, servo lag behind the stop ramp, and margin.")
+    stop_deceleration_rad_s2: list[float] = Field(
+        default_factory=lambda: list(HARDWARE_ACCELERATION_RAD_S2),
+        description="Deceleration of the arm's controlled stop per joint (rad/s²).")
 
     @model_validator(mode="after")
     def _per_joint(self) -> "MotionLimitsConfig":
         _check_seven(self.velocity_rad_s, "velocity_rad_s", HARDWARE_VELOCITY_RAD_S)
         _check_seven(self.acceleration_rad_s2, "acceleration_rad_s2", HARDWARE_ACCELERATION_RAD_S2)
         _check_seven(self.jerk_rad_s3, "jerk_rad_s3", None)
+        _check_seven(self.stop_deceleration_rad_s2, "stop_deceleration_rad_s2", None)
+        v = np.asarray(self.velocity_rad_s) * self.speed_scale
+        stop = predicted_stop_s(v, self.stop_deceleration_rad_s2, self.watchdog_timeout_s, self.stop_latency_s)
+        if stop > self.stop_bound_s + 1e-9:
+            cap = stop_speed_cap_rad_s(self.stop_deceleration_rad_s2, self.stop_bound_s, self.watchdog_timeout_s,
+                                       self.stop_latency_s)
+            j = int(np.argmax(v / np.asarray(self.stop_deceleration_rad_s2)))
+            best = float(np.min(cap / np.asarray(self.velocity_rad_s)))
+            raise ValueError(
+                f"speed_scale {self.speed_scale:g} x velocity_rad_s[{j}] {self.velocity_rad_s[j]:g} = {v[j]:.3f} "
+                f"rad/s: a watchdog stop from that speed ends {stop:.3f} s after the last keep-alive, beyond the "
+                f"{self.stop_bound_s:g} s stop bound (watchdog {self.watchdog_timeout_s:g} s + latency "
+                f"{self.stop_latency_s:g} s + v / {self.stop_deceleration_rad_s2[j]:g} rad/s²); at most "
+                f"{cap[j]:.3f} rad/s on joint_{j + 1}, i.e. speed_scale <= {min(best, 1.0):.3f} with these velocities")
         return self
 
     def profile(self, near_patient: bool = False) -> "MotionProfile":
@@ -199,6 +264,61 @@ def scale_to(trajectory: JointTrajectory, duration_s: float, limits: MotionLimit
         dt = float(trajectory.t_s[1] - trajectory.t_s[0])
     return plan_ptp(trajectory.q[0], trajectory.q[-1], limits, dt, trajectory.qd[0], trajectory.qdd[0],
                     near_patient=near_patient, joint_limits=joint_limits, min_duration_s=duration_s)
+
+
+@dataclass(frozen=True)
+class Retimed:
+    """A move planned at the joint limits and slowed just enough for a speed rule (``plan_within``)."""
+
+    trajectory: JointTrajectory
+    ratio_at_limits: float  # the rule's speed / limit of the move at the joint limits
+    ratio: float  # ... of the returned move
+    velocity_scale: float  # joint velocity limits × this (1: at the limits)
+    time_scale: float  # then the whole profile's time stretched by 1 / this (1: not needed)
+    plans: int  # Ruckig plans made
+
+    def summary(self) -> dict[str, float]:
+        return {"duration_s": float(self.trajectory.duration_s), "ratio_at_limits": self.ratio_at_limits,
+                "patient_speed_ratio": self.ratio, "velocity_scale": self.velocity_scale,
+                "time_scale": self.time_scale, "plans": self.plans,
+                "joint_travel_rad": float(np.abs(self.trajectory.q[-1] - self.trajectory.q[0]).sum()),
+                "peak_joint_speed_rad_s": float(np.abs(self.trajectory.qd).max())}
+
+
+def plan_within(q0: ArrayLike, q1: ArrayLike, limits: MotionLimitsConfig | MotionProfile,
+                speed_ratio: Callable[[JointTrajectory], float], *, dt: float = 0.01, near_patient: bool = True,
+                margin: float | None = None, joint_limits: JointLimits | None = None,
+                max_plans: int = 8) -> Retimed:
+    """The fastest rest-to-rest move whose ``speed_ratio`` (e.g. the gate's patient-zone speed over its
+    limit) is at most 1 − ``margin``: Ruckig at the joint limits first; if that is too fast, the joint
+    velocity limits are lowered by the ratio (accelerations kept: the ramps cost little time) and the
+    move re-planned; if that does not converge, the whole profile is time-scaled (v·s, a·s², j·s³), which
+    for a rest-to-rest move is the same path exactly 1/s slower, so its Cartesian speeds scale by s.
+    Raises ``MotionError`` when no scaling gets under the target (the caller's gate would refuse it)."""
+    if margin is None:
+        margin = limits.patient_speed_margin if isinstance(limits, MotionLimitsConfig) else 0.1
+    target = 1.0 - float(margin)
+    prof = limits.profile(near_patient) if isinstance(limits, MotionLimitsConfig) else limits
+    prof = prof.capped((joint_limits or JointLimits.gen3()).velocity_rad_s)
+    traj = plan_ptp(q0, q1, prof, dt, joint_limits=joint_limits)
+    r0 = r = float(speed_ratio(traj))
+    plans, vs, ts = 1, 1.0, 1.0
+    while r > target and plans < max_plans // 2:
+        vs *= target / r * 0.98
+        traj = plan_ptp(q0, q1, MotionProfile(prof.velocity_rad_s * vs, prof.acceleration_rad_s2, prof.jerk_rad_s3),
+                        dt, joint_limits=joint_limits)
+        r = float(speed_ratio(traj))
+        plans += 1
+    while r > target and plans < max_plans:
+        ts *= target / r * 0.98
+        traj = plan_ptp(q0, q1, MotionProfile(prof.velocity_rad_s * vs * ts, prof.acceleration_rad_s2 * ts * ts,
+                                              prof.jerk_rad_s3 * ts ** 3), dt, joint_limits=joint_limits)
+        r = float(speed_ratio(traj))
+        plans += 1
+    if r > target:
+        raise MotionError(f"plan_within: the move is still at {r:.2f} of the speed limit after {plans} plans "
+                          f"(target {target:.2f})")
+    return Retimed(traj, r0, r, vs, ts, plans)
 
 
 # ---------------------------------------------------------------------- per-sample checks
