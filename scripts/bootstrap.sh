@@ -16,6 +16,8 @@ SYSTEM_PACKAGES=(
   gstreamer1.0-plugins-ugly       # x264enc (test server's encoder)
   gstreamer1.0-rtsp               # gst-rtsp-server library
   gir1.2-gstreamer-1.0 gir1.2-gst-plugins-base-1.0 gir1.2-gst-rtsp-server-1.0
+  # the reports' browser test (tests/test_report_browser.py): headless Chromium and a text font
+  chromium fonts-liberation
   # building PyGObject (pip, no wheel) in the venv
   libgirepository1.0-dev libcairo2-dev pkg-config gcc python3-dev
 )

@@ -100,7 +100,7 @@ def test_outputs_are_complete_private_and_standard(analysed):
     b = json.loads((out / "boundary.json").read_text())
     assert b["frame"] == "base" and b["unit"] == "m" and len(b["points"]) > 100
     html = (out / "analysis.html").read_text()
-    assert html.count("data:image/png;base64,") == 3 and "perimeter_mm" in html
+    assert html.count("data:image/png;base64,") == 3 and "Perimeter" in html
 
 
 def test_lid_baselines_run_and_the_spline_follows_the_leg(bundles):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import html
+import io
 import logging
 from pathlib import Path
 from typing import Any
@@ -19,12 +20,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from woundscan.acquisition.recording.bundle import LABELS, _write_private, load_manifest
+from woundscan.analysis.report import fmt_number, page, words
 
 log = logging.getLogger(__name__)
 
 _BG = (255, 255, 255)
-_FG = (40, 40, 40)
-_BAR = (180, 120, 30)  # BGR
 
 
 def _png_b64(img_bgr: NDArray[np.uint8]) -> str:
@@ -35,28 +35,34 @@ def _png_b64(img_bgr: NDArray[np.uint8]) -> str:
 
 
 def bar_chart(values: list[float], labels: list[str], *, title: str, unit: str, size: tuple[int, int] = (640, 260),
-              vmax: float | None = None) -> NDArray[np.uint8]:
-    """A simple vertical bar chart drawn with OpenCV (BGR image)."""
-    w, h = size
-    img = np.full((h, w, 3), _BG, np.uint8)
-    cv2.putText(img, title, (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, _FG, 1, cv2.LINE_AA)
+              vmax: float | None = None, horizontal: bool = False) -> str:
+    """A bar chart drawn with matplotlib (``Figure`` + Agg, no display); returns a base64 PNG."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(size[0] / 100, size[1] / 100), dpi=100, layout="constrained")
+    ax = fig.add_subplot()
+    ax.set_title(title, fontsize=10)
     if not values:
-        cv2.putText(img, "no data", (w // 2 - 40, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.6, _FG, 1, cv2.LINE_AA)
-        return img
-    left, right, top, bottom = 50, 10, 35, 40
-    top_v = vmax if vmax is not None else max(max(values), 1e-12)
-    cv2.line(img, (left, top), (left, h - bottom), _FG, 1)
-    cv2.line(img, (left, h - bottom), (w - right, h - bottom), _FG, 1)
-    cv2.putText(img, f"{top_v:.3g} {unit}", (2, top + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, _FG, 1, cv2.LINE_AA)
-    slot = (w - left - right) / len(values)
-    for i, (v, lab) in enumerate(zip(values, labels)):
-        x0 = int(left + i * slot + 0.15 * slot)
-        x1 = int(left + (i + 1) * slot - 0.15 * slot)
-        y = int((h - bottom) - (h - bottom - top) * min(max(v / top_v, 0.0), 1.0))
-        cv2.rectangle(img, (x0, y), (max(x1, x0 + 1), h - bottom), _BAR, -1)
-        cv2.putText(img, f"{v:.3g}", (x0, max(y - 4, top)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, _FG, 1, cv2.LINE_AA)
-        cv2.putText(img, lab[:10], (x0, h - bottom + 15), cv2.FONT_HERSHEY_SIMPLEX, 0.35, _FG, 1, cv2.LINE_AA)
-    return img
+        ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+        ax.set_axis_off()
+    elif horizontal:
+        y = np.arange(len(values))[::-1]
+        bars = ax.barh(y, values, color="#1f77b4")
+        ax.set_yticks(y, labels)
+        ax.set_xlabel(unit)
+        ax.bar_label(bars, labels=[fmt_number(v, sig=3) for v in values], padding=2, fontsize=8)
+        ax.set_xlim(0, (vmax or max(values)) * 1.15)
+    else:
+        x = np.arange(len(values))
+        bars = ax.bar(x, values, color="#1f77b4")
+        ax.set_xticks(x, labels)
+        ax.set_ylabel(unit)
+        ax.bar_label(bars, labels=[fmt_number(v, sig=3) for v in values], padding=2, fontsize=8)
+        ax.set_ylim(0, (vmax if vmax is not None else max(max(values), 1e-12)) * 1.12)
+    ax.spines[["top", "right"]].set_visible(False)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
 def render_points(points: NDArray, colors: NDArray | None, *, view_dir: NDArray, up: NDArray,
@@ -122,8 +128,41 @@ def _thumbnail(bundle: Path, view: dict[str, Any], width: int = 220) -> NDArray[
     return thumb
 
 
-def _img_tag(img: NDArray[np.uint8], alt: str) -> str:
-    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{_png_b64(img)}">'
+def _img_tag(img: NDArray[np.uint8] | str, alt: str) -> str:
+    b64 = img if isinstance(img, str) else _png_b64(img)
+    return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{b64}">'
+
+
+#: the simulated bench's metrics (against the phantom's ground truth) → name in words, unit
+SIM_METRICS: dict[str, tuple[str, str]] = {
+    "coverage@0.5mm": ("True wound surface with a measured point within 0.5 mm", "%"),
+    "coverage@1mm": ("True wound surface with a measured point within 1 mm", "%"),
+    "coverage@2mm": ("True wound surface with a measured point within 2 mm", "%"),
+    "accuracy_mean_mm": ("Distance of measured points to the true surface, mean", "mm"),
+    "accuracy_rms_mm": ("Distance of measured points to the true surface, RMS", "mm"),
+    "accuracy_p95_mm": ("Distance of measured points to the true surface, 95th percentile", "mm"),
+    "accuracy_max_mm": ("Distance of measured points to the true surface, largest", "mm"),
+    "accuracy_points": ("Measured points compared", ""),
+    "wound_area_mm2": ("True wound surface area of the phantom (not a measurement)", "mm²"),
+}
+STAGE_NAMES = {"detect": "finding the wound", "plan": "planning views", "move": "moving the arm",
+               "settle": "waiting for the arm to settle", "acquire": "3-D scanning", "register": "aligning views",
+               "fuse": "fusing", "finalize": "writing the bundle"}
+REASON_NAMES = {"completed": "completed", "no_hypotheses": "complete: no further view would add to the model",
+                "none_reachable": "complete: no further view is reachable",
+                "all_too_similar": "complete: further views would repeat those taken",
+                "view_budget": "complete: view budget used", "time_budget": "complete: time budget used",
+                "no_wound_detected": "no wound found", "aborted": "stopped by the operator",
+                "safety_stop": "safety stop", "fault": "device fault"}
+
+
+def _metric(k: str, v: Any) -> tuple[str, str]:
+    name, unit = SIM_METRICS.get(k, (words(k), "s" if k.endswith("_s") else ""))
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return name, str(v)
+    if k.endswith("_mm"):
+        unit = unit or "mm"
+    return name, fmt_number(float(v), unit, sig=3) if not isinstance(v, int) or unit else f"{v:,}".replace(",", " ")
 
 
 def write_report(bundle_dir: str | Path, manifest: dict[str, Any] | None = None) -> Path:
@@ -136,40 +175,66 @@ def write_report(bundle_dir: str | Path, manifest: dict[str, Any] | None = None)
 
     dur = (m["end_time"] - m["start_time"]) if m.get("end_time") and m.get("start_time") else None
     cloud_info = m.get("cloud") or {}
-    rows = [("scan id", m.get("scan_id")), ("complete", m.get("complete")),
-            ("termination reason", m.get("termination_reason")), ("start (UTC)", m.get("start_time_utc")),
-            ("end (UTC)", m.get("end_time_utc")), ("duration", f"{dur:.1f} s" if dur is not None else None),
-            ("views", len(views)), ("fused points", cloud_info.get("n_points")),
-            ("voxel", f"{cloud_info['voxel_size_m'] * 1000:.2g} mm" if cloud_info.get("voxel_size_m") else None)]
-    if "sim" in m:
-        rows.append(("simulated scene", (m["sim"] or {}).get("scene")))
-    for k, v in (m.get("metrics") or {}).items():
-        rows.append((k, v))
-    parts.append("<table>" + "".join(f"<tr><th>{esc(str(k))}</th><td>{esc(str(v))}</td></tr>" for k, v in rows)
-                 + "</table>")
+    reason = m.get("termination_reason")
+    reason_key = str(reason).split(":")[0]
+    reason_txt = (f"{esc(REASON_NAMES.get(reason_key, words(reason_key)))} <code>{esc(str(reason))}</code>"
+                  if reason else "—")
+    complete = m.get("complete")
+    rows = [("Scan", esc(str(m.get("scan_id")))),
+            ("Complete", "yes" if complete else ("no" if complete is not None else "—")),
+            ("Ended because", reason_txt),
+            ("Started (UTC)", esc(str(m.get("start_time_utc") or "—"))),
+            ("Ended (UTC)", esc(str(m.get("end_time_utc") or "—"))),
+            ("Duration", esc(fmt_number(dur, "s", sig=3)) if dur is not None else "—"),
+            ("Views", str(len(views))),
+            ("Fused points", esc(f"{cloud_info['n_points']:,}".replace(",", " ")) if cloud_info.get("n_points")
+             is not None else "—"),
+            ("Point spacing (voxel)", esc(fmt_number(cloud_info["voxel_size_m"] * 1000, "mm", sig=2))
+             if cloud_info.get("voxel_size_m") else "—")]
+    hold = (m.get("patient_hold") or {}).get("patient_hold_s")
+    if hold is not None:
+        rows.append(("Patient kept still for", esc(fmt_number(hold, "s", sig=3))))
+    parts.append("<table>" + "".join(f"<tr><th>{k}</th><td>{v}</td></tr>" for k, v in rows) + "</table>")
+    parts.append("<p>This report shows the scan's data. The wound's measurements (area, volume, depth) come from "
+                 "<code>woundscan analyze</code>, in <code>analysis/analysis.html</code>.</p>")
+
+    metrics = m.get("metrics") or {}
+    if metrics:
+        mrows = "".join(f"<tr><td>{esc(n)}</td><td class=num>{esc(t)}</td></tr>"
+                        for n, t in (_metric(k, v) for k, v in metrics.items()))
+        if "sim" in m:
+            scene = esc(str((m["sim"] or {}).get("scene")))
+            parts.append(f"<div class=sim><h2>Simulated bench only: scene {scene}</h2><p>A simulated scan, checked "
+                         "against the phantom's true geometry. These figures test the scanner software; they are "
+                         "not measurements of a patient.</p><table>" + mrows + "</table></div>")
+        else:
+            parts.append("<h2>Scan figures</h2><table>" + mrows + "</table>")
 
     cov = [v.get("coverage") for v in views]
     if views and all(c is not None for c in cov):
         chart = bar_chart([100.0 * c for c in cov], [str(v["index"]) for v in views],
-                          title="coverage after each view", unit="%", vmax=100.0)
+                          title="Estimated wound coverage after each view", unit="%", vmax=100.0)
     else:
         chart = bar_chart([float(v.get("n_points", 0)) for v in views], [str(v["index"]) for v in views],
-                          title="points per view (coverage not reported)", unit="pts")
+                          title="Points per view (coverage not reported)", unit="points")
     parts.append("<h2>Coverage</h2>" + _img_tag(chart, "coverage per view"))
 
     timings = m.get("timings_s") or {}
     if timings:
         stages = sorted(timings, key=lambda k: -timings[k])
-        parts.append("<h2>Timings</h2>" + _img_tag(
-            bar_chart([timings[k] for k in stages], stages, title="wall time per stage", unit="s"), "timings")
-            + "<table>" + "".join(f"<tr><th>{esc(k)}</th><td>{timings[k]:.3f} s</td></tr>" for k in stages)
-            + "</table>")
+        names = [STAGE_NAMES.get(k, words(k)) for k in stages]
+        parts.append("<h2>Time per stage</h2>" + _img_tag(
+            bar_chart([timings[k] for k in stages], names, title="Wall time per stage", unit="s",
+                      horizontal=True), "timings")
+            + "<table>" + "".join(f"<tr><td>{esc(n)}</td><td class=num>{esc(fmt_number(timings[k], 's', sig=3))}"
+                                  "</td></tr>" for n, k in zip(names, stages)) + "</table>")
 
     thumbs = [(v, _thumbnail(bundle, v)) for v in views]
     if any(t is not None for _, t in thumbs):
         parts.append("<h2>Views</h2><div class=grid>" + "".join(
-            f"<figure>{_img_tag(t, 'view ' + str(v['index']))}<figcaption>{v.get('n_points', 0)} pts"
-            + (f", coverage {100 * v['coverage']:.1f} %" if v.get("coverage") is not None else "")
+            f"<figure>{_img_tag(t, 'view ' + str(v['index']))}<figcaption>view {v['index']}: "
+            + esc(f"{v.get('n_points', 0):,}".replace(",", "\u2009")) + " points"
+            + (f", coverage {esc(fmt_number(v['coverage'], '%'))}" if v.get("coverage") is not None else "")
             + "</figcaption></figure>" for v, t in thumbs if t is not None) + "</div>")
 
     if cloud_info.get("file") and (bundle / cloud_info["file"]).exists():
@@ -179,14 +244,13 @@ def write_report(bundle_dir: str | Path, manifest: dict[str, Any] | None = None)
         label_txt = ""
         if labels is not None and labels.size:
             counts = {LABELS.get(int(k), str(k)): int(n) for k, n in zip(*np.unique(labels, return_counts=True))}
-            label_txt = "<p>points per label: " + esc(", ".join(f"{k} {n}" for k, n in counts.items())) + "</p>"
-        parts.append("<h2>Fused model</h2>" + "".join(_img_tag(r, "fused model") for r in renders) + label_txt)
+            label_txt = "<p>Points per label: " + esc(", ".join(
+                f"{k} {n:,}".replace(",", "\u2009") for k, n in counts.items())) + "</p>"
+        parts.append("<h2>Fused 3-D model (from above, and oblique)</h2>"
+                     + "".join(_img_tag(r, "fused model") for r in renders) + label_txt)
 
-    doc = ("<!doctype html><html><head><meta charset=utf-8><title>woundscan scan report</title><style>"
-           "body{font-family:sans-serif;margin:1.5em;color:#222}table{border-collapse:collapse;margin:.5em 0}"
-           "th,td{border:1px solid #ccc;padding:3px 8px;text-align:left}.grid{display:flex;flex-wrap:wrap;gap:8px}"
-           "figure{margin:0}img{max-width:100%}</style></head><body>"
-           f"<h1>Scan {esc(str(m.get('scan_id')))}</h1>" + "".join(parts) + "</body></html>")
+    doc = page(f"woundscan scan report {m.get('scan_id')}",
+               f"<h1>Scan report — {esc(str(m.get('scan_id')))}</h1>" + "".join(parts), css="figure{margin:0}")
     out = bundle / "report.html"
-    _write_private(out, doc.encode("utf-8"))
+    _write_private(out, doc)
     return out
