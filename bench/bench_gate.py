@@ -93,14 +93,15 @@ def _gate_figures(repeat: int) -> None:
 async def _estop_figures(presses: int) -> None:
     from woundscan.mocks.estop_sim import EstopSim
     from woundscan.safety.estop import EstopConfig, EstopReader
-    from woundscan.safety.supervisor import ArmStateSample, Supervisor, SupervisorConfig
+    from woundscan.core.types import ArmState
+    from woundscan.safety.supervisor import Supervisor, SupervisorConfig
 
     q0 = np.zeros(7)
     stops: list[float] = []
 
     async def states():
         while True:
-            yield ArmStateSample(q0)
+            yield ArmState(q=q0)
             await asyncio.sleep(0.01)
 
     async def stop_arm(reason: str) -> None:

@@ -199,6 +199,45 @@ class Calibration:
         return cls(**kw)
 
 
+@dataclass(frozen=True)
+class ArmFaultReport:
+    """A fault or warning the arm reports: ``reason`` an arm.proto ReasonCode name, ``joint`` 0-based
+    (-1 = the whole arm)."""
+
+    reason: str
+    joint: int
+    text: str
+
+
+@dataclass(frozen=True)
+class ArmState:
+    """One measured state of the arm: what a backend reads, what the arm server streams, what the
+    client and the supervisor receive. Joints in rad (continuous joints not wrapped); ``arm_state``
+    an arm.proto ArmState name. ``capture_time_s`` is the arm host's ``time.time()`` at the read
+    (0 = unknown); ``backend_time_s`` the arm's own clock (sim time on the bench); ``receive_time_s``
+    and ``sequence`` are set by the client. ``dq`` None = unknown (the supervisor estimates it)."""
+
+    q: NDArray[np.float64]
+    dq: NDArray[np.float64] | None = None
+    tau: NDArray[np.float64] | None = None
+    arm_state: str = "ARM_STATE_UNSPECIFIED"
+    faults: tuple[ArmFaultReport, ...] = ()
+    warnings: tuple[ArmFaultReport, ...] = ()
+    executing: bool = False
+    T_base_flange: NDArray[np.float64] | None = None  # if the backend measures it itself
+    capture_time_s: float = 0.0
+    backend_time_s: float = 0.0
+    receive_time_s: float = 0.0
+    sequence: int = 0
+    q_commanded: NDArray[np.float64] | None = None  # where the arm was told to be, if the source knows
+
+    @property
+    def age_s(self) -> float:
+        import time
+
+        return time.time() - self.capture_time_s
+
+
 # Published defaults (DESIGN.md "Hardware facts"): Gen3 vision module, default calibration.
 VISION_COLOR_1280x720 = CameraIntrinsics(1280, 720, 1297.67, 1298.63, 620.91, 238.28)
 VISION_DEPTH_480x270 = CameraIntrinsics(480, 270, 360.01, 360.01, 243.87, 137.92)

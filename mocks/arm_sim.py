@@ -31,13 +31,14 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, field_validator
 
+from woundscan.core.types import ArmFaultReport, ArmState
 from woundscan.core.config import StrictModel, validate
 from woundscan.core.errors import ConfigError
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
 from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
 from woundscan.mocks._pb import sim_truth_pb2_grpc as sim_pb_grpc
-from woundscan.drivers.kinova.server import (ArmBackend, ArmSample, BackendInfo, BackendRejected, ExecEvent, ExecListener,
-                                   FaultInfo, VisionCalibration, software_version)
+from woundscan.drivers.kinova.server import (ArmBackend, BackendInfo, BackendRejected, ExecEvent, ExecListener,
+                                   fault, VisionCalibration, software_version)
 from woundscan.core.trajectory import JointTrajectory
 
 DOF = 7
@@ -150,8 +151,8 @@ class SimGen3Backend(ArmBackend):
         self._after_brake = _FAULT
         self._exec: _Execution | None = None
         self._abort: tuple[int, str] | None = None  # reason for the running execution once stopped
-        self._faults: list[FaultInfo] = []
-        self._warnings: list[FaultInfo] = []
+        self._faults: list[ArmFaultReport] = []
+        self._warnings: list[ArmFaultReport] = []
         self._blocked = np.zeros(DOF, dtype=bool)
         self._blocked_until = np.full(DOF, np.inf)
         self._stall_until = -1.0
@@ -286,7 +287,7 @@ class SimGen3Backend(ArmBackend):
         self._after_brake = then
 
     def _fault(self, code: int, joint: int, text: str) -> None:
-        self._faults.append(FaultInfo(code, joint, text))
+        self._faults.append(fault(code, joint, text))
         self._begin_brake(code, text, _FAULT)
 
     def _step(self) -> None:
@@ -347,7 +348,7 @@ class SimGen3Backend(ArmBackend):
         ex = self._exec
         if ex is not None and self._mode in (_MOVING, _STOPPING):
             ex.max_following_error = max(ex.max_following_error, float(err.max()))
-        self._warnings = [FaultInfo(pb.REASON_FOLLOWING_ERROR, int(j), f"J{j + 1} following error {err[j] / DEG:.2f}°")
+        self._warnings = [fault(pb.REASON_FOLLOWING_ERROR, int(j), f"J{j + 1} following error {err[j] / DEG:.2f}°")
                           for j in np.flatnonzero(err > cfg.following_warning_rad)]
         bad = np.flatnonzero(err > cfg.following_fault_rad)
         if bad.size:
@@ -381,21 +382,21 @@ class SimGen3Backend(ArmBackend):
     def _measured_q(self) -> NDArray[np.float64]:
         return self._q + self._rng.normal(0.0, self.config.encoder_noise_rad, DOF)
 
-    def _sample(self, t: float, wall: float, q, dq, ddq, mode: int, executing: bool, faults, warnings) -> ArmSample:
+    def _sample(self, t: float, wall: float, q, dq, ddq, mode: int, executing: bool, faults, warnings) -> ArmState:
         cfg = self.config
-        return ArmSample(capture_time_s=wall, backend_time_s=t, q=q + self._rng.normal(0.0, cfg.encoder_noise_rad, DOF),
+        return ArmState(capture_time_s=wall, backend_time_s=t, q=q + self._rng.normal(0.0, cfg.encoder_noise_rad, DOF),
                          dq=dq + self._rng.normal(0.0, cfg.velocity_noise_rad_s, DOF),
                          tau=_INERTIA * ddq + self._rng.normal(0.0, cfg.torque_noise_nm, DOF),
-                         arm_state=_STATE_PB[mode], faults=faults, warnings=warnings, executing=executing)
+                         arm_state=pb.ArmState.Name(_STATE_PB[mode]), faults=faults, warnings=warnings, executing=executing)
 
-    def read_state(self) -> ArmSample | None:
+    def read_state(self) -> ArmState | None:
         with self._lock:
             if self._t < self._stall_until:
                 return None
             return self._sample(self._t, time.time(), self._q, self._dq, self._ddq, self._mode, self._exec is not None,
                                 tuple(self._faults), tuple(self._warnings))
 
-    def read_states_since(self, backend_time_s: float) -> list[ArmSample]:
+    def read_states_since(self, backend_time_s: float) -> list[ArmState]:
         with self._lock:
             if self._t < self._stall_until:
                 return []
@@ -492,7 +493,7 @@ class SimGen3Backend(ArmBackend):
             if self._mode == _ESTOP or (self._mode == _BRAKING and self._after_brake == _ESTOP):
                 return
             self._abort = (pb.REASON_EMERGENCY_STOP, "emergency stop") if self._exec is not None else None
-            self._faults.append(FaultInfo(pb.REASON_EMERGENCY_STOP, -1, "emergency stop applied"))
+            self._faults.append(fault(pb.REASON_EMERGENCY_STOP, -1, "emergency stop applied"))
             self._begin_brake(pb.REASON_EMERGENCY_STOP, "emergency stop", _ESTOP)
         if not self._threaded:
             self.advance(0.0)

@@ -48,6 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field
 
+from woundscan.core.types import ArmState
 from woundscan.core.config import StrictModel
 from woundscan.core.trajectory import JointTrajectory
 from woundscan.safety.estop import EnablePosition, EstopEvent, EstopEventKind, EstopState
@@ -105,22 +106,6 @@ class FaultRecord:
         return dataclasses.asdict(self)
 
 
-@dataclass(frozen=True)
-class ArmStateSample:
-    """What the supervisor needs from one arm state message (the daemon adapts ArmClient's stream).
-
-    Joint values in rad, in the same convention as the trajectories (no wrapping of continuous joints).
-    """
-
-    q_measured: NDArray[np.float64]
-    q_commanded: NDArray[np.float64] | None = None
-    active_faults: tuple[str, ...] = ()
-    dq_measured: NDArray[np.float64] | None = None  # rad/s; None = estimated from successive samples
-    # capture time at the arm, the arm host's time.time() (0 = unknown). Ages use the receive time;
-    # the capture time only tells a sample delivered late from one taken after a move ended.
-    timestamp: float = 0.0
-
-
 def reference_at(trajectory: JointTrajectory, t_s: float) -> NDArray[np.float64]:
     """The planned joint positions ``t_s`` into a trajectory (linear between samples, clamped)."""
     t = trajectory.t_s
@@ -129,8 +114,7 @@ def reference_at(trajectory: JointTrajectory, t_s: float) -> NDArray[np.float64]
 
 async def arm_client_states(client: Any, timeout_s: float = 1.0):
     """The supervisor's arm input from an ``woundscan.drivers.kinova.client.ArmClient`` (duck-typed: anything
-    with ``wait_state(predicate, timeout_s)`` returning samples with ``sequence``, ``q``, ``faults``
-    and ``capture_time_s``). It never ends on its own: while the client has no new state it keeps
+    with ``wait_state(predicate, timeout_s)`` returning ``ArmState`` samples with a ``sequence``). It never ends on its own: while the client has no new state it keeps
     waiting (the supervisor's staleness rule is what reacts), so the supervisor gets the arm back
     when the link recovers."""
     from woundscan.core.errors import DeviceError
@@ -143,11 +127,7 @@ async def arm_client_states(client: Any, timeout_s: float = 1.0):
             await asyncio.sleep(min(timeout_s, 0.1))  # link down or not connected yet: retry
             continue
         last = s.sequence
-        dq = getattr(s, "dq", None)
-        yield ArmStateSample(np.asarray(s.q, dtype=np.float64), q_commanded=None,
-                             active_faults=tuple(f.reason for f in s.faults),
-                             dq_measured=None if dq is None else np.asarray(dq, dtype=np.float64),
-                             timestamp=float(s.capture_time_s))
+        yield s
 
 
 class MotionRefused(SafetyError):
@@ -178,7 +158,7 @@ class Supervisor:
     """See the module docstring. Lifecycle: ``await start()`` … ``await close()``."""
 
     def __init__(self, config: SupervisorConfig, stop_arm: StopArm, *,
-                 arm_states: AsyncIterable[ArmStateSample] | None = None,
+                 arm_states: AsyncIterable[ArmState] | None = None,
                  estop_events: AsyncIterable[EstopEvent] | None = None,
                  output_dir: str | Path | None = None,
                  disk_free_bytes: Callable[[Path], int] | None = None,
@@ -198,7 +178,7 @@ class Supervisor:
         self._tasks: list[asyncio.Task] = []
         self._stop_tasks: set[asyncio.Task] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._last_sample: ArmStateSample | None = None
+        self._last_sample: ArmState | None = None
         self._last_rx: float | None = None
         self._started_at = 0.0
         self._hold_q: NDArray[np.float64] | None = None
@@ -452,7 +432,7 @@ class Supervisor:
         age = self._now() - self._last_rx
         if age > max_age:
             raise StaleState(f"measured arm state is {age * 1000:.0f} ms old (limit {max_age * 1000:.0f} ms)")
-        return self._last_sample.q_measured.copy()
+        return self._last_sample.q.copy()
 
     def begin_motion(self, trajectory: JointTrajectory) -> None:
         """Call right before ``ArmClient.execute``: checks permission and the start against the measured pose."""
@@ -598,27 +578,30 @@ class Supervisor:
         if not self._closing:
             self.trip("arm", "state_stream_ended", "arm state stream ended")
 
-    def _on_arm_sample(self, s: ArmStateSample) -> None:
-        q = np.asarray(s.q_measured, dtype=np.float64)
+    def _on_arm_sample(self, s: ArmState) -> None:
+        q = np.asarray(s.q, dtype=np.float64)
         if q.ndim != 1 or not np.all(np.isfinite(q)):
             self._trip_once("arm.bad_state", "arm", "bad_state", f"non-finite measured joints {q.tolist()}",
                             persistent=False)
             return
         now = self._now()
-        self._last_sample = dataclasses.replace(s, q_measured=q)
+        self._last_sample = dataclasses.replace(s, q=q)
         self._last_rx = now
         captured_during_move = False
-        if s.timestamp > 0.0:
+        # capture time at the arm (0 = unknown): ages use the receive time; the capture time only
+        # tells a sample delivered late from one taken after a move ended
+        if s.capture_time_s > 0.0:
             rx_wall = time.time()
-            self._clock_offsets.append(rx_wall - s.timestamp)
+            self._clock_offsets.append(rx_wall - s.capture_time_s)
             if self._move_ended_wall is not None:
-                captured_during_move = s.timestamp + min(self._clock_offsets) < self._move_ended_wall
+                captured_during_move = s.capture_time_s + min(self._clock_offsets) < self._move_ended_wall
                 if not captured_during_move:
                     self._move_ended_wall = None
         self.clear_cause("arm.stale")
-        if s.active_faults:
-            self._trip_once("arm.fault", "arm", "arm_fault", "arm reports faults: " + ", ".join(s.active_faults),
-                            {"faults": list(s.active_faults)})
+        active_faults = [f.reason for f in s.faults]
+        if active_faults:
+            self._trip_once("arm.fault", "arm", "arm_fault", "arm reports faults: " + ", ".join(active_faults),
+                            {"faults": active_faults})
         else:
             self.clear_cause("arm.fault")
         if self._state == SafetyState.SAFE:
@@ -664,7 +647,7 @@ class Supervisor:
 
     _REST_WINDOW_S = 0.05
 
-    def _speed(self, s: ArmStateSample, q: NDArray[np.float64], now: float) -> float | None:
+    def _speed(self, s: ArmState, q: NDArray[np.float64], now: float) -> float | None:
         """Fastest joint speed (rad/s) while winding down: the largest of the measured one (if the
         sample has it) and the displacement over the last 50 ms (samples can repeat a pose between
         two measurements, so one step is not enough). None until the window is full."""
@@ -676,8 +659,8 @@ class Supervisor:
         if now - t0 < self._REST_WINDOW_S:
             return None
         speed = float(np.abs(q - q0).max() / (now - t0))
-        if s.dq_measured is not None:
-            speed = max(speed, float(np.abs(np.asarray(s.dq_measured, dtype=np.float64)).max()))
+        if s.dq is not None:
+            speed = max(speed, float(np.abs(np.asarray(s.dq, dtype=np.float64)).max()))
         return speed
 
     @staticmethod

@@ -107,7 +107,7 @@ def test_connect_sessions_limits_and_feedback(backend, device):
     time.sleep(0.05)
     s = backend.read_state()
     np.testing.assert_allclose(s.q, np.radians([-10, 15, 180, -130, 10, 55, 90]), atol=1e-9)  # (−π, π]
-    assert s.arm_state == pb.ARM_STATE_READY and not s.executing
+    assert s.arm_state == "ARM_STATE_READY" and not s.executing
 
 
 def test_execute_success_in_degrees_with_late_preprocess_end(backend, device):
@@ -218,13 +218,13 @@ def test_stop_and_watchdog_reason_and_emergency_stop_latch(backend, device):
     assert ev.last().reason == pb.REASON_EMERGENCY_STOP
     device.wait_idle()
     time.sleep(0.03)
-    assert backend.read_state().arm_state == pb.ARM_STATE_EMERGENCY_STOPPED
+    assert backend.read_state().arm_state == "ARM_STATE_EMERGENCY_STOPPED"
     with pytest.raises(BackendRejected) as e:
         backend.begin_trajectory(quintic(measured(backend), measured(backend) + 0.1, 1.0), Events())
     assert e.value.reason == pb.REASON_EMERGENCY_STOP
     backend.clear_faults()
     time.sleep(0.03)
-    assert backend.read_state().arm_state == pb.ARM_STATE_READY and not device.estopped
+    assert backend.read_state().arm_state == "ARM_STATE_READY" and not device.estopped
 
 
 def test_camera_calibration_from_vision_config(backend, device):

@@ -45,7 +45,7 @@ def test_move_completes_with_lag_and_settles_on_target(sim):
     q1 = q0 + DELTA
     ev = []
     sim.begin_trajectory(quintic(q0, q1, 1.5), ev.append)
-    assert pb.ArmState.Name(sim.read_state().arm_state) == "ARM_STATE_PREPROCESSING"
+    assert sim.read_state().arm_state == "ARM_STATE_PREPROCESSING"
     sim.advance(0.45)  # still preprocessing (0.5 s default)
     assert phases(ev) == []
     # at peak speed the servo trails the command by lag × speed (critically damped, no feed-forward)
@@ -96,7 +96,7 @@ def test_validation_rejects_like_kortex(sim, case, reason):
     with pytest.raises(BackendRejected) as e:
         sim.begin_trajectory(tr, lambda ev: None)
     assert pb.ReasonCode.Name(e.value.reason) == reason
-    assert sim.read_state().arm_state == pb.ARM_STATE_READY and not sim.is_executing()
+    assert sim.read_state().arm_state == "ARM_STATE_READY" and not sim.is_executing()
 
 
 def test_controlled_stop_decelerates_within_limits(sim):
@@ -134,18 +134,18 @@ def test_blocked_joint_faults_on_following_error_and_latches(sim):
     while not sim.read_state().warnings:  # 3° warning first, arm still moving
         sim.advance(0.002)
         assert sim.clock() < 2.0
-    assert sim.read_state().warnings[0].joint == 2 and sim.read_state().arm_state == pb.ARM_STATE_MOVING
+    assert sim.read_state().warnings[0].joint == 2 and sim.read_state().arm_state == "ARM_STATE_MOVING"
     sim.advance(1.0)
     assert pb.ReasonCode.Name(ev[-1].reason) == "REASON_FOLLOWING_ERROR" and "J3" in ev[-1].text
     assert 5 * DEG <= ev[-1].max_following_error_rad < 6 * DEG
     s = sim.read_state()
-    assert s.arm_state == pb.ARM_STATE_IN_FAULT and s.faults[0].joint == 2
+    assert s.arm_state == "ARM_STATE_IN_FAULT" and s.faults[0].joint == 2
     assert np.all(sim.true_state()[2] == 0.0)
     with pytest.raises(BackendRejected, match="in fault") as e:
         sim.begin_trajectory(quintic(q0, q0, 1.0), ev.append)
     assert e.value.reason == pb.REASON_ROBOT_IN_FAULT
     sim.clear_faults()
-    assert sim.read_state().arm_state == pb.ARM_STATE_READY and sim.read_state().faults == ()
+    assert sim.read_state().arm_state == "ARM_STATE_READY" and sim.read_state().faults == ()
 
 
 def test_emergency_stop_brakes_and_latches_until_clear_faults(sim):
@@ -158,7 +158,7 @@ def test_emergency_stop_brakes_and_latches_until_clear_faults(sim):
     assert np.all(sim.true_state()[2] == 0.0)
     assert pb.ReasonCode.Name(ev[-1].reason) == "REASON_EMERGENCY_STOP"
     sim.advance(1.0)
-    assert sim.read_state().arm_state == pb.ARM_STATE_EMERGENCY_STOPPED
+    assert sim.read_state().arm_state == "ARM_STATE_EMERGENCY_STOPPED"
     q = sim.true_state()[1]
     with pytest.raises(BackendRejected) as e:
         sim.begin_trajectory(quintic(q, q + 0.01, 1.0), ev.append)
@@ -177,8 +177,8 @@ def test_actuator_fault_and_state_stall_injection(sim):
     sim.inject(sim_pb.INJECTED_FAULT_ACTUATOR, 5, 0.0)
     sim.advance(0.01)
     s = sim.read_state()
-    assert s.arm_state == pb.ARM_STATE_IN_FAULT
-    assert s.faults[0].code == pb.REASON_ACTUATOR_FAULT and s.faults[0].joint == 5
+    assert s.arm_state == "ARM_STATE_IN_FAULT"
+    assert s.faults[0].reason == "REASON_ACTUATOR_FAULT" and s.faults[0].joint == 5
     with pytest.raises(BackendRejected):
         sim.inject(sim_pb.INJECTED_FAULT_BLOCK_JOINT, 9, 0.0)
 
@@ -190,7 +190,7 @@ def test_stop_during_preprocessing_aborts_at_once(sim):
     sim.advance(0.2)
     sim.stop()
     assert phases(ev) == ["EXECUTION_PHASE_ABORTED"] and ev[0].reason == pb.REASON_STOPPED
-    assert not sim.is_executing() and sim.read_state().arm_state == pb.ARM_STATE_READY
+    assert not sim.is_executing() and sim.read_state().arm_state == "ARM_STATE_READY"
 
 
 def test_a_stopped_arm_holds_where_it_is_when_an_obstructed_joint_is_freed(sim):
@@ -206,7 +206,7 @@ def test_a_stopped_arm_holds_where_it_is_when_an_obstructed_joint_is_freed(sim):
     assert sim.read_state().faults == ()
     sim.stop()
     sim.advance(1.0)  # stopped while the joint is still blocked
-    assert sim.read_state().arm_state == pb.ARM_STATE_READY
+    assert sim.read_state().arm_state == "ARM_STATE_READY"
     q_rest = sim.true_state()[1].copy()
     sim.advance(3.0)  # the block lifts
     assert np.abs(sim.true_state()[1] - q_rest).max() < 1e-6
@@ -239,12 +239,12 @@ def test_joint_limit_fault_during_motion_brakes_and_latches_until_clear_faults(s
         assert sim.clock() < 0.5 + T, "no joint-limit fault during the move"
     t_fault = sim.clock()
     assert speed > 0.05  # faulted while J6 was still moving outward, not at the turn or after the move
-    assert sim.read_state().arm_state == pb.ARM_STATE_STOPPING  # braking first
+    assert sim.read_state().arm_state == "ARM_STATE_STOPPING"  # braking first
     sim.advance(0.02)  # 25 rad/s² brakes: ~0.1 rad/s is gone in 4 ms
     assert phases(ev) == ["EXECUTION_PHASE_PREPROCESS_END", "EXECUTION_PHASE_STARTED", "EXECUTION_PHASE_ABORTED"]
     assert pb.ReasonCode.Name(ev[-1].reason) == "REASON_JOINT_LIMIT" and "J6" in ev[-1].text
     s = sim.read_state()
-    assert len(s.faults) == 1 and s.faults[0].code == pb.REASON_JOINT_LIMIT and s.faults[0].joint == j
+    assert len(s.faults) == 1 and s.faults[0].reason == "REASON_JOINT_LIMIT" and s.faults[0].joint == j
     assert not sim.is_executing()
     # the brakes hold it where it stopped: past the limit by the 1 mrad trip threshold and the few
     # ms of braking at 25 rad/s², short of the commanded 5 mrad peak
@@ -261,7 +261,7 @@ def test_joint_limit_fault_during_motion_brakes_and_latches_until_clear_faults(s
     sim.clear_faults()
     # cleared, still held ~1.2 mrad past the limit: READY with no fault, and only inward moves accepted
     s = sim.read_state()
-    assert s.arm_state == pb.ARM_STATE_READY and s.faults == ()
+    assert s.arm_state == "ARM_STATE_READY" and s.faults == ()
     assert sim.true_state()[1][j] > limit + 1e-3
     q_held = s.q
     for name, bad in (("further out", quintic(q_held, q_held + 0.01 * e, 1.0)),
@@ -273,7 +273,7 @@ def test_joint_limit_fault_during_motion_brakes_and_latches_until_clear_faults(s
             sim.begin_trajectory(bad, ev.append)
         assert pb.ReasonCode.Name(e_info.value.reason) == "REASON_JOINT_LIMIT", name
         assert "J6" in e_info.value.text and "only moves back inside" in e_info.value.text, name
-    assert not sim.is_executing() and sim.read_state().arm_state == pb.ARM_STATE_READY
+    assert not sim.is_executing() and sim.read_state().arm_state == "ARM_STATE_READY"
     # back to 5° inside: accepted from the held pose, the supervision does not re-fault it on the way
     target = q_held.copy()
     target[j] = limit - 5 * DEG

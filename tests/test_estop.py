@@ -9,12 +9,13 @@ import time
 import numpy as np
 import pytest
 
+from woundscan.core.types import ArmState
 from woundscan.core.errors import DeviceDisconnected, DeviceTimeout
 from woundscan.core.trajectory import JointTrajectory
 from woundscan.mocks.estop_sim import EstopSim
 from woundscan.safety.estop import (EnablePosition, EstopConfig, EstopEventKind, EstopFrame, EstopReader, FrameError,
                           FrameParser, crc16, decode_frame, encode_frame)
-from woundscan.safety.supervisor import (AcknowledgeRefused, ArmStateSample, MotionRefused, SafetyState, Supervisor,
+from woundscan.safety.supervisor import (AcknowledgeRefused, MotionRefused, SafetyState, Supervisor,
                                SupervisorConfig)
 
 Q0 = np.array([0.0, 0.26, 3.14, -2.27, 0.0, 0.96, 1.57])
@@ -78,7 +79,7 @@ class FakeArm:
 
     async def states(self):
         while True:
-            yield ArmStateSample(self.q.copy())
+            yield ArmState(q=self.q.copy())
             await asyncio.sleep(0.01)
 
     async def stop(self, reason: str) -> None:

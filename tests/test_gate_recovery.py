@@ -130,7 +130,7 @@ def test_recovery_after_a_joint_limit_fault_on_the_simulated_arm(gate):
         sim.advance(0.001)
         assert sim.clock() < 0.5 + T, "no joint-limit fault"
     sim.advance(0.05)
-    assert sim.read_state().faults[0].code == pb.REASON_JOINT_LIMIT
+    assert sim.read_state().faults[0].reason == "REASON_JOINT_LIMIT"
     sim.clear_faults()
     assert sim.true_state()[1][J6] > lim
     measured = sim.read_state().q

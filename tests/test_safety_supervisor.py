@@ -10,8 +10,9 @@ import time
 import numpy as np
 import pytest
 
+from woundscan.core.types import ArmFaultReport, ArmState
 from woundscan.core.trajectory import JointTrajectory
-from woundscan.safety.supervisor import (AcknowledgeRefused, ArmStateSample, MotionRefused, SafetyState, StaleState,
+from woundscan.safety.supervisor import (AcknowledgeRefused, MotionRefused, SafetyState, StaleState,
                                Supervisor, SupervisorConfig)
 
 Q0 = np.array([0.0, 0.26, 3.14, -2.27, 0.0, 0.96, 1.57])
@@ -49,8 +50,9 @@ class FakeArm:
                                  self._history[0])
                 if ts > self._delivered:
                     self._delivered = ts
-                    yield ArmStateSample(q, None if self.q_cmd is None else self.q_cmd.copy(), self.faults,
-                                         timestamp=ts if self.stamped else 0.0)
+                    yield ArmState(q=q, q_commanded=None if self.q_cmd is None else self.q_cmd.copy(),
+                                   faults=tuple(ArmFaultReport(r, -1, r) for r in self.faults),
+                                   capture_time_s=ts if self.stamped else 0.0)
             await asyncio.sleep(self.period_s)
 
     async def stop(self, reason: str) -> None:
@@ -508,10 +510,8 @@ async def test_samples_captured_during_a_move_and_delivered_after_it_are_not_une
         await sup.close()
 
 
-async def test_arm_client_states_maps_speed_and_capture_time():
-    """The adapter from ArmClient's samples: measured speed to dq_measured, capture time to timestamp."""
-    from types import SimpleNamespace
-
+async def test_arm_client_states_passes_the_clients_arm_states_through():
+    """The supervisor reads ArmClient's own ArmState samples (one arm-state type), one per new sequence."""
     from woundscan.safety.supervisor import arm_client_states
 
     class Client:
@@ -520,15 +520,19 @@ async def test_arm_client_states_maps_speed_and_capture_time():
 
         async def wait_state(self, pred, timeout_s):
             self.n += 1
-            return SimpleNamespace(sequence=self.n, q=Q0, dq=np.full(7, 0.25), capture_time_s=1234.5,
-                                   faults=(SimpleNamespace(reason="JOINT_FAULT"),))
+            s = ArmState(q=Q0, dq=np.full(7, 0.25), capture_time_s=1234.5, sequence=self.n,
+                         faults=(ArmFaultReport("REASON_ACTUATOR_FAULT", 3, "J4"),))
+            assert pred(s)
+            return s
 
     gen = arm_client_states(Client())
-    s = await gen.__anext__()
+    s1 = await gen.__anext__()
+    s2 = await gen.__anext__()
     await gen.aclose()
-    assert s.timestamp == 1234.5 and s.active_faults == ("JOINT_FAULT",)
-    np.testing.assert_array_equal(s.dq_measured, np.full(7, 0.25))
-    np.testing.assert_array_equal(s.q_measured, Q0)
+    assert (s1.sequence, s2.sequence) == (1, 2) and s1.capture_time_s == 1234.5
+    assert [f.reason for f in s1.faults] == ["REASON_ACTUATOR_FAULT"]
+    np.testing.assert_array_equal(s1.dq, np.full(7, 0.25))
+    np.testing.assert_array_equal(s1.q, Q0)
 
 
 async def test_an_interrupted_move_that_never_stops_trips():

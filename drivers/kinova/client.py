@@ -26,6 +26,7 @@ import grpc
 import numpy as np
 from numpy.typing import NDArray
 
+from woundscan.core.types import ArmFaultReport, ArmState
 from woundscan.core.device import Device
 from woundscan.core.errors import DeviceBusy, DeviceDisconnected, DeviceError, DeviceTimeout
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
@@ -124,35 +125,6 @@ def error_for_reason(device: str, operation: str, reason: int, text: str, starte
 
 
 @dataclass(frozen=True)
-class ArmFaultInfo:
-    reason: str
-    joint: int  # -1 = whole arm
-    text: str
-
-
-@dataclass(frozen=True)
-class ArmStateSample:
-    """A measured state. ``capture_time_s`` is the server's ``time.time()`` when it read the arm."""
-
-    sequence: int
-    capture_time_s: float
-    receive_time_s: float
-    backend_time_s: float
-    q: NDArray[np.float64]
-    dq: NDArray[np.float64]
-    tau: NDArray[np.float64]
-    arm_state: str  # pb.ArmState name, e.g. "ARM_STATE_READY"
-    faults: tuple[ArmFaultInfo, ...]
-    warnings: tuple[ArmFaultInfo, ...]
-    executing: bool
-    T_base_flange: NDArray[np.float64] | None
-
-    @property
-    def age_s(self) -> float:
-        return time.time() - self.capture_time_s
-
-
-@dataclass(frozen=True)
 class ArmInfo:
     model: str
     dof: int
@@ -188,8 +160,8 @@ def _info_from_msg(m: pb.ArmInfo) -> ArmInfo:
                    m.watchdog_timeout_s, m.lease_timeout_s, m.start_tolerance_rad, m.server_identity)
 
 
-def _faults(fs) -> tuple[ArmFaultInfo, ...]:
-    return tuple(ArmFaultInfo(pb.ReasonCode.Name(f.code), f.joint, f.text) for f in fs)
+def _faults(fs) -> tuple[ArmFaultReport, ...]:
+    return tuple(ArmFaultReport(pb.ReasonCode.Name(f.code), f.joint, f.text) for f in fs)
 
 
 def _intrinsics(m: pb.CameraIntrinsics) -> CameraIntrinsics:
@@ -277,7 +249,7 @@ class ArmClient(Device):
         self._stub: pb_grpc.ArmStub | None = None
         self._info: ArmInfo | None = None
         self._lease: pb.Lease | None = None
-        self._latest: ArmStateSample | None = None
+        self._latest: ArmState | None = None
         self._state_event = asyncio.Event()
         self._link_up = asyncio.Event()
         self._lease_set = asyncio.Event()
@@ -388,11 +360,13 @@ class ArmClient(Device):
         call = stub.StreamState(pb.StateRequest(rate_hz=self._state_rate_hz))
         try:
             async for m in call:
-                self._latest = ArmStateSample(
-                    m.sequence, m.capture_time_s, time.time(), m.backend_time_s, np.array(m.positions_rad),
-                    np.array(m.velocities_rad_s), np.array(m.torques_nm), pb.ArmState.Name(m.arm_state),
-                    _faults(m.active_faults), _faults(m.warnings), m.executing,
-                    np.array(m.tool_pose.m).reshape(4, 4) if len(m.tool_pose.m) == 16 else None)
+                self._latest = ArmState(
+                    q=np.array(m.positions_rad), dq=np.array(m.velocities_rad_s), tau=np.array(m.torques_nm),
+                    arm_state=pb.ArmState.Name(m.arm_state), faults=_faults(m.active_faults),
+                    warnings=_faults(m.warnings), executing=m.executing,
+                    T_base_flange=np.array(m.tool_pose.m).reshape(4, 4) if len(m.tool_pose.m) == 16 else None,
+                    capture_time_s=m.capture_time_s, backend_time_s=m.backend_time_s, receive_time_s=time.time(),
+                    sequence=m.sequence)
                 self._state_event.set()
         finally:
             call.cancel()
@@ -465,7 +439,7 @@ class ArmClient(Device):
 
     # --- state --------------------------------------------------------------------------------
 
-    def state(self, max_age_s: float = 0.1) -> ArmStateSample:
+    def state(self, max_age_s: float = 0.1) -> ArmState:
         """The newest measured state; ``ArmStateStale`` if it is older than ``max_age_s`` (wall time)."""
         self._require_connected("state")
         s = self._latest
@@ -477,11 +451,11 @@ class ArmClient(Device):
                                                     f"(max {max_age_s * 1000:.0f} ms); link {'up' if self.link_up else 'down'}")
         return s
 
-    async def wait_state(self, predicate=None, timeout_s: float = 2.0) -> ArmStateSample:
+    async def wait_state(self, predicate=None, timeout_s: float = 2.0) -> ArmState:
         """Wait for a new state sample (satisfying ``predicate`` if given)."""
         self._require_connected("wait_state")
 
-        async def _wait() -> ArmStateSample:
+        async def _wait() -> ArmState:
             while True:
                 self._state_event.clear()
                 await self._state_event.wait()

@@ -34,11 +34,12 @@ from typing import Any
 import numpy as np
 from pydantic import Field, field_validator
 
+from woundscan.core.types import ArmState
 from woundscan.core.config import StrictModel, validate
 from woundscan.core.errors import ConfigError, DeviceDisconnected
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova.server import (ArmBackend, ArmSample, BackendInfo, BackendRejected, ExecEvent, ExecListener,
-                                   FaultInfo, VisionCalibration)
+from woundscan.drivers.kinova.server import (ArmBackend, BackendInfo, BackendRejected, ExecEvent, ExecListener,
+                                   fault, VisionCalibration)
 from woundscan.core.trajectory import JointTrajectory
 from woundscan.core.types import CameraIntrinsics
 
@@ -259,7 +260,7 @@ class KortexBackend(ArmBackend):
         self._base = self._cyclic = self._vision = self._devices = None
         self._dof = 7
         self._info: BackendInfo | None = None
-        self._sample: ArmSample | None = None
+        self._sample: ArmState | None = None
         self._feedback_errors = 0
         self._halt = threading.Event()
         self._feedback: threading.Thread | None = None
@@ -407,11 +408,11 @@ class KortexBackend(ArmBackend):
         tau = np.array([a.torque for a in acts], dtype=np.float64)
         faults = []
         if fb.base.fault_bank_a or fb.base.fault_bank_b:
-            faults.append(FaultInfo(pb.REASON_ROBOT_IN_FAULT, -1, f"base fault banks A=0x{fb.base.fault_bank_a:x} "
+            faults.append(fault(pb.REASON_ROBOT_IN_FAULT, -1, f"base fault banks A=0x{fb.base.fault_bank_a:x} "
                                                                   f"B=0x{fb.base.fault_bank_b:x}"))
         for j, a in enumerate(acts):
             if a.fault_bank_a or a.fault_bank_b:
-                faults.append(FaultInfo(pb.REASON_ACTUATOR_FAULT, j, f"actuator {j + 1} fault banks "
+                faults.append(fault(pb.REASON_ACTUATOR_FAULT, j, f"actuator {j + 1} fault banks "
                                                                      f"A=0x{a.fault_bank_a:x} B=0x{a.fault_bank_b:x}"))
         with self._lock:
             run = self._run
@@ -420,7 +421,7 @@ class KortexBackend(ArmBackend):
         state = fb.base.active_state
         if estop:
             arm_state = pb.ARM_STATE_EMERGENCY_STOPPED
-            faults.append(FaultInfo(pb.REASON_EMERGENCY_STOP, -1, "emergency stop applied"))
+            faults.append(fault(pb.REASON_EMERGENCY_STOP, -1, "emergency stop applied"))
         elif state == k.Common_pb2.ARMSTATE_IN_FAULT:
             arm_state = pb.ARM_STATE_IN_FAULT
         elif executing:
@@ -429,7 +430,8 @@ class KortexBackend(ArmBackend):
             arm_state = pb.ARM_STATE_READY
         else:
             arm_state = pb.ARM_STATE_UNSPECIFIED
-        self._sample = ArmSample(capture_time_s=now_wall, backend_time_s=now, q=q, dq=dq, tau=tau, arm_state=arm_state,
+        self._sample = ArmState(capture_time_s=now_wall, backend_time_s=now, q=q, dq=dq, tau=tau,
+                                arm_state=pb.ArmState.Name(arm_state),
                                  faults=tuple(faults), executing=executing)
 
     def _feedback_loop(self) -> None:
@@ -449,7 +451,7 @@ class KortexBackend(ArmBackend):
                 next_t, delay = time.monotonic(), 0.0
             self._halt.wait(max(delay, 0.0))
 
-    def read_state(self) -> ArmSample | None:
+    def read_state(self) -> ArmState | None:
         return self._sample
 
     def is_executing(self) -> bool:

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, model_validator
 
+from woundscan.core.types import ArmFaultReport, ArmState
 from woundscan.core.config import StrictModel
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
 from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
@@ -65,11 +66,9 @@ def software_version() -> str:
 # What a backend produces and consumes (plain Python: no protobuf inside the backends)
 
 
-@dataclass(frozen=True)
-class FaultInfo:
-    code: int  # pb.ReasonCode
-    joint: int  # -1 = whole arm
-    text: str
+def fault(code: int, joint: int, text: str) -> ArmFaultReport:
+    """An ``ArmFaultReport`` from a backend's ReasonCode number (backends think in arm.proto's enums)."""
+    return ArmFaultReport(pb.ReasonCode.Name(code), joint, text)
 
 
 @dataclass(frozen=True)
@@ -85,22 +84,6 @@ class BackendInfo:
     device: str  # human name for error messages, e.g. "kinova-gen3@192.168.1.10"
     time_scale: float = 1.0
     start_tolerance_rad: float = 0.0175
-
-
-@dataclass(frozen=True)
-class ArmSample:
-    """One measured state. ``capture_time_s`` is ``time.time()`` when the arm was read."""
-
-    capture_time_s: float
-    backend_time_s: float
-    q: NDArray[np.float64]
-    dq: NDArray[np.float64]
-    tau: NDArray[np.float64]
-    arm_state: int  # pb.ArmState
-    faults: tuple[FaultInfo, ...] = ()
-    warnings: tuple[FaultInfo, ...] = ()
-    executing: bool = False
-    T_base_flange: NDArray[np.float64] | None = None  # if the backend measures it itself
 
 
 @dataclass(frozen=True)
@@ -158,7 +141,7 @@ class ArmBackend(ABC):
         """Backend time in seconds (sim time for the simulator, monotonic wall time for the arm)."""
 
     @abstractmethod
-    def read_state(self) -> ArmSample | None:
+    def read_state(self) -> ArmState | None:
         """The newest measured state, or None if the arm has produced nothing new (stalled link)."""
 
     @abstractmethod
@@ -178,7 +161,7 @@ class ArmBackend(ABC):
     @abstractmethod
     def camera_calibration(self) -> VisionCalibration: ...
 
-    def read_states_since(self, backend_time_s: float) -> list[ArmSample]:
+    def read_states_since(self, backend_time_s: float) -> list[ArmState]:
         """Every buffered sample newer than ``backend_time_s``, oldest first (backends with a 1 kHz
         feedback history override this so a stream can deliver 1 kHz without 1 ms wake-ups)."""
         s = self.read_state()
@@ -461,14 +444,14 @@ class ArmServiceHost(pb_grpc.ArmServicer):
             min_state_rate_hz=MIN_STATE_RATE_HZ, max_state_rate_hz=MAX_STATE_RATE_HZ,
             default_state_rate_hz=self.config.default_state_rate_hz, server_identity=self.identity)
 
-    def _state_msg(self, s: ArmSample, seq: int) -> pb.JointState:
+    def _state_msg(self, s: ArmState, seq: int) -> pb.JointState:
         T = s.T_base_flange if s.T_base_flange is not None else self._tool_pose(s.q)
         return pb.JointState(
             sequence=seq, capture_time_s=s.capture_time_s, backend_time_s=s.backend_time_s,
             positions_rad=s.q.tolist(), velocities_rad_s=s.dq.tolist(), torques_nm=s.tau.tolist(),
-            arm_state=s.arm_state, executing=s.executing,
-            active_faults=[pb.Fault(code=f.code, joint=f.joint, text=f.text) for f in s.faults],
-            warnings=[pb.Fault(code=f.code, joint=f.joint, text=f.text) for f in s.warnings],
+            arm_state=pb.ArmState.Value(s.arm_state), executing=s.executing,
+            active_faults=[pb.Fault(code=pb.ReasonCode.Value(f.reason), joint=f.joint, text=f.text) for f in s.faults],
+            warnings=[pb.Fault(code=pb.ReasonCode.Value(f.reason), joint=f.joint, text=f.text) for f in s.warnings],
             tool_pose=_transform(T))
 
     async def StreamState(self, request, context):
