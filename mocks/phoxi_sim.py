@@ -194,6 +194,12 @@ class PhoxiSim(Scanner):
         return native_to_scanframe(self.render(pose, timestamp), self.intrinsics, device=self.name)
 
     # ---- the physics ---------------------------------------------------------------------------------
+    def restart_frames(self) -> None:
+        """Number the next frame 1 again, so it draws the noise the first frame did (an evaluation
+        starts every method from the same noise, whatever the methods before it rendered)."""
+        with self._render_lock:
+            self._frame_index = 0
+
     def render(self, pose: WorldPose | None = None, timestamp: float | None = None) -> PhoxiNativeFrame:
         """Render one scan synchronously from ``pose`` (default: the world's current true pose)."""
         with self._render_lock:

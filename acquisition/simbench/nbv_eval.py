@@ -173,12 +173,17 @@ class SimBench:
         # the patient is an obstacle and the scanner keeps its standoff from the skin
         collision.set_cloud(self.vertices_base)
         self.ik = ViewIK(self.kin, collision, skin_points=self.vertices_base)
-        self._rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 0xE7A1]))
-        self._index = 0
+        self.new_ik_cache()
 
     def new_ik_cache(self) -> None:
-        """Forget earlier IK solutions so each method starts from the same state."""
+        """Start a method from the same state as every other: no earlier IK solutions, the joint
+        noise stream, the scanner's frame numbering (its noise) and the view index from the beginning
+        (a baseline's figures must not depend on how many views or IK queries the methods before it
+        took)."""
         self.kin.clear_cache()
+        self.sim.restart_frames()
+        self._rng = np.random.default_rng(np.random.SeedSequence([self.cfg.seed, 0xE7A1]))
+        self._index = 0
 
     def scan(self, q: NDArray, kind: str, model) -> ScanRecord:
         from woundscan.nbv.convert import scan_to_view
@@ -541,8 +546,10 @@ def evaluate_scene(scene_name_or_path: str, cfg: EvalConfig, log=print) -> Scene
     truth = truth_cloud(bench, box.inflated(0.02), cfg.seed)
     methods = [run_nbv(bench, box, center, normal, samples, rv, cfg, truth)]
     nbv = methods[0]
+    plan_s = ("-" if nbv.plan_time_per_iter_s is None else
+              f"{nbv.plan_time_per_iter_s:.3f} s per iteration (max {nbv.plan_time_max_s:.3f} s)")
     log(f"[{scene.name}] nbv: {nbv.metrics.views} views, cov@1mm {nbv.metrics.absolute.coverage['1']:.1%} "
-        f"(aligned {nbv.metrics.aligned.coverage['1']:.1%}), stop {nbv.stop_reason}")
+        f"(aligned {nbv.metrics.aligned.coverage['1']:.1%}), stop {nbv.stop_reason}; planning {plan_s}")
     # what the planner's own poses could measure (the same visibility rules as RV): separates views
     # that look from the wrong place from views whose points fusion/registration lost
     nbv_poses = [bench.achieved_pose(np.asarray(sc.q)) for sc in nbv.scans]
@@ -593,12 +600,11 @@ def run_eval(scenes: list[str] | None, cfg: EvalConfig, log=print) -> list[Scene
 def format_table(reports: list[SceneReport]) -> str:
     head = (f"{'scene':<20} {'method':<12} {'views':>5} {'seed':>4} {'RV':>6} {'cov.5':>6} {'cov1':>6} {'cov2':>6} "
             f"{'c1/RV':>6} {'rms':>6} | {'a.cov1':>6} {'a.c1/RV':>7} {'a.rms':>6} | {'@seed':>6} {'a.@seed':>7} | "
-            f"{'or@seed':>7} {'or98':>4} | {'travel':>6} {'plan s':>6} stop")
+            f"{'or@seed':>7} {'or98':>4} | {'travel':>6} stop")
     lines = [head, "-" * len(head)]
     for r in reports:
         for m in r.methods:
             a, al = m.metrics.absolute, m.metrics.aligned
-            plan = f"{m.plan_time_per_iter_s:.3f}" if m.plan_time_per_iter_s is not None else "-"
             seed = str(r.seed_view_count) if (r.seed_view_count is not None and m.method == "nbv") else ""
             # the oracle is per scene: on the NBV row, the cover that starts from the planner's first view
             o_seed = _pct(r.oracle_at(r.seed_view_count)) if m.method == "nbv" and r.oracle else ""
@@ -609,7 +615,7 @@ def format_table(reports: list[SceneReport]) -> str:
                 f"{a.coverage_of_reachable['1']:>6.1%} {a.accuracy_rms_mm:>6.3f} | {al.coverage['1']:>6.1%} "
                 f"{al.coverage_of_reachable['1']:>7.1%} {al.accuracy_rms_mm:>6.3f} | "
                 f"{_pct(m.rv_at(r.seed_view_count)):>6} {_pct(m.rv_at(r.seed_view_count, aligned=True)):>7} | "
-                f"{o_seed:>7} {o98:>4} | {m.joint_travel_rad:>6.2f} {plan:>6} {m.stop_reason}"
+                f"{o_seed:>7} {o98:>4} | {m.joint_travel_rad:>6.2f} {m.stop_reason}"
                 + ("" if "hand_eye_applied" not in m.extra else
                    f" (hand-eye {'applied' if m.extra['hand_eye_applied'] else 'not applied'})"))
         if r.hemisphere_reachable is not None:
@@ -626,7 +632,8 @@ def format_table(reports: list[SceneReport]) -> str:
                  "free-first-view cover too and the curves for 1-20 views); or98 = oracle views to see 98 % of RV; "
                  "hand-eye = whether the final model uses the in-scan "
                  "hand-eye estimate (the JSON's anchor_reason says why not); travel = summed |dq| between views (rad); "
-                 "plan s = planning time per iteration; seed = views seed 000 needed for this wound")
+                 "seed = views seed 000 needed for this wound. Planning times vary from run to run, so they are "
+                 "in the progress log and the JSON, not here: the table is the same every run")
     return "\n".join(lines)
 
 

@@ -126,7 +126,10 @@ class KinematicsConfig(StrictModel):
     ik_cache_size: int = Field(32, ge=0, le=1000, description="Recent IK solutions kept as seeds.")
     ik_cache_seeds: int = Field(
         3, ge=0, le=100, description="How many cached solutions (nearest to the seed / target) a query tries.")
-    ik_rng_seed: int = Field(0, ge=0, description="Seed of the random-restart generator (reproducible runs).")
+    ik_rng_seed: int = Field(0, ge=0, description="Seed of the random restarts; each query draws its own from this "
+                                                  "seed and the query (target to 0.1 mm / 1e-4, seed to 1 mrad), so an "
+                                                  "answer never depends on how many queries ran before it or in which "
+                                                  "thread (reproducible runs).")
 
     @model_validator(mode="after")
     def _lengths(self) -> "KinematicsConfig":
@@ -199,7 +202,6 @@ class Gen3Kinematics:
         # (q, scanner-frame position it reached): ranked by joint distance to the seed, else by target distance
         self._cache: deque[tuple[NDArray[np.float64], NDArray[np.float64]]] = deque(
             maxlen=max(self.config.ik_cache_size, 1))
-        self._rng = np.random.default_rng(self.config.ik_rng_seed)
 
     # ------------------------------------------------------------------ model state
     @property
@@ -348,13 +350,13 @@ class Gen3Kinematics:
         best: IKResult | None = None
         total_iter = 0
         tried = 0
+        rng = self._query_rng(tgt, seed_pref, frame)
 
         def seed_iter():
             for s in seeds:
                 yield s, seed_pref
             for _ in range(n_rand):
-                with self._lock:
-                    s = self._rng.uniform(rand_lo, rand_hi)
+                s = rng.uniform(rand_lo, rand_hi)
                 # no posture pull from a random start: it would drag the descent back toward
                 # the seed that already failed
                 yield s, None
@@ -383,6 +385,17 @@ class Gen3Kinematics:
         best.iterations, best.seeds_tried = total_iter, tried
         best.roll_err_rad = self._roll_error(tgt, fid, best_raw)
         return best
+
+    def _query_rng(self, tgt: _ViewTarget, seed_pref: NDArray[np.float64] | None, frame: str) -> np.random.Generator:
+        """The random restarts of one query: a function of ``ik_rng_seed`` and the query alone (the
+        target quantised to 0.1 mm and 1e-4 of the axis, the seed to 1 mrad), never of the queries
+        before it — a shared stream made an answer depend on how many solves ran first (an
+        evaluation's baselines changed with the planner's history) and, across threads, on timing."""
+        key = [int(v) for v in np.round(np.concatenate([tgt.position * 1e4, tgt.axis * 1e4]))]
+        if seed_pref is not None:
+            key += [int(v) for v in np.round(seed_pref * 1e3)]
+        key = [self.config.ik_rng_seed, sum(map(ord, frame))] + [k & 0xFFFFFFFF for k in key]
+        return np.random.default_rng(key)
 
     def reach_gap_m(self, position: ArrayLike, axis: ArrayLike, frame: str = "scanner") -> float:
         """How far (m) a view lies beyond the arm's reach, ≤ 0 if it may be reachable.
