@@ -15,7 +15,7 @@ def register(sub) -> None:
                                    "length, width, tissue, with uncertainties and quality flags; writes "
                                    "measurements.json, wound.ply, lid.ply, boundary.json, observation.json (FHIR R4) "
                                    "and analysis.html into BUNDLE/analysis/ (or --out). Nothing is written on error.")
-    p.add_argument("bundle", help="the bundle directory (holds manifest.json)")
+    p.add_argument("bundle", nargs="?", default=None, help="the bundle directory (holds manifest.json)")
     p.add_argument("--out", default=None, help="output directory instead of BUNDLE/analysis")
     p.add_argument("--json", action="store_true", help="print measurements.json on stdout")
     p.add_argument("--lid", choices=LID_METHODS, default="tps",
@@ -24,8 +24,11 @@ def register(sub) -> None:
 
 
 def _run(args) -> int:
+    from woundscan.analysis.errors import AnalysisError
     from woundscan.analysis.run import STAGES, analyze
 
+    if args.bundle is None:
+        raise AnalysisError("no bundle given (woundscan analyze BUNDLE, or --watch DIR for the handoff service)")
     t0 = time.perf_counter()
     tty = sys.stderr.isatty()
 

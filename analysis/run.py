@@ -182,3 +182,47 @@ def analyze(bundle_dir: str | Path, out_dir: str | Path | None = None, params: M
     say(3, STAGES[3], str(target))
     _write_dir(target, files)
     return Analysis(target, doc, r)
+
+
+# --- handoff: complete bundles under a directory, each analysed once -------------------------
+
+def complete_bundles(root: str | Path) -> list[Path]:
+    """Bundles under ``root`` (``root`` itself, or its immediate subdirectories) whose manifest says
+    complete, oldest first by name (scan ids sort by time). A bundle still being written has no
+    manifest or ``complete: false`` (the daemon writes the manifest last, atomically)."""
+    root = Path(root)
+    cands = [root] if (root / "manifest.json").is_file() else sorted(p for p in root.iterdir() if p.is_dir()
+                                                                     and not p.name.startswith("."))
+    out = []
+    for p in cands:
+        try:
+            m = json.loads((p / "manifest.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(m, dict) and m.get("complete") is True:
+            out.append(p)
+    return out
+
+
+def existing_analysis(bundle: str | Path) -> dict[str, Any] | None:
+    """``BUNDLE/analysis/measurements.json`` if it is a finished analysis of this very bundle (same scan
+    id, this format), else None: the marker that makes ``--watch`` idempotent."""
+    bundle = Path(bundle)
+    try:
+        doc = json.loads((bundle / "analysis" / "measurements.json").read_text())
+        scan_id = json.loads((bundle / "manifest.json").read_text()).get("scan_id")
+    except (OSError, ValueError):
+        return None
+    if (isinstance(doc, dict) and doc.get("format") == FORMAT and doc.get("format_version") == FORMAT_VERSION
+            and (doc.get("bundle") or {}).get("scan_id") == scan_id):
+        return doc
+    return None
+
+
+def result_summary(doc: dict[str, Any]) -> dict[str, Any]:
+    """What a station's monitor shows of an analysis: values and uncertainties (unit in the key), flags raised."""
+    meas = doc.get("measurements") or {}
+    return {"scan_id": (doc.get("bundle") or {}).get("scan_id", ""), "format_version": doc.get("format_version", 0),
+            "values": {k: m["value"] for k, m in meas.items() if m.get("value") is not None},
+            "uncertainty": {k: m["uncertainty"] for k, m in meas.items() if m.get("uncertainty") is not None},
+            "flags": sorted(k for k, on in (doc.get("flags") or {}).items() if on)}

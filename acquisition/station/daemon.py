@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import enum
 import gc
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -25,7 +26,8 @@ import numpy as np
 
 from woundscan.acquisition.transport import schemas
 from woundscan.acquisition.station.compute import ComputeWorker
-from woundscan.acquisition.transport.bus import AbortCommand, AckFaultCommand, Bus, BusLogHandler, CommandError, StartCommand
+from woundscan.acquisition.transport.bus import (AbortCommand, AckFaultCommand, Bus, BusLogHandler, CommandError,
+                                                 RecoverCommand, StartCommand)
 from woundscan.acquisition.station.detection import WoundDetector, make_detector
 from woundscan.acquisition.station.looplag import LoopLagMonitor
 from woundscan.acquisition.recording.recorder import prepare_writer_process
@@ -37,10 +39,12 @@ from woundscan.core.errors import DeviceError, WoundscanError
 from woundscan.drivers.kinova.client import ArmClient
 from woundscan.drivers.kinova.collision import CollisionModel
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.drivers.kinova.motion import MotionError, MotionProfile, plan_ptp
 from woundscan.core.sensors import RgbdCamera, Scanner
 from woundscan.core.types import Calibration
 from woundscan.safety.estop import EstopConfig, EstopReader
-from woundscan.safety.gate import TrajectoryGate
+from woundscan.safety.gate import GateContext, TrajectoryGate
+from woundscan.safety.limits import SafetyError
 from woundscan.safety.supervisor import Supervisor, arm_client_states
 
 log = logging.getLogger(__name__)
@@ -304,7 +308,26 @@ class Daemon:
             outcome.published = {k: v.get("published", 0) for k, v in self.bus.stats().items()}
         self.last_outcome = outcome
         self._publish_status()
+        self._announce_bundle(outcome)
         return outcome
+
+    def _announce_bundle(self, outcome: ScanOutcome) -> None:
+        """``bundle/ready`` once the bundle's manifest says complete (docs/keyspace.md, "Handoff"):
+        scan id, path, format version, no patient identifiers. An analysis elsewhere picks it up."""
+        if self.bus is None:
+            return
+        try:
+            m = json.loads((Path(outcome.bundle_dir) / "manifest.json").read_text())
+        except (OSError, ValueError) as e:
+            log.warning("bundle %s: not announced (%s)", outcome.scan_id, e)
+            return
+        if not m.get("complete"):
+            return
+        self.bus.publish("bundle/ready", schemas.make_bundle_ready(
+            station=self.bus.station, scan_id=str(m.get("scan_id", outcome.scan_id)),
+            bundle_path=str(Path(outcome.bundle_dir).resolve()), format_version=int(m.get("format_version", 0)),
+            timestamp=time.time(), termination_reason=str(m.get("termination_reason") or outcome.reason),
+            views=len(m.get("views") or [])))
 
     async def scan(self, request: ScanRequest | None = None) -> ScanOutcome:
         self.start_scan(request)
@@ -357,8 +380,41 @@ class Daemon:
         self._publish_status()
         return rec.message if rec is not None else "not in SAFE"
 
+    async def recover_joint_limits(self, operator: str) -> dict[str, Any]:
+        """Bring joints the arm left beyond the gate's position margin back inside, at the gate's
+        recovery speed, with the enabling device held (``TrajectoryGate.check_recovery``: every other
+        rule still applies). Refused while a scan runs or SAFE is latched (acknowledge first)."""
+        if self._scan_task is not None and not self._scan_task.done():
+            raise CommandError("a scan is running")
+        if self.supervisor.is_safe_state:
+            raise CommandError(f"SAFE is latched ({self.supervisor.reason}): acknowledge it first")
+        q = self.supervisor.measured_q(self.cfg.arm.state_max_age_s)
+        lo, hi = self.gate.position_window()
+        inward = 0.25 * self.cfg.safety.joints.position_margin_rad  # end clearly inside, not on the edge
+        target = np.clip(q, lo + inward, hi - inward)
+        joints = [int(j) + 1 for j in np.flatnonzero(np.abs(target - q) > 0)]
+        if not joints:
+            raise CommandError("every joint is inside the position margin: nothing to recover")
+        v = 0.8 * self.cfg.safety.gate.recovery_speed_rad_s
+        profile = MotionProfile(np.full(7, v), np.full(7, 4.0 * v), np.full(7, 40.0 * v))
+        traj = await asyncio.to_thread(plan_ptp, q, target, profile, 0.01)
+        try:
+            issued = await asyncio.to_thread(self.gate.check_recovery, traj, q,
+                                             enabling_held=self.supervisor.enabling_held(),
+                                             context=GateContext(label=f"recovery by {operator}"))
+            async with self.supervisor.motion(issued):
+                await self.arm.execute(issued)
+        except (SafetyError, MotionError) as e:
+            raise CommandError(str(e)) from e
+        log.info("recovery by %s: joints %s back inside the position margin in %.1f s", operator, joints,
+                 issued.duration_s)
+        return {"joints": joints, "duration_s": round(issued.duration_s, 2),
+                "q_rad": [round(float(x), 4) for x in self.supervisor.measured_q(self.cfg.arm.state_max_age_s)]}
+
     # ------------------------------------------------------------------ bus
     async def _on_command(self, name: str, cmd) -> dict[str, Any]:
+        if isinstance(cmd, RecoverCommand):
+            return await self.recover_joint_limits(f"zenoh:{cmd.request_id or 'operator'}")
         if isinstance(cmd, StartCommand):
             run = self.start_scan(ScanRequest(cmd.max_views, cmd.time_budget_s, cmd.request_id, source="cmd/start"))
             return {"scan_id": run.scan_id, "state": self.state.value}

@@ -107,6 +107,9 @@ TOPICS: dict[str, TopicSpec] = {t.suffix: t for t in (
     TopicSpec("camera/color", "foxglove.CompressedImage", "frame", "vision-module colour, JPEG"),
     TopicSpec("model", "foxglove.PointCloud", "frame", "fused model so far, base frame"),
     TopicSpec("nbv/hypotheses", "foxglove.SceneUpdate", "frame", "scored view hypotheses, base frame"),
+    TopicSpec("bundle/ready", "woundscan.BundleReady", "state", "a scan's handoff bundle is complete (once per scan)"),
+    TopicSpec("analysis/result", "woundscan.AnalysisResult", "state",
+              "result summary of the offline analysis of a bundle (woundscan analyze --watch)"),
 )}
 
 # Topics that carry images or surface scans of the patient (personal health data): a site's
@@ -155,7 +158,15 @@ class AckFaultCommand(CommandModel):
     fault: str = Field(min_length=1, max_length=200, description="the fault text being acknowledged")
 
 
-COMMANDS: dict[str, type[CommandModel]] = {"start": StartCommand, "abort": AbortCommand, "ack_fault": AckFaultCommand}
+class RecoverCommand(CommandModel):
+    """``cmd/recover``: bring joints left beyond the gate's position margin back inside, slowly, while
+    the operator holds the enabling device (the gate's recovery rules; every other rule applies)."""
+
+    request_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.:-]{1,64}$")
+
+
+COMMANDS: dict[str, type[CommandModel]] = {"start": StartCommand, "abort": AbortCommand, "ack_fault": AckFaultCommand,
+                                           "recover": RecoverCommand}
 
 CommandHandler = Callable[[str, BaseModel], Awaitable["dict[str, Any] | BaseModel | None"]]
 

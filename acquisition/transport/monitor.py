@@ -102,6 +102,8 @@ class StationView:
     image: str = ""
     hypotheses: int = 0
     decode_errors: int = 0
+    bundle: dict[str, Any] | None = None  # the latest bundle/ready
+    measurement: dict[str, Any] | None = None  # the latest analysis/result
 
     def on_status(self, st: schemas.Status, now: float) -> None:
         self.status = st
@@ -142,6 +144,7 @@ class StationView:
             "log": [{"time": t, "level": lv, "name": n, "message": m} for t, lv, n, m in self.log],
             "topics": rates, "cloud_points": self.cloud_points, "model_points": self.model_points,
             "image": self.image, "hypotheses": self.hypotheses, "decode_errors": self.decode_errors,
+            "bundle": self.bundle, "measurement": self.measurement,
         }
 
 
@@ -335,6 +338,16 @@ class Monitor:
             elif topic == "nbv/hypotheses":
                 m = schemas.decode(spec.schema, data)
                 view.hypotheses = sum(1 for e in m.entities if e.cubes)
+            elif topic == "bundle/ready":
+                m = schemas.decode(spec.schema, data)
+                view.bundle = {"time": schemas.from_timestamp(m.timestamp), "scan_id": m.scan_id,
+                               "bundle_path": m.bundle_path, "format_version": m.format_version,
+                               "termination_reason": m.termination_reason, "views": m.views}
+            elif topic == "analysis/result":
+                m = schemas.decode(spec.schema, data)
+                view.measurement = {"time": schemas.from_timestamp(m.timestamp), "scan_id": m.scan_id,
+                                    "values": dict(m.values), "uncertainty": dict(m.uncertainty),
+                                    "flags": list(m.flags), "error": m.error, "analysis_path": m.analysis_path}
         except schemas.PayloadError as e:
             view.decode_errors += 1
             log.warning("monitor: %s/%s: %s", station, topic, e)
@@ -392,6 +405,21 @@ def _pack(prefix: str, items: list[str], width: int, sep: str = "  ") -> list[st
     return lines
 
 
+def measurement_line(m: dict[str, Any]) -> str:
+    """``measured 20261225T…: area 2302 mm² ± 25, volume …`` (the latest analysis/result)."""
+    from woundscan.analysis.report import fmt_number
+
+    head = f"measured {m['scan_id']} {_clock(m['time'])}: "
+    if m.get("error"):
+        return head + f"analysis failed: {m['error']}"
+    v, u = m.get("values") or {}, m.get("uncertainty") or {}
+    parts = [f"{name} {fmt_number(v[k], unit, uncertainty=u.get(k))}" for k, name, unit in (
+        ("area_mm2", "area", "mm²"), ("perimeter_mm", "perimeter", "mm"), ("volume_mm3", "volume", "mm³"),
+        ("max_depth_mm", "max depth", "mm")) if k in v]
+    flags = m.get("flags") or []
+    return head + ", ".join(parts) + (f"  FLAGS: {', '.join(flags)}" if flags else "")
+
+
 def render(snapshot: dict[str, Any], *, width: int = 110) -> str:
     """The terminal view: stations side by side is too wide for a terminal, so one block each.
     Every line fits ``width``: long ones wrap (faults, rates, timings) or end in "…" (the stage
@@ -418,6 +446,12 @@ def render(snapshot: dict[str, Any], *, width: int = 110) -> str:
         if s["cloud_points"] or s["model_points"] or s["image"]:
             lines += _wrap(f"  last cloud {s['cloud_points']} pts, model {s['model_points']} pts, image "
                            f"{s['image'] or '-'}, hypotheses {s['hypotheses']}", width)
+        if s.get("bundle"):
+            b = s["bundle"]
+            lines += _wrap(f"  bundle {b['scan_id']} complete {_clock(b['time'])} ({b['views']} views, "
+                           f"{b['termination_reason'] or '-'})", width, max_lines=1)
+        if s.get("measurement"):
+            lines += _wrap("  " + measurement_line(s["measurement"]), width, max_lines=3)
         for e in s["log"][-5:]:
             lines += _wrap(f"  {_clock(e['time'])} {e['level']:<5} {e['message']}", width, max_lines=1)
     # the guarantee, whatever a width too narrow for an indent did above

@@ -52,12 +52,12 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
-from woundscan.acquisition.transport.woundscan_msgs_pb2 import JointState, Status
+from woundscan.acquisition.transport.woundscan_msgs_pb2 import AnalysisResult, BundleReady, JointState, Status
 from woundscan.core.transforms import check_T, make_T
 from woundscan.core.types import CameraIntrinsics, ScanFrame
 
 __all__ = [
-    "ArrowPrimitive", "CameraCalibration", "CompressedImage", "FrameTransform", "FrameTransforms", "JointState",
+    "AnalysisResult", "ArrowPrimitive", "BundleReady", "CameraCalibration", "CompressedImage", "FrameTransform", "FrameTransforms", "JointState",
     "Log", "PointCloud", "PoseInFrame", "RawImage", "SceneUpdate", "Status", "MESSAGE_TYPES", "PayloadError",
     "to_timestamp", "from_timestamp", "points_to_pointcloud", "scanframe_to_pointcloud", "pointcloud_to_arrays",
     "rgb_to_raw_image", "depth_to_raw_image", "raw_image_to_array", "rgb_to_compressed_image",
@@ -75,7 +75,7 @@ _NUMPY_OF = {_F.UINT8: "u1", _F.INT8: "i1", _F.UINT16: "<u2", _F.INT16: "<i2", _
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.DESCRIPTOR.full_name: cls
     for cls in (RawImage, CompressedImage, PointCloud, FrameTransform, FrameTransforms, PoseInFrame, SceneUpdate,
-                CameraCalibration, Log, Status, JointState)
+                CameraCalibration, Log, Status, JointState, BundleReady, AnalysisResult)
 }
 
 
@@ -538,6 +538,27 @@ def make_status(*, station: str, state: str, timestamp: float, scan_id: str = ""
     msg.timestamp.CopyFrom(to_timestamp(timestamp))
     for k, v in (metrics or {}).items():
         msg.metrics[k] = float(v)
+    return msg
+
+
+def make_bundle_ready(*, station: str, scan_id: str, bundle_path: str, format_version: int, timestamp: float,
+                      termination_reason: str = "", views: int = 0) -> BundleReady:
+    msg = BundleReady(station=station, scan_id=scan_id, bundle_path=bundle_path, format_version=int(format_version),
+                      termination_reason=termination_reason, views=int(views))
+    msg.timestamp.CopyFrom(to_timestamp(timestamp))
+    return msg
+
+
+def make_analysis_result(*, station: str, scan_id: str, analysis_path: str, timestamp: float, format_version: int = 0,
+                         values: dict[str, float] | None = None, uncertainty: dict[str, float] | None = None,
+                         flags: Sequence[str] = (), error: str = "") -> AnalysisResult:
+    msg = AnalysisResult(station=station, scan_id=scan_id, analysis_path=analysis_path,
+                         format_version=int(format_version), flags=list(flags), error=error)
+    msg.timestamp.CopyFrom(to_timestamp(timestamp))
+    for k, v in (values or {}).items():
+        msg.values[k] = float(v)
+    for k, v in (uncertainty or {}).items():
+        msg.uncertainty[k] = float(v)
     return msg
 
 

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n4woundscan/acquisition/transport/woundscan_msgs.proto\x12\twoundscan\x1a\x1fgoogle/protobuf/timestamp.proto\"\xfd\x01\n\x06Status\x12-\n\ttimestamp\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0f\n\x07station\x18\x02 \x01(\t\x12\r\n\x05state\x18\x03 \x01(\t\x12\x0f\n\x07scan_id\x18\x04 \x01(\t\x12\x12\n\nviews_done\x18\x05 \x01(\r\x12\r\n\x05\x66\x61ult\x18\x06 \x01(\t\x12\x0f\n\x07message\x18\x07 \x01(\t\x12/\n\x07metrics\x18\x08 \x03(\x0b\x32\x1e.woundscan.Status.MetricsEntry\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x8a\x01\n\nJointState\x12-\n\ttimestamp\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0c\n\x04name\x18\x02 \x03(\t\x12\x14\n\x0cposition_rad\x18\x03 \x03(\x01\x12\x16\n\x0evelocity_rad_s\x18\x04 \x03(\x01\x12\x11\n\teffort_nm\x18\x05 \x03(\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n4woundscan/acquisition/transport/woundscan_msgs.proto\x12\twoundscan\x1a\x1fgoogle/protobuf/timestamp.proto\"\xfd\x01\n\x06Status\x12-\n\ttimestamp\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0f\n\x07station\x18\x02 \x01(\t\x12\r\n\x05state\x18\x03 \x01(\t\x12\x0f\n\x07scan_id\x18\x04 \x01(\t\x12\x12\n\nviews_done\x18\x05 \x01(\r\x12\r\n\x05\x66\x61ult\x18\x06 \x01(\t\x12\x0f\n\x07message\x18\x07 \x01(\t\x12/\n\x07metrics\x18\x08 \x03(\x0b\x32\x1e.woundscan.Status.MetricsEntry\x1a.\n\x0cMetricsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x8a\x01\n\nJointState\x12-\n\ttimestamp\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0c\n\x04name\x18\x02 \x03(\t\x12\x14\n\x0cposition_rad\x18\x03 \x03(\x01\x12\x16\n\x0evelocity_rad_s\x18\x04 \x03(\x01\x12\x11\n\teffort_nm\x18\x05 \x03(\x01\"\xb6\x01\n\x0b\x42undleReady\x12-\n\ttimestamp\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0f\n\x07station\x18\x02 \x01(\t\x12\x0f\n\x07scan_id\x18\x03 \x01(\t\x12\x13\n\x0b\x62undle_path\x18\x04 \x01(\t\x12\x16\n\x0e\x66ormat_version\x18\x05 \x01(\r\x12\x1a\n\x12termination_reason\x18\x06 \x01(\t\x12\r\n\x05views\x18\x07 \x01(\r\"\x89\x03\n\x0e\x41nalysisResult\x12-\n\ttimestamp\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0f\n\x07station\x18\x02 \x01(\t\x12\x0f\n\x07scan_id\x18\x03 \x01(\t\x12\x15\n\ranalysis_path\x18\x04 \x01(\t\x12\x16\n\x0e\x66ormat_version\x18\x05 \x01(\r\x12\x35\n\x06values\x18\x06 \x03(\x0b\x32%.woundscan.AnalysisResult.ValuesEntry\x12?\n\x0buncertainty\x18\x07 \x03(\x0b\x32*.woundscan.AnalysisResult.UncertaintyEntry\x12\r\n\x05\x66lags\x18\x08 \x03(\t\x12\r\n\x05\x65rror\x18\t \x01(\t\x1a-\n\x0bValuesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x1a\x32\n\x10UncertaintyEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -34,10 +34,22 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_STATUS_METRICSENTRY']._loaded_options = None
   _globals['_STATUS_METRICSENTRY']._serialized_options = b'8\001'
+  _globals['_ANALYSISRESULT_VALUESENTRY']._loaded_options = None
+  _globals['_ANALYSISRESULT_VALUESENTRY']._serialized_options = b'8\001'
+  _globals['_ANALYSISRESULT_UNCERTAINTYENTRY']._loaded_options = None
+  _globals['_ANALYSISRESULT_UNCERTAINTYENTRY']._serialized_options = b'8\001'
   _globals['_STATUS']._serialized_start=101
   _globals['_STATUS']._serialized_end=354
   _globals['_STATUS_METRICSENTRY']._serialized_start=308
   _globals['_STATUS_METRICSENTRY']._serialized_end=354
   _globals['_JOINTSTATE']._serialized_start=357
   _globals['_JOINTSTATE']._serialized_end=495
+  _globals['_BUNDLEREADY']._serialized_start=498
+  _globals['_BUNDLEREADY']._serialized_end=680
+  _globals['_ANALYSISRESULT']._serialized_start=683
+  _globals['_ANALYSISRESULT']._serialized_end=1076
+  _globals['_ANALYSISRESULT_VALUESENTRY']._serialized_start=979
+  _globals['_ANALYSISRESULT_VALUESENTRY']._serialized_end=1024
+  _globals['_ANALYSISRESULT_UNCERTAINTYENTRY']._serialized_start=1026
+  _globals['_ANALYSISRESULT_UNCERTAINTYENTRY']._serialized_end=1076
 # @@protoc_insertion_point(module_scope)
