@@ -442,6 +442,11 @@ class TrajectoryGate:
         with self._eval_lock:
             return self._evaluate(trajectory, measured_q, context, stop_at_first, rules, table or RULES)
 
+    def position_window(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(lower, upper) joint positions a normal move must stay within: the limits minus the margin."""
+        lo, hi = self._limits()[:2]
+        return lo.copy(), hi.copy()
+
     def check_recovery(self, trajectory: JointTrajectory, measured_q: ArrayLike, *, enabling_held: bool,
                        context: GateContext | None = None) -> JointTrajectory:
         """Issue a *recovery* move: an arm with joints beyond the position margin back inside.

@@ -419,6 +419,10 @@ class Supervisor:
             return False, "active causes: " + "; ".join(self._active.values())
         return True, ""
 
+    def enabling_held(self) -> bool:
+        """The enabling device's switch is in its middle position now (False without a device)."""
+        return self._estop is not None and self._estop.enable == EnablePosition.MIDDLE
+
     def require_motion_permitted(self) -> None:
         ok, why = self.motion_permitted()
         if not ok:
