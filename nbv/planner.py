@@ -119,30 +119,9 @@ class PlannerConfig(StrictModel):
     voi_margin_m: float = Field(0.005, ge=0.0, le=0.2,
                                 description="frontier/edge points this far outside the volume of interest still count")
     nv_mode: Literal["gain", "seed", "surface"] = Field(
-        "surface", description="what Nv counts: 'seed' = frontier points + live DPlanes' edge points visible (seed "
-                            "001); 'gain' = frontier points + the still-open cells of live DPlanes visible, i.e. "
-                            "the gap behind a discontinuity seen from the side it can be scanned from; 'surface' = the "
-                            "predicted missing surface a view would measure (woundscan.nbv.surface_gain), over the "
-                            "cap_directions views. 'gain' → 'surface' (the default since then), nbv-eval "
-                            "--no-baselines, seeds 0, 1, 2, means; aligned c1/RV after the seed's view count: "
-                            "seymour-stage3 83.0 → 90.6 %, seymour-stage4 93.7 → 97.0, seymour-dehisced 88.0 → "
-                            "95.2, vinnie-neuropathic 87.8 → 89.7 (the greedy oracle over the same reachable "
-                            "views: 98.3, 98.8, 98.0, 93.7); views to the stop 12.0 → 7.0, 11.7 → 7.0, 8.3 → "
-                            "7.0, 4 → 4; aligned c1/RV at the stop 95.9 → 96.8, 97.0 → 97.0, 95.5 → 97.8, "
-                            "87.8 → 89.7 %")
+        "surface", description="what a view's Nv counts: 'surface' (the predicted missing surface), 'gain' or 'seed' (seed 001 literally)")
     min_gain_fraction: float = Field(0.01, ge=0.0, le=1.0,
-                                     description="stop when no reachable view is predicted to add this share of "
-                                                 "the model's points (and at least min_visible_points). 0.005 "
-                                                 "measured (nbv-eval, gap_view_rad 30°, not yet the default: it "
-                                                 "lengthens the Seymour scans and the end-to-end scans were not "
-                                                 "rerun): aligned c1/RV at the seed's view count, seed 0: "
-                                                 "seymour-stage4 94.0 → 96.4 %, seymour-dehisced 83.2 → 82.8, "
-                                                 "vinnie-neuropathic 88.7 → 88.5, stage3 and the venous wounds "
-                                                 "unchanged; seed 1: dehisced 72.4 → 92.6, stage3 90.3 and stage4 "
-                                                 "94.1 unchanged. Uncapped, seed 0: stage4 8 → 12 views (94.7 → "
-                                                 "97.5 %), dehisced 7 → 10 (95.1 → 95.5 %), stage3 11 → 12 (96.2 → "
-                                                 "95.6 %), venous-large 6, venous-small 2, neuropathic 4 as with "
-                                                 "0.01")
+                                     description="stop when no reachable view is predicted to add this share of the model's points")
     rescore_top_k: int = Field(4, ge=1, le=50,
                                description="resolve this many hypotheses to reachable poses and take the best "
                                            "scoring one (1 = the seed's first reachable)")
@@ -155,49 +134,14 @@ class PlannerConfig(StrictModel):
                                            "hypotheses and count for views that see them within this angle "
                                            "(π/2 disables)")
     gap_view_rad: float = Field(math.radians(30.0), gt=0.0, le=math.pi / 2,
-                                description="gain rule: an open DPlane cell counts only for views within this "
-                                            "angle of the DPlane normal. The cell is on the plane, in the air "
-                                            "beside the jump, so any view in front of it sees it; the surface "
-                                            "hidden behind it only a view that looks into the gap. At 45° the "
-                                            "oblique stand-ins of unreachable DPlane hypotheses were credited "
-                                            "with many planes' cells (seymour-dehisced, seed 0: predicted 938, "
-                                            "878, 392 for views 2-4, which added 5.4, 0.0, 0.6 points of aligned "
-                                            "c1/RV) and outscored the directly reachable DPlane view that adds "
-                                            "16. 45° → 30°, nbv-eval aligned c1/RV at the seed's view count, "
-                                            "seed 0: seymour-dehisced 69.6 → 83.2 %, seymour-stage3 83.2 → 89.3, "
-                                            "seymour-stage4 92.0 → 94.0, vinnie-neuropathic 88.5 → 88.7, "
-                                            "vinnie-venous-large 99.8 → 99.9; seed 1: dehisced 70.8 → 72.4, "
-                                            "stage3 82.6 → 90.3, stage4 93.2 → 94.1. 20°, seed 0: dehisced 82.8, "
-                                            "stage3 85.0. The cost, uncapped (seed 0): fewer oblique views are "
-                                            "predicted to add min_gain_fraction, so stage4 stops after 8 views "
-                                            "(none_reachable, 94.7 %) where 45° went on to 12 (view_budget, "
-                                            "98.0 %), dehisced after 7 (95.1 %) instead of 10 (95.7 %)")
+                                description="gain rule: an open DPlane cell counts only for views within this angle of its normal, rad")
     gap_depth_m: float = Field(0.0, ge=0.0, le=0.05,
-                               description="gain rule: an open DPlane cell is tested for visibility this far "
-                                           "behind the plane (the hidden surface lies behind it, in the slab "
-                                           "the coverage test searches; the plane itself is air that any view "
-                                           "in front of it sees), so a view whose line of sight the rim "
-                                           "blocks is not credited with the gap (0 = on the plane, the "
-                                           "default). nbv-eval seed 0 at the seed's view counts, 0 → 0.005: "
-                                           "aligned c1/RV seymour-dehisced 69.6 → 83.1 %, seymour-stage3 83.2 → "
-                                           "86.3 %, but seymour-stage4 stopped after its first view "
-                                           "(none_reachable: every DPlane hypothesis saw 0 from its own pose; not "
-                                           "yet traced — a plane's own edge points, in the z-buffer 5 mm in "
-                                           "front of the pushed cells, more than depth_tolerance_m, are a "
-                                           "suspect) and vinnie-neuropathic after two (no_hypotheses); 0.01: "
-                                           "dehisced stopped after two. Off until that is understood")
+                               description="gain rule: how far behind its plane an open DPlane cell is tested for visibility, m (0 = on the plane)")
     model_point_spacing_m: float = Field(0.001, gt=0.0, le=0.01,
                                          description="model sampling; an open DPlane cell weighs (cell/spacing)² points")
     travel_gain_tolerance: float = Field(
         0.0, ge=0.0, le=0.9,
-        description="among the reachable candidates, those predicted to add at least (1 - this) of the best "
-                    "one's gain compete on joint travel from the arm's pose (the shortest move wins); the seed's "
-                    "β·f(d) term is at most β = 100 against α·Nv of hundreds to thousands, so on its own it never "
-                    "decides (0 = the best score wins, as in the seed). 0.25, one nbv-eval run on the Seymour "
-                    "phantoms: joint travel stage 3 51-58 → 31 rad, dehisced 59-71 → 31, stage 4 55-63 → 55; "
-                    "aligned coverage of the reachable-visible surface +1.0 / -1.1 / 0.0 points. Off by default "
-                    "for now: with 0.25 one of two end-to-end neuropathic scans fused to 1.33 mm RMS (a view "
-                    "registered off), against none in earlier runs with 0")
+        description="candidates predicted to add at least (1 − this) of the best gain compete on joint travel (0 = best score wins)")
     saturation_growth_fraction: float = Field(
         0.0, ge=0.0, le=0.5,
         description="not a seed rule (0 = off): stop ('saturated') once each of the last saturation_views "
@@ -205,18 +149,7 @@ class PlannerConfig(StrictModel):
     saturation_views: int = Field(1, ge=1, le=10)
     step_radius_m: float = Field(
         0.0, ge=0.0, le=0.02,
-        description="gain rule, 'step' targets (0 = off, the default; 0.004 is the evaluated setting): model points this close whose separation drops by at "
-                    "least step_min_drop_m along the upper one's normal, steeper than step_min_slope_rad, span a "
-                    "steep wall between them (a punched-out rim, a crater wall). On a wall only a few mm high the "
-                    "scanner's normals are smoothed across rim and floor (vinnie-neuropathic: model normals 30° "
-                    "from the wound normal where the wall is at 89°), so the grazing test never sees it; the step "
-                    "gives the wall's normal from the two points instead. Each upper point with such a neighbour "
-                    "makes one target half way down, weighing the wall it stands for (drop / model spacing); it "
-                    "is open until a view has met that wall normal within grazing_rad, and counts like a grazing "
-                    "point. nbv-eval, six phantoms, 0 → 0.004: mean c1/RV 93.3 → 97.7 % (vinnie-neuropathic 87.7 → "
-                    "96.4 % in its 4 views), but more views on seymour-dehisced (6 → 12) and vinnie-venous-small "
-                    "(2 → 3), seymour-stage4 99.0 → 96.0 %, and planning 4.2 → 9.7 s per iteration at 300k points: "
-                    "off until the pair search is cheaper and the stop rule keeps the view counts")
+        description="gain rule: pair radius of the 'step' targets on steep walls, m (0 = off)")
     step_min_drop_m: float = Field(0.001, gt=0.0, le=0.05,
                                    description="step targets: smallest drop between the two points (above the "
                                                "scanner noise and the 1 mm model sampling)")
@@ -249,46 +182,10 @@ class PlannerConfig(StrictModel):
                                              "the opposite rim)")
     anchor_min_views: int = Field(
         4, ge=0, le=50,
-        description="not a seed rule (0 = off): while the model's placement in the base frame is unverified "
-                    "(ReconstructionModel.placement_verified: the in-scan hand-eye estimate is wanted and not "
-                    "applied yet), the scan does not stop for lack of predicted gain before this many views; "
-                    "a new reachable view is taken instead: of the first view's spherical alternatives and "
-                    "the hypotheses, the one that spreads the views' orientations most (the estimate's "
-                    "conditioning; stop reason 'placement_unverified' on the plan). The estimate needs 4 mutually consistent views "
-                    "(woundscan.nbv.registration hand_eye_min_views), and a wound the planner covers in 2 or 3 keeps "
-                    "the bench's injected 1 mm / 0.2° hand-eye error: vinnie-neuropathic stopped at 3 views "
-                    "with 1.56-1.71 mm RMS in the daemon. 0 → 4: daemon, vinnie-neuropathic seed 1, 5-view "
-                    "budget: 3 → 5 views, RMS 1.56 → 0.20 mm, coverage@1 mm 25.5 → 95.3 % (the estimate "
-                    "applied at 4 views; taking the nearest stand-in instead left the orientations spread "
-                    "7.5° and no estimate); nbv-eval seed 0: vinnie-venous-small 2 → 4 views, c1/RV 89.4 → "
-                    "100 %, RMS 0.676 → 0.286 mm; phantoms that take 4 views or more anyway are unchanged. A "
-                    "calibrated station (woundscan calibrate turns the estimate off) takes no extra view")
+        description="while the model's base-frame placement is unverified, no stop for lack of gain before this many views (0 = off)")
     cap_directions: int = Field(
         0, ge=0, le=2000,
-        description="the surface rule's candidates (0, the default, = 100 there), and in the gain rule (not a "
-                    "seed rule; 0 = off there): also propose views of the wound centre (initial_view's) from "
-                    "this many Fibonacci directions in a cap about the wound normal (cap_max_polar_rad) at each "
-                    "of cap_standoffs_m, scored like every hypothesis; the poses the view IK reaches are found "
-                    "once, at the first plan (~300 IK calls). Why: nbv-eval's oracle (greedy cover of the "
-                    "reachable-visible surface) sees 97.9 / 98.3 / 98.8 / 94.5 % of it at the seed's view counts "
-                    "on seymour-dehisced / stage3 / stage4 / vinnie-neuropathic (seed 0) where the planner "
-                    "covered 83.2 / 89.3 / 94.0 / 88.7 %; scoring every dense reachable pose with the planner's "
-                    "own predicted gain after the first dehisced view, the top one would add 5171 RV samples, the "
-                    "DPlane view it took 2935: the frontier/DPlane poses and their stand-ins miss views the "
-                    "model's scoring prefers. 0 → 100, aligned c1/RV at the seed's view count, seed 0: dehisced "
-                    "83.2 → 93.9 %, stage4 94.0 → 95.5, neuropathic 88.7 → 92.0, venous-large 99.9 → 99.8, "
-                    "venous-small 99.3 → 99.3, but stage3 89.3 → 83.3; seed 1: dehisced 72.4 → 91.3, stage3 90.3 "
-                    "→ 84.0, stage4 94.1 → 93.7, neuropathic 85.5 → 88.1, venous 99.9 / 99.5 unchanged. On "
-                    "stage3 the predicted gain (open DPlane cells, on the plane) ranks the ~25° cap views first and the 59° view into the "
-                    "undermining that the oracle takes ~30th. Uncapped, seed 0 (views, stop, aligned c1/RV): "
-                    "dehisced 7 none_reachable 95.1 % → 11 none_reachable 96.8 %, stage3 11 none_reachable "
-                    "96.2 → 12 view_budget 97.7, stage4 8 none_reachable 94.7 → 12 view_budget 97.3; planning "
-                    "per iteration (loaded host) dehisced 7.0 → 7.6 s, stage3 1.6 → 3.3, stage4 2.3 → 2.1. "
-                    "Off by default because of the daemon: `woundscan scan --sim --config bench.toml --scene "
-                    "vinnie-neuropathic --seed 1 --max-views 5 --time-scale 2`, alternating, 0 / 100: coverage "
-                    "@1 mm 93.1 / 26.3 % and 93.2 / 59.1 %, RMS 0.10 / 1.80 and 0.32 / 1.03 mm — with the cap "
-                    "views the in-scan hand-eye estimate failed leave-one-out and the scan stopped after 4 "
-                    "views (no_hypotheses) on the priors")
+        description="views of the wound centre proposed from this many directions in a cap about the wound normal (0 = 100 in the surface rule, off in the gain rule)")
     cap_max_polar_rad: float = Field(math.radians(65.0), gt=0.0, le=math.pi / 2,
                                      description="cap half-angle of the cap_directions views")
     cap_standoffs_m: tuple[float, ...] = Field((0.50, 0.65, 0.80), min_length=1, max_length=10,

@@ -64,13 +64,7 @@ class SurfaceGainConfig(StrictModel):
                                              "triangulated at ~2.6 mm and then only holes wider than 2 voxels "
                                              "count")
     gap_edge_m: float = Field(0.0015, gt=0.0, le=0.05,
-                              description="a triangle whose longest edge (3-D) exceeds this may bridge surface "
-                                          "the scanner did not sample (the model spacing is 1 mm); only its "
-                                          "samples farther than cover_radius_m from every model point count, so "
-                                          "a short one adds little. 2.5 → 1.5 mm, nbv-eval seeds 0-2, aligned "
-                                          "c1/RV at the seed's view count: vinnie-neuropathic 88.9 → 89.7 % (its "
-                                          "2.4 mm walls bridge in ~2.5 mm triangles), seymour-dehisced 94.9 → "
-                                          "95.2, the others within 0.1")
+                              description="triangles with an edge at least this long are sampled for missing surface, m")
     max_edge_m: float = Field(0.08, gt=0.0, le=0.5,
                               description="longer triangles are not gaps (a wound is not missing a hole this "
                                           "wide)")
