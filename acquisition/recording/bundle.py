@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from woundscan.core import files
 from woundscan.core.errors import ConfigError, WoundscanError
 from woundscan.core.transforms import check_T
 from woundscan.core.types import Calibration
@@ -63,8 +64,7 @@ FORMAT = "woundscan-bundle"
 FORMAT_VERSION = 2  # 2: cloud.ply label_tight / tissue / n_views, views/NNN/mask_tight.png
 SCAN_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 _SCAN_ID_RE = re.compile(SCAN_ID_PATTERN)
-_DIR_MODE = 0o700
-_FILE_MODE = 0o600
+_DIR_MODE = files.DIR_MODE
 LABELS = {0: "skin/background", 1: "granulation", 2: "fibrin", 3: "necrosis"}
 UNSEEN_LABEL = -1
 _VERSIONED_DISTRIBUTIONS = ("woundscan", "numpy", "scipy", "open3d", "opencv-python-headless", "pin", "coal",
@@ -108,25 +108,11 @@ def _iso(t: float) -> str:
     return datetime.fromtimestamp(t, tz=timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
-def _write_private(path: Path, data: bytes) -> None:
-    """Atomically write ``data`` as an owner-only file (temp + fsync + rename)."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+def write_private(path: Path, data: bytes) -> None:
+    """Atomically write ``data`` as an owner-only file; a failure is a ``BundleError`` naming the file."""
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | getattr(os, "O_CLOEXEC", 0), _FILE_MODE)
-        try:
-            os.fchmod(fd, _FILE_MODE)  # O_TRUNC of a leftover temp keeps its old mode
-            view = memoryview(data)
-            while view:
-                view = view[os.write(fd, view):]
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
+        files.write_private(path, data)
     except OSError as e:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
         raise BundleError(f"{path}: cannot write: {e.strerror}") from e
 
 
@@ -367,26 +353,26 @@ class BundleWriter:
             raise BundleError(f"view {index}: q_measured contains NaN/inf")
         pts = np.asarray(scan_points, dtype=np.float64)
         files: dict[str, str] = {}
-        _write_private(vdir / "scan.ply", _ply_bytes(
+        write_private(vdir / "scan.ply", _ply_bytes(
             pts, normals=scan_normals, colors=scan_colors, intensity=scan_intensity,
             comments=[f"woundscan view {index} of scan {self.scan_id}", "frame scanner (optical), unit m"]))
         files["scan"] = str(rel / "scan.ply")
         if color is not None:
-            _write_private(vdir / "color.png", _png(color, f"view {index}: color", rgb=True))
+            write_private(vdir / "color.png", _png(color, f"view {index}: color", rgb=True))
             files["color"] = str(rel / "color.png")
         if depth is not None:
             d = np.asarray(depth)
             if d.dtype != np.uint16:
                 raise BundleError(f"view {index}: depth must be uint16 millimetres, got {d.dtype}")
-            _write_private(vdir / "depth.png", _png(d, f"view {index}: depth", rgb=False))
+            write_private(vdir / "depth.png", _png(d, f"view {index}: depth", rgb=False))
             files["depth"] = str(rel / "depth.png")
         if mask is not None:
             m = (np.asarray(mask) != 0).astype(np.uint8) * 255
-            _write_private(vdir / "mask.png", _png(m, f"view {index}: mask", rgb=False))
+            write_private(vdir / "mask.png", _png(m, f"view {index}: mask", rgb=False))
             files["mask"] = str(rel / "mask.png")
         if mask_tight is not None:
             m = (np.asarray(mask_tight) != 0).astype(np.uint8) * 255
-            _write_private(vdir / "mask_tight.png", _png(m, f"view {index}: mask_tight", rgb=False))
+            write_private(vdir / "mask_tight.png", _png(m, f"view {index}: mask_tight", rgb=False))
             files["mask_tight"] = str(rel / "mask_tight.png")
         if tissue is not None:
             t = np.asarray(tissue)
@@ -394,7 +380,7 @@ class BundleWriter:
                 if t.min(initial=0) < 0 or t.max(initial=0) > 255:
                     raise BundleError(f"view {index}: tissue labels must fit uint8")
                 t = t.astype(np.uint8)
-            _write_private(vdir / "tissue.png", _png(t, f"view {index}: tissue", rgb=False))
+            write_private(vdir / "tissue.png", _png(t, f"view {index}: tissue", rgb=False))
             files["tissue"] = str(rel / "tissue.png")
         entry: dict[str, Any] = {
             "index": index,
@@ -449,7 +435,7 @@ class BundleWriter:
 
         extra = {name: crop(a) for name, a in (("label_tight", cloud.labels_tight), ("tissue", cloud.tissue),
                                                ("n_views", cloud.n_views)) if a is not None}
-        _write_private(self.dir / "cloud.ply", _ply_bytes(
+        write_private(self.dir / "cloud.ply", _ply_bytes(
             pts[keep], normals=crop(cloud.normals), colors=crop(cloud.colors), labels=crop(cloud.labels),
             int_fields=extra,
             comments=[f"woundscan fused cloud of scan {self.scan_id}", "frame base, unit m",
@@ -506,7 +492,7 @@ class BundleWriter:
             data = json.dumps(self._manifest, indent=1, allow_nan=False).encode()
         except ValueError as e:
             raise BundleError(f"{self.manifest_path}: a value is not finite JSON: {e}") from e
-        _write_private(self.manifest_path, data)
+        write_private(self.manifest_path, data)
 
 
 def load_manifest(bundle_dir: str | Path) -> dict[str, Any]:

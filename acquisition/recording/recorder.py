@@ -62,6 +62,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import build_file_descriptor_set
 from pydantic import Field
 
+from woundscan.core import files
 from woundscan.core.config import StrictModel
 from woundscan.core.errors import DeviceError, WoundscanError
 from woundscan.drivers.priority import WORKER_NICE
@@ -70,7 +71,7 @@ log = logging.getLogger(__name__)
 
 MCAP_MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
 _COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
-_FILE_MODE = 0o600
+_FILE_MODE = files.FILE_MODE
 
 
 class RecorderError(DeviceError):

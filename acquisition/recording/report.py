@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from woundscan.acquisition.recording.bundle import LABELS, _write_private, load_manifest
+from woundscan.acquisition.recording.bundle import LABELS, load_manifest, write_private
 from woundscan.analysis.report import fmt_number, page, words
 
 log = logging.getLogger(__name__)
@@ -252,5 +252,5 @@ def write_report(bundle_dir: str | Path, manifest: dict[str, Any] | None = None)
     doc = page(f"woundscan scan report {m.get('scan_id')}",
                f"<h1>Scan report — {esc(str(m.get('scan_id')))}</h1>" + "".join(parts), css="figure{margin:0}")
     out = bundle / "report.html"
-    _write_private(out, doc)
+    write_private(out, doc)
     return out
