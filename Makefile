@@ -10,7 +10,7 @@ sim: bootstrap
 	$(VENV)/woundscan scan --sim --config bench.toml --out scans/latest
 
 test: bootstrap
-	$(VENV)/python -m pytest -q -p no:cacheprovider
+	$(VENV)/python -m pytest -q -p no:cacheprovider --durations=30
 
 bench: bootstrap
 	$(VENV)/python -m bench
