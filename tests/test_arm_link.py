@@ -218,7 +218,7 @@ class RawController:
             call.cancel()
 
     async def execute(self, tr: JointTrajectory) -> list[pb.ExecutionUpdate]:
-        from woundscan.drivers.kinova.server import trajectory_to_msg
+        from woundscan.drivers.kinova.contract import trajectory_to_msg
 
         req = pb.ExecuteRequest(lease_token=self.token, trajectory=trajectory_to_msg(tr))
         return [u async for u in self.stub.ExecuteJointTrajectory(req, timeout=60.0)]

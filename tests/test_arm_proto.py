@@ -9,7 +9,7 @@ import pytest
 
 from woundscan.drivers.kinova import gen_proto
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova.server import trajectory_from_msg, trajectory_to_msg
+from woundscan.drivers.kinova.contract import trajectory_from_msg, trajectory_to_msg
 from woundscan.core.trajectory import JointTrajectory
 
 PB_DIR = Path(gen_proto.__file__).parent / "_pb"

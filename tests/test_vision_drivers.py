@@ -357,7 +357,7 @@ def test_rtsp_config_is_validated_and_names_the_field():
 
 
 def test_calibration_sources(tmp_path):
-    from woundscan.drivers.kinova.server import VisionCalibration
+    from woundscan.drivers.kinova.contract import VisionCalibration
 
     intr = CameraIntrinsics(424, 240, 300.0, 301.0, 211.0, 119.0)
     T = np.eye(4)

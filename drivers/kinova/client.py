@@ -26,16 +26,16 @@ import grpc
 import numpy as np
 from numpy.typing import NDArray
 
-from woundscan.core.types import ArmFaultReport, ArmState
+from woundscan.core.types import ArmState
 from woundscan.core.device import Device
 from woundscan.core.errors import DeviceBusy, DeviceDisconnected, DeviceError, DeviceTimeout
+from woundscan.drivers.kinova import contract
+from woundscan.drivers.kinova.contract import ArmInfo, VisionCalibration  # noqa: F401  (the client's API)
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
 from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
 from woundscan.drivers.kinova import link
 from woundscan.drivers.kinova.link import ArmTlsConfig
-from woundscan.drivers.kinova.server import VisionCalibration, trajectory_to_msg
 from woundscan.core.trajectory import JointTrajectory, TrajectoryVerifier
-from woundscan.core.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
 
@@ -125,47 +125,11 @@ def error_for_reason(device: str, operation: str, reason: int, text: str, starte
 
 
 @dataclass(frozen=True)
-class ArmInfo:
-    model: str
-    dof: int
-    position_min_rad: NDArray[np.float64]
-    position_max_rad: NDArray[np.float64]
-    velocity_max_rad_s: NDArray[np.float64]
-    acceleration_max_rad_s2: NDArray[np.float64]
-    firmware_version: str
-    bridge_version: str
-    protocol_version: int
-    time_scale: float
-    backend: str
-    device: str
-    watchdog_timeout_s: float
-    lease_timeout_s: float
-    start_tolerance_rad: float
-    server_identity: str = ""
-
-
-@dataclass(frozen=True)
 class ExecutionResult:
     execution_id: int
     elapsed_s: float  # backend time from START to END
     max_following_error_rad: float
     final_positions_rad: NDArray[np.float64]
-
-
-def _info_from_msg(m: pb.ArmInfo) -> ArmInfo:
-    lim = m.limits
-    return ArmInfo(m.model, m.dof, np.array(lim.position_min_rad), np.array(lim.position_max_rad),
-                   np.array(lim.velocity_max_rad_s), np.array(lim.acceleration_max_rad_s2), m.firmware_version,
-                   m.bridge_version, m.protocol_version, m.time_scale or 1.0, m.backend, m.device,
-                   m.watchdog_timeout_s, m.lease_timeout_s, m.start_tolerance_rad, m.server_identity)
-
-
-def _faults(fs) -> tuple[ArmFaultReport, ...]:
-    return tuple(ArmFaultReport(pb.ReasonCode.Name(f.code), f.joint, f.text) for f in fs)
-
-
-def _intrinsics(m: pb.CameraIntrinsics) -> CameraIntrinsics:
-    return CameraIntrinsics(m.width, m.height, m.fx, m.fy, m.cx, m.cy, (m.k1, m.k2, m.p1, m.p2, m.k3))
 
 
 async def _check_socket_peer(address: link.ArmAddress, server_uid: int | None, name: str, operation: str,
@@ -215,7 +179,7 @@ async def open_arm_link(address: str, *, tls: ArmTlsConfig | None = None, server
     except BaseException:
         await channel.close(None)
         raise
-    return channel, stub, _info_from_msg(m)
+    return channel, stub, contract.info_from_msg(m)
 
 
 # share of the server's watchdog (backend time, at the server's time scale) between two keep-alives
@@ -360,13 +324,7 @@ class ArmClient(Device):
         call = stub.StreamState(pb.StateRequest(rate_hz=self._state_rate_hz))
         try:
             async for m in call:
-                self._latest = ArmState(
-                    q=np.array(m.positions_rad), dq=np.array(m.velocities_rad_s), tau=np.array(m.torques_nm),
-                    arm_state=pb.ArmState.Name(m.arm_state), faults=_faults(m.active_faults),
-                    warnings=_faults(m.warnings), executing=m.executing,
-                    T_base_flange=np.array(m.tool_pose.m).reshape(4, 4) if len(m.tool_pose.m) == 16 else None,
-                    capture_time_s=m.capture_time_s, backend_time_s=m.backend_time_s, receive_time_s=time.time(),
-                    sequence=m.sequence)
+                self._latest = contract.state_from_msg(m, receive_time_s=time.time())
                 self._state_event.set()
         finally:
             call.cancel()
@@ -519,7 +477,7 @@ class ArmClient(Device):
                               f"trajectory has {trajectory.dof} joints, the arm {self.info.dof}")
         token = await self._ensure_control("execute")
         # a long trajectory takes milliseconds to encode: not on the loop that sends the keep-alives
-        msg = await asyncio.to_thread(trajectory_to_msg, trajectory)
+        msg = await asyncio.to_thread(contract.trajectory_to_msg, trajectory)
         req = pb.ExecuteRequest(lease_token=token, trajectory=msg, fingerprint=trajectory.fingerprint())
         timeout = timeout_s or self.default_timeout_s(trajectory)
         call = stub.ExecuteJointTrajectory(req)
@@ -590,7 +548,7 @@ class ArmClient(Device):
         m = await self._rpc("camera_calibration", lambda t: stub.GetCameraCalibration(
             pb.CameraCalibrationRequest(), timeout=t), timeout_s)
         T = np.array(m.T_color_depth.m).reshape(4, 4) if len(m.T_color_depth.m) == 16 else np.eye(4)
-        return VisionCalibration(_intrinsics(m.color), _intrinsics(m.depth), T)
+        return VisionCalibration(contract.intrinsics_from_msg(m.color), contract.intrinsics_from_msg(m.depth), T)
 
 
 async def query_arm_server(address: str, timeout_s: float = 5.0, name: str | None = None, *,
@@ -614,6 +572,6 @@ async def query_arm_server(address: str, timeout_s: float = 5.0, name: str | Non
         except grpc.aio.AioRpcError:
             return info, None
         T = np.array(c.T_color_depth.m).reshape(4, 4) if len(c.T_color_depth.m) == 16 else np.eye(4)
-        return info, VisionCalibration(_intrinsics(c.color), _intrinsics(c.depth), T)
+        return info, VisionCalibration(contract.intrinsics_from_msg(c.color), contract.intrinsics_from_msg(c.depth), T)
     finally:
         await channel.close(None)

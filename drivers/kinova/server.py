@@ -28,7 +28,7 @@ import secrets
 import threading
 import time
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import grpc
@@ -36,14 +36,15 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, model_validator
 
-from woundscan.core.types import ArmFaultReport, ArmState
+from woundscan.core.types import ArmState
 from woundscan.core.config import StrictModel
+from woundscan.drivers.kinova import contract
+from woundscan.drivers.kinova.contract import VisionCalibration, fault  # noqa: F401  (the backends' API)
 from woundscan.drivers.kinova._pb import arm_pb2 as pb
 from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
 from woundscan.drivers.kinova import link
 from woundscan.drivers.kinova.guard import ServerGuard, WorkspaceBox
 from woundscan.core.trajectory import JointTrajectory
-from woundscan.core.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
 
@@ -64,11 +65,6 @@ def software_version() -> str:
 
 # ---------------------------------------------------------------------------------------------
 # What a backend produces and consumes (plain Python: no protobuf inside the backends)
-
-
-def fault(code: int, joint: int, text: str) -> ArmFaultReport:
-    """An ``ArmFaultReport`` from a backend's ReasonCode number (backends think in arm.proto's enums)."""
-    return ArmFaultReport(pb.ReasonCode.Name(code), joint, text)
 
 
 @dataclass(frozen=True)
@@ -95,15 +91,6 @@ class ExecEvent:
     text: str = ""
     max_following_error_rad: float = 0.0
     q: tuple[float, ...] = ()
-
-
-@dataclass(frozen=True)
-class VisionCalibration:
-    """The vision module's calibration as Kortex VisionConfig reports it."""
-
-    color: CameraIntrinsics
-    depth: CameraIntrinsics
-    T_color_depth: NDArray[np.float64] = field(default_factory=lambda: np.eye(4))
 
 
 class BackendRejected(Exception):
@@ -212,38 +199,6 @@ class _Lease:
     token: str
     client_name: str
     last_keepalive_s: float  # backend time
-
-
-def _transform(T: NDArray[np.float64] | None) -> pb.Transform:
-    return pb.Transform(m=[] if T is None else np.asarray(T, dtype=np.float64).ravel().tolist())
-
-
-def _intrinsics_msg(ci: CameraIntrinsics) -> pb.CameraIntrinsics:
-    d = tuple(ci.distortion) + (0.0,) * (5 - len(ci.distortion))
-    k1, k2, p1, p2, k3 = d[:5]  # OpenCV order inside woundscan
-    return pb.CameraIntrinsics(width=ci.width, height=ci.height, fx=ci.fx, fy=ci.fy, cx=ci.cx, cy=ci.cy,
-                               k1=k1, k2=k2, k3=k3, p1=p1, p2=p2)
-
-
-def trajectory_to_msg(traj: JointTrajectory) -> pb.JointTrajectory:
-    return pb.JointTrajectory(dof=traj.dof, t_s=traj.t_s.tolist(), q_rad=traj.q.ravel().tolist(),
-                              qd_rad_s=traj.qd.ravel().tolist(), qdd_rad_s2=traj.qdd.ravel().tolist())
-
-
-def trajectory_from_msg(msg: pb.JointTrajectory) -> JointTrajectory:
-    """Decode; raise ValueError naming the problem (sizes, NaN, timing)."""
-    dof, n = int(msg.dof), len(msg.t_s)
-    if dof <= 0:
-        raise ValueError("trajectory dof must be positive")
-    for name in ("q_rad", "qd_rad_s", "qdd_rad_s2"):
-        if len(getattr(msg, name)) != n * dof:
-            raise ValueError(f"trajectory {name} has {len(getattr(msg, name))} values, expected {n}x{dof}")
-    return JointTrajectory(
-        t_s=np.asarray(msg.t_s, dtype=np.float64),
-        q=np.asarray(msg.q_rad, dtype=np.float64).reshape(n, dof),
-        qd=np.asarray(msg.qd_rad_s, dtype=np.float64).reshape(n, dof),
-        qdd=np.asarray(msg.qdd_rad_s2, dtype=np.float64).reshape(n, dof),
-    )
 
 
 class _ToolPose:
@@ -445,14 +400,7 @@ class ArmServiceHost(pb_grpc.ArmServicer):
             default_state_rate_hz=self.config.default_state_rate_hz, server_identity=self.identity)
 
     def _state_msg(self, s: ArmState, seq: int) -> pb.JointState:
-        T = s.T_base_flange if s.T_base_flange is not None else self._tool_pose(s.q)
-        return pb.JointState(
-            sequence=seq, capture_time_s=s.capture_time_s, backend_time_s=s.backend_time_s,
-            positions_rad=s.q.tolist(), velocities_rad_s=s.dq.tolist(), torques_nm=s.tau.tolist(),
-            arm_state=pb.ArmState.Value(s.arm_state), executing=s.executing,
-            active_faults=[pb.Fault(code=pb.ReasonCode.Value(f.reason), joint=f.joint, text=f.text) for f in s.faults],
-            warnings=[pb.Fault(code=pb.ReasonCode.Value(f.reason), joint=f.joint, text=f.text) for f in s.warnings],
-            tool_pose=_transform(T))
+        return contract.state_to_msg(s, seq, s.T_base_flange if s.T_base_flange is not None else self._tool_pose(s.q))
 
     async def StreamState(self, request, context):
         rate = request.rate_hz or self.config.default_state_rate_hz
@@ -568,7 +516,7 @@ class ArmServiceHost(pb_grpc.ArmServicer):
             yield refused(*err)
             return
         def decode_and_check():
-            tr = trajectory_from_msg(request.trajectory)
+            tr = contract.trajectory_from_msg(request.trajectory)
             if tr.dof != self._info.dof:
                 raise ValueError(f"trajectory has {tr.dof} joints, the arm {self._info.dof}")
             # the server's own check, whoever sent it (the daemon's gate is not the only way in); the
@@ -668,5 +616,5 @@ class ArmServiceHost(pb_grpc.ArmServicer):
             cal = await asyncio.to_thread(self.backend.camera_calibration)
         except BackendRejected as e:
             await context.abort(grpc.StatusCode.FAILED_PRECONDITION, f"{pb.ReasonCode.Name(e.reason)}: {e.text}")
-        return pb.CameraCalibrationReply(color=_intrinsics_msg(cal.color), depth=_intrinsics_msg(cal.depth),
-                                         T_color_depth=_transform(cal.T_color_depth))
+        return pb.CameraCalibrationReply(color=contract.intrinsics_msg(cal.color), depth=contract.intrinsics_msg(cal.depth),
+                                         T_color_depth=contract.transform_msg(cal.T_color_depth))
