@@ -30,8 +30,8 @@ def register(sub) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from woundscan.acquisition.simbench import analysis_eval as ev
-    from woundscan.mocks.phantoms import phantom_names
 
+    phantom_names = ev.phantom_names
     names = args.phantom or phantom_names()
     unknown = [n for n in names + (args.e2e_phantom or []) if n not in phantom_names()]
     if unknown:

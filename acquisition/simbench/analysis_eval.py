@@ -57,6 +57,13 @@ class Row:
     bundle: str = ""
 
 
+def phantom_names() -> list[str]:
+    """The built-in phantoms (``woundscan sim phantoms``)."""
+    from woundscan.mocks.phantoms import phantom_names as names
+
+    return names()
+
+
 def _voxel_fuse(p: NDArray, nrm: NDArray, lab: NDArray, voxel_mm: float, rng) -> tuple[NDArray, NDArray, NDArray]:
     off = rng.uniform(0, voxel_mm, 3)
     keys = np.floor((p + off) / voxel_mm).astype(np.int64)
