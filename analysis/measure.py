@@ -47,6 +47,10 @@ class MeasureParams:
     ring_inner_mm: float = 2.0  # skin closer than this to a wound point is left out of the lid fit (rim rounding)
     ring_width_mm: float = 10.0
     ring_max_points: int = 1200  # the spline's dense solve is O(n^3): thin the ring to this
+    # a "skin" point of the ring this far below a quadric through the ring is wound the colour labels
+    # missed (a steep wall seen obliquely): it leaves the lid fit, which it would pull into the wound
+    ring_reject_below_mm: float = 1.0
+    max_ring_sunken_share: float = 0.05  # more than this share left out raises wound_labelled_as_skin
     tps_smoothing: float = 1.0  # RBFInterpolator smoothing (mm^2 scale): scanner noise is not skin shape
     raster_mm: float = 0.25  # label-field raster for the iso-line
     label_blur_mm: float = 0.5
@@ -254,6 +258,21 @@ def _under_skin(q: NDArray, label: NDArray, prm: MeasureParams) -> NDArray[np.bo
     top_wound[flat[top]] = label[top] >= 1
     dist = distance_transform_edt(~top_wound.reshape(shape)).ravel() * cell
     return below & (dist[flat] >= prm.hidden_clear_mm)
+
+
+def _reject_sunken_ring(q: NDArray, ring: NDArray, prm: MeasureParams) -> tuple[NDArray, int]:
+    """Drop ring points well below a quadric through the ring (refitted without them, a few rounds)."""
+    if prm.ring_reject_below_mm <= 0:
+        return ring, 0
+    n0 = len(ring)
+    for _ in range(4):
+        quad = _fit_lid(q[ring], MeasureParams(lid="quadric"))
+        res = q[ring, 2] - quad(q[ring, :2])
+        keep = res > -prm.ring_reject_below_mm
+        if keep.all() or keep.sum() < max(30, 0.5 * n0):
+            break
+        ring = ring[keep]
+    return ring, n0 - len(ring)
 
 
 def _fit_lid(ring_q: NDArray, prm: MeasureParams) -> Callable[[NDArray], NDArray]:
@@ -486,7 +505,8 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     remap = np.cumsum(keep) - 1
     q, label, tissue = q[keep], label[keep], tissue[keep]
     ring = remap[ring]
-    say(f"lid: {prm.lid} fit to {len(ring)} ring points")
+    ring, ring_rejected = _reject_sunken_ring(q, ring, prm)
+    say(f"lid: {prm.lid} fit to {len(ring)} ring points ({ring_rejected} below the skin left out)")
     lid_fit = _fit_lid(q[ring], prm) if prm.lid != "delaunay" else _fit_lid(q[ring], MeasureParams(lid="tps"))
     ring_res = q[ring, 2] - lid_fit(q[ring, :2])
     lid_rms = float(np.sqrt(np.mean(ring_res ** 2)))
@@ -546,6 +566,8 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     flags["several_wound_regions"] = binfo["regions"] > 1
     flags["volume_methods_disagree"] = vol_methods > prm.volume_methods_tolerance * max(abs(main["volume_mm3"]), 1.0)
     flags["legacy_bundle"] = data.format_version < 2
+    ring_sunken_share = ring_rejected / max(len(ring) + ring_rejected, 1)
+    flags["wound_labelled_as_skin"] = ring_sunken_share > prm.max_ring_sunken_share
     if flags["bed_coverage_low"]:
         notes.append(f"only {main['bed_measured_fraction']:.0%} of the wound bed has a measured point within "
                      f"{prm.coverage_radius_mm:g} mm; the rest is bridged linearly")
@@ -553,6 +575,10 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
         notes.append(f"the periwound ring is not smooth skin: {lid_rms:.2f} mm RMS from the virtual skin, "
                      f"{ring_rms_quadric:.2f} mm from a quadric (> {prm.max_lid_residual_mm:g} mm): uneven skin, or "
                      "wound labelled as skin (a tight mask smaller than the wound)")
+    if flags["wound_labelled_as_skin"]:
+        notes.append(f"{ring_sunken_share:.0%} of the periwound 'skin' points lie over {prm.ring_reject_below_mm:g} mm "
+                     "below the skin around them: wound the colour labels missed (steep walls); they were left out "
+                     "of the virtual skin, and the boundary may lie inside the wound")
     if flags["skin_ring_incomplete"]:
         notes.append(f"periwound skin was measured on {sectors:.0%} of the way round the wound: the virtual skin is "
                      "extrapolated over the rest (more views of the wound's surroundings are needed)")
@@ -562,7 +588,7 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     if flags["several_wound_regions"]:
         notes.append(f"{binfo['regions']} separate wound regions in the label; the largest is measured")
     params = {**asdict(prm), "boundary_error_mm": float(sigma_b), "voxel_size_m": data.voxel_size_m,
-              "ring_points": int(len(ring)), "region_points": int(len(p)),
+              "ring_points": int(len(ring)), "ring_points_below_skin_left_out": int(ring_rejected), "region_points": int(len(p)),
               "wound_points": int((label_all >= 1).sum()), "overhang_share": overhang,
               "under_skin_share": hidden_share, "ring_rms_quadric_mm": ring_rms_quadric,
               "ring_sector_share": sectors}

@@ -43,6 +43,7 @@ FLAG_NAMES: dict[str, str] = {
     "several_wound_regions": "Several separate wound regions (the largest is measured)",
     "volume_methods_disagree": "The two volume computations disagree",
     "legacy_bundle": "Old bundle format (wound edge from the inflated detection mask)",
+    "wound_labelled_as_skin": "Part of the wound was labelled as skin (wound edge may lie inside the wound)",
 }
 
 
