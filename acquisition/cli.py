@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "woundscan.acquisition.commands.analyze_watch",  # analyze --watch (handoff service over Zenoh)
     "woundscan.acquisition.commands.analyze_eval",  # analyze-eval (analysis errors on the phantoms)
     "woundscan.analysis.cmd_compare",  # compare (two visits of one wound)
+    "woundscan.analysis.cmd_series",  # series (a wound over its visits: HTML + FHIR Bundle)
 ]
 
 
