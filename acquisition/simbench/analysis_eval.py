@@ -227,8 +227,15 @@ def end_to_end_tier(phantoms: list[str], seeds: list[int], workdir: Path, *, ext
             r = subprocess.run(cmd, capture_output=True, text=True)
             new = sorted(p for p in out.iterdir() if p.is_dir() and p.name not in before)
             if not new or not (new[-1] / "cloud.ply").exists():
+                why = ""
+                if new:  # the bundle names the reason; stderr's last line may be a warning
+                    try:
+                        why = str(json.loads((new[-1] / "manifest.json").read_text()).get("termination_reason") or "")
+                    except (OSError, ValueError):
+                        why = ""
+                tail = (r.stderr or r.stdout).strip().splitlines()[-1:]
                 rows.append(Row("end-to-end", name, seed, error=f"scan failed (exit {r.returncode}): "
-                                f"{(r.stderr or r.stdout).strip().splitlines()[-1:]}"))
+                                f"{why or (tail[0] if tail else '')}"))
                 log(f"end-to-end {name} seed {seed}: {rows[-1].error}")
                 continue
             log(f"end-to-end {name} seed {seed}: scanned in {time.perf_counter() - t_scan:.0f} s, analysing")
