@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "woundscan.acquisition.commands.analyze_eval",  # analyze-eval (analysis errors on the phantoms)
     "woundscan.analysis.cmd_compare",  # compare (two visits of one wound)
     "woundscan.analysis.cmd_series",  # series (a wound over its visits: HTML + FHIR Bundle)
+    "woundscan.analysis.cmd_merge",  # merge (scans of one wound from several placements)
 ]
 
 

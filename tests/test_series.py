@@ -72,6 +72,7 @@ def test_cli_commands_registered():
     from woundscan.acquisition.cli import build_parser
 
     p = build_parser()
-    for argv in (["compare", "a", "b", "--wound-id", "W1", "--json"], ["series", "a", "b", "--out", "x"]):
+    for argv in (["compare", "a", "b", "--wound-id", "W1", "--json"], ["series", "a", "b", "--out", "x"],
+                 ["merge", "a", "b", "--out", "m"]):
         ns = p.parse_args(argv)
         assert callable(ns.func)
