@@ -65,15 +65,21 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "allow_thread_leak: the test deliberately leaves a thread running")
 
 
-# Tiers (pyproject markers): `pytest -m unit` is the fast in-process tier, `-m process` adds real
+# Tiers (pyproject markers): `pytest -m "unit and not slow"` is the fast in-process tier, `-m process` adds real
 # child processes and sockets on loopback, `-m e2e` runs whole scans, daemons and CLIs. A test module
 # not named here is unit; a test may also carry its own tier marker.
 _E2E_MODULES = {"test_e2e_scan", "test_e2e_daemon", "test_fault_matrix", "test_fault_matrix_process", "test_calibrate",
-                "test_nbv_eval", "test_sim_cli", "test_devices", "test_hardware_station"}
+                "test_nbv_eval", "test_sim_cli", "test_devices", "test_hardware_station", "test_sim_time_scale",
+                "test_scan_budget_live"}
 _PROCESS_MODULES = {"test_arm_kortex", "test_arm_service", "test_arm_integration", "test_bus", "test_bus_frames",
                     "test_router_acl", "test_vision_drivers", "test_compute_shm", "test_priority", "test_estop",
                     "test_recorder", "test_safety_integration", "test_pki", "test_foxglove_bridge", "test_monitor",
-                    "test_packaging", "test_static_checks", "test_test_guards", "test_kortex_double"}
+                    "test_packaging", "test_static_checks", "test_test_guards", "test_kortex_double", "test_arm_link",
+                    "test_handoff", "test_report_browser"}
+# unit modules whose tests take seconds each (search-based property tests, whole-bundle analyses):
+# `pytest -m "unit and not slow"` is the tier to run on every edit
+_SLOW_MODULES = {"test_safety_gate_property", "test_analysis", "test_compare", "test_series", "test_merge",
+                 "test_nbv_eval_repro", "test_analysis_eval"}
 _TIERS = ("unit", "process", "e2e")
 
 
@@ -84,6 +90,8 @@ def pytest_collection_modifyitems(config, items):
         module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
         tier = "e2e" if module in _E2E_MODULES else "process" if module in _PROCESS_MODULES else "unit"
         item.add_marker(getattr(pytest.mark, tier))
+        if module in _SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)
 
 
 # The shared 2-core CI host runs many processes at once; under that load the product's timing limits

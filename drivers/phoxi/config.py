@@ -113,7 +113,10 @@ PhoxiConfig = Annotated[Union[PhoxiGigeConfig, PhoxiControlConfig], Field(discri
 def make_scanner(cfg: PhoxiGigeConfig | PhoxiControlConfig) -> "Scanner":
     """The ``Scanner`` the config's ``backend`` names in the registry (not yet connected). Vendor
     packages load on connect."""
-    return registry.load("scanner", cfg.backend)(cfg)
+    backend = getattr(cfg, "backend", None)
+    if not isinstance(backend, str):
+        raise TypeError(f"make_scanner: {type(cfg).__name__} names no scanner backend")
+    return registry.load("scanner", backend)(cfg)
 
 
 __all__ = ["PhoxiConfig", "PhoxiControlConfig", "PhoxiGigeConfig", "ReconnectConfig", "make_scanner"]

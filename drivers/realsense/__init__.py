@@ -25,7 +25,10 @@ def make_camera(cfg: RtspCameraConfig | UsbCameraConfig, calibration: Any = None
                 **backend_kw) -> "RgbdCamera":
     """The ``RgbdCamera`` for ``cfg``. ``calibration``: a ``Calibration``, the arm service's
     ``VisionCalibration`` (``ArmClient.camera_calibration()``), or None (config file, else defaults)."""
-    return registry.load("camera", cfg.backend)(cfg, calibration, name=name, **backend_kw)
+    backend = getattr(cfg, "backend", None)
+    if not isinstance(backend, str):
+        raise TypeError(f"make_camera: {type(cfg).__name__} names no camera backend")
+    return registry.load("camera", backend)(cfg, calibration, name=name, **backend_kw)
 
 
 def list_devices(context=None) -> "list[RealSenseInfo]":
