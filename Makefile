@@ -8,6 +8,7 @@ bootstrap:
 
 sim: bootstrap
 	$(VENV)/woundscan scan --sim --config bench.toml --out scans/latest
+	$(VENV)/woundscan analyze "$$(ls -td scans/latest/*/ | head -n 1)"
 
 test: bootstrap
 	$(VENV)/python -m pytest -q -p no:cacheprovider --durations=30
