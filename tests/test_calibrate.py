@@ -130,32 +130,31 @@ def test_calibrate_on_the_bench_finds_the_injected_error(tmp_path, e2e_timing_co
     js = tmp_path / "handeye.json"
     cmd = [sys.executable, "-m", "woundscan.acquisition.cli", "calibrate", "--sim", "--config", str(e2e_timing_config),
            "--scene", "seymour-stage3", "--seed", "1", "--poses", "10", "--save", str(out), "--json", str(js),
-           # three times real time for the ten moves; the watchdog counts sim seconds (1.5 = bench.toml's
-           # 0.5 s wall)
-           "--time-scale", "3", "--set", "sim.arm_server.watchdog_timeout_s=1.5",
-           # the bench's joint-zero errors (0.02° per joint) leave median view residuals of 0.4-0.51 mm that no
-           # hand-eye explains (0.509 mm in one CI run, refused at the default 0.5 although the solve was
-           # right: 0.18 mm / 0.018° from the truth); this test is about finding the injected error, the
-           # acceptance rule has its own test above
-           "--max-residual-mm", "0.7",
+           # real time: the bench's timing budget refuses faster scales (the arm server's watchdog counts
+           # sim seconds); the default residual bound: the joint zeros are fitted with the hand-eye now
+           "--time-scale", "1",
            "--out", str(tmp_path / "scans"), "--quiet"]
     env = dict(os.environ, PYTHONPATH=str(REPO))
     p = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=560)
     assert p.returncode == 0, f"{p.stdout}\n{p.stderr[-3000:]}"
     r = json.loads(js.read_text())
     t = r["sim_truth"]
-    # the bench injects exactly 1 mm / 0.2°. Measured after, with 10 views: 0.13 mm / 0.021°, 0.14 mm /
-    # 0.052° (CI). The runs differ because the arm's pose at each scan (encoder noise, settling) depends on
-    # wall timing; the median per-view residual is ~0.05°, so 0.1° (half the injected rotation) is the bound
-    # a correct solve meets every time, and a solve that ignored the views would not (0.2°).
+    # the bench injects exactly 1 mm / 0.2° and joint zeros of σ 0.02°. Fitting the joint zeros with the
+    # hand-eye (issue 19.1), seed 0 measured 0.033 mm / 0.010° after (0.74 mm left by the hand-eye alone
+    # on the last tree), the observable zeros to 0.0064° RMS of 0.0195° injected
     assert t["error_before_mm"] == pytest.approx(1.0, abs=1e-6) and t["error_before_deg"] == pytest.approx(0.2, abs=1e-6)
-    assert t["error_after_mm"] < 0.35 and t["error_after_deg"] < 0.1, t
+    assert t["error_after_mm"] < 0.2 and t["error_after_deg"] < 0.05, t
+    assert r["kinematic"]["ok"] and r["kinematic"]["not_observable"] == ["joint_1_zero", "joint_7_zero"]
+    # the zeros themselves are weakly determined by ten views (seed 0: 0.0064° RMS error of 0.0195°;
+    # this scene, seed 1: 0.0112° of 0.0160°): better than leaving them at zero, not yet a third
+    assert t["joint_offsets_error_rms_deg"] < t["joint_offsets_rms_deg"], t
     assert sum(v["used"] for v in r["views"]) >= 7
     # the written section is a valid station config and holds the answer
     from woundscan.acquisition.settings import load_config
 
     cfg = load_config(out, {})
     assert np.allclose(cfg.calibration.T_flange_scanner, r["T_flange_scanner"], atol=1e-9)
+    assert np.allclose(np.degrees(cfg.kinematics.joint_offsets_rad), r["kinematic"]["joint_offsets_deg"], atol=1e-6)
     assert cfg.model.registration.self_calibrate_hand_eye is False
     assert "sim: error to the bench's true calibration" in p.stdout
 

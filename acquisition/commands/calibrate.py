@@ -18,6 +18,8 @@ from woundscan.drivers.priority import raise_priority, set_realtime
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from woundscan.acquisition.station.calibrate import CalibrationError, HandEyeCalibration, HandEyeConfig, calibration_toml
     from woundscan.acquisition.commands.scan import _check_scene_arg, _overrides, _with_station
     from woundscan.acquisition.settings import load_config
@@ -52,6 +54,27 @@ def run_calibrate(args: argparse.Namespace) -> int:
             a_t, a_r = pose_error(result.T_flange_scanner, true_X)
             result.sim_truth = {"error_before_mm": b_t * 1e3, "error_before_deg": math.degrees(b_r),
                                 "error_after_mm": a_t * 1e3, "error_after_deg": math.degrees(a_r)}
+            kc = result.kinematic
+            off = getattr(bench.devices.world, "joint_offsets_rad", None)
+            if kc is not None and kc.ok and off is not None:
+                off = np.asarray(off, dtype=np.float64)
+                # the last joint's zero is absorbed by the hand-eye as a roll about that joint's axis,
+                # the same at every q: compare the hand-eye with the true one so rolled
+                q0 = result.views[0].q
+                no7 = off.copy()
+                no7[6] = 0.0
+                from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+
+                nom = Gen3Kinematics(bench.devices.world.calib_nominal)
+                X_seen = np.linalg.inv(nom.fk(q0 + no7)) @ nom.fk(q0 + off) @ true_X
+                s_t, s_r = pose_error(result.T_flange_scanner, X_seen)
+                obs = [i for i in range(7) if f"joint_{i + 1}_zero" in kc.observable]
+                err = kc.joint_offsets_rad[obs] - off[obs]
+                result.sim_truth.update({
+                    "error_after_with_last_joint_mm": s_t * 1e3, "error_after_with_last_joint_deg": math.degrees(s_r),
+                    "joint_offsets_true_deg": np.degrees(off).tolist(),
+                    "joint_offsets_rms_deg": float(np.degrees(np.sqrt(np.mean(off[obs] ** 2)))) if obs else 0.0,
+                    "joint_offsets_error_rms_deg": float(np.degrees(np.sqrt(np.mean(err ** 2)))) if obs else 0.0})
         return result
 
     try:
@@ -67,14 +90,31 @@ def run_calibrate(args: argparse.Namespace) -> int:
     print(f"  change from the configured calibration: {result.change_mm:.3f} mm / {result.change_deg:.3f}°")
     print(f"  median view residual: {result.median_residual_mm:.3f} mm / {result.median_residual_deg:.4f}°; "
           f"cross-check (other solver): {result.cross_check_mm:.3f} mm / {result.cross_check_deg:.4f}°")
+    kc = result.kinematic
+    if kc is not None:
+        print(f"  joint zeros {'fitted' if kc.ok else 'NOT fitted'} with the hand-eye"
+              + (f" ({kc.reason})" if kc.reason else "") + f": observable {', '.join(kc.observable)}; "
+              f"not observable from these poses (held): {', '.join(kc.not_observable) or 'none'}")
+        print("  joint offsets (deg): " + " ".join(f"{math.degrees(x):+.4f}" for x in kc.joint_offsets_rad)
+              + (" (before: " + " ".join(f"{math.degrees(x):+.4f}" for x in result.joint_offsets_before_rad) + ")"
+                 if result.joint_offsets_before_rad is not None and np.any(result.joint_offsets_before_rad) else ""))
+        print(f"  singular values (parameter units 0.01°/0.1 mm): {kc.singular_values[0]:.3g} .. "
+              f"{kc.singular_values[-1]:.3g}")
+        print("  residual per view, mm (hand-eye only -> with joint zeros): " + "  ".join(
+            f"{b[0]:.3f}->{a[0]:.3f}" for b, a in zip(kc.residual_before, kc.residual_after)))
     if result.sim_truth:
         t = result.sim_truth
         print(f"  sim: error to the bench's true calibration {t['error_before_mm']:.3f} mm / "
               f"{t['error_before_deg']:.3f}° before, {t['error_after_mm']:.3f} mm / {t['error_after_deg']:.3f}° after")
+        if "joint_offsets_error_rms_deg" in t:
+            print(f"  sim: hand-eye with the last joint's zero {t['error_after_with_last_joint_mm']:.3f} mm / "
+                  f"{t['error_after_with_last_joint_deg']:.4f}°; observable joint zeros: RMS error "
+                  f"{t['joint_offsets_error_rms_deg']:.4f}° of RMS {t['joint_offsets_rms_deg']:.4f}° injected")
     if args.json:
         Path(args.json).write_text(json.dumps(result.as_dict(), indent=2))
     if result.ok and args.save is not None:
-        args.save.write_text(calibration_toml(result.T_flange_scanner))
+        args.save.write_text(calibration_toml(result.T_flange_scanner,
+                                              kc.joint_offsets_rad if kc is not None and kc.ok else None))
         args.save.chmod(0o644)
         print(f"  written: {args.save} (add it to the station config's [calibration])")
     return 0 if result.ok else 1

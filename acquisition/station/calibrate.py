@@ -58,6 +58,8 @@ class CalibrationError(WoundscanError):
 
 class HandEyeConfig(StrictModel):
     poses: int = Field(10, ge=4, le=60, description="views to visit (the first scan's pose included)")
+    joint_zeros: bool = Field(True, description="also fit the arm's joint-zero offsets (those the poses determine) "
+                                                "with the hand-eye; off: the hand-eye alone (AX = XB)")
     standoff_m: float = Field(0.60, ge=0.45, le=1.0, description="scanner-to-surface distance of the views")
     max_tilt_deg: float = Field(32.0, ge=5.0, le=60.0, description="largest tilt of a view from the surface normal")
     roll_spread_deg: float = Field(70.0, ge=0.0, le=180.0,
@@ -102,10 +104,17 @@ class HandEyeResult:
     time_s: float
     ok: bool
     reason: str = ""
-    sim_truth: dict[str, float] = field(default_factory=dict)
+    sim_truth: dict[str, Any] = field(default_factory=dict)
+    # joint zeros fitted with the hand-eye (None when not attempted); when it succeeded,
+    # T_flange_scanner and the residuals above are its answer, for the model with these offsets
+    kinematic: "KinematicCalibration | None" = None
+    joint_offsets_before_rad: NDArray[np.float64] | None = None
+    hand_eye_only: NDArray[np.float64] | None = None  # the AX = XB answer (nominal joints)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"T_flange_scanner": self.T_flange_scanner.tolist(),
+        return {"kinematic": None if self.kinematic is None else self.kinematic.as_dict(),
+                "T_flange_scanner_ax_xb": None if self.hand_eye_only is None else self.hand_eye_only.tolist(),
+                "T_flange_scanner": self.T_flange_scanner.tolist(),
                 "T_flange_scanner_before": self.T_flange_scanner_before.tolist(), "method": self.method,
                 "ok": self.ok, "reason": self.reason, "change_mm": self.change_mm, "change_deg": self.change_deg,
                 "median_residual_mm": self.median_residual_mm, "median_residual_deg": self.median_residual_deg,
@@ -206,8 +215,8 @@ def first_view_geometry(points_s: NDArray, T_base_scanner: NDArray, max_skin_poi
     return c, n, p @ T_base_scanner[:3, :3].T + T_base_scanner[:3, 3]
 
 
-def solve_view_batch(calibration, kinematics_cfg, targets: list[NDArray], q_seed: NDArray
-                     ) -> list[NDArray | None]:
+def solve_view_batch(calibration, kinematics_cfg, targets: list[NDArray], q_seed: NDArray,
+                     roll_weight: float = 1.0) -> list[NDArray | None]:
     """Joint solutions for ``targets`` (None where unreachable), each seeded from the previous one.
 
     Runs in the worker process: pinocchio holds the GIL for the length of its calls."""
@@ -217,7 +226,7 @@ def solve_view_batch(calibration, kinematics_cfg, targets: list[NDArray], q_seed
     out: list[NDArray | None] = []
     q = np.asarray(q_seed, dtype=np.float64)
     for T in targets:
-        r = kin.solve_view(T, q, roll_weight=1.0)
+        r = kin.solve_view(T, q, roll_weight=roll_weight)
         out.append(r.q.copy() if r.success else None)
         if r.success:
             q = r.q
@@ -338,8 +347,20 @@ class HandEyeCalibration:
                 try:
                     await self._move(q_k, skin, label)
                 except (GateRejection, MotionError) as e:
-                    log.info("%s candidate %d refused: %s", label, k, e)
-                    continue
+                    # the batch's answer was seeded along the candidate list, not from where the arm
+                    # is now: ask again from here with the roll free (the nearest posture that sees
+                    # the same point), whose straight joint move is shorter and often clear
+                    log.info("%s candidate %d refused: %s; re-solving from the current pose", label, k, e)
+                    q_here = ctx.supervisor.measured_q(ctx.cfg.arm.state_max_age_s)
+                    (q_alt,) = await ctx.compute.call("calibration IK", solve_view_batch, ctx.calibration,
+                                                      ctx.cfg.kinematics, [targets[k]], q_here, 0.0)
+                    if q_alt is None:
+                        continue
+                    try:
+                        await self._move(q_alt, skin, label)
+                    except (GateRejection, MotionError) as e2:
+                        log.info("%s candidate %d refused again: %s", label, k, e2)
+                        continue
                 self._say(f"{label}: scanning")
                 v, pts = await self._scan_here(len(views))
                 views.append(v)
@@ -393,22 +414,217 @@ class HandEyeCalibration:
         X2 = solve_hand_eye([v.T_base_flange for v in used], [v.T_s0_si for v in used], other)
         xm, xd = pose_error(X2, X)
         cm, cd = pose_error(X, X0)
+        kc = None
+        X_axxb = X
+        kin = getattr(self.ctx, "kinematics", None)
+        if hc.joint_zeros and kin is not None:
+            kc = solve_kinematic_calibration(kin, [v.q for v in used], [v.T_s0_si for v in used], X0)
+            if kc.ok:
+                X = kc.T_flange_scanner
+                for v, r in zip(used, kc.residual_after):
+                    v.residual_mm, v.residual_deg = r
+                med_mm = float(np.median([r[0] for r in kc.residual_after[1:]]))
+                med_deg = float(np.median([r[1] for r in kc.residual_after[1:]]))
+                cm, cd = pose_error(X, X0)
         ok = med_mm <= hc.max_residual_mm and med_deg <= hc.max_residual_deg
         reason = "" if ok else (f"median view residual {med_mm:.3f} mm / {med_deg:.3f}° exceeds "
                                 f"{hc.max_residual_mm} mm / {hc.max_residual_deg}°")
+        if kc is not None and not kc.ok:
+            reason = (reason + "; " if reason else "") + f"joint zeros not fitted: {kc.reason}"
         return HandEyeResult(X, X0, hc.method, views, cm * 1e3, math.degrees(cd), med_mm, med_deg, xm * 1e3,
                              math.degrees(xd), rotation_spread_deg([v.T_base_flange for v in used]),
-                             time.perf_counter() - t0, ok, reason)
+                             time.perf_counter() - t0, ok, reason, kinematic=kc,
+                             joint_offsets_before_rad=None if kin is None else np.asarray(kin.joint_offsets_rad),
+                             hand_eye_only=X_axxb)
 
 
-def calibration_toml(X: NDArray) -> str:
+def calibration_toml(X: NDArray, joint_offsets_rad: NDArray | None = None) -> str:
     rows = ",\n    ".join("[" + ", ".join(f"{x:.9f}" for x in row) + "]" for row in np.asarray(X))
+    kin = "" if joint_offsets_rad is None else (
+        "# the arm's joint-zero offsets fitted with it (the hand-eye holds only with these)\n"
+        "[kinematics]\njoint_offsets_rad = [" + ", ".join(f"{x:.9f}" for x in np.asarray(joint_offsets_rad)) + "]\n\n")
     return ("# PhoXi hand-eye calibration written by `woundscan calibrate`; include in the station config\n"
-            f"[calibration]\nT_flange_scanner = [\n    {rows},\n]\n\n"
+            f"[calibration]\nT_flange_scanner = [\n    {rows},\n]\n\n" + kin +
             "# The hand-eye is measured now: the scan's own estimate from its few, similar views is noisier\n"
             "# than this (on the bench one such estimate moved a calibrated model by 2.6 mm).\n"
             "[model.registration]\nself_calibrate_hand_eye = false\n")
 
 
 __all__ = ["HandEyeCalibration", "HandEyeConfig", "HandEyeResult", "CalibrationError", "solve_hand_eye",
-           "motion_residuals", "register_to_first", "view_targets", "scene_centre", "calibration_toml"]
+           "motion_residuals", "register_to_first", "view_targets", "scene_centre", "calibration_toml",
+           "KinematicCalibration", "solve_kinematic_calibration", "identifiable"]
+
+
+# ---- kinematic calibration: joint zeros with the hand-eye (issue 19.1) -------------------------------------
+JOINT_NAMES = tuple(f"joint_{i + 1}_zero" for i in range(7))
+HAND_EYE_NAMES = ("hand_eye_x", "hand_eye_y", "hand_eye_z", "hand_eye_rx", "hand_eye_ry", "hand_eye_rz")
+OBJECT_NAMES = ("object_x", "object_y", "object_z", "object_rx", "object_ry", "object_rz")
+# what one unit of each parameter is for the observability test (a typical error's size): joint zeros
+# 0.01°, hand-eye and object 0.1 mm / 0.01°
+_PARAM_UNITS = np.r_[np.full(7, math.radians(0.01)), np.full(3, 1e-4), np.full(3, math.radians(0.01)),
+                     np.full(3, 1e-4), np.full(3, math.radians(0.01))]
+_LEVER_MM = 600.0  # rotation residuals weigh as the displacement they make at the standoff
+
+
+@dataclass
+class KinematicCalibration:
+    """Joint-zero offsets and the hand-eye, fitted together to the scans of a rigid object."""
+
+    joint_offsets_rad: NDArray[np.float64]  # 7, total (the model's before + the fitted change; unchanged where not observable)
+    T_flange_scanner: NDArray[np.float64]
+    T_base_object: NDArray[np.float64]  # the first scan's frame as the object frame
+    observable: list[str]
+    not_observable: list[str]
+    singular_values: list[float]  # of the unit-scaled Jacobian over the fitted parameters (largest first)
+    residual_before: list[tuple[float, float]]  # per view (mm, deg): nominal joints, hand-eye-only fit
+    residual_after: list[tuple[float, float]]
+    cost_before_mm: float
+    cost_after_mm: float
+    ok: bool
+    reason: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"joint_offsets_deg": np.degrees(self.joint_offsets_rad).tolist(),
+                "T_flange_scanner": self.T_flange_scanner.tolist(), "observable": self.observable,
+                "not_observable": self.not_observable, "singular_values": self.singular_values,
+                "residual_before": [list(r) for r in self.residual_before],
+                "residual_after": [list(r) for r in self.residual_after], "ok": self.ok, "reason": self.reason}
+
+
+def _se3(T: NDArray):
+    import pinocchio as pin
+
+    return pin.SE3(np.asarray(T[:3, :3], dtype=np.float64).copy(), np.asarray(T[:3, 3], dtype=np.float64).copy())
+
+
+def _kincal_model(kin, qs: list[NDArray], T_s0_si: list[NDArray], X0: NDArray, O0: NDArray):
+    """Residuals and their Jacobian (from Pinocchio's local flange Jacobians) of the rigid-object
+    constraint F_i(q_i + δ) · X = O · T_s0_si for every view, with X = X0·Exp(ξx), O = Exp(ξo)·O0.
+    Rows per view: translation (mm) then rotation (mm at the lever); columns δ (7), ξx (6), ξo (6)."""
+    import pinocchio as pin
+
+    W = np.r_[np.full(3, 1e3), np.full(3, _LEVER_MM)]
+
+    def parts(p: NDArray):
+        d, xx, xo = p[:7], p[7:13], p[13:19]
+        X = _se3(X0) * pin.exp6(xx)
+        O = pin.exp6(xo) * _se3(O0)
+        return d, X, O
+
+    def fun(p: NDArray) -> NDArray:
+        d, X, O = parts(p)
+        out = []
+        for q, B in zip(qs, T_s0_si):
+            F = _se3(kin.fk(q + d))
+            out.append(W * pin.log6((O * _se3(B)).inverse() * F * X).vector)
+        return np.concatenate(out)
+
+    def jac(p: NDArray) -> NDArray:
+        d, X, O = parts(p)
+        Xi = X.inverse()
+        rows = []
+        for q, B in zip(qs, T_s0_si):
+            F = _se3(kin.fk(q + d))
+            Jq = kin.jacobian(q + d, "flange", local=True)  # flange twist per joint, flange frame
+            Jd = Xi.action @ Jq
+            Jx = np.eye(6)
+            Jo = -(F * X).inverse().action
+            rows.append(W[:, None] * np.hstack([Jd, Jx, Jo]))
+        return np.vstack(rows)
+
+    return fun, jac, parts
+
+
+def identifiable(J: NDArray, order: list[int], rel_tol: float = 0.02) -> tuple[list[int], NDArray]:
+    """Which columns of ``J`` (in parameter units) the data determine, trying them in ``order``
+    (the object's pose, the hand-eye, then the joints): a column is kept when at least ``rel_tol`` of
+    its effect lies outside the span of the columns kept before it — the rest are directions the
+    poses cannot tell apart from those (the base joint's zero from where the object stands, the last
+    joint's from the hand-eye's roll). Returns (kept column indices, singular values of the kept
+    columns, largest first)."""
+    kept: list[int] = []
+    Q = np.zeros((J.shape[0], 0))
+    for c in order:
+        v = J[:, c]
+        n = float(np.linalg.norm(v))
+        if n == 0.0:
+            continue
+        r = v - Q @ (Q.T @ v)
+        r = r - Q @ (Q.T @ r)  # twice: orthogonal to working precision
+        if float(np.linalg.norm(r)) >= rel_tol * n:
+            kept.append(c)
+            Q = np.column_stack([Q, r / np.linalg.norm(r)])
+    kept.sort()
+    sv = np.linalg.svd(J[:, kept], compute_uv=False) if kept else np.zeros(0)
+    return kept, sv
+
+
+def solve_kinematic_calibration(kin, qs: list[NDArray], T_s0_si: list[NDArray], X0: NDArray,
+                                fit_joints: bool = True, loss_scale_mm: float = 0.1,
+                                min_share: float = 0.02) -> KinematicCalibration:
+    """Fit the joint-zero offsets and the hand-eye to the scanner motions of a rigid object.
+
+    ``qs``: measured joints per view; ``T_s0_si``: view i's scanner pose in the first view's scanner
+    frame (registration); ``X0`` the current hand-eye. SciPy's ``least_squares`` (trust region,
+    soft-L1 loss of scale ``loss_scale_mm``) with the Jacobian from Pinocchio. Which parameters the
+    poses determine comes from the Jacobian (``identifiable``): the base joint's zero is always
+    confounded with where the object stands, the last joint's with the hand-eye's roll; those are
+    reported and held at zero. The hand-eye must be fully identifiable, else the result is refused
+    (``ok`` False, ``reason`` says which)."""
+    from scipy.optimize import least_squares
+
+    qs = [np.asarray(q, dtype=np.float64) for q in qs]
+    if len(qs) < 4:
+        raise CalibrationError(f"kinematic calibration: need at least 4 views, got {len(qs)}")
+    O0 = kin.fk(qs[0]) @ X0 @ inv(np.asarray(T_s0_si[0], dtype=np.float64))
+    fun, jac, parts = _kincal_model(kin, qs, T_s0_si, X0, O0)
+    names = list(JOINT_NAMES + HAND_EYE_NAMES + OBJECT_NAMES)
+    p0 = np.zeros(19)
+
+    def fit(cols: list[int]):
+        def f(x):
+            p = p0.copy()
+            p[cols] = x
+            return fun(p)
+
+        def j(x):
+            p = p0.copy()
+            p[cols] = x
+            return jac(p)[:, cols]
+
+        r = least_squares(f, np.zeros(len(cols)), jac=j, loss="soft_l1", f_scale=loss_scale_mm,
+                          x_scale=_PARAM_UNITS[cols], method="trf")
+        p = p0.copy()
+        p[cols] = r.x
+        return p
+
+    def per_view(p):
+        r = fun(p).reshape(-1, 6)
+        return [(float(np.linalg.norm(v[:3])), math.degrees(float(np.linalg.norm(v[3:])) / _LEVER_MM)) for v in r]
+
+    # before: the hand-eye (and object) alone, the joints as the nominal model has them
+    he_cols = list(range(7, 19))
+    p_he = fit(he_cols)
+    before = per_view(p_he)
+    # the object's pose first (always unknown), then the hand-eye, then the joints: a parameter is
+    # observable when the poses separate it from everything tried before it
+    cand = list(range(13, 19)) + list(range(7, 13)) + (list(range(7)) if fit_joints else [])
+    keep, sv = identifiable(jac(p_he) * _PARAM_UNITS, cand, min_share)
+    obs = [names[c] for c in keep]
+    not_obs = [names[c] for c in cand if c not in keep]
+    missing_he = [n for n in HAND_EYE_NAMES if n not in obs]
+    p = fit(keep) if not missing_he else p_he
+    after = per_view(p)
+    d, X, Op = parts(p)
+    O = np.asarray(Op.homogeneous)
+    ok = not missing_he
+    reason = "" if ok else ("the poses visited do not determine the hand-eye's " + ", ".join(missing_he)
+                            + ": more rotation between the views is needed")
+
+    def cost(res):
+        return float(np.sqrt(np.mean([r[0] ** 2 for r in res])))
+
+    # the fit is relative to the model's offsets in force; what a station config carries is the total
+    total = np.asarray(kin.joint_offsets_rad, dtype=np.float64) + np.where(np.isin(np.arange(7), keep), d, 0.0)
+    return KinematicCalibration(total, np.asarray(X.homogeneous), O, obs,
+                                not_obs, sv.tolist(), before, after, cost(before), cost(after), ok, reason)

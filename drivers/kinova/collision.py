@@ -292,13 +292,13 @@ class CollisionModel:
     def in_collision(self, q: ArrayLike) -> bool:
         """True if any checked pair collides (stops at the first)."""
         geo, d, gd = self._state()
-        return bool(pin.computeCollisions(self.kin.model, d, geo.model, gd, np.asarray(q, dtype=np.float64), True))
+        return bool(pin.computeCollisions(self.kin.model, d, geo.model, gd, self.kin.model_q(q), True))
 
     def check(self, q: ArrayLike) -> CollisionReport:
         """Every colliding pair by shape name."""
         geo, d, gd = self._state()
         gm = geo.model
-        hit = pin.computeCollisions(self.kin.model, d, gm, gd, np.asarray(q, dtype=np.float64), False)
+        hit = pin.computeCollisions(self.kin.model, d, gm, gd, self.kin.model_q(q), False)
         pairs: list[tuple[str, str]] = []
         if hit:
             o = gm.geometryObjects
@@ -314,7 +314,7 @@ class CollisionModel:
         if not geo.env_pair_ids:
             return Clearance(math.inf, "", "")
         gm = geo.model
-        pin.forwardKinematics(self.kin.model, d, np.asarray(q, dtype=np.float64))
+        pin.forwardKinematics(self.kin.model, d, self.kin.model_q(q))
         pin.updateGeometryPlacements(self.kin.model, d, gm, gd)
         best, best_k = math.inf, -1
         for k in geo.env_pair_ids:

@@ -131,8 +131,13 @@ class KinematicsConfig(StrictModel):
                                                   "answer never depends on how many queries ran before it or in which "
                                                   "thread (reproducible runs).")
 
+    joint_offsets_rad: list[float] | None = Field(
+        None, description="Per-joint zero offsets (rad) measured by `woundscan calibrate`: the model places the arm "
+                          "at q + offset for the reported q (the arm's true joint angle is the encoder's plus this).")
+
     @model_validator(mode="after")
     def _lengths(self) -> "KinematicsConfig":
+        _seven(self.joint_offsets_rad, "joint_offsets_rad")
         _seven(self.lower_limits_rad, "lower_limits_rad")
         _seven(self.upper_limits_rad, "upper_limits_rad")
         _seven(self.velocity_limits_rad_s, "velocity_limits_rad_s")
@@ -196,6 +201,8 @@ class Gen3Kinematics:
         self.frame_ids["base"] = self.base_id
         self.frame_ids["flange"] = self.flange_id
 
+        self.joint_offsets_rad = (np.zeros(DOF) if self.config.joint_offsets_rad is None
+                                  else np.asarray(self.config.joint_offsets_rad, dtype=np.float64))
         self.hard_limits = JointLimits.gen3()
         self.limits = self.hard_limits.tightened(self.config.lower_limits_rad, self.config.upper_limits_rad,
                                                  self.config.velocity_limits_rad_s)
@@ -273,6 +280,10 @@ class Gen3Kinematics:
             raise ValueError(f"Gen3Kinematics: q must have {DOF} values, got shape {q.shape}")
         return q
 
+    def model_q(self, q: ArrayLike) -> NDArray[np.float64]:
+        """The model's joint angles for reported (encoder) angles ``q``: ``q`` + the calibrated zero offsets."""
+        return self._q(q) + self.joint_offsets_rad
+
     def fk(self, q: ArrayLike) -> NDArray[np.float64]:
         """``T_base_flange`` (4×4) at joint positions ``q`` (rad)."""
         return self.fk_frame(q, "flange")
@@ -281,19 +292,19 @@ class Gen3Kinematics:
         """``T_base_<name>`` for a link, ``flange``, ``scanner``, ``color`` or ``depth``."""
         fid = self._frame_id(name)
         d = self._data
-        pin.forwardKinematics(self.model, d, self._q(q))
+        pin.forwardKinematics(self.model, d, self.model_q(q))
         return pin.updateFramePlacement(self.model, d, fid).homogeneous.copy()
 
     def link_poses(self, q: ArrayLike) -> dict[str, NDArray[np.float64]]:
         """``T_base_<frame>`` of every link and tool frame (the tf tree)."""
         d = self._data
-        pin.framesForwardKinematics(self.model, d, self._q(q))
+        pin.framesForwardKinematics(self.model, d, self.model_q(q))
         return {name: d.oMf[fid].homogeneous.copy() for name, fid in self.frame_ids.items()}
 
     def jacobian(self, q: ArrayLike, name: str = "flange", local: bool = False) -> NDArray[np.float64]:
         """6×7 frame Jacobian (linear rows first). World-aligned at the frame origin unless ``local``."""
         rf = pin.ReferenceFrame.LOCAL if local else _LWA
-        return pin.computeFrameJacobian(self.model, self._data, self._q(q), self._frame_id(name), rf).copy()
+        return pin.computeFrameJacobian(self.model, self._data, self.model_q(q), self._frame_id(name), rf).copy()
 
     def frame_velocity(self, q: ArrayLike, qd: ArrayLike, name: str = "scanner") -> NDArray[np.float64]:
         """Linear (3) and angular (3) velocity of a frame's origin, base-aligned."""
@@ -365,9 +376,14 @@ class Gen3Kinematics:
         # result is returned (from that descent's own end point, before the whole-turn shift), not
         # for each of the up to ~10 descents a failing query runs
         best_raw: NDArray[np.float64] | None = None
+        # the descent runs in model angles (reported + zero offset; the limits, ~1e-4 rad apart, are
+        # not shifted) and answers in reported ones
+        off = self.joint_offsets_rad
         for s, pref in seed_iter():
             tried += 1
-            q, pe, ae, it = self._dls(tgt, fid, s, pref, limits, n_iter, roll_weight, pos_tol_m, axis_tol_rad)
+            q, pe, ae, it = self._dls(tgt, fid, s + off, None if pref is None else pref + off, limits, n_iter,
+                                      roll_weight, pos_tol_m, axis_tol_rad)
+            q = q - off
             total_iter += it
             if pe <= pos_tol_m and ae <= axis_tol_rad:
                 q_raw, q = q, self._nearest_turn(q, seed_pref, limits)
@@ -377,13 +393,13 @@ class Gen3Kinematics:
                     continue
                 if remember:
                     self.remember(q)
-                return IKResult(q, True, pe, ae, total_iter, tried, self._roll_error(tgt, fid, q_raw))
+                return IKResult(q, True, pe, ae, total_iter, tried, self._roll_error(tgt, fid, q_raw + off))
             if best is None or (pe + 0.1 * ae) < (best.pos_err_m + 0.1 * best.axis_err_rad):
                 best, best_raw = IKResult(q, False, pe, ae, 0, 0), q
         if best is None:  # no seed at all (no q_seed, empty cache, no restarts)
             return IKResult(np.zeros(DOF), False, float("inf"), float("inf"), 0, 0)
         best.iterations, best.seeds_tried = total_iter, tried
-        best.roll_err_rad = self._roll_error(tgt, fid, best_raw)
+        best.roll_err_rad = self._roll_error(tgt, fid, best_raw + off)
         return best
 
     def _query_rng(self, tgt: _ViewTarget, seed_pref: NDArray[np.float64] | None, frame: str) -> np.random.Generator:
