@@ -71,7 +71,7 @@ def _read_manifest(bundle: Path) -> dict[str, Any]:
     return m
 
 
-def _read_ply(path: Path) -> NDArray:
+def read_ply(path: Path) -> NDArray:
     from plyfile import PlyData
 
     if not path.is_file():
@@ -96,7 +96,7 @@ def load_bundle(bundle_dir: str | Path) -> BundleData:
     version = int(m["format_version"])
     cloud_name = (m.get("cloud") or {}).get("file", "cloud.ply")
     path = bundle / cloud_name
-    v = _read_ply(path)
+    v = read_ply(path)
     names = set(v.dtype.names or ())
     missing = {"x", "y", "z"} - names
     if missing:

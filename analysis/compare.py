@@ -280,7 +280,7 @@ def compare(old_dir: str | Path, new_dir: str | Path, *, wound_id: str | None = 
 
 
 def write_comparison(c: Comparison, out_dir: str | Path) -> Path:
-    from woundscan.analysis.run import _write_dir
+    from woundscan.analysis.run import write_dir
 
     T = c.registration.T
     new_rim = c.old.result.frame.to_local(c.new.result.frame.to_base(c.new.result.rim) @ T[:3, :3].T
@@ -296,5 +296,5 @@ def write_comparison(c: Comparison, out_dir: str | Path) -> Path:
     files = {"comparison.json": doc_bytes, "depth_change.npz": buf.getvalue(), "depth_change.png": png,
              "comparison.html": _html(c.document, png)}
     target = Path(out_dir)
-    _write_dir(target, files)
+    write_dir(target, files)
     return target

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from woundscan.analysis.bundle_io import BundleData, _read_ply, load_bundle
+from woundscan.analysis.bundle_io import BundleData, read_ply, load_bundle
 from woundscan.analysis.errors import AnalysisError
 from woundscan.analysis.register import Registration, RegisterParams, check_same_wound, register
 
@@ -143,7 +143,7 @@ def merge(bundles: list[str | Path], out_dir: str | Path, *, reg_params: Registe
     clouds = []
     dtype = None
     for d, r in zip(data, regs):
-        v = _read_ply(d.dir / ((d.manifest.get("cloud") or {}).get("file", "cloud.ply")))
+        v = read_ply(d.dir / ((d.manifest.get("cloud") or {}).get("file", "cloud.ply")))
         if dtype is None:
             dtype = v.dtype
         v = np.asarray(v)

@@ -67,7 +67,7 @@ def _ply(vertices_m: np.ndarray, triangles: np.ndarray | None, extra: dict[str, 
     return buf.getvalue()
 
 
-def _document(data, r: Result, prm: MeasureParams) -> dict[str, Any]:
+def measurement_document(data, r: Result, prm: MeasureParams) -> dict[str, Any]:
     values, unc = r.values, r.uncertainty
     def _num(x: float | None) -> float | None:
         return None if x is None else float(x)
@@ -109,7 +109,7 @@ def _document(data, r: Result, prm: MeasureParams) -> dict[str, Any]:
     return doc
 
 
-def _write_dir(target: Path, files: dict[str, bytes]) -> None:
+def write_dir(target: Path, files: dict[str, bytes]) -> None:
     parent = target.parent
     if not parent.is_dir():
         raise AnalysisError(f"{parent}: output parent directory does not exist")
@@ -154,7 +154,7 @@ def analyze(bundle_dir: str | Path, out_dir: str | Path | None = None, params: M
     data = load_bundle(bundle)
     say(1, STAGES[1], f"{len(data.points)} points, format {data.format_version}")
     r = measure(data, prm, progress=lambda d: say(1, STAGES[1], d))
-    doc = _document(data, r, prm)
+    doc = measurement_document(data, r, prm)
     say(2, STAGES[2], "depth map, tissue map, cross-section")
     f = r.frame
     to_m = lambda q: f.to_base(q) / 1e3  # noqa: E731
@@ -180,7 +180,7 @@ def analyze(bundle_dir: str | Path, out_dir: str | Path | None = None, params: M
         raise AnalysisError(f"measurements.json: a value is not finite ({e}); nothing written") from e
     target = Path(out_dir) if out_dir is not None else bundle / "analysis"
     say(3, STAGES[3], str(target))
-    _write_dir(target, files)
+    write_dir(target, files)
     return Analysis(target, doc, r)
 
 

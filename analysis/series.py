@@ -41,7 +41,7 @@ class SeriesVisit:
 def _visit(path: Path, prm: MeasureParams) -> SeriesVisit:
     from woundscan.analysis.measure import measure
     from woundscan.analysis.run import FORMAT as AFORMAT
-    from woundscan.analysis.run import _document
+    from woundscan.analysis.run import measurement_document
 
     data = load_bundle(path)
     doc = None
@@ -54,7 +54,7 @@ def _visit(path: Path, prm: MeasureParams) -> SeriesVisit:
         except (OSError, ValueError):
             doc = None
     if doc is None:
-        doc = _document(data, measure(data, prm), prm)
+        doc = measurement_document(data, measure(data, prm), prm)
     t = data.manifest.get("end_time_utc") or data.manifest.get("start_time_utc")
     return SeriesVisit(path, data.scan_id, t, data.format_version, doc)
 
@@ -169,7 +169,7 @@ def series(bundles: list[str | Path], *, wound_id: str | None = None, params: Me
 
 
 def write_series(files: dict[str, bytes], out_dir: str | Path) -> Path:
-    from woundscan.analysis.run import _write_dir
+    from woundscan.analysis.run import write_dir
 
-    _write_dir(Path(out_dir), files)
+    write_dir(Path(out_dir), files)
     return Path(out_dir)

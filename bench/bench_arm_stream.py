@@ -87,8 +87,8 @@ def tcp_echo(size: int, rate_hz: float, seconds: float) -> dict:
 async def grpc_stream(address: str, rate_hz: float, seconds: float) -> tuple[dict, int]:
     import grpc
 
-    from woundscan.drivers.kinova._pb import arm_pb2 as pb
-    from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+    from woundscan.drivers.kinova.pb import arm_pb2 as pb
+    from woundscan.drivers.kinova.pb import arm_pb2_grpc as pb_grpc
 
     async with grpc.aio.insecure_channel(address) as ch:
         call = pb_grpc.ArmStub(ch).StreamState(pb.StateRequest(rate_hz=rate_hz))

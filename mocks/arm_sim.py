@@ -34,9 +34,9 @@ from pydantic import Field, field_validator
 from woundscan.core.types import ArmFaultReport, ArmState
 from woundscan.core.config import StrictModel, validate
 from woundscan.core.errors import ConfigError
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
-from woundscan.mocks._pb import sim_truth_pb2_grpc as sim_pb_grpc
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
+from woundscan.mocks.pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks.pb import sim_truth_pb2_grpc as sim_pb_grpc
 from woundscan.drivers.kinova.server import (ArmBackend, BackendInfo, BackendRejected, ExecEvent, ExecListener,
                                    fault, VisionCalibration, software_version)
 from woundscan.core.trajectory import JointTrajectory

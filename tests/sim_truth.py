@@ -10,8 +10,8 @@ from collections.abc import Awaitable, Callable
 import grpc
 import numpy as np
 
-from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
-from woundscan.mocks._pb import sim_truth_pb2_grpc as sim_pb_grpc
+from woundscan.mocks.pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks.pb import sim_truth_pb2_grpc as sim_pb_grpc
 
 REST_SPEED = 1e-3  # rad/s: every joint slower than this counts as at rest
 

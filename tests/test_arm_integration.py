@@ -27,8 +27,8 @@ if str(REPO) not in sys.path:  # when run as the child script
     sys.path.insert(0, str(REPO))
 
 from woundscan.core.errors import DeviceBusy  # noqa: E402
-from woundscan.drivers.kinova._pb import arm_pb2 as pb  # noqa: E402
-from woundscan.mocks._pb import sim_truth_pb2 as sim_pb  # noqa: E402
+from woundscan.drivers.kinova.pb import arm_pb2 as pb  # noqa: E402
+from woundscan.mocks.pb import sim_truth_pb2 as sim_pb  # noqa: E402
 from woundscan.drivers.kinova.client import (ArmClient, ArmEstopped, ArmFault, ArmStopped)  # noqa: E402
 from woundscan.drivers.kinova.launcher import ArmServerProcess  # noqa: E402
 from woundscan.core.trajectory import GateBypassError, JointTrajectory  # noqa: E402

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from woundscan.core.errors import DeviceDisconnected
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
 from woundscan.drivers.kinova.kortex_backend import MIN_WAYPOINT_DURATION_S, START_WAYPOINT_DURATION_S, resample, wrap_pi
 from woundscan.drivers.kinova.server import BackendRejected, ArmServerConfig, ArmServiceHost
 from woundscan.core.trajectory import GateBypassError, JointTrajectory

@@ -23,8 +23,8 @@ import pytest
 from woundscan.core.errors import ConfigError, DeviceError
 from woundscan.core.trajectory import GateBypassError, JointTrajectory
 from woundscan.drivers.kinova import link
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2_grpc as pb_grpc
 from woundscan.drivers.kinova.client import ArmClient, ArmError, ArmIdentityMismatch, query_arm_server
 from woundscan.drivers.kinova.guard import ServerGuard, WorkspaceBox, flange_poses
 from woundscan.drivers.kinova.launcher import ArmServerProcess

@@ -8,23 +8,23 @@ import numpy as np
 import pytest
 
 from woundscan.drivers.kinova import gen_proto
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
 from woundscan.drivers.kinova.contract import trajectory_from_msg, trajectory_to_msg
 from woundscan.core.trajectory import JointTrajectory
 
-PB_DIR = Path(gen_proto.__file__).parent / "_pb"
+PB_DIR = Path(gen_proto.__file__).parent / "pb"
 
 
 def test_committed_code_matches_a_fresh_generation(tmp_path):
     if metadata.version("grpcio-tools") != gen_proto.PINNED_GRPCIO_TOOLS:
         pytest.fail(f"grpcio-tools {metadata.version('grpcio-tools')} installed, code is pinned to "
                     f"{gen_proto.PINNED_GRPCIO_TOOLS}")
-    written = gen_proto.generate(tmp_path, "woundscan.drivers.kinova._pb")
+    written = gen_proto.generate(tmp_path, "woundscan.drivers.kinova.pb")
     assert sorted(p.name for p in written) == sorted(gen_proto.GENERATED)
     for p in written:
         assert p.read_bytes() == (PB_DIR / p.name).read_bytes(), f"{p.name} is stale: run make proto"
     # a second run is byte-identical too (no timestamps, no absolute paths)
-    again = gen_proto.generate(tmp_path / "again", "woundscan.drivers.kinova._pb")
+    again = gen_proto.generate(tmp_path / "again", "woundscan.drivers.kinova.pb")
     assert [p.read_bytes() for p in again] == [p.read_bytes() for p in written]
     assert b"/work/" not in (PB_DIR / "arm_pb2.py").read_bytes()
     # the simulator's SimTruth has its own proto (mocks/sim_truth.proto); arm.proto knows nothing of it

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from woundscan.core.errors import DeviceBusy
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
-from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2_grpc as pb_grpc
+from woundscan.mocks.pb import sim_truth_pb2 as sim_pb
 from woundscan.drivers.kinova.client import ArmClient, ArmProtocolMismatch, ArmRejected, ArmStateStale, error_for_reason
 from woundscan.drivers.kinova.server import ArmServerConfig, ArmServiceHost
 from woundscan.core.trajectory import GateBypassError, JointTrajectory

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
+from woundscan.mocks.pb import sim_truth_pb2 as sim_pb
 from woundscan.drivers.kinova.server import BackendRejected
 from woundscan.core.trajectory import JointTrajectory
 from woundscan.mocks.arm_sim import GEN3_HOME_RAD, ArmSimConfig, SimGen3Backend

@@ -42,7 +42,7 @@ from woundscan.acquisition.station.daemon import CommandError, Daemon, DaemonSta
 from woundscan.acquisition.station.scan import ScanRequest
 from woundscan.acquisition.settings import load_config
 from woundscan.acquisition.simbench.bench import SimBench
-from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks.pb import sim_truth_pb2 as sim_pb
 from woundscan.drivers.kinova.launcher import free_port
 from woundscan.drivers.kinova.motion import plan_ptp
 from woundscan.drivers.priority import raise_priority

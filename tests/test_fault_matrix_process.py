@@ -32,8 +32,8 @@ import pytest
 
 from woundscan.acquisition.transport.bus import BusClient, CommandRejected, loopback_config
 from arm_fixtures import grpc_aio_engine  # noqa: F401  (autouse: grpc.aio's poller thread is the process's, not a test's leak)
-from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
-from woundscan.mocks._pb import sim_truth_pb2_grpc as sim_pb_grpc
+from woundscan.mocks.pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks.pb import sim_truth_pb2_grpc as sim_pb_grpc
 from woundscan.drivers.kinova.launcher import ArmServerProcess, free_port
 from sim_truth import assert_still, moving, rest_time
 

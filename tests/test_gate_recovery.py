@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from woundscan.core.trajectory import JointTrajectory
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
 from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 from woundscan.mocks.arm_sim import GEN3_POSITION_LIMIT_RAD, ArmSimConfig, SimGen3Backend

@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks.pb import sim_truth_pb2 as sim_pb
 from woundscan.drivers.kinova.client import ArmAborted, ArmClient
 from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics

@@ -24,7 +24,7 @@ from woundscan.acquisition.station.localize import WoundLocation
 from woundscan.acquisition.station.scan import ScanRun, StationContext
 from woundscan.core.errors import DeviceDisconnected, DeviceTimeout
 from woundscan.core.types import VISION_COLOR_1280x720, VISION_DEPTH_480x270, RgbdFrame, default_calibration
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
 from woundscan.drivers.kinova.client import ArmFault
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 from woundscan.nbv.types import Box, PlanResult, StopDecision, ViewHypothesis

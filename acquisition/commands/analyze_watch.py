@@ -31,7 +31,7 @@ import zenoh
 
 from woundscan.acquisition.transport import schemas
 from woundscan.acquisition.transport.bus import (
-    KEY_ROOT, TOPICS, BusConfig, _encoding, _init_zenoh_logging, check_station, make_zenoh_config, topic_key,
+    KEY_ROOT, TOPICS, BusConfig, payload_encoding, init_zenoh_logging, check_station, make_zenoh_config, topic_key,
 )
 from woundscan.core.errors import ConfigError, WoundscanError
 
@@ -74,7 +74,7 @@ class AnalysisWatcher:
 
     # --- session --------------------------------------------------------------------------------
     def start(self) -> "AnalysisWatcher":
-        _init_zenoh_logging()
+        init_zenoh_logging()
         self._session = zenoh.open(self._zcfg)
         self._sub = self._session.declare_subscriber(f"{KEY_ROOT}/*/bundle/ready", self._on_ready)
         return self
@@ -114,7 +114,7 @@ class AnalysisWatcher:
         if pub is None:
             assert self._session is not None, "start() first"
             spec = TOPICS["analysis/result"]
-            pub = self._session.declare_publisher(topic_key(station, "analysis/result"), encoding=_encoding(spec.schema),
+            pub = self._session.declare_publisher(topic_key(station, "analysis/result"), encoding=payload_encoding(spec.schema),
                                                   congestion_control=zenoh.CongestionControl.BLOCK, express=True)
             self._publishers[station] = pub
         return pub

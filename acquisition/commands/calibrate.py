@@ -21,16 +21,16 @@ def run_calibrate(args: argparse.Namespace) -> int:
     import numpy as np
 
     from woundscan.acquisition.station.calibrate import CalibrationError, HandEyeCalibration, HandEyeConfig, calibration_toml
-    from woundscan.acquisition.commands.scan import _check_scene_arg, _overrides, _with_station
+    from woundscan.acquisition.commands.scan import check_scene_arg, config_overrides, with_station
     from woundscan.acquisition.settings import load_config
     from woundscan.core.transforms import pose_error
 
-    _check_scene_arg(args.scene)
+    check_scene_arg(args.scene)
     if args.save is not None and args.save.exists() and not args.force:
         raise ConfigError(f"--save {args.save}: file exists (use --force to replace it)")
     if not 4 <= args.poses <= 60:
         raise ConfigError(f"--poses {args.poses}: between 4 and 60 views (the first scan's pose included)")
-    cfg = load_config(args.config, _overrides(args))
+    cfg = load_config(args.config, config_overrides(args))
     if cfg.mode == "hardware" and not args.no_patient:
         # the views circle the scene at 0.6 m with tilts and rolls no scan would use: never with a patient
         raise ConfigError("calibrate moves the arm round whatever is in front of the scanner; confirm with "
@@ -78,7 +78,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         return result
 
     try:
-        result = asyncio.run(_with_station(cfg, body, quiet=args.quiet))
+        result = asyncio.run(with_station(cfg, body, quiet=args.quiet))
     except CalibrationError as e:
         print(f"woundscan calibrate: failed: {e}")
         return 1
@@ -121,10 +121,10 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 
 def register(subparsers) -> None:
-    from woundscan.acquisition.commands.scan import _common
+    from woundscan.acquisition.commands.scan import add_common_args
 
     p = subparsers.add_parser("calibrate", help="measure the PhoXi hand-eye calibration (simulated bench by default)")
-    _common(p)
+    add_common_args(p)
     p.add_argument("--poses", type=int, default=10, help="views to visit (4–60)")
     p.add_argument("--method", default="park", choices=["park", "tsai", "horaud", "andreff", "daniilidis"],
                    help="OpenCV hand-eye solver")

@@ -25,7 +25,7 @@ from woundscan.drivers.priority import raise_priority, set_realtime
 log = logging.getLogger(__name__)
 
 
-def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+def config_overrides(args: argparse.Namespace) -> dict[str, Any]:
     o: dict[str, Any] = {}
     if getattr(args, "sim", False):
         o["mode"] = "sim"
@@ -60,7 +60,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
     return o
 
 
-def _check_scene_arg(scene: str | None) -> None:
+def check_scene_arg(scene: str | None) -> None:
     if scene is None:
         return
     looks_like_path = scene.endswith(".ply") or "/" in scene
@@ -126,7 +126,7 @@ def format_summary(outcome, metrics: dict[str, Any], sim: bool) -> str:
     return "\n".join(lines)
 
 
-async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool = False):
+async def with_station(cfg, body, *, workdir: Path | None = None, quiet: bool = False):
     """Bring up the station (sim bench or hardware), run ``body(daemon, bench)``, tear everything down."""
     from woundscan.acquisition.transport.bus import Bus
     from woundscan.acquisition.station.daemon import Daemon, DeviceSet
@@ -185,8 +185,8 @@ async def _with_station(cfg, body, *, workdir: Path | None = None, quiet: bool =
 def run_scan(args: argparse.Namespace) -> int:
     from woundscan.acquisition.settings import load_config
 
-    _check_scene_arg(args.scene)
-    cfg = load_config(args.config, _overrides(args))
+    check_scene_arg(args.scene)
+    cfg = load_config(args.config, config_overrides(args))
     raise_priority(cfg.station.nice, "woundscan scan", quiet=cfg.mode == "sim")
     set_realtime(cfg.station.realtime_priority, "woundscan scan")
     display = ProgressDisplay(quiet=args.quiet)
@@ -205,7 +205,7 @@ def run_scan(args: argparse.Namespace) -> int:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
 
-    outcome = asyncio.run(_with_station(cfg, body, quiet=args.quiet))
+    outcome = asyncio.run(with_station(cfg, body, quiet=args.quiet))
     print(format_summary(outcome, outcome.metrics, cfg.mode == "sim"))
     if args.json:
         Path(args.json).write_text(json.dumps(outcome_dict(outcome), indent=2))
@@ -223,8 +223,8 @@ def outcome_dict(o) -> dict[str, Any]:
 def run_daemon(args: argparse.Namespace) -> int:
     from woundscan.acquisition.settings import load_config
 
-    _check_scene_arg(args.scene)
-    cfg = load_config(args.config, _overrides(args))
+    check_scene_arg(args.scene)
+    cfg = load_config(args.config, config_overrides(args))
     raise_priority(cfg.station.nice, "woundscan daemon", quiet=cfg.mode == "sim")
     set_realtime(cfg.station.realtime_priority, "woundscan daemon")
 
@@ -241,10 +241,10 @@ def run_daemon(args: argparse.Namespace) -> int:
         daemon.abort("daemon stopping (signal)")
         return 0
 
-    return asyncio.run(_with_station(cfg, body))
+    return asyncio.run(with_station(cfg, body))
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def add_common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, help="station TOML (default: the simulated bench)")
     p.add_argument("--sim", action="store_true", help="use the simulated bench (default without --config)")
     p.add_argument("--scene", default=None, help="built-in phantom name or a scene .ply (see `woundscan sim phantoms`)")
@@ -261,11 +261,11 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("scan", help="run one full scan and write its bundle (simulated bench by default)")
-    _common(p)
+    add_common_args(p)
     p.add_argument("--max-views", type=int, default=None, help="view budget")
     p.add_argument("--full-resolution", action="store_true", help="simulated PhoXi at 2064×1544")
     p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
     p.set_defaults(func=run_scan)
     d = subparsers.add_parser("daemon", help="run the station daemon (commands over Zenoh)")
-    _common(d)
+    add_common_args(d)
     d.set_defaults(func=run_daemon)

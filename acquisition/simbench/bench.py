@@ -27,8 +27,8 @@ import numpy as np
 
 from woundscan.acquisition.settings import WoundscanConfig
 from woundscan.core.errors import ConfigError, WoundscanError
-from woundscan.mocks._pb import sim_truth_pb2 as sim_pb
-from woundscan.mocks._pb import sim_truth_pb2_grpc as sim_pb_grpc
+from woundscan.mocks.pb import sim_truth_pb2 as sim_pb
+from woundscan.mocks.pb import sim_truth_pb2_grpc as sim_pb_grpc
 from woundscan.drivers.kinova.collision import CollisionModel
 from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 from woundscan.drivers.kinova.launcher import ArmServerProcess

@@ -48,13 +48,13 @@ log = logging.getLogger(__name__)
 STATION_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,31}$"
 _STATION_RE = re.compile(STATION_PATTERN)
 KEY_ROOT = "woundscan"
-_ENDPOINT_RE = re.compile(r"^(tcp|tls|udp|quic|unixsock-stream|ws)/\S+$")
+ENDPOINT_RE = re.compile(r"^(tcp|tls|udp|quic|unixsock-stream|ws)/\S+$")
 
 _zenoh_log_once = threading.Lock()
 _zenoh_log_done = False
 
 
-def _init_zenoh_logging() -> None:
+def init_zenoh_logging() -> None:
     global _zenoh_log_done
     with _zenoh_log_once:
         if not _zenoh_log_done:
@@ -326,7 +326,7 @@ class BusConfig(StrictModel):
     @classmethod
     def _endpoints(cls, v: list[str]) -> list[str]:
         for ep in v:
-            if not _ENDPOINT_RE.match(ep):
+            if not ENDPOINT_RE.match(ep):
                 raise ValueError(f"{ep!r} is not a zenoh endpoint like tcp/127.0.0.1:7447")
         return v
 
@@ -582,7 +582,7 @@ class _Outbox:
                 log.error("bus: %s did not drain within %.1f s", t.name, timeout_s)
 
 
-def _encoding(schema: str) -> zenoh.Encoding:
+def payload_encoding(schema: str) -> zenoh.Encoding:
     return zenoh.Encoding.APPLICATION_PROTOBUF.with_schema(schema)
 
 
@@ -632,7 +632,7 @@ class Bus:
     async def start(self, timeout_s: float = 10.0) -> None:
         if self._session is not None:
             raise BusError("bus already started")
-        _init_zenoh_logging()
+        init_zenoh_logging()
         self._loop = asyncio.get_running_loop()
         try:
             self._session = await asyncio.wait_for(asyncio.to_thread(zenoh.open, self._zconfig), timeout_s)
@@ -644,11 +644,11 @@ class Bus:
         for name, spec in TOPICS.items():
             key = topic_key(self.station, name)
             if spec.kind == "frame":
-                pub = s.declare_publisher(key, encoding=_encoding(spec.schema),
+                pub = s.declare_publisher(key, encoding=payload_encoding(spec.schema),
                                           congestion_control=zenoh.CongestionControl.DROP,
                                           priority=zenoh.Priority.DATA_LOW)
             else:
-                pub = s.declare_publisher(key, encoding=_encoding(spec.schema),
+                pub = s.declare_publisher(key, encoding=payload_encoding(spec.schema),
                                           congestion_control=zenoh.CongestionControl.BLOCK,
                                           priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
             self._publishers[name] = pub
@@ -765,7 +765,7 @@ class Bus:
                                 encoding=zenoh.Encoding.APPLICATION_JSON)
             else:
                 # a reply inherits the query's priority and congestion control (zenoh 1.x)
-                query.reply(query.key_expr, data, encoding=_encoding("woundscan.Status"))
+                query.reply(query.key_expr, data, encoding=payload_encoding("woundscan.Status"))
         finally:
             query.drop()
 
@@ -1056,7 +1056,7 @@ class BusClient:
         self._watches: list[AliveWatch] = []
 
     async def start(self, timeout_s: float = 10.0) -> None:
-        _init_zenoh_logging()
+        init_zenoh_logging()
         self._loop = asyncio.get_running_loop()
         try:
             self._session = await asyncio.wait_for(asyncio.to_thread(zenoh.open, self._zconfig), timeout_s)

@@ -35,7 +35,7 @@ import zenoh
 
 from woundscan.acquisition.transport import schemas
 from woundscan.acquisition.transport.bus import (
-    KEY_ROOT, PATIENT_DATA_TOPICS, TOPICS, BusConfig, _init_zenoh_logging, alive_key,
+    KEY_ROOT, PATIENT_DATA_TOPICS, TOPICS, BusConfig, init_zenoh_logging, alive_key,
     check_station, make_zenoh_config, topic_key,
 )
 from woundscan.core.errors import WoundscanError
@@ -188,7 +188,7 @@ class Monitor:
 
     # lifecycle -------------------------------------------------------------------------------
     async def start(self, timeout_s: float = 15.0) -> None:
-        _init_zenoh_logging()
+        init_zenoh_logging()
         self._loop = asyncio.get_running_loop()
         try:
             self._session = await asyncio.wait_for(asyncio.to_thread(zenoh.open, self._zconfig), timeout_s)

@@ -38,7 +38,7 @@ import zenoh
 from pydantic import Field, field_validator, model_validator
 
 from woundscan.acquisition.transport.bus import (
-    COMMANDS, KEY_ROOT, PATIENT_DATA_TOPICS, STATION_PATTERN, TOPICS, BusConfig, BusTlsConfig, _ENDPOINT_RE,
+    COMMANDS, KEY_ROOT, PATIENT_DATA_TOPICS, STATION_PATTERN, TOPICS, BusConfig, BusTlsConfig, ENDPOINT_RE,
     frame_link_settings,
 )
 from woundscan.core.config import StrictModel, load_toml
@@ -79,7 +79,7 @@ class RouterSection(StrictModel):
         if not v:
             raise ValueError("at least one endpoint is needed")
         for ep in v:
-            if not _ENDPOINT_RE.match(ep):
+            if not ENDPOINT_RE.match(ep):
                 raise ValueError(f"{ep!r} is not a zenoh endpoint like tls/localhost:7447")
             if not ep.startswith(("tls/", "quic/")):
                 raise ValueError(f"{ep!r}: the site router listens on tls/ or quic/ only (a plain endpoint would "

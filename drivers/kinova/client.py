@@ -31,8 +31,8 @@ from woundscan.core.device import Device
 from woundscan.core.errors import DeviceBusy, DeviceDisconnected, DeviceError, DeviceTimeout
 from woundscan.drivers.kinova import contract
 from woundscan.drivers.kinova.contract import ArmInfo, VisionCalibration  # noqa: F401  (the client's API)
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2_grpc as pb_grpc
 from woundscan.drivers.kinova import link
 from woundscan.drivers.kinova.link import ArmTlsConfig
 from woundscan.core.trajectory import JointTrajectory, TrajectoryVerifier

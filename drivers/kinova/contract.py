@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 
 from woundscan.core.trajectory import JointTrajectory
 from woundscan.core.types import ArmFaultReport, ArmState, CameraIntrinsics
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
 
 
 @dataclass(frozen=True)

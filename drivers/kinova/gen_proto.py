@@ -1,13 +1,13 @@
 """Reproducible code generation for ``arm.proto`` (``python -m woundscan.drivers.kinova.gen_proto``)
 and the simulator's ``mocks/sim_truth.proto``.
 
-The generated modules are committed in ``drivers/kinova/_pb/`` and ``mocks/_pb/`` so that installing
+The generated modules are committed in ``drivers/kinova/pb/`` and ``mocks/pb/`` so that installing
 woundscan never needs protoc. They are only reproducible byte for byte with the same protoc, so the default target
 refuses any grpcio-tools other than ``PINNED_GRPCIO_TOOLS`` (a test regenerates into a temporary
 directory and compares).
 
 ``--legacy`` is for the Kortex bridge's own environment (kortex_api needs protobuf 3.20, whose
-runtime cannot load code from a current protoc): it generates into ``drivers/kinova/_pb_legacy/``
+runtime cannot load code from a current protoc): it generates into ``drivers/kinova/pb_legacy/``
 with whatever grpcio-tools that environment has, and that directory is never committed.
 """
 
@@ -27,8 +27,8 @@ PROTO_REL = Path("drivers/kinova/arm.proto")
 GENERATED = ("arm_pb2.py", "arm_pb2_grpc.py", "arm_pb2.pyi")
 SIM_PROTO_REL = Path("mocks/sim_truth.proto")
 SIM_GENERATED = ("sim_truth_pb2.py", "sim_truth_pb2_grpc.py", "sim_truth_pb2.pyi")
-SIM_PACKAGE = "woundscan.mocks._pb"
-SIM_PB_DIR = REPO_ROOT / "mocks" / "_pb"
+SIM_PACKAGE = "woundscan.mocks.pb"
+SIM_PB_DIR = REPO_ROOT / "mocks" / "pb"
 
 
 def _protoc(args: list[str]) -> None:
@@ -72,13 +72,13 @@ def generate(out_dir: Path, package: str, with_pyi: bool = True, *, proto: Path 
 
 def generate_sim_truth(out_dir: Path = SIM_PB_DIR) -> list[Path]:
     return generate(out_dir, SIM_PACKAGE, proto=SIM_PROTO_REL, names=SIM_GENERATED,
-                    arm_package="woundscan.drivers.kinova._pb")
+                    arm_package="woundscan.drivers.kinova.pb")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m woundscan.drivers.kinova.gen_proto", description=__doc__.split("\n\n")[0])
     ap.add_argument("--legacy", action="store_true",
-                    help="generate drivers/kinova/_pb_legacy for an old protobuf runtime (Kortex bridge env)")
+                    help="generate drivers/kinova/pb_legacy for an old protobuf runtime (Kortex bridge env)")
     ap.add_argument("--out", type=Path, default=None, help="output directory (default: the package's own)")
     args = ap.parse_args(argv)
     try:
@@ -87,8 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         print("gen_proto: grpcio-tools is not installed (pip install grpcio-tools)", file=sys.stderr)
         return 1
     if args.legacy:
-        out = args.out or PACKAGE_DIR / "_pb_legacy"
-        files = generate(out, "woundscan.drivers.kinova._pb_legacy", with_pyi=False)
+        out = args.out or PACKAGE_DIR / "pb_legacy"
+        files = generate(out, "woundscan.drivers.kinova.pb_legacy", with_pyi=False)
         (out / "__init__.py").write_text('"""arm.proto for an old protobuf runtime (generated, not committed)."""\n')
         (out / ".gitignore").write_text("*\n")
     else:
@@ -97,8 +97,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"with {PINNED_GRPCIO_TOOLS}; install that version (pip install grpcio-tools=="
                   f"{PINNED_GRPCIO_TOOLS}) or pass --out to write elsewhere", file=sys.stderr)
             return 1
-        out = args.out or PACKAGE_DIR / "_pb"
-        files = generate(out, "woundscan.drivers.kinova._pb")
+        out = args.out or PACKAGE_DIR / "pb"
+        files = generate(out, "woundscan.drivers.kinova.pb")
         files += generate_sim_truth(args.out / "sim" if args.out else SIM_PB_DIR)
     for f in files:
         print(f"wrote {f}")

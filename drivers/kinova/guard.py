@@ -29,7 +29,7 @@ from pydantic import Field, field_validator, model_validator
 from woundscan.core.config import StrictModel
 from woundscan.core.trajectory import JointTrajectory
 from woundscan.drivers.kinova import gen3_urdf
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
 
 DEG = math.pi / 180.0
 # linear densification between samples for the workspace rule (a 1 kHz trajectory needs none)

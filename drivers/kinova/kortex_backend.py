@@ -37,7 +37,7 @@ from pydantic import Field, field_validator
 from woundscan.core.types import ArmState
 from woundscan.core.config import StrictModel, validate
 from woundscan.core.errors import ConfigError, DeviceDisconnected
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
 from woundscan.drivers.kinova.server import (ArmBackend, BackendInfo, BackendRejected, ExecEvent, ExecListener,
                                    fault, VisionCalibration)
 from woundscan.core.trajectory import JointTrajectory

@@ -179,8 +179,8 @@ class ArmServerProcess:
         return self.address
 
     def _wait_ready(self, timeout_s: float) -> None:
-        from woundscan.drivers.kinova._pb import arm_pb2 as pb
-        from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+        from woundscan.drivers.kinova.pb import arm_pb2 as pb
+        from woundscan.drivers.kinova.pb import arm_pb2_grpc as pb_grpc
 
         deadline = time.monotonic() + timeout_s
         while True:

@@ -40,8 +40,8 @@ from woundscan.core.types import ArmState
 from woundscan.core.config import StrictModel
 from woundscan.drivers.kinova import contract
 from woundscan.drivers.kinova.contract import VisionCalibration, fault  # noqa: F401  (the backends' API)
-from woundscan.drivers.kinova._pb import arm_pb2 as pb
-from woundscan.drivers.kinova._pb import arm_pb2_grpc as pb_grpc
+from woundscan.drivers.kinova.pb import arm_pb2 as pb
+from woundscan.drivers.kinova.pb import arm_pb2_grpc as pb_grpc
 from woundscan.drivers.kinova import link
 from woundscan.drivers.kinova.guard import ServerGuard, WorkspaceBox
 from woundscan.core.trajectory import JointTrajectory

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from woundscan.core.errors import BadFrame, DeviceBusy, DeviceDisconnected, DeviceError, DeviceNotFound, DeviceTimeout
-from woundscan.drivers.phoxi._backend import PhoxiBackend
+from woundscan.drivers.phoxi.backend import PhoxiBackend
 from woundscan.drivers.phoxi.config import PhoxiGigeConfig
 from woundscan.drivers.phoxi.convert import TEXTURE_FULL_SCALE, PhoxiNativeFrame
 from woundscan.core.types import CameraIntrinsics, ScanFrame

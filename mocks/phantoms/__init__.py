@@ -94,7 +94,7 @@ def _closed_cavity(w: WoundMesh) -> tuple[NDArray, NDArray]:
     return v, t
 
 
-def _build(spec: PhantomSpec, seed: int) -> tuple[Scene, PhantomGeometry]:
+def build_spec(spec: PhantomSpec, seed: int) -> tuple[Scene, PhantomGeometry]:
     H = spec.body
     geo_rng = _rng(spec.name, 1, 0)  # geometry does not depend on the seed: neither does ground truth
     wounds = [build_wound(H, w, spec.spacing.fine_m, geo_rng) for w in spec.wounds]
@@ -215,7 +215,7 @@ def _get(name: str, seed: int) -> tuple[Scene, PhantomGeometry]:
         hit = _cache.get(key)
         if hit is None:
             t0 = time.perf_counter()
-            hit = _build(CATALOG[name], int(seed))
+            hit = build_spec(CATALOG[name], int(seed))
             hit[0].extras["build_time_s"] = round(time.perf_counter() - t0, 3)
             _cache[key] = hit
     return hit

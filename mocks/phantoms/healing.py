@@ -59,13 +59,13 @@ def healed_spec(name: str, *, size: float = 0.8, depth: float = 0.7, necrosis: f
 def build_healed_phantom(name: str, *, size: float = 0.8, depth: float = 0.7, necrosis: float | None = None,
                          seed: int = 0) -> Scene:
     """The built-in phantom ``name`` at a later visit (a private copy; built once per process)."""
-    from woundscan.mocks.phantoms import _build
+    from woundscan.mocks.phantoms import build_spec
 
     key = (name, float(size), float(depth), necrosis, int(seed))
     with _lock:
         hit = _cache.get(key)
         if hit is None:
-            scene, _ = _build(healed_spec(name, size=size, depth=depth, necrosis=necrosis), int(seed))
+            scene, _ = build_spec(healed_spec(name, size=size, depth=depth, necrosis=necrosis), int(seed))
             tag = f"healed(size={size:g},depth={depth:g}" + (f",necrosis={necrosis:g})" if necrosis is not None
                                                               else ")")
             scene.name = f"{name}~{tag}"

@@ -22,7 +22,7 @@ _runtime_version.ValidateProtobufRuntimeVersion(
 _sym_db = _symbol_database.Default()
 
 
-from woundscan.drivers.kinova._pb import arm_pb2 as drivers_dot_kinova_dot_arm__pb2
+from woundscan.drivers.kinova.pb import arm_pb2 as drivers_dot_kinova_dot_arm__pb2
 
 
 DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15mocks/sim_truth.proto\x12\x14woundscan.arm.sim.v1\x1a\x18\x64rivers/kinova/arm.proto\"k\n\x12InjectFaultRequest\x12\x32\n\x05\x66\x61ult\x18\x01 \x01(\x0e\x32#.woundscan.arm.sim.v1.InjectedFault\x12\r\n\x05joint\x18\x02 \x01(\x05\x12\x12\n\nduration_s\x18\x03 \x01(\x01\"\x12\n\x10TrueStateRequest\"\xc6\x01\n\tTrueState\x12\x16\n\x0e\x62\x61\x63kend_time_s\x18\x01 \x01(\x01\x12\x15\n\rpositions_rad\x18\x02 \x03(\x01\x12\x18\n\x10velocities_rad_s\x18\x03 \x03(\x01\x12 \n\x18last_keepalive_backend_s\x18\x04 \x01(\x01\x12-\n\tarm_state\x18\x05 \x01(\x0e\x32\x1a.woundscan.arm.v1.ArmState\x12\x1f\n\x17\x63ommanded_positions_rad\x18\x06 \x03(\x01*\x85\x01\n\rInjectedFault\x12\x17\n\x13INJECTED_FAULT_NONE\x10\x00\x12\x1e\n\x1aINJECTED_FAULT_BLOCK_JOINT\x10\x01\x12\x1b\n\x17INJECTED_FAULT_ACTUATOR\x10\x02\x12\x1e\n\x1aINJECTED_FAULT_STALL_STATE\x10\x03\x32\xbc\x01\n\x08SimTruth\x12W\n\x0cGetTrueState\x12&.woundscan.arm.sim.v1.TrueStateRequest\x1a\x1f.woundscan.arm.sim.v1.TrueState\x12W\n\x0bInjectFault\x12(.woundscan.arm.sim.v1.InjectFaultRequest\x1a\x1e.woundscan.arm.v1.CommandReplyb\x06proto3')

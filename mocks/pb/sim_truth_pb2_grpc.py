@@ -3,8 +3,8 @@
 import grpc
 import warnings
 
-from woundscan.drivers.kinova._pb import arm_pb2 as drivers_dot_kinova_dot_arm__pb2
-from woundscan.mocks._pb import sim_truth_pb2 as mocks_dot_sim__truth__pb2
+from woundscan.drivers.kinova.pb import arm_pb2 as drivers_dot_kinova_dot_arm__pb2
+from woundscan.mocks.pb import sim_truth_pb2 as mocks_dot_sim__truth__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__

@@ -3,7 +3,7 @@
 import grpc
 import warnings
 
-from woundscan.drivers.kinova._pb import arm_pb2 as drivers_dot_kinova_dot_arm__pb2
+from woundscan.drivers.kinova.pb import arm_pb2 as drivers_dot_kinova_dot_arm__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__
