@@ -438,6 +438,10 @@ def test_launcher_refuses_a_socket_in_use(server):
 
 
 async def _child(address: str, move: str) -> None:
+    # imported before the lease is taken: an import holds the GIL for long enough (a CI run saw a
+    # 104 ms late keep-alive and the lease revoked) to starve the keep-alives of a client that holds it
+    from woundscan.drivers.kinova.motion import MotionLimitsConfig, plan_ptp  # noqa: F401
+
     gate = _TestGate()
     c = ArmClient(address, gate, client_name="child", state_rate_hz=100.0)
     await c.connect(timeout_s=10.0)
@@ -445,8 +449,6 @@ async def _child(address: str, move: str) -> None:
         await c.clear_faults()
     q0 = (await c.wait_state()).q
     if move == "default_limits":
-        from woundscan.drivers.kinova.motion import MotionLimitsConfig, plan_ptp
-
         # J1 (continuous) 2 rad back toward 0, the others home: long enough to cruise at the limit;
         # planned as the daemon plans (10 ms samples), but with the default, not near-patient, profile
         q1 = HOME.copy()

@@ -561,6 +561,7 @@ def test_security_settings_are_validated(pki, tmp_path):
         Bus("other", BusConfig(station="st1"))
     acl = command_acl("st1", ["operator-1"])
     cmd_rule = next(r for r in acl["rules"] if r["id"] == "commands")
-    assert cmd_rule["key_exprs"] == ["woundscan/st1/cmd/start", "woundscan/st1/cmd/abort", "woundscan/st1/cmd/ack_fault"]
+    assert cmd_rule["key_exprs"] == ["woundscan/st1/cmd/start", "woundscan/st1/cmd/abort", "woundscan/st1/cmd/ack_fault",
+                                    "woundscan/st1/cmd/recover"]
     assert {"rules": ["commands"], "subjects": ["operators"]} in acl["policies"]
     assert acl["default_permission"] == "deny"

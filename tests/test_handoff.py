@@ -74,7 +74,11 @@ async def test_a_complete_bundle_is_announced_analysed_once_and_shown_by_the_mon
         daemon = SimpleNamespace(bus=bus)
         outcome = SimpleNamespace(bundle_dir=ready, scan_id="20261225T010000Z-aaaaaa", reason="no_hypotheses")
         deadline = time.monotonic() + 10
-        while watcher.announcements == 0 and time.monotonic() < deadline:
+        def monitor_saw_it() -> bool:
+            return bool((monitor.snapshot()["stations"].get("st1") or {}).get("bundle"))
+
+        # until both subscribers heard it: either may still be joining the router when the first goes out
+        while (watcher.announcements == 0 or not monitor_saw_it()) and time.monotonic() < deadline:
             Daemon._announce_bundle(daemon, outcome)  # type: ignore[arg-type]
             await asyncio.sleep(0.2)
         assert watcher.announcements > 0, "the watcher never heard bundle/ready"

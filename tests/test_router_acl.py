@@ -128,7 +128,8 @@ def test_acl_grants_exactly_the_roles(site):
     # no monitor rule mentions a command key; the operator's cover only its station
     assert not any("/cmd/" in k for rid, r in rules.items() if rid.startswith("monitor-") for k in r["key_exprs"])
     assert rules["operator-op1-commands"]["key_exprs"] == ["woundscan/ward1/status", "woundscan/ward1/cmd/start",
-                                                          "woundscan/ward1/cmd/abort", "woundscan/ward1/cmd/ack_fault"]
+                                                          "woundscan/ward1/cmd/abort", "woundscan/ward1/cmd/ack_fault",
+                                                          "woundscan/ward1/cmd/recover"]
     subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
     assert subjects["station-ward2"] == ["station-ward2"] and "monitor-stranger" not in str(subjects)
     r = subprocess.run([*WOUNDSCAN, "router", "--config", str(site_file), "--print-acl"], env=env(),

@@ -38,16 +38,16 @@ def test_invalid_config_names_the_field(tmp_path, text, needle):
 def test_set_overrides_parse_json_values_and_reject_malformed_items():
     import argparse
 
-    from woundscan.acquisition.commands.scan import _overrides
+    from woundscan.acquisition.commands.scan import config_overrides
 
     def ns(*items):
         return argparse.Namespace(sim=True, scene=None, seed=None, time_scale=None, out=None, set=list(items))
 
-    o = _overrides(ns("supervisor.loop_lag_limit_s=0.2", "station.name=ward3", "sim.estop_device=false"))
+    o = config_overrides(ns("supervisor.loop_lag_limit_s=0.2", "station.name=ward3", "sim.estop_device=false"))
     assert o["supervisor.loop_lag_limit_s"] == 0.2 and o["station.name"] == "ward3" and o["sim.estop_device"] is False
     cfg = load_config(None, o)
     assert cfg.supervisor.loop_lag_limit_s == 0.2 and cfg.sim.estop_device is False
     with pytest.raises(ConfigError, match="expected SECTION.KEY=VALUE"):
-        _overrides(ns("supervisor.loop_lag_limit_s"))
+        config_overrides(ns("supervisor.loop_lag_limit_s"))
     with pytest.raises(ConfigError, match="loop_lag_limit_s"):
-        load_config(None, _overrides(ns("supervisor.loop_lag_limit_s=99")))
+        load_config(None, config_overrides(ns("supervisor.loop_lag_limit_s=99")))
