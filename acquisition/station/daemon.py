@@ -391,8 +391,9 @@ class Daemon:
         q = self.supervisor.measured_q(self.cfg.arm.state_max_age_s)
         lo, hi = self.gate.position_window()
         inward = 0.25 * self.cfg.safety.joints.position_margin_rad  # end clearly inside, not on the edge
-        target = np.clip(q, lo + inward, hi - inward)
-        joints = [int(j) + 1 for j in np.flatnonzero(np.abs(target - q) > 0)]
+        beyond = (q < lo) | (q > hi)
+        target = np.where(beyond, np.clip(q, lo + inward, hi - inward), q)
+        joints = [int(j) + 1 for j in np.flatnonzero(beyond)]
         if not joints:
             raise CommandError("every joint is inside the position margin: nothing to recover")
         v = 0.8 * self.cfg.safety.gate.recovery_speed_rad_s
