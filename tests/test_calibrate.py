@@ -143,11 +143,12 @@ def test_calibrate_on_the_bench_finds_the_injected_error(tmp_path, e2e_timing_co
     # hand-eye (issue 19.1), seed 0 measured 0.033 mm / 0.010° after (0.74 mm left by the hand-eye alone
     # on the last tree), the observable zeros to 0.0064° RMS of 0.0195° injected
     assert t["error_before_mm"] == pytest.approx(1.0, abs=1e-6) and t["error_before_deg"] == pytest.approx(0.2, abs=1e-6)
-    assert t["error_after_mm"] < 0.2 and t["error_after_deg"] < 0.05, t
+    assert t["error_after_mm"] < 0.12 and t["error_after_deg"] < 0.03, t
     assert r["kinematic"]["ok"] and r["kinematic"]["not_observable"] == ["joint_1_zero", "joint_7_zero"]
-    # the zeros themselves are weakly determined by ten views (seed 0: 0.0064° RMS error of 0.0195°;
-    # this scene, seed 1: 0.0112° of 0.0160°): better than leaving them at zero, not yet a third
-    assert t["joint_offsets_error_rms_deg"] < t["joint_offsets_rms_deg"], t
+    # with the joints averaged over each scan (~250 samples): three runs 0.041-0.044 mm / 0.005° and
+    # the zeros to 0.0044-0.0054° RMS of 0.0160° (a single sample per view: 0.125-0.202 mm, 0.0112°)
+    assert t["joint_offsets_error_rms_deg"] < 0.5 * t["joint_offsets_rms_deg"], t
+    assert min(v["q_samples"] for v in r["views"]) >= 50 and max(v["hold_spread_rad"] for v in r["views"]) < 2e-3
     assert sum(v["used"] for v in r["views"]) >= 7
     # the written section is a valid station config and holds the answer
     from woundscan.acquisition.settings import load_config

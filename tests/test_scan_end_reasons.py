@@ -52,6 +52,9 @@ class FakeArm:
         if self.execute_error is not None:
             raise self.execute_error
 
+    async def held_q(self, awaitable, max_age_s=None):
+        return await awaitable, Q0.copy(), 0.0, 1
+
     async def wait_state(self, predicate, timeout_s):
         if self.settle_error is not None:
             raise self.settle_error

@@ -72,6 +72,8 @@ class HandEyeConfig(StrictModel):
     max_residual_mm: float = Field(0.5, gt=0.0, le=10.0,
                                    description="the calibration fails when the median view residual exceeds this")
     max_residual_deg: float = Field(0.1, gt=0.0, le=5.0)
+    max_hold_spread_rad: float = Field(0.002, gt=0.0, le=0.05,
+                                       description="a view whose joints moved more than this during the scan is dropped")
 
 
 @dataclass
@@ -85,6 +87,8 @@ class ViewMeasurement:
     used: bool = False
     residual_mm: float = math.nan
     residual_deg: float = math.nan
+    q_samples: int = 1  # joint samples averaged over the scan
+    hold_spread_rad: float = 0.0  # the largest joint's peak-to-peak over the scan
     note: str = ""
 
 
@@ -122,7 +126,8 @@ class HandEyeResult:
                 "rotation_spread_deg": self.rotation_spread_deg, "time_s": self.time_s,
                 "views": [{"index": v.index, "used": v.used, "fitness": v.fitness, "rmse_mm": v.rmse_m * 1e3,
                            "residual_mm": v.residual_mm, "residual_deg": v.residual_deg, "note": v.note,
-                           "q": v.q.tolist()} for v in self.views],
+                           "q": v.q.tolist(), "q_samples": v.q_samples,
+                           "hold_spread_rad": v.hold_spread_rad} for v in self.views],
                 "sim_truth": self.sim_truth}
 
 
@@ -287,11 +292,15 @@ class HandEyeCalibration:
 
     async def _scan_here(self, index: int) -> tuple[ViewMeasurement, NDArray]:
         ctx, cfg = self.ctx, self.ctx.cfg
-        q = ctx.arm.state(cfg.arm.state_max_age_s).q.copy()
-        frame = await ctx.scanner.scan(cfg.scan.scan_timeout_s)
+        # the joints averaged over the exposure: a single sample's encoder noise was the largest
+        # term left in the bench's after-calibration error (seed 1: 0.12-0.20 mm run to run)
+        frame, q, spread, n = await ctx.arm.held_q(ctx.scanner.scan(cfg.scan.scan_timeout_s), cfg.arm.state_max_age_s)
+        v = ViewMeasurement(index, q, ctx.kinematics.fk(q), q_samples=n, hold_spread_rad=spread)
+        if spread > self.config.max_hold_spread_rad:
+            v.note = f"the arm moved {spread:.4f} rad during the scan (max {self.config.max_hold_spread_rad:g})"
         # the H×W×3 grid as it came (NaN = invalid): filtering a million points here would stall
         # the event loop; the worker does it
-        return ViewMeasurement(index, q, ctx.kinematics.fk(q)), frame.points
+        return v, frame.points
 
     async def _move(self, q_to: NDArray, skin: NDArray, label: str) -> None:
         ctx, cfg = self.ctx, self.ctx.cfg
@@ -312,6 +321,8 @@ class HandEyeCalibration:
 
         self._say("view 1: scan from the current pose")
         first, pts0 = await self._scan_here(0)
+        if first.note:
+            raise CalibrationError(f"view 1: {first.note}; let the arm settle and try again")
         T_b_s0 = first.T_base_flange @ X0
         # skin: the gate keeps the scanner clear of the surface just scanned
         c_s0, n_s0, skin = await ctx.compute.call("calibration: first view", first_view_geometry, pts0, T_b_s0)
@@ -325,7 +336,9 @@ class HandEyeCalibration:
             T, fit, rmse = await ctx.compute.call("calibration registration", register_to_first, pts0, pts, T_init,
                                                   c_s0, c_si[:3], hc.crop_radius_m, hc.voxel_m)
             v.T_s0_si, v.fitness, v.rmse_m = T, fit, rmse
-            v.used = fit >= hc.min_fitness
+            v.used = fit >= hc.min_fitness and not v.note
+            if v.note:
+                return
             if not v.used:
                 v.note = f"registration fitness {fit:.2f} < {hc.min_fitness}"
 

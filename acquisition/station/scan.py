@@ -44,6 +44,7 @@ from woundscan.safety.limits import SafetyError
 from woundscan.safety.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
+HOLD_SPREAD_WARN_RAD = 0.002  # joints moving this much during a scan blur it (~1 mm at the scanner)
 
 JOINT_NAMES = [f"joint_{i}" for i in range(1, 8)]
 
@@ -484,18 +485,22 @@ class ScanRun:
         index = len(self.views) + self.rejected
         self._progress(Stage.ACQUIRE, f"view {index + 1}: RGB + PhoXi scan")
         t = time.perf_counter()
-        q = self._measured_q()
-        T_base_flange = ctx.kinematics.fk(q)
+        self._measured_q()  # a stale arm state is the arm's fault, named before the sensors are asked
         try:
             rgbd = await self._interruptible(ctx.camera.capture(cfg.scan.capture_timeout_s, cfg.scan.capture_max_age_s))
         except DeviceError as e:
             ctx.supervisor.sensor_lost("camera", str(e))
             raise
         try:
-            scan = await self._interruptible(ctx.scanner.scan(cfg.scan.scan_timeout_s))
+            # the view's pose from the joints averaged over the exposure, not one noisy sample
+            scan, q, spread, _n = await ctx.arm.held_q(
+                self._interruptible(ctx.scanner.scan(cfg.scan.scan_timeout_s)), cfg.arm.state_max_age_s)
         except DeviceError as e:
             ctx.supervisor.sensor_lost("scanner", str(e))
             raise
+        if spread > HOLD_SPREAD_WARN_RAD:
+            log.warning("view %d: the joints moved %.4f rad during the scan", index + 1, spread)
+        T_base_flange = ctx.kinematics.fk(q)
         self._timed("acquire", time.perf_counter() - t)
         self._t_last_capture = time.perf_counter()
         self._check_abort()

@@ -215,6 +215,7 @@ class ArmClient(Device):
         self._lease: pb.Lease | None = None
         self._latest: ArmState | None = None
         self._state_event = asyncio.Event()
+        self._samplers: list[list[ArmState]] = []
         self._link_up = asyncio.Event()
         self._lease_set = asyncio.Event()
         self._supervisor: asyncio.Task | None = None
@@ -325,6 +326,8 @@ class ArmClient(Device):
         try:
             async for m in call:
                 self._latest = contract.state_from_msg(m, receive_time_s=time.time())
+                for samples in self._samplers:
+                    samples.append(self._latest)
                 self._state_event.set()
         finally:
             call.cancel()
@@ -422,6 +425,21 @@ class ArmClient(Device):
                     return s
 
         return await self._guard("wait_state", _wait(), timeout_s)
+
+    async def held_q(self, awaitable, max_age_s: float = 0.1):
+        """Await ``awaitable`` (a capture) while the arm holds still; return its result, the mean of
+        every joint sample streamed meanwhile, the largest joint's peak-to-peak spread (rad) and the
+        number of samples.
+        One sample carries the encoder noise (σ 1e-4 rad on the bench: 0.06 mm at the scanner per
+        joint); a one-second scan's ~250 samples cut it ~16-fold. The caller judges the spread."""
+        samples: list[ArmState] = [self.state(max_age_s)]
+        self._samplers.append(samples)
+        try:
+            result = await awaitable
+        finally:
+            self._samplers.remove(samples)
+        qs = np.array([s.q for s in samples])
+        return result, qs.mean(axis=0), float((qs.max(axis=0) - qs.min(axis=0)).max()), len(samples)
 
     async def wait_link(self, timeout_s: float = 10.0) -> None:
         """Wait until the link is up again (after a server restart)."""
