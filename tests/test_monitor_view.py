@@ -105,7 +105,7 @@ async def test_terminal_view_shows_every_station(monitor):
     assert text.splitlines()[0].endswith("stations: 2")
 
     w1 = lines_of(text, "ward1")
-    assert re.match(r" ALIVE  state scanning\s+view 2\s+coverage≈42%\s+loop lag 1\.3 ms\s+scan 20261218T120000Z-abc123",
+    assert re.match(r" ALIVE  state scanning\s+view 2\s+progress 42%\s+loop lag 1\.3 ms\s+scan 20261218T120000Z-abc123",
                     w1[0]), w1[0]
     assert w1[1] == "  stage: acquire: view 3: RGB + PhoXi scan"
     # measured times, in scan order whatever order the status map arrived in
@@ -126,7 +126,7 @@ async def test_terminal_view_shows_every_station(monitor):
     assert "FAULT" not in "\n".join(w1)
 
     w2 = lines_of(text, "ward2")
-    assert w2[0].startswith(" GONE   state safe ") and "coverage≈-" in w2[0] and "scan -" in w2[0]
+    assert w2[0].startswith(" GONE   state safe ") and "progress -" in w2[0] and "scan -" in w2[0]
     # no measured times from this daemon: the observed ones, labelled so (safe: from its status to "now")
     assert w2[1] == "  timings (observed): detect 1.0s  move 1.5s  safe 0.5s"
     fault = [i for i, line in enumerate(w2) if line.startswith("  FAULT ")]

@@ -80,8 +80,8 @@ class ProgressDisplay:
     def __call__(self, p) -> None:
         if self.quiet:
             return
-        # truth-free: 1 - predicted missing wound area / predicted wound area (woundscan.nbv.progress)
-        cov = f"  wound filled≈{p.coverage_estimate:.0%}" if p.coverage_estimate is not None else ""
+        # progress, truth-free: 1 - predicted missing wound area / predicted wound area (woundscan.nbv.progress)
+        cov = f"  progress {p.coverage_estimate:.0%}" if p.coverage_estimate is not None else ""
         line = f"[{p.elapsed_s:6.1f} s] view {p.view:2d}  {p.stage.value:<15s} {p.message}{cov}"
         key = (p.stage, p.view, p.message)
         if key == self._last:
@@ -113,13 +113,16 @@ def format_summary(outcome, metrics: dict[str, Any], sim: bool) -> str:
         lines.append(f"  patient hold (first to last capture): {hold['patient_hold_s']:.1f} s ({stages} s)")
     if outcome.fault:
         lines.append(f"  fault: {outcome.fault}")
-    est = outcome.views[-1].progress if outcome.views and getattr(outcome.views[-1], "progress", None) else None
+    per_view = [v.progress for v in outcome.views if getattr(v, "progress", None) is not None]
+    est = per_view[-1] if per_view else None
     if est is not None:
-        lines.append(f"  wound filled (estimate, truth-free): {est:.1%}")
+        lines.append(f"  progress: {est:.1%} — estimated share of the wound's surface measured (a measured point "
+                     f"within 1 mm), without ground truth; after each view: "
+                     + ", ".join(f"{100 * x:.0f}" for x in per_view) + " %")
     if sim and metrics:
-        lines.append(f"  coverage of the wound surface: {metrics['coverage@0.5mm']:.1%} @0.5 mm, "
+        lines.append(f"  true coverage of the wound surface (simulated bench): {metrics['coverage@0.5mm']:.1%} @0.5 mm, "
                      f"{metrics['coverage@1mm']:.1%} @1 mm, {metrics['coverage@2mm']:.1%} @2 mm"
-                     + (f" (estimate {est:.1%})" if est is not None else ""))
+                     + (f" (progress {est:.1%})" if est is not None else ""))
         lines.append(f"  accuracy: mean {metrics['accuracy_mean_mm']:.3f} mm, RMS {metrics['accuracy_rms_mm']:.3f} mm, "
                      f"p95 {metrics['accuracy_p95_mm']:.3f} mm")
     lines.append(f"  bundle: {outcome.bundle_dir}")

@@ -1,9 +1,9 @@
 """At-a-glance scan report: ``report.html`` in the bundle, self-contained (images embedded as PNG).
 
-Coverage per view, per-stage timings, view thumbnails with the detection outline, and two
-renderings of the fused model (top and oblique). Everything is read back from the bundle's own
-files, so the report shows what the analysis package will get. No external resources are
-referenced: the file opens offline and leaks nothing when viewed.
+Progress per view (on the simulated bench beside the true coverage), per-stage timings, view
+thumbnails with the detection outline, and two renderings of the fused model (top and oblique).
+Everything is read back from the bundle's own files, so the report shows what the analysis package
+will get. No external resources are referenced: the file opens offline and leaks nothing when viewed.
 """
 
 from __future__ import annotations
@@ -213,11 +213,26 @@ def write_report(bundle_dir: str | Path, manifest: dict[str, Any] | None = None)
     cov = [v.get("coverage") for v in views]
     if views and all(c is not None for c in cov):
         chart = bar_chart([100.0 * c for c in cov], [str(v["index"]) for v in views],
-                          title="Estimated wound coverage after each view", unit="%", vmax=100.0)
+                          title="Progress after each view (estimate, no ground truth)", unit="%", vmax=100.0)
+        true_cov = metrics.get("coverage@1mm") if "sim" in m else None
+        per_view_true = [(v.get("extra") or {}).get("true_coverage") for v in views] if "sim" in m else []
+        text = (f"<p>Progress is the scanner's own estimate of how much of the wound's surface it has measured: "
+                f"the share of the wound's predicted surface with a measured point within 1 mm, worked out "
+                f"without any ground truth. It was {esc(fmt_number(cov[-1], '%'))} after the "
+                f"last view.")
+        if isinstance(true_cov, (int, float)):
+            diff = 100.0 * (cov[-1] - true_cov)
+            text += (f" Simulated bench: the true coverage (the phantom's wound surface with a fused point within "
+                     f"1 mm) was {esc(fmt_number(true_cov, '%'))}; the estimate was "
+                     f"{esc(fmt_number(abs(diff), 'points', sig=2))} {'above' if diff >= 0 else 'below'} it.")
+        if per_view_true and all(isinstance(t, (int, float)) for t in per_view_true):
+            text += (" True coverage after each view: "
+                     + esc(", ".join(fmt_number(t, "%") for t in per_view_true)) + ".")
+        parts.append("<h2>Progress</h2>" + _img_tag(chart, "progress per view") + text + "</p>")
     else:
         chart = bar_chart([float(v.get("n_points", 0)) for v in views], [str(v["index"]) for v in views],
-                          title="Points per view (coverage not reported)", unit="points")
-    parts.append("<h2>Coverage</h2>" + _img_tag(chart, "coverage per view"))
+                          title="Points per view (progress not reported)", unit="points")
+        parts.append("<h2>Progress</h2>" + _img_tag(chart, "points per view"))
 
     timings = m.get("timings_s") or {}
     if timings:
@@ -234,7 +249,8 @@ def write_report(bundle_dir: str | Path, manifest: dict[str, Any] | None = None)
         parts.append("<h2>Views</h2><div class=grid>" + "".join(
             f"<figure>{_img_tag(t, 'view ' + str(v['index']))}<figcaption>view {v['index']}: "
             + esc(f"{v.get('n_points', 0):,}".replace(",", "\u2009")) + " points"
-            + (f", coverage {esc(fmt_number(v['coverage'], '%'))}" if v.get("coverage") is not None else "")
+            + (f", progress {esc(fmt_number(v['coverage'], '%'))}" if v.get("coverage") is not None
+               else "")
             + "</figcaption></figure>" for v, t in thumbs if t is not None) + "</div>")
 
     if cloud_info.get("file") and (bundle / cloud_info["file"]).exists():

@@ -2,8 +2,15 @@
 
 One zenoh session watches ``woundscan/*/alive`` (or the stations named with ``--station``, for a
 monitor whose grant lists stations), and for every station that appears subscribes to its
-telemetry on exact keys. The view per station: daemon state, view n, coverage estimate,
+telemetry on exact keys. The view per station: daemon state, view n, the scan's progress figure,
 per-stage timings, faults and their reasons, data rate per topic, a log tail.
+
+Progress (``woundscan.nbv.progress``, the status metric ``coverage_estimate``) is an estimate made
+without any ground truth: the share of the wound's predicted surface that has a measured point
+within 1 mm. On the simulated bench the truth is known, and the view puts it beside the figure so
+its honesty can be seen: the status metric ``true_coverage`` while a scan runs if the daemon
+publishes one, and the finished bundle's ``metrics["coverage@1mm"]`` (the fused cloud against the
+phantom) when its manifest is readable from this machine.
 
 Never slowing the daemon: every subscription is a ``zenoh.handlers.RingChannel``. Zenoh's receive
 threads only push into the ring (newest kept, oldest dropped); nothing of ours runs on them, so a
@@ -130,7 +137,8 @@ class StationView:
             "state": st.state if st else "", "scan_id": st.scan_id if st else "",
             "views_done": st.views_done if st else 0, "message": st.message if st else "",
             "fault": st.fault if st else "",
-            "coverage_estimate": metrics.get("coverage_estimate"),
+            "coverage_estimate": metrics.get("coverage_estimate"),  # the progress figure (truth-free)
+            "true_coverage": metrics.get("true_coverage"),  # simulated bench only, when published
             "loop_lag_ms": metrics.get("loop_lag_ms"),
             # the time the daemon's scan measured per stage (status metrics stage_<name>_s: completed
             # stretches of each stage, summed), in scan order; the stage running now is not in it yet
@@ -342,7 +350,8 @@ class Monitor:
                 m = schemas.decode(spec.schema, data)
                 view.bundle = {"time": schemas.from_timestamp(m.timestamp), "scan_id": m.scan_id,
                                "bundle_path": m.bundle_path, "format_version": m.format_version,
-                               "termination_reason": m.termination_reason, "views": m.views}
+                               "termination_reason": m.termination_reason, "views": m.views,
+                               **bundle_progress(m.bundle_path)}
             elif topic == "analysis/result":
                 m = schemas.decode(spec.schema, data)
                 view.measurement = {"time": schemas.from_timestamp(m.timestamp), "scan_id": m.scan_id,
@@ -405,6 +414,31 @@ def _pack(prefix: str, items: list[str], width: int, sep: str = "  ") -> list[st
     return lines
 
 
+PROGRESS_LEGEND = ("progress: estimated share of the wound's surface measured (a measured point within 1 mm), "
+                   "computed without ground truth; true: the simulated bench's coverage@1mm against the phantom")
+
+
+def bundle_progress(bundle_path: str) -> dict[str, Any]:
+    """The finished scan's last progress figure and, from the simulated bench, its true coverage@1 mm —
+    read from the bundle's manifest when this machine can read it (a monitor elsewhere gets nothing)."""
+    from pathlib import Path
+
+    try:
+        m = json.loads((Path(bundle_path) / "manifest.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return {}
+    views = m.get("views") or []
+    prog = views[-1].get("coverage") if views else None
+    out: dict[str, Any] = {"progress": prog if isinstance(prog, (int, float)) else None}
+    true = (m.get("metrics") or {}).get("coverage@1mm") if "sim" in m else None
+    out["true_coverage"] = true if isinstance(true, (int, float)) else None
+    return out
+
+
+def _pct(x: Any) -> str:
+    return f"{x:.0%}" if isinstance(x, (int, float)) else "-"
+
+
 def measurement_line(m: dict[str, Any]) -> str:
     """``measured 20261225T…: area 2302 mm² ± 25, volume …`` (the latest analysis/result)."""
     from woundscan.analysis.report import fmt_number
@@ -428,11 +462,13 @@ def render(snapshot: dict[str, Any], *, width: int = 110) -> str:
     if not snapshot["stations"]:
         lines.append("  (no station seen yet: waiting for woundscan/*/alive)")
     for name, s in snapshot["stations"].items():
-        cov = f"{s['coverage_estimate']:.0%}" if s["coverage_estimate"] is not None else "-"
+        cov = _pct(s["coverage_estimate"])
+        if s.get("true_coverage") is not None:  # simulated bench: the truth beside the estimate
+            cov += f" (true {_pct(s['true_coverage'])})"
         lag = f"{s['loop_lag_ms']:.1f} ms" if s["loop_lag_ms"] is not None else "-"
         lines.append("")
         lines += _wrap(f"[{name}] {'ALIVE' if s['alive'] else 'GONE '}  state {s['state'] or '?':<9} "
-                       f"view {s['views_done']:<3} coverage≈{cov:<5} loop lag {lag}  scan {s['scan_id'] or '-'}", width)
+                       f"view {s['views_done']:<3} progress {cov:<5} loop lag {lag}  scan {s['scan_id'] or '-'}", width)
         if s["message"]:
             lines += _wrap(f"  stage: {s['message']}", width, max_lines=1)
         if s["stage_timings_s"]:
@@ -448,12 +484,20 @@ def render(snapshot: dict[str, Any], *, width: int = 110) -> str:
                            f"{s['image'] or '-'}, hypotheses {s['hypotheses']}", width)
         if s.get("bundle"):
             b = s["bundle"]
+            figs = ""
+            if b.get("progress") is not None:
+                figs = f"; progress {_pct(b['progress'])}" + (
+                    f", true coverage@1mm {_pct(b['true_coverage'])} (simulated bench)"
+                    if b.get("true_coverage") is not None else "")
             lines += _wrap(f"  bundle {b['scan_id']} complete {_clock(b['time'])} ({b['views']} views, "
-                           f"{b['termination_reason'] or '-'})", width, max_lines=1)
+                           f"{b['termination_reason'] or '-'}){figs}", width, max_lines=2)
         if s.get("measurement"):
             lines += _wrap("  " + measurement_line(s["measurement"]), width, max_lines=3)
         for e in s["log"][-5:]:
             lines += _wrap(f"  {_clock(e['time'])} {e['level']:<5} {e['message']}", width, max_lines=1)
+    if any(s["coverage_estimate"] is not None or (s.get("bundle") or {}).get("progress") is not None
+           for s in snapshot["stations"].values()):
+        lines += ["", *_wrap(PROGRESS_LEGEND, width)]
     # the guarantee, whatever a width too narrow for an indent did above
     return "\n".join(line[:width] for line in lines)
 
