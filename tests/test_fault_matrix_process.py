@@ -243,12 +243,26 @@ async def test_daemon_frozen_mid_move(truth, daemon):
     assert json.loads(r.stdout[r.stdout.index("{"):])["state"] == "ready"
 
 
+def _views_on_disk(d: DaemonProc) -> int:
+    try:
+        return len(json.loads((d.bundle() / "manifest.json").read_text()).get("views", []))
+    except (OSError, ValueError, IndexError):  # not created yet, or being replaced
+        return 0
+
+
 async def test_daemon_killed_mid_move_and_restarted(truth, daemon, restarted):
     d, d2 = daemon, restarted
     await d.start()
     await d.client.command("start", {"request_id": "sigkill"})
-    t_fault = await truth.wait_moving(d)
-    await asyncio.sleep(1.1)  # past the recorder's 1 s flush: view 1's data is on disk
+    await truth.wait_moving(d)
+    # view 1 is written behind the move to view 2 (issue 18.4): wait for its bundle entry, then past
+    # the recorder's 1 s flush; the arm must still be moving when the daemon dies
+    deadline = time.monotonic() + 10.0
+    while not _views_on_disk(d):
+        assert time.monotonic() < deadline, "view 1 never reached the bundle"
+        await asyncio.sleep(0.05)
+    await asyncio.sleep(1.1)
+    assert await moving(truth.get), "the move to view 2 ended before the kill: the row would test nothing"
     t_fault = (await truth.get()).backend_time_s
     d.signal(signal.SIGKILL)
     t_rest = await truth.rest_time()

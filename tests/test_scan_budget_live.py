@@ -76,14 +76,18 @@ async def test_refused_view_leaves_the_budget_and_live_frames_precede_registrati
     cfg, daemon, client = station
 
     # the gate refuses the move to view 2 (as it refused a standoff of exactly 0.400 m): nothing moves
-    moves = [0]
+    moves, gate_refused = [0], [0]
     real_gated = scanmod.gated_trajectory
 
     def gated(ctx, q_from, q_to, skin_points, label, **kw):
         moves[0] += 1
         if moves[0] == 2:
             raise GateRejection("standoff", 0.0, {"standoff_m": 0.4}, "scanner 0.400 m from the skin (test)")
-        return real_gated(ctx, q_from, q_to, skin_points, label, **kw)
+        try:
+            return real_gated(ctx, q_from, q_to, skin_points, label, **kw)
+        except GateRejection:  # the real gate may refuse a view too (seen: a keep-out graze): another is planned
+            gate_refused[0] += 1
+            raise
 
     monkeypatch.setattr(scanmod, "gated_trajectory", gated)
     # when the worker process registers each view: live frames must arrive inside that window
@@ -117,14 +121,14 @@ async def test_refused_view_leaves_the_budget_and_live_frames_precede_registrati
 
     # three views taken although one move was refused; the refused one is not among them
     assert outcome.reason == "view_budget", (outcome.reason, outcome.fault)
-    assert moves[0] == 4, moves  # views 1, 2 (refused), 2, 3
+    assert moves[0] == 4 + gate_refused[0], (moves, gate_refused)  # views 1, 2 (refused), 2, 3
     assert len(outcome.views) + outcome.rejected_views == 3
     manifest = load_manifest(outcome.bundle_dir)
     assert len(manifest["views"]) == 3
     assert manifest["budget"] == {
         "max_views": 3, "max_views_set_by": "cmd/start (request_id op-7)",
         "time_budget_s": cfg.planner.time_budget_s, "time_budget_s_set_by": "config planner.time_budget_s",
-        "views_taken": 3, "views_refused_by_gate": 1}
+        "views_taken": 3, "views_refused_by_gate": 1 + gate_refused[0]}
 
     # each view's live cloud and colour image arrived while that view was still registering
     assert len(registering) == 3

@@ -43,12 +43,14 @@ class FakeArm:
         self.executed = []
         self.execute_error: BaseException | None = None
         self.settle_error: BaseException | None = None
+        self.move_s = 0.0
 
     def state(self, max_age_s=None):
         return SimpleNamespace(q=Q0.copy(), dq=np.zeros(7))
 
     async def execute(self, traj):
         self.executed.append(traj)
+        await asyncio.sleep(self.move_s)
         if self.execute_error is not None:
             raise self.execute_error
 
@@ -248,3 +250,75 @@ async def test_a_device_fault_trips_the_supervisor(station):
     _ended(outcome, manifest, "fault", fault=True)
     assert station.supervisor.trips and station.supervisor.trips[0][1] == "DeviceDisconnected"
     assert station.arm.stops == 1
+
+
+class FakeScanner:
+    def __init__(self):
+        self.frames = 0
+
+    async def scan(self, timeout_s):
+        from woundscan.core.types import CameraIntrinsics, ScanFrame
+
+        self.frames += 1
+        h, w = 24, 32
+        v, u = np.mgrid[0:h, 0:w]
+        pts = np.dstack([(u - w / 2) * 1e-3, (v - h / 2) * 1e-3, np.full((h, w), 0.6)]).astype(np.float32)
+        nrm = np.zeros((h, w, 3), np.float32)
+        nrm[..., 2] = -1.0
+        return ScanFrame(points=pts, normals=nrm, intensity=np.full((h, w), 0.5, np.float32),
+                         confidence=np.ones((h, w), np.float32), timestamp=float(self.frames), frame_id=self.frames,
+                         intrinsics=CameraIntrinsics(width=w, height=h, fx=40.0, fy=40.0, cx=w / 2, cy=h / 2))
+
+
+class AcquiringCompute(FakeCompute):
+    """Accepts every view and fuses what it was given: enough for ScanRun to write views."""
+
+    async def add_view(self, index, scan, rgbd, T_base_scanner_prior):
+        from woundscan.acquisition.station.compute import ViewOutcome
+        from woundscan.nbv.types import RegistrationResult
+
+        self.calls.append(f"add_view {index}")
+        reg = RegistrationResult(index, True, T_base_scanner_prior, 0.9, 1e-4, 0.0, 0.0)
+        return ViewOutcome(registration=reg, mask=None, tissue=None, detected=True, view_points=768,
+                           model_points=768 * (index + 1), preview=np.zeros((0, 3)), coverage_estimate=0.5,
+                           time_s=0.01)
+
+    async def fused_cloud(self, voxel_m=0.001):
+        from woundscan.nbv.model import FusedCloud
+
+        p = np.random.default_rng(0).uniform(-0.01, 0.01, (50, 3)) + [0.45, 0.0, 0.0]
+        return FusedCloud(points=p, normals=np.tile([0.0, 0.0, 1.0], (50, 1)), colors=np.full((50, 3), 0.5),
+                          labels=np.ones(50, np.int32), views=np.ones(50, np.int32))
+
+
+async def test_a_failed_view_write_ends_the_scan_and_keeps_the_views_written(station, monkeypatch):
+    """Views are written behind the next move (issue 18.4): a disk error on view 2 ends the scan as a
+    fault naming the view, before view 3 is captured; view 1 stays in the bundle."""
+    import errno
+
+    from woundscan.acquisition.recording.bundle import BundleWriter
+
+    _passing_gate(monkeypatch)
+    station.arm.move_s = 0.5  # a move takes time: the failed write is seen before the next capture
+    station.scanner = FakeScanner()
+    station.compute = AcquiringCompute(initial=PlanResult(next_view=_view(), stop=StopDecision(False)),
+                                       plans=[PlanResult(next_view=_view(Q0 + 0.2), stop=StopDecision(False)),
+                                              PlanResult(next_view=_view(Q0 + 0.3), stop=StopDecision(False)),
+                                              PlanResult(next_view=None, stop=StopDecision(True, "max_views"))])
+    real_add_view = BundleWriter.add_view
+    calls = []
+
+    def add_view(self, **kw):
+        calls.append(kw["time_s"])
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_add_view(self, **kw)
+
+    monkeypatch.setattr(BundleWriter, "add_view", add_view)
+    outcome, manifest = await _run(station)
+    assert outcome.reason == "fault" and "writing view 2 to the bundle failed" in outcome.fault, outcome.fault
+    assert manifest["termination_reason"] == "fault" and "No space left" in manifest["termination_detail"]
+    # view 3 was moved to (the write ran behind that move) but never captured
+    assert station.scanner.frames == 2 and calls == [1.0, 2.0]
+    assert [v["index"] for v in manifest["views"]] == [0], manifest["views"]
+    assert station.supervisor.trips and station.supervisor.trips[0][1] == "BundleWriteFailed"

@@ -44,6 +44,8 @@ from woundscan.safety.limits import SafetyError
 from woundscan.safety.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
+# stages that run beside the serial ones, and what they overlap
+OVERLAPPED_STAGES = {"write": "the next plan and move (view bundle entry and recording, in view order)"}
 HOLD_SPREAD_WARN_RAD = 0.002  # joints moving this much during a scan blur it (~1 mm at the scanner)
 
 JOINT_NAMES = [f"joint_{i}" for i in range(1, 8)]
@@ -70,6 +72,13 @@ class ScanEnded(WoundscanError):
         self.detail = detail
         self.fault = fault
         super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+class BundleWriteFailed(WoundscanError):
+    """A view could not be written to the bundle or the recording (disk full, I/O error)."""
+
+    def __init__(self, what: str, cause: OSError) -> None:
+        super().__init__(f"writing {what} to the bundle failed: {cause}")
 
 
 class ViewRefused(WoundscanError):
@@ -190,6 +199,7 @@ class ScanRun:
         self._preview: np.ndarray = np.zeros((0, 3))
         self._skin_points: np.ndarray | None = None
         self.timings: dict[str, float] = {}
+        self._writes: asyncio.Future[None] | None = None  # the newest queued bundle write (they chain)
         self._bundle_voi = None
         # the patient's time (issue 18.6): first capture (the initial RGB-D frame the wound is located
         # in) to the end of the last PhoXi scan, and what the stages took inside that window
@@ -266,17 +276,20 @@ class ScanRun:
             return {"patient_hold_s": None, "stages_s": {}}
         a, b = self._t_first_capture, self._t_last_capture
         stages: dict[str, float] = {}
+        behind: dict[str, float] = {}
         for key, t0, t1 in self._events:
             inside = min(t1, b) - max(t0, a)
             if inside > 0:
-                stages[key] = stages.get(key, 0.0) + inside
+                into = behind if key in OVERLAPPED_STAGES else stages
+                into[key] = into.get(key, 0.0) + inside
         hold = b - a
         out = {k: round(v, 3) for k, v in sorted(stages.items(), key=lambda kv: -kv[1])}
         out["other"] = round(max(0.0, hold - sum(stages.values())), 3)
         return {"patient_hold_s": round(hold, 3), "stages_s": out,
                 "from": "initial RGB-D capture", "to": "end of the last PhoXi scan",
-                # stages run while the arm moves (issue 18.4, pipelining): none yet, every stage is serial
-                "overlapped": []}
+                # stages that ran while the arm moved or planned (issue 18.4): not in the sum above
+                "overlapped": [{"stage": k, "inside_s": round(v, 3), "with": OVERLAPPED_STAGES[k]}
+                               for k, v in behind.items()]}
 
     # ------------------------------------------------------------------ the scan
     async def run(self) -> ScanOutcome:
@@ -303,6 +316,7 @@ class ScanRun:
         try:
             try:
                 reason = await self._scan()
+                await self._writes_done()
                 completed = reason in COMPLETE_REASONS
                 self._progress(Stage.FINALIZE, "fusing and writing the bundle")
                 fused_n, outcome_metrics = await self._finalize(reason)
@@ -312,7 +326,7 @@ class ScanRun:
                 log.warning("scan %s ended: %s", self.scan_id, e)
                 await self._safe_stop()
                 fused_n, outcome_metrics = await self._finalize(reason, detail=e.detail)
-            except (DeviceError, SafetyError, MotionError, LocalizationError, ComputeError) as e:
+            except (DeviceError, SafetyError, MotionError, LocalizationError, ComputeError, BundleWriteFailed) as e:
                 reason, fault = "fault", str(e)
                 log.error("scan %s failed: %s", self.scan_id, e)
                 self.ctx.supervisor.trip("daemon", type(e).__name__, str(e)) \
@@ -320,6 +334,7 @@ class ScanRun:
                 await self._safe_stop()
                 fused_n, outcome_metrics = await self._finalize(reason, detail=str(e))
         finally:
+            await self._writes_settled()  # a cancelled scan keeps the views it acquired
             self._recording = False  # before the close: late telemetry must not write to a closed file
             await recorder.close()
         self._progress(Stage.DONE, reason)
@@ -401,6 +416,7 @@ class ScanRun:
         refused = 0
         while True:
             self._check_abort()
+            self._check_writes()
             try:
                 await self._move(hyp)
             except ViewRefused as e:
@@ -436,6 +452,44 @@ class ScanRun:
             hyp = plan.next_view
 
     # ------------------------------------------------------------------ stages
+    def _write_behind(self, what: str, fn: Callable[[], None]) -> None:
+        """Run ``fn`` in a thread after the writes queued before it; a failure ends the scan at the
+        next ``_check_writes`` (the next capture) or at the end, naming ``what``."""
+        prev = self._writes
+
+        async def run() -> None:
+            if prev is not None:
+                await prev
+            t = time.perf_counter()
+            try:
+                await asyncio.to_thread(fn)
+            except OSError as e:
+                raise BundleWriteFailed(what, e) from e
+            self._timed("write", time.perf_counter() - t)
+
+        self._writes = asyncio.ensure_future(run())
+
+    def _check_writes(self) -> None:
+        w = self._writes
+        if w is not None and w.done() and not w.cancelled() and w.exception() is not None:
+            raise w.exception()  # type: ignore[misc]
+
+    async def _writes_done(self) -> None:
+        """Wait for every queued write; raises the first write's failure."""
+        if self._writes is not None:
+            await asyncio.shield(self._writes)
+
+    async def _writes_settled(self) -> None:
+        """Wait for every queued write, whatever its outcome (a failure was logged or raised already)."""
+        if self._writes is not None:
+            try:
+                await asyncio.shield(self._writes)
+            except asyncio.CancelledError:
+                if not self._writes.done():
+                    raise
+            except Exception as e:  # raised to the scan already, or the scan is ending for another reason
+                log.error("%s", e)
+
     def _measured_q(self) -> np.ndarray:
         return self.ctx.arm.state(self.cfg.arm.state_max_age_s).q.copy()
 
@@ -486,6 +540,7 @@ class ScanRun:
         self._progress(Stage.ACQUIRE, f"view {index + 1}: RGB + PhoXi scan")
         t = time.perf_counter()
         self._measured_q()  # a stale arm state is the arm's fault, named before the sensors are asked
+        self._check_writes()  # a failed write of the last view ends the scan before the patient waits for more
         try:
             rgbd = await self._interruptible(ctx.camera.capture(cfg.scan.capture_timeout_s, cfg.scan.capture_max_age_s))
         except DeviceError as e:
@@ -520,7 +575,14 @@ class ScanRun:
         result = out.registration
         T_base_scanner = result.T_base_scanner if result.accepted else T_base_scanner_prior
 
-        def add_to_bundle() -> None:
+        hold_s = None if self._t_first_capture is None else round(self._t_last_capture - self._t_first_capture, 3)
+        # taken now: the write runs behind the next plan and move, which replace these
+        extra = {"hypothesis": hyp.kind, "score": float(hyp.score), "wound_detected": out.detected,
+                 "motion": dict(self._last_motion), "progress": getattr(out, "progress", None),
+                 "patient_hold_s": hold_s}
+
+        def write_view() -> None:
+            t_w = time.perf_counter()
             # masking a full frame's three grids took 50-100 ms on the loop (seen in stall traces)
             pts, nrm, inten = scan.valid_points()
             self._bundle.add_view(
@@ -529,15 +591,15 @@ class ScanRun:
                 scan_normals=nrm, scan_intensity=inten, color=rgbd.color, depth=rgbd.depth, mask=out.mask,
                 mask_tight=getattr(out, "mask_tight", None),
                 tissue=out.tissue, registration={**_registration_dict(result), "anchor": out.anchor},
-                coverage=out.coverage_estimate,
-                extra={"hypothesis": hyp.kind, "score": float(hyp.score), "wound_detected": out.detected,
-                       "motion": dict(self._last_motion), "progress": getattr(out, "progress", None),
-                       "patient_hold_s": None if self._t_first_capture is None
-                       else round(time.perf_counter() - self._t_first_capture, 3)})
+                coverage=out.coverage_estimate, extra=extra)
+            t_r = time.perf_counter()
+            # building a full-resolution PointCloud takes 0.2–0.4 s: never on the event loop
+            self._record_view(scan, rgbd, q, T_base_flange, T_base_scanner)
+            log.info("view %d written behind: bundle %.2f s, recording %.2f s", index + 1, t_r - t_w,
+                     time.perf_counter() - t_r)
 
-        await asyncio.to_thread(add_to_bundle)
-        # building a full-resolution PointCloud takes 0.2–0.4 s: never on the event loop
-        await asyncio.to_thread(self._record_view, scan, rgbd, q, T_base_flange, T_base_scanner)
+        # written behind: the next plan and move do not wait for the disk (issue 18.4); in view order
+        self._write_behind(f"view {index + 1}", write_view)
         if out.anchor is not None:
             a = out.anchor
             if a["hand_eye_applied"] and a["reason"]:
@@ -563,7 +625,10 @@ class ScanRun:
     async def _finalize(self, reason: str, detail: str = "") -> tuple[int, dict[str, Any]]:
         """Fuse at 1 mm, write cloud.ply and the report; if nothing was fused, close the bundle incomplete."""
         bundle = self._bundle
+        await self._writes_settled()  # the manifest below is written after every view's entry
         bundle.manifest["budget"] = self.budget()  # with the final counts
+        if detail:  # what ended it, in words (a complete bundle's termination_reason is the reason alone)
+            bundle.manifest["termination_detail"] = detail
         for k, v in self.timings.items():
             await asyncio.to_thread(bundle.add_timing, k, v)
         bundle.manifest["patient_hold"] = self.patient_hold()
