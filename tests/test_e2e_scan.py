@@ -127,6 +127,14 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
     manifest = json.loads((bundle / "manifest.json").read_text())
     assert manifest["termination_reason"] == summary["reason"]
     assert len(manifest["views"]) == summary["views"] + summary["rejected_views"]
+    # the patient's time (issue 18.6): first to last capture, its serial stages and "other" adding up to
+    # it, and the view writes (issue 18.4) listed apart as overlapped with the moves
+    hold = manifest["patient_hold"]
+    stages = hold["stages_s"]
+    assert hold["patient_hold_s"] > 0 and {"move", "acquire", "register", "plan", "other"} <= set(stages), hold
+    assert sum(stages.values()) == pytest.approx(hold["patient_hold_s"], abs=0.02), hold
+    if len(manifest["views"]) > 1:
+        assert [o["stage"] for o in hold["overlapped"]] == ["write"] and hold["overlapped"][0]["inside_s"] > 0, hold
     pcd = o3d.io.read_point_cloud(str(bundle / "cloud.ply"))
     pts = np.asarray(pcd.points)
     # the bundle's cloud is the fused cloud cropped to the detection's volume of interest

@@ -361,8 +361,10 @@ class ScanRun:
         self._progress(Stage.INITIAL_CAPTURE, "RGB-D capture from the clinician's start pose")
         q0 = self._measured_q()
         self._t_first_capture = time.perf_counter()
+        t = time.perf_counter()
         rgbd = await self._interruptible(ctx.camera.capture(cfg.scan.capture_timeout_s, cfg.scan.capture_max_age_s))
         await asyncio.to_thread(self._record_rgbd, rgbd, q0)
+        self._timed("acquire", time.perf_counter() - t)
         self._progress(Stage.DETECT, "wound detection")
         t = time.perf_counter()
         det: Detection = await asyncio.to_thread(ctx.detector.detect, rgbd.color)
@@ -371,11 +373,13 @@ class ScanRun:
             raise ScanEnded("no_wound_detected", "no wound found in the vision module's image; aim the scanner "
                                                  "at the wound and start again")
         self._progress(Stage.LOCATE, f"{len(det.candidates)} wound candidate(s), scanning the largest")
+        t = time.perf_counter()
         T_base_color = ctx.kinematics.fk(q0) @ ctx.calibration.T_flange_color
         loc: WoundLocation = await asyncio.to_thread(
             locate_wound, rgbd, det.mask, T_base_color, ctx.calibration.T_color_depth,
             cfg.scan.voi_margin_m, cfg.scan.voi_depth_m)
         await asyncio.to_thread(self._bundle.set_volume_of_interest, loc.voi)
+        self._timed("locate", time.perf_counter() - t)
         self._bundle_voi = loc.voi
         self._skin_points = np.vstack([loc.skin_points_base, loc.wound_points_base])
         self._skin_initial = self._skin_points
@@ -391,6 +395,7 @@ class ScanRun:
         if upd:
             planner_cfg = planner_cfg.model_copy(update=upd)
         info = ctx.arm.info
+        t = time.perf_counter()
         await ctx.compute.new_scan(ScanSetup(
             voi_lo=np.asarray(loc.voi.lo), voi_hi=np.asarray(loc.voi.hi), calibration=ctx.calibration,
             kinematics_cfg=cfg.kinematics,
@@ -401,6 +406,7 @@ class ScanRun:
             detector_cfg=cfg.detection, mask_inflate_px=cfg.scan.mask_inflate_px,
             preview_voxel_m=cfg.scan.live_model_voxel_m, max_joint_step_rad=cfg.scan.max_joint_step_rad,
             path_margin_m=min(cfg.safety.gate.collision_margin_m, 0.05)))
+        self._timed("setup", time.perf_counter() - t)
 
         # --- initial recording pose (perpendicular to the skin at the best standoff) ---
         self._progress(Stage.INITIAL_POSE, "initial recording pose")
@@ -445,7 +451,9 @@ class ScanRun:
             self._planning_s.append(dt)
             self._timed("plan", dt)
             # a scipy rotation per hypothesis, on the loop in a stall trace: Python in a thread yields the GIL
+            t = time.perf_counter()
             await asyncio.to_thread(self._publish_hypotheses, plan.hypotheses, plan.next_view)
+            self._timed("publish", time.perf_counter() - t)
             if plan.stop.stop:
                 log.info("NBV stop: %s after %d views", plan.stop.reason, len(self.views))
                 return plan.stop.reason
@@ -620,7 +628,9 @@ class ScanRun:
         else:
             self.rejected += 1
             log.warning("view %d rejected: %s", index, result.reason)
+        t = time.perf_counter()
         self._publish_model()
+        self._timed("publish", time.perf_counter() - t)
 
     async def _finalize(self, reason: str, detail: str = "") -> tuple[int, dict[str, Any]]:
         """Fuse at 1 mm, write cloud.ply and the report; if nothing was fused, close the bundle incomplete."""
