@@ -113,12 +113,13 @@ def format_summary(outcome, metrics: dict[str, Any], sim: bool) -> str:
         lines.append(f"  patient hold (first to last capture): {hold['patient_hold_s']:.1f} s ({stages} s)")
     if outcome.fault:
         lines.append(f"  fault: {outcome.fault}")
-    per_view = [v.progress for v in outcome.views if getattr(v, "progress", None) is not None]
-    est = per_view[-1] if per_view else None
-    if est is not None:
+    per_view = [getattr(v, "progress", None) for v in outcome.views]
+    known = [x for x in per_view if x is not None]
+    est = known[-1] if known else None
+    if est is not None:  # "-": no wound label in the model yet after that view
         lines.append(f"  progress: {est:.1%} — estimated share of the wound's surface measured (a measured point "
                      f"within 1 mm), without ground truth; after each view: "
-                     + ", ".join(f"{100 * x:.0f}" for x in per_view) + " %")
+                     + ", ".join("-" if x is None else f"{100 * x:.0f}" for x in per_view) + " %")
     if sim and metrics:
         lines.append(f"  true coverage of the wound surface (simulated bench): {metrics['coverage@0.5mm']:.1%} @0.5 mm, "
                      f"{metrics['coverage@1mm']:.1%} @1 mm, {metrics['coverage@2mm']:.1%} @2 mm"
