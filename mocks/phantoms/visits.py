@@ -138,3 +138,20 @@ def true_height_map(scene, T_place, origin_mm, e1, e2, n, u, v) -> np.ndarray:
     rays = np.hstack([o, np.tile(-n, (len(o), 1))]).astype(np.float32)
     th = rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
     return (200.0 - th).reshape(U.shape)
+
+
+def placed_scene(scene, T_place: np.ndarray):
+    """``scene`` with the patient moved by ``T_place`` (base frame): a later visit on the simulated
+    bench. The mesh, the clinician's start aim and the ground truth's base-frame entries move with it."""
+    from woundscan.core.transforms import rotate
+
+    s = scene.copy()
+    T = np.asarray(T_place, dtype=np.float64)
+    s.T_base_scene = T @ s.T_base_scene
+    s.start_look_at = apply(T, s.start_look_at[None, :])[0]
+    for k, v in list(s.ground_truth.items()):
+        if k.endswith("_base") and v is not None:
+            a = np.asarray(v, dtype=np.float64)
+            moved = rotate(T, a.reshape(-1, 3)) if "normal" in k else apply(T, a.reshape(-1, 3))
+            s.ground_truth[k] = moved.reshape(a.shape).tolist()
+    return s
