@@ -64,11 +64,11 @@ def fmt(r: dict) -> str:
             f"RMS {r['rms_mm']:.3f} mm" if cov is not None else f"hold {r['hold_s']}; {r}")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", nargs="*", default=PHANTOMS)
     ap.add_argument("--out", type=Path, default=None)
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     root = a.out or Path(tempfile.mkdtemp(prefix="bench_scan_time_"))
     for scene in a.scene:
         new = run(scene, root / scene / "new", [])
@@ -78,7 +78,8 @@ def main() -> None:
             print(f"  ratio new/baseline: hold {new['hold_s'] / base['hold_s']:.2f}, "
                   f"travel {new['joint_travel_rad'] / max(base['joint_travel_rad'], 1e-9):.2f}")
         sys.stdout.flush()
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

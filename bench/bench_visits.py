@@ -6,6 +6,7 @@ truth. Not a speed benchmark: it prints errors (and wall times). Run:
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -13,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     from woundscan.analysis.bundle_io import load_bundle
     from woundscan.analysis.compare import compare, write_comparison
     from woundscan.analysis.errors import AnalysisError
@@ -25,7 +26,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default=None)
     ap.add_argument("--phantom", default="seymour-stage4")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     root = Path(a.out or tempfile.mkdtemp(prefix="woundscan-visits-"))
     root.mkdir(parents=True, exist_ok=True)
     name = a.phantom
@@ -112,7 +113,8 @@ def main() -> None:
     except AnalysisError as e:
         print(f"wrong pair refused: {e}")
     print(f"bundles and outputs in {root}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

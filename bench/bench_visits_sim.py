@@ -56,7 +56,7 @@ def _size(T: np.ndarray) -> str:
     return f"{np.linalg.norm(T[:3, 3]) * 1e3:.2f} mm / {ang:.3f}°"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     from woundscan.analysis.compare import compare, write_comparison
     from woundscan.mocks import phantoms
     from woundscan.mocks.phantoms.healing import HEALING_VARIANTS, build_healed_phantom
@@ -71,7 +71,7 @@ def main() -> None:
     ap.add_argument("--time-scale", type=float, default=1.0)  # bench.toml sustains at most 1
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--bundles", nargs=2, metavar=("OLD", "NEW"), help="compare these bench bundles (no scans)")
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
     root = Path(a.out or tempfile.mkdtemp(prefix="woundscan-visits-sim-"))
     root.mkdir(parents=True, exist_ok=True)
     old = phantoms.build_phantom(a.phantom)
@@ -120,7 +120,8 @@ def main() -> None:
     print(f"  depth-change map: error RMS {rms:.3f} mm over {ok.sum()} cells "
           f"({d['depth_change']['measured_share_of_wound']:.0%} of the wound)")
     print(f"bundles and outputs in {root}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
