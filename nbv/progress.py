@@ -22,8 +22,8 @@ missing sample belongs to the wound when its nearest model point does.
 A bridge is a chord: across a sampled steep wall or a curved floor it passes more than the coverage
 radius from every point although the surface under it is measured. A missing sample with a model
 point within the radius across its triangle's normal and ``BRIDGE_DEPTH_M`` along it is therefore
-not missing (``measured_beside``); on seymour-stage3 these were a third of the missing area late
-in a scan, where the truth had filled.
+not missing (``measured_beside``); after the last view of a seymour-stage3 scan these were an
+eighth of the missing area (1.7 points of the figure), where the truth had filled.
 
 Measured on the bench (``tests/test_progress_bench.py``, seed 1, two runs each; progress / true
 coverage@1 mm after each view, the true one rebuilt from the bundle's views):
@@ -35,11 +35,17 @@ coverage@1 mm after each view, the true one rebuilt from the bundle's views):
 
 Over the whole labelled region (the first version) the figure ended 5.8 points above the truth on
 the crater; with the ring left out but no ``measured_beside``, 5.4 below it on a stage-3 run that
-fell 2.4 points in one view. Limits: early
-in a scan it reads high (81–88 % after the first view where 66–70 % of the true surface has a point
+fell 2.4 points in one view.
+
+Limits. Early in a scan it reads high (81–88 % after the first view where 66–70 % of the true surface has a point
 within 1 mm): a bridge over a hidden wall is smaller than the wall, and what the height field cannot
-hold (an undermining's roof, a vertical wall) is not predicted at all — on vinnie-neuropathic
-(7 mm radius, vertical walls) it read 97 and 99.6 % where the truth was 88.5 %.
+hold (an undermining's roof, a vertical wall) is not predicted at all. Not in the test, and not
+within 5 points: seymour-dehisced (84° walls) 61.4/43.7 69.9/60.1 80.9/72.8 89.9/82.1 89.7/82.3,
+bench 81.4 — it rises with the truth but ends 8 points high; vinnie-neuropathic (7 mm radius,
+vertical walls) 97 and 99.6 % after views 3–4 where the truth was 88.5 % (views 1–2: no wound
+detected, no figure). A model misplaced by more than the radius is beyond any truth-free figure: a
+dehisced run whose in-scan hand-eye estimate was refused (RMS 1.15 mm) ended at 87.8 % against a
+coverage@1 mm of 35 %.
 
 Pure, synchronous, no I/O.
 """
