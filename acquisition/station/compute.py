@@ -419,6 +419,7 @@ class ComputeWorker:
     def __init__(self, call_timeout_s: float = 300.0) -> None:
         self.call_timeout_s = call_timeout_s
         self._pool: ProcessPoolExecutor | None = None
+        self._warm: Future | None = None
         # packs arguments off the loop; one thread, so big copies do not compete with each other
         self._packer: ThreadPoolExecutor | None = None
         self.pid: int | None = None
@@ -431,9 +432,23 @@ class ComputeWorker:
             self._packer = ThreadPoolExecutor(1, thread_name_prefix=f"{self.name}-pack")
         self._packer.submit(int).result()
         self.pid = await self._call("start", _w_ping, timeout_s=timeout_s)
-        # not awaited: the imports run while the daemon connects and the scan captures and detects; the
-        # one worker takes calls in order, so the scan's first call simply queues behind them
-        self._pool.submit(_w_warm).add_done_callback(self._warmed)
+        # not awaited here: the imports run while the daemon connects its devices; the daemon waits for
+        # them (``warmed``) before it says ready, so they are not on the first patient's clock (a scan
+        # started at once queued its setup 3-11 s behind them)
+        self._warm = self._pool.submit(_w_warm)
+        self._warm.add_done_callback(self._warmed)
+
+    async def warmed(self, timeout_s: float = 60.0) -> None:
+        """Wait for the start's warm-up imports; a failure or a timeout is logged, not raised (the
+        first call that needs them says what is wrong)."""
+        if self._warm is None:
+            return
+        try:
+            await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(self._warm)), timeout_s)
+        except (asyncio.TimeoutError, TimeoutError):
+            log.warning("%s: warm-up imports still running after %.0f s", self.name, timeout_s)
+        except Exception:
+            pass  # logged by _warmed
 
     def _warmed(self, fut) -> None:
         if fut.cancelled():
