@@ -130,6 +130,7 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
     # the patient's time (issue 18.6): first to last capture, its serial stages and "other" adding up to
     # it, and the view writes (issue 18.4) listed apart as overlapped with the moves
     hold = manifest["patient_hold"]
+    assert summary["patient_hold"] == hold  # the --json summary carries it too
     stages = hold["stages_s"]
     assert hold["patient_hold_s"] > 0 and {"move", "acquire", "register", "plan", "other"} <= set(stages), hold
     assert sum(stages.values()) == pytest.approx(hold["patient_hold_s"], abs=0.02), hold

@@ -221,7 +221,8 @@ def outcome_dict(o) -> dict[str, Any]:
             "fault": o.fault, "views": len(o.views), "rejected_views": o.rejected_views,
             "fused_points": o.fused_points, "wall_time_s": o.wall_time_s, "planning_s": o.planning_s,
             "joint_travel_rad": o.joint_travel_rad, "loop_lag": o.loop_lag, "metrics": o.metrics,
-            "timings_s": o.timings_s, "recorded": o.recorded, "published": o.published}
+            "timings_s": o.timings_s, "recorded": o.recorded, "published": o.published,
+            "patient_hold": getattr(o, "patient_hold", None)}
 
 
 def run_daemon(args: argparse.Namespace) -> int:
