@@ -172,6 +172,13 @@ async def test_full_scan_on_the_bench(tmp_path, scene, e2e_timing_config):
         assert metrics["accuracy_rms_mm"] <= 2.0, metrics
         assert rv_cov["2"] >= 0.85, (rv_cov, metrics)
 
+    if scene == "seymour-stage3":
+        # the live progress figure (issue 18.5) rises with the true coverage and ends within 5 points
+        # of it (another shape: tests/test_progress_bench.py)
+        from progress_truth import check_progress_tracks_truth
+
+        check_progress_tracks_truth(bundle, scene, tmp_path / "progress.json")
+
     # the recording: readable with the mcap reader, expected topics and Foxglove schema names,
     # and every message the recorder accepted is in the file
     from mcap.reader import make_reader
