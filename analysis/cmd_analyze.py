@@ -1,4 +1,4 @@
-"""``woundscan analyze BUNDLE [--out DIR] [--json] [--lid tps|quadric|delaunay]``."""
+"""``woundscan analyze BUNDLE [--out DIR] [--json] [--lid tps|quadric|delaunay] [--boundary colour|geometry]``."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 import sys
 import time
 
-from woundscan.analysis.measure import LID_METHODS, MeasureParams
+from woundscan.analysis.measure import BOUNDARY_METHODS, LID_METHODS, MeasureParams
 
 
 def register(sub) -> None:
@@ -20,6 +20,9 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print measurements.json on stdout")
     p.add_argument("--lid", choices=LID_METHODS, default="tps",
                    help="virtual skin: thin-plate spline (default), quadric or the Delaunay cover through the rim")
+    p.add_argument("--boundary", choices=BOUNDARY_METHODS, default=MeasureParams.boundary,
+                   help="wound edge: the tight colour label's iso-line (colour, default), or that rim moved to the "
+                        "lip the geometry shows where the wall is deep enough (geometry; docs/decisions/0007)")
     p.set_defaults(func=_run)
 
 
@@ -39,7 +42,7 @@ def _run(args) -> int:
         else:
             print(line, file=sys.stderr, flush=True)
 
-    a = analyze(args.bundle, args.out, MeasureParams(lid=args.lid), progress=progress)
+    a = analyze(args.bundle, args.out, MeasureParams(lid=args.lid, boundary=getattr(args, 'boundary', MeasureParams.boundary)), progress=progress)
     if tty:
         print(file=sys.stderr)
     doc = a.document

@@ -10,7 +10,10 @@ Pipeline, all in millimetres in a *wound frame* (origin and normal fitted to the
 3. **boundary** — the tight wound label as a field over the plane (linear on the Delaunay
    triangulation of the points), its 0.5 iso-line (``contourpy``, sub-pixel), low-passed along its
    length (harmonics shorter than ``boundary_cutoff_mm`` removed: the voxel staircase, not the
-   shape) and lifted onto the lid;
+   shape) and lifted onto the lid; with ``boundary="geometry"`` that rim is then moved along its
+   normals to the lip where the surface leaves the lid (an active contour, ``_refine_rim``; the
+   colour label stays where the surface is flat) and the lid is refitted to the ring outside it
+   (docs/decisions/0007);
 4. **surfaces** — the lid mesh and the wound bed mesh (Delaunay over the plane of every point
    inside the boundary plus the rim; holes are bridged linearly, and reported as unmeasured);
 5. **values** — perimeter (3-D rim length), lid area, bed surface area, projected area, volume
@@ -38,6 +41,7 @@ from woundscan.analysis.bundle_io import UNSEEN, BundleData
 from woundscan.analysis.errors import AnalysisError
 
 LID_METHODS = ("tps", "quadric", "delaunay")
+BOUNDARY_METHODS = ("geometry", "colour")
 TISSUE_NAMES = {0: "skin", 1: "granulation", 2: "fibrin", 3: "necrosis"}
 
 
@@ -56,7 +60,33 @@ class MeasureParams:
     label_blur_mm: float = 0.5
     boundary_cutoff_mm: float = 5.0  # boundary wiggles shorter than this are staircase, not wound
     boundary_spacing_mm: float = 0.5
-    boundary_error_mm: float | None = None  # default: voxel / sqrt(12)
+    boundary_error_mm: float | None = None  # default: voxel / sqrt(12) (colour) or from the refinement (geometry)
+    # the rim: "colour" = the tight label's iso-line (the default for now, see docs/decisions/0007);
+    # "geometry" = that rim moved along its normals to the lip where the surface leaves the virtual skin,
+    # the colour label kept where the surface is flat
+    boundary: str = "colour"
+    refine_band_mm: float = 4.0  # search band along the normals, each pass
+    refine_max_move_mm: float = 6.0  # no node ends farther than this from the colour rim
+    refine_passes: int = 4  # each from the last pass's rim, with fresh normals
+    refine_step_mm: float = 0.1  # profile sampling along the normal
+    refine_noise_k: float = 3.0  # depth threshold = max(refine_depth_min_mm, k x the ring's RMS residual)
+    refine_depth_min_mm: float = 0.4
+    refine_wall_fit_mm: float = 1.0  # wall samples this far deeper than the threshold are fitted ...
+    refine_wall_run_mm: float = 1.5  # ... over at most this run, and extended to the skin level (the lip)
+    refine_flat_mm: float = 1.5  # the surface 1-3 mm inside the lip is less than this deep: no evidence
+    refine_full_mm: float = 3.0  # ... this deep: full weight to the geometry
+    refine_deep_weight: float = 0.3  # wound over the whole band: push outward with this weight
+    refine_sigma_mm: float = 0.3  # scale of the lip's misplacement (data term ...
+    refine_robust: float = 2.0  # ... robust, soft-L1, beyond this many times it)
+    refine_smooth_mm: float = 1.0  # stiffness length of the contour (2 mm cut the dehisced wound's tips)
+    colour_error_mm: float = 1.0  # the colour label's placement error where the geometry cannot check it
+    refine_ring: bool = True  # refit the lid to the skin ring outside the refined rim
+    refine_wall_fit: bool = True  # the lip from the wall's points (else from the top-facing profile alone)
+    refine_ribbon_mm: float = 1.0  # wall points this close to the normal line (half width) ...
+    refine_wall_depth_mm: float = 2.0  # ... and this deep below the threshold are fitted
+    refine_up_cos: float = 0.5  # points facing up more than this (cosine with the skin normal) form the top surface
+    refine_occlude_radius_mm: float = 0.6  # ... unless another point this close in the plane ...
+    refine_occlude_drop_mm: float = 1.5  # ... lies this much higher (a pocket's floor under the skin)
     lid_mesh_mm: float = 1.0
     grid_mm: float = 0.25  # volume grid integration / coverage samples
     coverage_radius_mm: float = 1.5  # a bed sample is measured if a point lies this close (in the plane)
@@ -74,6 +104,8 @@ class MeasureParams:
     def __post_init__(self) -> None:
         if self.lid not in LID_METHODS:
             raise AnalysisError(f"lid method {self.lid!r}: one of {', '.join(LID_METHODS)}")
+        if self.boundary not in BOUNDARY_METHODS:
+            raise AnalysisError(f"boundary method {self.boundary!r}: one of {', '.join(BOUNDARY_METHODS)}")
 
 
 @dataclass
@@ -332,6 +364,295 @@ def _boundary(q: NDArray, label: NDArray, prm: MeasureParams) -> tuple[NDArray, 
     return rim, {"closed": bool(closed), "regions": int(regions), "raw_area_mm2": float(area0)}
 
 
+# ---------------------------------------------------------------------------------------------
+# boundary refinement on the geometry (seed 000 §4.2.5's active contour, on depth below the lid)
+
+
+def _seen_from_above(q: NDArray, nh: NDArray | None, prm: MeasureParams) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """(top, visible): ``visible`` — not lying under an upward-facing point close by in the plane (a
+    pocket's floor or an undercut wall seen through the opening); ``top`` — visible and facing up
+    (skin and floor, not a wall: a voxel on a vertical wall projects onto the lip line, many deep
+    points where the skin has one, and would make the depth profile jump outside the lip)."""
+    from scipy.spatial import cKDTree
+
+    up = np.ones(len(q), bool) if nh is None else nh > prm.refine_up_cos
+    visible = np.ones(len(q), bool)
+    pairs = cKDTree(q[:, :2]).query_pairs(prm.refine_occlude_radius_mm, output_type="ndarray")
+    if len(pairs):
+        a, b = pairs[:, 0], pairs[:, 1]
+        dh = q[a, 2] - q[b, 2]
+        low = np.concatenate([a[(dh < -prm.refine_occlude_drop_mm) & up[b]], b[(dh > prm.refine_occlude_drop_mm) & up[a]]])
+        visible[np.unique(low)] = False
+    return up & visible, visible
+
+
+def _signed_distance(pts: NDArray, poly: NDArray) -> NDArray:
+    """Distance in the plane from ``pts`` to the closed polyline ``poly``, positive outside it."""
+    from scipy.spatial import cKDTree
+
+    dense = _resample_closed(poly, 0.05)
+    d, _ = cKDTree(dense).query(pts)
+    return np.where(_inside(poly, pts), -d, d)
+
+
+def _edge_on_profiles(t: NDArray, dep: NDArray, tau: float, prm: MeasureParams
+                      ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Per profile (depth below the lid along a rim normal, sampled at ``t``, outward positive):
+    the lip — the outermost-scoring downward crossing of ``tau`` above the local skin level, moved
+    out along the wall's tangent to where it meets the skin level —, its weight (how deep the
+    surface is 1-3 mm inside it: no wall, no evidence), a code (0 edge, 1 deep over the whole
+    band, 2 flat over the whole band or no data) and the skin level outside the lip."""
+    dt = float(t[1] - t[0])
+    n, m = dep.shape
+    edge = np.full(n, np.nan)
+    level = np.zeros(n)
+    weight = np.zeros(n)
+    kind = np.full(n, 2, np.int8)
+    k_out0, k_out1 = int(round(0.5 / dt)), int(round(2.5 / dt))
+    k_in0, k_in1 = int(round(1.0 / dt)), int(round(3.0 / dt))
+    k_fit = int(round(prm.refine_wall_run_mm / dt))
+    span = max(prm.refine_full_mm - prm.refine_flat_mm, 1e-6)
+    for i in range(n):
+        d = dep[i]
+        ok = np.isfinite(d)
+        if ok.sum() < 0.5 * m:
+            continue
+        above = ok & (d > tau)
+        cross = np.flatnonzero(above[:-1] & ok[1:] & (d[1:] <= tau))
+        if len(cross) == 0:
+            if above[ok].all():
+                kind[i] = 1
+            continue
+        best, best_score, best_base = -1, -np.inf, 0.0
+        for jj in cross:
+            j = int(jj)
+            outer = d[j + 1 + k_out0: j + 1 + k_out1]
+            outer = outer[np.isfinite(outer)]
+            base = float(np.median(outer)) if len(outer) else 0.0
+            inner = d[max(0, j - k_in1): max(0, j - k_in0) + 1]
+            inner = inner[np.isfinite(inner)]
+            if not len(inner):
+                continue
+            score = float(inner.max()) - base - 0.05 * abs(float(t[j]))
+            if score > best_score:
+                best, best_score, best_base = j, score, base
+        if best < 0:
+            continue
+        j, base = best, best_base
+        tc = t[j] + (d[j] - tau) / max(d[j] - d[j + 1], 1e-9) * dt
+        # the wall just inside the crossing, extended to the skin level (unbiased for a straight
+        # wall rounded by the voxel fusion, where the crossing itself lies inside the lip)
+        seg = np.arange(max(0, j - k_fit), j + 1)
+        seg = seg[np.isfinite(d[seg]) & (d[seg] - base <= tau + prm.refine_wall_fit_mm)]
+        te = tc
+        if len(seg) >= 2:
+            slope, icpt = np.polyfit(t[seg], d[seg], 1)
+            if slope < -1e-3:
+                te = float(np.clip((base - icpt) / slope, tc, tc + prm.refine_wall_run_mm))
+        edge[i] = te
+        level[i] = base
+        kind[i] = 0
+        weight[i] = float(np.clip((best_score + 0.05 * abs(float(t[j])) - prm.refine_flat_mm) / span, 0.0, 1.0))
+    return edge, weight, kind, level
+
+
+def _lip_on_wall(rim: NDArray, nrm: NDArray, edge: NDArray, level: NDArray, tau: float, pts: NDArray,
+                 depth: NDArray, prm: MeasureParams) -> NDArray:
+    """The lip where the wall meets the skin: the visible points of the wall beside each node (a
+    ribbon ``refine_ribbon_mm`` wide along the normal), their offset along the normal fitted as a
+    straight line of their depth between ``tau`` and ``tau + refine_wall_depth_mm`` and taken at the
+    skin level. A vertical wall's points stand on the lip line; the top-facing profile alone puts the
+    lip at the last skin point, up to a voxel outside it; wall points farther out than that (an
+    undercut's, under the skin) are left out. Nodes with too few wall points keep ``edge``."""
+    from scipy.spatial import cKDTree
+
+    out = edge.copy()
+    todo = np.flatnonzero(np.isfinite(edge))
+    if not len(todo):
+        return out
+    tree = cKDTree(pts)
+    centre = rim[todo] + edge[todo, None] * nrm[todo]
+    R = prm.refine_wall_run_mm + prm.refine_ribbon_mm + 1.0
+    for i, idx in zip(todo, tree.query_ball_point(centre, R)):
+        if len(idx) < 4:
+            continue
+        idx = np.asarray(idx)
+        rel = pts[idx] - rim[i]
+        tn = rel @ nrm[i]
+        lat = rel @ np.array([-nrm[i, 1], nrm[i, 0]])
+        d = depth[idx] - level[i]
+        sel = ((np.abs(lat) < prm.refine_ribbon_mm) & (d >= tau) & (d <= tau + prm.refine_wall_depth_mm)
+               & (tn >= edge[i] - prm.refine_wall_run_mm - 1.0) & (tn <= edge[i] + 0.25))
+        if sel.sum() < 4 or np.ptp(d[sel]) < 0.3 * prm.refine_wall_depth_mm:
+            continue
+        c, a = np.polyfit(d[sel], tn[sel], 1)
+        out[i] = float(np.clip(a + c * 0.0, edge[i] - 1.0, edge[i] + 1.0))
+    return out
+
+
+def _simple_loop(poly: NDArray, prm: MeasureParams) -> NDArray:
+    """The outer edge of the region a moved rim encloses, as one simple closed curve: nodes moved
+    along converging normals (a notch in the colour label pushed out) cross and leave small loops,
+    which would count in the perimeter. Rasterised at ``raster_mm``, the region's 0.5 iso-line."""
+    import contourpy
+
+    r = prm.raster_mm
+    lo, hi = poly.min(axis=0) - 2.0, poly.max(axis=0) + 2.0
+    gu, gv = np.arange(lo[0], hi[0] + r, r), np.arange(lo[1], hi[1] + r, r)
+    GU, GV = np.meshgrid(gu, gv)
+    ind = _inside(poly, np.column_stack([GU.ravel(), GV.ravel()])).reshape(GU.shape).astype(np.float64)
+    lines = contourpy.contour_generator(gu, gv, ind, line_type=contourpy.LineType.Separate).lines(0.5)
+    best = None
+    for ln in lines:
+        pts = np.asarray(ln, dtype=np.float64)
+        if len(pts) > 3 and np.linalg.norm(pts[0] - pts[-1]) < 1e-9:
+            pts = pts[:-1]
+        if len(pts) >= 8 and (best is None or abs(_shoelace(pts)) > abs(_shoelace(best))):
+            best = pts
+    if best is None:
+        return poly
+    if _shoelace(best) < 0:
+        best = best[::-1]
+    out = _resample_closed(best, r)
+    out = _lowpass_closed(out, prm.boundary_cutoff_mm)
+    return _resample_closed(out, prm.boundary_spacing_mm)
+
+
+def _smooth_offsets(rim: NDArray, nrm: NDArray, target: NDArray, w: NDArray, prior: NDArray, lo: NDArray,
+                    hi: NDArray, prm: MeasureParams) -> NDArray:
+    """The snake's step: offsets ``s`` of the nodes along their normals (x = rim + s n) minimising
+    w (s - edge)^2 / sg^2 + (1 - w) (s - prior)^2 / sc^2 + (l / h)^4 |second difference of x|^2 / sg^2
+    — a stiff contour (seed 000's smoothing energy, on the contour's own shape, so the colour label's
+    wiggles are not kept) pulled to the lip where the wall is deep enough to show it and left on the
+    colour label where it is not. Linear residuals, a robust (soft-L1) loss on the lip term:
+    SciPy's ``least_squares`` (trf, sparse, bounded)."""
+    from scipy import sparse
+    from scipy.optimize import least_squares
+
+    n = len(target)
+    h = _closed_length(rim) / n
+    sg, sc = prm.refine_sigma_mm, prm.colour_error_mm
+    has = np.isfinite(target)
+    tgt = np.where(has, target, 0.0)
+    wd = np.where(has, np.sqrt(w), 0.0) / sg
+    wp = np.sqrt(np.clip(1.0 - np.where(has, w, 0.0), 0.02, 1.0)) / sc
+    k = (prm.refine_smooth_mm / h) ** 2 / sg
+    d2 = sparse.diags([1.0, -2.0, 1.0], [-1, 0, 1], shape=(n, n), format="lil")
+    d2[0, n - 1] = 1.0
+    d2[n - 1, 0] = 1.0
+    d2 = d2.tocsr()
+    eye = sparse.identity(n, format="csr")
+    A = sparse.vstack([sparse.diags(wd) @ eye, sparse.diags(wp) @ eye,
+                       k * (d2 @ sparse.diags(nrm[:, 0])), k * (d2 @ sparse.diags(nrm[:, 1]))]).tocsr()
+    b = np.concatenate([wd * tgt, wp * prior, -k * (d2 @ rim[:, 0]), -k * (d2 @ rim[:, 1])])
+
+    def fun(s: NDArray) -> NDArray:
+        return np.asarray(A @ s - b)
+
+    c2 = prm.refine_robust ** 2
+
+    def loss(z: NDArray) -> NDArray:
+        # soft-L1 on the data term only (a lip found on the wrong feature is an outlier); the prior
+        # and the stiffness stay quadratic, or the robust loss would let the contour zigzag
+        out = np.empty((3, len(z)))
+        out[0], out[1], out[2] = z, 1.0, 0.0
+        zd = z[:n] / c2
+        root = np.sqrt(1.0 + zd)
+        out[0, :n] = 2.0 * c2 * (root - 1.0)
+        out[1, :n] = 1.0 / root
+        out[2, :n] = -0.5 / (c2 * root ** 3)
+        return out
+
+    x0 = np.clip(np.where(has & (w > 0.5), tgt, prior), lo + 1e-6, hi - 1e-6)
+    sol = least_squares(fun, x0, jac=lambda s: A, bounds=(lo, hi), method="trf", loss=loss, tr_solver="lsmr",
+                        max_nfev=100)
+    return np.asarray(sol.x)
+
+
+def _refine_rim(rim0: NDArray, q: NDArray, nh: NDArray | None, lid: Callable[[NDArray], NDArray], noise_mm: float,
+                prm: MeasureParams) -> tuple[NDArray, dict[str, Any], NDArray]:
+    """Move the colour label's rim along its normals to the lip the geometry shows (a few snake
+    passes, each within ``refine_band_mm``, all within ``refine_max_move_mm`` of the colour rim).
+    Returns the rim, the figures for the report, and a per-node boundary error (mm)."""
+    from scipy.interpolate import LinearNDInterpolator
+
+    pad = prm.refine_max_move_mm + prm.refine_band_mm + 0.5  # inside the lid's table (``_cached``)
+    lo_b, hi_b = rim0.min(axis=0) - pad, rim0.max(axis=0) + pad
+    near = np.all((q[:, :2] >= lo_b) & (q[:, :2] <= hi_b), axis=1)
+    qn = q[near]
+    top, visible = _seen_from_above(qn, None if nh is None else nh[near], prm)
+    surf = LinearNDInterpolator(qn[top, :2], qn[top, 2])
+    # every point may be on the wall (the occlusion test would drop a vertical wall under its lip)
+    wall_pts = qn[:, :2]
+    wall_depth = lid(wall_pts) - qn[:, 2]
+
+    def lips(rim: NDArray, nrm: NDArray, dep: NDArray, thr: float) -> tuple[NDArray, NDArray, NDArray]:
+        edge, w, kind, level = _edge_on_profiles(t, dep, thr, prm)
+        if prm.refine_wall_fit:
+            edge = _lip_on_wall(rim, nrm, edge, level, thr, wall_pts, wall_depth, prm)
+        return edge, w, kind
+    tau = max(prm.refine_depth_min_mm, prm.refine_noise_k * noise_mm)
+    B = prm.refine_band_mm
+    t = np.arange(-B, B + 0.5 * prm.refine_step_mm, prm.refine_step_mm)
+    rim = rim0
+    info: dict[str, Any] = {"threshold_mm": float(tau), "noise_mm": float(noise_mm)}
+    for _ in range(max(1, prm.refine_passes)):
+        nrm = _outward_normals(rim)
+        X = (rim[:, None, :] + t[None, :, None] * nrm[:, None, :]).reshape(-1, 2)
+        dep = (lid(X) - surf(X)).reshape(len(rim), len(t))
+        edge, w, kind = lips(rim, nrm, dep, tau)
+        deep = kind == 1  # wound over the whole band: the lip lies further out (a balloon force)
+        edge = np.where(deep, B, edge)
+        w = np.where(deep, prm.refine_deep_weight, w)
+        sd = _signed_distance(rim, rim0)
+        lo = np.maximum(-B, -prm.refine_max_move_mm - sd)
+        hi = np.minimum(B, prm.refine_max_move_mm - sd)
+        lo = np.minimum(lo, hi - 1e-3)
+        s = _smooth_offsets(rim, nrm, edge, w, -sd, lo, hi, prm)
+        rim = _simple_loop(rim + s[:, None] * nrm, prm)
+    # the last pass's evidence, on the final rim: where the lip was found and how well the rim fits it
+    nrm = _outward_normals(rim)
+    X = (rim[:, None, :] + t[None, :, None] * nrm[:, None, :]).reshape(-1, 2)
+    dep = (lid(X) - surf(X)).reshape(len(rim), len(t))
+    edge, w, kind = lips(rim, nrm, dep, tau)
+    edge2, _, _ = lips(rim, nrm, dep, 2.0 * tau)
+    geo = (kind == 0) & (w > 0)
+    move = _signed_distance(rim, rim0)
+    colour_off = -move  # where the colour rim lies along the final normals
+    if geo.sum() >= 8:
+        ww = w[geo]
+        resid = edge[geo]
+        # localisation: the robust scatter of the lips about the smooth rim and their mean offset from
+        # it; definition: half of how far the lip moves when the threshold doubles (a rounded lip)
+        mad = float(np.median(np.abs(resid - np.median(resid)))) * 1.4826
+        bias = float(np.average(resid, weights=ww))
+        both = geo & np.isfinite(edge2)
+        definition = 0.5 * float(abs(np.average(edge2[both] - edge[both], weights=w[both]))) if both.any() else 0.0
+        sigma_geo = float(np.sqrt(mad ** 2 + bias ** 2 + definition ** 2))
+        # the colour label's error, measured where the geometry shows the lip: its offset from the rim
+        colour_err = float(np.sqrt(np.average((colour_off[geo] - 0.0) ** 2, weights=ww)))
+    else:
+        mad = bias = definition = 0.0
+        sigma_geo = prm.refine_sigma_mm
+        colour_err = prm.colour_error_mm
+    wf = np.where(geo, w, 0.0)
+    sigma_node = np.sqrt(wf * sigma_geo ** 2 + (1.0 - wf) * max(colour_err, prm.refine_sigma_mm) ** 2)
+    # varied smoothly along the rim (over ~10 mm), or the moved rims would zigzag and lengthen
+    from scipy.ndimage import uniform_filter1d
+
+    sigma_node = uniform_filter1d(sigma_node, max(1, int(round(10.0 / prm.boundary_spacing_mm))), mode="wrap")
+    info.update({
+        "mean_move_mm": float(np.mean(np.abs(move))), "max_move_mm": float(np.max(np.abs(move))),
+        "mean_signed_move_mm": float(np.mean(move)),
+        "geometric_share": float(np.mean(wf)), "nodes_on_lip": float(np.mean(geo)),
+        "nodes_deep_band": float(np.mean(kind == 1)), "nodes_flat": float(np.mean(kind == 2)),
+        "lip_scatter_mm": mad, "lip_bias_mm": bias, "lip_definition_mm": definition,
+        "lip_error_mm": sigma_geo, "colour_error_mm": colour_err,
+        "boundary_error_mean_mm": float(np.mean(sigma_node)),
+    })
+    return rim, info, sigma_node
+
+
 @dataclass
 class _Surface:
     q: NDArray  # every local point (u, v, h)
@@ -449,6 +770,17 @@ def _measure_rim(s: _Surface, rim_uv: NDArray, *, full: bool) -> dict[str, Any]:
     return out
 
 
+def _fit_lid_stage(q: NDArray, ring: NDArray, prm: MeasureParams) -> tuple[Callable[[NDArray], NDArray], float, float]:
+    """The lid fitted to the ring, its RMS residual there, and a quadric's (is the ring smooth skin?)."""
+    lid_fit = _fit_lid(q[ring], prm) if prm.lid != "delaunay" else _fit_lid(q[ring], MeasureParams(lid="tps"))
+    ring_res = q[ring, 2] - lid_fit(q[ring, :2])
+    lid_rms = float(np.sqrt(np.mean(ring_res ** 2)))
+    # the spline follows whatever the ring does; a quadric shows whether the ring is smooth skin
+    quad = _fit_lid(q[ring], MeasureParams(lid="quadric"))
+    ring_rms_quadric = float(np.sqrt(np.mean((q[ring, 2] - quad(q[ring, :2])) ** 2)))
+    return lid_fit, lid_rms, ring_rms_quadric
+
+
 def _cached(f: Callable[[NDArray], NDArray], rim_uv: NDArray, *, margin: float, step: float
             ) -> Callable[[NDArray], NDArray]:
     """``f`` tabulated on a raster over the rim's box (bilinear in between, ``f`` itself outside):
@@ -507,28 +839,55 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     ring = remap[ring]
     ring, ring_rejected = _reject_sunken_ring(q, ring, prm)
     say(f"lid: {prm.lid} fit to {len(ring)} ring points ({ring_rejected} below the skin left out)")
-    lid_fit = _fit_lid(q[ring], prm) if prm.lid != "delaunay" else _fit_lid(q[ring], MeasureParams(lid="tps"))
-    ring_res = q[ring, 2] - lid_fit(q[ring, :2])
-    lid_rms = float(np.sqrt(np.mean(ring_res ** 2)))
-    # the spline follows whatever the ring does; a quadric shows whether the ring is smooth skin
-    quad = _fit_lid(q[ring], MeasureParams(lid="quadric"))
-    ring_rms_quadric = float(np.sqrt(np.mean((q[ring, 2] - quad(q[ring, :2])) ** 2)))
-    wc = q[label >= 1, :2].mean(axis=0)
-    ang = np.arctan2(q[ring, 1] - wc[1], q[ring, 0] - wc[0])
-    sectors = float(len(np.unique(np.floor((ang + np.pi) / (2 * np.pi) * 36).astype(int) % 36)) / 36)
+    lid_fit, lid_rms, ring_rms_quadric = _fit_lid_stage(q, ring, prm)
     say("boundary: tight label iso-line")
     rim, binfo = _boundary(q, label, prm)
     surf_interp = LinearNDInterpolator(q[:, :2], q[:, 2])
-    lid_fast = _cached(lid_fit, rim, margin=3.0, step=0.5)
+    refining = prm.boundary == "geometry"
+    margin = prm.refine_max_move_mm + prm.refine_band_mm + 1.0 if refining else 3.0
+    lid_fast = _cached(lid_fit, rim, margin=margin, step=0.5)
+    # the label changes between neighbouring fused points, a voxel apart: uniform placement error
+    sigma_voxel = data.voxel_size_m * 1e3 / np.sqrt(12)
+    sigma_node: NDArray | float = prm.boundary_error_mm if prm.boundary_error_mm is not None else sigma_voxel
+    refine: dict[str, Any] = {"method": prm.boundary}
+    colour_rim = rim
+    if refining:
+        say("boundary: moved to the lip on the geometry")
+        nh = None if normals is None else (normals[keep] @ frame.n)
+        rim, refine_info, node_sigma = _refine_rim(colour_rim, q, nh, lid_fast, lid_rms, prm)
+        refine.update(refine_info)
+        if prm.boundary_error_mm is None:
+            sigma_node = np.hypot(node_sigma, sigma_voxel)
+        if prm.refine_ring:
+            # the skin ring again, now from the rim the geometry shows: where the colour label lies inside
+            # the wound, its 'skin' ring began on the wall and the lid sat low
+            sd_all = _signed_distance(q[:, :2], rim)
+            ring2 = np.flatnonzero((sd_all >= prm.ring_inner_mm) & (sd_all <= prm.ring_inner_mm + prm.ring_width_mm)
+                                   & ~((label >= 1) & (sd_all > prm.refine_max_move_mm)))
+            ring2, rejected2 = _reject_sunken_ring(q, ring2, prm)
+            if len(ring2) >= 30:
+                refine["ring_points_before"] = int(len(ring))
+                ring, ring_rejected = ring2, rejected2
+                lid_old = lid_fast
+                lid_fit, lid_rms, ring_rms_quadric = _fit_lid_stage(q, ring, prm)
+                lid_fast = _cached(lid_fit, rim, margin=3.0, step=0.5)
+                refine["lid_change_mm"] = float(np.mean(lid_fast(rim) - lid_old(rim)))
+                say(f"lid: refitted to {len(ring)} ring points outside the refined rim")
+    wc = q[label >= 1, :2].mean(axis=0)
+    ang = np.arctan2(q[ring, 1] - wc[1], q[ring, 0] - wc[0])
+    sectors = float(len(np.unique(np.floor((ang + np.pi) / (2 * np.pi) * 36).astype(int) % 36)) / 36)
     s = _Surface(q, label, tissue, lid_fast, prm, lambda uv: surf_interp(uv))
     say("surfaces and values")
     main = _measure_rim(s, rim, full=True)
-    # the label changes between neighbouring fused points, a voxel apart: uniform placement error
-    sigma_b = prm.boundary_error_mm if prm.boundary_error_mm is not None else data.voxel_size_m * 1e3 / np.sqrt(12)
+    sigma_b = float(np.mean(sigma_node))
     say(f"uncertainty: boundary moved by ±{sigma_b:.2f} mm")
     nrm = _outward_normals(rim)
-    outer = _measure_rim(s, rim + sigma_b * nrm, full=False)
-    inner = _measure_rim(s, rim - sigma_b * nrm, full=False)
+    step = np.asarray(sigma_node, dtype=np.float64).reshape(-1, 1)
+    outer = _measure_rim(s, rim + step * nrm, full=False)
+    inner = _measure_rim(s, rim - step * nrm, full=False)
+    if refining:  # the baseline's figures beside the refined ones: what the refinement changed
+        base = _measure_rim(s, colour_rim, full=False)
+        refine["colour_only"] = {k: float(base[k]) for k in ("perimeter_mm", "area_mm2", "volume_mm3")}
 
     values: dict[str, float | None] = {k: float(main[k]) for k in MAIN_KEYS}
     values.update(volume_grid_mm3=float(main["volume_grid_mm3"]), max_depth_mm=main["max_depth_mm"],
@@ -585,6 +944,10 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     if flags["undermining_suspected"]:
         notes.append(f"{hidden_share:.1%} of the wound points lie under the skin and {overhang or 0:.1%} face away "
                      "from it (undercut walls): an undermined pocket is not measured by the height-field bed")
+    if refine.get("method") == "geometry" and "mean_move_mm" in refine:
+        notes.append(f"the geometry moved the colour label's rim by {refine['mean_move_mm']:.1f} mm on average "
+                     f"(at most {refine['max_move_mm']:.1f} mm; colour label {refine['colour_error_mm']:.1f} mm RMS from the "
+                     f"lip where the wall shows it); the colour label decided {1 - refine['geometric_share']:.0%} of the rim")
     if flags["several_wound_regions"]:
         notes.append(f"{binfo['regions']} separate wound regions in the label; the largest is measured")
     params = {**asdict(prm), "boundary_error_mm": float(sigma_b), "voxel_size_m": data.voxel_size_m,
@@ -597,4 +960,5 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
                                                                    else main["lid_mesh"].vertices[:len(rim), 2]]),
                   lid=main["lid_mesh"], bed=main["bed_mesh"], bed_depth=main["bed_depth"],
                   bed_tissue=main["bed_tissue"], deepest_local=main["deepest_local"], depth_grid=main["depth_grid"],
-                  diagnostics={"boundary": binfo, "length_axis_local": main["length_axis_local"].tolist()})
+                  diagnostics={"boundary": binfo, "length_axis_local": main["length_axis_local"].tolist(),
+                               "boundary_refinement": refine, "colour_rim": colour_rim})

@@ -67,6 +67,20 @@ def _ply(vertices_m: np.ndarray, triangles: np.ndarray | None, extra: dict[str, 
     return buf.getvalue()
 
 
+def _refinement_doc(ref: dict[str, Any]) -> dict[str, Any]:
+    """How far the geometry moved the colour label's rim (mm; signed: + outward), what decided it,
+    the error terms the boundary uncertainty is made of, and the colour-only figures beside."""
+    out: dict[str, Any] = {}
+    for k, v in ref.items():
+        if isinstance(v, dict):
+            out[k] = {kk: float(vv) for kk, vv in v.items()}
+        elif isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool):
+            out[k] = float(v)
+        else:
+            out[k] = v
+    return out
+
+
 def measurement_document(data, r: Result, prm: MeasureParams) -> dict[str, Any]:
     values, unc = r.values, r.uncertainty
     def _num(x: float | None) -> float | None:
@@ -76,10 +90,19 @@ def measurement_document(data, r: Result, prm: MeasureParams) -> dict[str, Any]:
         k: {"value": _num(values.get(k)), "uncertainty": _num(unc.get(k))} for k in _UNIT_KEYS if k in values}
     f = r.frame
     m = data.manifest
-    summary = (f"Boundary from the {'tight' if data.format_version >= 2 else 'inflated (format 1)'} wound label, "
-               f"low-passed at {prm.boundary_cutoff_mm:g} mm; virtual skin: {prm.lid}; volume by signed tetrahedra of "
-               "the closed lid + bed surface (grid integration as cross-check); uncertainties from the boundary "
-               f"moved by ±{r.params['boundary_error_mm']:.2f} mm, the lid fit residual and the two volume methods.")
+    label_name = 'tight' if data.format_version >= 2 else 'inflated (format 1)'
+    ref = r.diagnostics.get("boundary_refinement") or {"method": prm.boundary}
+    if ref.get("method") == "geometry":
+        how = (f"Boundary from the {label_name} wound label, moved along its normals to the lip where the surface "
+               f"leaves the virtual skin (an active contour on depth below the skin, within ±{prm.refine_band_mm:g} mm "
+               f"per pass; mean move {ref['mean_move_mm']:.2f} mm, max {ref['max_move_mm']:.2f} mm; the geometry "
+               f"decided {ref['geometric_share']:.0%} of the rim, the colour label the rest)")
+    else:
+        how = f"Boundary from the {label_name} wound label (colour only)"
+    summary = (f"{how}, low-passed at {prm.boundary_cutoff_mm:g} mm; virtual skin: {prm.lid}; volume by signed tetrahedra "
+               "of the closed lid + bed surface (grid integration as cross-check); uncertainties from the boundary "
+               f"moved by ±{r.params['boundary_error_mm']:.2f} mm (on average along the rim), the lid fit residual and "
+               "the two volume methods.")
     doc: dict[str, Any] = {
         "format": FORMAT, "format_version": FORMAT_VERSION,
         "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds").replace("+00:00", "Z"),
@@ -87,6 +110,7 @@ def measurement_document(data, r: Result, prm: MeasureParams) -> dict[str, Any]:
                    "end_time_utc": m.get("end_time_utc"), "complete": m.get("complete")},
         "software": {d: _version(d) for d in ("woundscan", "numpy", "scipy", "matplotlib", "contourpy", "plyfile")},
         "measurements": meas,
+        "boundary_refinement": _refinement_doc(ref),
         "tissue_area_fraction": r.tissue_area_fraction,
         "flags": r.flags,
         "notes": r.notes,

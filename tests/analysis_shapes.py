@@ -81,9 +81,26 @@ def flat_patch(a: float = 18.0, b: float = 12.0) -> Shape:
                  a + 22.0, truth)
 
 
+SHAPE_OFFSET_M = np.array([0.45, -0.05, -0.12])  # somewhere in front of the robot base, m
+SHAPE_EULER_DEG = (25.0, -15.0, 40.0)  # a patient is not lying along the base axes
+
+
+def shape_rotation(rotate: bool = True) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("xyz", SHAPE_EULER_DEG, degrees=True).as_matrix() if rotate else np.eye(3)
+
+
+def to_shape_mm(p_base_m: np.ndarray, *, rotate: bool = True) -> np.ndarray:
+    """Base-frame points (m) back into the shape's own frame (mm), where h(x, y) and inside(x, y) hold."""
+    return ((np.asarray(p_base_m) - SHAPE_OFFSET_M) @ shape_rotation(rotate)) * 1e3
+
+
 def fused_cloud(shape: Shape, *, voxel_mm: float = 1.0, spacing_mm: float = 0.2, seed: int = 0,
-                rotate: bool = True):
-    """Points (m, base frame), normals, labels of the shape after 1 mm voxel fusion."""
+                rotate: bool = True, label_inside: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None):
+    """Points (m, base frame), normals, labels of the shape after 1 mm voxel fusion. ``label_inside``
+    (default the shape's own region) is where the colour label says wound: an eroded or dilated
+    region stands for a detector whose mask misses the lip."""
     rng = np.random.default_rng(seed)
     L = shape.half_extent_mm
     g = np.arange(-L, L, spacing_mm)
@@ -97,17 +114,12 @@ def fused_cloud(shape: Shape, *, voxel_mm: float = 1.0, spacing_mm: float = 0.2,
     nrm = np.column_stack([-hx, -hy, np.ones_like(x)])
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     p = np.column_stack([x, y, z])
-    wound = shape.inside(x, y)
+    wound = (label_inside or shape.inside)(x, y)
     tissue = (shape.tissue(x, y) if shape.tissue is not None else np.ones_like(x)).astype(np.int64)
     tissue = np.where(wound, tissue, 0)
     P, N, T, W = voxel_fuse(p, nrm, wound, tissue, voxel_mm, rng)
-    R = np.eye(3)
-    t0 = np.array([0.45, -0.05, -0.12])  # somewhere in front of the robot base, m
-    if rotate:  # a patient is not lying along the base axes
-        from scipy.spatial.transform import Rotation
-
-        R = Rotation.from_euler("xyz", [25, -15, 40], degrees=True).as_matrix()
-    P_base = (P * 1e-3) @ R.T + t0
+    R = shape_rotation(rotate)
+    P_base = (P * 1e-3) @ R.T + SHAPE_OFFSET_M
     return P_base, N @ R.T, T.astype(np.int32), W
 
 
