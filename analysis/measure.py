@@ -61,10 +61,10 @@ class MeasureParams:
     boundary_cutoff_mm: float = 5.0  # boundary wiggles shorter than this are staircase, not wound
     boundary_spacing_mm: float = 0.5
     boundary_error_mm: float | None = None  # default: voxel / sqrt(12) (colour) or from the refinement (geometry)
-    # the rim: "colour" = the tight label's iso-line (the default for now, see docs/decisions/0007);
+    # the rim: "colour" = the tight label's iso-line (the baseline, see docs/decisions/0007);
     # "geometry" = that rim moved along its normals to the lip where the surface leaves the virtual skin,
     # the colour label kept where the surface is flat
-    boundary: str = "colour"
+    boundary: str = "geometry"
     refine_band_mm: float = 4.0  # search band along the normals, each pass
     refine_max_move_mm: float = 6.0  # no node ends farther than this from the colour rim
     refine_passes: int = 4  # each from the last pass's rim, with fresh normals

@@ -134,7 +134,7 @@ def test_measurements_json_reports_the_refinement(tmp_path):
     assert ref["mean_move_mm"] == pytest.approx(GROW_MM, abs=0.4) and ref["max_move_mm"] >= ref["mean_move_mm"]
     assert set(ref["colour_only"]) >= {"perimeter_mm", "area_mm2", "volume_mm3"}
     assert doc["method"]["boundary"] == "geometry"
-    # the colour-only baseline (today's default) says so
-    base = analyze(bundle, tmp_path / "colour").document
+    # the colour-only baseline says so
+    base = analyze(bundle, tmp_path / "colour", params=MeasureParams(boundary="colour")).document
     assert base["boundary_refinement"]["method"] == "colour"
     assert base["measurements"]["area_mm2"]["value"] < doc["measurements"]["area_mm2"]["value"]
