@@ -178,8 +178,10 @@ class Daemon:
             if root.getEffectiveLevel() > level:
                 root.setLevel(level)
             root.addHandler(self._log_handler)
-        self._telemetry_task = asyncio.get_running_loop().create_task(self._telemetry(), name="daemon-telemetry")
+        # before the telemetry starts: its statuses would say "connecting" meanwhile (a monitor counting
+        # them took one of those for the daemon's answer)
         await self.compute.warmed(self.cfg.arm.connect_timeout_s)
+        self._telemetry_task = asyncio.get_running_loop().create_task(self._telemetry(), name="daemon-telemetry")
         # a latched SAFE from the previous run (or a crash) holds until an operator acknowledges
         self.state = DaemonState.SAFE if self.supervisor.is_safe_state else DaemonState.READY
         # a status to answer the status queryable with from the moment the daemon says it is ready
