@@ -32,3 +32,23 @@ def test_synthetic_tier_table_and_json(tmp_path, capsys):
     assert abs(exact["depth_error_mm"]) < 1.0
     spoiled = next(r for r in doc["runs"] if r["tier"] == "synthetic inflated+noisy")
     assert spoiled["measured"]["area_mm2"] > exact["measured"]["area_mm2"]  # the inflated label is bigger
+
+
+def test_end_to_end_scans_take_the_given_config(tmp_path, monkeypatch, capsys):
+    """`--config` reaches every end-to-end scan (a shared host needs bench.toml's timing limits); a
+    missing file is named before any scan starts."""
+    from pathlib import Path
+
+    seen = []
+
+    def fake_tier(phantoms, seeds, workdir, *, extra_args=None, log=print):
+        seen.append((phantoms, seeds, list(extra_args or [])))
+        return []
+
+    monkeypatch.setattr(ev, "end_to_end_tier", fake_tier)
+    bench = Path(__file__).resolve().parents[1] / "bench.toml"
+    main(["analyze-eval", "--tier", "end-to-end", "--e2e-phantom", "seymour-stage3", "--seeds", "0",
+          "--config", str(bench), "--workdir", str(tmp_path)])
+    assert seen == [(["seymour-stage3"], [0], ["--config", str(bench)])]
+    assert main(["analyze-eval", "--tier", "end-to-end", "--config", str(tmp_path / "nope.toml")]) == 1
+    assert "nope.toml: no such file" in capsys.readouterr().err and len(seen) == 1

@@ -25,6 +25,9 @@ def register(sub) -> None:
     p.add_argument("--flip", type=float, default=0.05, help="synthetic: label flip rate near the boundary (0.05)")
     p.add_argument("--workdir", type=Path, default=None, help="where bundles go (default: a temporary directory)")
     p.add_argument("--json", type=Path, default=None, help="also write the runs and the summary as JSON")
+    p.add_argument("--config", type=Path, default=None,
+                   help="end-to-end: the station config the scans run with (e.g. bench.toml, whose timing limits "
+                        "a shared host sustains; default: the product's)")
     p.set_defaults(func=_run)
 
 
@@ -38,6 +41,10 @@ def _run(args: argparse.Namespace) -> int:
         from woundscan.core.errors import ConfigError
 
         raise ConfigError(f"unknown phantom(s) {', '.join(unknown)} (known: {', '.join(phantom_names())})")
+    if args.config is not None and not args.config.is_file():
+        from woundscan.core.errors import ConfigError
+
+        raise ConfigError(f"--config {args.config}: no such file")
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     tmp = None
     if args.workdir is None:
@@ -56,7 +63,8 @@ def _run(args: argparse.Namespace) -> int:
             rows += ev.synthetic_tier(names, work, inflate_mm=args.inflate_mm, noise_mm=args.noise_mm,
                                       flip=args.flip, log=log)
         if args.tier in ("all", "end-to-end"):
-            rows += ev.end_to_end_tier(args.e2e_phantom or names, seeds, work, log=log)
+            extra = ["--config", str(args.config)] if args.config is not None else []
+            rows += ev.end_to_end_tier(args.e2e_phantom or names, seeds, work, extra_args=extra, log=log)
         summary = ev.summarise(rows)
         print(ev.format_table(summary))
         if args.json:
