@@ -185,46 +185,15 @@ def phantom_cloud(name: str, *, spacing_mm: float = 0.25, tilt_deg: float = 30.0
     (Open3D) along the wound normal and four directions tilted by ``tilt_deg`` (what those views
     see, occlusion included: an undermined pocket stays mostly hidden), then 1 mm voxel fusion.
     Returns points (m, base frame), normals, labels, wound mask and the phantom's ground truth."""
-    import open3d as o3d
-
     from woundscan.mocks import phantoms
+    from woundscan.mocks.phantoms.visits import raycast_views, scene_triangles
 
     scene = phantoms.build_phantom(name)
     gt = scene.ground_truth
-    V = scene.vertices_base() * 1e3
-    F = scene.triangles
-    tl = scene.labels[F].max(axis=1)
-    tw = scene.wound_ids[F].max(axis=1) if scene.wound_ids is not None else np.ones(len(F), int)
     c = np.asarray(gt["wound_center_base"]) * 1e3
-    n = np.asarray(gt["wound_normal_base"], dtype=float)
-    n /= np.linalg.norm(n)
     radius = np.linalg.norm(np.asarray(gt["rim_base"]) * 1e3 - c, axis=1).max() + 30.0
-    rs = o3d.t.geometry.RaycastingScene()
-    rs.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    e1 = np.cross(n, [1.0, 0, 0]) if abs(n[0]) < 0.9 else np.cross(n, [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n, e1)
-    g = np.arange(-radius, radius, spacing_mm)
-    GU, GV = np.meshgrid(g, g)
-    grid = c + GU.reshape(-1, 1) * e1 + GV.reshape(-1, 1) * e2
-    t = np.radians(tilt_deg)
-    dirs = [n] + [np.cos(t) * n + np.sin(t) * a for a in (e1, -e1, e2, -e2)]
-    pts, nrm, lab = [], [], []
-    for d in dirs:
-        origin = grid + 200.0 * d
-        rays = np.hstack([origin, np.tile(-d, (len(origin), 1))]).astype(np.float32)
-        hit = rs.cast_rays(o3d.core.Tensor(rays))
-        th = hit["t_hit"].numpy()
-        ok = np.isfinite(th)
-        ids = hit["primitive_ids"].numpy()[ok].astype(np.int64)
-        p = origin[ok] - th[ok, None] * d
-        inside = np.linalg.norm(p - c, axis=1) < radius
-        pts.append(p[inside])
-        nn = hit["primitive_normals"].numpy()[ok][inside]
-        nn = np.where((nn @ d)[:, None] > 0, nn, -nn)
-        nrm.append(nn)
-        lab.append(np.where(tw[ids[inside]] == 1, tl[ids[inside]], 0))
-    p, nm, lb = np.vstack(pts), np.vstack(nrm), np.concatenate(lab)
+    p, nm, lb, _ = raycast_views(*scene_triangles(scene), center_mm=c, normal=gt["wound_normal_base"],
+                                 radius_mm=radius, spacing_mm=spacing_mm, tilt_deg=tilt_deg)
     P, N, T, W = voxel_fuse(p, nm, lb >= 1, lb, 1.0, np.random.default_rng(seed))
     truth = {k: v for k, v in gt.items() if k != "rim_base"}
     return P * 1e-3, N, T, W, truth

@@ -84,45 +84,17 @@ def _voxel_fuse(p: NDArray, nrm: NDArray, lab: NDArray, voxel_mm: float, rng) ->
 
 def phantom_views_cloud(name: str, *, seed: int = 0, spacing_mm: float = 0.25, tilt_deg: float = 30.0):
     """The phantom as five orthographic ray-cast views fuse it: points (mm, base), normals, labels, truth."""
-    import open3d as o3d
-
     from woundscan.mocks import phantoms
+    from woundscan.mocks.phantoms.visits import raycast_views, scene_triangles
 
     scene = phantoms.build_phantom(name, seed)
     gt = scene.ground_truth
-    V = scene.vertices_base() * 1e3
-    F = scene.triangles
-    tl = scene.labels[F].max(axis=1)
-    tw = scene.wound_ids[F].max(axis=1) if scene.wound_ids is not None else np.ones(len(F), int)
-    target = int(gt.get("target_wound_id", 1))
     c = np.asarray(gt["wound_center_base"]) * 1e3
-    n = np.asarray(gt["wound_normal_base"], dtype=float)
-    n /= np.linalg.norm(n)
     radius = np.linalg.norm(np.asarray(gt["rim_base"]) * 1e3 - c, axis=1).max() + 30.0
-    rs = o3d.t.geometry.RaycastingScene()
-    rs.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
-    e1 = np.cross(n, [1.0, 0, 0]) if abs(n[0]) < 0.9 else np.cross(n, [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n, e1)
-    g = np.arange(-radius, radius, spacing_mm)
-    GU, GV = np.meshgrid(g, g)
-    grid = c + GU.reshape(-1, 1) * e1 + GV.reshape(-1, 1) * e2
-    t = np.radians(tilt_deg)
-    pts, nrm, lab = [], [], []
-    for d in [n] + [np.cos(t) * n + np.sin(t) * a for a in (e1, -e1, e2, -e2)]:
-        origin = grid + 200.0 * d
-        rays = np.hstack([origin, np.tile(-d, (len(origin), 1))]).astype(np.float32)
-        hit = rs.cast_rays(o3d.core.Tensor(rays))
-        th = hit["t_hit"].numpy()
-        ok = np.isfinite(th)
-        ids = hit["primitive_ids"].numpy()[ok].astype(np.int64)
-        p = origin[ok] - th[ok, None] * d
-        inside = np.linalg.norm(p - c, axis=1) < radius
-        nn = hit["primitive_normals"].numpy()[ok][inside]
-        nrm.append(np.where((nn @ d)[:, None] > 0, nn, -nn))
-        pts.append(p[inside])
-        lab.append(np.where(tw[ids[inside]] == target, tl[ids[inside]], 0))
-    P, N, T = _voxel_fuse(np.vstack(pts), np.vstack(nrm), np.concatenate(lab), 1.0, np.random.default_rng(seed))
+    p, nrm, lab, _ = raycast_views(*scene_triangles(scene), center_mm=c, normal=gt["wound_normal_base"],
+                                   radius_mm=radius, spacing_mm=spacing_mm, tilt_deg=tilt_deg,
+                                   target_id=int(gt.get("target_wound_id", 1)))
+    P, N, T = _voxel_fuse(p, nrm, lab, 1.0, np.random.default_rng(seed))
     return P, N, T, {k: v for k, v in gt.items() if k != "rim_base"}
 
 

@@ -48,21 +48,23 @@ def _fuse(p, n, lab, col, voxel_mm, rng):
     return P, N, T.astype(np.int32), W, np.clip(C, 0, 255).astype(np.uint8)
 
 
-def scene_cloud(scene, T_place=None, *, center_base, normal_base, radius_mm: float, spacing_mm: float = 0.3,
-                tilt_deg: float = 30.0, directions=("n", "+e1", "-e1", "+e2", "-e2"), seed: int = 0):
-    """Points (m, base frame after ``T_place``), normals, labels, wound mask, colours."""
+TILTED = ("n", "+e1", "-e1", "+e2", "-e2")  # along the wound normal, then tilted toward ±e1, ±e2
+
+
+def raycast_views(V_mm, F, tri_label, tri_wound, *, center_mm, normal, radius_mm: float, spacing_mm: float,
+                  tilt_deg: float = 30.0, directions=TILTED, standoff_mm: float = 200.0, target_id: int = 1,
+                  colors=None):
+    """Orthographic Open3D ray casts of the mesh ``(V_mm, F)`` over a square grid about ``center_mm``
+    (radius ``radius_mm``), one per named direction: the hits within the radius, unfused. Returns
+    points (mm), normals (facing the rays), labels (0 off the ``target_id`` wound) and, with vertex
+    ``colors``, the colours interpolated at each hit (else None)."""
     import open3d as o3d
 
-    T_place = np.eye(4) if T_place is None else np.asarray(T_place)
-    V = apply(T_place, scene.vertices_base()) * 1e3
-    F = scene.triangles
-    tl = scene.labels[F].max(axis=1)
-    tw = scene.wound_ids[F].max(axis=1) if scene.wound_ids is not None else np.ones(len(F), int)
-    c = apply(T_place, np.asarray(center_base, float)[None, :])[0] * 1e3
-    n = T_place[:3, :3] @ np.asarray(normal_base, float)
-    n /= np.linalg.norm(n)
+    c = np.asarray(center_mm, dtype=np.float64)
+    n = np.asarray(normal, dtype=np.float64)
+    n = n / np.linalg.norm(n)
     rs = o3d.t.geometry.RaycastingScene()
-    rs.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
+    rs.add_triangles(o3d.core.Tensor(np.asarray(V_mm).astype(np.float32)), o3d.core.Tensor(F.astype(np.uint32)))
     e1 = np.cross(n, [1.0, 0, 0]) if abs(n[0]) < 0.9 else np.cross(n, [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
@@ -72,29 +74,48 @@ def scene_cloud(scene, T_place=None, *, center_base, normal_base, radius_mm: flo
     t = np.radians(tilt_deg)
     named = {"n": n, "+e1": np.cos(t) * n + np.sin(t) * e1, "-e1": np.cos(t) * n - np.sin(t) * e1,
              "+e2": np.cos(t) * n + np.sin(t) * e2, "-e2": np.cos(t) * n - np.sin(t) * e2}
-    cols = scene.colors.astype(np.float64)
+    cols = None if colors is None else np.asarray(colors, dtype=np.float64)
     pts, nrm, lab, col = [], [], [], []
     for key in directions:
         d = named[key]
-        origin = grid + 300.0 * d
+        origin = grid + standoff_mm * d
         rays = np.hstack([origin, np.tile(-d, (len(origin), 1))]).astype(np.float32)
         hit = rs.cast_rays(o3d.core.Tensor(rays))
         th = hit["t_hit"].numpy()
         ok = np.isfinite(th)
-        ids = hit["primitive_ids"].numpy()[ok].astype(np.int64)
-        uv = hit["primitive_uvs"].numpy()[ok]
         p = origin[ok] - th[ok, None] * d
         inside = np.linalg.norm(p - c, axis=1) < radius_mm
-        ids, uv, p = ids[inside], uv[inside], p[inside]
-        pts.append(p)
+        ids = hit["primitive_ids"].numpy()[ok].astype(np.int64)[inside]
+        pts.append(p[inside])
         nn = hit["primitive_normals"].numpy()[ok][inside]
         nrm.append(np.where((nn @ d)[:, None] > 0, nn, -nn))
-        lab.append(np.where(tw[ids] == 1, tl[ids], 0))
-        tri = F[ids]
-        w = np.column_stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
-        col.append(np.einsum("ij,ijk->ik", w, cols[tri]))
-    P, N, T, W, C = _fuse(np.vstack(pts), np.vstack(nrm), np.concatenate(lab), np.vstack(col), 1.0,
-                          np.random.default_rng(seed))
+        lab.append(np.where(tri_wound[ids] == target_id, tri_label[ids], 0))
+        if cols is not None:
+            uv = hit["primitive_uvs"].numpy()[ok][inside]
+            w = np.column_stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+            col.append(np.einsum("ij,ijk->ik", w, cols[F[ids]]))
+    return np.vstack(pts), np.vstack(nrm), np.concatenate(lab), (np.vstack(col) if cols is not None else None)
+
+
+def scene_triangles(scene, T_place=None):
+    """(vertices in mm, base frame after ``T_place``; triangles; per-triangle label; per-triangle lesion id)."""
+    T_place = np.eye(4) if T_place is None else np.asarray(T_place)
+    F = scene.triangles
+    tw = scene.wound_ids[F].max(axis=1) if scene.wound_ids is not None else np.ones(len(F), int)
+    return apply(T_place, scene.vertices_base()) * 1e3, F, scene.labels[F].max(axis=1), tw
+
+
+def scene_cloud(scene, T_place=None, *, center_base, normal_base, radius_mm: float, spacing_mm: float = 0.3,
+                tilt_deg: float = 30.0, directions=TILTED, seed: int = 0):
+    """Points (m, base frame after ``T_place``), normals, labels, wound mask, colours."""
+    T_place = np.eye(4) if T_place is None else np.asarray(T_place)
+    V, F, tl, tw = scene_triangles(scene, T_place)
+    c = apply(T_place, np.asarray(center_base, float)[None, :])[0] * 1e3
+    n = T_place[:3, :3] @ np.asarray(normal_base, float)
+    p, nrm, lab, col = raycast_views(V, F, tl, tw, center_mm=c, normal=n, radius_mm=radius_mm,
+                                     spacing_mm=spacing_mm, tilt_deg=tilt_deg, directions=directions,
+                                     standoff_mm=300.0, colors=scene.colors)
+    P, N, T, W, C = _fuse(p, nrm, lab, col, 1.0, np.random.default_rng(seed))
     return P * 1e-3, N, T, W, C
 
 
