@@ -17,6 +17,8 @@ from typing import Callable
 import numpy as np
 from scipy import integrate, special
 
+from woundscan.mocks.phantoms.visits import voxel_fuse
+
 
 @dataclass
 class Shape:
@@ -121,30 +123,6 @@ def fused_cloud(shape: Shape, *, voxel_mm: float = 1.0, spacing_mm: float = 0.2,
     R = shape_rotation(rotate)
     P_base = (P * 1e-3) @ R.T + SHAPE_OFFSET_M
     return P_base, N @ R.T, T.astype(np.int32), W
-
-
-def voxel_fuse(p, nrm, wound, tissue, voxel_mm, rng):
-    """Points averaged per voxel (as the model's fusion does), normals renormalised, wound label
-    and tissue class by majority."""
-    off = rng.uniform(0, voxel_mm, 3)
-    keys = np.floor((p + off) / voxel_mm).astype(np.int64)
-    _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    n = len(cnt)
-
-    def mean(a):
-        return np.column_stack([np.bincount(inv, a[:, k], n) for k in range(a.shape[1])]) / cnt[:, None]
-
-    P = mean(p)
-    N = mean(nrm)
-    N /= np.linalg.norm(N, axis=1, keepdims=True)
-    W = np.bincount(inv, wound.astype(float), n) / cnt > 0.5
-    T = np.zeros(n, np.int64)
-    for t in np.unique(tissue):
-        share = np.bincount(inv, (tissue == t).astype(float), n) / cnt
-        T = np.where(share > 0.5, t, T)
-    T = np.where(W, np.maximum(T, 1), 0)
-    return P, N, T.astype(np.int32), W
 
 
 def write_bundle(out: Path, shape: Shape, *, version: int = 2, **kw) -> Path:

@@ -64,28 +64,10 @@ def phantom_names() -> list[str]:
     return names()
 
 
-def _voxel_fuse(p: NDArray, nrm: NDArray, lab: NDArray, voxel_mm: float, rng) -> tuple[NDArray, NDArray, NDArray]:
-    off = rng.uniform(0, voxel_mm, 3)
-    keys = np.floor((p + off) / voxel_mm).astype(np.int64)
-    _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.ravel()
-    n = len(cnt)
-    P = np.column_stack([np.bincount(inv, p[:, k], n) for k in range(3)]) / cnt[:, None]
-    N = np.column_stack([np.bincount(inv, nrm[:, k], n) for k in range(3)]) / cnt[:, None]
-    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
-    W = np.bincount(inv, (lab >= 1).astype(float), n) / cnt > 0.5
-    T = np.zeros(n, np.int64)
-    for t in np.unique(lab):
-        share = np.bincount(inv, (lab == t).astype(float), n) / cnt
-        T = np.where(share > 0.5, t, T)
-    T = np.where(W, np.maximum(T, 1), 0)
-    return P, N, T
-
-
 def phantom_views_cloud(name: str, *, seed: int = 0, spacing_mm: float = 0.25, tilt_deg: float = 30.0):
     """The phantom as five orthographic ray-cast views fuse it: points (mm, base), normals, labels, truth."""
     from woundscan.mocks import phantoms
-    from woundscan.mocks.phantoms.visits import raycast_views, scene_triangles
+    from woundscan.mocks.phantoms.visits import raycast_views, scene_triangles, voxel_fuse
 
     scene = phantoms.build_phantom(name, seed)
     gt = scene.ground_truth
@@ -94,7 +76,7 @@ def phantom_views_cloud(name: str, *, seed: int = 0, spacing_mm: float = 0.25, t
     p, nrm, lab, _ = raycast_views(*scene_triangles(scene), center_mm=c, normal=gt["wound_normal_base"],
                                    radius_mm=radius, spacing_mm=spacing_mm, tilt_deg=tilt_deg,
                                    target_id=int(gt.get("target_wound_id", 1)))
-    P, N, T = _voxel_fuse(p, nrm, lab, 1.0, np.random.default_rng(seed))
+    P, N, T, _ = voxel_fuse(p, nrm, lab >= 1, lab, 1.0, np.random.default_rng(seed))
     return P, N, T, {k: v for k, v in gt.items() if k != "rim_base"}
 
 

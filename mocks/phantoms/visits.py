@@ -27,7 +27,10 @@ def placement(yaw_deg: float, shift_m, about) -> np.ndarray:
     return T
 
 
-def _fuse(p, n, lab, col, voxel_mm, rng):
+def voxel_fuse(p, nrm, wound, tissue, voxel_mm, rng, colors=None):
+    """Points averaged per voxel (grid offset drawn from ``rng``, as the model's fusion does), normals
+    renormalised, wound mask and tissue class by majority (a wound voxel's class at least 1). Returns
+    (points, normals, tissue, wound) and, given ``colors``, their per-voxel means as uint8 too."""
     off = rng.uniform(0, voxel_mm, 3)
     keys = np.floor((p + off) / voxel_mm).astype(np.int64)
     _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
@@ -37,15 +40,17 @@ def _fuse(p, n, lab, col, voxel_mm, rng):
     def mean(a):
         return np.column_stack([np.bincount(inv, a[:, k], m) for k in range(a.shape[1])]) / cnt[:, None]
 
-    P, N, C = mean(p), mean(n), mean(col.astype(float))
-    N /= np.linalg.norm(N, axis=1, keepdims=True)
-    W = np.bincount(inv, (lab >= 1).astype(float), m) / cnt > 0.5
+    P, N = mean(p), mean(nrm)
+    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    W = np.bincount(inv, np.asarray(wound).astype(float), m) / cnt > 0.5
     T = np.zeros(m, np.int64)
-    for t in np.unique(lab):
-        share = np.bincount(inv, (lab == t).astype(float), m) / cnt
+    for t in np.unique(tissue):
+        share = np.bincount(inv, (tissue == t).astype(float), m) / cnt
         T = np.where(share > 0.5, t, T)
-    T = np.where(W, np.maximum(T, 1), 0)
-    return P, N, T.astype(np.int32), W, np.clip(C, 0, 255).astype(np.uint8)
+    T = np.where(W, np.maximum(T, 1), 0).astype(np.int32)
+    if colors is None:
+        return P, N, T, W
+    return P, N, T, W, np.clip(mean(np.asarray(colors).astype(float)), 0, 255).astype(np.uint8)
 
 
 TILTED = ("n", "+e1", "-e1", "+e2", "-e2")  # along the wound normal, then tilted toward ±e1, ±e2
@@ -115,7 +120,7 @@ def scene_cloud(scene, T_place=None, *, center_base, normal_base, radius_mm: flo
     p, nrm, lab, col = raycast_views(V, F, tl, tw, center_mm=c, normal=n, radius_mm=radius_mm,
                                      spacing_mm=spacing_mm, tilt_deg=tilt_deg, directions=directions,
                                      standoff_mm=300.0, colors=scene.colors)
-    P, N, T, W, C = _fuse(p, nrm, lab, col, 1.0, np.random.default_rng(seed))
+    P, N, T, W, C = voxel_fuse(p, nrm, lab >= 1, lab, 1.0, np.random.default_rng(seed), colors=col)
     return P * 1e-3, N, T, W, C
 
 
