@@ -490,6 +490,24 @@ class TrajectoryGate:
         ev.report.times_s["total"] = time.perf_counter() - t_start
         return ev.report
 
+    def segment_violations(self, q_from: ArrayLike, q_to: ArrayLike, context: GateContext | None = None, *,
+                           rules: frozenset[str] = frozenset({"workspace", "keep_out", "standoff"}),
+                           spacing_m: float = 0.002) -> list[Violation]:
+        """What ``rules`` find along the straight joint-space segment ``q_from`` → ``q_to`` — the path a
+        phase-synchronised rest-to-rest move takes (``woundscan.drivers.kinova.motion.plan_ptp``) —
+        sampled so no robot point moves more than ``spacing_m`` between samples. For planners: a view
+        whose segment breaks a rule here is one the gate would refuse to move to."""
+        q0 = np.asarray(q_from, dtype=np.float64).reshape(-1)
+        q1 = np.asarray(q_to, dtype=np.float64).reshape(-1)
+        bound = float(np.abs(q1 - q0) @ self.reach_m)
+        n = max(2, math.ceil(bound / spacing_m) + 1)
+        q = q0 + np.linspace(0.0, 1.0, n)[:, None] * (q1 - q0)
+        # the sample times only have to satisfy the structure rule; no time-dependent rule is run
+        t = np.arange(n) * min(self.config.gate.max_sample_period_s, self.config.gate.max_duration_s / n)
+        zeros = np.zeros_like(q)
+        return self.evaluate(JointTrajectory(t, q, zeros, zeros), q0, context, stop_at_first=True,
+                             rules=set(rules)).violations
+
     def collision_samples(self, trajectory: JointTrajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(configurations, times) where collisions are checked: consecutive ones at most
         ``check_spacing_m`` of robot motion apart (see module docstring), first and last included."""

@@ -207,6 +207,18 @@ class ZonesConfig(StrictModel):
     def keep_out(self) -> list[BoxZone | CylinderZone]:
         return [*self.bed, *self.patient, *self.fixtures]
 
+    def tightened(self, margin_m: float) -> "ZonesConfig":
+        """These zones with ``margin_m`` more standoff, keep-out clearance and workspace clearance: what
+        a planner checks its paths against, so a path it finds clear at the limit is not refused by the
+        gate for sampling its own (real) trajectory a little differently."""
+        ws = self.workspace
+        lo = tuple(v + margin_m for v in ws.lo)
+        hi = tuple(v - margin_m for v in ws.hi)
+        return self.model_copy(update={
+            "workspace": ws.model_copy(update={"lo": lo, "hi": hi}),
+            "keep_out_margin_m": self.keep_out_margin_m + margin_m,
+            "min_standoff_m": self.min_standoff_m + margin_m})
+
 
 def min_signed_distance(zones: list[BoxZone | CylinderZone], points: NDArray[np.float64]
                         ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:

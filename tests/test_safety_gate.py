@@ -207,7 +207,9 @@ def test_joint_velocity_acceleration_and_jerk(gate, view_q):
     err = _reject(gate, fast)
     assert err.rule == "joint_velocity" and abs(err.values["value"]) > err.values["limit"]
     v_ok = np.full(7, 0.3)
-    hi_acc = plan_ptp(HOME, view_q, MotionProfile(np.full(7, 1.2), np.full(7, 4.0), np.full(7, 60.0)))
+    # above every joint's limit (3 / 5 rad/s²): with phase synchronisation only the slowest joint of a
+    # move reaches the profile's acceleration
+    hi_acc = plan_ptp(HOME, view_q, MotionProfile(np.full(7, 1.2), np.full(7, 6.0), np.full(7, 60.0)))
     err = _reject(gate, hi_acc)
     assert err.rule == "joint_acceleration" and abs(err.values["value"]) > gate.config.joints.acceleration_rad_s2[0]
     hi_jerk = plan_ptp(HOME, view_q, MotionProfile(v_ok, np.full(7, 1.0), np.full(7, 60.0)))

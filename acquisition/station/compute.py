@@ -82,6 +82,8 @@ class ScanSetup:
     preview_voxel_m: float
     max_joint_step_rad: float = 2.0
     path_margin_m: float = 0.02
+    safety_cfg: Any = None  # woundscan.safety.limits.SafetyConfig: the gate's zones, checked along view paths
+    path_zone_margin_m: float = 0.005
 
 
 @dataclass
@@ -239,11 +241,32 @@ def _w_new_scan(setup: ScanSetup) -> None:
     ik = ViewIK(kin, CollisionModel(kin, setup.obstacles), setup.view_ik_cfg, skin_points=setup.skin_points)
     path_collision = CollisionModel(kin, setup.obstacles, CollisionConfig(
         env_margin_m=setup.path_margin_m, self_margin_m=setup.path_margin_m))
-    reach = NearbyViewIK(ik, setup.max_joint_step_rad, path_collision)
+    segment_check = None
+    if setup.safety_cfg is not None:
+        segment_check = gate_segment_check(setup.safety_cfg, kin, setup.obstacles, setup.path_zone_margin_m,
+                                           lambda: ik.skin_points)
+    reach = NearbyViewIK(ik, setup.max_joint_step_rad, path_collision, segment_check=segment_check)
     _STATE.clear()
     _STATE.update(setup=setup, kin=kin, ik=ik, detector=make_detector(setup.detector_cfg),
                   model=ReconstructionModel(Box(setup.voi_lo, setup.voi_hi), setup.model_cfg),
                   planner=NbvPlanner(setup.planner_cfg, reach))
+
+
+def gate_segment_check(safety_cfg, kin, obstacles, margin_m: float, skin_points):
+    """(q0, q1) -> "" or the first thing the gate's zone rules (workspace, keep-out, standoff) find on the
+    straight joint segment between them, with zones ``margin_m`` tighter than the gate's; ``skin_points``
+    gives the current skin cloud."""
+    from woundscan.drivers.kinova.collision import CollisionModel
+    from woundscan.safety.gate import GateContext, TrajectoryGate
+
+    cfg = safety_cfg.model_copy(update={"zones": safety_cfg.zones.tightened(margin_m)})
+    gate = TrajectoryGate(cfg, kin, CollisionModel(kin, obstacles))
+
+    def check(q0, q1) -> str:
+        # 5 mm between samples: a distance can dip at most 2.5 mm between two, inside the margin
+        found = gate.segment_violations(q0, q1, GateContext(skin_points=skin_points()), spacing_m=0.005)
+        return f"{found[0].rule}: {found[0].message}" if found else ""
+    return check
 
 
 class NearbyViewIK:
@@ -254,11 +277,13 @@ class NearbyViewIK:
     workspace and the gate refuses it. Treating such views as unreachable lets the planner pick the
     spherical alternative that *is* reachable from here (seed 001's own fallback)."""
 
-    def __init__(self, ik, max_joint_step_rad: float, path_collision=None, path_step_rad: float = 0.05) -> None:
+    def __init__(self, ik, max_joint_step_rad: float, path_collision=None, path_step_rad: float = 0.05,
+                 segment_check=None) -> None:
         self.ik = ik
         self.max_step = max_joint_step_rad
         self.path_collision = path_collision
         self.path_step = path_step_rad
+        self.segment_check = segment_check  # (q0, q1) -> "" or what the gate's zone rules find on the way
 
     def solve(self, T_base_scanner, q_seed=None):
         q = self.ik.solve(T_base_scanner, q_seed)
@@ -276,6 +301,10 @@ class NearbyViewIK:
             for s in np.linspace(0.0, 1.0, n)[1:-1]:
                 if self.path_collision.in_collision(q0 + s * (q - q0)):
                     return None
+        # the gate checks the standoff, keep-out and workspace along the whole move, not only at the
+        # view: a move between two views near the standoff limit can dip below it on the way
+        if self.segment_check is not None and self.segment_check(q0, q):
+            return None
         return q
 
 

@@ -412,6 +412,10 @@ class ViewIK:
         self.collision.set_skin_points(points)
         self._skin = None if points is None else np.asarray(points, dtype=np.float64).reshape(-1, 3)
 
+    @property
+    def skin_points(self) -> NDArray[np.float64] | None:
+        return self._skin
+
     def acceptable(self, q: ArrayLike) -> str:
         """"" if ``q`` is within limits, collision-free and keeps the standoff; else the reason."""
         q = np.asarray(q, dtype=np.float64)

@@ -217,6 +217,9 @@ def plan_ptp(q0: ArrayLike, q1: ArrayLike, limits: MotionLimitsConfig | MotionPr
     inp.max_jerk = prof.jerk_rad_s3.tolist()
     # a whole number of command periods: the final sample is exactly the target state
     inp.duration_discretization = ruckig.DurationDiscretization.Discrete
+    # every joint on one scaled profile: a move from rest follows the straight joint-space segment the
+    # planner checked (time synchronisation strays up to 0.04 rad from it), at the same duration
+    inp.synchronization = ruckig.Synchronization.Phase
     if min_duration_s is not None:
         if not (min_duration_s >= 0 and math.isfinite(min_duration_s)):
             raise ValueError(f"plan_ptp: min_duration_s must be a finite non-negative number, got {min_duration_s}")
