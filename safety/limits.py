@@ -173,3 +173,10 @@ class SafetyConfig(StrictModel):
     patient_speed: PatientSpeedConfig = PatientSpeedConfig()
     zones: ZonesConfig = ZonesConfig()
     gate: GateConfig = GateConfig()
+
+    def tightened(self, margin_m: float) -> "SafetyConfig":
+        """The gate's geometry with ``margin_m`` more clearance everywhere (zones, collision margin): what a
+        planner checks its paths against, so a path it finds clear at the limit is not refused by the
+        gate for sampling the real trajectory a little differently."""
+        g = self.gate.model_copy(update={"collision_margin_m": self.gate.collision_margin_m + margin_m})
+        return self.model_copy(update={"zones": self.zones.tightened(margin_m), "gate": g})

@@ -208,9 +208,8 @@ class ZonesConfig(StrictModel):
         return [*self.bed, *self.patient, *self.fixtures]
 
     def tightened(self, margin_m: float) -> "ZonesConfig":
-        """These zones with ``margin_m`` more standoff, keep-out clearance and workspace clearance: what
-        a planner checks its paths against, so a path it finds clear at the limit is not refused by the
-        gate for sampling its own (real) trajectory a little differently."""
+        """These zones with ``margin_m`` more standoff, keep-out clearance and workspace clearance
+        (``SafetyConfig.tightened``)."""
         ws = self.workspace
         lo = tuple(v + margin_m for v in ws.lo)
         hi = tuple(v - margin_m for v in ws.hi)

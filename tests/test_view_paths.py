@@ -119,3 +119,16 @@ def test_the_planner_margin_refuses_a_path_just_inside_the_gate(gate, kin):
     assert gate.segment_violations(Q0, Q1, GateContext(skin_points=skin)) == []
     check = gate_segment_check(SafetyConfig(), kin, bench_obstacles(), 0.005, lambda: skin)
     assert check(Q0, Q1).startswith("standoff")
+
+
+def test_the_planner_check_finds_an_obstacle_between_the_views(kin):
+    """The gate's collision rule runs on the segment too, at the gate's own spacing: an obstacle the arm
+    passes through between two clear views refuses the view."""
+    from woundscan.drivers.kinova.collision import Obstacle
+
+    c = kin.fk_frame(0.5 * (Q0 + Q1), "flange")[:3, 3]
+    post = Obstacle.box_from_bounds("post", c - 0.02, c + 0.02)
+    skin = _dip_skin(kin, 1.2)
+    check = gate_segment_check(SafetyConfig(), kin, [*bench_obstacles(), post], 0.005, lambda: skin)
+    assert check(Q0, Q1).startswith("collision")
+    assert check(Q0, Q0 + 0.1 * (Q1 - Q0)) == ""  # the first tenth of the way is clear

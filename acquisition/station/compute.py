@@ -253,18 +253,19 @@ def _w_new_scan(setup: ScanSetup) -> None:
 
 
 def gate_segment_check(safety_cfg, kin, obstacles, margin_m: float, skin_points):
-    """(q0, q1) -> "" or the first thing the gate's zone rules (workspace, keep-out, standoff) find on the
-    straight joint segment between them, with zones ``margin_m`` tighter than the gate's; ``skin_points``
-    gives the current skin cloud."""
+    """(q0, q1) -> "" or the first thing the gate's geometry rules (workspace, keep-out, standoff,
+    collision) find on the straight joint segment between them, everything ``margin_m`` tighter than
+    the gate; ``skin_points`` gives the current skin cloud."""
     from woundscan.drivers.kinova.collision import CollisionModel
     from woundscan.safety.gate import GateContext, TrajectoryGate
 
-    cfg = safety_cfg.model_copy(update={"zones": safety_cfg.zones.tightened(margin_m)})
-    gate = TrajectoryGate(cfg, kin, CollisionModel(kin, obstacles))
+    gate = TrajectoryGate(safety_cfg.tightened(margin_m), kin, CollisionModel(kin, obstacles))
+    rules = frozenset({"workspace", "keep_out", "standoff", "collision"})
 
     def check(q0, q1) -> str:
         # 5 mm between samples: a distance can dip at most 2.5 mm between two, inside the margin
-        found = gate.segment_violations(q0, q1, GateContext(skin_points=skin_points()), spacing_m=0.005)
+        found = gate.segment_violations(q0, q1, GateContext(skin_points=skin_points()), rules=rules,
+                                        spacing_m=0.005)
         return f"{found[0].rule}: {found[0].message}" if found else ""
     return check
 
@@ -301,8 +302,8 @@ class NearbyViewIK:
             for s in np.linspace(0.0, 1.0, n)[1:-1]:
                 if self.path_collision.in_collision(q0 + s * (q - q0)):
                     return None
-        # the gate checks the standoff, keep-out and workspace along the whole move, not only at the
-        # view: a move between two views near the standoff limit can dip below it on the way
+        # the gate checks the standoff, zones and collisions along the whole move at its own spacing:
+        # a move between two views near the standoff limit can dip below it on the way
         if self.segment_check is not None and self.segment_check(q0, q):
             return None
         return q
