@@ -68,10 +68,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", nargs="*", default=PHANTOMS)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--no-baseline", action="store_true", help="only today's settings (a quick look, no ratios)")
     a = ap.parse_args(argv)
     root = a.out or Path(tempfile.mkdtemp(prefix="bench_scan_time_"))
     for scene in a.scene:
         new = run(scene, root / scene / "new", [])
+        if a.no_baseline:
+            print(f"{scene}\n  new      {fmt(new)}")
+            sys.stdout.flush()
+            continue
         base = run(scene, root / scene / "baseline", BASELINE)
         print(f"{scene}\n  new      {fmt(new)}\n  baseline {fmt(base)}")
         if new.get("hold_s") and base.get("hold_s"):
