@@ -503,7 +503,7 @@ class TrajectoryGate:
         n = max(2, math.ceil(bound / spacing_m) + 1)
         q = q0 + np.linspace(0.0, 1.0, n)[:, None] * (q1 - q0)
         # the sample times only have to satisfy the structure rule; no time-dependent rule is run
-        t = np.arange(n) * min(self.config.gate.max_sample_period_s, self.config.gate.max_duration_s / n)
+        t = np.arange(n, dtype=np.float64) * min(self.config.gate.max_sample_period_s, self.config.gate.max_duration_s / n)
         zeros = np.zeros_like(q)
         return self.evaluate(JointTrajectory(t, q, zeros, zeros), q0, context, stop_at_first=True,
                              rules=set(rules)).violations

@@ -120,3 +120,21 @@ def arm_socket():
     d = Path(tempfile.mkdtemp(prefix="ws-arm-"))
     yield f"unix:{d / 'arm.sock'}"
     shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def kin():
+    """The nominal Gen3 model (a module's tests share one: building it loads the URDF)."""
+    from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+
+    return Gen3Kinematics()
+
+
+@pytest.fixture(scope="module")
+def gate(kin):
+    """The product's gate with default limits over the bench's obstacles."""
+    from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
+    from woundscan.safety.gate import TrajectoryGate
+    from woundscan.safety.limits import SafetyConfig
+
+    return TrajectoryGate(SafetyConfig(), kin, CollisionModel(kin, bench_obstacles()))

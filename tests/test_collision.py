@@ -19,11 +19,6 @@ WOUND = np.array([0.45, 0.0, -0.15])  # bench geometry: skin 0.15 m above the ma
 
 
 @pytest.fixture(scope="module")
-def kin() -> Gen3Kinematics:
-    return Gen3Kinematics()
-
-
-@pytest.fixture(scope="module")
 def bench(kin) -> CollisionModel:
     return CollisionModel(kin, bench_obstacles())
 

@@ -11,11 +11,8 @@ import pytest
 
 from woundscan.core.trajectory import JointTrajectory
 from woundscan.drivers.kinova.pb import arm_pb2 as pb
-from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
-from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 from woundscan.mocks.arm_sim import GEN3_POSITION_LIMIT_RAD, ArmSimConfig, SimGen3Backend
-from woundscan.safety.gate import RECOVERY_RULES, RULES, GateRejection, TrajectoryGate
-from woundscan.safety.limits import SafetyConfig
+from woundscan.safety.gate import RECOVERY_RULES, RULES, GateRejection
 
 DEG = math.pi / 180
 HOME = np.array([0.0, 15 * DEG, math.pi, -130 * DEG, 0.0, 55 * DEG, math.pi / 2])
@@ -31,12 +28,6 @@ def quintic(q0, q1, T, dt=0.01) -> JointTrajectory:
     a = (60 * s - 180 * s**2 + 120 * s**3) / T**2
     d = np.asarray(q1, float) - np.asarray(q0, float)
     return JointTrajectory(t, np.asarray(q0, float) + np.outer(p, d), np.outer(v, d), np.outer(a, d))
-
-
-@pytest.fixture(scope="module")
-def gate():
-    kin = Gen3Kinematics()
-    return TrajectoryGate(SafetyConfig(), kin, CollisionModel(kin, bench_obstacles()))
 
 
 def _reject(fn, *a, **kw) -> GateRejection:

@@ -36,11 +36,6 @@ def dh_fk(q: np.ndarray) -> np.ndarray:
     return T
 
 
-@pytest.fixture(scope="module")
-def kin() -> Gen3Kinematics:
-    return Gen3Kinematics()
-
-
 def _random_q(rng: np.random.Generator, k: Gen3Kinematics, margin: float = 0.05) -> np.ndarray:
     lim = k.limits.shrunk(margin)
     cont = np.isin(np.arange(DOF), CONTINUOUS_JOINTS)

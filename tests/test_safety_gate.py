@@ -30,16 +30,6 @@ FOLDED = np.array([0.0, 0.767, 3.142, -2.175, 0.0, -1.957, 1.571])
 
 
 @pytest.fixture(scope="module")
-def kin():
-    return Gen3Kinematics()
-
-
-@pytest.fixture(scope="module")
-def gate(kin):
-    return TrajectoryGate(SafetyConfig(), kin, CollisionModel(kin, bench_obstacles()))
-
-
-@pytest.fixture(scope="module")
 def view_q(kin):
     r = kin.solve_view((np.array([0.45, 0.0, 0.45]), np.array([0.0, 0.0, -1.0])), HOME)
     assert r.success

@@ -14,21 +14,12 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from woundscan.core.trajectory import JointTrajectory
-from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
-from woundscan.drivers.kinova.kinematics import Gen3Kinematics
-from woundscan.safety.gate import RULES, GateContext, TrajectoryGate, _Evaluation
-from woundscan.safety.limits import SafetyConfig
+from woundscan.safety.gate import RULES, GateContext, _Evaluation
 
 DOF = 7
 N = 6
 RULE = {r.name: r for r in RULES}
 SETTINGS = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-
-
-@pytest.fixture(scope="module")
-def gate():
-    kin = Gen3Kinematics()
-    return TrajectoryGate(SafetyConfig(), kin, CollisionModel(kin, bench_obstacles()))
 
 
 def _run(gate, name, t, q, qd, qdd, measured):

@@ -18,7 +18,6 @@ import pytest
 from woundscan.mocks.pb import sim_truth_pb2 as sim_pb
 from woundscan.drivers.kinova.client import ArmAborted, ArmClient
 from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
-from woundscan.drivers.kinova.kinematics import Gen3Kinematics
 from woundscan.drivers.kinova.launcher import ArmServerProcess
 from woundscan.drivers.kinova.motion import MotionLimitsConfig, plan_ptp
 from woundscan.core.trajectory import GateBypassError
@@ -49,11 +48,6 @@ def server(tmp_path_factory):
     yield proc
     proc.stop()
     proc.close()
-
-
-@pytest.fixture(scope="module")
-def kin():
-    return Gen3Kinematics()
 
 
 @pytest.fixture

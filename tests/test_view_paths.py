@@ -14,24 +14,13 @@ import pytest
 
 from woundscan.acquisition.station.compute import NearbyViewIK, gate_segment_check
 from woundscan.core.trajectory import JointTrajectory
-from woundscan.drivers.kinova.collision import CollisionModel, bench_obstacles
-from woundscan.drivers.kinova.kinematics import Gen3Kinematics
+from woundscan.drivers.kinova.collision import bench_obstacles
 from woundscan.drivers.kinova.motion import MotionLimitsConfig, plan_ptp
-from woundscan.safety.gate import GateContext, TrajectoryGate
+from woundscan.safety.gate import GateContext
 from woundscan.safety.limits import SafetyConfig
 
 Q0 = np.radians([60.0, 20.0, 180.0, -110.0, 0.0, 50.0, 90.0])
 Q1 = np.radians([-60.0, 20.0, 180.0, -110.0, 0.0, 50.0, 90.0])
-
-
-@pytest.fixture(scope="module")
-def kin():
-    return Gen3Kinematics()
-
-
-@pytest.fixture(scope="module")
-def gate(kin):
-    return TrajectoryGate(SafetyConfig(), kin, CollisionModel(kin, bench_obstacles()))
 
 
 def _standoff(gate, q, skin) -> float:
