@@ -87,6 +87,11 @@ class MeasureParams:
     refine_up_cos: float = 0.5  # points facing up more than this (cosine with the skin normal) form the top surface
     refine_occlude_radius_mm: float = 0.6  # ... unless another point this close in the plane ...
     refine_occlude_drop_mm: float = 1.5  # ... lies this much higher (a pocket's floor under the skin)
+    # max depth from a local weighted quadric of the bed (Gaussian sigma, window radius) at the vertices
+    # this close to the deepest one; 0 = the deepest vertex itself (docs/decisions/0008)
+    depth_fit_mm: float = 0.75
+    depth_window_mm: float = 2.0
+    depth_candidates_mm: float = 2.0
     lid_mesh_mm: float = 1.0
     grid_mm: float = 0.25  # volume grid integration / coverage samples
     coverage_radius_mm: float = 1.5  # a bed sample is measured if a point lies this close (in the plane)
@@ -733,13 +738,15 @@ def _measure_rim(s: _Surface, rim_uv: NDArray, *, full: bool) -> dict[str, Any]:
     perp = np.array([-d[1], d[0]])
     out["width_mm"] = float(np.ptp(rim_uv @ perp))
     out["length_axis_local"] = d
-    # depth
+    # depth: the deepest point of the bed as a local quadric sees it (the deepest single point is
+    # the noisiest one: +0.3 ... +1.0 mm on the bench's glossy wound beds, docs/decisions/0008)
     bed_depth = lid(bed.vertices[:, :2]) - bed.vertices[:, 2]
     bed_depth[:nr] = 0.0
-    kmax = int(np.argmax(bed_depth))
-    out["max_depth_mm"] = float(bed_depth[kmax])
+    kmax, dmax, dsd = _deepest(bed.vertices[nr:, :2], bed_depth[nr:], prm)
+    out["max_depth_mm"], out["max_depth_fit_sd_mm"] = dmax, dsd
     out["mean_depth_mm"] = out["volume_mm3"] / max(out["projected_area_mm2"], 1e-9)
-    out["deepest_local"] = bed.vertices[kmax].copy()
+    out["deepest_local"] = bed.vertices[nr + kmax].copy() if kmax >= 0 else bed.vertices[0].copy()
+    out["deepest_local"][2] = float(lid(out["deepest_local"][None, :2])[0]) - dmax
     # measured share: bed samples with a point close by in the plane
     tree = cKDTree(s.q[:, :2])
     dist, nn = tree.query(c_in, distance_upper_bound=prm.coverage_radius_mm)
@@ -768,6 +775,43 @@ def _measure_rim(s: _Surface, rim_uv: NDArray, *, full: bool) -> dict[str, Any]:
     flat[idx[ok]] = depth_c[ok]
     out["depth_grid"] = {"u": GU[0], "v": GV[:, 0], "depth": flat.reshape(GU.shape)}
     return out
+
+
+def _deepest(uv: NDArray, depth: NDArray, prm: MeasureParams) -> tuple[int, float, float]:
+    """(vertex, depth, its noise sd) of the deepest bed point after a local weighted quadric fit.
+
+    The fit's intercept at each candidate vertex replaces the vertex's own depth: the max of n noisy
+    samples overshoots by ~σ·sqrt(2 ln n), the fit's intercept by a fraction of that, and a quadric
+    keeps a bowl's curvature (a local mean would flatten the peak). The window is the smallest a quadric
+    fits over on 1 mm voxels: wider, it smooths the real 1-2 mm relief of a floor away."""
+    from scipy.spatial import cKDTree
+
+    if len(depth) == 0:
+        return -1, 0.0, 0.0
+    raw = int(np.argmax(depth))
+    if prm.depth_fit_mm <= 0:
+        return raw, float(depth[raw]), 0.0
+    cand = np.flatnonzero(depth > depth[raw] - prm.depth_candidates_mm)
+    tree = cKDTree(uv)
+    best, best_d, best_sd = raw, -np.inf, 0.0
+    for i, nb in zip(cand, tree.query_ball_point(uv[cand], prm.depth_window_mm)):
+        nb = np.asarray(nb)
+        if len(nb) < 12:  # a quadric (6 terms) with some noise averaging
+            continue
+        x = uv[nb] - uv[i]
+        sw = np.exp(-0.25 * (x ** 2).sum(axis=1) / prm.depth_fit_mm ** 2)  # sqrt of the Gaussian weight
+        A = np.column_stack([np.ones(len(nb)), x[:, 0], x[:, 1], x[:, 0] ** 2, x[:, 0] * x[:, 1], x[:, 1] ** 2])
+        coef, *_ = np.linalg.lstsq(A * sw[:, None], depth[nb] * sw, rcond=None)
+        # never deeper than the window's deepest point (a wall in the window can tip the quadric)
+        d = min(float(coef[0]), float(depth[nb].max()))
+        if d > best_d:
+            w = sw ** 2
+            noise2 = float(np.sum(w * (depth[nb] - A @ coef) ** 2) / np.sum(w)) * len(nb) / (len(nb) - 6)
+            g = np.linalg.pinv(A * sw[:, None])[0] * sw  # the intercept as weights on the samples
+            best, best_d, best_sd = int(i), d, float(np.sqrt(noise2 * np.sum(g ** 2)))
+    if not np.isfinite(best_d):  # too sparse a bed for the fit anywhere
+        return raw, float(depth[raw]), 0.0
+    return best, best_d, best_sd
 
 
 def _fit_lid_stage(q: NDArray, ring: NDArray, prm: MeasureParams) -> tuple[Callable[[NDArray], NDArray], float, float]:
@@ -901,7 +945,7 @@ def measure(data: BundleData, prm: MeasureParams | None = None,
     vol_unc = float(np.sqrt(vol_boundary ** 2 + (lid_rms * main["projected_area_mm2"]) ** 2 + (vol_methods / 2) ** 2))
     unc["volume_mm3"] = vol_unc
     point_err = data.voxel_size_m * 1e3 / np.sqrt(12.0)
-    unc["max_depth_mm"] = float(np.hypot(lid_rms, point_err))
+    unc["max_depth_mm"] = float(np.sqrt(lid_rms ** 2 + point_err ** 2 + main["max_depth_fit_sd_mm"] ** 2))
     unc["mean_depth_mm"] = vol_unc / max(main["projected_area_mm2"], 1e-9)
 
     notes = list(data.warnings)

@@ -99,10 +99,12 @@ def to_shape_mm(p_base_m: np.ndarray, *, rotate: bool = True) -> np.ndarray:
 
 
 def fused_cloud(shape: Shape, *, voxel_mm: float = 1.0, spacing_mm: float = 0.2, seed: int = 0,
-                rotate: bool = True, label_inside: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None):
+                rotate: bool = True, label_inside: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                bed_noise_mm: float = 0.0):
     """Points (m, base frame), normals, labels of the shape after 1 mm voxel fusion. ``label_inside``
     (default the shape's own region) is where the colour label says wound: an eroded or dilated
-    region stands for a detector whose mask misses the lip."""
+    region stands for a detector whose mask misses the lip. ``bed_noise_mm``: white Gaussian noise
+    along the normal on the fused wound points (the bench's glossy beds: ~0.3 mm, the skin ~0.07 mm)."""
     rng = np.random.default_rng(seed)
     L = shape.half_extent_mm
     g = np.arange(-L, L, spacing_mm)
@@ -120,6 +122,8 @@ def fused_cloud(shape: Shape, *, voxel_mm: float = 1.0, spacing_mm: float = 0.2,
     tissue = (shape.tissue(x, y) if shape.tissue is not None else np.ones_like(x)).astype(np.int64)
     tissue = np.where(wound, tissue, 0)
     P, N, T, W = voxel_fuse(p, nrm, wound, tissue, voxel_mm, rng)
+    if bed_noise_mm > 0:
+        P = P + np.where(W, rng.normal(0.0, bed_noise_mm, len(P)), 0.0)[:, None] * N
     R = shape_rotation(rotate)
     P_base = (P * 1e-3) @ R.T + SHAPE_OFFSET_M
     return P_base, N @ R.T, T.astype(np.int32), W
