@@ -174,9 +174,9 @@ class SafetyConfig(StrictModel):
     zones: ZonesConfig = ZonesConfig()
     gate: GateConfig = GateConfig()
 
-    def tightened(self, margin_m: float) -> "SafetyConfig":
-        """The gate's geometry with ``margin_m`` more clearance everywhere (zones, collision margin): what a
-        planner checks its paths against, so a path it finds clear at the limit is not refused by the
-        gate for sampling the real trajectory a little differently."""
-        g = self.gate.model_copy(update={"collision_margin_m": self.gate.collision_margin_m + margin_m})
-        return self.model_copy(update={"zones": self.zones.tightened(margin_m), "gate": g})
+    def tightened(self, zones_m: float, collision_m: float) -> "SafetyConfig":
+        """The gate's geometry with ``zones_m`` more clearance from every zone and the skin and
+        ``collision_m`` more collision margin: what a planner checks its sampled paths against, so that a
+        path it finds clear is clear at every point, whichever samples the gate takes."""
+        g = self.gate.model_copy(update={"collision_margin_m": self.gate.collision_margin_m + collision_m})
+        return self.model_copy(update={"zones": self.zones.tightened(zones_m), "gate": g})

@@ -81,11 +81,11 @@ class _FixedIK:
         return self.q.copy()
 
 
-@pytest.mark.parametrize("margin_m", [0.0, 0.005])
-def test_reachability_refuses_a_view_whose_move_the_gate_would_refuse(kin, margin_m):
+@pytest.mark.parametrize("spacing_m", [0.002, 0.004])
+def test_reachability_refuses_a_view_whose_move_the_gate_would_refuse(kin, spacing_m):
     skin = _dip_skin(kin, 0.45)
     ik = _FixedIK(Q1, skin)
-    check = gate_segment_check(SafetyConfig(), kin, bench_obstacles(), margin_m, lambda: ik.skin_points)
+    check = gate_segment_check(SafetyConfig(), kin, bench_obstacles(), lambda: ik.skin_points, spacing_m)
     reach = NearbyViewIK(ik, max_joint_step_rad=2.5, segment_check=check)
     assert reach.solve(np.eye(4), Q0) is None
     assert "standoff" in check(Q0, Q1)
@@ -95,7 +95,7 @@ def test_reachability_refuses_a_view_whose_move_the_gate_would_refuse(kin, margi
 
 def test_the_planner_margin_refuses_a_path_just_inside_the_gate(gate, kin):
     """A segment the gate just passes (closest approach within a millimetre beyond its standoff) is
-    refused by the planner's check 5 mm tighter: plans keep clear of the judge's line."""
+    refused by the planner's check, whose zones are half its 4 mm sample spacing tighter."""
     lo, hi = 0.3, 0.8
     for _ in range(20):  # the offset at which the gate's verdict on the segment flips
         x = 0.5 * (lo + hi)
@@ -106,8 +106,33 @@ def test_the_planner_margin_refuses_a_path_just_inside_the_gate(gate, kin):
     assert hi - lo < 1e-3
     skin = _dip_skin(kin, hi)
     assert gate.segment_violations(Q0, Q1, GateContext(skin_points=skin)) == []
-    check = gate_segment_check(SafetyConfig(), kin, bench_obstacles(), 0.005, lambda: skin)
+    check = gate_segment_check(SafetyConfig(), kin, bench_obstacles(), lambda: skin)
     assert check(Q0, Q1).startswith("standoff")
+
+
+def test_what_the_planner_accepts_the_gate_accepts_on_the_real_move(gate, kin):
+    """Across the limit, the planner's verdict on the segment (sampled every 10 mm) never accepts a
+    move of several joints whose real planned trajectory the gate refuses, and refuses little that
+    the gate accepts. (On this smooth dip the sampling error is far below the tightening; that moves
+    follow the segment at all is the first test's.)"""
+    q1 = Q1 + np.array([0.0, 0.35, 0.0, -0.35, 0.5, 0.35, 0.0])
+    tr = plan_ptp(Q0, q1, MotionLimitsConfig(), dt=0.01, near_patient=True)
+
+    def gate_ok(x: float) -> bool:
+        return not gate.evaluate(tr, Q0, GateContext(skin_points=_dip_skin(kin, x)), rules={"standoff"}).violations
+
+    lo, hi = 0.3, 0.9
+    for _ in range(16):  # where the gate's verdict on the real move flips
+        x = 0.5 * (lo + hi)
+        lo, hi = (lo, x) if gate_ok(x) else (x, hi)
+    verdicts = []
+    for x in np.linspace(hi - 0.02, hi + 0.02, 21):
+        skin = _dip_skin(kin, float(x))
+        planner_ok = gate_segment_check(SafetyConfig(), kin, bench_obstacles(), lambda: skin, 0.010)(Q0, q1) == ""
+        assert gate_ok(float(x)) or not planner_ok, x
+        verdicts.append((planner_ok, gate_ok(float(x))))
+    assert {g for _, g in verdicts} == {True, False}  # the sweep crosses the limit
+    assert sum(p == g for p, g in verdicts) >= 16
 
 
 def test_the_planner_check_finds_an_obstacle_between_the_views(kin):
@@ -118,6 +143,6 @@ def test_the_planner_check_finds_an_obstacle_between_the_views(kin):
     c = kin.fk_frame(0.5 * (Q0 + Q1), "flange")[:3, 3]
     post = Obstacle.box_from_bounds("post", c - 0.02, c + 0.02)
     skin = _dip_skin(kin, 1.2)
-    check = gate_segment_check(SafetyConfig(), kin, [*bench_obstacles(), post], 0.005, lambda: skin)
+    check = gate_segment_check(SafetyConfig(), kin, [*bench_obstacles(), post], lambda: skin)
     assert check(Q0, Q1).startswith("collision")
     assert check(Q0, Q0 + 0.1 * (Q1 - Q0)) == ""  # the first tenth of the way is clear

@@ -82,8 +82,7 @@ class ScanSetup:
     preview_voxel_m: float
     max_joint_step_rad: float = 2.0
     path_margin_m: float = 0.02
-    safety_cfg: Any = None  # woundscan.safety.limits.SafetyConfig: the gate's zones, checked along view paths
-    path_zone_margin_m: float = 0.005
+    safety_cfg: Any = None  # woundscan.safety.limits.SafetyConfig: the gate's rules, checked along view paths
 
 
 @dataclass
@@ -243,8 +242,7 @@ def _w_new_scan(setup: ScanSetup) -> None:
         env_margin_m=setup.path_margin_m, self_margin_m=setup.path_margin_m))
     segment_check = None
     if setup.safety_cfg is not None:
-        segment_check = gate_segment_check(setup.safety_cfg, kin, setup.obstacles, setup.path_zone_margin_m,
-                                           lambda: ik.skin_points)
+        segment_check = gate_segment_check(setup.safety_cfg, kin, setup.obstacles, lambda: ik.skin_points)
     reach = NearbyViewIK(ik, setup.max_joint_step_rad, path_collision, segment_check=segment_check)
     _STATE.clear()
     _STATE.update(setup=setup, kin=kin, ik=ik, detector=make_detector(setup.detector_cfg),
@@ -252,20 +250,24 @@ def _w_new_scan(setup: ScanSetup) -> None:
                   planner=NbvPlanner(setup.planner_cfg, reach))
 
 
-def gate_segment_check(safety_cfg, kin, obstacles, margin_m: float, skin_points):
+def gate_segment_check(safety_cfg, kin, obstacles, skin_points, spacing_m: float = 0.004,
+                       collision_margin_m: float = 0.005):
     """(q0, q1) -> "" or the first thing the gate's geometry rules (workspace, keep-out, standoff,
-    collision) find on the straight joint segment between them, everything ``margin_m`` tighter than
-    the gate; ``skin_points`` gives the current skin cloud."""
+    collision) find on the straight joint segment between them; ``skin_points`` gives the current skin
+    cloud. A distance sampled every ``spacing_m`` of motion is at most half that above its true
+    minimum, so the zones are tightened by half the spacing; collisions get ``collision_margin_m`` more
+    margin and are checked every twice that. Either way a path accepted here keeps the gate's limits
+    at every point, wherever the gate's own samples fall."""
     from woundscan.drivers.kinova.collision import CollisionModel
     from woundscan.safety.gate import GateContext, TrajectoryGate
 
-    gate = TrajectoryGate(safety_cfg.tightened(margin_m), kin, CollisionModel(kin, obstacles))
+    gate = TrajectoryGate(safety_cfg.tightened(spacing_m / 2, collision_margin_m), kin, CollisionModel(kin, obstacles))
+    gate.check_spacing_m = min(gate.check_spacing_m, 2.0 * collision_margin_m)
     rules = frozenset({"workspace", "keep_out", "standoff", "collision"})
 
     def check(q0, q1) -> str:
-        # 5 mm between samples: a distance can dip at most 2.5 mm between two, inside the margin
         found = gate.segment_violations(q0, q1, GateContext(skin_points=skin_points()), rules=rules,
-                                        spacing_m=0.005)
+                                        spacing_m=spacing_m)
         return f"{found[0].rule}: {found[0].message}" if found else ""
     return check
 
