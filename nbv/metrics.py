@@ -1,7 +1,8 @@
 """Ground-truth metrics of the simulated bench (DESIGN.md "Ground truth and metrics").
 
-* **Coverage** — share of the ground-truth wound surface (triangles with label ≥ 1, base frame)
-  that has a fused point within 0.5 / 1.0 / 2.0 mm. The surface is sampled densely and
+* **Coverage** — share of the ground-truth wound surface (the *target* wound's triangles: label ≥ 1
+  and, in a scene with several lesions, the target's lesion id; base frame) that has a fused point
+  within 0.5 / 1.0 / 2.0 mm. The surface is sampled densely and
   area-weighted with a seeded generator (every sample stands for the same area), so coverage is
   the covered fraction of the samples.
 * **Accuracy** — distance of the fused points inside the volume of interest to the true surface
@@ -13,7 +14,8 @@
   cover of ``visible_surface_mask``'s per-view matrix, the yardstick for a planner's view count.
 
 Nothing here imports the simulator: a scene is anything with ``vertices_base()``, ``triangles``
-and ``triangle_labels()`` (``woundscan.mocks.scene.Scene`` has them), or plain arrays.
+and ``triangle_labels()`` (``woundscan.mocks.scene.Scene`` has them, and ``target_triangle_mask()``),
+or plain arrays.
 """
 
 from __future__ import annotations
@@ -86,12 +88,18 @@ class AccuracyResult:
 class GroundTruth:
     """The true surface of a scene in the base frame, with per-triangle labels."""
 
-    def __init__(self, vertices_base: NDArray, triangles: NDArray, triangle_labels: NDArray) -> None:
+    def __init__(self, vertices_base: NDArray, triangles: NDArray, triangle_labels: NDArray,
+                 target_mask: NDArray | None = None) -> None:
         self.vertices = np.asarray(vertices_base, dtype=np.float64).reshape(-1, 3)
         self.triangles = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
         self.triangle_labels = np.asarray(triangle_labels, dtype=np.int64).reshape(-1)
         if len(self.triangle_labels) != len(self.triangles):
             raise ValueError(f"GroundTruth: {len(self.triangles)} triangles but {len(self.triangle_labels)} labels")
+        # the wound the scan is for: every wound triangle unless the scene names a target among several
+        self.target_mask = (self.triangle_labels >= 1) if target_mask is None else \
+            np.asarray(target_mask, dtype=bool).reshape(-1)
+        if len(self.target_mask) != len(self.triangles):
+            raise ValueError(f"GroundTruth: {len(self.triangles)} triangles but {len(self.target_mask)} target flags")
         if len(self.triangles) and (self.triangles.min() < 0 or self.triangles.max() >= len(self.vertices)):
             raise ValueError("GroundTruth: triangle indices out of range")
         a, b, c = (self.vertices[self.triangles[:, k]] for k in range(3))
@@ -102,12 +110,15 @@ class GroundTruth:
 
     @classmethod
     def from_scene(cls, scene) -> "GroundTruth":
-        """From a ``woundscan.mocks.scene.Scene`` (or anything with the same three members)."""
-        return cls(scene.vertices_base(), scene.triangles, scene.triangle_labels())
+        """From a ``woundscan.mocks.scene.Scene`` (or anything with the same three members); with
+        ``target_triangle_mask()`` the wound is the target lesion alone (vinnie-venous-large has a
+        second ulcer beside it, which the scan is not for: counted, it capped coverage at 70 %)."""
+        target = scene.target_triangle_mask() if hasattr(scene, "target_triangle_mask") else None
+        return cls(scene.vertices_base(), scene.triangles, scene.triangle_labels(), target)
 
     @property
     def wound_area_m2(self) -> float:
-        return float(self.triangle_areas[self.triangle_labels >= 1].sum())
+        return float(self.triangle_areas[self.target_mask].sum())
 
     @property
     def raycasting(self) -> o3d.t.geometry.RaycastingScene:
@@ -141,8 +152,8 @@ class GroundTruth:
         return SurfaceSamples(pts, self.triangle_normals[tri], tri.astype(np.int64), total)
 
     def wound_samples(self, spacing_m: float = 0.0005, seed: int = 0) -> SurfaceSamples:
-        """Samples of the wound surface (label ≥ 1 triangles)."""
-        return self.sample(self.triangle_labels >= 1, spacing_m, seed)
+        """Samples of the target wound's surface (``target_mask``)."""
+        return self.sample(self.target_mask, spacing_m, seed)
 
     def distance(self, points: NDArray) -> NDArray[np.float64]:
         """Unsigned distance of each point to the true surface."""

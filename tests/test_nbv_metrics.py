@@ -158,3 +158,22 @@ def test_greedy_view_cover_takes_the_largest_gain_each_step_and_can_start_from_a
     assert ViewCover([], [], 0).share_after(3) == 0.0 and greedy_view_cover(np.zeros((2, 0), bool)).order == []
     with pytest.raises(ValueError):
         greedy_view_cover(m, first=4)
+
+
+def test_the_ground_truth_wound_is_the_target_lesion_alone():
+    """vinnie-venous-large has a second, smaller ulcer 8 cm away that the scan is not for; counted as
+    wound, it held the bench's coverage of a fully scanned target at 70 %."""
+    from woundscan.mocks.phantoms import resolve_scene
+
+    scene = resolve_scene("vinnie-venous-large", 0)
+    gt = GroundTruth.from_scene(scene)
+    target = scene.target_triangle_mask()
+    every_wound = scene.triangle_labels() >= 1
+    assert 0 < target.sum() < every_wound.sum()
+    assert gt.wound_area_m2 == pytest.approx(float(gt.triangle_areas[target].sum()))
+    assert gt.wound_area_m2 < 0.8 * float(gt.triangle_areas[every_wound].sum())
+    s = gt.wound_samples(spacing_m=0.001, seed=0)
+    assert target[s.triangle].all()
+    # a scene without lesion ids keeps every wound triangle
+    plain = GroundTruth(gt.vertices, gt.triangles, gt.triangle_labels)
+    assert plain.wound_area_m2 == pytest.approx(float(gt.triangle_areas[every_wound].sum()))

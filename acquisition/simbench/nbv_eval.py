@@ -103,8 +103,7 @@ def _wound_geometry(scene, seed: int) -> tuple[NDArray, NDArray]:
         g = phantom_geometry(scene.source.split(":", 1)[1], seed)
         return np.asarray(g.wound_center_base, float), np.asarray(g.wound_normal_base, float)
     v = scene.vertices_base()
-    tl = scene.triangle_labels()
-    wt = scene.triangles[tl >= 1]
+    wt = scene.triangles[scene.target_triangle_mask()]
     if len(wt) == 0:
         raise ConfigError(f"{scene.source}: the scene has no wound triangles (label >= 1)")
     center = v[np.unique(wt)].mean(axis=0)
@@ -120,7 +119,7 @@ def _wound_geometry(scene, seed: int) -> tuple[NDArray, NDArray]:
 
 def _wound_box(scene, margin_m: float) -> Box:
     v = scene.vertices_base()
-    wv = v[np.unique(scene.triangles[scene.triangle_labels() >= 1])]
+    wv = v[np.unique(scene.triangles[scene.target_triangle_mask()])]
     return Box(wv.min(axis=0) - margin_m, wv.max(axis=0) + margin_m)
 
 
