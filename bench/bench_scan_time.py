@@ -36,9 +36,9 @@ def _find(d, key):
     return None
 
 
-def run(scene: str, out: Path, extra: list[str]) -> dict:
+def run(scene: str, out: Path, extra: list[str], config: Path = Path("bench.toml")) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    cmd = [str(Path(sys.executable).with_name("woundscan")), "scan", "--sim", "--config", "bench.toml", "--scene", scene,
+    cmd = [str(Path(sys.executable).with_name("woundscan")), "scan", "--sim", "--config", str(config), "--scene", scene,
            "--out", str(out), "-q", *extra]
     p = subprocess.run(cmd, capture_output=True, text=True)
     manifests = sorted(out.glob("*/manifest.json"))
@@ -69,15 +69,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene", nargs="*", default=PHANTOMS)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--no-baseline", action="store_true", help="only today's settings (a quick look, no ratios)")
+    ap.add_argument("--config", type=Path, default=Path("bench.toml"),
+                    help="station config of every run, e.g. bench.toml with a [calibration] from `woundscan "
+                         "calibrate --save`: the model's placement is then the calibration's, the same in both runs")
     a = ap.parse_args(argv)
     root = a.out or Path(tempfile.mkdtemp(prefix="bench_scan_time_"))
     for scene in a.scene:
-        new = run(scene, root / scene / "new", [])
+        new = run(scene, root / scene / "new", [], a.config)
         if a.no_baseline:
             print(f"{scene}\n  new      {fmt(new)}")
             sys.stdout.flush()
             continue
-        base = run(scene, root / scene / "baseline", BASELINE)
+        base = run(scene, root / scene / "baseline", BASELINE, a.config)
         print(f"{scene}\n  new      {fmt(new)}\n  baseline {fmt(base)}")
         if new.get("hold_s") and base.get("hold_s"):
             print(f"  ratio new/baseline: hold {new['hold_s'] / base['hold_s']:.2f}, "
