@@ -405,7 +405,7 @@ class ScanRun:
             skin_points=self._skin_points, model_cfg=cfg.model, planner_cfg=planner_cfg, convert_cfg=cfg.convert,
             detector_cfg=cfg.detection, mask_inflate_px=cfg.scan.mask_inflate_px,
             preview_voxel_m=cfg.scan.live_model_voxel_m, max_joint_step_rad=cfg.scan.max_joint_step_rad,
-            path_margin_m=min(cfg.safety.gate.collision_margin_m, 0.05), safety_cfg=ctx.gate.config))
+            path_margin_m=min(cfg.safety.gate.collision_margin_m, 0.05), safety_cfg=cfg.safety))
         self._timed("setup", time.perf_counter() - t)
 
         # --- initial recording pose (perpendicular to the skin at the best standoff) ---
