@@ -286,7 +286,7 @@ class NearbyViewIK:
         self.max_step = max_joint_step_rad
         self.path_collision = path_collision
         self.path_step = path_step_rad
-        self.segment_check = segment_check  # (q0, q1) -> "" or what the gate's zone rules find on the way
+        self.segment_check = segment_check  # (q0, q1) -> "" or what the gate's geometry rules find on the way
 
     def solve(self, T_base_scanner, q_seed=None):
         q = self.ik.solve(T_base_scanner, q_seed)
