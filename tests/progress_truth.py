@@ -16,6 +16,15 @@ FINAL_TOLERANCE = 0.08  # last figure vs the bench's true coverage@1 mm
 RECONSTRUCTION_TOLERANCE = 0.02  # the rebuilt per-view truth's last value vs the bench's own
 
 
+def _anchored(v) -> bool:
+    """Whether the model was placed with the in-scan hand-eye estimate after view ``v``."""
+    return bool((v["registration"].get("anchor") or {}).get("hand_eye_applied"))
+
+
+def _last_accepted(views: list) -> dict:
+    return [v for v in views if v["registration"]["accepted"]][-1]
+
+
 def true_coverage_per_view(bundle: Path, scene_ref: str, seed: int) -> list[float]:
     """coverage@1 mm of the phantom's wound by the accepted views up to each view (see the module doc)."""
     import open3d as o3d
@@ -28,18 +37,14 @@ def true_coverage_per_view(bundle: Path, scene_ref: str, seed: int) -> list[floa
     lo, hi = (np.asarray(m["volume_of_interest"][k], dtype=np.float64) for k in ("lo", "hi"))
     views = m["views"]
 
-    def anchored(v) -> bool:
-        return bool((v["registration"].get("anchor") or {}).get("hand_eye_applied"))
-
-    accepted = [v for v in views if v["registration"]["accepted"]]
-    last = accepted[-1]
+    last = _last_accepted(views)
     X = np.linalg.inv(np.asarray(last["T_base_flange"])) @ np.asarray(last["T_base_scanner"])
     pts: list[np.ndarray] = []
     out = []
     for v in views:
         if v["registration"]["accepted"]:
             p = np.asarray(o3d.io.read_point_cloud(str(bundle / v["files"]["scan"])).points)
-            T = (np.asarray(v["T_base_scanner"]) if anchored(v) or not anchored(last)
+            T = (np.asarray(v["T_base_scanner"]) if _anchored(v) or not _anchored(last)
                  else np.asarray(v["T_base_flange"]) @ X)
             p = p @ T[:3, :3].T + T[:3, 3]
             pts.append(p[np.all((p >= lo) & (p <= hi), axis=1)])
@@ -64,8 +69,7 @@ def check_progress_tracks_truth(bundle: Path, scene_ref: str, record: Path) -> N
     steps = np.diff(progress)
     assert steps.min() >= -STEP_TOLERANCE, f"the figure fell {-100 * steps.min():.1f} points in one view: {table}"
     assert progress[-1] >= progress[0], table
-    last = [v for v in views if v["registration"]["accepted"]][-1]
-    if not (last["registration"].get("anchor") or {}).get("hand_eye_applied"):
+    if not _anchored(_last_accepted(views)):
         # placed on the priors, the model sits ~1 mm off (the bench's injected hand-eye error): right on
         # coverage@1mm's threshold, where sub-millimetre pose differences move it by 10 points (a CI run:
         # rebuilt 60.0 against the bench's 48.4), and no truth-free figure can see a misplacement
